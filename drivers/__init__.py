@@ -1,0 +1,1 @@
+"""drivers: see README.md (filled by later issues)."""

@@ -1,0 +1,267 @@
+"""The aspect A3 as a joint-space voxel grid (paper eq. 3; SPEC 3).
+
+Built once per geometry by a breadth-first flood fill from Q_C over face-neighbouring
+valid cells, so the result is the path-connected component of Q_C by construction. Each
+wavefront is evaluated as one numpy batch; the platform rotation of a new cell is found by
+Newton continuation from its parent, which keeps the assembly branch the device is in.
+The grid is cached on disk under a key made of the geometry file's hash and the
+resolution, and rebuilt when either changes.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from planner.geometry import Geometry
+from planner.rotations import matrix_to_quat, quat_to_matrix
+from planner.validity import ValidityChecker
+
+CACHE_FORMAT = 1
+FACE_OFFSETS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]])
+TABLE1_DEG = np.array([[-71.4, 16.1, -74.4], [-29.3, -32.1, -72.7], [-59.4, 10.8, -52.0], [-89.3, 36.1, -97.4]])
+
+ProgressFn = Callable[[int, int, int], None]  # (wavefront, cells evaluated, cells valid)
+
+
+def cache_dir() -> Path:
+    """Where aspect grids are kept: $QSPM_CACHE_DIR, else $XDG_CACHE_HOME/qspm, else ~/.cache/qspm."""
+    env = os.environ.get("QSPM_CACHE_DIR")
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "qspm"
+
+
+def cache_path(geometry: Geometry, resolution: float | None = None) -> Path:
+    res_deg = np.degrees(resolution if resolution is not None else geometry.aspect_resolution)
+    return cache_dir() / f"aspect-{geometry.sha256[:16]}-{res_deg:g}deg.npz"
+
+
+@dataclass
+class Aspect:
+    """A3 on a grid: cell (i, j, k) has centre lower + index * resolution (radians)."""
+
+    geometry_sha256: str
+    lower: np.ndarray  # (3,) rad, centre of cell 0
+    resolution: float  # rad
+    shape: tuple[int, int, int]
+    mask: np.ndarray  # bool, shape
+    cells: np.ndarray  # sorted linear indices of valid cells (int64)
+    quats: np.ndarray  # (n, 4) float32 platform rotation of each valid cell (FK seeds)
+    build_seconds: float
+    evaluated: int
+
+    # ----- indexing ------------------------------------------------------------------
+    @property
+    def volume_deg3(self) -> float:
+        return float(len(self.cells)) * float(np.degrees(self.resolution)) ** 3
+
+    def index_of(self, q: np.ndarray) -> np.ndarray:
+        """Nearest cell index (N, 3) for joint values (N, 3); may fall outside the grid."""
+        return np.rint((np.atleast_2d(q) - self.lower) / self.resolution).astype(np.int64)
+
+    def centre(self, idx: np.ndarray) -> np.ndarray:
+        return self.lower + np.asarray(idx) * self.resolution
+
+    def contains(self, q: np.ndarray) -> np.ndarray:
+        """Whether the cell nearest each Q is in A3 (grid lookup, the fast check)."""
+        idx = self.index_of(q)
+        inside = np.all((idx >= 0) & (idx < np.array(self.shape)), axis=-1)
+        out = np.zeros(len(idx), dtype=bool)
+        if np.any(inside):
+            i = idx[inside]
+            out[inside] = self.mask[i[:, 0], i[:, 1], i[:, 2]]
+        return out
+
+    def seeds(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Platform-rotation seeds for Q from the nearest valid cell: (R (N, 3, 3), found)."""
+        idx = self.index_of(q)
+        inside = np.all((idx >= 0) & (idx < np.array(self.shape)), axis=-1)
+        lin = np.where(inside, np.ravel_multi_index(np.clip(idx, 0, np.array(self.shape) - 1).T, self.shape), -1)
+        pos = np.clip(np.searchsorted(self.cells, lin), 0, len(self.cells) - 1)
+        found = inside & (self.cells[pos] == lin)
+        r = np.broadcast_to(np.eye(3), (len(idx), 3, 3)).copy()
+        if np.any(found):
+            r[found] = quat_to_matrix(self.quats[pos[found]].astype(float))
+        return r, found
+
+    def segment_inside(self, q0: np.ndarray, q1: np.ndarray, step: float | None = None) -> bool:
+        """Grid check of the straight joint segment q0 -> q1 (samples every half cell)."""
+        step = step or self.resolution / 2
+        n = max(2, int(np.ceil(np.max(np.abs(q1 - q0)) / step)) + 1)
+        t = np.linspace(0.0, 1.0, n)[:, None]
+        return bool(np.all(self.contains(q0 + t * (q1 - q0))))
+
+    # ----- boundary ------------------------------------------------------------------
+    def boundary_cells(self) -> np.ndarray:
+        """Linear indices of valid cells with at least one face neighbour outside A3."""
+        m = self.mask
+        interior = m.copy()
+        for axis in range(3):
+            for shift in (1, -1):
+                nb = np.roll(m, shift, axis=axis)
+                edge = [slice(None)] * 3
+                edge[axis] = 0 if shift == 1 else -1
+                nb[tuple(edge)] = False
+                interior &= nb
+        return np.flatnonzero(m & ~interior)
+
+    def sample_boundary(self, n: int, rng: np.random.Generator, checker: ValidityChecker | None = None) -> np.ndarray:
+        """n points just inside dA3: centres of boundary cells, exactly re-checked when a checker
+        is given (a cell whose centre fails the exact check is skipped)."""
+        cells = self.boundary_cells()
+        out: list[np.ndarray] = []
+        order = rng.permutation(len(cells))
+        for lin in cells[order]:
+            q = self.centre(np.array(np.unravel_index(lin, self.shape)))
+            if checker is not None:
+                seed, _ = self.seeds(q[None])
+                if not checker.check(q, seed=seed[0]).valid:
+                    continue
+            out.append(q)
+            if len(out) == n:
+                break
+        return np.array(out).reshape(-1, 3)
+
+    # ----- persistence ---------------------------------------------------------------
+    def save(self, path: Path) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp.npz")
+        np.savez(
+            tmp,
+            format=CACHE_FORMAT,
+            geometry_sha256=self.geometry_sha256,
+            lower=self.lower,
+            resolution=self.resolution,
+            shape=np.array(self.shape),
+            cells=self.cells,
+            quats=self.quats,
+            build_seconds=self.build_seconds,
+            evaluated=self.evaluated,
+        )
+        os.replace(tmp, path)  # atomic: a concurrent reader never sees half a file
+
+    @classmethod
+    def load(cls, path: Path) -> Aspect:
+        with np.load(path) as z:
+            if int(z["format"]) != CACHE_FORMAT:
+                raise ValueError(f"aspect cache {path} has format {int(z['format'])}, expected {CACHE_FORMAT}")
+            shape = tuple(int(s) for s in z["shape"])
+            cells = z["cells"]
+            mask = np.zeros(int(np.prod(shape)), dtype=bool)
+            mask[cells] = True
+            return cls(
+                geometry_sha256=str(z["geometry_sha256"]),
+                lower=z["lower"],
+                resolution=float(z["resolution"]),
+                shape=shape,  # type: ignore[arg-type]
+                mask=mask.reshape(shape),
+                cells=cells,
+                quats=z["quats"],
+                build_seconds=float(z["build_seconds"]),
+                evaluated=int(z["evaluated"]),
+            )
+
+
+def build_aspect(checker: ValidityChecker, resolution: float | None = None, progress: ProgressFn | None = None) -> Aspect:
+    """Flood-fill A3 from the isotropic home over valid face-neighbouring cells."""
+    g = checker.geometry
+    kin = checker.kin
+    res = resolution if resolution is not None else g.aspect_resolution
+    t0 = time.perf_counter()
+    home = g.q_home
+    span = g.joint_upper - g.joint_lower
+    shape = tuple(int(s) for s in np.rint(span / res).astype(int))
+    # Align the grid so that the home reading is a cell centre.
+    home_idx = np.rint((home - g.joint_lower) / res).astype(np.int64)
+    lower = home - home_idx * res
+    state = np.zeros(int(np.prod(shape)), dtype=np.uint8)  # 0 unseen, 1 valid, 2 invalid
+    r_home, _ = checker.assemble(home)
+    if r_home is None:
+        raise ValueError("the home configuration does not assemble")
+    ev = checker.evaluate(home[None], r_home[None])
+    if not ev.valid[0]:
+        raise ValueError(f"the home configuration is not valid: {ev.reasons[0]}")
+    home_lin = int(np.ravel_multi_index(home_idx, shape))
+    state[home_lin] = 1
+    frontier_idx = home_idx[None]
+    frontier_r = r_home[None]
+    all_cells = [np.array([home_lin])]
+    all_quats = [matrix_to_quat(r_home[None]).astype(np.float32)]
+    evaluated, valid_count, wave = 1, 1, 0
+    dims = np.array(shape)
+    while len(frontier_idx):
+        wave += 1
+        nb = (frontier_idx[:, None, :] + FACE_OFFSETS[None]).reshape(-1, 3)
+        parent = np.repeat(np.arange(len(frontier_idx)), len(FACE_OFFSETS))
+        inb = np.all((nb >= 0) & (nb < dims), axis=1)
+        nb, parent = nb[inb], parent[inb]
+        lin = np.ravel_multi_index(nb.T, shape)
+        fresh = state[lin] == 0
+        lin, nb, parent = lin[fresh], nb[fresh], parent[fresh]
+        lin, first = np.unique(lin, return_index=True)
+        nb, parent = nb[first], parent[first]
+        if not len(lin):
+            break
+        q = lower + nb * res
+        r, converged = kin.fk_newton(q, frontier_r[parent], iters=6)
+        ev = checker.evaluate(q, r, assembled=converged)
+        ok = ev.valid
+        state[lin] = np.where(ok, 1, 2)
+        evaluated += len(lin)
+        valid_count += int(ok.sum())
+        frontier_idx, frontier_r = nb[ok], r[ok]
+        all_cells.append(lin[ok])
+        all_quats.append(matrix_to_quat(r[ok]).astype(np.float32))
+        if progress is not None:
+            progress(wave, evaluated, valid_count)
+    cells = np.concatenate(all_cells)
+    quats = np.concatenate(all_quats)
+    order = np.argsort(cells)
+    mask = (state == 1).reshape(shape)
+    return Aspect(
+        geometry_sha256=g.sha256,
+        lower=lower,
+        resolution=res,
+        shape=shape,  # type: ignore[arg-type]
+        mask=mask,
+        cells=cells[order].astype(np.int64),
+        quats=quats[order],
+        build_seconds=time.perf_counter() - t0,
+        evaluated=evaluated,
+    )
+
+
+def load_or_build(
+    checker: ValidityChecker,
+    resolution: float | None = None,
+    rebuild: bool = False,
+    progress: ProgressFn | None = None,
+) -> tuple[Aspect, bool]:
+    """The cached aspect for this geometry, built (and cached) when missing or stale.
+    Returns (aspect, built_now)."""
+    path = cache_path(checker.geometry, resolution)
+    if path.exists() and not rebuild:
+        try:
+            aspect = Aspect.load(path)
+            if aspect.geometry_sha256 == checker.geometry.sha256:
+                return aspect, False
+        except (OSError, ValueError, KeyError):
+            pass  # corrupt or old cache: rebuild below
+    aspect = build_aspect(checker, resolution, progress)
+    aspect.save(path)
+    return aspect, True
+
+
+def nonconvexity_share(aspect: Aspect, points: np.ndarray, target: np.ndarray) -> float:
+    """Share of straight joint segments point -> target that leave A3 (grid check)."""
+    if not len(points):
+        return 0.0
+    leave = [not aspect.segment_inside(p, target) for p in points]
+    return float(np.mean(leave))

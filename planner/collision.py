@@ -1,0 +1,294 @@
+"""Self-collision: the geometry's solids as capsule chains, checked by FCL and by numpy.
+
+FCL (python-fcl) is the exact checker for single states. The numpy model computes the very
+same capsule-capsule distances in batches (millions of states when the aspect is built);
+tests hold the two to agree.
+
+Each arc link is a chain of capsules along its chords. A capsule's radius is the
+half-diagonal of the link section plus the chord sagitta, so the chain encloses the curved
+bar. Pairs of solids that can never come within the margin (their radial shells around O
+are further apart) or that share a joint are not checked.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import fcl
+import numpy as np
+
+from planner.geometry import LEGS, Geometry
+from planner.kinematics import Kinematics
+
+
+
+@dataclass(frozen=True)
+class SolidModel:
+    """Static description of one solid: how many capsules, how thick, which body."""
+
+    name: str
+    body: str
+    kind: str  # arc | radial
+    n_segments: int
+    capsule_radius: float
+    r_min: float  # radial extent around O of the whole solid, mm
+    r_max: float
+    joints: frozenset[str]  # joint axes the solid is mounted on, e.g. {"u0", "w0"}
+
+
+def _body_of_link(segment: str, legs: tuple[str, ...]) -> str:
+    return "platform" if segment == "platform" else f"{segment}_{legs[0]}"
+
+
+class CollisionModel:
+    """Solids, the checked pairs, and both distance back-ends."""
+
+    def __init__(self, geometry: Geometry, kinematics: Kinematics | None = None) -> None:
+        self.geometry = geometry
+        self.kin = kinematics or Kinematics(geometry)
+        leg_index = {leg: k for k, leg in enumerate(LEGS)}
+        self._arc_ends: list[tuple[str, int, str, int]] = []  # (from kind, leg, to kind, leg)
+        solids: list[SolidModel] = []
+        arc_angles: list[float] = []
+        g = geometry
+        for link in g.links:
+            if link.segment == "proximal":
+                i = leg_index[link.legs[0]]
+                ends = ("u", i, "w", i)
+                angle = g.alpha1[i]
+            elif link.segment == "distal":
+                i = leg_index[link.legs[0]]
+                ends = ("w", i, "v", i)
+                angle = g.alpha2[i]
+            else:
+                i, j = leg_index[link.legs[0]], leg_index[link.legs[1]]
+                ends = ("v", i, "v", j)
+                angle = math.acos(float(np.clip(g.platform_axes[i] @ g.platform_axes[j], -1, 1)))
+            n = max(1, math.ceil(angle / (math.pi / 2) * g.arc_segments_per_90deg - 1e-9))
+            half_step = angle / n / 2
+            sagitta = link.radius_mm * (1 - math.cos(half_step))
+            rho = math.hypot(*link.section_mm) / 2 + sagitta
+            solids.append(
+                SolidModel(
+                    link.name,
+                    _body_of_link(link.segment, link.legs),
+                    "arc",
+                    n,
+                    rho,
+                    link.radius_mm * math.cos(half_step) - rho,
+                    link.radius_mm + rho,
+                    frozenset({f"{ends[0]}{ends[1]}", f"{ends[2]}{ends[3]}"}),
+                )
+            )
+            self._arc_ends.append(ends)
+            arc_angles.append(angle)
+        self._arc_radius = np.array([lk.radius_mm for lk in g.links])
+        self._arc_angle = np.array(arc_angles)
+        for rad in g.radials:
+            joints = frozenset() if rad.axis == "ee_z" else frozenset({f"u{'ABC'.index(rad.axis[-1])}"})
+            solids.append(
+                SolidModel(
+                    rad.name, rad.body, "radial", 1, rad.radius_mm, rad.from_mm - rad.radius_mm, rad.to_mm + rad.radius_mm, joints
+                )
+            )
+        self.solids = tuple(solids)
+        self.radials = g.radials
+        margin = g.margin_mm
+        pairs = []
+        for a in range(len(solids)):
+            for b in range(a + 1, len(solids)):
+                sa, sb = solids[a], solids[b]
+                if sa.body == sb.body or sa.joints & sb.joints:
+                    continue  # one rigid body, or two solids that meet at a joint by design
+                gap = max(sa.r_min - sb.r_max, sb.r_min - sa.r_max)
+                if gap >= margin:
+                    continue  # radial shells too far apart to ever come within the margin
+                pairs.append((a, b))
+        self.pairs = tuple(pairs)
+        # Segment-level index arrays for the numpy back-end.
+        offsets = np.cumsum([0] + [s.n_segments for s in solids])
+        self._seg_offset = offsets
+        seg_a, seg_b, pair_of = [], [], []
+        for k, (a, b) in enumerate(self.pairs):
+            for i in range(solids[a].n_segments):
+                for j in range(solids[b].n_segments):
+                    seg_a.append(offsets[a] + i)
+                    seg_b.append(offsets[b] + j)
+                    pair_of.append(k)
+        self._seg_a = np.array(seg_a, dtype=int)
+        self._seg_b = np.array(seg_b, dtype=int)
+        self._pair_of = np.array(pair_of, dtype=int)
+        self._seg_radius = np.concatenate([[s.capsule_radius] * s.n_segments for s in solids])
+        self._radius_sum = self._seg_radius[self._seg_a] + self._seg_radius[self._seg_b]
+        self._pair_start = np.searchsorted(self._pair_of, np.arange(len(self.pairs)))
+        self._fcl: list[fcl.CollisionObject] | None = None
+
+    @property
+    def pair_names(self) -> list[tuple[str, str]]:
+        return [(self.solids[a].name, self.solids[b].name) for a, b in self.pairs]
+
+    # ----- segments -------------------------------------------------------------------
+    def _directions(self, q: np.ndarray, r: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Per solid: arc end directions (a, b), or (axis, axis) for a radial solid; (N, 3) each."""
+        axes = {"u": np.broadcast_to(self.kin.u, (len(q), 3, 3)), "w": self.kin.intermediate_axes(q), "v": self.kin.platform_axes(r)}
+        out = [(axes[e[0]][:, e[1]], axes[e[2]][:, e[3]]) for e in self._arc_ends]
+        ee_z = self.kin.ee_rotation(r)[:, :, 2]
+        for rad in self.radials:
+            d = ee_z if rad.axis == "ee_z" else np.broadcast_to(self.kin.u["ABC".index(rad.axis[-1])], ee_z.shape)
+            out.append((d, d))
+        return out
+
+    def segments(self, q: np.ndarray, r: np.ndarray) -> np.ndarray:
+        """Capsule axis end points for every solid: (N, total_segments, 2, 3) in mm."""
+        q = np.atleast_2d(q)
+        r = np.asarray(r).reshape(-1, 3, 3)
+        return np.concatenate([self._solid_segments(k, a, b) for k, (a, b) in enumerate(self._directions(q, r))], axis=1)
+
+    def _solid_segments(self, k: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        if k < len(self._arc_ends):
+            pts = _slerp_points(a, b, self.solids[k].n_segments) * self._arc_radius[k]
+            return np.stack([pts[:, :-1], pts[:, 1:]], axis=2)
+        rad = self.radials[k - len(self._arc_ends)]
+        return np.stack([a * rad.from_mm, a * rad.to_mm], axis=1)[:, None]
+
+    # ----- numpy back-end ---------------------------------------------------------------
+    def _distances(self, q: np.ndarray, r: np.ndarray) -> np.ndarray:
+        seg = self.segments(q, r)
+        sa = seg[:, self._seg_a]
+        sb = seg[:, self._seg_b]
+        return segment_distance(sa[..., 0, :], sa[..., 1, :], sb[..., 0, :], sb[..., 1, :]) - self._radius_sum
+
+    def pair_distances(self, q: np.ndarray, r: np.ndarray) -> np.ndarray:
+        """Exact signed surface distance per checked pair (N, n_pairs) in mm; negative = penetration."""
+        d = self._distances(np.atleast_2d(q), np.asarray(r).reshape(-1, 3, 3))
+        return np.minimum.reduceat(d, self._pair_start, axis=1)
+
+    def clearance(self, q: np.ndarray, r: np.ndarray, cutoff: float = np.inf) -> np.ndarray:
+        """Minimum signed distance over the checked pairs, (N,) mm.
+
+        Exact below `cutoff`; above it the value is a lower bound that is itself >= cutoff.
+        An arc-versus-radial pair is first bounded by spherical geometry (the arc's angular
+        distance to the radial line) and computed exactly only where that bound is below
+        the cutoff: that is what makes filling millions of grid cells affordable.
+        """
+        q = np.atleast_2d(np.asarray(q, dtype=float))
+        r = np.asarray(r, dtype=float).reshape(-1, 3, 3)
+        out = np.full(len(q), np.inf)
+        if not self.pairs or not len(q):
+            return out
+        dirs = self._directions(q, r)
+        n_arcs = len(self._arc_ends)
+        for k, (ia, ib) in enumerate(self.pairs):
+            rows = np.arange(len(q))
+            if ia < n_arcs <= ib:
+                lb = self._arc_radial_bound(ia, ib, dirs)
+                out = np.minimum(out, np.maximum(lb, min(cutoff, 1e300)))
+                rows = np.flatnonzero(lb < cutoff)
+                if not len(rows):
+                    continue
+            seg_a = self._solid_segments(ia, dirs[ia][0][rows], dirs[ia][1][rows])
+            seg_b = self._solid_segments(ib, dirs[ib][0][rows], dirs[ib][1][rows])
+            d = segment_distance(
+                seg_a[:, :, None, 0], seg_a[:, :, None, 1], seg_b[:, None, :, 0], seg_b[:, None, :, 1]
+            ).reshape(len(rows), -1).min(axis=1)
+            d -= self.solids[ia].capsule_radius + self.solids[ib].capsule_radius
+            out[rows] = np.minimum(out[rows], d)
+        return out
+
+    def _arc_radial_bound(self, ia: int, ib: int, dirs: list) -> np.ndarray:
+        """Lower bound of the surface distance between arc solid ia and radial solid ib."""
+        a, b = dirs[ia]
+        d = dirs[ib][0]
+        beta = np.minimum(_angle_to_arc(d, a, b), _angle_to_arc(-d, a, b))
+        solid = self.solids[ia]
+        radius = self._arc_radius[ia]
+        sagitta = radius * (1 - math.cos(self._arc_angle[ia] / solid.n_segments / 2))
+        return radius * np.sin(beta) - sagitta - solid.capsule_radius - self.solids[ib].capsule_radius
+
+    # ----- FCL back-end -----------------------------------------------------------------
+    def _fcl_objects(self) -> list[fcl.CollisionObject]:
+        """One FCL capsule per segment; chord lengths are fixed per solid, so build once."""
+        if self._fcl is None:
+            seg = self.segments(self.geometry.q_home[None], np.eye(3)[None])[0]
+            self._fcl = [
+                fcl.CollisionObject(fcl.Capsule(float(self._seg_radius[k]), float(np.linalg.norm(p1 - p0))), fcl.Transform())
+                for k, (p0, p1) in enumerate(seg)
+            ]
+        return self._fcl
+
+    def fcl_pair_distances(self, q: np.ndarray, r: np.ndarray) -> np.ndarray:
+        """Exact FCL signed distances for one state (q (3,), r (3, 3)), per checked pair."""
+        seg = self.segments(np.asarray(q, dtype=float).reshape(1, 3), np.asarray(r, dtype=float).reshape(1, 3, 3))[0]
+        objs = self._fcl_objects()
+        rots = _rotations_z_to(seg[:, 1] - seg[:, 0])
+        mids = (seg[:, 0] + seg[:, 1]) / 2
+        for obj, rot, mid in zip(objs, rots, mids):
+            obj.setTransform(fcl.Transform(rot, mid))
+        req = fcl.DistanceRequest()
+        out = np.full(len(self.pairs), np.inf)
+        for i, j, k in zip(self._seg_a.tolist(), self._seg_b.tolist(), self._pair_of.tolist()):
+            dist = fcl.distance(objs[i], objs[j], req, fcl.DistanceResult())
+            if dist < out[k]:
+                out[k] = dist
+        return out
+
+    def fcl_clearance(self, q: np.ndarray, r: np.ndarray) -> tuple[float, tuple[str, str] | None]:
+        """Exact minimum clearance (mm) of one state and the closest pair."""
+        d = self.fcl_pair_distances(q, r)
+        if len(d) == 0:
+            return math.inf, None
+        k = int(np.argmin(d))
+        return float(d[k]), self.pair_names[k]
+
+
+def _rotations_z_to(d: np.ndarray) -> np.ndarray:
+    """Rotations taking e_z onto each direction d (M, 3): FCL capsules lie along local z."""
+    z = d / np.linalg.norm(d, axis=-1, keepdims=True)
+    helper = np.where((np.abs(z[:, 0]) < 0.9)[:, None], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
+    x = np.cross(helper, z)
+    x /= np.linalg.norm(x, axis=-1, keepdims=True)
+    y = np.cross(z, x)
+    return np.stack([x, y, z], axis=-1)
+
+
+def _slerp_points(a: np.ndarray, b: np.ndarray, n: int) -> np.ndarray:
+    """n+1 points evenly spaced along the great-circle arc a -> b (unit vectors, (N, 3))."""
+    cos_ab = np.clip(np.sum(a * b, axis=-1), -1.0, 1.0)
+    ang = np.arccos(cos_ab)
+    perp = b - a * cos_ab[:, None]
+    perp /= np.maximum(np.linalg.norm(perp, axis=-1, keepdims=True), 1e-15)
+    t = np.linspace(0.0, 1.0, n + 1)[None, :] * ang[:, None]
+    return a[:, None] * np.cos(t)[..., None] + perp[:, None] * np.sin(t)[..., None]
+
+
+def _angle_to_arc(d: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Angular distance from unit vectors d to the great-circle arcs a -> b (all (N, 3))."""
+    n = np.cross(a, b)
+    n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-15)
+    dn = np.sum(d * n, axis=-1)
+    p = d - dn[:, None] * n
+    inside = (np.sum(np.cross(a, p) * n, axis=-1) >= 0) & (np.sum(np.cross(p, b) * n, axis=-1) >= 0)
+    to_plane = np.arctan2(np.abs(dn), np.linalg.norm(p, axis=-1))
+    to_ends = np.arccos(np.clip(np.maximum(np.sum(d * a, axis=-1), np.sum(d * b, axis=-1)), -1.0, 1.0))
+    return np.where(inside, to_plane, to_ends)
+
+
+def segment_distance(p1: np.ndarray, q1: np.ndarray, p2: np.ndarray, q2: np.ndarray) -> np.ndarray:
+    """Distance between segments [p1, q1] and [p2, q2], batched (Ericson, RTCD 5.1.9)."""
+    d1 = q1 - p1
+    d2 = q2 - p2
+    r = p1 - p2
+    a = np.einsum("...i,...i->...", d1, d1)
+    e = np.einsum("...i,...i->...", d2, d2)
+    f = np.einsum("...i,...i->...", d2, r)
+    c = np.einsum("...i,...i->...", d1, r)
+    b = np.einsum("...i,...i->...", d1, d2)
+    denom = a * e - b * b
+    with np.errstate(invalid="ignore", divide="ignore"):
+        s = np.where(denom > 1e-12 * a * e, np.clip((b * f - c * e) / denom, 0.0, 1.0), 0.0)
+        t = (b * s + f) / e
+        s = np.where(t < 0.0, np.clip(-c / a, 0.0, 1.0), np.where(t > 1.0, np.clip((b - c) / a, 0.0, 1.0), s))
+        t = np.clip(t, 0.0, 1.0)
+    diff = r + d1 * s[..., None] - d2 * t[..., None]
+    return np.sqrt(np.einsum("...i,...i->...", diff, diff))

@@ -1,0 +1,320 @@
+"""Device geometry: every number of the mechanism, loaded and checked from one TOML file.
+
+A lab with the CAD replaces the file, never the code; so the loader refuses anything
+inconsistent with a message that names the offending field.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+LEGS = ("A", "B", "C")
+DEFAULT_GEOMETRY_NAME = "qspm_standin.toml"
+
+
+class GeometryError(ValueError):
+    """A geometry file that cannot describe a real device; `field` names the culprit."""
+
+    def __init__(self, field_name: str, message: str) -> None:
+        super().__init__(f"geometry field '{field_name}': {message}")
+        self.field = field_name
+
+
+@dataclass(frozen=True)
+class LinkSolid:
+    """An arc-shaped link swept at `radius_mm` around O."""
+
+    name: str
+    segment: str  # proximal | distal | platform
+    legs: tuple[str, ...]  # one leg, or the two platform joints it joins
+    radius_mm: float
+    section_mm: tuple[float, float]
+
+
+@dataclass(frozen=True)
+class RadialSolid:
+    """A cylinder along an axis through O (motor housing, handle shaft)."""
+
+    name: str
+    body: str
+    axis: str  # u_A | u_B | u_C | ee_z
+    from_mm: float
+    to_mm: float
+    radius_mm: float
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """The parsed, validated geometry. Arrays are (3, 3) with one row per leg."""
+
+    source: str
+    sha256: str
+    name: str
+    base_axes: np.ndarray
+    intermediate_axes_home: np.ndarray
+    platform_axes: np.ndarray
+    alpha1: np.ndarray  # rad
+    alpha2: np.ndarray  # rad
+    joint_offsets: np.ndarray  # rad
+    theta2c_offset: float  # rad
+    ee_offset_zxz: np.ndarray  # rad
+    mode_signs: np.ndarray  # (8, 3) of +-1
+    operating_mode: int
+    workspace_centre: np.ndarray  # rad
+    workspace_lower: np.ndarray  # rad, in P_r
+    workspace_upper: np.ndarray  # rad, in P_r
+    eta_threshold: float
+    joint_lower: np.ndarray  # rad
+    joint_upper: np.ndarray  # rad
+    margin_mm: float
+    arc_segments_per_90deg: int
+    links: tuple[LinkSolid, ...]
+    radials: tuple[RadialSolid, ...]
+    aspect_resolution: float  # rad
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def q_home(self) -> np.ndarray:
+        """Joint reading at model angle zero: the isotropic home, Q_C in the default file."""
+        return self.joint_offsets.copy()
+
+
+def default_geometry_path() -> Path:
+    return Path(str(resources.files("planner") / "data" / DEFAULT_GEOMETRY_NAME))
+
+
+def _get(table: dict, key: str, prefix: str):
+    if key not in table:
+        raise GeometryError(f"{prefix}{key}", "missing")
+    return table[key]
+
+
+def _vectors(table: dict, key: str, prefix: str) -> np.ndarray:
+    raw = _get(table, key, prefix)
+    try:
+        arr = np.asarray(raw, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise GeometryError(prefix + key, f"not a list of numbers ({exc})") from None
+    if arr.shape != (3, 3):
+        raise GeometryError(prefix + key, f"expected 3 vectors of 3 numbers, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise GeometryError(prefix + key, "contains a non-finite number")
+    norms = np.linalg.norm(arr, axis=1)
+    if np.any(np.abs(norms - 1.0) > 1e-6):
+        raise GeometryError(prefix + key, f"vectors must be unit length, norms are {norms.round(6).tolist()}")
+    return arr / norms[:, None]
+
+
+def _triple(table: dict, key: str, prefix: str, lo: float | None = None, hi: float | None = None) -> np.ndarray:
+    raw = _get(table, key, prefix)
+    try:
+        arr = np.asarray(raw, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise GeometryError(prefix + key, f"not a list of numbers ({exc})") from None
+    if arr.shape != (3,):
+        raise GeometryError(prefix + key, f"expected 3 numbers, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise GeometryError(prefix + key, "contains a non-finite number")
+    if lo is not None and np.any(arr <= lo):
+        raise GeometryError(prefix + key, f"values must be > {lo}")
+    if hi is not None and np.any(arr >= hi):
+        raise GeometryError(prefix + key, f"values must be < {hi}")
+    return arr
+
+
+def _number(table: dict, key: str, prefix: str, lo: float | None = None, hi: float | None = None) -> float:
+    raw = _get(table, key, prefix)
+    if isinstance(raw, bool) or not isinstance(raw, (int, float)) or not math.isfinite(raw):
+        raise GeometryError(prefix + key, f"expected a finite number, got {raw!r}")
+    if lo is not None and raw <= lo:
+        raise GeometryError(prefix + key, f"must be > {lo}, got {raw}")
+    if hi is not None and raw >= hi:
+        raise GeometryError(prefix + key, f"must be < {hi}, got {raw}")
+    return float(raw)
+
+
+def _interval(table: dict, key: str, prefix: str) -> tuple[float, float]:
+    raw = _get(table, key, prefix)
+    if not isinstance(raw, list) or len(raw) != 2:
+        raise GeometryError(prefix + key, "expected [lower, upper]")
+    lo, hi = (float(x) for x in raw)
+    if not (math.isfinite(lo) and math.isfinite(hi)) or lo >= hi:
+        raise GeometryError(prefix + key, f"need finite lower < upper, got {raw}")
+    return lo, hi
+
+
+def _parse_links(raw: list, prefix: str) -> tuple[LinkSolid, ...]:
+    out = []
+    names = set()
+    for k, item in enumerate(raw):
+        p = f"{prefix}[{k}]."
+        name = str(_get(item, "name", p))
+        if name in names:
+            raise GeometryError(p + "name", f"duplicate solid name {name!r}")
+        names.add(name)
+        segment = _get(item, "segment", p)
+        if segment not in ("proximal", "distal", "platform"):
+            raise GeometryError(p + "segment", f"must be proximal, distal or platform, got {segment!r}")
+        if segment == "platform":
+            legs = tuple(_get(item, "between", p))
+            if len(legs) != 2 or not set(legs) <= set(LEGS) or legs[0] == legs[1]:
+                raise GeometryError(p + "between", f"must name two different legs of {LEGS}")
+        else:
+            leg = _get(item, "leg", p)
+            if leg not in LEGS:
+                raise GeometryError(p + "leg", f"must be one of {LEGS}, got {leg!r}")
+            legs = (leg,)
+        radius = _number(item, "radius_mm", p, lo=0.0)
+        sec = _get(item, "section_mm", p)
+        if not isinstance(sec, list) or len(sec) != 2 or any(float(s) <= 0 for s in sec):
+            raise GeometryError(p + "section_mm", "expected two positive numbers [width, height]")
+        if max(float(s) for s in sec) >= radius:
+            raise GeometryError(p + "section_mm", "section larger than the link radius")
+        out.append(LinkSolid(name, segment, legs, radius, (float(sec[0]), float(sec[1]))))
+    return tuple(out)
+
+
+def _parse_radials(raw: list, prefix: str, taken: set[str]) -> tuple[RadialSolid, ...]:
+    out = []
+    for k, item in enumerate(raw):
+        p = f"{prefix}[{k}]."
+        name = str(_get(item, "name", p))
+        if name in taken:
+            raise GeometryError(p + "name", f"duplicate solid name {name!r}")
+        taken.add(name)
+        axis = _get(item, "axis", p)
+        if axis not in ("u_A", "u_B", "u_C", "ee_z"):
+            raise GeometryError(p + "axis", f"must be u_A, u_B, u_C or ee_z, got {axis!r}")
+        body = _get(item, "body", p)
+        expected = "platform" if axis == "ee_z" else "base"
+        if body != expected:
+            raise GeometryError(p + "body", f"a solid along {axis} belongs to {expected!r}, got {body!r}")
+        r0 = _number(item, "from_mm", p, lo=0.0)
+        r1 = _number(item, "to_mm", p, lo=r0)
+        rad = _number(item, "radius_mm", p, lo=0.0)
+        out.append(RadialSolid(name, body, axis, r0, r1, rad))
+    return tuple(out)
+
+
+def parse_geometry(text: str, source: str = "<string>") -> Geometry:
+    """Parse and validate geometry TOML text."""
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise GeometryError("<file>", f"not valid TOML: {exc}") from None
+    sha = hashlib.sha256(text.encode()).hexdigest()
+    meta = _get(doc, "meta", "")
+    kin = _get(doc, "kinematics", "")
+    modes = _get(doc, "modes", "")
+    ws = _get(doc, "workspace", "")
+    joints = _get(doc, "joints", "")
+    col = _get(doc, "collision", "")
+    asp = _get(doc, "aspect", "")
+
+    if meta.get("schema_version") != 1:
+        raise GeometryError("meta.schema_version", f"unsupported version {meta.get('schema_version')!r}, expected 1")
+
+    u = _vectors(kin, "base_axes", "kinematics.")
+    w0 = _vectors(kin, "intermediate_axes_home", "kinematics.")
+    v0 = _vectors(kin, "platform_axes", "kinematics.")
+    a1 = np.radians(_triple(kin, "alpha1_deg", "kinematics.", lo=0.0, hi=180.0))
+    a2 = np.radians(_triple(kin, "alpha2_deg", "kinematics.", lo=0.0, hi=180.0))
+    tol = 1e-6
+    got_a1 = np.arccos(np.clip(np.sum(u * w0, axis=1), -1, 1))
+    if np.any(np.abs(got_a1 - a1) > tol):
+        raise GeometryError(
+            "kinematics.alpha1_deg",
+            f"angle(u_i, w_i at home) is {np.degrees(got_a1).round(4).tolist()} deg, not the declared link angles",
+        )
+    got_a2 = np.arccos(np.clip(np.sum(w0 * v0, axis=1), -1, 1))
+    if np.any(np.abs(got_a2 - a2) > tol):
+        raise GeometryError(
+            "kinematics.alpha2_deg",
+            f"angle(w_i at home, v_i) is {np.degrees(got_a2).round(4).tolist()} deg: the home pose is not assembled",
+        )
+    offsets = np.radians(_triple(kin, "joint_offsets_deg", "kinematics."))
+    t2c_off = math.radians(_number(kin, "theta2c_offset_deg", "kinematics."))
+    ee_off = np.radians(_triple(kin, "ee_offset_zxz_deg", "kinematics."))
+
+    signs_raw = _get(modes, "signs", "modes.")
+    signs = np.asarray(signs_raw)
+    if signs.shape != (8, 3) or not np.all(np.isin(signs, (-1, 1))):
+        raise GeometryError("modes.signs", "expected 8 triples of +1/-1 (one per working mode)")
+    if len({tuple(s) for s in signs.tolist()}) != 8:
+        raise GeometryError("modes.signs", "the 8 working modes must have distinct sign triples")
+    operating = _get(modes, "operating", "modes.")
+    if not isinstance(operating, int) or not 1 <= operating <= 8:
+        raise GeometryError("modes.operating", f"must be a mode number 1..8, got {operating!r}")
+
+    centre = np.radians(_triple(ws, "centre_zxz_deg", "workspace."))
+    bounds = [_interval(ws, k, "workspace.") for k in ("psi_r_deg", "theta_r_deg", "phi_r_deg")]
+    ws_lo = np.radians([b[0] for b in bounds])
+    ws_hi = np.radians([b[1] for b in bounds])
+    if np.any(ws_lo > 0) or np.any(ws_hi < 0):
+        raise GeometryError("workspace", "W_app must contain its own centre (P_r = 0)")
+    eta_thr = _number(ws, "eta_threshold", "workspace.", lo=0.0, hi=1.0)
+
+    jl = np.radians(_triple(joints, "lower_deg", "joints."))
+    ju = np.radians(_triple(joints, "upper_deg", "joints."))
+    if np.any(jl >= ju):
+        raise GeometryError("joints", "lower_deg must be below upper_deg for every joint")
+    if np.any(ju - jl > 2 * math.pi + 1e-9):
+        raise GeometryError("joints", "a joint range wider than 360 deg makes angles ambiguous")
+    if np.any(offsets < jl) or np.any(offsets > ju):
+        raise GeometryError("kinematics.joint_offsets_deg", "the home joint reading lies outside the joint box")
+
+    margin = _number(col, "margin_mm", "collision.", lo=0.0)
+    nseg = _get(col, "arc_segments_per_90deg", "collision.")
+    if not isinstance(nseg, int) or not 1 <= nseg <= 90:
+        raise GeometryError("collision.arc_segments_per_90deg", "must be an integer 1..90")
+    links = _parse_links(_get(col, "links", "collision."), "collision.links")
+    radials = _parse_radials(_get(col, "radial", "collision."), "collision.radial", {lk.name for lk in links})
+
+    res_deg = _number(asp, "resolution_deg", "aspect.", lo=0.0)
+    span = np.degrees(ju - jl)
+    if res_deg > 10 or np.any(np.abs(span / res_deg - np.round(span / res_deg)) > 1e-6):
+        raise GeometryError("aspect.resolution_deg", "must be <= 10 and divide every joint range evenly")
+
+    return Geometry(
+        source=source,
+        sha256=sha,
+        name=str(meta.get("name", "unnamed")),
+        base_axes=u,
+        intermediate_axes_home=w0,
+        platform_axes=v0,
+        alpha1=a1,
+        alpha2=a2,
+        joint_offsets=offsets,
+        theta2c_offset=t2c_off,
+        ee_offset_zxz=ee_off,
+        mode_signs=signs.astype(float),
+        operating_mode=operating,
+        workspace_centre=centre,
+        workspace_lower=ws_lo,
+        workspace_upper=ws_hi,
+        eta_threshold=eta_thr,
+        joint_lower=jl,
+        joint_upper=ju,
+        margin_mm=margin,
+        arc_segments_per_90deg=nseg,
+        links=links,
+        radials=radials,
+        aspect_resolution=math.radians(res_deg),
+    )
+
+
+def load_geometry(path: str | Path | None = None) -> Geometry:
+    """Load a geometry file (the default stand-in when `path` is None)."""
+    p = Path(path) if path is not None else default_geometry_path()
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise GeometryError("<file>", f"cannot read {p}: {exc.strerror}") from None
+    return parse_geometry(text, source=str(p))

@@ -1,0 +1,95 @@
+"""Figures of the aspect: a PNG like the paper's Fig. 5 and an interactive HTML 3-D view."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from planner.aspect import TABLE1_DEG, Aspect
+from planner.geometry import Geometry
+
+MAX_POINTS_PNG = 25000
+MAX_POINTS_HTML = 60000
+
+
+def _boundary_points_deg(aspect: Aspect, limit: int, seed: int = 0) -> np.ndarray:
+    cells = aspect.boundary_cells()
+    if len(cells) > limit:
+        cells = np.random.default_rng(seed).choice(cells, limit, replace=False)
+    idx = np.stack(np.unravel_index(cells, aspect.shape), axis=1)
+    return np.degrees(aspect.centre(idx))
+
+
+def plot_aspect(aspect: Aspect, geometry: Geometry, out: str | Path) -> list[Path]:
+    """Write <out>.png (3-D boundary of A3 plus slices through Q_C) and <out>.html."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out)
+    png = out if out.suffix.lower() == ".png" else out.with_suffix(".png")
+    html = png.with_suffix(".html")
+    png.parent.mkdir(parents=True, exist_ok=True)
+    home = np.degrees(geometry.q_home)
+    pts = _boundary_points_deg(aspect, MAX_POINTS_PNG)
+
+    fig = plt.figure(figsize=(13, 10))
+    ax = fig.add_subplot(2, 2, 1, projection="3d")
+    ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], s=0.3, c="tab:red", alpha=0.25, linewidths=0)
+    ax.scatter(*home, s=60, c="k", marker="o", label="$Q_C$")
+    ax.scatter(TABLE1_DEG[:, 0], TABLE1_DEG[:, 1], TABLE1_DEG[:, 2], s=50, c="tab:blue", marker="^", label="Table 1")
+    ax.set_xlabel(r"$\theta_{1A}$ [°]")
+    ax.set_ylabel(r"$\theta_{1B}$ [°]")
+    ax.set_zlabel(r"$\theta_{1C}$ [°]")
+    ax.set_title(r"Aspect $A_3$ (boundary cells), mode $m_3$")
+    ax.legend(loc="upper left")
+
+    home_idx = aspect.index_of(geometry.q_home[None])[0]
+    names = [r"$\theta_{1A}$", r"$\theta_{1B}$", r"$\theta_{1C}$"]
+    for panel, axis in enumerate(range(3), start=2):
+        a2 = fig.add_subplot(2, 2, panel)
+        sl = [slice(None)] * 3
+        sl[axis] = int(home_idx[axis])
+        img = aspect.mask[tuple(sl)]
+        others = [k for k in range(3) if k != axis]
+        lo = np.degrees(aspect.lower[others])
+        hi = lo + np.degrees(aspect.resolution) * (np.array(aspect.shape)[others] - 1)
+        a2.imshow(img.T, origin="lower", extent=(lo[0], hi[0], lo[1], hi[1]), cmap="Reds", vmin=0, vmax=1.4, aspect="equal")
+        a2.plot(home[others[0]], home[others[1]], "ko")
+        a2.set_xlabel(names[others[0]] + " [°]")
+        a2.set_ylabel(names[others[1]] + " [°]")
+        a2.set_title(f"slice {names[axis]} = {home[axis]:.1f}° through $Q_C$")
+        rows = np.any(img, axis=1)
+        cols = np.any(img, axis=0)
+        if rows.any() and cols.any():
+            r = np.flatnonzero(rows)
+            c = np.flatnonzero(cols)
+            step = np.degrees(aspect.resolution)
+            a2.set_xlim(lo[0] + (r[0] - 5) * step, lo[0] + (r[-1] + 5) * step)
+            a2.set_ylim(lo[1] + (c[0] - 5) * step, lo[1] + (c[-1] + 5) * step)
+    fig.suptitle(f"qSPM aspect A3 — {len(aspect.cells):,} cells of {np.degrees(aspect.resolution):g}°, geometry {geometry.name}")
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+
+    import plotly.graph_objects as go
+
+    hp = _boundary_points_deg(aspect, MAX_POINTS_HTML)
+    fig3 = go.Figure(
+        [
+            go.Scatter3d(x=hp[:, 0], y=hp[:, 1], z=hp[:, 2], mode="markers", name="boundary of A3",
+                         marker={"size": 1.5, "color": hp[:, 2], "colorscale": "Reds", "opacity": 0.5}),
+            go.Scatter3d(x=[home[0]], y=[home[1]], z=[home[2]], mode="markers+text", name="Q_C", text=["Q_C"],
+                         marker={"size": 6, "color": "black"}),
+            go.Scatter3d(x=TABLE1_DEG[:, 0], y=TABLE1_DEG[:, 1], z=TABLE1_DEG[:, 2], mode="markers+text", name="Table 1",
+                         text=[f"trial {k + 1}" for k in range(4)], marker={"size": 5, "color": "blue", "symbol": "diamond"}),
+        ]
+    )
+    fig3.update_layout(
+        title="qSPM aspect A3 (joint space, degrees)",
+        scene={"xaxis_title": "θ1A [°]", "yaxis_title": "θ1B [°]", "zaxis_title": "θ1C [°]", "aspectmode": "data"},
+    )
+    fig3.write_html(html, include_plotlyjs=True, full_html=True)
+    return [png, html]

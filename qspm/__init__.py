@@ -1,0 +1,1 @@
+"""The qspm command line."""

@@ -1,0 +1,5 @@
+import sys
+
+from qspm.cli import main
+
+sys.exit(main())

@@ -1,0 +1,363 @@
+"""The `qspm` command line: degrees in, degrees out; `--json` for machines.
+
+Every failure is a structured error ({"ok": false, "error": {"code", "message"}}) and a
+non-zero exit, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from planner.geometry import GeometryError, load_geometry
+
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+
+
+class CliError(Exception):
+    """An expected failure reported to the user as a structured error."""
+
+    def __init__(self, code: str, message: str, exit_code: int = EXIT_BAD_INPUT) -> None:
+        super().__init__(message)
+        self.code = code
+        self.message = message
+        self.exit_code = exit_code
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # argparse would print usage and exit(2)
+        raise CliError("INVALID_REQUEST", f"{self.prog}: {message}")
+
+
+def _deg(x: np.ndarray | float) -> Any:
+    return np.round(np.degrees(x), 6).tolist()
+
+
+def _finite_triple(values: Sequence[float], what: str) -> np.ndarray:
+    arr = np.asarray(values, dtype=float)
+    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise CliError("INVALID_REQUEST", f"{what} needs three finite numbers, got {list(values)}")
+    return arr
+
+
+def _emit(args: argparse.Namespace, payload: dict, text: str) -> None:
+    if args.json:
+        print(json.dumps(payload))
+    else:
+        print(text)
+
+
+# ----- shared context -------------------------------------------------------------------
+class Context:
+    """Lazily built kinematics/checker/aspect for one geometry (no global state)."""
+
+    def __init__(self, geometry_path: str | None, quiet: bool) -> None:
+        try:
+            self.geometry = load_geometry(geometry_path)
+        except GeometryError as exc:
+            raise CliError("GEOMETRY_ERROR", str(exc)) from None
+        self.quiet = quiet
+        self._checker = None
+        self._aspect = None
+
+    @property
+    def checker(self):
+        if self._checker is None:
+            from planner.validity import ValidityChecker
+
+            self._checker = ValidityChecker(self.geometry)
+        return self._checker
+
+    @property
+    def kin(self):
+        return self.checker.kin
+
+    def aspect(self, rebuild: bool = False, resolution: float | None = None):
+        if self._aspect is None or rebuild:
+            from planner.aspect import load_or_build
+
+            with _BuildProgress(self.quiet) as progress:
+                self._aspect, self.aspect_built = load_or_build(self.checker, resolution, rebuild, progress.update)
+        return self._aspect
+
+
+class _BuildProgress:
+    """A rich progress display on stderr while the aspect is flood-filled."""
+
+    def __init__(self, quiet: bool) -> None:
+        self.quiet = quiet or not sys.stderr.isatty()
+        self._progress = None
+
+    def __enter__(self) -> _BuildProgress:
+        if not self.quiet:
+            from rich.console import Console
+            from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+            self._progress = Progress(
+                SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(), console=Console(stderr=True), transient=True
+            )
+            self._progress.start()
+            self._task = self._progress.add_task("building aspect A3", total=None)
+        return self
+
+    def update(self, wave: int, evaluated: int, valid: int) -> None:
+        if self._progress is not None:
+            self._progress.update(self._task, description=f"building aspect A3: wavefront {wave}, {evaluated:,} cells checked, {valid:,} in A3")
+        elif not self.quiet and wave % 50 == 0:
+            print(f"aspect: wavefront {wave}, {evaluated} checked, {valid} valid", file=sys.stderr)
+
+    def __exit__(self, *exc: object) -> None:
+        if self._progress is not None:
+            self._progress.stop()
+
+
+# ----- kin ----------------------------------------------------------------------------------
+def cmd_kin_ik(ctx: Context, args: argparse.Namespace) -> int:
+    pose = np.radians(_finite_triple(args.pose, "--pose"))
+    if args.mode is not None and not 1 <= args.mode <= 8:
+        raise CliError("INVALID_REQUEST", f"--mode must be 1..8, got {args.mode}")
+    kin = ctx.kin
+    r = kin.platform_from_pose(pose[None])
+    qs = kin.ik_platform(r)[0]
+    modes = range(1, 9) if args.mode is None else [args.mode]
+    sols = []
+    for m in modes:
+        q = qs[m - 1]
+        if not np.all(np.isfinite(q)):
+            continue
+        eta = float(kin.eta(q[None], r)[0])
+        sols.append({"mode": m, "q": _deg(q), "theta2c": _deg(float(kin.theta2c(q[None], r)[0])), "eta": round(eta, 6)})
+    ok = bool(sols)
+    payload: dict[str, Any] = {"ok": ok, "solutions": sols}
+    if not ok:
+        payload["error"] = {"code": "NO_SOLUTION", "message": "no inverse-kinematics solution for this pose in the requested mode(s)"}
+    lines = [f"m{s['mode']}: Q = {s['q']} deg, theta2C = {s['theta2c']} deg, eta = {s['eta']}" for s in sols]
+    _emit(args, payload, "\n".join(lines) or payload["error"]["message"])
+    return EXIT_OK if ok else EXIT_FAILED
+
+
+def cmd_kin_fk(ctx: Context, args: argparse.Namespace) -> int:
+    q = np.radians(_finite_triple(args.q, "--q"))
+    kin = ctx.kin
+    if args.theta2c is not None and args.mode is not None:
+        raise CliError("INVALID_REQUEST", "give either --theta2c or --mode, not both")
+    if args.theta2c is not None:
+        if not math.isfinite(args.theta2c):
+            raise CliError("INVALID_REQUEST", "--theta2c must be finite")
+        r, resid = kin.fk_theta2c(q[None], np.radians([args.theta2c]))
+        r = r[0]
+        if resid[0] > 1e-3:
+            raise CliError("NO_SOLUTION", f"the readings do not close the loop (residual {resid[0]:.2e})", EXIT_FAILED)
+    else:
+        mode = args.mode if args.mode is not None else ctx.geometry.operating_mode
+        if not 1 <= mode <= 8:
+            raise CliError("INVALID_REQUEST", f"--mode must be 1..8, got {mode}")
+        sol = kin.fk_mode(q, mode)
+        if sol is None:
+            raise CliError("NO_SOLUTION", f"no assembly of the platform in mode m{mode} for these joint values", EXIT_FAILED)
+        r = sol.rotation
+    pose = kin.pose(r[None])[0]
+    payload = {
+        "ok": True,
+        "pose": _deg(pose),
+        "pose_relative": _deg(kin.relative_pose(pose)),
+        "mode": int(kin.modes(q[None], r[None])[0]),
+        "eta": round(float(kin.eta(q[None], r[None])[0]), 6),
+        "theta2c": _deg(float(kin.theta2c(q[None], r[None])[0])),
+    }
+    _emit(args, payload, f"P = {payload['pose']} deg (P_r = {payload['pose_relative']}), mode m{payload['mode']}, eta = {payload['eta']}")
+    return EXIT_OK
+
+
+def cmd_kin_jac(ctx: Context, args: argparse.Namespace) -> int:
+    q = np.radians(_finite_triple(args.q, "--q"))
+    sol = ctx.kin.fk_mode(q, ctx.geometry.operating_mode)
+    if sol is None:
+        raise CliError("NO_SOLUTION", f"no assembly in the operating mode m{ctx.geometry.operating_mode}", EXIT_FAILED)
+    j = ctx.kin.jacobian(q[None], sol.rotation[None])[0]
+    payload = {"ok": True, "J": np.round(j, 9).tolist(), "eta": round(sol.eta, 6), "mode": sol.mode}
+    _emit(args, payload, "J =\n" + "\n".join("  " + " ".join(f"{x:+.6f}" for x in row) for row in j) + f"\neta = {sol.eta:.6f}")
+    return EXIT_OK
+
+
+# ----- check ---------------------------------------------------------------------------------
+def _check_one(ctx: Context, q_deg: Sequence[float]) -> dict:
+    q = np.radians(_finite_triple(q_deg, "q"))
+    aspect = ctx.aspect()
+    seed, found = aspect.seeds(q[None])
+    rep = ctx.checker.check(q, seed=seed[0] if found[0] else None)
+    in_aspect = bool(rep.valid and aspect.contains(q[None])[0])
+    return {
+        "ok": True,
+        "q": _deg(q),
+        "valid": rep.valid,
+        "in_aspect": in_aspect,
+        "reasons": rep.reasons,
+        "eta": round(rep.eta, 6),
+        "clearance_mm": None if not math.isfinite(rep.clearance_mm) else round(rep.clearance_mm, 4),
+        "closest_pair": list(rep.closest_pair) if rep.closest_pair else None,
+        "mode": rep.mode,
+        "pose": None if rep.pose is None else _deg(rep.pose),
+    }
+
+
+def cmd_check(ctx: Context, args: argparse.Namespace) -> int:
+    if args.stdin == (args.q is not None):
+        raise CliError("INVALID_REQUEST", "give exactly one of --q A B C or --stdin")
+    if not args.stdin:
+        res = _check_one(ctx, args.q)
+        verdict = "valid, in A3" if res["in_aspect"] else ("valid, outside A3" if res["valid"] else "INVALID: " + ", ".join(res["reasons"]))
+        _emit(args, res, f"Q = {res['q']} deg: {verdict} (eta = {res['eta']}, clearance = {res['clearance_mm']} mm)")
+        return EXIT_OK
+    ctx.aspect()  # build before streaming, so the first answer is not delayed mid-stream
+    for n, line in enumerate(sys.stdin, start=1):
+        line = line.strip()
+        if not line:
+            continue
+        try:
+            values = json.loads(line)
+            if not isinstance(values, list) or len(values) != 3 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+                raise CliError("INVALID_REQUEST", "expected a JSON array of three numbers [a, b, c] in degrees")
+            out = _check_one(ctx, values)
+        except json.JSONDecodeError as exc:
+            out = {"ok": False, "line": n, "error": {"code": "INVALID_REQUEST", "message": f"not JSON: {exc.msg}"}}
+        except CliError as exc:
+            out = {"ok": False, "line": n, "error": {"code": exc.code, "message": exc.message}}
+        print(json.dumps(out), flush=True)
+    return EXIT_OK
+
+
+# ----- aspect --------------------------------------------------------------------------------
+def _aspect_summary(ctx: Context, aspect, samples: int, seed: int) -> dict:
+    from planner.aspect import TABLE1_DEG, nonconvexity_share
+
+    rng = np.random.default_rng(seed)
+    pts = aspect.sample_boundary(samples, rng)
+    share = nonconvexity_share(aspect, pts, ctx.geometry.q_home)
+    return {
+        "ok": True,
+        "geometry": ctx.geometry.name,
+        "geometry_sha256": ctx.geometry.sha256,
+        "resolution_deg": round(float(np.degrees(aspect.resolution)), 6),
+        "grid_shape": list(aspect.shape),
+        "grid_cells": int(np.prod(aspect.shape)),
+        "cells_in_aspect": int(len(aspect.cells)),
+        "cells_evaluated": aspect.evaluated,
+        "boundary_cells": int(len(aspect.boundary_cells())),
+        "volume_deg3": round(aspect.volume_deg3, 1),
+        "build_seconds": round(aspect.build_seconds, 3),
+        "table1_in_aspect": aspect.contains(np.radians(TABLE1_DEG)).tolist(),
+        "nonconvex_samples": int(len(pts)),
+        "boundary_to_home_segments_leaving_share": round(share, 4),
+        "cache": str(_cache_path(ctx, aspect)),
+    }
+
+
+def _cache_path(ctx: Context, aspect):
+    from planner.aspect import cache_path
+
+    return cache_path(ctx.geometry, aspect.resolution)
+
+
+def cmd_aspect(ctx: Context, args: argparse.Namespace) -> int:
+    res = None
+    if getattr(args, "resolution", None) is not None:
+        if not (math.isfinite(args.resolution) and 0 < args.resolution <= 10):
+            raise CliError("INVALID_REQUEST", "--resolution must be in (0, 10] degrees")
+        res = math.radians(args.resolution)
+    if args.action == "plot":
+        if not args.out:
+            raise CliError("INVALID_REQUEST", "aspect plot needs --out FILE (.png; an interactive .html is written beside it)")
+        aspect = ctx.aspect(resolution=res)
+        from planner.plots import plot_aspect
+
+        files = plot_aspect(aspect, ctx.geometry, args.out)
+        _emit(args, {"ok": True, "files": [str(f) for f in files]}, "wrote " + ", ".join(str(f) for f in files))
+        return EXIT_OK
+    aspect = ctx.aspect(rebuild=args.action == "build" and args.rebuild, resolution=res)
+    summary = _aspect_summary(ctx, aspect, args.samples, args.seed)
+    summary["built_now"] = bool(getattr(ctx, "aspect_built", False))
+    if args.out:
+        with open(args.out, "w") as fh:
+            json.dump(summary, fh, indent=2)
+    text = "\n".join(f"{k}: {v}" for k, v in summary.items() if k != "ok")
+    _emit(args, summary, text)
+    return EXIT_OK
+
+
+# ----- parser --------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="qspm", description="Control software of the Quasi-Spherical Parallel Manipulator (angles in degrees).")
+    p.add_argument("--geometry", metavar="FILE", help="geometry TOML (default: the built-in stand-in; env QSPM_GEOMETRY)")
+    p.add_argument("--quiet", action="store_true", help="no progress output on stderr")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    def add_json(sp: argparse.ArgumentParser) -> None:
+        sp.add_argument("--json", action="store_true", help="machine-readable JSON on stdout")
+
+    kin = sub.add_parser("kin", help="kinematics: ik, fk, jac")
+    ksub = kin.add_subparsers(dest="kin_command", required=True, parser_class=_Parser)
+    ik = ksub.add_parser("ik", help="inverse kinematics of a ZXZ pose")
+    ik.add_argument("--pose", nargs=3, type=float, required=True, metavar=("PSI", "THETA", "PHI"))
+    ik.add_argument("--mode", type=int, help="only this working mode (1..8)")
+    add_json(ik)
+    ik.set_defaults(func=cmd_kin_ik)
+    fk = ksub.add_parser("fk", help="forward kinematics of joint values")
+    fk.add_argument("--q", nargs=3, type=float, required=True, metavar=("A", "B", "C"))
+    fk.add_argument("--theta2c", type=float, help="passive encoder theta_2C: unique solution")
+    fk.add_argument("--mode", type=int, help="working mode of the solution (default: the operating mode)")
+    add_json(fk)
+    fk.set_defaults(func=cmd_kin_fk)
+    jac = ksub.add_parser("jac", help="Jacobian and dexterity eta in the operating mode")
+    jac.add_argument("--q", nargs=3, type=float, required=True, metavar=("A", "B", "C"))
+    add_json(jac)
+    jac.set_defaults(func=cmd_kin_jac)
+
+    chk = sub.add_parser("check", help="validity of joint states (one, or a JSON array per stdin line)")
+    chk.add_argument("--q", nargs=3, type=float, metavar=("A", "B", "C"))
+    chk.add_argument("--stdin", action="store_true", help="read [a, b, c] per line, write one JSON result per line")
+    add_json(chk)
+    chk.set_defaults(func=cmd_check)
+
+    asp = sub.add_parser("aspect", help="the aspect A3: build, info, plot")
+    asp.add_argument("action", choices=("build", "info", "plot"))
+    asp.add_argument("--out", metavar="FILE", help="plot: PNG path (HTML beside it); build/info: also write the JSON here")
+    asp.add_argument("--resolution", type=float, metavar="DEG", help="grid cell size (default from the geometry file)")
+    asp.add_argument("--rebuild", action="store_true", help="build: ignore the cache")
+    asp.add_argument("--samples", type=int, default=2000, help="boundary samples for the non-convexity share")
+    asp.add_argument("--seed", type=int, default=0)
+    add_json(asp)
+    asp.set_defaults(func=cmd_aspect)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    want_json = "--json" in argv
+    try:
+        args = build_parser().parse_args(argv)
+        if not hasattr(args, "json"):
+            args.json = want_json
+        import os
+
+        ctx = Context(args.geometry or os.environ.get("QSPM_GEOMETRY"), args.quiet)
+        return int(args.func(ctx, args))
+    except CliError as exc:
+        payload = {"ok": False, "error": {"code": exc.code, "message": exc.message}}
+        if want_json:
+            print(json.dumps(payload))
+        else:
+            print(f"qspm: error [{exc.code}]: {exc.message}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

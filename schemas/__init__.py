@@ -1,0 +1,1 @@
+"""schemas: see README.md (filled by later issues)."""

@@ -1,0 +1,1 @@
+"""services: see README.md (filled by later issues)."""
