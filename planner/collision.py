@@ -22,7 +22,6 @@ from planner.geometry import LEGS, Geometry
 from planner.kinematics import Kinematics
 
 
-
 @dataclass(frozen=True)
 class SolidModel:
     """Static description of one solid: how many capsules, how thick, which body."""
@@ -131,7 +130,11 @@ class CollisionModel:
     # ----- segments -------------------------------------------------------------------
     def _directions(self, q: np.ndarray, r: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
         """Per solid: arc end directions (a, b), or (axis, axis) for a radial solid; (N, 3) each."""
-        axes = {"u": np.broadcast_to(self.kin.u, (len(q), 3, 3)), "w": self.kin.intermediate_axes(q), "v": self.kin.platform_axes(r)}
+        axes = {
+            "u": np.broadcast_to(self.kin.u, (len(q), 3, 3)),
+            "w": self.kin.intermediate_axes(q),
+            "v": self.kin.platform_axes(r),
+        }
         out = [(axes[e[0]][:, e[1]], axes[e[2]][:, e[3]]) for e in self._arc_ends]
         ee_z = self.kin.ee_rotation(r)[:, :, 2]
         for rad in self.radials:
@@ -179,7 +182,7 @@ class CollisionModel:
             return out
         dirs = self._directions(q, r)
         n_arcs = len(self._arc_ends)
-        for k, (ia, ib) in enumerate(self.pairs):
+        for ia, ib in self.pairs:
             rows = np.arange(len(q))
             if ia < n_arcs <= ib:
                 lb = self._arc_radial_bound(ia, ib, dirs)
@@ -189,9 +192,11 @@ class CollisionModel:
                     continue
             seg_a = self._solid_segments(ia, dirs[ia][0][rows], dirs[ia][1][rows])
             seg_b = self._solid_segments(ib, dirs[ib][0][rows], dirs[ib][1][rows])
-            d = segment_distance(
-                seg_a[:, :, None, 0], seg_a[:, :, None, 1], seg_b[:, None, :, 0], seg_b[:, None, :, 1]
-            ).reshape(len(rows), -1).min(axis=1)
+            d = (
+                segment_distance(seg_a[:, :, None, 0], seg_a[:, :, None, 1], seg_b[:, None, :, 0], seg_b[:, None, :, 1])
+                .reshape(len(rows), -1)
+                .min(axis=1)
+            )
             d -= self.solids[ia].capsule_radius + self.solids[ib].capsule_radius
             out[rows] = np.minimum(out[rows], d)
         return out

@@ -161,9 +161,7 @@ class Kinematics:
         return np.all(np.sign(b) == want, axis=-1)
 
     # ----- forward kinematics ---------------------------------------------------------
-    def fk_newton(
-        self, q: np.ndarray, r_seed: np.ndarray, iters: int = 8, tol: float = 1e-11
-    ) -> tuple[np.ndarray, np.ndarray]:
+    def fk_newton(self, q: np.ndarray, r_seed: np.ndarray, iters: int = 8, tol: float = 1e-11) -> tuple[np.ndarray, np.ndarray]:
         """Refine platform rotations satisfying the loop closure for q, from seeds.
 
         Newton on R <- exp(delta) R with the constraint Jacobian rows (v_i x w_i). Returns
@@ -205,12 +203,16 @@ class Kinematics:
         ang = np.arctan2(np.sum(np.cross(vb, vc) * w_c, axis=-1), np.sum(vb * vc, axis=-1))
         return self.geometry.theta2c_offset + wrap_pi(ang)
 
-    def fk_theta2c(self, q: np.ndarray, theta2c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Unique FK from Q~ = (Q, theta_2C): returns (R, residual).
+    def fk_theta2c(self, q: np.ndarray, theta2c: np.ndarray, mode: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """FK from Q~ = (Q, theta_2C) in a working mode (default: the operating mode).
 
         theta_2C fixes v_C; legs A and B then fix the rotation lambda about v_C, solved in
         the least-squares sense because measured readings never close the loop exactly.
+        With orthogonal platform axes, lambda + pi closes both loops as well (v_A, v_B flip:
+        the other elbow branch of legs A and B), so the working mode picks the solution.
+        Returns (R, residual).
         """
+        mode = self.geometry.operating_mode if mode is None else mode
         q = np.atleast_2d(np.asarray(q, dtype=float))
         t2 = np.atleast_1d(np.asarray(theta2c, dtype=float)) - self.geometry.theta2c_offset
         w = self.intermediate_axes(q)
@@ -233,8 +235,12 @@ class Kinematics:
         def residual(lmb: np.ndarray) -> np.ndarray:
             return a[:, None, :2] * np.cos(lmb)[..., None] + b[:, None, :2] * np.sin(lmb)[..., None] + c[:, None, :2]
 
-        res = np.sum(residual(cands) ** 2, axis=-1)
-        lam = cands[np.arange(len(cands)), np.argmin(res, axis=1)]
+        score = np.sum(residual(cands) ** 2, axis=-1)
+        nn = len(q)
+        r_c = rotate_matrix_about(np.repeat(vc, 4, axis=0), cands.reshape(-1)) @ np.repeat(r0, 4, axis=0)
+        in_mode = self.mode_sign_mask(np.repeat(q, 4, axis=0), r_c, mode).reshape(nn, 4)
+        score = score + np.where(in_mode, 0.0, 1.0)
+        lam = cands[np.arange(nn), np.argmin(score, axis=1)]
         for _ in range(6):  # Gauss-Newton on the two equations
             f = residual(lam[:, None])[:, 0]
             df = -a[:, :2] * np.sin(lam)[:, None] + b[:, :2] * np.cos(lam)[:, None]

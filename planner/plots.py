@@ -37,7 +37,11 @@ def plot_aspect(aspect: Aspect, geometry: Geometry, out: str | Path) -> list[Pat
 
     fig = plt.figure(figsize=(13, 10))
     ax = fig.add_subplot(2, 2, 1, projection="3d")
-    ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], s=0.3, c="tab:red", alpha=0.25, linewidths=0)
+    ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], s=1.0, c=pts[:, 2], cmap="autumn", alpha=0.6, linewidths=0)
+    lo, hi = pts.min(axis=0) - 5, pts.max(axis=0) + 5
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_zlim(lo[2], hi[2])
     ax.scatter(*home, s=60, c="k", marker="o", label="$Q_C$")
     ax.scatter(TABLE1_DEG[:, 0], TABLE1_DEG[:, 1], TABLE1_DEG[:, 2], s=50, c="tab:blue", marker="^", label="Table 1")
     ax.set_xlabel(r"$\theta_{1A}$ [°]")
@@ -79,12 +83,32 @@ def plot_aspect(aspect: Aspect, geometry: Geometry, out: str | Path) -> list[Pat
     hp = _boundary_points_deg(aspect, MAX_POINTS_HTML)
     fig3 = go.Figure(
         [
-            go.Scatter3d(x=hp[:, 0], y=hp[:, 1], z=hp[:, 2], mode="markers", name="boundary of A3",
-                         marker={"size": 1.5, "color": hp[:, 2], "colorscale": "Reds", "opacity": 0.5}),
-            go.Scatter3d(x=[home[0]], y=[home[1]], z=[home[2]], mode="markers+text", name="Q_C", text=["Q_C"],
-                         marker={"size": 6, "color": "black"}),
-            go.Scatter3d(x=TABLE1_DEG[:, 0], y=TABLE1_DEG[:, 1], z=TABLE1_DEG[:, 2], mode="markers+text", name="Table 1",
-                         text=[f"trial {k + 1}" for k in range(4)], marker={"size": 5, "color": "blue", "symbol": "diamond"}),
+            go.Scatter3d(
+                x=hp[:, 0],
+                y=hp[:, 1],
+                z=hp[:, 2],
+                mode="markers",
+                name="boundary of A3",
+                marker={"size": 1.5, "color": hp[:, 2], "colorscale": "Reds", "opacity": 0.5},
+            ),
+            go.Scatter3d(
+                x=[home[0]],
+                y=[home[1]],
+                z=[home[2]],
+                mode="markers+text",
+                name="Q_C",
+                text=["Q_C"],
+                marker={"size": 6, "color": "black"},
+            ),
+            go.Scatter3d(
+                x=TABLE1_DEG[:, 0],
+                y=TABLE1_DEG[:, 1],
+                z=TABLE1_DEG[:, 2],
+                mode="markers+text",
+                name="Table 1",
+                text=[f"trial {k + 1}" for k in range(4)],
+                marker={"size": 5, "color": "blue", "symbol": "diamond"},
+            ),
         ]
     )
     fig3.update_layout(

@@ -83,7 +83,9 @@ class ValidityChecker:
         g = self.geometry
         return np.all((pr >= g.workspace_lower - 1e-12) & (pr <= g.workspace_upper + 1e-12), axis=-1)
 
-    def evaluate(self, q: np.ndarray, r: np.ndarray, assembled: np.ndarray | None = None, exact_clearance: bool = False) -> BatchEvaluation:
+    def evaluate(
+        self, q: np.ndarray, r: np.ndarray, assembled: np.ndarray | None = None, exact_clearance: bool = False
+    ) -> BatchEvaluation:
         """Batch check of states whose platform rotations are known (numpy collision model).
 
         Clearance is exact below a cutoff and a lower bound above it unless

@@ -100,7 +100,11 @@ class _BuildProgress:
             from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
             self._progress = Progress(
-                SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(), console=Console(stderr=True), transient=True
+                SpinnerColumn(),
+                TextColumn("{task.description}"),
+                TimeElapsedColumn(),
+                console=Console(stderr=True),
+                transient=True,
             )
             self._progress.start()
             self._task = self._progress.add_task("building aspect A3", total=None)
@@ -108,7 +112,9 @@ class _BuildProgress:
 
     def update(self, wave: int, evaluated: int, valid: int) -> None:
         if self._progress is not None:
-            self._progress.update(self._task, description=f"building aspect A3: wavefront {wave}, {evaluated:,} cells checked, {valid:,} in A3")
+            self._progress.update(
+                self._task, description=f"building aspect A3: wavefront {wave}, {evaluated:,} cells checked, {valid:,} in A3"
+            )
         elif not self.quiet and wave % 50 == 0:
             print(f"aspect: wavefront {wave}, {evaluated} checked, {valid} valid", file=sys.stderr)
 
@@ -136,7 +142,10 @@ def cmd_kin_ik(ctx: Context, args: argparse.Namespace) -> int:
     ok = bool(sols)
     payload: dict[str, Any] = {"ok": ok, "solutions": sols}
     if not ok:
-        payload["error"] = {"code": "NO_SOLUTION", "message": "no inverse-kinematics solution for this pose in the requested mode(s)"}
+        payload["error"] = {
+            "code": "NO_SOLUTION",
+            "message": "no inverse-kinematics solution for this pose in the requested mode(s)",
+        }
     lines = [f"m{s['mode']}: Q = {s['q']} deg, theta2C = {s['theta2c']} deg, eta = {s['eta']}" for s in sols]
     _emit(args, payload, "\n".join(lines) or payload["error"]["message"])
     return EXIT_OK if ok else EXIT_FAILED
@@ -150,7 +159,7 @@ def cmd_kin_fk(ctx: Context, args: argparse.Namespace) -> int:
     if args.theta2c is not None:
         if not math.isfinite(args.theta2c):
             raise CliError("INVALID_REQUEST", "--theta2c must be finite")
-        r, resid = kin.fk_theta2c(q[None], np.radians([args.theta2c]))
+        r, resid = kin.fk_theta2c(q[None], np.radians([args.theta2c]))  # in the operating mode
         r = r[0]
         if resid[0] > 1e-3:
             raise CliError("NO_SOLUTION", f"the readings do not close the loop (residual {resid[0]:.2e})", EXIT_FAILED)
@@ -171,7 +180,11 @@ def cmd_kin_fk(ctx: Context, args: argparse.Namespace) -> int:
         "eta": round(float(kin.eta(q[None], r[None])[0]), 6),
         "theta2c": _deg(float(kin.theta2c(q[None], r[None])[0])),
     }
-    _emit(args, payload, f"P = {payload['pose']} deg (P_r = {payload['pose_relative']}), mode m{payload['mode']}, eta = {payload['eta']}")
+    _emit(
+        args,
+        payload,
+        f"P = {payload['pose']} deg (P_r = {payload['pose_relative']}), mode m{payload['mode']}, eta = {payload['eta']}",
+    )
     return EXIT_OK
 
 
@@ -212,7 +225,11 @@ def cmd_check(ctx: Context, args: argparse.Namespace) -> int:
         raise CliError("INVALID_REQUEST", "give exactly one of --q A B C or --stdin")
     if not args.stdin:
         res = _check_one(ctx, args.q)
-        verdict = "valid, in A3" if res["in_aspect"] else ("valid, outside A3" if res["valid"] else "INVALID: " + ", ".join(res["reasons"]))
+        verdict = (
+            "valid, in A3"
+            if res["in_aspect"]
+            else ("valid, outside A3" if res["valid"] else "INVALID: " + ", ".join(res["reasons"]))
+        )
         _emit(args, res, f"Q = {res['q']} deg: {verdict} (eta = {res['eta']}, clearance = {res['clearance_mm']} mm)")
         return EXIT_OK
     ctx.aspect()  # build before streaming, so the first answer is not delayed mid-stream
@@ -222,7 +239,11 @@ def cmd_check(ctx: Context, args: argparse.Namespace) -> int:
             continue
         try:
             values = json.loads(line)
-            if not isinstance(values, list) or len(values) != 3 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+            if (
+                not isinstance(values, list)
+                or len(values) != 3
+                or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
+            ):
                 raise CliError("INVALID_REQUEST", "expected a JSON array of three numbers [a, b, c] in degrees")
             out = _check_one(ctx, values)
         except json.JSONDecodeError as exc:

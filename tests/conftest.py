@@ -1,0 +1,63 @@
+"""Shared fixtures: the default geometry, its checker and its 1-degree aspect.
+
+The aspect cache for tests lives in <repo>/.cache/test (git-ignored), so the 1-degree build
+(about 20 s) happens once per machine, and CLI subprocesses share it through QSPM_CACHE_DIR.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from planner.aspect import load_or_build
+from planner.geometry import load_geometry
+from planner.validity import ValidityChecker
+
+REPO = Path(__file__).resolve().parents[1]
+TEST_CACHE = REPO / ".cache" / "test"
+os.environ["QSPM_CACHE_DIR"] = str(TEST_CACHE)
+
+TABLE1_DEG = np.array([[-71.4, 16.1, -74.4], [-29.3, -32.1, -72.7], [-59.4, 10.8, -52.0], [-89.3, 36.1, -97.4]])
+Q_C_DEG = np.array([-45.0, 11.9, -101.9])
+# Found by a seeded search: the handle shaft cuts through proximal link C by about 13 mm.
+KNOWN_COLLIDING_DEG = np.array([-1.2, -34.6, -20.4])
+
+
+@pytest.fixture(scope="session")
+def geometry():
+    return load_geometry()
+
+
+@pytest.fixture(scope="session")
+def checker(geometry):
+    return ValidityChecker(geometry)
+
+
+@pytest.fixture(scope="session")
+def kin(checker):
+    return checker.kin
+
+
+@pytest.fixture(scope="session")
+def aspect(checker):
+    a, _ = load_or_build(checker)
+    return a
+
+
+def run_cli(*args: str, stdin: str | None = None, timeout: float = 120) -> subprocess.CompletedProcess:
+    """Run the real `qspm` entry point in a subprocess."""
+    env = dict(os.environ, QSPM_CACHE_DIR=str(TEST_CACHE))
+    return subprocess.run(
+        [sys.executable, "-m", "qspm", "--quiet", *args],
+        input=stdin,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+        cwd=REPO,
+    )

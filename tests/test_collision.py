@@ -1,0 +1,59 @@
+"""Self-collision: the numpy model agrees with FCL; a known collision is found."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from planner.collision import segment_distance
+from tests.conftest import KNOWN_COLLIDING_DEG, Q_C_DEG, TABLE1_DEG
+
+
+def _states(kin, geometry, n, seed):
+    rng = np.random.default_rng(seed)
+    poses = geometry.workspace_centre + rng.uniform(geometry.workspace_lower, geometry.workspace_upper, (n, 3))
+    r = kin.platform_from_pose(poses)
+    return kin.ik_platform(r)[:, 2], r
+
+
+def test_numpy_model_agrees_with_fcl(checker, kin, geometry):
+    q, r = _states(kin, geometry, 150, seed=5)
+    cm = checker.collision
+    numpy_pairs = cm.pair_distances(q, r)
+    for k in range(len(q)):
+        fcl_pairs = cm.fcl_pair_distances(q[k], r[k])
+        assert np.allclose(fcl_pairs, numpy_pairs[k], atol=1e-6), k
+    # Both colliding and free states were in the sample.
+    mins = numpy_pairs.min(axis=1)
+    assert (mins < 0).any() and (mins > geometry.margin_mm).any()
+
+
+def test_fast_clearance_is_exact_below_cutoff_and_a_bound_above(checker, kin, geometry):
+    q, r = _states(kin, geometry, 4000, seed=6)
+    exact = checker.collision.clearance(q, r)
+    fast = checker.collision.clearance(q, r, cutoff=10.0)
+    near = exact < 10.0
+    assert np.allclose(fast[near], exact[near])
+    assert np.all(fast <= exact + 1e-9)
+    assert np.all(fast[~near] >= 10.0 - 1e-9)
+
+
+def test_known_collision_is_reported(checker):
+    rep = checker.check(np.radians(KNOWN_COLLIDING_DEG))
+    assert not rep.valid
+    assert rep.reasons == ["self_collision"]
+    assert rep.clearance_mm < -5
+    assert "handle" in rep.closest_pair
+
+
+def test_paper_points_are_collision_free(checker, geometry):
+    for q in np.vstack([TABLE1_DEG, Q_C_DEG]):
+        rep = checker.check(np.radians(q))
+        assert rep.clearance_mm >= geometry.margin_mm
+
+
+def test_segment_distance_simple_cases():
+    z = np.zeros(3)
+    ex, ey = np.array([1.0, 0, 0]), np.array([0, 1.0, 0])
+    assert np.isclose(segment_distance(z, ex, z + [0, 0, 2], ey + [0, 0, 2]), 2.0)
+    assert np.isclose(segment_distance(z, ex, ex * 3, ex * 4), 2.0)  # collinear, apart
+    assert np.isclose(segment_distance(z, ex, ey * 0.5 + ex * 0.5, ey * 2 + ex * 0.5), 0.5)
