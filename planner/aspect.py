@@ -24,6 +24,12 @@ from planner.validity import ValidityChecker
 
 CACHE_FORMAT = 1
 FACE_OFFSETS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]])
+NEIGHBOUR_OFFSETS = np.array(
+    sorted(
+        ([i, j, k] for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if (i, j, k) != (0, 0, 0)),
+        key=lambda o: sum(map(abs, o)),
+    )
+)
 TABLE1_DEG = np.array([[-71.4, 16.1, -74.4], [-29.3, -32.1, -72.7], [-59.4, 10.8, -52.0], [-89.3, 36.1, -97.4]])
 
 ProgressFn = Callable[[int, int, int], None]  # (wavefront, cells evaluated, cells valid)
@@ -79,13 +85,26 @@ class Aspect:
             out[inside] = self.mask[i[:, 0], i[:, 1], i[:, 2]]
         return out
 
-    def seeds(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Platform-rotation seeds for Q from the nearest valid cell: (R (N, 3, 3), found)."""
-        idx = self.index_of(q)
+    def _lookup(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         inside = np.all((idx >= 0) & (idx < np.array(self.shape)), axis=-1)
         lin = np.where(inside, np.ravel_multi_index(np.clip(idx, 0, np.array(self.shape) - 1).T, self.shape), -1)
         pos = np.clip(np.searchsorted(self.cells, lin), 0, len(self.cells) - 1)
-        found = inside & (self.cells[pos] == lin)
+        return inside & (self.cells[pos] == lin), pos
+
+    def seeds(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Platform-rotation seeds for Q from the nearest A3 cell, or from an A3 cell among
+        its 26 neighbours (states just outside the grid near dA3): (R (N, 3, 3), found).
+        A seed only picks the assembly branch; the exact checker decides validity."""
+        idx = self.index_of(q)
+        found, pos = self._lookup(idx)
+        if not found.all():
+            for off in NEIGHBOUR_OFFSETS:
+                miss = np.flatnonzero(~found)
+                if not len(miss):
+                    break
+                f2, p2 = self._lookup(idx[miss] + off)
+                found[miss[f2]] = True
+                pos[miss[f2]] = p2[f2]
         r = np.broadcast_to(np.eye(3), (len(idx), 3, 3)).copy()
         if np.any(found):
             r[found] = quat_to_matrix(self.quats[pos[found]].astype(float))

@@ -184,9 +184,7 @@ class Kinematics:
             step = np.linalg.norm(delta, axis=-1)
             delta *= np.minimum(1.0, 0.5 / np.maximum(step, 1e-300))[:, None]
             r = rotvec_to_matrix(delta) @ r
-        # Re-orthonormalise to kill drift.
-        u_, _, vt = np.linalg.svd(r)
-        r = u_ @ vt
+        # Updates are exact rotations (exp map), so R stays orthonormal to rounding.
         f = np.sum(w * self.platform_axes(r), axis=-1) - self.cos_a2
         return r, np.all(np.abs(f) < 1e-9, axis=-1)
 

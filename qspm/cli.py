@@ -312,6 +312,84 @@ def cmd_aspect(ctx: Context, args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+# ----- plan and bench ----------------------------------------------------------------------
+def _planner(ctx: Context):
+    from planner.api import Planner
+
+    return Planner(ctx.checker, ctx.aspect())
+
+
+def cmd_plan(ctx: Context, args: argparse.Namespace) -> int:
+    from planner.api import PlanRequest
+
+    q0 = np.radians(_finite_triple(args.from_q, "--from"))
+    qf = None if args.to is None else np.radians(_finite_triple(args.to, "--to"))
+    res = _planner(ctx).plan(PlanRequest(q0, qf, planner=args.planner, metric=args.metric, timeout=args.timeout, seed=args.seed))
+    out = res.as_dict()
+    if res.ok:
+        text = (
+            f"{res.morphology} path, {out['length_deg']} deg long, {len(res.waypoints)} waypoints "
+            f"(search {out['plan_ms']['search']} ms, certify {out['plan_ms']['certify']} ms):\n"
+            + "\n".join(f"  {w}" for w in out["waypoints"])
+        )
+    else:
+        text = f"qspm: error [{out['error']['code']}]: {out['error']['message']}"
+    _emit(args, out, text)
+    if not res.ok:
+        return (
+            EXIT_BAD_INPUT
+            if res.error.code in ("INVALID_REQUEST", "START_OUTSIDE_ASPECT", "GOAL_OUTSIDE_ASPECT")
+            else EXIT_FAILED
+        )
+    return EXIT_OK
+
+
+def cmd_bench(ctx: Context, args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from planner import bench
+
+    if args.n < 2:
+        raise CliError("INVALID_REQUEST", "--n must be at least 2")
+    planner = _planner(ctx)
+    with _BenchProgress(ctx.quiet) as prog:
+        report = bench.run(planner, args.experiment, args.n, seed=args.seed, timeout=args.timeout, progress=prog.update)
+    files = bench.write_outputs(report, Path(args.out)) if args.out else []
+    public = {k: v for k, v in report.items() if not k.startswith("_")}
+    public["files"] = [str(f) for f in files]
+    public["ok"] = True
+    ours = public["ours"]
+    text = json.dumps(public, indent=2) if not args.json else ""
+    _emit(args, public, text or str(ours))
+    return EXIT_OK
+
+
+class _BenchProgress:
+    def __init__(self, quiet: bool) -> None:
+        self.quiet = quiet or not sys.stderr.isatty()
+        self._p = None
+
+    def __enter__(self) -> _BenchProgress:
+        if not self.quiet:
+            from rich.console import Console
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
+
+            self._p = Progress(
+                BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=Console(stderr=True), transient=True
+            )
+            self._p.start()
+            self._t = self._p.add_task("queries", total=None)
+        return self
+
+    def update(self, done: int, total: int) -> None:
+        if self._p is not None:
+            self._p.update(self._t, completed=done, total=total)
+
+    def __exit__(self, *exc: object) -> None:
+        if self._p is not None:
+            self._p.stop()
+
+
 # ----- parser --------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="qspm", description="Control software of the Quasi-Spherical Parallel Manipulator (angles in degrees).")
@@ -355,6 +433,24 @@ def build_parser() -> argparse.ArgumentParser:
     asp.add_argument("--seed", type=int, default=0)
     add_json(asp)
     asp.set_defaults(func=cmd_aspect)
+    pl = sub.add_parser("plan", help="plan a certified joint path inside A3 (goal defaults to Q_C)")
+    pl.add_argument("--from", dest="from_q", nargs=3, type=float, required=True, metavar=("A", "B", "C"))
+    pl.add_argument("--to", nargs=3, type=float, metavar=("A", "B", "C"))
+    pl.add_argument("--planner", default="auto", help="auto | direct | heuristic | rrtconnect")
+    pl.add_argument("--metric", default="length", help="length | time")
+    pl.add_argument("--timeout", type=float, default=1.0, help="seconds (default 1)")
+    pl.add_argument("--seed", type=int, help="RRT-Connect random seed")
+    add_json(pl)
+    pl.set_defaults(func=cmd_plan)
+
+    bn = sub.add_parser("bench", help="benchmarks: ex1 (boundary -> Q_C), ex2 (boundary pairs)")
+    bn.add_argument("experiment", choices=("ex1", "ex2"))
+    bn.add_argument("--n", type=int, default=50, help="boundary points (ex2: n*(n-1) pairs)")
+    bn.add_argument("--seed", type=int, default=0)
+    bn.add_argument("--timeout", type=float, default=1.0, help="per-query timeout, seconds")
+    bn.add_argument("--out", metavar="DIR", help="write bench-<exp>.json and a Fig. 9-like PNG here")
+    add_json(bn)
+    bn.set_defaults(func=cmd_bench)
     return p
 
 

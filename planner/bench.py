@@ -1,0 +1,132 @@
+"""Benchmarks Ex1 and Ex2 (paper 2.5, Table 2): our planner and OMPL RRT-Connect, same queries.
+
+Numbers go to JSON (medians and percentiles next to the paper's mean/std); nothing here
+asserts a time.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from planner.api import Planner, PlanRequest, PlanResult
+
+PAPER_TABLE2_MS = {
+    "ex1": {"direct": (6.99, 1.30), "cis_or_trans": (8.17, 1.67), "general": (7.12, 2.01)},
+    "ex2": {"direct": (6.89, 0.57), "cis_or_trans": (7.48, 2.09), "general": (7.22, 2.39)},
+}
+
+
+def _stats(x: list[float]) -> dict:
+    if not x:
+        return {"n": 0}
+    a = np.asarray(x, dtype=float)
+    return {
+        "n": int(len(a)),
+        "mean": round(float(a.mean()), 4),
+        "std": round(float(a.std()), 4),
+        "p50": round(float(np.percentile(a, 50)), 4),
+        "p99": round(float(np.percentile(a, 99)), 4),
+    }
+
+
+def queries(planner: Planner, experiment: str, n: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    rng = np.random.default_rng(seed)
+    pts = planner.aspect.sample_boundary(n, rng, checker=planner.checker)
+    if experiment == "ex1":
+        return [(p, planner.home) for p in pts]
+    return [(a, b) for i, a in enumerate(pts) for j, b in enumerate(pts) if i != j]
+
+
+def summarise(results: list[PlanResult]) -> dict:
+    groups: dict[str, list[PlanResult]] = {"direct": [], "cis": [], "trans": [], "rrtconnect": []}
+    for r in results:
+        if r.ok:
+            groups[r.morphology].append(r)
+    ok = [r for r in results if r.ok]
+    out: dict = {
+        "queries": len(results),
+        "success_rate": round(len(ok) / max(1, len(results)), 4),
+        "failures": {},
+        "share": {k: round(len(v) / max(1, len(results)), 4) for k, v in groups.items()},
+    }
+    for r in results:
+        if not r.ok:
+            out["failures"][r.error.code] = out["failures"].get(r.error.code, 0) + 1
+    rows = {**groups, "cis_or_trans": groups["cis"] + groups["trans"], "general": ok}
+    out["by_morphology"] = {
+        name: {
+            "total_ms": _stats([r.total_ms for r in rs]),
+            "search_ms": _stats([r.search_ms for r in rs]),
+            "certify_ms": _stats([r.certify_ms for r in rs]),
+            "length_deg": _stats([math.degrees(r.length_l2) for r in rs]),
+        }
+        for name, rs in rows.items()
+    }
+    return out
+
+
+def run(
+    planner: Planner,
+    experiment: str,
+    n: int,
+    seed: int = 0,
+    timeout: float = 1.0,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict:
+    qs = queries(planner, experiment, n, seed)
+    ours: list[PlanResult] = []
+    rrt: list[PlanResult] = []
+    t0 = time.perf_counter()
+    for k, (a, b) in enumerate(qs):
+        ours.append(planner.plan(PlanRequest(a, b, timeout=timeout, seed=seed + k)))
+        rrt.append(planner.plan(PlanRequest(a, b, planner="rrtconnect", timeout=timeout, seed=seed + k)))
+        if progress:
+            progress(k + 1, len(qs))
+    both = [(o, r) for o, r in zip(ours, rrt) if o.ok and r.ok]
+    speed = [r.total_ms / o.total_ms for o, r in both]
+    length = [o.length_l2 / r.length_l2 for o, r in both]
+    return {
+        "experiment": experiment,
+        "n_points": n,
+        "seed": seed,
+        "wall_s": round(time.perf_counter() - t0, 3),
+        "ours": summarise(ours),
+        "rrtconnect": summarise(rrt),
+        "rrt_over_ours_time_ratio": _stats(speed),
+        "ours_over_rrt_length_ratio": _stats(length),
+        "paper_table2_ms": PAPER_TABLE2_MS[experiment],
+        "_paths": [np.degrees(o.waypoints).tolist() for o in ours if o.ok],
+    }
+
+
+def write_outputs(report: dict, out_dir: Path) -> list[Path]:
+    """JSON report plus a figure like the paper's Fig. 9 (non-direct paths in joint space)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    name = report["experiment"]
+    js = out_dir / f"bench-{name}.json"
+    js.write_text(json.dumps({k: v for k, v in report.items() if not k.startswith("_")}, indent=2))
+    fig = plt.figure(figsize=(7, 6))
+    ax = fig.add_subplot(projection="3d")
+    paths = [np.array(p) for p in report["_paths"] if len(p) > 2][:20]
+    for p in paths:
+        ax.plot(p[:, 0], p[:, 1], p[:, 2], "-.", lw=1)
+        ax.scatter(*p[0], s=8, c="k")
+    ax.set_xlabel(r"$\theta_{1A}$ [°]")
+    ax.set_ylabel(r"$\theta_{1B}$ [°]")
+    ax.set_zlabel(r"$\theta_{1C}$ [°]")
+    ax.set_title(f"{name}: {len(paths)} non-direct certified paths")
+    png = out_dir / f"bench-{name}-paths.png"
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+    return [js, png]

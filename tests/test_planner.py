@@ -1,0 +1,119 @@
+"""The planner: certified paths from the paper's points, structured errors, every planner."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from planner.api import Planner, PlanRequest
+from planner.heuristic import candidate_lengths, candidate_waypoints
+from tests.conftest import KNOWN_COLLIDING_DEG, Q_C_DEG, TABLE1_DEG, run_cli
+
+
+@pytest.fixture(scope="module")
+def planner(checker, aspect):
+    return Planner(checker, aspect)
+
+
+@pytest.mark.parametrize("q", TABLE1_DEG.tolist())
+def test_reset_from_table1_is_certified(planner, q):
+    res = planner.plan(PlanRequest(np.radians(q)))
+    assert res.ok, res.error
+    assert np.allclose(res.waypoints[0], np.radians(q)) and np.allclose(res.waypoints[-1], np.radians(Q_C_DEG))
+    cert = res.certificate
+    assert cert.ok and cert.min_eta >= 0.02 and cert.min_clearance_mm >= 2.0 and cert.fcl_min_clearance_mm >= 2.0
+    assert cert.spacing_deg > 0 and cert.samples >= 2
+
+
+def test_boundary_queries_all_certified(planner, aspect, checker):
+    pts = aspect.sample_boundary(12, np.random.default_rng(7), checker=checker)
+    for q in pts:
+        res = planner.plan(PlanRequest(q, timeout=3.0, seed=1))
+        assert res.ok, (np.degrees(q), res.error)
+        # Independent re-check of every waypoint with the exact checker.
+        for w in res.waypoints:
+            seed, _ = aspect.seeds(w[None])
+            assert checker.check(w, seed=seed[0]).valid
+
+
+def test_heuristic_geometry_matches_constraints():
+    q0, qf = np.zeros(3), np.array([0.9, 0.3, -0.6])
+    zeta, delta = np.array([0.7, 2.0]), np.array([0.4, 0.4])
+    trans = np.array([False, True])
+    wp = candidate_waypoints(q0, qf, zeta, delta, trans)
+    axis = (qf - q0) / np.linalg.norm(qf - q0)
+    L = np.linalg.norm(qf - q0)
+    for k in range(2):
+        q1, q2 = wp[k, 1], wp[k, 2]
+        assert np.isclose((q1 - q0) @ axis, L / 3) and np.isclose((q2 - q0) @ axis, 2 * L / 3)  # C3
+        n1, n2 = q1 - q0 - axis * L / 3, q2 - q0 - axis * 2 * L / 3
+        assert np.isclose(abs(n1 @ n2), np.linalg.norm(n1) * np.linalg.norm(n2))  # C4: one plane
+        d1 = np.arccos((q1 - q0) @ axis / np.linalg.norm(q1 - q0))
+        d2 = np.arccos((q2 - qf) @ -axis / np.linalg.norm(q2 - qf))
+        assert np.isclose(d1, 0.4) and np.isclose(d2, 0.4)  # C5
+        assert (n1 @ n2 > 0) == (not trans[k])  # cis same side, trans opposite
+        length = sum(np.linalg.norm(np.diff(wp[k], axis=0), axis=1))
+        assert np.isclose(length, candidate_lengths(L, delta[k : k + 1], trans[k : k + 1])[0])
+
+
+@pytest.mark.parametrize("name", ["direct", "heuristic", "rrtconnect"])
+def test_each_planner_returns_certified_or_says_why(planner, name):
+    res = planner.plan(PlanRequest(np.radians(TABLE1_DEG[2]), planner=name, timeout=3.0, seed=3))
+    if res.ok:
+        assert res.certificate.ok
+        assert res.morphology in (
+            ("direct",) if name == "direct" else ("cis", "trans") if name == "heuristic" else ("rrtconnect",)
+        )
+    else:
+        assert res.error.code in ("NO_PATH", "TIMEOUT")
+
+
+def test_rrtconnect_finds_path_where_straight_line_fails(planner, aspect):
+    q0 = np.radians(TABLE1_DEG[2])
+    assert not aspect.segment_inside(q0, planner.home)
+    res = planner.plan(PlanRequest(q0, planner="rrtconnect", timeout=5.0, seed=5))
+    assert res.ok and res.morphology == "rrtconnect"
+
+
+@pytest.mark.parametrize(
+    ("req", "code"),
+    [
+        (PlanRequest(np.array([np.nan, 0, 0])), "INVALID_REQUEST"),
+        (PlanRequest(np.array([1.0, 2.0])), "INVALID_REQUEST"),
+        (PlanRequest(np.radians(Q_C_DEG), planner="astar"), "INVALID_REQUEST"),
+        (PlanRequest(np.radians(Q_C_DEG), metric="energy"), "INVALID_REQUEST"),
+        (PlanRequest(np.radians(Q_C_DEG), timeout=-1), "INVALID_REQUEST"),
+        (PlanRequest(np.radians(KNOWN_COLLIDING_DEG)), "START_OUTSIDE_ASPECT"),
+        (PlanRequest(np.radians(Q_C_DEG), qf=np.radians(KNOWN_COLLIDING_DEG)), "GOAL_OUTSIDE_ASPECT"),
+    ],
+)
+def test_bad_requests_get_structured_errors(planner, req, code):
+    res = planner.plan(req)
+    assert not res.ok and res.error.code == code
+    if code.endswith("OUTSIDE_ASPECT"):
+        assert len(res.error.detail["nearest_valid_deg"]) == 3
+    assert res.as_dict()["error"]["code"] == code
+
+
+def test_cli_plan_json():
+    proc = run_cli("plan", "--from", *map(str, TABLE1_DEG[0]), "--json")
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert out["ok"] and out["waypoints"][0] == pytest.approx(TABLE1_DEG[0].tolist())
+    assert out["certificate"]["ok"] and set(out["plan_ms"]) == {"search", "certify", "total"}
+    bad = run_cli("plan", "--from", *map(str, KNOWN_COLLIDING_DEG), "--json")
+    assert bad.returncode == 2 and json.loads(bad.stdout)["error"]["code"] == "START_OUTSIDE_ASPECT"
+
+
+def test_bench_short_run(tmp_path):
+    """The benchmark runs end to end and writes its files (no timing asserted)."""
+    proc = run_cli("bench", "ex1", "--n", "4", "--out", str(tmp_path), "--json", timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert out["ours"]["queries"] == 4 and out["rrtconnect"]["queries"] == 4
+    assert "general" in out["ours"]["by_morphology"] and out["paper_table2_ms"]["general"] == [7.12, 2.01]
+    assert (tmp_path / "bench-ex1.json").exists() and (tmp_path / "bench-ex1-paths.png").exists()
+    proc2 = run_cli("bench", "ex2", "--n", "3", "--json", timeout=300)
+    assert json.loads(proc2.stdout)["ours"]["queries"] == 6
