@@ -74,6 +74,19 @@ class Certifier:
         at = None if q is None else np.round(np.degrees(q), 4).tolist()
         return Certificate(False, n, spacing, math.nan, math.nan, math.nan, math.nan, why, at)
 
+    def _assemble(self, wp: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray, Certificate | None]:
+        """Samples at spacing h with their platform rotations (Newton from A3 seeds)."""
+        samples = _sample_path(wp, h)
+        r_seed, found = self.aspect.seeds(samples)
+        if not found.all():
+            k = int(np.flatnonzero(~found)[0])
+            return samples, r_seed, self._fail(len(samples), math.degrees(h), "outside_aspect_grid", samples[k])
+        r, ok = self.checker.kin.fk_newton(samples, r_seed, iters=8)
+        if not ok.all():
+            k = int(np.flatnonzero(~ok)[0])
+            return samples, r, self._fail(len(samples), math.degrees(h), "no_assembly", samples[k])
+        return samples, r, None
+
     def certify(self, waypoints: np.ndarray) -> Certificate:
         wp = np.atleast_2d(np.asarray(waypoints, dtype=float))
         kin = self.checker.kin
@@ -82,30 +95,18 @@ class Certifier:
         # First pass at a coarse spacing (1 deg) to learn sigma_max(J) along the path; the fine
         # pass re-measures it and resamples if it grew.
         h0 = math.radians(1.0)
-        samples = _sample_path(wp, h0)
-        r_seed, found = self.aspect.seeds(samples)
-        if not found.all():
-            k = int(np.flatnonzero(~found)[0])
-            return self._fail(len(samples), math.degrees(h0), "outside_aspect_grid", samples[k])
-        r, ok = kin.fk_newton(samples, r_seed, iters=8)
-        if not ok.all():
-            k = int(np.flatnonzero(~ok)[0])
-            return self._fail(len(samples), math.degrees(h0), "no_assembly", samples[k])
+        samples, r, fail = self._assemble(wp, h0)
+        if fail is not None:
+            return fail
         sigma = float(np.nanmax(np.linalg.svd(kin.jacobian(samples, r), compute_uv=False)[:, 0]))
         if not math.isfinite(sigma):
             return self._fail(len(samples), math.degrees(h0), "singular", None)
         k_factor = 2.0 * max(1.0, SIGMA_SAFETY * sigma)
         h = self.margin / (self.r_max * k_factor)
         if h < h0:
-            samples = _sample_path(wp, h)
-            r_seed, found = self.aspect.seeds(samples)
-            if not found.all():
-                k = int(np.flatnonzero(~found)[0])
-                return self._fail(len(samples), math.degrees(h), "outside_aspect_grid", samples[k])
-            r, ok = kin.fk_newton(samples, r_seed, iters=8)
-            if not ok.all():
-                k = int(np.flatnonzero(~ok)[0])
-                return self._fail(len(samples), math.degrees(h), "no_assembly", samples[k])
+            samples, r, fail = self._assemble(wp, h)
+            if fail is not None:
+                return fail
         # Branch continuity: consecutive platform rotations may differ only by what J allows.
         step_rot = rotation_angle(np.einsum("nij,nkj->nik", r[1:], r[:-1]))
         dq = np.linalg.norm(np.diff(samples, axis=0), axis=1)
@@ -116,13 +117,9 @@ class Certifier:
             return self._fail(len(samples), math.degrees(h), "assembly_branch_jump", samples[k])
         if SIGMA_SAFETY * sigma * 2.0 > k_factor + 1e-12:
             # sigma grew on the fine pass beyond the bound used: resample once more, finer.
-            h = self.margin / (self.r_max * 2.0 * SIGMA_SAFETY * sigma * 1.05)
-            samples = _sample_path(wp, h)
-            r_seed, _ = self.aspect.seeds(samples)
-            r, ok = kin.fk_newton(samples, r_seed, iters=8)
-            if not ok.all():
-                k = int(np.flatnonzero(~ok)[0])
-                return self._fail(len(samples), math.degrees(h), "no_assembly", samples[k])
+            samples, r, fail = self._assemble(wp, self.margin / (self.r_max * 2.0 * SIGMA_SAFETY * sigma * 1.05))
+            if fail is not None:
+                return fail
         ev = self.checker.evaluate(samples, r)
         spacing = float(np.max(np.linalg.norm(np.diff(samples, axis=0), axis=1))) if len(samples) > 1 else 0.0
         if not ev.valid.all():

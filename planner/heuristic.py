@@ -101,20 +101,24 @@ class GridScreen:
         return alive
 
 
-def search(screen: GridScreen, q0: np.ndarray, qf: np.ndarray) -> Candidate | None:
-    """The shortest feasible cis/trans path on the grid, or None."""
-    d = qf - q0
-    length = float(np.linalg.norm(d))
-    if length < 1e-9:
-        return None
+def _sorted_candidates(q0: np.ndarray, qf: np.ndarray):
+    """Every (zeta, delta, cis/trans) candidate, shortest first: (zeta, delta, trans, lengths, waypoints)."""
+    length = float(np.linalg.norm(qf - q0))
     zeta = np.arange(ZETA_STEPS) * (2 * math.pi / ZETA_STEPS)
-    delta = np.radians(DELTA_DEG)
-    zz, dd, tt = np.meshgrid(zeta, delta, np.array([False, True]), indexing="ij")
+    zz, dd, tt = np.meshgrid(zeta, np.radians(DELTA_DEG), np.array([False, True]), indexing="ij")
     zz, dd, tt = zz.ravel(), dd.ravel(), tt.ravel()
     lengths = candidate_lengths(length, dd, tt)
     order = np.argsort(lengths, kind="stable")
     zz, dd, tt, lengths = zz[order], dd[order], tt[order], lengths[order]
-    wps = candidate_waypoints(q0, qf, zz, dd, tt)
+    return zz, dd, tt, lengths, candidate_waypoints(q0, qf, zz, dd, tt)
+
+
+def search(screen: GridScreen, q0: np.ndarray, qf: np.ndarray) -> Candidate | None:
+    """The shortest feasible cis/trans path on the grid, or None."""
+    length = float(np.linalg.norm(qf - q0))
+    if length < 1e-9:
+        return None
+    zz, dd, tt, _, wps = _sorted_candidates(q0, qf)
     alive = screen.paths_inside(wps)
     if not alive.any():
         return None
@@ -139,14 +143,6 @@ def search(screen: GridScreen, q0: np.ndarray, qf: np.ndarray) -> Candidate | No
 
 def ranked_candidates(screen: GridScreen, q0: np.ndarray, qf: np.ndarray, limit: int = 8) -> list[Candidate]:
     """Several grid-feasible candidates, shortest first (used when the best fails certification)."""
-    d = qf - q0
-    length = float(np.linalg.norm(d))
-    zeta = np.arange(ZETA_STEPS) * (2 * math.pi / ZETA_STEPS)
-    zz, dd, tt = np.meshgrid(zeta, np.radians(DELTA_DEG), np.array([False, True]), indexing="ij")
-    zz, dd, tt = zz.ravel(), dd.ravel(), tt.ravel()
-    lengths = candidate_lengths(length, dd, tt)
-    order = np.argsort(lengths, kind="stable")
-    zz, dd, tt, lengths = zz[order], dd[order], tt[order], lengths[order]
-    wps = candidate_waypoints(q0, qf, zz, dd, tt)
+    zz, dd, tt, lengths, wps = _sorted_candidates(q0, qf)
     alive = np.flatnonzero(screen.paths_inside(wps))[:limit]
     return [Candidate(wps[k], "trans" if tt[k] else "cis", float(zz[k]), float(dd[k]), float(lengths[k])) for k in alive]
