@@ -16,10 +16,11 @@ import numpy as np
 from planner.aspect import Aspect
 from planner.certify import Certificate, Certifier
 from planner.heuristic import GridScreen, ranked_candidates, search
+from planner.reference import GridField, shorten_path
 from planner.rrt import rrt_connect
 from planner.validity import ValidityChecker
 
-PLANNERS = ("auto", "direct", "heuristic", "rrtconnect")
+PLANNERS = ("auto", "direct", "heuristic", "rrtconnect", "geodesic")
 METRICS = ("length", "time")
 
 
@@ -44,7 +45,7 @@ class PlanError:
 class PlanResult:
     ok: bool
     waypoints: np.ndarray | None = None  # (K, 3) rad
-    morphology: str | None = None  # direct | cis | trans | rrtconnect
+    morphology: str | None = None  # direct | cis | trans | rrtconnect | geodesic
     length_l2: float = math.nan  # rad
     length_linf_sum: float = math.nan  # rad; sum of per-segment max joint travel (motion time)
     search_ms: float = math.nan
@@ -96,6 +97,27 @@ class Planner:
         self.screen = GridScreen(aspect)
         self.certifier = Certifier(checker, aspect)
         self.home = checker.geometry.q_home
+        self._home_field: GridField | None = None
+
+    def warm_up(self) -> None:
+        """Build the grid-geodesic field to Q_C now (about a second) instead of on the first
+        reset that needs it: services call this at start."""
+        if self._home_field is None:
+            self._home_field = GridField(self.aspect, self.home)
+
+    def _geodesic(self, q0: np.ndarray, qf: np.ndarray) -> list[np.ndarray]:
+        """Grid-geodesic paths q0 -> qf: shortened first, then the raw cell path (safer)."""
+        if np.allclose(qf, self.home):
+            self.warm_up()
+            field = self._home_field
+        else:
+            field = GridField(self.aspect, qf)
+        cells = field.cell_path(q0)
+        if cells is None:
+            return []
+        raw = np.vstack([q0, cells, qf])
+        shortened = shorten_path(self.screen, raw)
+        return [shortened, _collinear_pruned(raw)]
 
     # ----- input validation ----------------------------------------------------------
     def _nearest_valid(self, q: np.ndarray) -> list[float]:
@@ -179,7 +201,7 @@ class Planner:
                 return _fail("NO_PATH", "the straight segment leaves A3")
         if use in ("auto", "heuristic"):
             t = time.perf_counter()
-            best = search(self.screen, q0, qf)
+            best = search(self.screen, q0, qf, req.metric)
             search_s += time.perf_counter() - t
             if best is not None:
                 cert = try_certify(best.waypoints)
@@ -187,7 +209,7 @@ class Planner:
                     return finish(best.waypoints, best.morphology, cert)
                 # The grid winner failed the exact check: try the next shortest candidates.
                 t = time.perf_counter()
-                others = ranked_candidates(self.screen, q0, qf)
+                others = ranked_candidates(self.screen, q0, qf, metric=req.metric)
                 search_s += time.perf_counter() - t
                 for cand in others:
                     if time.perf_counter() > deadline:
@@ -197,26 +219,43 @@ class Planner:
                         return finish(cand.waypoints, cand.morphology, cert)
             if use == "heuristic":
                 return _fail("NO_PATH", "no certified cis/trans path")
-        remaining = deadline - time.perf_counter()
-        if remaining <= 0:
+        if use in ("auto", "rrtconnect"):
+            # In auto mode RRT-Connect gets half of what is left, so the complete grid
+            # geodesic behind it still has time.
+            share = 0.5 if use == "auto" else 1.0
+            for _ in range(3):
+                budget = (deadline - time.perf_counter()) * share
+                if budget <= 0.005:
+                    break
+                t = time.perf_counter()
+                wp = rrt_connect(
+                    self.screen, self.aspect.lower, self.aspect.centre(np.array(self.aspect.shape) - 1), q0, qf, budget, req.seed
+                )
+                search_s += time.perf_counter() - t
+                if wp is None:
+                    break
+                cert = try_certify(wp)
+                if cert.ok:
+                    return finish(wp, "rrtconnect", cert)
+            if use == "rrtconnect":
+                return _fail("TIMEOUT", f"RRT-Connect found no certified path within {req.timeout} s")
+        if time.perf_counter() > deadline:
             return _fail("TIMEOUT", f"no path within {req.timeout} s")
-        for _ in range(3):
-            t = time.perf_counter()
-            wp = rrt_connect(
-                self.screen,
-                self.aspect.lower,
-                self.aspect.centre(np.array(self.aspect.shape) - 1),
-                q0,
-                qf,
-                max(0.01, deadline - time.perf_counter()),
-                req.seed,
-            )
-            search_s += time.perf_counter() - t
-            if wp is None:
-                return _fail("TIMEOUT", f"RRT-Connect found no path within {req.timeout} s")
+        t = time.perf_counter()
+        paths = self._geodesic(q0, qf)
+        search_s += time.perf_counter() - t
+        for wp in paths:
             cert = try_certify(wp)
             if cert.ok:
-                return finish(wp, "rrtconnect", cert)
-            if time.perf_counter() > deadline:
-                break
+                return finish(wp, "geodesic", cert)
         return _fail("NO_PATH", "no path passed certification")
+
+
+def _collinear_pruned(pts: np.ndarray) -> np.ndarray:
+    """Drop interior points of straight runs (the cell path moves along one axis at a time)."""
+    if len(pts) <= 2:
+        return pts
+    d = np.diff(pts, axis=0)
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    keep = np.concatenate([[True], np.abs(np.sum(d[1:] * d[:-1], axis=1) - 1) > 1e-9, [True]])
+    return pts[keep]

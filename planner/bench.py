@@ -14,7 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from planner.api import Planner, PlanRequest, PlanResult
+from planner.api import Planner, PlanRequest, PlanResult, path_lengths
+from planner.reference import GeodesicReference
 
 PAPER_TABLE2_MS = {
     "ex1": {"direct": (6.99, 1.30), "cis_or_trans": (8.17, 1.67), "general": (7.12, 2.01)},
@@ -44,7 +45,7 @@ def queries(planner: Planner, experiment: str, n: int, seed: int) -> list[tuple[
 
 
 def summarise(results: list[PlanResult]) -> dict:
-    groups: dict[str, list[PlanResult]] = {"direct": [], "cis": [], "trans": [], "rrtconnect": []}
+    groups: dict[str, list[PlanResult]] = {"direct": [], "cis": [], "trans": [], "rrtconnect": [], "geodesic": []}
     for r in results:
         if r.ok:
             groups[r.morphology].append(r)
@@ -71,6 +72,26 @@ def summarise(results: list[PlanResult]) -> dict:
     return out
 
 
+def reference_lengths(planner: Planner, qs: list[tuple[np.ndarray, np.ndarray]], progress=None) -> tuple[list[float], int]:
+    """Certified near-optimal reference length per query (NaN where none certified)."""
+    ref = GeodesicReference(planner.aspect, planner.screen, factor=2)
+    trees: dict[bytes, tuple] = {}
+    out, certified = [], 0
+    for a, b in qs:
+        key = b.tobytes()  # one Dijkstra tree per distinct goal
+        if key not in trees:
+            trees[key] = ref.tree(b)
+        wp = ref.path(trees[key], b, a)
+        if wp is None:
+            out.append(math.nan)
+            continue
+        wp = wp[::-1]
+        cert = planner.certifier.certify(wp)
+        certified += cert.ok
+        out.append(path_lengths(wp)[0] if cert.ok else math.nan)
+    return out, certified
+
+
 def run(
     planner: Planner,
     experiment: str,
@@ -78,8 +99,10 @@ def run(
     seed: int = 0,
     timeout: float = 1.0,
     progress: Callable[[int, int], None] | None = None,
+    with_reference: bool = True,
 ) -> dict:
     qs = queries(planner, experiment, n, seed)
+    planner.warm_up()
     ours: list[PlanResult] = []
     rrt: list[PlanResult] = []
     t0 = time.perf_counter()
@@ -91,10 +114,11 @@ def run(
     both = [(o, r) for o, r in zip(ours, rrt) if o.ok and r.ok]
     speed = [r.total_ms / o.total_ms for o, r in both]
     length = [o.length_l2 / r.length_l2 for o, r in both]
-    return {
+    report = {
         "experiment": experiment,
         "n_points": n,
         "seed": seed,
+        "timeout_s": timeout,
         "wall_s": round(time.perf_counter() - t0, 3),
         "ours": summarise(ours),
         "rrtconnect": summarise(rrt),
@@ -103,6 +127,15 @@ def run(
         "paper_table2_ms": PAPER_TABLE2_MS[experiment],
         "_paths": [np.degrees(o.waypoints).tolist() for o in ours if o.ok],
     }
+    if with_reference:
+        ref_len, ref_ok = reference_lengths(planner, qs)
+        ratio = [o.length_l2 / rl for o, rl in zip(ours, ref_len) if o.ok and math.isfinite(rl)]
+        report["reference"] = {
+            "method": "26-connected Dijkstra on A3 coarsened 2x (conservative), any-angle shortening, certified",
+            "certified": ref_ok,
+            "ours_over_reference_length": {**_stats(ratio), "p95": round(float(np.percentile(ratio, 95)), 4) if ratio else None},
+        }
+    return report
 
 
 def write_outputs(report: dict, out_dir: Path) -> list[Path]:

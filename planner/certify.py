@@ -1,19 +1,22 @@
 """Certification: every returned path is re-checked densely with the exact checker.
 
-The bound used (why the spacing is enough):
+The bound used (why the samples are enough):
   A joint step dq moves a point at radius r of a proximal link by at most r*|dq|_inf and a
   point of a platform-attached solid by at most r*sigma_max(J)*|dq|_2; a point inside an
-  arc link moves at most twice its end points' motion. So with K = 2*max(1, 1.25*s_J), where
-  s_J is the largest sigma_max(J) seen on the segment, every point of every moving solid at
-  radius <= r_max moves at most r_max*K*|dq|_2. Two solids approach each other by at most
-  twice that. Samples spaced h apart leave every state within h/2 of a sample, so with
-      h <= margin / (r_max * K)
-  and clearance >= margin at every sample, the clearance of the continuous motion stays
-  > 0: the swept motion is collision-free. eta and W_app are checked at the same samples,
-  and the platform rotation is followed by continuation (Newton from the previous sample),
-  so the assembly branch cannot jump between samples unnoticed.
+  arc link moves at most twice its end points' motion. So every point of every moving solid
+  at radius <= r_max moves at most r_max*K*|dq|_2, K = 2*max(1, 1.25*s_J), with s_J the
+  larger sigma_max(J) of the interval's two ends (intervals are at most 1 deg, so J changes
+  little inside one; the 1.25 covers that). Two solids approach each other by at most
+      rate = 2 * r_max * K  (mm per rad).
+  Between samples k and k+1, a distance h apart, with exact clearances c_k and c_k+1, the
+  clearance of the continuous motion is at least (c_k + c_k+1 - rate*h) / 2. Intervals are
+  bisected until rate*h <= c_k + c_k+1 - margin, so the whole motion keeps at least
+  margin/2 of clearance while every sample keeps the full margin. eta and W_app are checked
+  at every sample; where eta is below 1.5*eta_thr the samples are at most 0.1 deg apart.
+  The platform rotation of each new sample is found by Newton from its neighbour and the
+  rotation step must stay within what J allows, so the assembly branch cannot jump.
 Samples are checked in numpy (the same solids as FCL, held equal by the tests); the
-waypoints and the closest sample are re-checked with FCL itself.
+closest sample and the closest others near contact are re-checked with FCL itself.
 """
 
 from __future__ import annotations
@@ -28,6 +31,17 @@ from planner.rotations import rotation_angle
 from planner.validity import COLLISION, ValidityChecker, reason_names
 
 SIGMA_SAFETY = 1.25
+MAX_STEP = math.radians(1.0)
+ETA_FINE_STEP = math.radians(0.1)
+ETA_NEAR_FACTOR = 1.5
+MIN_STEP = 1e-5  # rad: an interval that still needs splitting below this is not certifiable
+MAX_ROUNDS = 24
+# Numpy clearances above this are lower bounds (conservative). At the 1 deg maximum step the
+# bound needs c_k + c_k+1 >= rate*h + margin, about 15 mm for sigma_max(J) ~ 1, so a bound of
+# 15 mm per sample rarely forces a split; below it distances are exact.
+CLEARANCE_CUTOFF_MM = 15.0
+FCL_WINDOW_MM = 3.0  # states and pairs within margin + this are re-checked with FCL
+FCL_MAX_STATES = 8
 
 
 @dataclass(frozen=True)
@@ -38,7 +52,8 @@ class Certificate:
     samples: int
     spacing_deg: float  # largest joint-space (L2) spacing between consecutive samples
     min_eta: float
-    min_clearance_mm: float
+    min_clearance_mm: float  # at the samples
+    continuous_clearance_mm: float  # lower bound over the whole continuous motion
     fcl_min_clearance_mm: float
     max_sigma_j: float
     failure: str | None = None
@@ -51,16 +66,17 @@ class Certificate:
             "spacing_deg": round(self.spacing_deg, 6),
             "min_eta": round(self.min_eta, 6),
             "min_clearance_mm": round(self.min_clearance_mm, 4),
+            "continuous_clearance_mm": round(self.continuous_clearance_mm, 4),
             "fcl_min_clearance_mm": round(self.fcl_min_clearance_mm, 4),
             "max_sigma_j": round(self.max_sigma_j, 4),
-            "bound": "h <= margin / (r_max * 2 * max(1, 1.25 * sigma_max(J)))",
+            "bound": "(c_k + c_k+1 - 2 r_max K h) / 2 >= margin / 2, K = 2 max(1, 1.25 sigma_max(J))",
             "failure": self.failure,
             "failure_at_deg": self.failure_at_deg,
         }
 
 
 class Certifier:
-    """Dense exact re-check of piecewise-linear joint paths."""
+    """Dense exact re-check of piecewise-linear joint paths, refined where the bound needs it."""
 
     def __init__(self, checker: ValidityChecker, aspect: Aspect) -> None:
         self.checker = checker
@@ -69,86 +85,112 @@ class Certifier:
         moving = [s for s in cm.solids if s.body != "base"]
         self.r_max = max(s.r_max for s in moving)
         self.margin = checker.geometry.margin_mm
+        self.eta_near = ETA_NEAR_FACTOR * checker.geometry.eta_threshold
 
-    def _fail(self, n: int, spacing: float, why: str, q: np.ndarray | None) -> Certificate:
+    def _fail(self, n: int, why: str, q: np.ndarray | None) -> Certificate:
         at = None if q is None else np.round(np.degrees(q), 4).tolist()
-        return Certificate(False, n, spacing, math.nan, math.nan, math.nan, math.nan, why, at)
+        nan = math.nan
+        return Certificate(False, n, nan, nan, nan, nan, nan, nan, why, at)
 
-    def _assemble(self, wp: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray, Certificate | None]:
-        """Samples at spacing h with their platform rotations (Newton from A3 seeds)."""
-        samples = _sample_path(wp, h)
-        r_seed, found = self.aspect.seeds(samples)
-        if not found.all():
-            k = int(np.flatnonzero(~found)[0])
-            return samples, r_seed, self._fail(len(samples), math.degrees(h), "outside_aspect_grid", samples[k])
-        r, ok = self.checker.kin.fk_newton(samples, r_seed, iters=8)
-        if not ok.all():
-            k = int(np.flatnonzero(~ok)[0])
-            return samples, r, self._fail(len(samples), math.degrees(h), "no_assembly", samples[k])
-        return samples, r, None
+    def _measure(self, q: np.ndarray, r: np.ndarray):
+        """Validity bits, eta, sigma_max(J) and per-pair clearance of assembled samples."""
+        return self.checker.evaluate(q, r, clearance_cutoff=CLEARANCE_CUTOFF_MM, per_pair=True)
 
     def certify(self, waypoints: np.ndarray) -> Certificate:
         wp = np.atleast_2d(np.asarray(waypoints, dtype=float))
-        kin = self.checker.kin
         if len(wp) < 2:
             wp = np.vstack([wp, wp])
-        # First pass at a coarse spacing (1 deg) to learn sigma_max(J) along the path; the fine
-        # pass re-measures it and resamples if it grew.
-        h0 = math.radians(1.0)
-        samples, r, fail = self._assemble(wp, h0)
-        if fail is not None:
-            return fail
-        sigma = float(np.nanmax(np.linalg.svd(kin.jacobian(samples, r), compute_uv=False)[:, 0]))
-        if not math.isfinite(sigma):
-            return self._fail(len(samples), math.degrees(h0), "singular", None)
-        k_factor = 2.0 * max(1.0, SIGMA_SAFETY * sigma)
-        h = self.margin / (self.r_max * k_factor)
-        if h < h0:
-            samples, r, fail = self._assemble(wp, h)
-            if fail is not None:
-                return fail
-        # Branch continuity: consecutive platform rotations may differ only by what J allows.
-        step_rot = rotation_angle(np.einsum("nij,nkj->nik", r[1:], r[:-1]))
-        dq = np.linalg.norm(np.diff(samples, axis=0), axis=1)
-        sig_all = np.linalg.svd(kin.jacobian(samples, r), compute_uv=False)[:, 0]
-        sigma = max(sigma, float(np.nanmax(sig_all)))
-        if np.any(step_rot > 2.0 * SIGMA_SAFETY * sigma * dq + 1e-9):
-            k = int(np.argmax(step_rot - 2.0 * SIGMA_SAFETY * sigma * dq))
-            return self._fail(len(samples), math.degrees(h), "assembly_branch_jump", samples[k])
-        if SIGMA_SAFETY * sigma * 2.0 > k_factor + 1e-12:
-            # sigma grew on the fine pass beyond the bound used: resample once more, finer.
-            samples, r, fail = self._assemble(wp, self.margin / (self.r_max * 2.0 * SIGMA_SAFETY * sigma * 1.05))
-            if fail is not None:
-                return fail
-        ev = self.checker.evaluate(samples, r)
-        spacing = float(np.max(np.linalg.norm(np.diff(samples, axis=0), axis=1))) if len(samples) > 1 else 0.0
-        if not ev.valid.all():
-            k = int(np.flatnonzero(~ev.valid)[0])
-            return self._fail(len(samples), math.degrees(spacing), ",".join(reason_names(int(ev.reasons[k]))), samples[k])
-        # FCL itself at the waypoints and at the closest sample.
-        wp_r, wp_ok = kin.fk_newton(wp, self.aspect.seeds(wp)[0], iters=8)
-        k_min = int(np.argmin(ev.clearance_mm))
-        fcl_min = self.checker.collision.fcl_clearance(samples[k_min], r[k_min])[0]
-        for qk, rk in zip(wp, wp_r):
-            fcl_min = min(fcl_min, self.checker.collision.fcl_clearance(qk, rk)[0])
-        if fcl_min < self.margin or not wp_ok.all():
-            return self._fail(len(samples), math.degrees(spacing), reason_names(COLLISION)[0] + "_fcl", None)
+        kin = self.checker.kin
+        q, t, is_wp = _sample_path(wp, MAX_STEP)
+        r_seed, found = self.aspect.seeds(q)
+        if not found.all():
+            k = int(np.flatnonzero(~found)[0])
+            return self._fail(len(q), "outside_aspect_grid", q[k])
+        r, ok = kin.fk_newton(q, r_seed, iters=8)
+        if not ok.all():
+            k = int(np.flatnonzero(~ok)[0])
+            return self._fail(len(q), "no_assembly", q[k])
+        ev = self._measure(q, r)
+        reasons, eta, clear, sigma, pairs = ev.reasons, ev.eta, ev.clearance_mm, ev.sigma_max, ev.pair_clearance_mm
+        for _ in range(MAX_ROUNDS):
+            if np.any(reasons):
+                k = int(np.flatnonzero(reasons)[0])
+                return self._fail(len(q), ",".join(reason_names(int(reasons[k]))), q[k])
+            h = np.linalg.norm(np.diff(q, axis=0), axis=1)
+            s_j = SIGMA_SAFETY * np.maximum(sigma[1:], sigma[:-1])
+            rate = 2.0 * self.r_max * 2.0 * np.maximum(1.0, s_j)
+            slack = clear[1:] + clear[:-1] - rate * h
+            rot = rotation_angle(np.einsum("nij,nkj->nik", r[1:], r[:-1]))
+            split = (slack < self.margin) | (rot > s_j * h + 1e-9)
+            split |= (np.minimum(eta[1:], eta[:-1]) < self.eta_near) & (h > ETA_FINE_STEP)
+            if not split.any():
+                break
+            idx = np.flatnonzero(split)
+            if np.any(h[idx] < MIN_STEP):
+                k = int(idx[np.argmin(h[idx])])
+                why = "assembly_branch_jump" if rot[k] > s_j[k] * h[k] + 1e-9 else "clearance_not_certifiable"
+                return self._fail(len(q), why, q[k])
+            qm = (q[idx] + q[idx + 1]) / 2
+            rm, okm = kin.fk_newton(qm, r[idx], iters=8)
+            if not okm.all():
+                k = int(np.flatnonzero(~okm)[0])
+                return self._fail(len(q), "no_assembly", qm[k])
+            evm = self._measure(qm, rm)
+            # Insert the midpoints after their left neighbours.
+            pos = idx + 1
+            q = np.insert(q, pos, qm, axis=0)
+            r = np.insert(r, pos, rm, axis=0)
+            t = np.insert(t, pos, (t[idx] + t[idx + 1]) / 2)
+            is_wp = np.insert(is_wp, pos, False)
+            reasons = np.insert(reasons, pos, evm.reasons)
+            eta = np.insert(eta, pos, evm.eta)
+            clear = np.insert(clear, pos, evm.clearance_mm)
+            sigma = np.insert(sigma, pos, evm.sigma_max)
+            pairs = np.insert(pairs, pos, evm.pair_clearance_mm, axis=0)
+        else:
+            return self._fail(len(q), "refinement_budget_exhausted", None)
+        h = np.linalg.norm(np.diff(q, axis=0), axis=1)
+        rate = 2.0 * self.r_max * 2.0 * np.maximum(1.0, SIGMA_SAFETY * np.maximum(sigma[1:], sigma[:-1]))
+        continuous = float(np.min((clear[1:] + clear[:-1] - rate * h) / 2)) if len(h) else float(clear.min())
+        # FCL itself wherever contact is within reach: every sample (waypoints included) that
+        # the numpy model puts within margin + FCL_WINDOW_MM, on each pair that close, and
+        # always the closest sample. Elsewhere the numpy model, equal to FCL by the tests,
+        # stands: FCL there could only confirm a large clearance.
+        close = np.flatnonzero(clear < self.margin + FCL_WINDOW_MM)
+        check = np.unique(np.concatenate([close, [int(np.argmin(clear))]]))
+        if len(check) > FCL_MAX_STATES:  # keep the closest ones
+            check = check[np.argsort(clear[check])[:FCL_MAX_STATES]]
+        fcl_min = math.inf
+        for k in check:
+            near = np.flatnonzero(pairs[k] < self.margin + FCL_WINDOW_MM)
+            sel = np.union1d(near, [int(np.argmin(pairs[k]))])
+            fcl_min = min(fcl_min, float(self.checker.collision.fcl_pairs(q[k], r[k], sel).min()))
+        if fcl_min < self.margin:
+            return self._fail(len(q), reason_names(COLLISION)[0] + "_fcl", None)
         return Certificate(
             True,
-            len(samples),
-            math.degrees(spacing),
-            float(ev.eta.min()),
-            float(np.nanmin(ev.clearance_mm)),
+            len(q),
+            math.degrees(float(h.max())) if len(h) else 0.0,
+            float(eta.min()),
+            float(clear.min()),
+            continuous,
             fcl_min,
-            sigma,
+            float(sigma.max()),
         )
 
 
-def _sample_path(wp: np.ndarray, h: float) -> np.ndarray:
-    """Points along the polyline with L2 spacing <= h, waypoints included."""
-    out = [wp[:1]]
+def _sample_path(wp: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points along the polyline with L2 spacing <= h: (points, path parameter, is_waypoint)."""
+    pts, ts, flags = [wp[:1]], [np.zeros(1)], [np.array([True])]
+    t0 = 0.0
     for a, b in zip(wp[:-1], wp[1:]):
-        n = max(1, int(math.ceil(float(np.linalg.norm(b - a)) / h)))
-        t = np.arange(1, n + 1)[:, None] / n
-        out.append(a + t * (b - a))
-    return np.vstack(out)
+        seg = float(np.linalg.norm(b - a))
+        n = max(1, int(math.ceil(seg / h)))
+        u = np.arange(1, n + 1) / n
+        pts.append(a + u[:, None] * (b - a))
+        ts.append(t0 + u * seg)
+        f = np.zeros(n, dtype=bool)
+        f[-1] = True
+        flags.append(f)
+        t0 += seg
+    return np.vstack(pts), np.concatenate(ts), np.concatenate(flags)

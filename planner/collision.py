@@ -20,6 +20,7 @@ import numpy as np
 
 from planner.geometry import LEGS, Geometry
 from planner.kinematics import Kinematics
+from planner.rotations import cross
 
 
 @dataclass(frozen=True)
@@ -121,6 +122,19 @@ class CollisionModel:
         self._seg_radius = np.concatenate([[s.capsule_radius] * s.n_segments for s in solids])
         self._radius_sum = self._seg_radius[self._seg_a] + self._seg_radius[self._seg_b]
         self._pair_start = np.searchsorted(self._pair_of, np.arange(len(self.pairs)))
+        n_arcs = len(self._arc_ends)
+        self._bounded_pairs = [k for k, (ia, ib) in enumerate(self.pairs) if ia < n_arcs <= ib]
+        self._bounded_ia = np.array([self.pairs[k][0] for k in self._bounded_pairs], dtype=int)
+        self._bounded_ib = np.array([self.pairs[k][1] for k in self._bounded_pairs], dtype=int)
+        # sagitta (chain vs true arc) + both capsule radii, per bounded pair
+        self._bound_slack = np.array(
+            [
+                self._arc_radius[ia] * (1 - math.cos(self._arc_angle[ia] / solids[ia].n_segments / 2))
+                + solids[ia].capsule_radius
+                + solids[ib].capsule_radius
+                for ia, ib in (self.pairs[k] for k in self._bounded_pairs)
+            ]
+        )
         self._fcl: list[fcl.CollisionObject] | None = None
 
     @property
@@ -167,49 +181,48 @@ class CollisionModel:
         d = self._distances(np.atleast_2d(q), np.asarray(r).reshape(-1, 3, 3))
         return np.minimum.reduceat(d, self._pair_start, axis=1)
 
-    def clearance(self, q: np.ndarray, r: np.ndarray, cutoff: float = np.inf) -> np.ndarray:
-        """Minimum signed distance over the checked pairs, (N,) mm.
+    def clearance(self, q: np.ndarray, r: np.ndarray, cutoff: float = np.inf, per_pair: bool = False) -> np.ndarray:
+        """Minimum signed distance over the checked pairs, (N,) mm; (N, n_pairs) if per_pair.
 
         Exact below `cutoff`; above it the value is a lower bound that is itself >= cutoff.
-        An arc-versus-radial pair is first bounded by spherical geometry (the arc's angular
-        distance to the radial line) and computed exactly only where that bound is below
-        the cutoff: that is what makes filling millions of grid cells affordable.
+        Arc-versus-radial pairs are first bounded by spherical geometry (the arc's angular
+        distance to the radial line), all pairs in one batch, and computed exactly only
+        where that bound is below the cutoff: that is what makes filling millions of grid
+        cells affordable.
         """
         q = np.atleast_2d(np.asarray(q, dtype=float))
         r = np.asarray(r, dtype=float).reshape(-1, 3, 3)
-        out = np.full(len(q), np.inf)
-        if not self.pairs or not len(q):
-            return out
-        dirs = self._directions(q, r)
-        n_arcs = len(self._arc_ends)
-        for ia, ib in self.pairs:
-            rows = np.arange(len(q))
-            if ia < n_arcs <= ib:
-                lb = self._arc_radial_bound(ia, ib, dirs)
-                out = np.minimum(out, np.maximum(lb, min(cutoff, 1e300)))
-                rows = np.flatnonzero(lb < cutoff)
+        n = len(q)
+        out = np.full((n, len(self.pairs)), np.inf)
+        if self.pairs and n:
+            dirs = self._directions(q, r)
+            exact_rows: list[np.ndarray] = [np.arange(n)] * len(self.pairs)
+            if self._bounded_pairs:
+                lb = self._arc_radial_bounds(dirs)  # (n, n_bounded)
+                for col, k in enumerate(self._bounded_pairs):
+                    out[:, k] = np.maximum(lb[:, col], min(cutoff, 1e300))
+                    exact_rows[k] = np.flatnonzero(lb[:, col] < cutoff)
+            for k, (ia, ib) in enumerate(self.pairs):
+                rows = exact_rows[k]
                 if not len(rows):
                     continue
-            seg_a = self._solid_segments(ia, dirs[ia][0][rows], dirs[ia][1][rows])
-            seg_b = self._solid_segments(ib, dirs[ib][0][rows], dirs[ib][1][rows])
-            d = (
-                segment_distance(seg_a[:, :, None, 0], seg_a[:, :, None, 1], seg_b[:, None, :, 0], seg_b[:, None, :, 1])
-                .reshape(len(rows), -1)
-                .min(axis=1)
-            )
-            d -= self.solids[ia].capsule_radius + self.solids[ib].capsule_radius
-            out[rows] = np.minimum(out[rows], d)
-        return out
+                sa = self._solid_segments(ia, dirs[ia][0][rows], dirs[ia][1][rows])
+                sb = self._solid_segments(ib, dirs[ib][0][rows], dirs[ib][1][rows])
+                d = segment_distance(sa[:, :, None, 0], sa[:, :, None, 1], sb[:, None, :, 0], sb[:, None, :, 1])
+                d = d.reshape(len(rows), -1).min(axis=1) - self.solids[ia].capsule_radius - self.solids[ib].capsule_radius
+                out[rows, k] = np.minimum(out[rows, k], d)
+        if per_pair:
+            return out
+        return out.min(axis=1) if len(self.pairs) else np.full(n, np.inf)
 
-    def _arc_radial_bound(self, ia: int, ib: int, dirs: list) -> np.ndarray:
-        """Lower bound of the surface distance between arc solid ia and radial solid ib."""
-        a, b = dirs[ia]
-        d = dirs[ib][0]
+    def _arc_radial_bounds(self, dirs: list) -> np.ndarray:
+        """Lower bounds of the surface distance for every arc-versus-radial pair, (N, n_bounded)."""
+        ia, ib = self._bounded_ia, self._bounded_ib
+        a = np.stack([dirs[i][0] for i in ia], axis=1)  # (N, P, 3)
+        b = np.stack([dirs[i][1] for i in ia], axis=1)
+        d = np.stack([dirs[i][0] for i in ib], axis=1)
         beta = np.minimum(_angle_to_arc(d, a, b), _angle_to_arc(-d, a, b))
-        solid = self.solids[ia]
-        radius = self._arc_radius[ia]
-        sagitta = radius * (1 - math.cos(self._arc_angle[ia] / solid.n_segments / 2))
-        return radius * np.sin(beta) - sagitta - solid.capsule_radius - self.solids[ib].capsule_radius
+        return self._arc_radius[ia] * np.sin(beta) - self._bound_slack
 
     # ----- FCL back-end -----------------------------------------------------------------
     def _fcl_objects(self) -> list[fcl.CollisionObject]:
@@ -238,6 +251,53 @@ class CollisionModel:
                 out[k] = dist
         return out
 
+    def fcl_pairs(self, q: np.ndarray, r: np.ndarray, pairs: np.ndarray) -> np.ndarray:
+        """Exact FCL signed distance of one state for the given pair indices."""
+        q = np.asarray(q, dtype=float).reshape(1, 3)
+        r = np.asarray(r, dtype=float).reshape(1, 3, 3)
+        objs = self._fcl_objects()
+        rows = np.flatnonzero(np.isin(self._pair_of, pairs))
+        dirs = self._directions(q, r)
+        solids = {int(i) for p in pairs for i in self.pairs[int(p)]}
+        for i in solids:  # place only the capsules of the solids these pairs involve
+            seg = self._solid_segments(i, dirs[i][0], dirs[i][1])[0]
+            rots = _rotations_z_to(seg[:, 1] - seg[:, 0])
+            mids = (seg[:, 0] + seg[:, 1]) / 2
+            for j, (rot, mid) in enumerate(zip(rots, mids)):
+                objs[self._seg_offset[i] + j].setTransform(fcl.Transform(rot, mid))
+        req = fcl.DistanceRequest()
+        out = {int(p): math.inf for p in pairs}
+        for row in rows.tolist():
+            k = int(self._pair_of[row])
+            out[k] = min(out[k], fcl.distance(objs[self._seg_a[row]], objs[self._seg_b[row]], req, fcl.DistanceResult()))
+        return np.array([out[int(p)] for p in pairs])
+
+    def fcl_clearance_near(self, q: np.ndarray, r: np.ndarray, window_mm: float) -> tuple[float, tuple[str, str] | None]:
+        """Minimum clearance of one state with FCL on every pair the numpy model puts within
+        `window_mm` (the rest are farther by the same exact model): FCL where it matters."""
+        q = np.asarray(q, dtype=float).reshape(1, 3)
+        r = np.asarray(r, dtype=float).reshape(1, 3, 3)
+        near_d = self.pair_distances(q, r)[0]
+        near = np.flatnonzero(near_d < window_mm)
+        if not len(near):
+            k = int(np.argmin(near_d))
+            return float(near_d[k]), self.pair_names[k]
+        seg = self.segments(q, r)[0]
+        objs = self._fcl_objects()
+        rows = np.flatnonzero(np.isin(self._pair_of, near))
+        used = np.unique(np.concatenate([self._seg_a[rows], self._seg_b[rows]]))
+        rots = _rotations_z_to(seg[used, 1] - seg[used, 0])
+        mids = (seg[used, 0] + seg[used, 1]) / 2
+        for k, rot, mid in zip(used.tolist(), rots, mids):
+            objs[k].setTransform(fcl.Transform(rot, mid))
+        req = fcl.DistanceRequest()
+        best, best_pair = math.inf, None
+        for row in rows.tolist():
+            d = fcl.distance(objs[self._seg_a[row]], objs[self._seg_b[row]], req, fcl.DistanceResult())
+            if d < best:
+                best, best_pair = d, self.pair_names[self._pair_of[row]]
+        return best, best_pair
+
     def fcl_clearance(self, q: np.ndarray, r: np.ndarray) -> tuple[float, tuple[str, str] | None]:
         """Exact minimum clearance (mm) of one state and the closest pair."""
         d = self.fcl_pair_distances(q, r)
@@ -251,9 +311,9 @@ def _rotations_z_to(d: np.ndarray) -> np.ndarray:
     """Rotations taking e_z onto each direction d (M, 3): FCL capsules lie along local z."""
     z = d / np.linalg.norm(d, axis=-1, keepdims=True)
     helper = np.where((np.abs(z[:, 0]) < 0.9)[:, None], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
-    x = np.cross(helper, z)
+    x = cross(helper, z)
     x /= np.linalg.norm(x, axis=-1, keepdims=True)
-    y = np.cross(z, x)
+    y = cross(z, x)
     return np.stack([x, y, z], axis=-1)
 
 
@@ -269,11 +329,11 @@ def _slerp_points(a: np.ndarray, b: np.ndarray, n: int) -> np.ndarray:
 
 def _angle_to_arc(d: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Angular distance from unit vectors d to the great-circle arcs a -> b (all (N, 3))."""
-    n = np.cross(a, b)
+    n = cross(a, b)
     n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-15)
     dn = np.sum(d * n, axis=-1)
-    p = d - dn[:, None] * n
-    inside = (np.sum(np.cross(a, p) * n, axis=-1) >= 0) & (np.sum(np.cross(p, b) * n, axis=-1) >= 0)
+    p = d - dn[..., None] * n
+    inside = (np.sum(cross(a, p) * n, axis=-1) >= 0) & (np.sum(cross(p, b) * n, axis=-1) >= 0)
     to_plane = np.arctan2(np.abs(dn), np.linalg.norm(p, axis=-1))
     to_ends = np.arccos(np.clip(np.maximum(np.sum(d * a, axis=-1), np.sum(d * b, axis=-1)), -1.0, 1.0))
     return np.where(inside, to_plane, to_ends)

@@ -15,6 +15,7 @@ import numpy as np
 
 from planner.geometry import Geometry
 from planner.rotations import (
+    cross,
     matrix_to_zxz,
     rotate_about,
     rotation_angle,
@@ -116,8 +117,8 @@ class Kinematics:
         """A (N, 3, 3) with rows (w_i x v_i) and the diagonal of B, (N, 3): A omega = B Qdot."""
         w = self.intermediate_axes(q)
         v = self.platform_axes(r)
-        a = np.cross(w, v)
-        b = np.sum(np.cross(self.u[None], w) * v, axis=-1)
+        a = cross(w, v)
+        b = np.sum(cross(np.broadcast_to(self.u, w.shape), w) * v, axis=-1)
         return a, b
 
     def jacobian(self, q: np.ndarray, r: np.ndarray) -> np.ndarray:
@@ -130,22 +131,29 @@ class Kinematics:
             j[ok] = np.linalg.solve(a[ok], b[ok][:, :, None] * np.eye(3))
         return j
 
-    def eta(self, q: np.ndarray, r: np.ndarray) -> np.ndarray:
-        """Dexterity eta = 1/cond_2(J) (paper eq. 1); 0 at either kind of singularity."""
+    def dexterity(self, q: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(eta, sigma_max(J), diag(B)) from one Jacobian evaluation.
+
+        eta = 1/cond_2(J) (paper eq. 1), 0 at either kind of singularity; sigma_max is inf
+        where A is singular. A serial singularity (some B_ii = 0) makes J rank-deficient:
+        eta = 0 there, even where A is degenerate too and the quotient would be arbitrary."""
         a, b = self.jacobian_terms(q, r)
-        # cond(J) = cond(A^-1 B); compute from singular values of J where A is invertible.
         det = np.linalg.det(a)
-        out = np.zeros(a.shape[0])
-        # A serial singularity (some B_ii = 0) makes J rank-deficient: eta = 0 there, even
-        # where A is degenerate too and the quotient would be numerically arbitrary.
+        eta = np.zeros(a.shape[0])
+        smax = np.full(a.shape[0], np.inf)
         ok = (np.abs(det) > 1e-12) & np.all(np.abs(b) > 1e-9, axis=-1)
         if np.any(ok):
             j = np.linalg.solve(a[ok], b[ok][:, :, None] * np.eye(3))
             sv = np.linalg.svd(j, compute_uv=False)
             with np.errstate(invalid="ignore", divide="ignore"):
                 e = sv[:, -1] / sv[:, 0]
-            out[ok] = np.nan_to_num(e, nan=0.0)
-        return out
+            eta[ok] = np.nan_to_num(e, nan=0.0)
+            smax[ok] = sv[:, 0]
+        return eta, smax, b
+
+    def eta(self, q: np.ndarray, r: np.ndarray) -> np.ndarray:
+        """Dexterity eta = 1/cond_2(J) (paper eq. 1); 0 at either kind of singularity."""
+        return self.dexterity(q, r)[0]
 
     def modes(self, q: np.ndarray, r: np.ndarray, tol: float = 1e-9) -> np.ndarray:
         """Working-mode number per configuration (0 on a serial singularity)."""
@@ -175,7 +183,7 @@ class Kinematics:
             f = np.sum(w * v, axis=-1) - self.cos_a2
             if np.all(np.abs(f) < tol):
                 break
-            jac = np.cross(v, w)
+            jac = cross(v, w)
             det = np.linalg.det(jac)
             good = np.abs(det) > 1e-12
             delta = np.zeros_like(f)

@@ -40,6 +40,13 @@ def matrix_to_zxz(r: np.ndarray) -> np.ndarray:
     return np.stack([wrap_pi(psi), theta, wrap_pi(phi)], -1)
 
 
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product over the last axis; cheaper than np.cross on small batches."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def skew(v: np.ndarray) -> np.ndarray:
     v = np.asarray(v, dtype=float)
     z = np.zeros(v.shape[:-1])
@@ -52,7 +59,7 @@ def rotate_about(axis: np.ndarray, angle: np.ndarray, vec: np.ndarray) -> np.nda
     c = np.cos(angle)[..., None]
     s = np.sin(angle)[..., None]
     dot = np.sum(axis * vec, axis=-1, keepdims=True)
-    return vec * c + np.cross(axis, vec) * s + axis * dot * (1.0 - c)
+    return vec * c + cross(np.broadcast_to(axis, vec.shape), vec) * s + axis * dot * (1.0 - c)
 
 
 def rotvec_to_matrix(rv: np.ndarray) -> np.ndarray:

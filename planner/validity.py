@@ -59,6 +59,8 @@ class BatchEvaluation:
     eta: np.ndarray
     clearance_mm: np.ndarray
     pose: np.ndarray
+    sigma_max: np.ndarray | None = None  # largest singular value of J
+    pair_clearance_mm: np.ndarray | None = None  # (N, n_pairs) when asked for
 
     @property
     def valid(self) -> np.ndarray:
@@ -84,7 +86,13 @@ class ValidityChecker:
         return np.all((pr >= g.workspace_lower - 1e-12) & (pr <= g.workspace_upper + 1e-12), axis=-1)
 
     def evaluate(
-        self, q: np.ndarray, r: np.ndarray, assembled: np.ndarray | None = None, exact_clearance: bool = False
+        self,
+        q: np.ndarray,
+        r: np.ndarray,
+        assembled: np.ndarray | None = None,
+        exact_clearance: bool = False,
+        clearance_cutoff: float | None = None,
+        per_pair: bool = False,
     ) -> BatchEvaluation:
         """Batch check of states whose platform rotations are known (numpy collision model).
 
@@ -98,19 +106,23 @@ class ValidityChecker:
         reasons[~self.in_joint_box(q)] |= JOINT_BOX
         if assembled is not None:
             reasons[~assembled] |= NO_ASSEMBLY
-        reasons[~self.kin.mode_sign_mask(q, r, g.operating_mode)] |= WRONG_MODE
+        eta, sigma_max, b = self.kin.dexterity(q, r)
+        reasons[~np.all(np.sign(b) == g.mode_signs[g.operating_mode - 1], axis=-1)] |= WRONG_MODE
         pose = self.kin.pose(r)
         reasons[~self.in_workspace(pose)] |= OUTSIDE_WORKSPACE
-        eta = self.kin.eta(q, r)
         reasons[eta < g.eta_threshold] |= SINGULAR
         clearance = np.full(len(q), np.nan)
+        pair_clear = np.full((len(q), len(self.collision.pairs)), np.nan) if per_pair else None
         # Collision only where everything else holds: the expensive test last.
         todo = np.flatnonzero(reasons == 0) if not exact_clearance else np.arange(len(q))
         if len(todo):
-            cutoff = np.inf if exact_clearance else g.margin_mm + 25.0
-            clearance[todo] = self.collision.clearance(q[todo], r[todo], cutoff=cutoff)
+            cutoff = np.inf if exact_clearance else (clearance_cutoff if clearance_cutoff is not None else g.margin_mm + 25.0)
+            pc = self.collision.clearance(q[todo], r[todo], cutoff=cutoff, per_pair=True)
+            clearance[todo] = pc.min(axis=1) if pc.shape[1] else np.inf
+            if pair_clear is not None:
+                pair_clear[todo] = pc
             reasons[todo[clearance[todo] < g.margin_mm]] |= COLLISION
-        return BatchEvaluation(reasons, eta, clearance, pose)
+        return BatchEvaluation(reasons, eta, clearance, pose, sigma_max, pair_clear)
 
     def assemble(self, q: np.ndarray, seed: np.ndarray | None = None) -> tuple[np.ndarray | None, int]:
         """Platform rotation for one Q in the operating mode: from a seed (continuation) or

@@ -353,15 +353,42 @@ def cmd_bench(ctx: Context, args: argparse.Namespace) -> int:
         raise CliError("INVALID_REQUEST", "--n must be at least 2")
     planner = _planner(ctx)
     with _BenchProgress(ctx.quiet) as prog:
-        report = bench.run(planner, args.experiment, args.n, seed=args.seed, timeout=args.timeout, progress=prog.update)
+        report = bench.run(
+            planner,
+            args.experiment,
+            args.n,
+            seed=args.seed,
+            timeout=args.timeout,
+            progress=prog.update,
+            with_reference=not args.no_reference,
+        )
     files = bench.write_outputs(report, Path(args.out)) if args.out else []
     public = {k: v for k, v in report.items() if not k.startswith("_")}
     public["files"] = [str(f) for f in files]
     public["ok"] = True
-    ours = public["ours"]
-    text = json.dumps(public, indent=2) if not args.json else ""
-    _emit(args, public, text or str(ours))
+    _emit(args, public, _bench_table(public))
     return EXIT_OK
+
+
+def _bench_table(rep: dict) -> str:
+    """Human summary: one row per morphology, ours next to the paper's Table 2 and RRT-Connect."""
+    ours = rep["ours"]
+    lines = [f"{rep['experiment']}: {ours['queries']} queries, success {ours['success_rate']:.1%}, share {ours['share']}"]
+    lines.append(f"{'morphology':<14}{'n':>6}{'p50 ms':>10}{'p99 ms':>10}{'mean ms':>10}{'paper mean':>12}")
+    paper = rep["paper_table2_ms"]
+    for name, row in rep["ours"]["by_morphology"].items():
+        t = row["total_ms"]
+        if t["n"]:
+            ref = paper.get(name, ("", ""))[0]
+            lines.append(f"{name:<14}{t['n']:>6}{t['p50']:>10.3f}{t['p99']:>10.3f}{t['mean']:>10.3f}{ref!s:>12}")
+    rr = rep["rrtconnect"]["by_morphology"]["general"]["total_ms"]
+    lines.append(f"RRT-Connect alone: p50 {rr.get('p50')} ms, p99 {rr.get('p99')} ms")
+    speed, length = rep["rrt_over_ours_time_ratio"].get("p50"), rep["ours_over_rrt_length_ratio"].get("p50")
+    lines.append(f"RRT time / ours: p50 {speed}; ours length / RRT: p50 {length}")
+    if "reference" in rep:
+        r = rep["reference"]["ours_over_reference_length"]
+        lines.append(f"ours length / reference: p50 {r.get('p50')}, p95 {r.get('p95')}")
+    return "\n".join(lines)
 
 
 class _BenchProgress:
@@ -436,7 +463,7 @@ def build_parser() -> argparse.ArgumentParser:
     pl = sub.add_parser("plan", help="plan a certified joint path inside A3 (goal defaults to Q_C)")
     pl.add_argument("--from", dest="from_q", nargs=3, type=float, required=True, metavar=("A", "B", "C"))
     pl.add_argument("--to", nargs=3, type=float, metavar=("A", "B", "C"))
-    pl.add_argument("--planner", default="auto", help="auto | direct | heuristic | rrtconnect")
+    pl.add_argument("--planner", default="auto", help="auto | direct | heuristic | rrtconnect | geodesic")
     pl.add_argument("--metric", default="length", help="length | time")
     pl.add_argument("--timeout", type=float, default=1.0, help="seconds (default 1)")
     pl.add_argument("--seed", type=int, help="RRT-Connect random seed")
@@ -449,6 +476,7 @@ def build_parser() -> argparse.ArgumentParser:
     bn.add_argument("--seed", type=int, default=0)
     bn.add_argument("--timeout", type=float, default=1.0, help="per-query timeout, seconds")
     bn.add_argument("--out", metavar="DIR", help="write bench-<exp>.json and a Fig. 9-like PNG here")
+    bn.add_argument("--no-reference", action="store_true", help="skip the near-optimal reference paths")
     add_json(bn)
     bn.set_defaults(func=cmd_bench)
     return p

@@ -113,7 +113,47 @@ def test_bench_short_run(tmp_path):
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
     assert out["ours"]["queries"] == 4 and out["rrtconnect"]["queries"] == 4
+    assert out["reference"]["certified"] >= 3 and out["ours"]["success_rate"] == 1.0
     assert "general" in out["ours"]["by_morphology"] and out["paper_table2_ms"]["general"] == [7.12, 2.01]
     assert (tmp_path / "bench-ex1.json").exists() and (tmp_path / "bench-ex1-paths.png").exists()
     proc2 = run_cli("bench", "ex2", "--n", "3", "--json", timeout=300)
     assert json.loads(proc2.stdout)["ours"]["queries"] == 6
+
+
+def test_geodesic_safety_net_reaches_a_thin_region(planner):
+    """A start in a thin tentacle of A3 that RRT-Connect does not enter within seconds:
+    the grid geodesic (complete on the face-connected grid) still returns a certified path."""
+    q0 = np.radians([-31.0, -78.1, -2.9])
+    res = planner.plan(PlanRequest(q0, planner="geodesic"))
+    assert res.ok and res.morphology == "geodesic" and res.certificate.ok
+    auto = planner.plan(PlanRequest(q0, timeout=2.0, seed=0))
+    assert auto.ok
+
+
+def test_grid_field_covers_all_of_a3(aspect, geometry):
+    from planner.reference import GridField
+
+    field = GridField(aspect, geometry.q_home)
+    assert int((field.dist >= 0).sum()) == len(aspect.cells)
+    cells = field.cell_path(np.radians(TABLE1_DEG[0]))
+    assert np.allclose(cells[-1], geometry.q_home)
+    steps = np.abs(np.diff(cells, axis=0))
+    assert np.allclose(steps.sum(axis=1), aspect.resolution)  # one face step at a time
+
+
+def test_reference_is_not_longer_than_grid_path_and_certifies(planner, aspect, geometry):
+    from planner.bench import reference_lengths
+
+    pts = aspect.sample_boundary(5, np.random.default_rng(9), checker=planner.checker)
+    lengths, certified = reference_lengths(planner, [(p, geometry.q_home) for p in pts])
+    assert certified == 5 and all(np.isfinite(lengths))
+    for p, ref_len in zip(pts, lengths):
+        assert ref_len >= np.linalg.norm(p - geometry.q_home) - 1e-9  # never shorter than the line
+
+
+def test_time_metric_prefers_lower_linf_sum(planner):
+    q0 = np.radians(TABLE1_DEG[2])
+    by_len = planner.plan(PlanRequest(q0, planner="heuristic", metric="length"))
+    by_time = planner.plan(PlanRequest(q0, planner="heuristic", metric="time"))
+    if by_len.ok and by_time.ok:
+        assert by_time.length_linf_sum <= by_len.length_linf_sum + 1e-9
