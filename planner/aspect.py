@@ -94,7 +94,8 @@ class Aspect:
     def seeds(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Platform-rotation seeds for Q from the nearest A3 cell, or from an A3 cell among
         its 26 neighbours (states just outside the grid near dA3): (R (N, 3, 3), found).
-        A seed only picks the assembly branch; the exact checker decides validity."""
+        A seed only picks the assembly branch; the exact checker decides validity.
+        (kernels.grid_seeds is the compiled twin the certifier uses.)"""
         idx = self.index_of(q)
         found, pos = self._lookup(idx)
         if not found.all():

@@ -81,14 +81,20 @@ def reference_lengths(planner: Planner, qs: list[tuple[np.ndarray, np.ndarray]],
         key = b.tobytes()  # one Dijkstra tree per distinct goal
         if key not in trees:
             trees[key] = ref.tree(b)
-        wp = ref.path(trees[key], b, a)
-        if wp is None:
+        raw = ref.path(trees[key], b, a)
+        if raw is None:
             out.append(math.nan)
             continue
-        wp = wp[::-1]
-        cert = planner.certifier.certify(wp)
-        certified += cert.ok
-        out.append(path_lengths(wp)[0] if cert.ok else math.nan)
+        raw = raw[::-1]
+        best = math.nan
+        # The shortened path first; if the exact check refuses it (the grid is not exact at
+        # dA3), the raw grid path, which hugs cell centres.
+        for wp in (ref.shorten(raw), raw):
+            if planner.certifier.certify(wp).ok:
+                best = path_lengths(wp)[0]
+                break
+        certified += math.isfinite(best)
+        out.append(best)
     return out, certified
 
 

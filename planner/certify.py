@@ -15,7 +15,8 @@ The bound used (why the samples are enough):
   at every sample; where eta is below 1.5*eta_thr the samples are at most 0.1 deg apart.
   The platform rotation of each new sample is found by Newton from its neighbour and the
   rotation step must stay within what J allows, so the assembly branch cannot jump.
-Samples are checked in numpy (the same solids as FCL, held equal by the tests); the
+Samples are checked by the compiled kernel (the same computation as the numpy checker and
+the same solids as FCL, all held equal by the tests); the
 closest sample and the closest others near contact are re-checked with FCL itself.
 """
 
@@ -26,7 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planner.aspect import Aspect
+from planner.aspect import NEIGHBOUR_OFFSETS, Aspect
+from planner.kernels import Kernels, grid_seeds
 from planner.rotations import rotation_angle
 from planner.validity import COLLISION, ValidityChecker, reason_names
 
@@ -40,8 +42,8 @@ MAX_ROUNDS = 24
 # bound needs c_k + c_k+1 >= rate*h + margin, about 15 mm for sigma_max(J) ~ 1, so a bound of
 # 15 mm per sample rarely forces a split; below it distances are exact.
 CLEARANCE_CUTOFF_MM = 15.0
-FCL_WINDOW_MM = 3.0  # states and pairs within margin + this are re-checked with FCL
-FCL_MAX_STATES = 8
+FCL_WINDOW_MM = 1.0  # other states and pairs within margin + this are re-checked with FCL
+FCL_MAX_STATES = 3
 
 
 @dataclass(frozen=True)
@@ -86,32 +88,35 @@ class Certifier:
         self.r_max = max(s.r_max for s in moving)
         self.margin = checker.geometry.margin_mm
         self.eta_near = ETA_NEAR_FACTOR * checker.geometry.eta_threshold
+        self.kernels = Kernels(checker)
+        a = aspect
+        self._seed_args = (
+            np.ascontiguousarray(a.lower),
+            1.0 / a.resolution,
+            np.array(a.shape, dtype=np.int64),
+            a.cells,
+            np.ascontiguousarray(a.quats),
+            NEIGHBOUR_OFFSETS.astype(np.int64),
+        )
+
+    def _seeds(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return grid_seeds(np.ascontiguousarray(q), *self._seed_args)
 
     def _fail(self, n: int, why: str, q: np.ndarray | None) -> Certificate:
         at = None if q is None else np.round(np.degrees(q), 4).tolist()
         nan = math.nan
         return Certificate(False, n, nan, nan, nan, nan, nan, nan, why, at)
 
-    def _measure(self, q: np.ndarray, r: np.ndarray):
-        """Validity bits, eta, sigma_max(J) and per-pair clearance of assembled samples."""
-        return self.checker.evaluate(q, r, clearance_cutoff=CLEARANCE_CUTOFF_MM, per_pair=True)
-
     def certify(self, waypoints: np.ndarray) -> Certificate:
         wp = np.atleast_2d(np.asarray(waypoints, dtype=float))
         if len(wp) < 2:
             wp = np.vstack([wp, wp])
-        kin = self.checker.kin
         q, t, is_wp = _sample_path(wp, MAX_STEP)
-        r_seed, found = self.aspect.seeds(q)
+        r_seed, found = self._seeds(q)
         if not found.all():
             k = int(np.flatnonzero(~found)[0])
             return self._fail(len(q), "outside_aspect_grid", q[k])
-        r, ok = kin.fk_newton(q, r_seed, iters=8)
-        if not ok.all():
-            k = int(np.flatnonzero(~ok)[0])
-            return self._fail(len(q), "no_assembly", q[k])
-        ev = self._measure(q, r)
-        reasons, eta, clear, sigma, pairs = ev.reasons, ev.eta, ev.clearance_mm, ev.sigma_max, ev.pair_clearance_mm
+        r, reasons, eta, sigma, clear, pairs = self.kernels.evaluate(q, r_seed, CLEARANCE_CUTOFF_MM)
         for _ in range(MAX_ROUNDS):
             if np.any(reasons):
                 k = int(np.flatnonzero(reasons)[0])
@@ -131,22 +136,19 @@ class Certifier:
                 why = "assembly_branch_jump" if rot[k] > s_j[k] * h[k] + 1e-9 else "clearance_not_certifiable"
                 return self._fail(len(q), why, q[k])
             qm = (q[idx] + q[idx + 1]) / 2
-            rm, okm = kin.fk_newton(qm, r[idx], iters=8)
-            if not okm.all():
-                k = int(np.flatnonzero(~okm)[0])
-                return self._fail(len(q), "no_assembly", qm[k])
-            evm = self._measure(qm, rm)
+            # Seeded by the left neighbour's exact rotation: continuation along the path.
+            rm, rsm, etam, sigm, clm, pcm = self.kernels.evaluate(qm, r[idx], CLEARANCE_CUTOFF_MM)
             # Insert the midpoints after their left neighbours.
             pos = idx + 1
             q = np.insert(q, pos, qm, axis=0)
             r = np.insert(r, pos, rm, axis=0)
             t = np.insert(t, pos, (t[idx] + t[idx + 1]) / 2)
             is_wp = np.insert(is_wp, pos, False)
-            reasons = np.insert(reasons, pos, evm.reasons)
-            eta = np.insert(eta, pos, evm.eta)
-            clear = np.insert(clear, pos, evm.clearance_mm)
-            sigma = np.insert(sigma, pos, evm.sigma_max)
-            pairs = np.insert(pairs, pos, evm.pair_clearance_mm, axis=0)
+            reasons = np.insert(reasons, pos, rsm)
+            eta = np.insert(eta, pos, etam)
+            clear = np.insert(clear, pos, clm)
+            sigma = np.insert(sigma, pos, sigm)
+            pairs = np.insert(pairs, pos, pcm, axis=0)
         else:
             return self._fail(len(q), "refinement_budget_exhausted", None)
         h = np.linalg.norm(np.diff(q, axis=0), axis=1)

@@ -3,9 +3,10 @@
 Q1, Q2 lie on the planes at 1/3 and 2/3 of Q0f (C3), in one plane of the bundle around the
 axis Q0f at angle zeta (C4), with equal deviation delta (C5). For a given |delta| the path
 length does not depend on zeta, and cis is shorter than trans, so every candidate's length
-is known before it is checked. All candidates are screened together against the aspect
-grid, coarse points first (midpoints, then quarter points, ...), so most infeasible ones
-are dropped after a handful of lookups; the shortest survivor wins and is refined by
+is known before it is checked. All candidates are screened in that order against the
+aspect grid by a compiled loop that drops a candidate at its first point outside A3
+(every 8th point first), so infeasible ones cost a handful of lookups; the first survivor
+is the shortest, and wins and is refined by
 bisection on delta. Only the winner goes to the exact certifier.
 """
 
@@ -16,12 +17,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from planner import kernels
 from planner.aspect import Aspect
 
 ZETA_STEPS = 24  # zeta in [0, 2 pi): with delta > 0 this covers delta in (-pi/2, pi/2), zeta in [0, pi)
 DELTA_DEG = np.arange(2.0, 80.1, 2.0)
 CHECK_SPACING_CELLS = 0.7
 REFINE_STEPS = 8  # delta refinement: 2 deg / 8 = 0.25 deg
+COARSE_STRIDE = 8
 
 
 @dataclass(frozen=True)
@@ -80,59 +83,36 @@ class GridScreen:
         self.strides = np.array([padded.shape[1] * padded.shape[2], padded.shape[2], 1])
         self.inv_res = 1.0 / aspect.resolution
         self.origin = aspect.lower - aspect.resolution  # centre of padded cell 0
+        self._args = (
+            self.flat,
+            np.ascontiguousarray(self.origin),
+            float(self.inv_res),
+            self.hi.astype(np.int64),
+            self.strides.astype(np.int64),
+        )
+        self._spacing = CHECK_SPACING_CELLS * aspect.resolution
 
     def inside(self, pts: np.ndarray) -> np.ndarray:
         idx = np.rint((pts - self.origin) * self.inv_res).astype(np.int64)
         np.clip(idx, 0, self.hi, out=idx)
         return self.flat[idx @ self.strides]
 
-    def _levels(self, seg_len_max: float) -> int:
-        n_fine = max(1, int(math.ceil(seg_len_max / (CHECK_SPACING_CELLS * self.aspect.resolution))))
-        return max(1, int(math.ceil(math.log2(n_fine))))
-
-    def _screen(self, wps: np.ndarray, alive: np.ndarray, level_from: int, level_to: int) -> None:
-        """Drop (in place) candidates with a point outside A3 at bisection levels [from, to]."""
-        seg_a, seg_b = wps[:, :-1], wps[:, 1:]
-        for level in range(level_from, level_to + 1):
-            idx = np.flatnonzero(alive)
-            if not len(idx):
-                return
-            denom = 2**level
-            t = np.arange(1, denom, 2) / denom  # the points new at this level
-            a = seg_a[idx]
-            pts = a[:, :, None, :] + t[None, None, :, None] * (seg_b[idx] - a)[:, :, None, :]
-            ok = self.inside(pts.reshape(-1, 3)).reshape(len(idx), -1).all(axis=1)
-            alive[idx[~ok]] = False
+    def point_inside(self, x: float, y: float, z: float) -> bool:
+        """One state, compiled: the sampling planner's validity callback."""
+        return bool(kernels.point_inside(*self._args, x, y, z))
 
     def paths_inside(self, wps: np.ndarray) -> np.ndarray:
-        """For polylines (M, K, 3): all points at <= 0.7 cell spacing inside A3, checked in
-        coarse-to-fine (bisection) order so failures are found early."""
-        m = len(wps)
-        alive = self.inside(wps.reshape(-1, 3)).reshape(m, -1).all(axis=1)
-        seg_len = np.linalg.norm(np.diff(wps, axis=1), axis=-1)
-        self._screen(wps, alive, 1, self._levels(float(seg_len.max()) if seg_len.size else 0.0))
-        return alive
+        """For polylines (M, K, 3): whether every point at <= 0.7 cell spacing is inside A3."""
+        wps = np.ascontiguousarray(wps, dtype=float)
+        return kernels.all_inside(*self._args, wps, self._spacing, COARSE_STRIDE)
 
-    def first_inside(self, wps: np.ndarray, coarse_levels: int = 3, chunk: int = 256, batch: int = 8) -> int | None:
-        """Index of the first polyline (they come shortest first) that is fully inside A3.
+    def first_inside(self, wps: np.ndarray) -> int | None:
+        """Index of the first polyline (they come cheapest first) fully inside A3.
 
-        Candidates are taken in chunks in their (length) order: each chunk gets the cheap
-        coarse levels, then its survivors get the fine levels a small batch at a time. The
-        first winner is the shortest feasible one, so later chunks are never looked at."""
-        for c0 in range(0, len(wps), chunk):
-            part = wps[c0 : c0 + chunk]
-            alive = self.inside(part.reshape(-1, 3)).reshape(len(part), -1).all(axis=1)
-            self._screen(part, alive, 1, coarse_levels)
-            survivors = np.flatnonzero(alive)
-            for b0 in range(0, len(survivors), batch):
-                sel = survivors[b0 : b0 + batch]
-                sub = part[sel]
-                ok = np.ones(len(sel), dtype=bool)
-                seg_len = np.linalg.norm(np.diff(sub, axis=1), axis=-1)
-                self._screen(sub, ok, coarse_levels + 1, self._levels(float(seg_len.max())))
-                if ok.any():
-                    return c0 + int(sel[np.flatnonzero(ok)[0]])
-        return None
+        Compiled: each candidate is dropped at its first point outside A3, points every
+        COARSE_STRIDE-th first, so infeasible candidates cost a handful of lookups."""
+        k = kernels.first_inside(*self._args, np.ascontiguousarray(wps, dtype=float), self._spacing, COARSE_STRIDE)
+        return None if k < 0 else int(k)
 
 
 def candidate_metric(wps: np.ndarray, metric: str) -> np.ndarray:
@@ -155,14 +135,40 @@ def _sorted_candidates(q0: np.ndarray, qf: np.ndarray, metric: str = "length"):
     return zz[order], dd[order], tt[order], cost[order], wps[order]
 
 
+def _length_template() -> tuple[np.ndarray, np.ndarray]:
+    """The length-metric candidate order, which does not depend on the query: path length is
+    L * f(delta, morphology). Rows (c1, c2, trans) with h = L * (c1 e1 + c2 e2); and the
+    matching (zeta, delta) rows."""
+    zeta = np.arange(ZETA_STEPS) * (2 * math.pi / ZETA_STEPS)
+    zz, dd, tt = np.meshgrid(zeta, np.radians(DELTA_DEG), np.array([False, True]), indexing="ij")
+    zz, dd, tt = zz.ravel(), dd.ravel(), tt.ravel()
+    order = np.argsort(candidate_lengths(1.0, dd, tt), kind="stable")
+    zz, dd, tt = zz[order], dd[order], tt[order]
+    coef = np.stack([np.cos(zz) * np.tan(dd) / 3, np.sin(zz) * np.tan(dd) / 3, tt.astype(float)], axis=1)
+    return np.ascontiguousarray(coef), np.stack([zz, dd, tt.astype(float)], axis=1)
+
+
+LENGTH_COEF, LENGTH_PARAMS = _length_template()
+
+
 def search(screen: GridScreen, q0: np.ndarray, qf: np.ndarray, metric: str = "length") -> Candidate | None:
     """The cheapest feasible cis/trans path on the grid, or None."""
-    if float(np.linalg.norm(qf - q0)) < 1e-9:
+    d = qf - q0
+    length = float(np.linalg.norm(d))
+    if length < 1e-9:
         return None
-    zz, dd, tt, _, wps = _sorted_candidates(q0, qf, metric)
-    best = screen.first_inside(wps)
-    if best is None:
-        return None
+    if metric == "length":
+        e1, e2 = _basis(d / length)
+        k = kernels.first_template(*screen._args, q0, qf, e1, e2, LENGTH_COEF, screen._spacing, COARSE_STRIDE)
+        if k < 0:
+            return None
+        zz, dd, tt = LENGTH_PARAMS[:, 0], LENGTH_PARAMS[:, 1], LENGTH_PARAMS[:, 2] > 0.5
+        best = int(k)
+    else:
+        zz, dd, tt, _, wps = _sorted_candidates(q0, qf, metric)
+        best = screen.first_inside(wps)
+        if best is None:
+            return None
     # Refine delta between the previous (infeasible) step and the winner, for the winner's
     # zeta and morphology, in one batch; keep the cheapest feasible of the refined set.
     z, tr, hi = zz[best], tt[best], dd[best]

@@ -70,7 +70,7 @@ class GeodesicReference:
         return src, pred
 
     def path(self, tree: tuple[int, np.ndarray], source_q: np.ndarray, target_q: np.ndarray) -> np.ndarray | None:
-        """Shortened polyline source_q -> target_q along the tree, or None if unreachable."""
+        """Raw grid polyline source_q -> target_q along the tree, or None if unreachable."""
         src, pred = tree
         node = self.nearest_node(target_q)
         chain = [node]
@@ -79,8 +79,7 @@ class GeodesicReference:
             if node < 0:
                 return None
             chain.append(node)
-        pts = np.vstack([source_q, self.centres[chain[::-1]], target_q])
-        return self.shorten(pts)
+        return np.vstack([source_q, self.centres[chain[::-1]], target_q])
 
     def shorten(self, pts: np.ndarray) -> np.ndarray:
         return shorten_path(self.screen, pts)

@@ -50,11 +50,9 @@ def rrt_connect(
         bounds.setHigh(k, float(upper[k]))
     space.setBounds(bounds)
     ss = og.SimpleSetup(space)
-    buf = np.empty((1, 3))
 
     def valid(state) -> bool:
-        buf[0, 0], buf[0, 1], buf[0, 2] = state[0], state[1], state[2]
-        return bool(screen.inside(buf)[0])
+        return screen.point_inside(state[0], state[1], state[2])
 
     ss.setStateValidityChecker(valid)
     si = ss.getSpaceInformation()

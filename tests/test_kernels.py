@@ -1,0 +1,75 @@
+"""The compiled kernels compute exactly what the numpy reference computes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from planner.heuristic import GridScreen
+from planner.kernels import Kernels, grid_seeds
+
+
+@pytest.fixture(scope="module")
+def kernels(checker):
+    return Kernels(checker)
+
+
+def _states(kin, geometry, n, seed, widen=1.2):
+    rng = np.random.default_rng(seed)
+    poses = geometry.workspace_centre + rng.uniform(geometry.workspace_lower * widen, geometry.workspace_upper * widen, (n, 3))
+    r = kin.platform_from_pose(poses)
+    q = kin.ik_platform(r)[:, 2]
+    ok = np.all(np.isfinite(q), axis=1)
+    return q[ok], r[ok]
+
+
+@pytest.mark.parametrize("cutoff", [15.0, np.inf])
+def test_kernel_evaluate_matches_numpy(kernels, checker, kin, geometry, cutoff):
+    q, r = _states(kin, geometry, 3000, seed=21)
+    r_k, reasons, eta, sigma, clear, pairs = kernels.evaluate(q, r, cutoff)
+    ev = checker.evaluate(q, r, clearance_cutoff=cutoff, per_pair=True)
+    assert np.array_equal(reasons, ev.reasons)
+    assert np.allclose(eta, ev.eta, atol=1e-9)
+    fin = np.isfinite(ev.sigma_max)
+    assert np.array_equal(fin, np.isfinite(sigma)) and np.allclose(sigma[fin], ev.sigma_max[fin], rtol=1e-9)
+    both = np.isfinite(ev.clearance_mm)
+    assert np.array_equal(both, np.isfinite(clear))
+    # Exact below the cutoff; above it both are lower bounds >= cutoff.
+    assert np.allclose(np.minimum(clear[both], cutoff), np.minimum(ev.clearance_mm[both], cutoff), atol=1e-9)
+    assert (reasons == 0).any() and (reasons & 32).any()  # valid and colliding states both seen
+
+
+def test_kernel_newton_matches_numpy_from_grid_seeds(kernels, checker, aspect):
+    rng = np.random.default_rng(22)
+    cells = rng.choice(aspect.cells, 1500, replace=False)
+    q = aspect.centre(np.stack(np.unravel_index(cells, aspect.shape), axis=1)) + rng.uniform(-0.008, 0.008, (1500, 3))
+    seeds, found = aspect.seeds(q)
+    seeds_k, found_k = grid_seeds(np.ascontiguousarray(q), *_seed_args(aspect))
+    assert np.array_equal(found, found_k) and np.allclose(seeds, seeds_k, atol=1e-6)
+    r_np, ok_np = checker.kin.fk_newton(q, seeds)
+    r_k, reasons, *_ = kernels.evaluate(q, seeds, 15.0)
+    assert np.array_equal(~ok_np, (reasons & 2) > 0)
+    assert np.allclose(r_k[ok_np], r_np[ok_np], atol=1e-9)
+
+
+def _seed_args(aspect):
+    from planner.aspect import NEIGHBOUR_OFFSETS
+
+    return (aspect.lower, 1.0 / aspect.resolution, np.array(aspect.shape), aspect.cells, aspect.quats, NEIGHBOUR_OFFSETS)
+
+
+def test_screen_agrees_with_grid_lookup(aspect, geometry):
+    screen = GridScreen(aspect)
+    rng = np.random.default_rng(23)
+    pts = geometry.q_home + rng.uniform(-2.5, 2.5, (20000, 3))
+    assert np.array_equal(screen.inside(pts), aspect.contains(pts))
+    assert all(screen.point_inside(*p) == aspect.contains(p[None])[0] for p in pts[:300])
+    # Polylines: the compiled check equals a dense numpy sampling at the same spacing.
+    starts = aspect.sample_boundary(60, rng)
+    polys = np.stack([starts, np.broadcast_to(geometry.q_home, starts.shape)], axis=1)
+    fast = screen.paths_inside(polys)
+    for poly, ok in zip(polys, fast):
+        n = int(np.ceil(np.linalg.norm(poly[1] - poly[0]) / screen._spacing))
+        t = np.linspace(0, 1, n + 1)[:, None]
+        assert ok == bool(aspect.contains(poly[0] + t * (poly[1] - poly[0])).all())
+    assert fast.any() and not fast.all()
