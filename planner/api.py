@@ -18,7 +18,7 @@ from planner.certify import Certificate, Certifier
 from planner.heuristic import GridScreen, ranked_candidates, search
 from planner.reference import GridField, shorten_path
 from planner.rrt import rrt_connect
-from planner.validity import ValidityChecker
+from planner.validity import ValidityChecker, reason_names
 
 PLANNERS = ("auto", "direct", "heuristic", "rrtconnect", "geodesic")
 METRICS = ("length", "time")
@@ -50,13 +50,14 @@ class PlanResult:
     length_linf_sum: float = math.nan  # rad; sum of per-segment max joint travel (motion time)
     search_ms: float = math.nan
     certify_ms: float = math.nan
+    wall_ms: float = math.nan  # the whole request: validation, search, certification
     certificate: Certificate | None = None
     error: PlanError | None = None
     attempts: int = 0
 
     @property
     def total_ms(self) -> float:
-        return self.search_ms + self.certify_ms
+        return self.wall_ms
 
     def as_dict(self) -> dict:
         out: dict = {"ok": self.ok}
@@ -69,7 +70,7 @@ class PlanResult:
                 plan_ms={
                     "search": round(self.search_ms, 4),
                     "certify": round(self.certify_ms, 4),
-                    "total": round(self.total_ms, 4),
+                    "total": round(self.wall_ms, 4),
                 },
                 certificate=self.certificate.as_dict() if self.certificate else None,
             )
@@ -100,10 +101,17 @@ class Planner:
         self._home_field: GridField | None = None
 
     def warm_up(self) -> None:
-        """Build the grid-geodesic field to Q_C now (about a second) instead of on the first
-        reset that needs it: services call this at start."""
+        """Pay the one-time costs now instead of on the first request that needs them: the
+        grid-geodesic field to Q_C (about a second) and the loading of every compiled kernel
+        (a reset, a cis/trans search and its fallbacks). Services call this at start."""
         if self._home_field is None:
             self._home_field = GridField(self.aspect, self.home)
+        q0 = self.home + np.radians([5.0, -5.0, 5.0])
+        search(self.screen, q0, self.home, "length")
+        search(self.screen, q0, self.home, "time")
+        ranked_candidates(self.screen, q0, self.home, limit=1)
+        self.certifier.certify(np.vstack([q0, self.home]))
+        self.screen.point_inside(*self.home)
 
     def _geodesic(self, q0: np.ndarray, qf: np.ndarray) -> list[np.ndarray]:
         """Grid-geodesic paths q0 -> qf: shortened first, then the raw cell path (safer)."""
@@ -129,13 +137,16 @@ class Planner:
         return np.round(np.degrees(centres[k]), 4).tolist()
 
     def _check_endpoint(self, q: np.ndarray, which: str) -> PlanResult | None:
+        """The start or goal must be an exactly valid state inside A3 (the certifier checks
+        it again as part of the path; this is for a precise error before any search)."""
         code = "START_OUTSIDE_ASPECT" if which == "start" else "GOAL_OUTSIDE_ASPECT"
-        if not self.screen.inside(q[None])[0]:
+        if not self.screen.point_inside(*q):
             return _fail(code, f"the {which} is not in the aspect A3", nearest_valid_deg=self._nearest_valid(q))
-        seed, _ = self.aspect.seeds(q[None])
-        rep = self.checker.check(q, seed=seed[0])
-        if not rep.valid:
-            return _fail(code, f"the {which} is not valid: {', '.join(rep.reasons)}", nearest_valid_deg=self._nearest_valid(q))
+        seed, _ = self.certifier._seeds(q[None])
+        _, reasons, *_ = self.certifier.kernels.evaluate(q[None], seed, np.inf)
+        if reasons[0]:
+            why = ", ".join(reason_names(int(reasons[0])))
+            return _fail(code, f"the {which} is not valid: {why}", nearest_valid_deg=self._nearest_valid(q))
         return None
 
     def validate(self, req: PlanRequest) -> tuple[np.ndarray, np.ndarray] | PlanResult:
@@ -174,7 +185,8 @@ class Planner:
 
         def finish(wp: np.ndarray, morph: str, cert: Certificate) -> PlanResult:
             l2, linf = path_lengths(wp)
-            return PlanResult(True, wp, morph, l2, linf, search_s * 1e3, certify_s * 1e3, cert, attempts=attempts)
+            wall = (time.perf_counter() - t_start) * 1e3
+            return PlanResult(True, wp, morph, l2, linf, search_s * 1e3, certify_s * 1e3, wall, cert, attempts=attempts)
 
         def try_certify(wp: np.ndarray) -> Certificate:
             nonlocal certify_s, attempts

@@ -136,6 +136,11 @@ class CollisionModel:
             ]
         )
         self._fcl: list[fcl.CollisionObject] | None = None
+        # Plain-list views for the FCL loop (numpy scalars are slow to index with).
+        self._pair_of_list = self._pair_of.tolist()
+        self._seg_a_list = self._seg_a.tolist()
+        self._seg_b_list = self._seg_b.tolist()
+        self._rows_of_pair = [np.flatnonzero(self._pair_of == k).tolist() for k in range(len(self.pairs))]
 
     @property
     def pair_names(self) -> list[tuple[str, str]]:
@@ -251,25 +256,34 @@ class CollisionModel:
                 out[k] = dist
         return out
 
-    def fcl_pairs(self, q: np.ndarray, r: np.ndarray, pairs: np.ndarray) -> np.ndarray:
-        """Exact FCL signed distance of one state for the given pair indices."""
-        q = np.asarray(q, dtype=float).reshape(1, 3)
-        r = np.asarray(r, dtype=float).reshape(1, 3, 3)
+    def fcl_pairs(self, q: np.ndarray, r: np.ndarray, pairs: np.ndarray, frames: tuple | None = None) -> np.ndarray:
+        """Exact FCL signed distance of one state for the given pair indices.
+
+        `frames` (rotations, midpoints of every capsule) may come precomputed, e.g. from
+        kernels.capsule_frames; otherwise they are computed here in numpy."""
         objs = self._fcl_objects()
-        rows = np.flatnonzero(np.isin(self._pair_of, pairs))
-        dirs = self._directions(q, r)
-        solids = {int(i) for p in pairs for i in self.pairs[int(p)]}
-        for i in solids:  # place only the capsules of the solids these pairs involve
-            seg = self._solid_segments(i, dirs[i][0], dirs[i][1])[0]
-            rots = _rotations_z_to(seg[:, 1] - seg[:, 0])
-            mids = (seg[:, 0] + seg[:, 1]) / 2
-            for j, (rot, mid) in enumerate(zip(rots, mids)):
-                objs[self._seg_offset[i] + j].setTransform(fcl.Transform(rot, mid))
+        rows = [row for p in pairs for row in self._rows_of_pair[int(p)]]
+        solids = sorted({int(i) for p in pairs for i in self.pairs[int(p)]})
+        if frames is None:
+            q = np.asarray(q, dtype=float).reshape(1, 3)
+            r = np.asarray(r, dtype=float).reshape(1, 3, 3)
+            dirs = self._directions(q, r)
+            segs = [self._solid_segments(i, dirs[i][0], dirs[i][1])[0] for i in solids]
+            seg = np.concatenate(segs)
+            rots_all, mids_all = _rotations_z_to(seg[:, 1] - seg[:, 0]), (seg[:, 0] + seg[:, 1]) / 2
+            index = np.concatenate([self._seg_offset[i] + np.arange(self.solids[i].n_segments) for i in solids])
+        else:
+            index = np.concatenate([self._seg_offset[i] + np.arange(self.solids[i].n_segments) for i in solids])
+            rots_all, mids_all = frames[0][index], frames[1][index]
+        for k, rot, mid in zip(index.tolist(), rots_all, mids_all):
+            objs[k].setTransform(fcl.Transform(rot, mid))
         req = fcl.DistanceRequest()
         out = {int(p): math.inf for p in pairs}
-        for row in rows.tolist():
-            k = int(self._pair_of[row])
-            out[k] = min(out[k], fcl.distance(objs[self._seg_a[row]], objs[self._seg_b[row]], req, fcl.DistanceResult()))
+        for row in rows:
+            k = self._pair_of_list[row]
+            out[k] = min(
+                out[k], fcl.distance(objs[self._seg_a_list[row]], objs[self._seg_b_list[row]], req, fcl.DistanceResult())
+            )
         return np.array([out[int(p)] for p in pairs])
 
     def fcl_clearance_near(self, q: np.ndarray, r: np.ndarray, window_mm: float) -> tuple[float, tuple[str, str] | None]:

@@ -62,16 +62,20 @@ class Kernels:
         for col, k in enumerate(cm._bounded_pairs):
             slack[k] = cm._bound_slack[col]
         self.pairs, self.pair_slack = pairs, slack
+        self._geo = self.geo
+
+    @property
+    def geo(self) -> tuple:
+        return (
+            self.u, self.w0, self.uxw0, self.uw0, self.v0, self.cos_a2, self.offsets, self.ee_off, self.mode_signs,
+            self.ws, self.jbox, self.eta_thr, self.margin, self.sol_i, self.sol_f, self.pairs, self.pair_slack,
+        )  # fmt: skip
 
     def evaluate(self, q: np.ndarray, r_seed: np.ndarray, cutoff: float, newton_iters: int = 8):
         """Assemble (Newton from seeds) and check states: (R, reasons, eta, sigma_max, clearance, pair_clearance)."""
         q = np.ascontiguousarray(np.atleast_2d(q), dtype=float)
         r_seed = np.ascontiguousarray(np.asarray(r_seed, dtype=float).reshape(-1, 3, 3))
-        return _evaluate(
-            q, r_seed, self.u, self.w0, self.uxw0, self.uw0, self.v0, self.cos_a2, self.offsets, self.ee_off,
-            self.mode_signs, self.ws, self.jbox, self.eta_thr, self.margin,
-            self.sol_i, self.sol_f, self.pairs, self.pair_slack, float(cutoff), int(newton_iters),
-        )  # fmt: skip
+        return _evaluate(q, r_seed, *self._geo, float(cutoff), int(newton_iters))
 
 
 # ----- small linear algebra --------------------------------------------------------------
@@ -128,6 +132,26 @@ def _expmap_left(delta, r):
     m[2, 1] = s * kx + c * ky * kz
     m[2, 2] = 1.0 - c * (kx * kx + ky * ky)
     r[:, :] = m @ r
+
+
+@njit(cache=True)
+def _sym3_eig_minmax(m):
+    """Smallest and largest eigenvalue of a symmetric 3x3 (closed form, Smith 1961)."""
+    p1 = m[0, 1] ** 2 + m[0, 2] ** 2 + m[1, 2] ** 2
+    q = (m[0, 0] + m[1, 1] + m[2, 2]) / 3.0
+    if p1 <= 1e-30 * max(1.0, q * q):
+        e = (m[0, 0], m[1, 1], m[2, 2])
+        return min(e[0], min(e[1], e[2])), max(e[0], max(e[1], e[2]))
+    p2 = (m[0, 0] - q) ** 2 + (m[1, 1] - q) ** 2 + (m[2, 2] - q) ** 2 + 2.0 * p1
+    p = math.sqrt(p2 / 6.0)
+    b00, b11, b22 = (m[0, 0] - q) / p, (m[1, 1] - q) / p, (m[2, 2] - q) / p
+    b01, b02, b12 = m[0, 1] / p, m[0, 2] / p, m[1, 2] / p
+    det_b = b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02)
+    r = min(1.0, max(-1.0, det_b / 2.0))
+    phi = math.acos(r) / 3.0
+    e_max = q + 2.0 * p * math.cos(phi)
+    e_min = q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
+    return e_min, e_max
 
 
 @njit(cache=True, inline="always")
@@ -278,120 +302,307 @@ def _solid_segments(k, sol_i, sol_f, a, b):
 
 
 @njit(cache=True)
-def _evaluate(q, r_seed, u, w0, uxw0, uw0, v0, cos_a2, offsets, ee_off, mode_signs, ws, jbox, eta_thr, margin,
-              sol_i, sol_f, pairs, pair_slack, cutoff, iters):  # fmt: skip
-    n = q.shape[0]
+def _work(n_sol):
+    """Per-call work buffers for _eval_one (allocated once, reused for every state)."""
+    m33 = (np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)),
+           np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)))  # fmt: skip
+    v3 = (np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(3))
+    return m33, v3, np.empty((n_sol, 3)), np.empty((n_sol, 3))
+
+
+@njit(cache=True)
+def _eval_one(qs, r, geo, work, cutoff, iters, pair_row):
+    """Assemble one state from the seed in r (in place) and check it.
+    Returns (reason bits, eta, sigma_max, clearance); per-pair clearances go to pair_row."""
+    u, w0, uxw0, uw0, v0, cos_a2, offsets, ee_off, mode_signs, ws, jbox, eta_thr, margin, sol_i, sol_f, pairs, pair_slack = geo
+    (w, v, am, ainv, j, jac_b, inv_b, re, jtj), (tmp, ee_z, f_b, delta_b, row_b, bdiag), da, db = work
     n_pairs = pairs.shape[0]
     n_sol = sol_i.shape[0]
+    bits = 0
+    for i in range(3):
+        if qs[i] < jbox[0, i] or qs[i] > jbox[1, i]:
+            bits |= 1  # JOINT_BOX
+    if not _newton(qs, r, u, w0, uxw0, uw0, v0, cos_a2, offsets, iters, w, v, jac_b, inv_b, f_b, delta_b, row_b):
+        bits |= 2  # NO_ASSEMBLY
+    _w_axes(qs, u, w0, uxw0, uw0, offsets, w)
+    _v_axes(r, v0, v)
+    mode_ok = True
+    for i in range(3):
+        _cross(u[i], w[i], tmp)
+        bdiag[i] = _dot(tmp, v[i])
+        sgn = 1.0 if bdiag[i] > 0 else (-1.0 if bdiag[i] < 0 else 0.0)
+        if sgn != mode_signs[i]:
+            mode_ok = False
+        _cross(w[i], v[i], tmp)
+        am[i, :] = tmp
+    if not mode_ok:
+        bits |= 4  # WRONG_MODE
+    for a_ in range(3):
+        for c in range(3):
+            re[a_, c] = r[a_, 0] * ee_off[0, c] + r[a_, 1] * ee_off[1, c] + r[a_, 2] * ee_off[2, c]
+    theta = math.acos(min(1.0, max(-1.0, re[2, 2])))
+    psi = _wrap(math.atan2(re[0, 2], -re[1, 2]))
+    phi = _wrap(math.atan2(re[2, 0], re[2, 1]))
+    pose = (psi, theta, phi)
+    for i in range(3):
+        pr = _wrap(pose[i] - ws[0, i])
+        if pr < ws[1, i] - 1e-12 or pr > ws[2, i] + 1e-12:
+            bits |= 8  # OUTSIDE_WORKSPACE
+            break
+    eta = 0.0
+    sigma = np.inf
+    det = _inv3(am, ainv)
+    if det != 0.0 and abs(bdiag[0]) > 1e-9 and abs(bdiag[1]) > 1e-9 and abs(bdiag[2]) > 1e-9:
+        for a_ in range(3):
+            for c in range(3):
+                j[a_, c] = ainv[a_, c] * bdiag[c]
+        # Singular values of J from the eigenvalues of J^T J (ascending).
+        for a_ in range(3):
+            for c in range(3):
+                jtj[a_, c] = j[0, a_] * j[0, c] + j[1, a_] * j[1, c] + j[2, a_] * j[2, c]
+        e_min, e_max = _sym3_eig_minmax(jtj)
+        smax = math.sqrt(max(e_max, 0.0))
+        smin = math.sqrt(max(e_min, 0.0))
+        eta = smin / smax if smax > 0 else 0.0
+        sigma = smax
+    if eta < eta_thr:
+        bits |= 16  # SINGULAR
+    clearance = np.nan
+    for p in range(n_pairs):
+        pair_row[p] = np.nan
+    if bits == 0 and n_pairs > 0:
+        for c in range(3):
+            ee_z[c] = re[c, 2]
+        for k in range(n_sol):
+            _solid_dirs(k, sol_i, u, w, v, ee_z, da[k], db[k])
+        cmin = np.inf
+        for p in range(n_pairs):
+            ia, ib = pairs[p, 0], pairs[p, 1]
+            val = np.inf
+            exact = True
+            if not math.isnan(pair_slack[p]):
+                dx, dy, dz = da[ib, 0], da[ib, 1], da[ib, 2]
+                beta = min(_angle_to_arc(dx, dy, dz, da[ia], db[ia]), _angle_to_arc(-dx, -dy, -dz, da[ia], db[ia]))
+                lb = sol_f[ia, 0] * math.sin(beta) - pair_slack[p]
+                if lb >= cutoff:
+                    val = max(lb, cutoff)
+                    exact = False
+            if exact:
+                sa = _solid_segments(ia, sol_i, sol_f, da[ia], db[ia])
+                sb = _solid_segments(ib, sol_i, sol_f, da[ib], db[ib])
+                best = np.inf
+                for x in range(sa.shape[0]):
+                    for y in range(sb.shape[0]):
+                        d = _seg_dist(sa[x, 0], sa[x, 1], sb[y, 0], sb[y, 1])
+                        if d < best:
+                            best = d
+                val = best - sol_f[ia, 2] - sol_f[ib, 2]
+            pair_row[p] = val
+            if val < cmin:
+                cmin = val
+        clearance = cmin
+        if cmin < margin:
+            bits |= 32  # COLLISION
+    return bits, eta, sigma, clearance
+
+
+@njit(cache=True)
+def _evaluate(
+    q,
+    r_seed,
+    u,
+    w0,
+    uxw0,
+    uw0,
+    v0,
+    cos_a2,
+    offsets,
+    ee_off,
+    mode_signs,
+    ws,
+    jbox,
+    eta_thr,
+    margin,
+    sol_i,
+    sol_f,
+    pairs,
+    pair_slack,
+    cutoff,
+    iters,
+):
+    geo = (u, w0, uxw0, uw0, v0, cos_a2, offsets, ee_off, mode_signs, ws, jbox, eta_thr, margin, sol_i, sol_f, pairs, pair_slack)
+    n = q.shape[0]
+    n_pairs = geo[15].shape[0]
     r_out = r_seed.copy()
     reasons = np.zeros(n, dtype=np.int64)
     eta = np.zeros(n)
     sigma = np.full(n, np.inf)
     clearance = np.full(n, np.nan)
     pair_c = np.full((n, n_pairs), np.nan)
-    w = np.empty((3, 3))
-    v = np.empty((3, 3))
-    am = np.empty((3, 3))
-    ainv = np.empty((3, 3))
-    j = np.empty((3, 3))
-    tmp = np.empty(3)
-    ee_z = np.empty(3)
-    da = np.empty((n_sol, 3))
-    db = np.empty((n_sol, 3))
-    jac_b = np.empty((3, 3))
-    inv_b = np.empty((3, 3))
-    f_b = np.empty(3)
-    delta_b = np.empty(3)
-    row_b = np.empty(3)
-    bdiag = np.empty(3)
-    re = np.empty((3, 3))
-    jtj = np.empty((3, 3))
+    work = _work(geo[13].shape[0])
     for s in range(n):
-        qs = q[s]
-        r = r_out[s]
-        bits = 0
-        for i in range(3):
-            if qs[i] < jbox[0, i] or qs[i] > jbox[1, i]:
-                bits |= 1  # JOINT_BOX
-        if not _newton(qs, r, u, w0, uxw0, uw0, v0, cos_a2, offsets, iters, w, v, jac_b, inv_b, f_b, delta_b, row_b):
-            bits |= 2  # NO_ASSEMBLY
-        _w_axes(qs, u, w0, uxw0, uw0, offsets, w)
-        _v_axes(r, v0, v)
-        mode_ok = True
-        for i in range(3):
-            _cross(u[i], w[i], tmp)
-            bdiag[i] = _dot(tmp, v[i])
-            sgn = 1.0 if bdiag[i] > 0 else (-1.0 if bdiag[i] < 0 else 0.0)
-            if sgn != mode_signs[i]:
-                mode_ok = False
-            _cross(w[i], v[i], tmp)
-            am[i, :] = tmp
-        if not mode_ok:
-            bits |= 4  # WRONG_MODE
-        for a_ in range(3):
-            for c in range(3):
-                re[a_, c] = r[a_, 0] * ee_off[0, c] + r[a_, 1] * ee_off[1, c] + r[a_, 2] * ee_off[2, c]
-        theta = math.acos(min(1.0, max(-1.0, re[2, 2])))
-        psi = _wrap(math.atan2(re[0, 2], -re[1, 2]))
-        phi = _wrap(math.atan2(re[2, 0], re[2, 1]))
-        pose = (psi, theta, phi)
-        for i in range(3):
-            pr = _wrap(pose[i] - ws[0, i])
-            if pr < ws[1, i] - 1e-12 or pr > ws[2, i] + 1e-12:
-                bits |= 8  # OUTSIDE_WORKSPACE
-                break
-        det = _inv3(am, ainv)
-        b_ok = abs(bdiag[0]) > 1e-9 and abs(bdiag[1]) > 1e-9 and abs(bdiag[2]) > 1e-9
-        if det != 0.0 and b_ok:
-            for a_ in range(3):
-                for c in range(3):
-                    j[a_, c] = ainv[a_, c] * bdiag[c]
-            # Singular values of J from the eigenvalues of J^T J (ascending).
-            for a_ in range(3):
-                for c in range(3):
-                    jtj[a_, c] = j[0, a_] * j[0, c] + j[1, a_] * j[1, c] + j[2, a_] * j[2, c]
-            ev2 = np.linalg.eigvalsh(jtj)
-            smax = math.sqrt(max(ev2[2], 0.0))
-            smin = math.sqrt(max(ev2[0], 0.0))
-            eta[s] = smin / smax if smax > 0 else 0.0
-            sigma[s] = smax
-        if eta[s] < eta_thr:
-            bits |= 16  # SINGULAR
-        if bits == 0 and n_pairs > 0:
-            for c in range(3):
-                ee_z[c] = re[c, 2]
-            for k in range(n_sol):
-                _solid_dirs(k, sol_i, u, w, v, ee_z, da[k], db[k])
-            cmin = np.inf
-            for p in range(n_pairs):
-                ia, ib = pairs[p, 0], pairs[p, 1]
-                val = np.inf
-                exact = True
-                if not math.isnan(pair_slack[p]):
-                    dx, dy, dz = da[ib, 0], da[ib, 1], da[ib, 2]
-                    beta = min(_angle_to_arc(dx, dy, dz, da[ia], db[ia]), _angle_to_arc(-dx, -dy, -dz, da[ia], db[ia]))
-                    lb = sol_f[ia, 0] * math.sin(beta) - pair_slack[p]
-                    if lb >= cutoff:
-                        val = max(lb, cutoff)
-                        exact = False
-                if exact:
-                    sa = _solid_segments(ia, sol_i, sol_f, da[ia], db[ia])
-                    sb = _solid_segments(ib, sol_i, sol_f, da[ib], db[ib])
-                    best = np.inf
-                    for x in range(sa.shape[0]):
-                        for y in range(sb.shape[0]):
-                            d = _seg_dist(sa[x, 0], sa[x, 1], sb[y, 0], sb[y, 1])
-                            if d < best:
-                                best = d
-                    val = best - sol_f[ia, 2] - sol_f[ib, 2]
-                pair_c[s, p] = val
-                if val < cmin:
-                    cmin = val
-            clearance[s] = cmin
-            if cmin < margin:
-                bits |= 32  # COLLISION
+        bits, e, sg, c = _eval_one(q[s], r_out[s], geo, work, cutoff, iters, pair_c[s])
         reasons[s] = bits
+        eta[s] = e
+        sigma[s] = sg
+        clearance[s] = c
     return r_out, reasons, eta, sigma, clearance, pair_c
+
+
+@njit(cache=True)
+def _rot_angle(ra, rb):
+    """Angle of rb ra^T."""
+    tr = 0.0
+    for i in range(3):
+        for k in range(3):
+            tr += rb[i, k] * ra[i, k]
+    return math.acos(min(1.0, max(-1.0, (tr - 1.0) / 2.0)))
+
+
+@njit(cache=True)
+def certify_path(
+    q0,
+    r0,
+    u,
+    w0,
+    uxw0,
+    uw0,
+    v0,
+    cos_a2,
+    offsets,
+    ee_off,
+    mode_signs,
+    ws,
+    jbox,
+    eta_thr,
+    margin,
+    sol_i,
+    sol_f,
+    pairs,
+    pair_slack,
+    cutoff,
+    iters,
+    r_max,
+    sigma_safety,
+    eta_near,
+    eta_fine,
+    min_step,
+    max_samples,
+):
+    """Adaptive exact certification of a sampled path (see certify.py for the bound).
+
+    q0, r0: initial samples (waypoints included) and their seeds. Returns
+    (status, bits, fail_q, n_samples, max_h, min_eta, min_clear, continuous, max_sigma,
+    q_min, r_min, pairs_min) with status 0 ok, 1 invalid sample, 2 not certifiable below
+    min_step (3: rotation step), 4 sample budget exhausted."""
+    geo = (u, w0, uxw0, uw0, v0, cos_a2, offsets, ee_off, mode_signs, ws, jbox, eta_thr, margin, sol_i, sol_f, pairs, pair_slack)
+    margin = geo[12]
+    n_pairs = geo[15].shape[0]
+    cap = max(4 * q0.shape[0], 64)
+    pq = np.empty((cap, 3))
+    pr = np.empty((cap, 3, 3))
+    pe = np.empty(cap)
+    ps = np.empty(cap)
+    pc = np.empty(cap)
+    row = np.empty(n_pairs)
+    best_row = np.full(n_pairs, np.inf)
+    work = _work(geo[13].shape[0])
+    fail_q = np.zeros(3)
+    q_min = np.zeros(3)
+    r_min = np.eye(3)
+    min_clear = np.inf
+    n = 0
+    for k in range(q0.shape[0]):
+        pq[n] = q0[k]
+        pr[n] = r0[k]
+        bits, e, sg, c = _eval_one(pq[n], pr[n], geo, work, cutoff, iters, row)
+        if bits != 0:
+            fail_q[:] = q0[k]
+            return 1, bits, fail_q, n + 1, 0.0, 0.0, 0.0, 0.0, 0.0, q_min, r_min, best_row
+        pe[n], ps[n], pc[n] = e, sg, c
+        if c < min_clear:
+            min_clear = c
+            q_min[:] = pq[n]
+            r_min[:, :] = pr[n]
+            best_row[:] = row
+        n += 1
+    stack = np.empty((2 * cap + 64, 2), dtype=np.int64)
+    top = 0
+    for k in range(q0.shape[0] - 1, 0, -1):  # intervals, left first when popped
+        stack[top, 0] = k - 1
+        stack[top, 1] = k
+        top += 1
+    max_h = 0.0
+    cont = np.inf
+    while top > 0:
+        top -= 1
+        a, b = stack[top, 0], stack[top, 1]
+        h = math.sqrt((pq[b, 0] - pq[a, 0]) ** 2 + (pq[b, 1] - pq[a, 1]) ** 2 + (pq[b, 2] - pq[a, 2]) ** 2)
+        s_j = sigma_safety * max(ps[a], ps[b])
+        rate = 4.0 * r_max * max(1.0, s_j)
+        slack = pc[a] + pc[b] - rate * h
+        rot = _rot_angle(pr[a], pr[b])
+        # Split when the bound fails, when the rotation step exceeds what J allows, near a
+        # singularity (fine steps), or when sigma_max differs by > 10 % between the ends
+        # (then J may vary inside by more than the 1.25 safety factor covers).
+        split = slack < margin or rot > s_j * h + 1e-9 or (min(pe[a], pe[b]) < eta_near and h > eta_fine)
+        split = split or (max(ps[a], ps[b]) > 1.1 * min(ps[a], ps[b]) and h > eta_fine)
+        if not split:
+            if h > max_h:
+                max_h = h
+            if slack / 2 < cont:
+                cont = slack / 2
+            continue
+        if h < min_step:
+            fail_q[:] = pq[a]
+            return 3 if rot > s_j * h + 1e-9 else 2, 0, fail_q, n, max_h, 0.0, 0.0, 0.0, 0.0, q_min, r_min, best_row
+        if n >= max_samples:
+            return 4, 0, fail_q, n, max_h, 0.0, 0.0, 0.0, 0.0, q_min, r_min, best_row
+        if n == pq.shape[0]:  # grow the pool
+            cap2 = 2 * pq.shape[0]
+            pq2 = np.empty((cap2, 3))
+            pq2[:n] = pq[:n]
+            pq = pq2
+            pr2 = np.empty((cap2, 3, 3))
+            pr2[:n] = pr[:n]
+            pr = pr2
+            pe2 = np.empty(cap2)
+            pe2[:n] = pe[:n]
+            pe = pe2
+            ps2 = np.empty(cap2)
+            ps2[:n] = ps[:n]
+            ps = ps2
+            pc2 = np.empty(cap2)
+            pc2[:n] = pc[:n]
+            pc = pc2
+        if top + 2 > stack.shape[0]:
+            st2 = np.empty((2 * stack.shape[0], 2), dtype=np.int64)
+            st2[:top] = stack[:top]
+            stack = st2
+        m = n
+        for c in range(3):
+            pq[m, c] = 0.5 * (pq[a, c] + pq[b, c])
+        pr[m] = pr[a]  # continuation: seeded by the left neighbour's exact rotation
+        bits, e, sg, cl = _eval_one(pq[m], pr[m], geo, work, cutoff, iters, row)
+        if bits != 0:
+            fail_q[:] = pq[m]
+            return 1, bits, fail_q, n + 1, max_h, 0.0, 0.0, 0.0, 0.0, q_min, r_min, best_row
+        pe[m], ps[m], pc[m] = e, sg, cl
+        if cl < min_clear:
+            min_clear = cl
+            q_min[:] = pq[m]
+            r_min[:, :] = pr[m]
+            best_row[:] = row
+        n += 1
+        stack[top, 0], stack[top, 1] = m, b
+        stack[top + 1, 0], stack[top + 1, 1] = a, m
+        top += 2
+    min_eta = np.inf
+    max_sigma = 0.0
+    for k in range(n):
+        min_eta = min(min_eta, pe[k])
+        max_sigma = max(max_sigma, ps[k])
+    return 0, 0, fail_q, n, max_h, min_eta, min_clear, cont, max_sigma, q_min, r_min, best_row
 
 
 # The kernel hard-codes the reason bits; keep them equal to validity.py's.
@@ -523,3 +734,63 @@ def grid_seeds(q, lower, inv_res, shape, cells, quats, neighbours):
                 for b in range(3):
                     out[s, a, b] = 1.0 if a == b else 0.0
     return out, found
+
+
+@njit(cache=True)
+def capsule_frames(
+    q,
+    r,
+    u,
+    w0,
+    uxw0,
+    uw0,
+    v0,
+    cos_a2,
+    offsets,
+    ee_off,
+    mode_signs,
+    ws,
+    jbox,
+    eta_thr,
+    margin,
+    sol_i,
+    sol_f,
+    pairs,
+    pair_slack,
+    seg_offset,
+):
+    """FCL placement of every capsule for one assembled state: rotations taking e_z onto each
+    capsule axis (as collision._rotations_z_to) and the axis midpoints."""
+    n_sol = sol_i.shape[0]
+    w = np.empty((3, 3))
+    v = np.empty((3, 3))
+    _w_axes(q, u, w0, uxw0, uw0, offsets, w)
+    _v_axes(r, v0, v)
+    re = r @ ee_off
+    ee_z = np.array([re[0, 2], re[1, 2], re[2, 2]])
+    total = seg_offset[n_sol]
+    rots = np.empty((total, 3, 3))
+    mids = np.empty((total, 3))
+    a = np.empty(3)
+    b = np.empty(3)
+    x = np.empty(3)
+    y = np.empty(3)
+    for k in range(n_sol):
+        _solid_dirs(k, sol_i, u, w, v, ee_z, a, b)
+        seg = _solid_segments(k, sol_i, sol_f, a, b)
+        for j in range(seg.shape[0]):
+            i = seg_offset[k] + j
+            z = seg[j, 1] - seg[j, 0]
+            z /= math.sqrt(_dot(z, z))
+            hx, hy, hz = (1.0, 0.0, 0.0) if abs(z[0]) < 0.9 else (0.0, 1.0, 0.0)
+            x[0] = hy * z[2] - hz * z[1]
+            x[1] = hz * z[0] - hx * z[2]
+            x[2] = hx * z[1] - hy * z[0]
+            x /= math.sqrt(_dot(x, x))
+            _cross(z, x, y)
+            for c in range(3):
+                rots[i, c, 0] = x[c]
+                rots[i, c, 1] = y[c]
+                rots[i, c, 2] = z[c]
+                mids[i, c] = 0.5 * (seg[j, 0, c] + seg[j, 1, c])
+    return rots, mids
