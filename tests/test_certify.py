@@ -1,0 +1,63 @@
+"""The certificate's promise, checked independently: dense numpy sampling of every certified
+path never finds a state closer than margin/2, and paths through obstacles are refused."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from planner.api import Planner, PlanRequest
+from tests.conftest import KNOWN_COLLIDING_DEG, Q_C_DEG, TABLE1_DEG
+
+
+@pytest.fixture(scope="module")
+def planner(checker, aspect):
+    p = Planner(checker, aspect)
+    p.warm_up()
+    return p
+
+
+def _dense_recheck(checker, aspect, waypoints, step_deg=0.02):
+    """Independent numpy re-check at a fixed fine step, with continuation from the start."""
+    pts = [waypoints[:1]]
+    for a, b in zip(waypoints[:-1], waypoints[1:]):
+        n = max(1, int(np.ceil(np.degrees(np.linalg.norm(b - a)) / step_deg)))
+        pts.append(a + (np.arange(1, n + 1)[:, None] / n) * (b - a))
+    q = np.vstack(pts)
+    seeds, _ = aspect.seeds(q)
+    r, ok = checker.kin.fk_newton(q, seeds)
+    assert ok.all()
+    ev = checker.evaluate(q, r, exact_clearance=True)
+    return ev
+
+
+def test_certified_paths_keep_half_margin_everywhere(planner, checker, aspect, geometry):
+    starts = np.vstack([np.radians(TABLE1_DEG), aspect.sample_boundary(6, np.random.default_rng(31), checker=checker)])
+    for q0 in starts:
+        res = planner.plan(PlanRequest(q0, timeout=3.0, seed=2))
+        assert res.ok, res.error
+        cert = res.certificate
+        assert cert.continuous_clearance_mm >= geometry.margin_mm / 2
+        ev = _dense_recheck(checker, aspect, res.waypoints)
+        # Every densely sampled state is valid but for, at most, the margin itself: the
+        # guarantee is clearance > margin/2 between certified samples.
+        assert np.all((ev.reasons == 0) | (ev.reasons == 32))
+        assert np.nanmin(ev.clearance_mm) >= geometry.margin_mm / 2
+        assert ev.eta.min() >= geometry.eta_threshold
+
+
+def test_path_through_a_collision_is_refused(planner):
+    # A straight line from Q_C through a known colliding configuration and back out.
+    hit = np.radians(KNOWN_COLLIDING_DEG)
+    home = np.radians(Q_C_DEG)
+    cert = planner.certifier.certify(np.vstack([home, hit]))
+    assert not cert.ok
+    assert cert.failure is not None and cert.failure_at_deg is not None
+
+
+def test_certificate_reports_what_was_checked(planner):
+    res = planner.plan(PlanRequest(np.radians(TABLE1_DEG[0])))
+    d = res.certificate.as_dict()
+    assert d["ok"] and d["samples"] >= 2 and 0 < d["spacing_deg"] <= 2.0 + 1e-9
+    assert d["min_clearance_mm"] >= 2.0 and d["fcl_min_clearance_mm"] >= 2.0 and d["min_eta"] >= 0.02
+    assert d["continuous_clearance_mm"] >= 1.0 and "bound" in d
