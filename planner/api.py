@@ -22,6 +22,7 @@ from planner.validity import ValidityChecker, reason_names
 
 PLANNERS = ("auto", "direct", "heuristic", "rrtconnect", "geodesic")
 METRICS = ("length", "time")
+AUTO_RRT_BUDGET_S = 0.2
 
 
 @dataclass
@@ -136,16 +137,14 @@ class Planner:
         k = int(np.argmin(np.linalg.norm(centres - q, axis=1)))
         return np.round(np.degrees(centres[k]), 4).tolist()
 
-    def _check_endpoint(self, q: np.ndarray, which: str) -> PlanResult | None:
+    def _endpoint_error(self, q: np.ndarray, bits: int, which: str) -> PlanResult | None:
         """The start or goal must be an exactly valid state inside A3 (the certifier checks
         it again as part of the path; this is for a precise error before any search)."""
         code = "START_OUTSIDE_ASPECT" if which == "start" else "GOAL_OUTSIDE_ASPECT"
         if not self.screen.point_inside(*q):
             return _fail(code, f"the {which} is not in the aspect A3", nearest_valid_deg=self._nearest_valid(q))
-        seed, _ = self.certifier._seeds(q[None])
-        _, reasons, *_ = self.certifier.kernels.evaluate(q[None], seed, np.inf)
-        if reasons[0]:
-            why = ", ".join(reason_names(int(reasons[0])))
+        if bits:
+            why = ", ".join(reason_names(bits))
             return _fail(code, f"the {which} is not valid: {why}", nearest_valid_deg=self._nearest_valid(q))
         return None
 
@@ -165,8 +164,11 @@ class Planner:
             if arr.shape != (3,) or not np.all(np.isfinite(arr)):
                 return _fail("INVALID_REQUEST", f"{name} must be three finite numbers, got {np.asarray(q).tolist()}")
             qs.append(arr)
-        for q, which in zip(qs, ("start", "goal")):
-            bad = self._check_endpoint(q, which)
+        ends = np.vstack(qs)
+        seeds, _ = self.certifier._seeds(ends)
+        _, reasons, *_ = self.certifier.kernels.evaluate(ends, seeds, np.inf)
+        for q, bits, which in zip(qs, reasons, ("start", "goal")):
+            bad = self._endpoint_error(q, int(bits), which)
             if bad is not None:
                 return bad
         return qs[0], qs[1]
@@ -232,11 +234,12 @@ class Planner:
             if use == "heuristic":
                 return _fail("NO_PATH", "no certified cis/trans path")
         if use in ("auto", "rrtconnect"):
-            # In auto mode RRT-Connect gets half of what is left, so the complete grid
-            # geodesic behind it still has time.
-            share = 0.5 if use == "auto" else 1.0
+            # In auto mode RRT-Connect gets at most AUTO_RRT_BUDGET_S (it solves the queries it
+            # can in tens of ms; one it has not solved by then is in a thin part of A3), so the
+            # complete grid geodesic behind it answers quickly.
+            rrt_deadline = min(deadline, time.perf_counter() + AUTO_RRT_BUDGET_S) if use == "auto" else deadline
             for _ in range(3):
-                budget = (deadline - time.perf_counter()) * share
+                budget = rrt_deadline - time.perf_counter()
                 if budget <= 0.005:
                     break
                 t = time.perf_counter()

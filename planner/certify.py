@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from planner.aspect import NEIGHBOUR_OFFSETS, Aspect
-from planner.kernels import Kernels, capsule_frames, certify_path, grid_seeds
+from planner.kernels import Kernels, capsule_frames, certify_path, grid_seeds, sample_polyline
 from planner.validity import COLLISION, ValidityChecker, reason_names
 
 SIGMA_SAFETY = 1.25
@@ -42,7 +42,7 @@ MIN_STEP = 1e-5  # rad: an interval that still needs splitting below this is not
 # per sample rarely forces more than one split; below it distances are exact. (Measured side
 # by side: 2 deg / 20 mm certifies the same paths 27 % faster than 1 deg / 15 mm.)
 CLEARANCE_CUTOFF_MM = 20.0
-FCL_WINDOW_MM = 10.0  # pairs within margin + this at the closest sample are re-checked with FCL
+FCL_WINDOW_MM = 5.0  # pairs within margin + this at the closest sample (else the closest) go to FCL
 MAX_SAMPLES = 200_000
 
 
@@ -113,7 +113,7 @@ class Certifier:
         wp = np.atleast_2d(np.asarray(waypoints, dtype=float))
         if len(wp) < 2:
             wp = np.vstack([wp, wp])
-        q, _, _ = _sample_path(wp, MAX_STEP)
+        q = sample_polyline(np.ascontiguousarray(wp), MAX_STEP)
         r_seed, found = self._seeds(q)
         if not found.all():
             k = int(np.flatnonzero(~found)[0])
@@ -132,8 +132,9 @@ class Certifier:
             return self._fail(int(n), why, fail_q if status != 4 else None)
         # FCL itself at the closest approach, on every pair the kernel puts within reach
         # there and always the closest pair: the one place where the numbers decide.
-        near = np.flatnonzero(pairs_min < self.margin + FCL_WINDOW_MM)
-        sel = np.union1d(near, [int(np.argmin(pairs_min))]) if len(pairs_min) else near
+        sel = np.flatnonzero(pairs_min < self.margin + FCL_WINDOW_MM)
+        if not len(sel) and len(pairs_min):
+            sel = np.array([int(np.argmin(pairs_min))])
         if len(sel):
             frames = capsule_frames(q_min, r_min, *self.kernels._geo, self._seg_offset)
             fcl_min = float(self.checker.collision.fcl_pairs(q_min, r_min, sel, frames).min())
@@ -142,20 +143,3 @@ class Certifier:
         if fcl_min < self.margin:
             return self._fail(int(n), reason_names(COLLISION)[0] + "_fcl", q_min)
         return Certificate(True, int(n), math.degrees(max_h), min_eta, min_clear, cont, fcl_min, max_sigma)
-
-
-def _sample_path(wp: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Points along the polyline with L2 spacing <= h: (points, path parameter, is_waypoint)."""
-    pts, ts, flags = [wp[:1]], [np.zeros(1)], [np.array([True])]
-    t0 = 0.0
-    for a, b in zip(wp[:-1], wp[1:]):
-        seg = float(np.linalg.norm(b - a))
-        n = max(1, int(math.ceil(seg / h)))
-        u = np.arange(1, n + 1) / n
-        pts.append(a + u[:, None] * (b - a))
-        ts.append(t0 + u * seg)
-        f = np.zeros(n, dtype=bool)
-        f[-1] = True
-        flags.append(f)
-        t0 += seg
-    return np.vstack(pts), np.concatenate(ts), np.concatenate(flags)

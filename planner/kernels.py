@@ -794,3 +794,24 @@ def capsule_frames(
                 rots[i, c, 2] = z[c]
                 mids[i, c] = 0.5 * (seg[j, 0, c] + seg[j, 1, c])
     return rots, mids
+
+
+@njit(cache=True)
+def sample_polyline(wp, step):
+    """Points along the polyline with L2 spacing <= step, waypoints included: the
+    certifier's initial samples."""
+    total = 1
+    for k in range(wp.shape[0] - 1):
+        seg = math.sqrt(_dot(wp[k + 1] - wp[k], wp[k + 1] - wp[k]))
+        total += max(1, int(math.ceil(seg / step)))
+    out = np.empty((total, 3))
+    out[0] = wp[0]
+    i = 1
+    for k in range(wp.shape[0] - 1):
+        d = wp[k + 1] - wp[k]
+        n = max(1, int(math.ceil(math.sqrt(_dot(d, d)) / step)))
+        for j in range(1, n + 1):
+            for c in range(3):
+                out[i, c] = wp[k, c] + d[c] * j / n
+            i += 1
+    return out

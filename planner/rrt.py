@@ -8,7 +8,6 @@ certifier then re-checks the result. Shortcutting and smoothing come from OMPL's
 
 from __future__ import annotations
 
-import gc
 import math
 
 import numpy as np
@@ -76,5 +75,7 @@ def rrt_connect(
         del path
         return out
     finally:
+        # Release the OMPL objects now (nanobind warns about any alive at exit). No cycle
+        # holds them (the validity callback does not refer back), so reference counting
+        # frees them at once; a gc.collect() here would cost ~65 ms on a large heap.
         del ss, planner, space, bounds, start, goal, si
-        gc.collect()
