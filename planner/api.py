@@ -100,6 +100,7 @@ class Planner:
         self.certifier = Certifier(checker, aspect)
         self.home = checker.geometry.q_home
         self._home_field: GridField | None = None
+        self._boundary_tree = None
 
     def warm_up(self) -> None:
         """Pay the one-time costs now instead of on the first request that needs them: the
@@ -130,12 +131,17 @@ class Planner:
 
     # ----- input validation ----------------------------------------------------------
     def _nearest_valid(self, q: np.ndarray) -> list[float]:
-        """The centre of the nearest A3 cell, in degrees (a hint for the caller)."""
-        cells = self.aspect.cells
-        idx = np.stack(np.unravel_index(cells, self.aspect.shape), axis=1)
-        centres = self.aspect.centre(idx)
-        k = int(np.argmin(np.linalg.norm(centres - q, axis=1)))
-        return np.round(np.degrees(centres[k]), 4).tolist()
+        """The centre of the nearest A3 cell, in degrees (a hint for the caller). For a state
+        outside A3 that is a boundary cell: a KD-tree over those, built on first use."""
+        if self._boundary_tree is None:
+            from scipy.spatial import cKDTree
+
+            cells = self.aspect.boundary_cells()
+            centres = self.aspect.centre(np.stack(np.unravel_index(cells, self.aspect.shape), axis=1))
+            self._boundary_tree = (cKDTree(centres), centres)
+        tree, centres = self._boundary_tree
+        _, k = tree.query(q)
+        return np.round(np.degrees(centres[int(k)]), 4).tolist()
 
     def _endpoint_error(self, q: np.ndarray, bits: int, which: str) -> PlanResult | None:
         """The start or goal must be an exactly valid state inside A3 (the certifier checks

@@ -59,7 +59,12 @@ def summarise(results: list[PlanResult]) -> dict:
     for r in results:
         if not r.ok:
             out["failures"][r.error.code] = out["failures"].get(r.error.code, 0) + 1
-    rows = {**groups, "cis_or_trans": groups["cis"] + groups["trans"], "general": ok}
+    rows = {
+        **groups,
+        "cis_or_trans": groups["cis"] + groups["trans"],
+        "direct_or_heuristic": groups["direct"] + groups["cis"] + groups["trans"],  # the paper's planner
+        "general": ok,
+    }
     out["by_morphology"] = {
         name: {
             "total_ms": _stats([r.total_ms for r in rs]),
@@ -119,6 +124,7 @@ def run(
             progress(k + 1, len(qs))
     both = [(o, r) for o, r in zip(ours, rrt) if o.ok and r.ok]
     speed = [r.total_ms / o.total_ms for o, r in both]
+    search_speed = [r.search_ms / o.search_ms for o, r in both if o.search_ms > 0]
     length = [o.length_l2 / r.length_l2 for o, r in both]
     report = {
         "experiment": experiment,
@@ -128,7 +134,8 @@ def run(
         "wall_s": round(time.perf_counter() - t0, 3),
         "ours": summarise(ours),
         "rrtconnect": summarise(rrt),
-        "rrt_over_ours_time_ratio": _stats(speed),
+        "rrt_over_ours_time_ratio": _stats(speed),  # whole requests (both include certification)
+        "rrt_over_ours_search_ratio": _stats(search_speed),  # search alone
         "ours_over_rrt_length_ratio": _stats(length),
         "paper_table2_ms": PAPER_TABLE2_MS[experiment],
         "_paths": [np.degrees(o.waypoints).tolist() for o in ours if o.ok],
