@@ -1,0 +1,108 @@
+"""`qspm drivers probe`: is the device (simulated or real) there and does it move as it should?
+
+Reads the encoders for a while (rate, damage), times Modbus round trips, then moves one
+joint a few degrees with the drive's ramp and back: the time from the command to the drive's
+target-reached status against the trapezoid the Table A3 limits predict, and the final
+encoder reading against the target.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from drivers.config import DeviceConfig
+from drivers.encoder import EncoderDriver
+from drivers.simplex import MODE_POSITION_RAMP, STATUS_TARGET_REACHED, MotorBus, MotorError, trapezoid_time
+from planner.geometry import Geometry
+
+SETTLE_TOL_DEG = 0.1
+
+
+def _wait_reached(bus: MotorBus, joint: int, t0: float, timeout: float) -> float | None:
+    """Seconds from t0 until the drive reports its target reached (None on timeout)."""
+    while time.monotonic() - t0 < timeout:
+        if bus.read(bus.slave(joint), "status") & STATUS_TARGET_REACHED:
+            return time.monotonic() - t0
+    return None
+
+
+def _wait_until(enc: EncoderDriver, joint: int, target: float, tol: float, timeout: float) -> tuple[float | None, float]:
+    """Seconds until the encoder reads within tol of target (None on timeout), and the last error."""
+    t0 = time.monotonic()
+    err = math.inf
+    while time.monotonic() - t0 < timeout:
+        enc.poll(0.01)
+        if enc.latest is not None:
+            err = float(enc.latest.angles[joint] - target)
+            if abs(err) <= tol:
+                return time.monotonic() - t0, err
+    return None, err
+
+
+def probe(ports: dict, device: DeviceConfig, geometry: Geometry, seconds: float = 2.0, joint: int = 0, move_deg: float = 3.0,
+          rtt_samples: int = 50) -> dict:  # fmt: skip
+    enc = EncoderDriver(ports["encoder"], device.encoders)
+    try:
+        t_end = time.monotonic() + seconds
+        first = None
+        n = 0
+        while time.monotonic() < t_end:
+            got = enc.poll(0.02)
+            if got and first is None:
+                first = got[0].stamp
+                n = -1 + len(got)  # frames after the first
+            elif got:
+                n += len(got)
+        span = enc.latest.stamp - first if enc.latest is not None and first is not None else 0.0
+        encoder_hz = n / span if span > 0 else 0.0
+        if enc.latest is None:
+            return {
+                "ok": False,
+                "error": {"code": "NO_ENCODER_DATA", "message": f"no valid frame from {ports['encoder']} in {seconds} s"},
+            }
+        home = tuple(float(x) for x in geometry.q_home)
+        with MotorBus(ports["modbus"], device.motors, home) as bus:
+            rtts = [bus.timed_read(joint) * 1e3 for _ in range(rtt_samples)]
+            bus.configure(joint)
+            start = float(enc.latest.angles[joint])
+            target = start + math.radians(move_deg)
+            lo, hi = float(geometry.joint_lower[joint]), float(geometry.joint_upper[joint])
+            bus.set_mode(joint, MODE_POSITION_RAMP)
+            v, a = bus.limits.joint_speed(device.motors.gear_ratio), bus.limits.joint_accel(device.motors.gear_ratio)
+            predicted = trapezoid_time(target - start, v, a)
+            t0 = time.monotonic()
+            bus.move_to(joint, target, lo, hi)
+            measured = _wait_reached(bus, joint, t0, predicted * 3 + 2)
+            settle, _ = _wait_until(enc, joint, target, math.radians(SETTLE_TOL_DEG), 2.0)
+            time.sleep(0.1)
+            enc.poll(0.02)
+            final_error = math.degrees(float(enc.latest.angles[joint]) - target)
+            t0 = time.monotonic()
+            bus.move_to(joint, start, lo, hi)  # and back
+            back = _wait_reached(bus, joint, t0, predicted * 3 + 2)
+            _, back_err = _wait_until(enc, joint, start, math.radians(SETTLE_TOL_DEG), 2.0)
+        return {
+            "ok": measured is not None and back is not None,
+            "encoder_hz": round(encoder_hz, 2),
+            "bad_frames": enc.parser.stats.bad_frames,
+            "encoder_stats": enc.stats(),
+            "modbus_rtt_ms": {"p50": round(float(np.percentile(rtts, 50)), 3), "p99": round(float(np.percentile(rtts, 99)), 3)},
+            "move": {
+                "joint": joint,
+                "deg": move_deg,
+                "predicted_s": round(predicted, 4),
+                "measured_s": None if measured is None else round(measured, 4),
+                "encoder_within_tolerance_s": None if settle is None else round(float((measured or 0) + settle), 4),
+                "final_error_deg": round(final_error, 4),
+                "back_s": None if back is None else round(back, 4),
+                "back_error_deg": round(math.degrees(back_err), 4),
+                "settle_tolerance_deg": SETTLE_TOL_DEG,
+            },
+        }
+    except MotorError as exc:
+        return {"ok": False, "error": {"code": exc.code, "message": str(exc)}}
+    finally:
+        enc.close()

@@ -1,0 +1,267 @@
+"""Simplex Motion SC-series drives over Modbus RTU (pymodbus): the register map and the bus.
+
+Register numbers are the vendor manual's (1-based); pymodbus addresses are one less. Every
+write is range-checked here, before it leaves the process; reads and (idempotent,
+absolute-value) writes are retried; a drive that stops answering is a fault.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+from drivers.config import MotorConfig
+
+
+@dataclass(frozen=True)
+class Register:
+    number: int  # 1-based, as in the manual
+    words: int  # 1 or 2 (int32, high word first)
+    signed: bool
+    note: str
+
+    @property
+    def address(self) -> int:
+        return self.number - 1
+
+
+# The one register table (SPEC 5).
+REGISTERS: dict[str, Register] = {
+    "position": Register(200, 2, True, "motor position, counts (int32, high word first)"),
+    "speed": Register(202, 1, True, "raw * 16 * 360 / 4096 = deg/s, motor side"),
+    "torque": Register(203, 1, True, "mNm"),
+    "torque_max": Register(204, 1, False, "mNm"),
+    "options": Register(212, 1, False, "bits 12-15 select 4096 / 8192 / 16384 counts per rev"),
+    "ramp_speed_max": Register(351, 1, False, "same scale as speed"),
+    "ramp_accel_max": Register(353, 1, False, "raw * 256 * 360 / 4096 = deg/s^2, motor side"),
+    "ramp_decel_max": Register(354, 1, False, "same scale as ramp_accel_max"),
+    "mode": Register(400, 1, False, "0 off, 1 reset, 5 quick stop, 20 position, 21 position with ramp, 40 torque"),
+    "status": Register(410, 1, False, "drive status bits"),
+    "error": Register(415, 1, False, "drive error code"),
+    "target": Register(450, 2, True, "int32 target; torque: +-32767 = +-full torque"),
+    "target_select": Register(452, 1, False, "0 = target from the register"),
+}
+
+MODE_OFF, MODE_RESET, MODE_QUICK_STOP, MODE_POSITION, MODE_POSITION_RAMP, MODE_TORQUE = 0, 1, 5, 20, 21, 40
+MODES = {MODE_OFF, MODE_RESET, MODE_QUICK_STOP, MODE_POSITION, MODE_POSITION_RAMP, MODE_TORQUE}
+STATUS_TARGET_REACHED = 1 << 0
+STATUS_MOVING = 1 << 1
+SPEED_SCALE = 16 * 360 / 4096  # deg/s per raw unit
+ACCEL_SCALE = 256 * 360 / 4096  # deg/s^2 per raw unit
+
+
+def to_words(value: int, reg: Register) -> list[int]:
+    """A value as the register's 16-bit words (two's complement, high word first)."""
+    bits = 16 * reg.words
+    lo, hi = (-(1 << (bits - 1)), (1 << (bits - 1)) - 1) if reg.signed else (0, (1 << bits) - 1)
+    if not lo <= value <= hi:
+        raise ValueError(f"{value} does not fit register {reg.number}")
+    v = value & ((1 << bits) - 1)
+    return [(v >> 16) & 0xFFFF, v & 0xFFFF] if reg.words == 2 else [v]
+
+
+def from_words(words: list[int], reg: Register) -> int:
+    v = (words[0] << 16) | words[1] if reg.words == 2 else words[0]
+    bits = 16 * reg.words
+    if reg.signed and v >= 1 << (bits - 1):
+        v -= 1 << bits
+    return v
+
+
+class MotorError(RuntimeError):
+    """A refused command (never sent) or a failed exchange."""
+
+    def __init__(self, code: str, message: str, slave: int | None = None) -> None:
+        super().__init__(message)
+        self.code = code
+        self.slave = slave
+
+
+class MotorFault(MotorError):
+    """A drive that stopped answering: the bus must not be trusted for motion."""
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Raw register values for the Table A3 limits, and what they mean at the joint."""
+
+    ramp_speed_raw: int
+    ramp_accel_raw: int
+    torque_max_mNm: int
+
+    def joint_speed(self, gear_ratio: float) -> float:
+        return math.radians(self.ramp_speed_raw * SPEED_SCALE) / gear_ratio
+
+    def joint_accel(self, gear_ratio: float) -> float:
+        return math.radians(self.ramp_accel_raw * ACCEL_SCALE) / gear_ratio
+
+
+def table_a3_limits(cfg: MotorConfig) -> Limits:
+    """Table A3 driver limits as raw values, rounded down so they are never exceeded."""
+    speed = int(math.floor(cfg.speed_max_rpm * 6.0 / SPEED_SCALE))  # rpm -> deg/s is * 6
+    accel = int(math.floor(cfg.accel_max_rpm_s * 6.0 / ACCEL_SCALE))
+    return Limits(speed, accel, int(cfg.torque_max_mNm))
+
+
+class MotorBus:
+    """Three SC040B drives on one Modbus RTU line, in joint units (rad, rad/s, N m)."""
+
+    def __init__(self, port: str, cfg: MotorConfig, joint_home_rad: tuple[float, float, float]) -> None:
+        from pymodbus.client import ModbusSerialClient
+
+        self.cfg = cfg
+        self.limits = table_a3_limits(cfg)
+        self.home = joint_home_rad
+        self.client = ModbusSerialClient(
+            port,
+            baudrate=cfg.baudrate,
+            parity=cfg.parity,
+            bytesize=cfg.bytesize,
+            stopbits=cfg.stopbits,
+            timeout=cfg.timeout_s,
+            retries=0,  # retried here, where we know what is safe
+        )
+        self._counts_per_rad = cfg.counts_per_rev * cfg.gear_ratio / (2 * math.pi)
+
+    # ----- lifecycle -----------------------------------------------------------------
+    def connect(self) -> None:
+        if not self.client.connect():
+            raise MotorFault("NO_BUS", f"cannot open the Modbus port {self.client.comm_params.host}")
+
+    def close(self) -> None:
+        self.client.close()
+
+    def __enter__(self) -> MotorBus:
+        self.connect()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ----- raw exchange ----------------------------------------------------------------
+    def _exchange(self, slave: int, what: str, fn):
+        last = None
+        for _ in range(self.cfg.retries + 1):
+            try:
+                rr = fn()
+            except Exception as exc:  # pymodbus raises ModbusIOException & co. on timeouts
+                last = f"{type(exc).__name__}: {exc}"
+                continue
+            if rr.isError():
+                raise MotorError("MODBUS_EXCEPTION", f"slave {slave} refused {what}: {rr}", slave)
+            return rr
+        raise MotorFault("NO_ANSWER", f"slave {slave} did not answer {what} ({last})", slave)
+
+    def read(self, slave: int, name: str) -> int:
+        reg = REGISTERS[name]
+        rr = self._exchange(
+            slave, f"read {name}", lambda: self.client.read_holding_registers(reg.address, count=reg.words, device_id=slave)
+        )
+        return from_words(list(rr.registers), reg)
+
+    def read_block(self, slave: int, first: str, count: int) -> list[int]:
+        reg = REGISTERS[first]
+        rr = self._exchange(
+            slave,
+            f"read {count} from {first}",
+            lambda: self.client.read_holding_registers(reg.address, count=count, device_id=slave),
+        )
+        return list(rr.registers)
+
+    def write(self, slave: int, name: str, value: int) -> None:
+        """Write one register after the checks (absolute values: safe to retry)."""
+        self._check(name, value)
+        reg = REGISTERS[name]
+        words = to_words(int(value), reg)
+        self._exchange(slave, f"write {name}={value}", lambda: self.client.write_registers(reg.address, words, device_id=slave))
+
+    def _check(self, name: str, value: int) -> None:
+        if not isinstance(value, int) or isinstance(value, bool):
+            raise MotorError("OUT_OF_RANGE", f"{name} must be an integer, got {value!r}")
+        lim = self.limits
+        bad = {
+            "mode": value not in MODES,
+            "ramp_speed_max": not 0 < value <= lim.ramp_speed_raw,
+            "ramp_accel_max": not 0 < value <= lim.ramp_accel_raw,
+            "ramp_decel_max": not 0 < value <= lim.ramp_accel_raw,
+            "torque_max": not 0 < value <= lim.torque_max_mNm,
+            "target_select": value != 0,
+        }.get(name)
+        if bad is None and name != "target":
+            raise MotorError("NOT_WRITABLE", f"register {name} is not written by this driver")
+        if bad:
+            raise MotorError("OUT_OF_RANGE", f"{name}={value} is outside the Table A3 limits")
+
+    # ----- joint-level API -------------------------------------------------------------
+    def slave(self, joint: int) -> int:
+        if joint not in (0, 1, 2):
+            raise MotorError("OUT_OF_RANGE", f"joint index must be 0, 1 or 2, got {joint}")
+        return self.cfg.slave_ids[joint]
+
+    def joint_to_counts(self, joint: int, angle: float) -> int:
+        return int(round((angle - self.home[joint]) * self._counts_per_rad))
+
+    def counts_to_joint(self, joint: int, counts: int) -> float:
+        return self.home[joint] + counts / self._counts_per_rad
+
+    def configure(self, joint: int) -> None:
+        """Table A3 ramp and torque limits, target from the register."""
+        s = self.slave(joint)
+        self.write(s, "target_select", 0)
+        self.write(s, "ramp_speed_max", self.limits.ramp_speed_raw)
+        self.write(s, "ramp_accel_max", self.limits.ramp_accel_raw)
+        self.write(s, "ramp_decel_max", self.limits.ramp_accel_raw)
+        self.write(s, "torque_max", self.limits.torque_max_mNm)
+
+    def set_mode(self, joint: int, mode: int) -> None:
+        self.write(self.slave(joint), "mode", mode)
+
+    def move_to(self, joint: int, angle: float, joint_lower: float, joint_upper: float) -> None:
+        """Position-with-ramp target; refused (never sent) outside the joint range."""
+        if not math.isfinite(angle) or not joint_lower <= angle <= joint_upper:
+            raise MotorError("OUT_OF_RANGE", f"joint {joint} target {math.degrees(angle):.3f} deg is outside the joint range")
+        counts = self.joint_to_counts(joint, angle)
+        self.write(self.slave(joint), "target", counts)
+
+    def set_torque(self, joint: int, torque_nm: float) -> None:
+        """Torque-mode target at the joint, refused beyond the Table A3 torque limit."""
+        motor_mnm = torque_nm / self.cfg.gear_ratio * 1000.0
+        if not math.isfinite(motor_mnm) or abs(motor_mnm) > self.limits.torque_max_mNm:
+            raise MotorError(
+                "OUT_OF_RANGE", f"joint {joint} torque {torque_nm:.4f} N m exceeds the {self.limits.torque_max_mNm} mNm limit"
+            )
+        raw = int(round(motor_mnm / self.cfg.full_torque_mNm * 32767))
+        self.write(self.slave(joint), "target", raw)
+
+    def state(self, joint: int) -> dict:
+        """Joint position (rad), velocity (rad/s), motor torque (mNm), mode, status, error."""
+        s = self.slave(joint)
+        w = self.read_block(s, "position", 4)  # 200-203: position (2), speed, torque
+        pos = from_words(w[0:2], REGISTERS["position"])
+        speed = from_words(w[2:3], REGISTERS["speed"])
+        torque = from_words(w[3:4], REGISTERS["torque"])
+        return {
+            "position": self.counts_to_joint(joint, pos),
+            "velocity": math.radians(speed * SPEED_SCALE) / self.cfg.gear_ratio,
+            "torque_mNm": torque,
+            "mode": self.read(s, "mode"),
+            "status": self.read(s, "status"),
+            "error": self.read(s, "error"),
+        }
+
+    def timed_read(self, joint: int) -> float:
+        """One register round trip in seconds (for probes)."""
+        t = time.perf_counter()
+        self.read(self.slave(joint), "status")
+        return time.perf_counter() - t
+
+
+def trapezoid_time(distance: float, v_max: float, a_max: float) -> float:
+    """Time of a rest-to-rest move with a trapezoidal (or triangular) speed profile."""
+    d = abs(distance)
+    if d == 0:
+        return 0.0
+    if d >= v_max * v_max / a_max:
+        return d / v_max + v_max / a_max
+    return 2 * math.sqrt(d / a_max)

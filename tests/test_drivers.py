@@ -1,0 +1,242 @@
+"""Drivers over real pseudo-terminals and the simulated device as a real process."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+import tty
+
+import numpy as np
+import pytest
+
+from drivers.config import load_device
+from drivers.encoder import EncoderDriver
+from drivers.encoder_protocol import format_frame
+from drivers.simplex import MODE_POSITION_RAMP, MotorBus, MotorError, MotorFault, trapezoid_time
+from tests.conftest import REPO, TABLE1_DEG, run_cli
+
+DEVICE = load_device()
+
+
+def _pty():
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    return master, slave, os.ttyname(slave)
+
+
+def _poll_until(drv, n_frames, timeout=3.0):
+    got, t0 = [], time.monotonic()
+    while len(got) < n_frames and time.monotonic() - t0 < timeout:
+        got += drv.poll(0.02)
+    return got
+
+
+def test_encoder_driver_reads_frames_over_a_pty():
+    master, slave, path = _pty()
+    drv = EncoderDriver(path, DEVICE.encoders)
+    try:
+        drv.poll(0.01)  # open the port first: pyserial flushes what arrived before
+        assert drv.connected
+        counts = DEVICE.encoders.calibration.counts(np.radians([-71.4, 16.1, -74.4, 10.0]))
+        os.write(master, b"garbage" + b"".join(format_frame(i, 5000 * i, counts) for i in range(10)))
+        got = _poll_until(drv, 10)
+        assert [s.seq for s in got] == list(range(10))
+        assert np.allclose(np.degrees(got[-1].angles), [-71.4, 16.1, -74.4, 10.0], atol=360 / 4096)
+        assert drv.stats()["garbage_bytes"] == 7 and not drv.stale()
+    finally:
+        drv.close()
+        os.close(master)
+        os.close(slave)
+
+
+def test_encoder_driver_survives_unplug_and_replug(tmp_path):
+    link = tmp_path / "ttyQSPM"
+    master, slave, path = _pty()
+    link.symlink_to(path)
+    drv = EncoderDriver(str(link), DEVICE.encoders, backoff_min=0.01, backoff_max=0.05)
+    try:
+        drv.poll(0.01)
+        os.write(master, b"".join(format_frame(i, i, (1, 2, 3, 4)) for i in range(5)))
+        assert len(_poll_until(drv, 5)) == 5
+        os.close(master)  # unplug: the port errors out
+        os.close(slave)
+        t0 = time.monotonic()
+        while drv.connected and time.monotonic() - t0 < 2:
+            drv.poll(0.02)
+        assert not drv.connected and drv.stats()["disconnects"] == 1
+        time.sleep(0.15)
+        assert drv.stale()  # no data: motion must stop
+        master, slave, path = _pty()  # replug: the device comes back under the same name
+        link.unlink()
+        link.symlink_to(path)
+        t0 = time.monotonic()
+        while not drv.connected and time.monotonic() - t0 < 2:
+            drv.poll(0.02)
+        assert drv.connected and drv.stats()["reconnects"] == 1
+        drv.poll(0.01)
+        os.write(master, b"".join(format_frame(100 + i, i, (5, 6, 7, 8)) for i in range(5)))
+        got = _poll_until(drv, 5)
+        assert [s.seq for s in got] == [100, 101, 102, 103, 104]
+        assert drv.stats()["seq_gaps"] == 0  # a restart after reconnect is not a gap
+    finally:
+        drv.close()
+        for fd in (master, slave):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory):
+    """`qspm sim` as a real process, started at Table 1 trial 1; stopped with SIGTERM."""
+    ports_file = tmp_path_factory.mktemp("sim") / "ports.json"
+    start = [str(x) for x in TABLE1_DEG[0]]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "qspm", "--quiet", "sim", "--start", *start, "--ports", str(ports_file), "--json"],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        t0 = time.monotonic()
+        while not ports_file.exists() and time.monotonic() - t0 < 60:
+            assert proc.poll() is None, proc.stderr.read()
+            time.sleep(0.05)
+        assert ports_file.exists(), "the simulator did not start"
+        yield json.loads(ports_file.read_text()), ports_file
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=5)
+
+
+def test_sim_encoders_read_the_start_pose(sim):
+    ports, _ = sim
+    drv = EncoderDriver(ports["encoder"], DEVICE.encoders)
+    try:
+        got = _poll_until(drv, 20)
+        assert len(got) >= 20 and drv.parser.stats.bad_frames == 0
+        assert np.allclose(np.degrees(got[-1].angles[:3]), TABLE1_DEG[0], atol=360 / 4096)
+    finally:
+        drv.close()
+
+
+def _bus(ports):
+    from planner.geometry import load_geometry
+
+    g = load_geometry()
+    return MotorBus(ports["modbus"], DEVICE.motors, tuple(float(x) for x in g.q_home)), g
+
+
+def test_modbus_read_write_and_ramp_move_timing(sim):
+    ports, _ = sim
+    bus, g = _bus(ports)
+    with bus:
+        for joint in range(3):
+            assert bus.read(bus.slave(joint), "error") == 0
+        joint = 1
+        bus.configure(joint)
+        assert bus.read(bus.slave(joint), "ramp_speed_max") == bus.limits.ramp_speed_raw
+        start = bus.state(joint)["position"]
+        assert math.isclose(math.degrees(start), TABLE1_DEG[0][joint], abs_tol=0.01)
+        bus.set_mode(joint, MODE_POSITION_RAMP)
+        target = start + math.radians(4.0)
+        v, a = bus.limits.joint_speed(DEVICE.motors.gear_ratio), bus.limits.joint_accel(DEVICE.motors.gear_ratio)
+        predicted = trapezoid_time(target - start, v, a)
+        t0 = time.monotonic()
+        bus.move_to(joint, target, float(g.joint_lower[joint]), float(g.joint_upper[joint]))
+        while not bus.read(bus.slave(joint), "status") & 1 and time.monotonic() - t0 < 10:
+            pass
+        elapsed = time.monotonic() - t0
+        st = bus.state(joint)
+        assert abs(st["position"] - target) < 1e-4 and st["velocity"] == 0
+        # The twin runs the drive's trapezoid: the move takes the predicted time (loose
+        # bounds: the machine is shared; the benchmark-like number is `drivers probe`).
+        assert 0.8 * predicted < elapsed < 1.5 * predicted + 0.3
+        bus.move_to(joint, start, float(g.joint_lower[joint]), float(g.joint_upper[joint]))
+
+
+def test_out_of_range_commands_are_refused_before_sending(sim):
+    ports, _ = sim
+    bus, g = _bus(ports)
+    with bus:
+        s = bus.slave(0)
+        before = bus.read(s, "target")
+        with pytest.raises(MotorError) as err:
+            bus.move_to(0, float(g.joint_upper[0]) + 0.1, float(g.joint_lower[0]), float(g.joint_upper[0]))
+        assert err.value.code == "OUT_OF_RANGE"
+        for name, value in (("mode", 7), ("ramp_speed_max", bus.limits.ramp_speed_raw + 1), ("torque_max", 500)):
+            with pytest.raises(MotorError):
+                bus.write(s, name, value)
+        with pytest.raises(MotorError):
+            bus.set_torque(0, 5.0)  # far beyond 100 mNm at the motor
+        with pytest.raises(MotorError):
+            bus.move_to(0, float("nan"), -10, 10)
+        assert bus.read(s, "target") == before  # nothing reached the drive
+
+
+def test_silent_drive_is_a_fault(sim):
+    ports, _ = sim
+    from dataclasses import replace
+
+    cfg = replace(DEVICE.motors, slave_ids=(1, 2, 99), timeout_s=0.05, retries=1)
+    bus = MotorBus(ports["modbus"], cfg, (0.0, 0.0, 0.0))
+    with bus, pytest.raises(MotorFault) as err:
+        bus.read(bus.slave(2), "status")
+    assert err.value.code == "NO_ANSWER" and err.value.slave == 99
+
+
+def test_drivers_probe_cli(sim):
+    _, ports_file = sim
+    proc = run_cli("drivers", "probe", "--ports", str(ports_file), "--seconds", "1", "--joint", "2", "--json", timeout=60)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    out = json.loads(proc.stdout)
+    assert set(out) >= {"ok", "encoder_hz", "bad_frames", "modbus_rtt_ms", "move"}
+    assert out["ok"] and out["bad_frames"] == 0 and out["encoder_hz"] > 0
+    assert set(out["modbus_rtt_ms"]) == {"p50", "p99"}
+    mv = out["move"]
+    assert set(mv) >= {"deg", "predicted_s", "measured_s", "final_error_deg"}
+    assert abs(mv["final_error_deg"]) <= 360 / 4096  # within one encoder count
+
+
+def test_probe_with_bad_ports_file_is_a_structured_error(tmp_path):
+    bad = tmp_path / "p.json"
+    bad.write_text("{}")
+    proc = run_cli("drivers", "probe", "--ports", str(bad), "--json")
+    assert proc.returncode == 2 and json.loads(proc.stdout)["error"]["code"] == "INVALID_REQUEST"
+    proc = run_cli("sim", "--start", "400", "0", "0", "--json")
+    assert proc.returncode == 2 and json.loads(proc.stdout)["error"]["code"] == "INVALID_REQUEST"
+
+
+def test_twin_torque_mode_and_quick_stop():
+    """Physics of the twin without ports: torque accelerates the joint, quick stop brakes it."""
+    from drivers.sim.twin import MechanismTwin
+    from drivers.simplex import MODE_QUICK_STOP, MODE_TORQUE, REGISTERS, to_words
+    from planner.geometry import load_geometry
+
+    g = load_geometry()
+    twin = MechanismTwin(g, DEVICE, g.q_home.copy())
+    assert twin.write_register(0, REGISTERS["mode"].number, [MODE_TORQUE]) is None
+    raw = int(50 / DEVICE.motors.full_torque_mNm * 32767)  # 50 mNm at the motor
+    assert twin.write_register(0, REGISTERS["target"].number, to_words(raw, REGISTERS["target"])) is None
+    for _ in range(200):
+        twin.step(0.001)
+    assert twin.qd[0] > 0.1 and twin.q[0] > g.q_home[0]
+    assert twin.write_register(0, REGISTERS["mode"].number, [MODE_QUICK_STOP]) is None
+    for _ in range(2000):
+        twin.step(0.001)
+    assert twin.qd[0] == 0.0
+    assert twin.write_register(0, REGISTERS["mode"].number, [7]) == "ILLEGAL_VALUE"
+    assert twin.write_register(0, REGISTERS["status"].number, [1]) == "ILLEGAL_ADDRESS"  # read-only
+    twin.update_passive()
+    assert math.isfinite(twin.theta2c)
