@@ -217,6 +217,32 @@ class MotorBus:
     def set_mode(self, joint: int, mode: int) -> None:
         self.write(self.slave(joint), "mode", mode)
 
+    def enable_position(self, joint: int) -> None:
+        """Position mode with the drive's ramp (the drive holds where it is until a target)."""
+        self.set_mode(joint, MODE_POSITION_RAMP)
+
+    def enable_torque(self, joint: int) -> None:
+        """Torque mode with a zero target first, so enabling never jerks the joint."""
+        self.write(self.slave(joint), "target", 0)
+        self.set_mode(joint, MODE_TORQUE)
+
+    def disable(self, joint: int) -> None:
+        self.set_mode(joint, MODE_OFF)
+
+    def quick_stop(self, joint: int) -> None:
+        """Brake to rest at the drive's quick-stop deceleration."""
+        self.set_mode(joint, MODE_QUICK_STOP)
+
+    def quick_stop_all(self) -> list[MotorError]:
+        """Quick stop on every drive, continuing past failures (returned), for e-stops."""
+        failures = []
+        for joint in range(3):
+            try:
+                self.quick_stop(joint)
+            except MotorError as exc:
+                failures.append(exc)
+        return failures
+
     def move_to(self, joint: int, angle: float, joint_lower: float, joint_upper: float) -> None:
         """Position-with-ramp target; refused (never sent) outside the joint range."""
         if not math.isfinite(angle) or not joint_lower <= angle <= joint_upper:

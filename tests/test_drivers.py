@@ -240,3 +240,41 @@ def test_twin_torque_mode_and_quick_stop():
     assert twin.write_register(0, REGISTERS["status"].number, [1]) == "ILLEGAL_ADDRESS"  # read-only
     twin.update_passive()
     assert math.isfinite(twin.theta2c)
+
+
+def test_bus_enable_disable_quick_stop(sim):
+    from drivers.simplex import MODE_OFF, MODE_QUICK_STOP, MODE_TORQUE
+
+    ports, _ = sim
+    bus, _ = _bus(ports)
+    with bus:
+        bus.enable_torque(2)
+        assert bus.read(bus.slave(2), "mode") == MODE_TORQUE and bus.read(bus.slave(2), "target") == 0
+        assert bus.quick_stop_all() == []
+        assert all(bus.read(bus.slave(j), "mode") == MODE_QUICK_STOP for j in range(3))
+        bus.disable(2)
+        assert bus.read(bus.slave(2), "mode") == MODE_OFF
+        bus.enable_position(2)
+
+
+def test_twin_backlash_makes_the_encoder_lag_on_reversal():
+    from drivers.sim.twin import MechanismTwin
+    from drivers.simplex import MODE_POSITION_RAMP, REGISTERS, to_words
+    from planner.geometry import load_geometry
+
+    g = load_geometry()
+    twin = MechanismTwin(g, DEVICE, g.q_home.copy(), backlash_rad=math.radians(0.5))
+    twin.write_register(0, REGISTERS["mode"].number, [MODE_POSITION_RAMP])
+
+    def go(delta_deg):
+        target = twin._joint_to_counts(0, g.q_home[0] + math.radians(delta_deg))
+        twin.write_register(0, REGISTERS["target"].number, to_words(target, REGISTERS["target"]))
+        for _ in range(3000):
+            twin.step(0.001)
+
+    go(2.0)
+    lag_forward = twin.q[0] - twin.encoder_angles()[0]
+    go(1.0)
+    lag_back = twin.q[0] - twin.encoder_angles()[0]
+    assert math.isclose(lag_forward, math.radians(0.25), abs_tol=1e-9)  # slack taken up one way
+    assert math.isclose(lag_back, -math.radians(0.25), abs_tol=1e-9)  # and the other way on reversal
