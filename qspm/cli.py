@@ -11,6 +11,7 @@ import json
 import math
 import os
 import sys
+import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -323,6 +324,8 @@ def _planner(ctx: Context):
 def cmd_plan(ctx: Context, args: argparse.Namespace) -> int:
     from planner.api import PlanRequest
 
+    if args.remote:
+        return cmd_plan_remote(ctx, args)
     q0 = np.radians(_finite_triple(args.from_q, "--from"))
     qf = None if args.to is None else np.radians(_finite_triple(args.to, "--to"))
     res = _planner(ctx).plan(PlanRequest(q0, qf, planner=args.planner, metric=args.metric, timeout=args.timeout, seed=args.seed))
@@ -488,6 +491,202 @@ def cmd_drivers_probe(ctx: Context, args: argparse.Namespace) -> int:
     return EXIT_OK if out.get("ok") else EXIT_FAILED
 
 
+# ----- the stack and its clients -------------------------------------------------------------
+def _client_session(args: argparse.Namespace):
+    import zenoh
+
+    from services.common import load_config, zenoh_config
+
+    cfg = load_config(getattr(args, "config", None))
+    if getattr(args, "connect", None):
+        from dataclasses import replace
+
+        cfg = replace(cfg, connect=(args.connect,))
+    return cfg, zenoh.open(zenoh_config(cfg))
+
+
+def cmd_up(ctx: Context, args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from services.stack import up
+
+    start = list(_finite_triple(args.start, "--start")) if args.start else None
+    return up(start, port=args.port, config=args.config, record=Path(args.record) if args.record else None, device=args.device)
+
+
+def reset_once(session, keys, target, strategy: str, timeout: float) -> dict:
+    """Put a reset request and follow its status to the end."""
+    import threading
+    import uuid
+
+    from schemas.messages import MSGPACK, ResetRequest, ResetStatus, SchemaError, decode, encode, mime_of
+
+    rid = uuid.uuid4().hex[:12]
+    phases: list[str] = []
+    final: dict = {}
+    done = threading.Event()
+
+    def on_status(sample) -> None:
+        try:
+            st = decode(sample.payload.to_bytes(), ResetStatus, mime_of(sample.encoding))
+        except SchemaError:
+            return
+        if st.request_id != rid:
+            return
+        phases.append(st.phase)
+        final["status"] = st
+        if st.phase in ("done", "failed", "aborted"):
+            done.set()
+
+    sub = session.declare_subscriber(keys.reset_status, on_status)
+    try:
+        time.sleep(0.2)  # let the subscription reach the router before the request
+        t0 = time.monotonic()
+        session.put(keys.reset, encode(ResetRequest(request_id=rid, target=target, strategy=strategy)), encoding=MSGPACK)
+        done.wait(timeout)
+        wall = time.monotonic() - t0
+    finally:
+        sub.undeclare()
+    st = final.get("status")
+    if st is None or st.phase not in ("done", "failed", "aborted"):
+        return {
+            "ok": False,
+            "request_id": rid,
+            "phases": phases,
+            "error": {"code": "TIMEOUT", "message": f"no outcome in {timeout} s"},
+        }
+    out = {
+        "ok": st.phase == "done",
+        "request_id": rid,
+        "phases": phases,
+        "strategy": st.strategy or strategy,
+        "morphology": st.morphology,
+        "duration_s": None if st.duration_s is None else round(st.duration_s, 3),
+        "wall_s": round(wall, 3),
+        "final_error_deg": None if st.final_error is None else np.round(np.degrees(st.final_error), 4).tolist(),
+        "tube_deviation_deg": None if st.tube_deviation is None else round(math.degrees(st.tube_deviation), 4),
+        "path_deg": None if st.path is None else np.round(np.degrees(st.path), 4).tolist(),
+    }
+    if st.error is not None:
+        out["error"] = {"code": st.error.code, "message": st.error.message}
+    return out
+
+
+def cmd_reset(ctx: Context, args: argparse.Namespace) -> int:
+    from services.common import Keys
+
+    target = None if args.to is None else np.radians(_finite_triple(args.to, "--to")).tolist()
+    cfg, session = _client_session(args)
+    try:
+        out = reset_once(session, Keys(cfg.dev), target, args.strategy, args.timeout)
+    finally:
+        session.close()
+    if out["ok"]:
+        text = (f"reset {out['request_id']}: {' -> '.join(out['phases'])}; {out['morphology']} path, {out['strategy']}, "
+                f"{out['duration_s']} s, final error {out['final_error_deg']} deg")  # fmt: skip
+    else:
+        text = f"reset {out['request_id']} {out['phases'][-1] if out['phases'] else 'no answer'}: {out.get('error')}"
+    _emit(args, out, text)
+    return EXIT_OK if out["ok"] else EXIT_FAILED
+
+
+def cmd_status(ctx: Context, args: argparse.Namespace) -> int:
+    import threading
+
+    from schemas.messages import EncodersMeasuredJs, OperatingState, SchemaError, decode, mime_of
+    from services.common import Keys
+
+    cfg, session = _client_session(args)
+    keys = Keys(cfg.dev)
+    seen: dict = {}
+    lock = threading.Lock()
+
+    def grab(kind, name):
+        def cb(sample):
+            try:
+                msg = decode(sample.payload.to_bytes(), kind, mime_of(sample.encoding))
+            except SchemaError:
+                return
+            with lock:
+                seen[name] = msg
+
+        return cb
+
+    try:
+        subs = [session.declare_subscriber(keys.operating_state, grab(OperatingState, "motors")),
+                session.declare_subscriber(keys.encoders_js, grab(EncodersMeasuredJs, "encoders"))]  # fmt: skip
+        alive = sorted(
+            str(r.ok.key_expr).rsplit("/", 1)[-1] for r in session.liveliness().get(keys.alive("*"), timeout=1.0) if r.ok
+        )
+        time.sleep(0.6)
+        for sub in subs:
+            sub.undeclare()
+    finally:
+        session.close()
+    mot, enc = seen.get("motors"), seen.get("encoders")
+    out = {
+        "ok": bool(alive),
+        "device": cfg.dev,
+        "services": alive,
+        "motors": None
+        if mot is None
+        else {
+            "state": mot.state,
+            "control": mot.control,
+            "is_busy": mot.is_busy,
+            "last_error": None if mot.last_error is None else mot.last_error.code,
+        },  # fmt: skip
+        "q_deg": None if enc is None else np.round(np.degrees(enc.q), 3).tolist(),
+    }
+    _emit(args, out, "\n".join(f"{k}: {v}" for k, v in out.items() if k != "ok"))
+    return EXIT_OK if alive else EXIT_FAILED
+
+
+def cmd_plan_remote(ctx: Context, args: argparse.Namespace) -> int:
+    from schemas.messages import MSGPACK, ErrorReply, PlanReply, PlanRequestMsg, SchemaError, decode, encode, mime_of
+    from services.common import Keys
+
+    q0 = np.radians(_finite_triple(args.from_q, "--from")).tolist()
+    qf = None if args.to is None else np.radians(_finite_triple(args.to, "--to")).tolist()
+    if args.planner not in ("auto", "direct", "heuristic", "rrtconnect", "geodesic") or args.metric not in ("length", "time"):
+        raise CliError("INVALID_REQUEST", "unknown planner or metric")
+    req = PlanRequestMsg(q0=q0, qf=qf, planner=args.planner, metric=args.metric, timeout=args.timeout)
+    cfg, session = _client_session(args)
+    try:
+        t0 = time.perf_counter()
+        replies = list(session.get(Keys(cfg.dev).plan, payload=encode(req), encoding=MSGPACK, timeout=args.timeout + 2))
+        rtt = (time.perf_counter() - t0) * 1e3
+    finally:
+        session.close()
+    ok = [r.ok for r in replies if r.ok is not None]
+    if not ok:
+        raise CliError("NO_PLANNER", "no planner service answered (is `qspm up` running?)", EXIT_FAILED)
+    data, mime = ok[0].payload.to_bytes(), mime_of(ok[0].encoding)
+    try:
+        rep = decode(data, PlanReply, mime)
+    except SchemaError:
+        err = decode(data, ErrorReply, mime)
+        raise CliError(err.error.code, err.error.message, EXIT_FAILED) from None
+    out = {"ok": True, "waypoints": np.round(np.degrees(rep.waypoints), 6).tolist(), "morphology": rep.morphology,
+           "length_deg": round(math.degrees(rep.length), 4), "plan_ms": {"search": rep.search_ms, "certify": rep.certify_ms,
+           "total": rep.wall_ms}, "rtt_ms": round(rtt, 3), "remote": True}  # fmt: skip
+    _emit(args, out, f"{rep.morphology} path, {out['length_deg']} deg, rtt {out['rtt_ms']} ms: {out['waypoints']}")
+    return EXIT_OK
+
+
+def cmd_record(ctx: Context, args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from services.recorder import to_csv
+
+    try:
+        files = to_csv(Path(args.file), Path(args.out))
+    except (OSError, ValueError) as exc:
+        raise CliError("INVALID_REQUEST", f"cannot convert {args.file}: {exc}") from None
+    _emit(args, {"ok": True, "files": [str(f) for f in files]}, "wrote " + ", ".join(str(f) for f in files))
+    return EXIT_OK
+
+
 # ----- parser --------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="qspm", description="Control software of the Quasi-Spherical Parallel Manipulator (angles in degrees).")
@@ -538,6 +737,9 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--metric", default="length", help="length | time")
     pl.add_argument("--timeout", type=float, default=1.0, help="seconds (default 1)")
     pl.add_argument("--seed", type=int, help="RRT-Connect random seed")
+    pl.add_argument("--remote", action="store_true", help="ask the planner service over Zenoh")
+    pl.add_argument("--connect", help="Zenoh router endpoint (default from the stack config)")
+    pl.add_argument("--config", help="stack TOML")
     add_json(pl)
     pl.set_defaults(func=cmd_plan)
 
@@ -557,6 +759,36 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--backlash", type=float, default=0.0, metavar="DEG", help="joint backlash to simulate")
     add_json(sim)
     sim.set_defaults(func=cmd_sim)
+
+    upp = sub.add_parser("up", help="router + simulated device + all services on 127.0.0.1 until Ctrl-C")
+    upp.add_argument("--start", nargs=3, type=float, metavar=("A", "B", "C"), help="simulated start pose (default Q_C)")
+    upp.add_argument("--port", type=int, default=7447, help="router TCP port on 127.0.0.1")
+    upp.add_argument("--config", help="stack TOML")
+    upp.add_argument("--device", metavar="FILE", help="device config TOML for the simulated device")
+    upp.add_argument("--record", metavar="FILE", help="MCAP file for the recorder")
+    upp.set_defaults(func=cmd_up, json=False)
+
+    rs = sub.add_parser("reset", help="reset the device (to Q_C, or --to a point of A3) and wait for the outcome")
+    rs.add_argument("--to", nargs=3, type=float, metavar=("A", "B", "C"))
+    rs.add_argument("--strategy", choices=("paper", "synchronized"), default="paper")
+    rs.add_argument("--timeout", type=float, default=120.0)
+    rs.add_argument("--connect", help="Zenoh router endpoint")
+    rs.add_argument("--config", help="stack TOML")
+    add_json(rs)
+    rs.set_defaults(func=cmd_reset)
+
+    stp = sub.add_parser("status", help="which services are alive, motor state, measured joints")
+    stp.add_argument("--connect", help="Zenoh router endpoint")
+    stp.add_argument("--config", help="stack TOML")
+    add_json(stp)
+    stp.set_defaults(func=cmd_status)
+
+    rec = sub.add_parser("record", help="recordings: csv FILE --out DIR")
+    rec.add_argument("action", choices=("csv",))
+    rec.add_argument("file")
+    rec.add_argument("--out", default="qspm-csv")
+    add_json(rec)
+    rec.set_defaults(func=cmd_record)
 
     drv = sub.add_parser("drivers", help="hardware drivers: probe")
     dsub = drv.add_subparsers(dest="drivers_command", required=True, parser_class=_Parser)

@@ -1,1 +1,1 @@
-"""schemas: see README.md (filled by later issues)."""
+"""Message schemas of every qspm Zenoh key (see messages.py and README.md)."""

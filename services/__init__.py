@@ -1,1 +1,2 @@
-"""services: see README.md (filled by later issues)."""
+"""Zenoh services: encoder acquisition, motor control, planning with the reset orchestration,
+and the recorder; stack.py runs them all (`qspm up`)."""

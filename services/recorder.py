@@ -1,0 +1,121 @@
+"""Recorder service: every qspm/** sample into an MCAP file (the paper's logging node).
+
+Messages are stored as JSON (decoded from MessagePack when that is how they came), one
+channel per key, so the file opens in Foxglove as it is; `to_csv` turns it into one CSV per
+key for figures and spreadsheets.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import queue
+import threading
+import time
+from pathlib import Path
+
+import msgspec
+import zenoh
+
+from schemas.messages import JSON, mime_of
+from services.common import Keys, StackConfig, load_config, run_service
+
+SCHEMA = json.dumps({"type": "object"}).encode()
+
+
+def to_json_bytes(payload: bytes, mime: str) -> bytes:
+    if mime == JSON:
+        return payload
+    try:
+        return msgspec.json.encode(msgspec.msgpack.decode(payload))
+    except (msgspec.DecodeError, TypeError, ValueError):
+        return msgspec.json.encode({"raw_hex": payload.hex(), "encoding": mime})
+
+
+def serve(cfg: StackConfig, out: Path):
+    keys = Keys(cfg.dev)
+
+    def loop(session: zenoh.Session, stop: threading.Event) -> None:
+        from mcap.writer import Writer
+
+        inbox: queue.Queue = queue.Queue(maxsize=100_000)
+        dropped = 0
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            nonlocal dropped
+            try:
+                inbox.put_nowait((str(sample.key_expr), sample.payload.to_bytes(), mime_of(sample.encoding), time.time_ns()))
+            except queue.Full:
+                dropped += 1
+
+        out.parent.mkdir(parents=True, exist_ok=True)
+        with open(out, "wb") as fh:
+            writer = Writer(fh)
+            writer.start(profile="", library="qspm-recorder")
+            schema_id = writer.register_schema(name="qspm", encoding="jsonschema", data=SCHEMA)
+            channels: dict[str, int] = {}
+            sub = session.declare_subscriber(keys.all, on_sample)
+            try:
+                while not stop.is_set() or not inbox.empty():
+                    try:
+                        key, payload, mime, t = inbox.get(timeout=0.1)
+                    except queue.Empty:
+                        continue
+                    if key not in channels:
+                        channels[key] = writer.register_channel(topic=key, message_encoding="json", schema_id=schema_id)
+                    writer.add_message(channels[key], log_time=t, data=to_json_bytes(payload, mime), publish_time=t)
+            finally:
+                sub.undeclare()
+                writer.finish()
+
+    return loop
+
+
+def _flatten(prefix: str, value, out: dict) -> None:
+    if isinstance(value, dict):
+        for k, v in value.items():
+            _flatten(f"{prefix}.{k}" if prefix else k, v, out)
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            _flatten(f"{prefix}_{i}", v, out)
+    else:
+        out[prefix] = value
+
+
+def to_csv(mcap_file: Path, out_dir: Path) -> list[Path]:
+    """One CSV per key: log_time_s plus the message's fields, lists flattened (q_0, q_1, ...)."""
+    from mcap.reader import make_reader
+
+    rows: dict[str, list[dict]] = {}
+    with open(mcap_file, "rb") as fh:
+        for _schema, channel, message in make_reader(fh).iter_messages():
+            flat: dict = {"log_time_s": message.log_time / 1e9}
+            _flatten("", json.loads(message.data), flat)
+            rows.setdefault(channel.topic, []).append(flat)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    files = []
+    for topic, items in rows.items():
+        path = out_dir / (topic.replace("/", "__") + ".csv")
+        fields: list[str] = []
+        for it in items:
+            fields += [k for k in it if k not in fields]
+        with open(path, "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=fields)
+            w.writeheader()
+            w.writerows(items)
+        files.append(path)
+    return files
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(prog="qspm-recorder", description=__doc__.splitlines()[0])
+    ap.add_argument("--config", help="stack TOML (default: built-in; env QSPM_CONFIG)")
+    ap.add_argument("--out", default="qspm-session.mcap", help="MCAP file to write")
+    args = ap.parse_args(argv)
+    cfg = load_config(args.config)
+    run_service("recorder", cfg, serve(cfg, Path(args.out)))
+
+
+if __name__ == "__main__":
+    main()
