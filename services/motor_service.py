@@ -238,9 +238,12 @@ def serve(cfg: StackConfig):
                 try:
                     msg = decode(sample.payload.to_bytes(), kind, mime_of(sample.encoding))
                 except SchemaError as exc:
-                    if kind is not EncodersMeasuredJs:
-                        inbox.put_nowait(("error", exc))
-                    return
+                    if kind is Estop:  # an e-stop stops, whatever its payload
+                        msg = Estop(reason=f"malformed e-stop honoured ({exc.message})")
+                    else:
+                        if kind is not EncodersMeasuredJs:
+                            inbox.put_nowait(("error", exc))
+                        return
                 try:
                     inbox.put_nowait((kind.__name__, msg))
                 except queue.Full:

@@ -47,6 +47,7 @@ from schemas.messages import (
 from services.common import Keys, StackConfig, load_config, run_service
 
 STALE_S = 0.25
+FRESH_WAIT_S = 1.5
 
 
 def plan_reply(res) -> PlanReply:
@@ -83,11 +84,17 @@ class Orchestrator:
         self.busy: str | None = None
         self.abort = threading.Event()
 
-    def latest_q(self) -> np.ndarray | None:
-        with self.lock:
-            if self.q is None or time.monotonic() - self.q_stamp > STALE_S:
+    def latest_q(self, wait_s: float = 0.0) -> np.ndarray | None:
+        """The latest joint reading if fresh; waits up to wait_s for one (a sensor session
+        that just reconnected needs a moment)."""
+        end = time.monotonic() + wait_s
+        while True:
+            with self.lock:
+                if self.q is not None and time.monotonic() - self.q_stamp <= STALE_S:
+                    return self.q.copy()
+            if time.monotonic() >= end:
                 return None
-            return self.q.copy()
+            time.sleep(0.02)
 
 
 def serve(cfg: StackConfig):
@@ -141,7 +148,7 @@ def serve(cfg: StackConfig):
             t0 = time.monotonic()
             try:
                 status(rid, "planning", strategy=req.strategy)
-                q0 = orch.latest_q()
+                q0 = orch.latest_q(wait_s=FRESH_WAIT_S)
                 if q0 is None:
                     return status(rid, "failed", error=ErrorInfo("STALE_STATE", "no fresh encoder data"))
                 qf = None if req.target is None else np.asarray(req.target)
@@ -160,7 +167,7 @@ def serve(cfg: StackConfig):
                 if wait_state(lambda s: s.control == "position" and s.state == "ENABLED", 3.0) is None:
                     return status(rid, "failed", error=ErrorInfo("MOTORS", "no position mode"), path=path)
                 # Re-plan from where the device is now (switching modes may have moved it a hair).
-                q0 = orch.latest_q()
+                q0 = orch.latest_q(wait_s=FRESH_WAIT_S)
                 if q0 is None:
                     return status(rid, "failed", error=ErrorInfo("STALE_STATE", "no fresh encoder data"), path=path)
                 res = planner.plan(PlanRequest(q0, qf, timeout=2.0))

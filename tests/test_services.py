@@ -1,0 +1,273 @@
+"""The product end to end: router, simulated device and services as real processes on
+127.0.0.1, driven through Zenoh exactly as users and remote clients drive it."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from schemas.messages import (
+    JSON,
+    MSGPACK,
+    ErrorReply,
+    MoveJp,
+    OperatingState,
+    PlanReply,
+    ResetRequest,
+    ResetStatus,
+    decode,
+    encode,
+    mime_of,
+)
+from services.common import Keys, load_config, zenoh_config
+from tests.conftest import KNOWN_COLLIDING_DEG, Q_C_DEG, REPO, TABLE1_DEG
+
+PORT = 17461
+ENDPOINT = f"tcp/127.0.0.1:{PORT}"
+KEYS = Keys("qspm1")
+pytestmark = pytest.mark.timeout(400)
+
+
+@pytest.fixture(scope="module")
+def stack():
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "qspm", "--quiet", "up", "--start", *map(str, TABLE1_DEG[0]), "--port", str(PORT)],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    line = ""
+    try:
+        t0 = time.monotonic()
+        while "running" not in line:
+            line = proc.stdout.readline()
+            assert line or proc.poll() is None, "qspm up exited"
+            assert time.monotonic() - t0 < 120, "stack did not come up"
+        yield proc
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)
+
+
+@pytest.fixture()
+def session(stack):
+    from dataclasses import replace
+
+    cfg = replace(load_config(), connect=(ENDPOINT,))
+    s = zenoh.open(zenoh_config(cfg))
+    try:
+        yield s
+    finally:
+        s.close()
+
+
+class Watch:
+    """Latest operating state and joint readings, and every reset status."""
+
+    def __init__(self, session):
+        self.lock = threading.Lock()
+        self.op: OperatingState | None = None
+        self.q: np.ndarray | None = None
+        self.statuses: list[ResetStatus] = []
+        self.subs = [
+            session.declare_subscriber(KEYS.operating_state, self._op),
+            session.declare_subscriber(KEYS.encoders_js, self._q),
+            session.declare_subscriber(KEYS.reset_status, self._st),
+        ]
+        time.sleep(0.4)
+
+    def _op(self, s):
+        with self.lock:
+            self.op = decode(s.payload.to_bytes(), OperatingState, mime_of(s.encoding))
+
+    def _q(self, s):
+        with self.lock:
+            self.q = np.asarray(msgpack.unpackb(s.payload.to_bytes())["q"])
+
+    def _st(self, s):
+        with self.lock:
+            self.statuses.append(decode(s.payload.to_bytes(), ResetStatus, mime_of(s.encoding)))
+
+    def close(self):
+        for sub in self.subs:
+            sub.undeclare()
+
+    def wait_status(self, rid, phases=("done", "failed", "aborted"), timeout=60.0):
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout:
+            with self.lock:
+                for st in self.statuses:
+                    if st.request_id == rid and st.phase in phases:
+                        return st
+            time.sleep(0.05)
+        raise AssertionError(f"no {phases} status for {rid}")
+
+
+def reset(session, watch, rid, target=None, strategy="paper", timeout=90.0):
+    req = ResetRequest(request_id=rid, target=None if target is None else list(target), strategy=strategy)
+    session.put(KEYS.reset, encode(req), encoding=MSGPACK)
+    return watch.wait_status(rid, timeout=timeout)
+
+
+def test_reset_from_every_table1_point_ends_at_q_c(session):
+    w = Watch(session)
+    try:
+        for k, point in enumerate(TABLE1_DEG):
+            if k:  # bring the device to the Table 1 point first (a PTP move inside A3)
+                st = reset(session, w, f"to-{k}", target=np.radians(point))
+                assert st.phase == "done", st.error
+            st = reset(session, w, f"home-{k}", strategy="paper" if k % 2 == 0 else "synchronized")
+            assert st.phase == "done", st.error
+            phases = [s.phase for s in w.statuses if s.request_id == f"home-{k}"]
+            assert phases == ["planning", "moving", "done"]
+            assert np.max(np.abs(np.degrees(st.final_error))) <= 0.5
+            time.sleep(0.3)
+            with w.lock:
+                assert np.allclose(np.degrees(w.q), Q_C_DEG, atol=0.5)
+    finally:
+        w.close()
+
+
+def test_second_reset_while_one_runs_is_busy(session):
+    w = Watch(session)
+    try:
+        session.put(
+            KEYS.reset, encode(ResetRequest(request_id="busy-a", target=np.radians(TABLE1_DEG[1]).tolist())), encoding=MSGPACK
+        )
+        w.wait_status("busy-a", phases=("moving",), timeout=20)
+        session.put(KEYS.reset, encode(ResetRequest(request_id="busy-b")), encoding=MSGPACK)
+        st = w.wait_status("busy-b", timeout=10)
+        assert st.phase == "failed" and st.error.code == "BUSY"
+        st = w.wait_status("busy-a")
+        assert st.phase == "done", st.error
+        st = reset(session, w, "busy-home")
+        assert st.phase == "done", st.error
+    finally:
+        w.close()
+
+
+def test_plan_query_msgpack_and_json_clients(session):
+    # A plain msgpack-library client, not our schemas.
+    q0 = np.radians(TABLE1_DEG[2]).tolist()
+    payload = msgpack.packb({"v": 1, "q0": q0, "planner": "auto"})
+    [r] = [r for r in session.get(KEYS.plan, payload=payload, encoding=MSGPACK, timeout=10) if r.ok]
+    assert mime_of(r.ok.encoding) == MSGPACK
+    rep = msgpack.unpackb(r.ok.payload.to_bytes())
+    assert rep["ok"] is True and np.allclose(rep["waypoints"][0], q0) and np.allclose(rep["waypoints"][-1], np.radians(Q_C_DEG))
+    # JSON in, JSON out.
+    body = json.dumps({"q0": q0, "qf": None}).encode()
+    [r] = [r for r in session.get(KEYS.plan, payload=body, encoding=zenoh.Encoding.APPLICATION_JSON, timeout=10) if r.ok]
+    assert mime_of(r.ok.encoding) == JSON
+    rep = json.loads(r.ok.payload.to_bytes())
+    assert rep["ok"] is True and rep["certificate"]["min_clearance_mm"] >= 2.0
+    assert decode(r.ok.payload.to_bytes(), PlanReply, JSON).morphology in ("direct", "cis", "trans", "rrtconnect", "geodesic")
+    # Outside A3: a structured error in the request's encoding.
+    bad = json.dumps({"q0": np.radians(KNOWN_COLLIDING_DEG).tolist()}).encode()
+    [r] = [r for r in session.get(KEYS.plan, payload=bad, encoding=zenoh.Encoding.APPLICATION_JSON, timeout=10) if r.ok]
+    err = decode(r.ok.payload.to_bytes(), ErrorReply, JSON)
+    assert err.error.code == "START_OUTSIDE_ASPECT"
+
+
+def _still(w, seconds=1.0):
+    with w.lock:
+        q0 = None if w.q is None else w.q.copy()
+    time.sleep(seconds)
+    with w.lock:
+        return q0 is not None and np.allclose(w.q, q0, atol=math.radians(0.1))
+
+
+def test_malformed_payloads_get_errors_and_no_motion(session):
+    w = Watch(session)
+    try:
+        garbage = [b"\xc1\xc1", msgpack.packb({"v": 1, "command": "fly"}), msgpack.packb([1, 2, 3]), b"{not json"]
+        for key in (KEYS.state_command, KEYS.move_jp, KEYS.servo_jf):
+            for g in garbage:
+                session.put(key, g, encoding=MSGPACK)
+            time.sleep(0.3)
+            with w.lock:
+                assert w.op.last_error is not None and w.op.last_error.code == "INVALID_REQUEST", key
+        # A well-formed but uncertified path (through a collision) is refused too.
+        with w.lock:
+            q = w.q.tolist()
+        session.put(
+            KEYS.move_jp, encode(MoveJp(move_id="bad", waypoints=[q, np.radians(KNOWN_COLLIDING_DEG).tolist()])), encoding=MSGPACK
+        )
+        time.sleep(0.4)
+        with w.lock:
+            assert w.op.last_error.code in ("PATH_NOT_CERTIFIED", "INVALID_STATE")
+            assert not w.op.is_busy
+        session.put(KEYS.reset, b"\x93\x01", encoding=MSGPACK)
+        st = w.wait_status("invalid", timeout=5)
+        assert st.phase == "failed" and st.error.code == "INVALID_REQUEST"
+        [r] = [r for r in session.get(KEYS.plan, payload=b"\xff\xfe", encoding=MSGPACK, timeout=10) if r.ok]
+        assert decode(r.ok.payload.to_bytes(), ErrorReply).error.code == "INVALID_REQUEST"
+        assert _still(w)
+    finally:
+        w.close()
+
+
+def test_estop_stops_a_reset(session):
+    # synchronized: the motion stays on the certified segment, so wherever the e-stop halts
+    # it the device is inside A3 and a new reset can start (paper execution can leave it).
+    w = Watch(session)
+    try:
+        session.put(
+            KEYS.reset,
+            encode(ResetRequest(request_id="estop-a", target=np.radians(TABLE1_DEG[3]).tolist(), strategy="synchronized")),
+            encoding=MSGPACK,
+        )
+        w.wait_status("estop-a", phases=("moving",), timeout=20)
+        time.sleep(0.5)
+        session.put(KEYS.estop, b"", encoding=MSGPACK)  # even a malformed e-stop is honoured
+        st = w.wait_status("estop-a", timeout=10)
+        assert st.phase in ("aborted", "failed")
+        time.sleep(0.5)
+        with w.lock:
+            assert w.op.state == "FAULT" and not w.op.is_busy
+        assert _still(w, 0.8)
+        assert reset(session, w, "after-estop").phase == "done"  # a reset re-enables and recovers
+    finally:
+        w.close()
+
+
+def test_stale_encoder_stream_stops_the_motors(session, stack):
+    """Freeze the encoder service mid-move: the motor watchdog must stop the drives."""
+    w = Watch(session)
+    try:
+        session.put(
+            KEYS.reset,
+            encode(ResetRequest(request_id="stale-a", target=np.radians(TABLE1_DEG[1]).tolist(), strategy="synchronized")),
+            encoding=MSGPACK,
+        )
+        w.wait_status("stale-a", phases=("moving",), timeout=20)
+        time.sleep(0.5)
+        pid = int(subprocess.run(["pgrep", "-f", "services.encoder_service"], capture_output=True, text=True).stdout.split()[0])
+        os.kill(pid, signal.SIGSTOP)
+        try:
+            st = w.wait_status("stale-a", timeout=10)
+            assert st.phase == "failed" and st.error.code == "STALE_STATE"
+            time.sleep(0.3)
+            with w.lock:
+                assert w.op.state == "FAULT" and w.op.last_error.code == "STALE_STATE"
+        finally:
+            os.kill(pid, signal.SIGCONT)
+        st = reset(session, w, "stale-home")
+        assert st.phase == "done", st.error
+    finally:
+        w.close()
