@@ -353,6 +353,22 @@ def cmd_bench(ctx: Context, args: argparse.Namespace) -> int:
 
     from planner import bench
 
+    if args.experiment in ("ex3", "latency"):
+        from services import bench as live
+
+        if args.experiment == "ex3":
+            out = live.ex3(port=args.port, out=Path(args.out) if args.out else None)
+            rows = [
+                f"trial {r['trial']} {r['strategy']:12s} settling {r.get('settling_s')} s, residual {r.get('residual_deg')} deg"
+                for r in out["rows"]
+            ]
+            text = "\n".join(rows + [f"summary {out['summary']}", f"paper avg {out['paper_avg']}"])
+        else:
+            out = live.latency(port=args.port, n=args.n if args.n != 50 else 200)
+            text = json.dumps(out)
+        _emit(args, out, text)
+        return EXIT_OK if out.get("ok") else EXIT_FAILED
+
     if args.n < 2:
         raise CliError("INVALID_REQUEST", "--n must be at least 2")
     planner = _planner(ctx)
@@ -743,8 +759,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_json(pl)
     pl.set_defaults(func=cmd_plan)
 
-    bn = sub.add_parser("bench", help="benchmarks: ex1 (boundary -> Q_C), ex2 (boundary pairs)")
-    bn.add_argument("experiment", choices=("ex1", "ex2"))
+    bn = sub.add_parser("bench", help="benchmarks: ex1, ex2 (planner); ex3, latency (the running stack)")
+    bn.add_argument("experiment", choices=("ex1", "ex2", "ex3", "latency"))
+    bn.add_argument("--port", type=int, default=17470, help="ex3/latency: router port of the stack they start")
     bn.add_argument("--n", type=int, default=50, help="boundary points (ex2: n*(n-1) pairs)")
     bn.add_argument("--seed", type=int, default=0)
     bn.add_argument("--timeout", type=float, default=1.0, help="per-query timeout, seconds")

@@ -176,7 +176,8 @@ def serve(cfg: StackConfig):
                 path = res.waypoints.tolist()
                 send(keys.move_jp, MoveJp(move_id=rid, waypoints=path, strategy=req.strategy))
                 status(rid, "moving", path=path, morphology=res.morphology, strategy=req.strategy)
-                started = wait_state(lambda s: s.move_id == rid and s.is_busy, 3.0)
+                # Started once the motor service shows this move, busy or (a short one) already done.
+                started = wait_state(lambda s: s.move_id == rid, 3.0)
                 if started is None:
                     err = (
                         orch.op.last_error

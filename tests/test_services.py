@@ -271,3 +271,38 @@ def test_stale_encoder_stream_stops_the_motors(session, stack):
         assert st.phase == "done", st.error
     finally:
         w.close()
+
+
+def test_reset_to_where_the_device_is_completes(session):
+    """A zero-length PTP move finishes within one control cycle: still a clean `done`."""
+    w = Watch(session)
+    try:
+        time.sleep(0.3)
+        with w.lock:
+            here = w.q.tolist()
+        st = reset(session, w, "stay", target=here)
+        assert st.phase == "done", st.error
+        assert np.max(np.abs(np.degrees(st.final_error))) <= 0.5
+    finally:
+        w.close()
+
+
+def test_recorder_writes_every_key_to_mcap(tmp_path):
+    """A short stack of its own with --record: the MCAP opens and converts to CSV per key."""
+    from services.bench import Running, Trace
+    from services.bench import reset as bench_reset
+    from services.recorder import to_csv
+
+    mcap_file = tmp_path / "session.mcap"
+    with Running(17462, start_deg=list(TABLE1_DEG[0]), record=mcap_file) as s:
+        tr = Trace(s, KEYS)
+        try:
+            st, _ = bench_reset(s, KEYS, tr)
+            assert st.phase == "done", st.error
+        finally:
+            tr.close()
+    files = {p.name for p in to_csv(mcap_file, tmp_path / "csv")}
+    for key in (KEYS.encoders_js, KEYS.arm_cp, KEYS.motors_js, KEYS.operating_state, KEYS.reset, KEYS.reset_status, KEYS.move_jp):
+        assert key.replace("/", "__") + ".csv" in files, key
+    rows = (tmp_path / "csv" / (KEYS.encoders_js.replace("/", "__") + ".csv")).read_text().splitlines()
+    assert rows[0].startswith("log_time_s") and "q_0" in rows[0] and len(rows) > 100

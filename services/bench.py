@@ -1,0 +1,287 @@
+"""Benchmarks of the running product: Ex3 (paper 2.5, Table 3) and latency.
+
+Both start their own stack (router, simulated device, services) on 127.0.0.1, measure
+through Zenoh as any client would, and stop it. Numbers go to JSON, nothing is asserted.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import zenoh
+
+from schemas.messages import MSGPACK, PlanRequestMsg, ResetRequest, ResetStatus, decode, encode, mime_of
+from services.common import Keys, load_config, zenoh_config
+
+TABLE1_DEG = [(-71.4, 16.1, -74.4), (-29.3, -32.1, -72.7), (-59.4, 10.8, -52.0), (-89.3, 36.1, -97.4)]
+Q_C_DEG = (-45.0, 11.9, -101.9)
+PAPER_TABLE3 = {  # settling t_s,5 (s) per joint, residual mean error (deg) per joint
+    1: {"settling_s": [4.5, 3.9, 4.9], "residual_deg": [0.68, 0.01, 0.19]},
+    2: {"settling_s": [5.0, 7.0, 5.3], "residual_deg": [-0.28, 0.10, -0.32]},
+    3: {"settling_s": [4.6, 4.4, 7.8], "residual_deg": [0.89, 0.27, 0.71]},
+    4: {"settling_s": [6.8, 5.2, 4.2], "residual_deg": [0.86, -0.12, -0.17]},
+    "avg": {"settling_s": [5.2, 5.1, 5.6], "residual_deg": [0.54, 0.07, 0.10]},
+}
+
+
+class Running:
+    """`qspm up` as a child process for the duration of a `with` block; yields a client session."""
+
+    def __init__(self, port: int, start_deg=None, record: Path | None = None) -> None:
+        self.port = port
+        self.start_deg = start_deg
+        self.record = record
+
+    def __enter__(self) -> zenoh.Session:
+        import subprocess
+        import sys
+
+        argv = [sys.executable, "-m", "qspm", "--quiet", "up", "--port", str(self.port)]
+        if self.start_deg is not None:
+            argv += ["--start", *(str(x) for x in self.start_deg)]
+        if self.record is not None:
+            argv += ["--record", str(self.record)]
+        self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        t0 = time.monotonic()
+        line = ""
+        while "running" not in line:
+            line = self.proc.stdout.readline()
+            if (not line and self.proc.poll() is not None) or time.monotonic() - t0 > 120:
+                self.proc.kill()
+                raise RuntimeError(f"the stack did not come up: {line}")
+        from dataclasses import replace
+
+        cfg = replace(load_config(), connect=(f"tcp/127.0.0.1:{self.port}",))
+        self.session = zenoh.open(zenoh_config(cfg))
+        return self.session
+
+    def __exit__(self, *exc) -> None:
+        import signal
+        import subprocess
+
+        self.session.close()
+        self.proc.send_signal(signal.SIGINT)
+        try:
+            self.proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(timeout=10)
+
+
+class Trace:
+    """Encoder samples (t, q, theta2c) and reset statuses, as they arrive."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys) -> None:
+        self.lock = threading.Lock()
+        self.samples: list[tuple[float, list[float], float]] = []
+        self.poses: list[tuple[float, list[float]]] = []
+        self.status: dict[str, list[ResetStatus]] = {}
+        self.subs = [
+            session.declare_subscriber(keys.encoders_js, self._js),
+            session.declare_subscriber(keys.arm_cp, self._cp),
+            session.declare_subscriber(keys.reset_status, self._st),
+        ]
+        time.sleep(0.3)
+
+    def _js(self, s) -> None:
+        m = msgpack.unpackb(s.payload.to_bytes())
+        with self.lock:
+            self.samples.append((time.monotonic(), m["q"], m["theta2c"]))
+
+    def _cp(self, s) -> None:
+        m = msgpack.unpackb(s.payload.to_bytes())
+        with self.lock:
+            self.poses.append((time.monotonic(), m["zxz"]))
+
+    def _st(self, s) -> None:
+        st = decode(s.payload.to_bytes(), ResetStatus, mime_of(s.encoding))
+        with self.lock:
+            self.status.setdefault(st.request_id, []).append(st)
+
+    def close(self) -> None:
+        for sub in self.subs:
+            sub.undeclare()
+
+    def wait(self, rid: str, phases=("done", "failed", "aborted"), timeout: float = 200) -> ResetStatus:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout:
+            with self.lock:
+                for st in self.status.get(rid, []):
+                    if st.phase in phases:
+                        return st
+            time.sleep(0.02)
+        raise TimeoutError(f"reset {rid}: no {phases}")
+
+
+def reset(session, keys, trace, target=None, strategy="paper") -> tuple[ResetStatus, float]:
+    rid = uuid.uuid4().hex[:12]
+    t0 = time.monotonic()
+    session.put(keys.reset, encode(ResetRequest(request_id=rid, target=target, strategy=strategy)), encoding=MSGPACK)
+    return trace.wait(rid), t0
+
+
+def settling(t: np.ndarray, q: np.ndarray, q0: float, qf: float, band: float = 0.05) -> float:
+    """Time after which q stays within band * |travel| of the final value (5 % settling)."""
+    tol = band * max(abs(qf - q0), 1e-9)
+    outside = np.flatnonzero(np.abs(q - qf) > tol)
+    return float(t[outside[-1] + 1] if len(outside) and outside[-1] + 1 < len(t) else (t[0] if not len(outside) else t[-1]))
+
+
+def ex3(port: int = 17470, hold_s: float = 1.0, out: Path | None = None, strategies=("paper", "synchronized")) -> dict:
+    rows, traces = [], []
+    with Running(port, start_deg=list(TABLE1_DEG[0])) as session:
+        keys = Keys(load_config().dev)
+        tr = Trace(session, keys)
+        try:
+            for strategy in strategies:
+                for k, point in enumerate(TABLE1_DEG, start=1):
+                    print(f"ex3: trial {k}, {strategy}: moving to the start point", file=sys.stderr, flush=True)
+                    st, _ = reset(session, keys, tr, target=np.radians(point).tolist(), strategy="synchronized")
+                    if st.phase != "done":
+                        rows.append(
+                            {"trial": k, "strategy": strategy, "ok": False, "error": st.error.code if st.error else st.phase}
+                        )
+                        continue
+                    time.sleep(0.3)
+                    print(f"ex3: trial {k}, {strategy}: reset", file=sys.stderr, flush=True)
+                    st, t0 = reset(session, keys, tr, strategy=strategy)
+                    time.sleep(hold_s)
+                    with tr.lock:
+                        samples = [s for s in tr.samples if s[0] >= t0]
+                        poses = [p for p in tr.poses if p[0] >= t0]
+                    t = np.array([s[0] - t0 for s in samples])
+                    q = np.degrees(np.array([s[1] for s in samples]))
+                    th2 = np.degrees(np.array([s[2] for s in samples]))
+                    qc = np.array(Q_C_DEG)
+                    ts = [settling(t, q[:, j], point[j], qc[j]) for j in range(3)]
+                    resid = [float(np.mean(q[t >= ts[j], j] - qc[j])) for j in range(3)]
+                    rows.append(
+                        {
+                            "trial": k,
+                            "strategy": strategy,
+                            "ok": st.phase == "done",
+                            "error": None if st.error is None else {"code": st.error.code, "message": st.error.message},
+                            "morphology": st.morphology,
+                            "duration_s": None if st.duration_s is None else round(st.duration_s, 3),
+                            "settling_s": [round(x, 3) for x in ts],
+                            "residual_deg": [round(x, 4) for x in resid],
+                            "tube_deviation_deg": None
+                            if st.tube_deviation is None
+                            else round(math.degrees(st.tube_deviation), 4),
+                            "paper": PAPER_TABLE3[k],
+                        }
+                    )
+                    traces.append({"trial": k, "strategy": strategy, "t": t, "q": q, "theta2c": th2,
+                                   "path": np.degrees(st.path) if st.path else None, "poses": poses, "t0": t0})  # fmt: skip
+        finally:
+            tr.close()
+    summary = {}
+    for strategy in strategies:
+        ok = [r for r in rows if r["strategy"] == strategy and r.get("ok")]
+        if ok:
+            summary[strategy] = {
+                "settling_s_avg": np.round(np.mean([r["settling_s"] for r in ok], axis=0), 3).tolist(),
+                "residual_deg_avg": np.round(np.mean([r["residual_deg"] for r in ok], axis=0), 4).tolist(),
+                "abs_residual_deg_avg": np.round(np.mean(np.abs([r["residual_deg"] for r in ok]), axis=0), 4).tolist(),
+            }
+    report = {"ok": all(r.get("ok") for r in rows), "rows": rows, "summary": summary, "paper_avg": PAPER_TABLE3["avg"]}
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "bench-ex3.json").write_text(json.dumps(report, indent=2))
+        report["files"] = [str(out / "bench-ex3.json"), str(_figure(traces, out))]
+    return report
+
+
+def _figure(traces: list[dict], out: Path) -> Path:
+    """Like the paper's Fig. 10: Q~ measured (solid) against the reference waypoints (dashed), and P_r."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from planner.geometry import load_geometry
+    from planner.rotations import wrap_pi
+
+    centre = load_geometry().workspace_centre
+    strategies = sorted({tr["strategy"] for tr in traces})
+    fig, axes = plt.subplots(2 * len(strategies), 4, figsize=(16, 5 * len(strategies)), squeeze=False)
+    names = ["θ1A", "θ1B", "θ1C", "θ2C"]
+    for si, strategy in enumerate(strategies):
+        for tr in [x for x in traces if x["strategy"] == strategy]:
+            k = tr["trial"] - 1
+            ax = axes[2 * si, k]
+            for j in range(3):
+                ax.plot(tr["t"], tr["q"][:, j], label=names[j])
+                if tr["path"] is not None:
+                    ax.hlines(tr["path"][1:, j], 0, tr["t"][-1], linestyles="dashed", colors=f"C{j}", linewidth=0.8)
+            ax.plot(tr["t"], tr["theta2c"], label=names[3], color="C3")
+            ax.set_title(f"trial {k + 1}, {strategy}: Q̃ [°]")
+            ax.set_xlabel("t [s]")
+            ax = axes[2 * si + 1, k]
+            if tr["poses"]:
+                tp = np.array([p[0] - tr["t0"] for p in tr["poses"]])
+                pr = np.degrees(wrap_pi(np.array([p[1] for p in tr["poses"]]) - centre))
+                for j, n in enumerate(["ψr", "θr", "φr"]):
+                    ax.plot(tp, pr[:, j], label=n)
+            ax.set_title(f"trial {k + 1}, {strategy}: P_r [°]")
+            ax.set_xlabel("t [s]")
+        axes[2 * si, 0].legend(fontsize=8)
+        axes[2 * si + 1, 0].legend(fontsize=8)
+    fig.tight_layout()
+    path = out / "bench-ex3.png"
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def latency(port: int = 17471, n: int = 200) -> dict:
+    """Plan-query round trip through the router, and reset put -> first motor command."""
+    with Running(port, start_deg=list(TABLE1_DEG[0])) as session:
+        keys = Keys(load_config().dev)
+        # Trial 1 has a direct reset path, so the round trip is mostly transport, not search.
+        req = encode(PlanRequestMsg(q0=np.radians(TABLE1_DEG[0]).tolist()))
+        rtts = []
+        for _ in range(n):
+            t0 = time.perf_counter()
+            replies = [r for r in session.get(keys.plan, payload=req, encoding=MSGPACK, timeout=5) if r.ok]
+            if replies:
+                rtts.append((time.perf_counter() - t0) * 1e3)
+        first: dict[str, float] = {}
+        lock = threading.Lock()
+
+        def seen(name):
+            def cb(_sample) -> None:
+                with lock:
+                    first.setdefault(name, time.monotonic())
+
+            return cb
+
+        subs = [session.declare_subscriber(keys.state_command, seen("state_command")),
+                session.declare_subscriber(keys.move_jp, seen("move_jp"))]  # fmt: skip
+        tr = Trace(session, keys)
+        try:
+            time.sleep(0.3)
+            st, t0 = reset(session, keys, tr)
+        finally:
+            tr.close()
+            for s in subs:
+                s.undeclare()
+    return {
+        "ok": bool(rtts) and st.phase == "done",
+        "plan_rtt_ms": {
+            "p50": round(float(np.percentile(rtts, 50)), 3),
+            "p99": round(float(np.percentile(rtts, 99)), 3),
+            "n": len(rtts),
+        },
+        "reset_to_motion_ms": None if "state_command" not in first else round((first["state_command"] - t0) * 1e3, 3),
+        "reset_to_move_jp_ms": None if "move_jp" not in first else round((first["move_jp"] - t0) * 1e3, 3),
+        "reset_phase": st.phase,
+    }
