@@ -222,6 +222,10 @@ def serve(cfg: StackConfig):
     checker = ValidityChecker(geometry)
     aspect, _ = load_or_build(checker)
     certifier = Certifier(checker, aspect)
+    # Load the compiled kernels now: the liveliness token (declared after this) means ready,
+    # and the first move_jp must not wait seconds for its certification.
+    home = geometry.q_home
+    certifier.certify(np.vstack([home + np.radians([2.0, -2.0, 2.0]), home]))
     keys = Keys(cfg.dev)
 
     def loop(session: zenoh.Session, stop: threading.Event) -> None:

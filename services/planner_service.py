@@ -48,6 +48,7 @@ from services.common import Keys, StackConfig, load_config, run_service
 
 STALE_S = 0.25
 FRESH_WAIT_S = 1.5
+MOVE_START_S = 10.0  # the motor service certifies the path before it starts
 
 
 def plan_reply(res) -> PlanReply:
@@ -177,7 +178,7 @@ def serve(cfg: StackConfig):
                 send(keys.move_jp, MoveJp(move_id=rid, waypoints=path, strategy=req.strategy))
                 status(rid, "moving", path=path, morphology=res.morphology, strategy=req.strategy)
                 # Started once the motor service shows this move, busy or (a short one) already done.
-                started = wait_state(lambda s: s.move_id == rid, 3.0)
+                started = wait_state(lambda s: s.move_id == rid, MOVE_START_S)
                 if started is None:
                     err = (
                         orch.op.last_error
