@@ -693,10 +693,13 @@ def cmd_plan_remote(ctx: Context, args: argparse.Namespace) -> int:
 def cmd_record(ctx: Context, args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from services.recorder import to_csv
+    from services.recorder import plot, to_csv
 
     try:
-        files = to_csv(Path(args.file), Path(args.out))
+        if args.action == "plot":
+            files = [plot(Path(args.file), Path(args.out) if args.out.endswith(".png") else Path(args.out) / "recording.png")]
+        else:
+            files = to_csv(Path(args.file), Path(args.out))
     except (OSError, ValueError) as exc:
         raise CliError("INVALID_REQUEST", f"cannot convert {args.file}: {exc}") from None
     _emit(args, {"ok": True, "files": [str(f) for f in files]}, "wrote " + ", ".join(str(f) for f in files))
@@ -800,8 +803,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_json(stp)
     stp.set_defaults(func=cmd_status)
 
-    rec = sub.add_parser("record", help="recordings: csv FILE --out DIR")
-    rec.add_argument("action", choices=("csv",))
+    rec = sub.add_parser("record", help="recordings: csv FILE --out DIR, plot FILE --out PNG")
+    rec.add_argument("action", choices=("csv", "plot"))
     rec.add_argument("file")
     rec.add_argument("--out", default="qspm-csv")
     add_json(rec)

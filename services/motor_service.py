@@ -81,14 +81,23 @@ class MotorController:
         self.control = "off"
         self.last_error: ErrorInfo | None = None
         self.move: ActiveMove | None = None
-        self.q: np.ndarray | None = None
-        self.q_stamp = 0.0
+        self._latest: tuple[np.ndarray | None, float] = (None, 0.0)
         self.limits = bus.limits
         self.finished: list[str] = []  # moves completed (for the state message)
 
     # ----- inputs ------------------------------------------------------------------------
     def on_encoders(self, q: np.ndarray, stamp: float) -> None:
-        self.q, self.q_stamp = q, stamp
+        """Called from the Zenoh thread at the sensor rate: one atomic assignment, no queue,
+        so 200 Hz of samples can never crowd a command out."""
+        self._latest = (q, stamp)
+
+    @property
+    def q(self) -> np.ndarray | None:
+        return self._latest[0]
+
+    @property
+    def q_stamp(self) -> float:
+        return self._latest[1]
 
     def fresh(self) -> bool:
         return self.q is not None and time.monotonic() - self.q_stamp <= self.watchdog_s
@@ -113,6 +122,9 @@ class MotorController:
             elif cmd in ("position_mode", "torque_mode"):
                 if self.state != "ENABLED":
                     return self._error("INVALID_STATE", f"{cmd} needs the ENABLED state (now {self.state})")
+                wanted = "position" if cmd == "position_mode" else "torque"
+                if self.control == wanted:
+                    return None  # idempotent: a repeated mode command must not abort a running move
                 self.move = None
                 for j in range(3):
                     self.bus.configure(j)
@@ -248,10 +260,13 @@ def serve(cfg: StackConfig):
                         if kind is not EncodersMeasuredJs:
                             inbox.put_nowait(("error", exc))
                         return
+                if kind is EncodersMeasuredJs:
+                    ctl.on_encoders(np.asarray(msg.q), time.monotonic())
+                    return
                 try:
-                    inbox.put_nowait((kind.__name__, msg))
+                    inbox.put((kind.__name__, msg), timeout=0.5)  # commands are never dropped silently
                 except queue.Full:
-                    pass
+                    ctl.last_error = ErrorInfo("BUSY", f"command queue full: {kind.__name__} dropped")
 
             return on_sample
 
@@ -275,9 +290,7 @@ def serve(cfg: StackConfig):
                         kind, msg = inbox.get(timeout=max(0.0, deadline - time.monotonic()))
                     except queue.Empty:
                         break
-                    if kind == "EncodersMeasuredJs":
-                        ctl.on_encoders(np.asarray(msg.q), time.monotonic())
-                    elif kind == "StateCommand":
+                    if kind == "StateCommand":
                         ctl.command(msg.command)
                     elif kind == "MoveJp":
                         ctl.start_move(msg)

@@ -160,13 +160,16 @@ def serve(cfg: StackConfig):
                 with orch.lock:
                     previous = orch.op.control if orch.op is not None else "off"
                     was = orch.op.state if orch.op is not None else "DISABLED"
+                # Mode changes only when needed, each confirmed by the state it produces before
+                # anything else is sent (commands on different keys are not ordered).
                 if was != "ENABLED":
-                    send(keys.state_command, StateCommand(command="enable"))
-                    if wait_state(lambda s: s.state == "ENABLED", 3.0) is None:
+                    send(keys.state_command, StateCommand(command="enable"))  # enables in position control
+                    if wait_state(lambda s: s.state == "ENABLED" and s.control == "position", 3.0) is None:
                         return status(rid, "failed", error=ErrorInfo("MOTORS", "the motors did not enable"), path=path)
-                send(keys.state_command, StateCommand(command="position_mode"))
-                if wait_state(lambda s: s.control == "position" and s.state == "ENABLED", 3.0) is None:
-                    return status(rid, "failed", error=ErrorInfo("MOTORS", "no position mode"), path=path)
+                elif previous != "position":
+                    send(keys.state_command, StateCommand(command="position_mode"))
+                    if wait_state(lambda s: s.control == "position" and s.state == "ENABLED", 3.0) is None:
+                        return status(rid, "failed", error=ErrorInfo("MOTORS", "no position mode"), path=path)
                 # Re-plan from where the device is now (switching modes may have moved it a hair).
                 q0 = orch.latest_q(wait_s=FRESH_WAIT_S)
                 if q0 is None:

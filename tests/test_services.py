@@ -306,3 +306,7 @@ def test_recorder_writes_every_key_to_mcap(tmp_path):
         assert key.replace("/", "__") + ".csv" in files, key
     rows = (tmp_path / "csv" / (KEYS.encoders_js.replace("/", "__") + ".csv")).read_text().splitlines()
     assert rows[0].startswith("log_time_s") and "q_0" in rows[0] and len(rows) > 100
+    from services.recorder import plot
+
+    png = plot(mcap_file, tmp_path / "rec.png")
+    assert png.read_bytes()[:4] == b"\x89PNG"
