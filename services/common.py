@@ -122,3 +122,21 @@ def read_ports(path: str, wait_s: float = 30.0) -> dict:
             if time.monotonic() - t0 > wait_s:
                 raise FileNotFoundError(f"no ports file at {path}") from None
             time.sleep(0.1)
+
+
+def service_main(name: str, description: str, make_serve, argv: list[str] | None = None, extra_args=None) -> None:
+    """The console entry every service shares: `--config`, then open/declare/serve/close.
+    `name` is also the liveliness token's last segment (qspm/{dev}/alive/{name}).
+
+    `make_serve(cfg, args)` builds the service (loading what it needs before the liveliness
+    token says it is up) and returns its `serve(session, stop)`."""
+    import argparse
+
+    prog = f"qspm-{name}" if name == "recorder" else f"qspm-{name}-service"  # as the console entries
+    ap = argparse.ArgumentParser(prog=prog, description=description)
+    ap.add_argument("--config", help="stack TOML (default: built-in; env QSPM_CONFIG)")
+    if extra_args is not None:
+        extra_args(ap)
+    args = ap.parse_args(argv)
+    cfg = load_config(args.config)
+    run_service(name, cfg, make_serve(cfg, args))

@@ -6,7 +6,6 @@ the full reading (Q, theta_2C) in the operating mode.
 
 from __future__ import annotations
 
-import argparse
 import threading
 import time
 
@@ -19,7 +18,7 @@ from planner.geometry import load_geometry
 from planner.kinematics import Kinematics
 from planner.rotations import matrix_to_quat
 from schemas.messages import MSGPACK, ArmMeasuredCp, EncodersMeasuredJs, encode
-from services.common import Keys, StackConfig, load_config, read_ports, run_service
+from services.common import Keys, StackConfig, read_ports, service_main
 
 
 def measured_cp(kin: Kinematics, q: np.ndarray, theta2c: float, stamp: float) -> ArmMeasuredCp | None:
@@ -71,11 +70,7 @@ def serve(cfg: StackConfig):
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(prog="qspm-encoder-service", description=__doc__)
-    ap.add_argument("--config", help="stack TOML (default: built-in; env QSPM_CONFIG)")
-    args = ap.parse_args(argv)
-    cfg = load_config(args.config)
-    run_service("encoder", cfg, serve(cfg))
+    service_main("encoder", __doc__.splitlines()[0], lambda cfg, _args: serve(cfg), argv)
 
 
 if __name__ == "__main__":

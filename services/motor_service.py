@@ -15,7 +15,6 @@ polyline) is reported.
 
 from __future__ import annotations
 
-import argparse
 import math
 import queue
 import threading
@@ -46,7 +45,7 @@ from schemas.messages import (
     encode,
     mime_of,
 )
-from services.common import Keys, StackConfig, load_config, read_ports, run_service
+from services.common import Keys, StackConfig, read_ports, service_main
 
 START_TOLERANCE = math.radians(1.0)  # a path must start within this of the measured state
 
@@ -336,11 +335,7 @@ def serve(cfg: StackConfig):
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(prog="qspm-motor-service", description=__doc__.splitlines()[0])
-    ap.add_argument("--config", help="stack TOML (default: built-in; env QSPM_CONFIG)")
-    args = ap.parse_args(argv)
-    cfg = load_config(args.config)
-    run_service("motor", cfg, serve(cfg))
+    service_main("motor", __doc__.splitlines()[0], lambda cfg, _args: serve(cfg), argv)
 
 
 if __name__ == "__main__":

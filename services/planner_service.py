@@ -12,7 +12,6 @@
 
 from __future__ import annotations
 
-import argparse
 import math
 import threading
 import time
@@ -44,7 +43,7 @@ from schemas.messages import (
     error_reply,
     mime_of,
 )
-from services.common import Keys, StackConfig, load_config, run_service
+from services.common import Keys, StackConfig, service_main
 
 STALE_S = 0.25
 FRESH_WAIT_S = 1.5
@@ -285,11 +284,7 @@ def serve(cfg: StackConfig):
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(prog="qspm-planner-service", description=__doc__.splitlines()[0])
-    ap.add_argument("--config", help="stack TOML (default: built-in; env QSPM_CONFIG)")
-    args = ap.parse_args(argv)
-    cfg = load_config(args.config)
-    run_service("planner", cfg, serve(cfg))
+    service_main("planner", __doc__.splitlines()[0], lambda cfg, _args: serve(cfg), argv)
 
 
 if __name__ == "__main__":

@@ -7,7 +7,6 @@ key for figures and spreadsheets.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import queue
@@ -19,7 +18,7 @@ import msgspec
 import zenoh
 
 from schemas.messages import JSON, mime_of
-from services.common import Keys, StackConfig, load_config, run_service
+from services.common import Keys, StackConfig, service_main
 
 SCHEMA = json.dumps({"type": "object"}).encode()
 
@@ -154,12 +153,13 @@ def plot(mcap_file: Path, out_png: Path, dev: str = "qspm1") -> Path:
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(prog="qspm-recorder", description=__doc__.splitlines()[0])
-    ap.add_argument("--config", help="stack TOML (default: built-in; env QSPM_CONFIG)")
-    ap.add_argument("--out", default="qspm-session.mcap", help="MCAP file to write")
-    args = ap.parse_args(argv)
-    cfg = load_config(args.config)
-    run_service("recorder", cfg, serve(cfg, Path(args.out)))
+    service_main(
+        "recorder",
+        __doc__.splitlines()[0],
+        lambda cfg, args: serve(cfg, Path(args.out)),
+        argv,
+        extra_args=lambda ap: ap.add_argument("--out", default="qspm-session.mcap", help="MCAP file to write"),
+    )
 
 
 if __name__ == "__main__":
