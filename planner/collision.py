@@ -286,32 +286,6 @@ class CollisionModel:
             )
         return np.array([out[int(p)] for p in pairs])
 
-    def fcl_clearance_near(self, q: np.ndarray, r: np.ndarray, window_mm: float) -> tuple[float, tuple[str, str] | None]:
-        """Minimum clearance of one state with FCL on every pair the numpy model puts within
-        `window_mm` (the rest are farther by the same exact model): FCL where it matters."""
-        q = np.asarray(q, dtype=float).reshape(1, 3)
-        r = np.asarray(r, dtype=float).reshape(1, 3, 3)
-        near_d = self.pair_distances(q, r)[0]
-        near = np.flatnonzero(near_d < window_mm)
-        if not len(near):
-            k = int(np.argmin(near_d))
-            return float(near_d[k]), self.pair_names[k]
-        seg = self.segments(q, r)[0]
-        objs = self._fcl_objects()
-        rows = np.flatnonzero(np.isin(self._pair_of, near))
-        used = np.unique(np.concatenate([self._seg_a[rows], self._seg_b[rows]]))
-        rots = _rotations_z_to(seg[used, 1] - seg[used, 0])
-        mids = (seg[used, 0] + seg[used, 1]) / 2
-        for k, rot, mid in zip(used.tolist(), rots, mids):
-            objs[k].setTransform(fcl.Transform(rot, mid))
-        req = fcl.DistanceRequest()
-        best, best_pair = math.inf, None
-        for row in rows.tolist():
-            d = fcl.distance(objs[self._seg_a[row]], objs[self._seg_b[row]], req, fcl.DistanceResult())
-            if d < best:
-                best, best_pair = d, self.pair_names[self._pair_of[row]]
-        return best, best_pair
-
     def fcl_clearance(self, q: np.ndarray, r: np.ndarray) -> tuple[float, tuple[str, str] | None]:
         """Exact minimum clearance (mm) of one state and the closest pair."""
         d = self.fcl_pair_distances(q, r)

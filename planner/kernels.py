@@ -460,6 +460,30 @@ def _rot_angle(ra, rb):
 
 
 @njit(cache=True)
+def _grow(a, n):
+    """A copy of a with twice the rows, the first n kept (the sample pool is append-only)."""
+    out = np.empty((2 * a.shape[0],) + a.shape[1:])
+    out[:n] = a[:n]
+    return out
+
+
+@njit(cache=True)
+def _record(m, pq, pr, pe, ps, pc, geo, work, cutoff, iters, row, best_row, q_min, r_min, min_clear):
+    """Check pool sample m (seed in pr[m]) and store its numbers; track the closest sample.
+    Returns (reason bits, the minimum clearance so far)."""
+    bits, e, sg, c = _eval_one(pq[m], pr[m], geo, work, cutoff, iters, row)
+    if bits != 0:
+        return bits, min_clear
+    pe[m], ps[m], pc[m] = e, sg, c
+    if c < min_clear:
+        min_clear = c
+        q_min[:] = pq[m]
+        r_min[:, :] = pr[m]
+        best_row[:] = row
+    return 0, min_clear
+
+
+@njit(cache=True)
 def certify_path(
     q0,
     r0,
@@ -515,16 +539,10 @@ def certify_path(
     for k in range(q0.shape[0]):
         pq[n] = q0[k]
         pr[n] = r0[k]
-        bits, e, sg, c = _eval_one(pq[n], pr[n], geo, work, cutoff, iters, row)
+        bits, min_clear = _record(n, pq, pr, pe, ps, pc, geo, work, cutoff, iters, row, best_row, q_min, r_min, min_clear)
         if bits != 0:
             fail_q[:] = q0[k]
             return 1, bits, fail_q, n + 1, 0.0, 0.0, 0.0, 0.0, 0.0, q_min, r_min, best_row
-        pe[n], ps[n], pc[n] = e, sg, c
-        if c < min_clear:
-            min_clear = c
-            q_min[:] = pq[n]
-            r_min[:, :] = pr[n]
-            best_row[:] = row
         n += 1
     stack = np.empty((2 * cap + 64, 2), dtype=np.int64)
     top = 0
@@ -559,22 +577,7 @@ def certify_path(
         if n >= max_samples:
             return 4, 0, fail_q, n, max_h, 0.0, 0.0, 0.0, 0.0, q_min, r_min, best_row
         if n == pq.shape[0]:  # grow the pool
-            cap2 = 2 * pq.shape[0]
-            pq2 = np.empty((cap2, 3))
-            pq2[:n] = pq[:n]
-            pq = pq2
-            pr2 = np.empty((cap2, 3, 3))
-            pr2[:n] = pr[:n]
-            pr = pr2
-            pe2 = np.empty(cap2)
-            pe2[:n] = pe[:n]
-            pe = pe2
-            ps2 = np.empty(cap2)
-            ps2[:n] = ps[:n]
-            ps = ps2
-            pc2 = np.empty(cap2)
-            pc2[:n] = pc[:n]
-            pc = pc2
+            pq, pr, pe, ps, pc = _grow(pq, n), _grow(pr, n), _grow(pe, n), _grow(ps, n), _grow(pc, n)
         if top + 2 > stack.shape[0]:
             st2 = np.empty((2 * stack.shape[0], 2), dtype=np.int64)
             st2[:top] = stack[:top]
@@ -583,16 +586,10 @@ def certify_path(
         for c in range(3):
             pq[m, c] = 0.5 * (pq[a, c] + pq[b, c])
         pr[m] = pr[a]  # continuation: seeded by the left neighbour's exact rotation
-        bits, e, sg, cl = _eval_one(pq[m], pr[m], geo, work, cutoff, iters, row)
+        bits, min_clear = _record(m, pq, pr, pe, ps, pc, geo, work, cutoff, iters, row, best_row, q_min, r_min, min_clear)
         if bits != 0:
             fail_q[:] = pq[m]
             return 1, bits, fail_q, n + 1, max_h, 0.0, 0.0, 0.0, 0.0, q_min, r_min, best_row
-        pe[m], ps[m], pc[m] = e, sg, cl
-        if cl < min_clear:
-            min_clear = cl
-            q_min[:] = pq[m]
-            r_min[:, :] = pr[m]
-            best_row[:] = row
         n += 1
         stack[top, 0], stack[top, 1] = m, b
         stack[top + 1, 0], stack[top + 1, 1] = a, m
