@@ -1,5 +1,3 @@
-"""Planning side of qspm: geometry, kinematics, collision, the validity checker and the aspect A3.
-
-OMPL's split: `kinematics` is the state space, `validity` the one checker, `aspect` its
-precomputed grid; planners (a later issue) take any of them.
-"""
+"""Planning side of qspm, in OMPL's split: `kinematics` is the state space, `validity` the one
+checker, `aspect` A3 as a grid with its screen; `planners/` holds the planners behind one
+interface, `certify` the exact certifier, `api` the one-call pipeline over them."""

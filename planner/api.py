@@ -1,28 +1,30 @@
 """One-call planning API: PlanRequest in, PlanResult out, an error code for expected failures.
 
-`auto` tries the direct segment, then the paper's cis/trans heuristic, then OMPL
-RRT-Connect. Whatever planner found it, a path is returned only after the exact certifier
-passed it.
+The pipeline (MoveIt-style): validate the request, run the requested planner, or for `auto`
+the configured chain of planners (planner/planners, default direct -> paper heuristic ->
+RRT-Connect -> grid geodesic), and certify every proposed path with the exact certifier.
+A path is returned only after the certifier passed it. `plan` keeps no state between calls
+and may run in several threads at once.
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
+import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from planner.aspect import Aspect
+from planner.aspect import Aspect, GridScreen
 from planner.certify import Certificate, Certifier
-from planner.heuristic import GridScreen, ranked_candidates, search
-from planner.reference import GridField, shorten_path
-from planner.rrt import rrt_connect
+from planner.names import METRICS, PLANNERS
+from planner.planners import DEFAULT_AUTO, REGISTRY, AutoStep, Path, PathPlanner, PlanningSpace, Query
 from planner.validity import ValidityChecker, reason_names
 
-PLANNERS = ("auto", "direct", "heuristic", "rrtconnect", "geodesic")
-METRICS = ("length", "time")
-AUTO_RRT_BUDGET_S = 0.2
+MAX_TIMEOUT_S = 60.0
 
 
 @dataclass
@@ -32,7 +34,7 @@ class PlanRequest:
     planner: str = "auto"
     metric: str = "length"
     timeout: float = 1.0  # s, for the whole request
-    seed: int | None = None
+    seed: int | None = None  # None: derived from q0 and qf, so a request is reproducible
 
 
 @dataclass
@@ -46,7 +48,7 @@ class PlanError:
 class PlanResult:
     ok: bool
     waypoints: np.ndarray | None = None  # (K, 3) rad
-    morphology: str | None = None  # direct | cis | trans | rrtconnect | geodesic
+    morphology: str | None = None  # planner.names.MORPHOLOGIES
     length_l2: float = math.nan  # rad
     length_linf_sum: float = math.nan  # rad; sum of per-segment max joint travel (motion time)
     search_ms: float = math.nan
@@ -55,10 +57,6 @@ class PlanResult:
     certificate: Certificate | None = None
     error: PlanError | None = None
     attempts: int = 0
-
-    @property
-    def total_ms(self) -> float:
-        return self.wall_ms
 
     def as_dict(self) -> dict:
         out: dict = {"ok": self.ok}
@@ -86,60 +84,76 @@ def path_lengths(wp: np.ndarray) -> tuple[float, float]:
     return float(np.linalg.norm(d, axis=1).sum()), float(np.abs(d).max(axis=1).sum()) if len(d) else 0.0
 
 
+def request_seed(q0: np.ndarray, qf: np.ndarray) -> int:
+    """A seed derived from the query itself (stable across processes, unlike hash())."""
+    digest = hashlib.sha256(np.ascontiguousarray([q0, qf], dtype=float).tobytes()).digest()
+    return int.from_bytes(digest[:4], "little") & 0x7FFFFFFF
+
+
 def _fail(code: str, message: str, **detail) -> PlanResult:
     return PlanResult(False, error=PlanError(code, message, detail))
 
 
-class Planner:
-    """Holds the checker, the aspect and the grid screen; plan() has no other state."""
+class _Timer:
+    """Search and certification time of one request (one instance per call: thread-safe)."""
 
-    def __init__(self, checker: ValidityChecker, aspect: Aspect) -> None:
+    def __init__(self, certifier: Certifier) -> None:
+        self.t0 = time.perf_counter()
+        self.search_s = self.certify_s = 0.0
+        self.attempts = 0
+        self.certifier = certifier
+
+    def certify(self, path: Path) -> Certificate:
+        self.attempts += 1
+        t = time.perf_counter()
+        cert = self.certifier.certify(path.waypoints)
+        self.certify_s += time.perf_counter() - t
+        return cert
+
+    def result(self, path: Path, cert: Certificate) -> PlanResult:
+        l2, linf = path_lengths(path.waypoints)
+        wall = (time.perf_counter() - self.t0) * 1e3
+        return PlanResult(True, path.waypoints, path.morphology, l2, linf, self.search_s * 1e3, self.certify_s * 1e3, wall,
+                          cert, attempts=self.attempts)  # fmt: skip
+
+
+class Planner:
+    """The pipeline over one checker and aspect: validation, planners, certification."""
+
+    def __init__(self, checker: ValidityChecker, aspect: Aspect, auto: Sequence[AutoStep] = DEFAULT_AUTO) -> None:
         self.checker = checker
         self.aspect = aspect
         self.screen = GridScreen(aspect)
         self.certifier = Certifier(checker, aspect)
         self.home = checker.geometry.q_home
-        self._home_field: GridField | None = None
+        self.auto = tuple(auto)
+        space = PlanningSpace(aspect, self.screen, self.home)
+        self.planners: dict[str, PathPlanner] = {name: cls(space) for name, cls in REGISTRY.items()}
         self._boundary_tree = None
+        self._lock = threading.Lock()
 
     def warm_up(self) -> None:
-        """Pay the one-time costs now instead of on the first request that needs them: the
-        grid-geodesic field to Q_C (about a second) and the loading of every compiled kernel
-        (a reset, a cis/trans search and its fallbacks). Services call this at start."""
-        if self._home_field is None:
-            self._home_field = GridField(self.aspect, self.home)
+        """Pay the one-time costs now instead of on the first request that needs them: every
+        compiled kernel and the grid-geodesic field to Q_C (about a second). Services call this
+        at start."""
+        for p in self.planners.values():
+            p.warm_up()
         q0 = self.home + np.radians([5.0, -5.0, 5.0])
-        search(self.screen, q0, self.home, "length")
-        search(self.screen, q0, self.home, "time")
-        ranked_candidates(self.screen, q0, self.home, limit=1)
+        self.validate(PlanRequest(q0))
         self.certifier.certify(np.vstack([q0, self.home]))
-        self.screen.point_inside(*self.home)
-
-    def _geodesic(self, q0: np.ndarray, qf: np.ndarray) -> list[np.ndarray]:
-        """Grid-geodesic paths q0 -> qf: shortened first, then the raw cell path (safer)."""
-        if np.allclose(qf, self.home):
-            self.warm_up()
-            field = self._home_field
-        else:
-            field = GridField(self.aspect, qf)
-        cells = field.cell_path(q0)
-        if cells is None:
-            return []
-        raw = np.vstack([q0, cells, qf])
-        shortened = shorten_path(self.screen, raw)
-        return [shortened, _collinear_pruned(raw)]
 
     # ----- input validation ----------------------------------------------------------
     def _nearest_valid(self, q: np.ndarray) -> list[float]:
         """The centre of the nearest A3 cell, in degrees (a hint for the caller). For a state
         outside A3 that is a boundary cell: a KD-tree over those, built on first use."""
-        if self._boundary_tree is None:
-            from scipy.spatial import cKDTree
+        with self._lock:
+            if self._boundary_tree is None:
+                from scipy.spatial import cKDTree
 
-            cells = self.aspect.boundary_cells()
-            centres = self.aspect.centre(np.stack(np.unravel_index(cells, self.aspect.shape), axis=1))
-            self._boundary_tree = (cKDTree(centres), centres)
-        tree, centres = self._boundary_tree
+                cells = self.aspect.boundary_cells()
+                centres = self.aspect.centre(np.stack(np.unravel_index(cells, self.aspect.shape), axis=1))
+                self._boundary_tree = (cKDTree(centres), centres)
+            tree, centres = self._boundary_tree
         _, k = tree.query(q)
         return np.round(np.degrees(centres[int(k)]), 4).tolist()
 
@@ -159,8 +173,10 @@ class Planner:
             return _fail("INVALID_REQUEST", f"unknown planner {req.planner!r}; use one of {', '.join(PLANNERS)}")
         if req.metric not in METRICS:
             return _fail("INVALID_REQUEST", f"unknown metric {req.metric!r}; use one of {', '.join(METRICS)}")
-        if not (isinstance(req.timeout, (int, float)) and math.isfinite(req.timeout) and 0 < req.timeout <= 60):
-            return _fail("INVALID_REQUEST", "timeout must be in (0, 60] seconds")
+        if not (isinstance(req.timeout, (int, float)) and math.isfinite(req.timeout) and 0 < req.timeout <= MAX_TIMEOUT_S):
+            return _fail("INVALID_REQUEST", f"timeout must be in (0, {MAX_TIMEOUT_S:g}] seconds")
+        if req.seed is not None and (isinstance(req.seed, bool) or not isinstance(req.seed, int) or req.seed < 0):
+            return _fail("INVALID_REQUEST", "seed must be a non-negative integer")
         qs = []
         for name, q in (("start", req.q0), ("goal", self.home if req.qf is None else req.qf)):
             try:
@@ -171,7 +187,7 @@ class Planner:
                 return _fail("INVALID_REQUEST", f"{name} must be three finite numbers, got {np.asarray(q).tolist()}")
             qs.append(arr)
         ends = np.vstack(qs)
-        seeds, _ = self.certifier._seeds(ends)
+        seeds, _ = self.certifier.seeds(ends)
         _, reasons, *_ = self.certifier.kernels.evaluate(ends, seeds, np.inf)
         for q, bits, which in zip(qs, reasons, ("start", "goal")):
             bad = self._endpoint_error(q, int(bits), which)
@@ -181,102 +197,49 @@ class Planner:
 
     # ----- planning ------------------------------------------------------------------
     def plan(self, req: PlanRequest) -> PlanResult:
-        t_start = time.perf_counter()
+        timer = _Timer(self.certifier)
         checked = self.validate(req)
         if isinstance(checked, PlanResult):
             return checked
         q0, qf = checked
-        deadline = t_start + req.timeout
-        search_s = 0.0
-        certify_s = 0.0
-        attempts = 0
-
-        def finish(wp: np.ndarray, morph: str, cert: Certificate) -> PlanResult:
-            l2, linf = path_lengths(wp)
-            wall = (time.perf_counter() - t_start) * 1e3
-            return PlanResult(True, wp, morph, l2, linf, search_s * 1e3, certify_s * 1e3, wall, cert, attempts=attempts)
-
-        def try_certify(wp: np.ndarray) -> Certificate:
-            nonlocal certify_s, attempts
-            attempts += 1
-            t = time.perf_counter()
-            cert = self.certifier.certify(wp)
-            certify_s += time.perf_counter() - t
-            return cert
-
         if np.linalg.norm(qf - q0) < 1e-9:
-            wp = np.vstack([q0, qf])
-            return finish(wp, "direct", try_certify(wp))
-        use = req.planner
-        if use in ("auto", "direct"):
-            t = time.perf_counter()
-            wp = np.vstack([q0, qf])
-            grid_ok = bool(self.screen.paths_inside(wp[None])[0])
-            search_s += time.perf_counter() - t
-            if grid_ok:
-                cert = try_certify(wp)
-                if cert.ok:
-                    return finish(wp, "direct", cert)
-            if use == "direct":
-                return _fail("NO_PATH", "the straight segment leaves A3")
-        if use in ("auto", "heuristic"):
-            t = time.perf_counter()
-            best = search(self.screen, q0, qf, req.metric)
-            search_s += time.perf_counter() - t
-            if best is not None:
-                cert = try_certify(best.waypoints)
-                if cert.ok:
-                    return finish(best.waypoints, best.morphology, cert)
-                # The grid winner failed the exact check: try the next shortest candidates.
-                t = time.perf_counter()
-                others = ranked_candidates(self.screen, q0, qf, metric=req.metric)
-                search_s += time.perf_counter() - t
-                for cand in others:
-                    if time.perf_counter() > deadline:
-                        break
-                    cert = try_certify(cand.waypoints)
-                    if cert.ok:
-                        return finish(cand.waypoints, cand.morphology, cert)
-            if use == "heuristic":
-                return _fail("NO_PATH", "no certified cis/trans path")
-        if use in ("auto", "rrtconnect"):
-            # In auto mode RRT-Connect gets at most AUTO_RRT_BUDGET_S (it solves the queries it
-            # can in tens of ms; one it has not solved by then is in a thin part of A3), so the
-            # complete grid geodesic behind it answers quickly.
-            rrt_deadline = min(deadline, time.perf_counter() + AUTO_RRT_BUDGET_S) if use == "auto" else deadline
-            for _ in range(3):
-                budget = rrt_deadline - time.perf_counter()
-                if budget <= 0.005:
-                    break
-                t = time.perf_counter()
-                wp = rrt_connect(
-                    self.screen, self.aspect.lower, self.aspect.centre(np.array(self.aspect.shape) - 1), q0, qf, budget, req.seed
-                )
-                search_s += time.perf_counter() - t
-                if wp is None:
-                    break
-                cert = try_certify(wp)
-                if cert.ok:
-                    return finish(wp, "rrtconnect", cert)
-            if use == "rrtconnect":
-                return _fail("TIMEOUT", f"RRT-Connect found no certified path within {req.timeout} s")
-        if time.perf_counter() > deadline:
-            return _fail("TIMEOUT", f"no path within {req.timeout} s")
+            path = Path(np.vstack([q0, qf]), "direct")
+            return timer.result(path, timer.certify(path))
+        seed = request_seed(q0, qf) if req.seed is None else int(req.seed)
+        query = Query(q0, qf, req.metric, seed)
+        deadline = timer.t0 + req.timeout
+        steps = self.auto if req.planner == "auto" else (AutoStep(req.planner),)
+        for step in steps:
+            now = time.perf_counter()
+            if now > deadline:
+                return _fail("TIMEOUT", f"no path within {req.timeout} s")
+            step_deadline = deadline if step.budget_s is None else min(deadline, now + step.budget_s)
+            found = self._run(self.planners[step.planner], query, step_deadline, timer)
+            if found is not None:
+                return found
+        if req.planner == "auto":
+            return _fail("NO_PATH", "no path passed certification")
+        p = self.planners[req.planner]
+        return _fail(p.failure_code, f"{p.failure_message} (timeout {req.timeout} s)" if p.failure_code == "TIMEOUT"
+                     else p.failure_message)  # fmt: skip
+
+    def _run(self, planner: PathPlanner, query: Query, deadline: float, timer: _Timer) -> PlanResult | None:
+        """One planner: its path, then its alternatives, until one is certified."""
         t = time.perf_counter()
-        paths = self._geodesic(q0, qf)
-        search_s += time.perf_counter() - t
-        for wp in paths:
-            cert = try_certify(wp)
+        path = planner.solve(query, deadline)
+        timer.search_s += time.perf_counter() - t
+        if path is None:
+            return None
+        cert = timer.certify(path)
+        if cert.ok:
+            return timer.result(path, cert)
+        more = planner.alternatives(query, deadline)
+        while True:
+            t = time.perf_counter()
+            path = next(more, None)
+            timer.search_s += time.perf_counter() - t
+            if path is None:
+                return None
+            cert = timer.certify(path)
             if cert.ok:
-                return finish(wp, "geodesic", cert)
-        return _fail("NO_PATH", "no path passed certification")
-
-
-def _collinear_pruned(pts: np.ndarray) -> np.ndarray:
-    """Drop interior points of straight runs (the cell path moves along one axis at a time)."""
-    if len(pts) <= 2:
-        return pts
-    d = np.diff(pts, axis=0)
-    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
-    keep = np.concatenate([[True], np.abs(np.sum(d[1:] * d[:-1], axis=1) - 1) > 1e-9, [True]])
-    return pts[keep]
+                return timer.result(path, cert)

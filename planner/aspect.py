@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from planner import kernels
 from planner.geometry import Geometry
 from planner.rotations import matrix_to_quat, quat_to_matrix
 from planner.validity import ValidityChecker
@@ -30,7 +31,10 @@ NEIGHBOUR_OFFSETS = np.array(
         key=lambda o: sum(map(abs, o)),
     )
 )
-TABLE1_DEG = np.array([[-71.4, 16.1, -74.4], [-29.3, -32.1, -72.7], [-59.4, 10.8, -52.0], [-89.3, 36.1, -97.4]])
+
+# Grid screen: polylines are checked at points <= 0.7 cell apart, every 8th point first.
+CHECK_SPACING_CELLS = 0.7
+COARSE_STRIDE = 8
 
 ProgressFn = Callable[[int, int, int], None]  # (wavefront, cells evaluated, cells valid)
 
@@ -285,3 +289,55 @@ def nonconvexity_share(aspect: Aspect, points: np.ndarray, target: np.ndarray) -
         return 0.0
     leave = [not aspect.segment_inside(p, target) for p in points]
     return float(np.mean(leave))
+
+
+class GridScreen:
+    """Vectorised segment checks against the aspect grid (the fast, approximate check)."""
+
+    def __init__(self, aspect: Aspect) -> None:
+        self.aspect = aspect
+        # One empty cell of padding on every face: out-of-grid points are clamped onto the
+        # padding (never in A3) instead of being bounds-checked, which halves a lookup's cost.
+        padded = np.zeros(tuple(s + 2 for s in aspect.shape), dtype=bool)
+        padded[1:-1, 1:-1, 1:-1] = aspect.mask
+        self.flat = padded.reshape(-1)
+        self.hi = np.array(padded.shape) - 1
+        self.strides = np.array([padded.shape[1] * padded.shape[2], padded.shape[2], 1])
+        self.inv_res = 1.0 / aspect.resolution
+        self.origin = aspect.lower - aspect.resolution  # centre of padded cell 0
+        self._args = (
+            self.flat,
+            np.ascontiguousarray(self.origin),
+            float(self.inv_res),
+            self.hi.astype(np.int64),
+            self.strides.astype(np.int64),
+        )
+        self._spacing = CHECK_SPACING_CELLS * aspect.resolution
+
+    def inside(self, pts: np.ndarray) -> np.ndarray:
+        idx = np.rint((pts - self.origin) * self.inv_res).astype(np.int64)
+        np.clip(idx, 0, self.hi, out=idx)
+        return self.flat[idx @ self.strides]
+
+    def point_inside(self, x: float, y: float, z: float) -> bool:
+        """One state, compiled: the sampling planner's validity callback."""
+        return bool(kernels.point_inside(*self._args, x, y, z))
+
+    def paths_inside(self, wps: np.ndarray) -> np.ndarray:
+        """For polylines (M, K, 3): whether every point at <= 0.7 cell spacing is inside A3."""
+        wps = np.ascontiguousarray(wps, dtype=float)
+        return kernels.all_inside(*self._args, wps, self._spacing, COARSE_STRIDE)
+
+    def first_inside(self, wps: np.ndarray) -> int | None:
+        """Index of the first polyline (they come cheapest first) fully inside A3.
+
+        Compiled: each candidate is dropped at its first point outside A3, points every
+        COARSE_STRIDE-th first, so infeasible candidates cost a handful of lookups."""
+        k = kernels.first_inside(*self._args, np.ascontiguousarray(wps, dtype=float), self._spacing, COARSE_STRIDE)
+        return None if k < 0 else int(k)
+
+    def first_template(self, q0: np.ndarray, qf: np.ndarray, e1: np.ndarray, e2: np.ndarray, coef: np.ndarray) -> int | None:
+        """Like first_inside for the heuristic's query-independent candidate template: row k of
+        `coef` = (c1, c2, trans) is the 4-point path with offset h = |qf - q0| (c1 e1 + c2 e2)."""
+        k = kernels.first_template(*self._args, q0, qf, e1, e2, coef, self._spacing, COARSE_STRIDE)
+        return None if k < 0 else int(k)

@@ -15,12 +15,9 @@ from pathlib import Path
 import numpy as np
 
 from planner.api import Planner, PlanRequest, PlanResult, path_lengths
+from planner.names import MORPHOLOGIES
+from planner.paper import TABLE2_MS
 from planner.reference import GeodesicReference
-
-PAPER_TABLE2_MS = {
-    "ex1": {"direct": (6.99, 1.30), "cis_or_trans": (8.17, 1.67), "general": (7.12, 2.01)},
-    "ex2": {"direct": (6.89, 0.57), "cis_or_trans": (7.48, 2.09), "general": (7.22, 2.39)},
-}
 
 
 def _stats(x: list[float]) -> dict:
@@ -45,7 +42,7 @@ def queries(planner: Planner, experiment: str, n: int, seed: int) -> list[tuple[
 
 
 def summarise(results: list[PlanResult]) -> dict:
-    groups: dict[str, list[PlanResult]] = {"direct": [], "cis": [], "trans": [], "rrtconnect": [], "geodesic": []}
+    groups: dict[str, list[PlanResult]] = {m: [] for m in MORPHOLOGIES}
     for r in results:
         if r.ok:
             groups[r.morphology].append(r)
@@ -67,7 +64,7 @@ def summarise(results: list[PlanResult]) -> dict:
     }
     out["by_morphology"] = {
         name: {
-            "total_ms": _stats([r.total_ms for r in rs]),
+            "wall_ms": _stats([r.wall_ms for r in rs]),
             "search_ms": _stats([r.search_ms for r in rs]),
             "certify_ms": _stats([r.certify_ms for r in rs]),
             "length_deg": _stats([math.degrees(r.length_l2) for r in rs]),
@@ -123,7 +120,7 @@ def run(
         if progress:
             progress(k + 1, len(qs))
     both = [(o, r) for o, r in zip(ours, rrt) if o.ok and r.ok]
-    speed = [r.total_ms / o.total_ms for o, r in both]
+    speed = [r.wall_ms / o.wall_ms for o, r in both]
     search_speed = [r.search_ms / o.search_ms for o, r in both if o.search_ms > 0]
     length = [o.length_l2 / r.length_l2 for o, r in both]
     report = {
@@ -137,7 +134,7 @@ def run(
         "rrt_over_ours_time_ratio": _stats(speed),  # whole requests (both include certification)
         "rrt_over_ours_search_ratio": _stats(search_speed),  # search alone
         "ours_over_rrt_length_ratio": _stats(length),
-        "paper_table2_ms": PAPER_TABLE2_MS[experiment],
+        "paper_table2_ms": TABLE2_MS[experiment],
         "_paths": [np.degrees(o.waypoints).tolist() for o in ours if o.ok],
     }
     if with_reference:

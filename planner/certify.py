@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from planner.aspect import NEIGHBOUR_OFFSETS, Aspect
-from planner.kernels import Kernels, capsule_frames, certify_path, grid_seeds, sample_polyline
+from planner.kernels import Kernels, certify_path, grid_seeds, sample_polyline
 from planner.validity import COLLISION, ValidityChecker, reason_names
 
 SIGMA_SAFETY = 1.25
@@ -89,7 +89,6 @@ class Certifier:
         self.margin = checker.geometry.margin_mm
         self.eta_near = ETA_NEAR_FACTOR * checker.geometry.eta_threshold
         self.kernels = Kernels(checker)
-        self._seg_offset = np.asarray(cm._seg_offset, dtype=np.int64)
         a = aspect
         self._seed_args = (
             np.ascontiguousarray(a.lower),
@@ -100,8 +99,8 @@ class Certifier:
             NEIGHBOUR_OFFSETS.astype(np.int64),
         )
 
-    def _seeds(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Aspect.seeds, compiled."""
+    def seeds(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Platform-rotation seeds of states from the aspect grid (Aspect.seeds, compiled)."""
         return grid_seeds(np.ascontiguousarray(q, dtype=float), *self._seed_args)
 
     def _fail(self, n: int, why: str, q: np.ndarray | None) -> Certificate:
@@ -114,12 +113,12 @@ class Certifier:
         if len(wp) < 2:
             wp = np.vstack([wp, wp])
         q = sample_polyline(np.ascontiguousarray(wp), MAX_STEP)
-        r_seed, found = self._seeds(q)
+        r_seed, found = self.seeds(q)
         if not found.all():
             k = int(np.flatnonzero(~found)[0])
             return self._fail(len(q), "outside_aspect_grid", q[k])
         status, bits, fail_q, n, max_h, min_eta, min_clear, cont, max_sigma, q_min, r_min, pairs_min = certify_path(
-            q, r_seed, *self.kernels._geo, CLEARANCE_CUTOFF_MM, 8, self.r_max, SIGMA_SAFETY, self.eta_near,
+            q, r_seed, *self.kernels.pack, CLEARANCE_CUTOFF_MM, 8, self.r_max, SIGMA_SAFETY, self.eta_near,
             ETA_FINE_STEP, MIN_STEP, MAX_SAMPLES,
         )  # fmt: skip
         if status != 0:
@@ -136,7 +135,7 @@ class Certifier:
         if not len(sel) and len(pairs_min):
             sel = np.array([int(np.argmin(pairs_min))])
         if len(sel):
-            frames = capsule_frames(q_min, r_min, *self.kernels._geo, self._seg_offset)
+            frames = self.kernels.capsule_frames(q_min, r_min)
             fcl_min = float(self.checker.collision.fcl_pairs(q_min, r_min, sel, frames).min())
         else:
             fcl_min = math.inf

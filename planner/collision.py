@@ -13,6 +13,7 @@ are further apart) or that share a joint are not checked.
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 
 import fcl
@@ -48,7 +49,7 @@ class CollisionModel:
         self.geometry = geometry
         self.kin = kinematics or Kinematics(geometry)
         leg_index = {leg: k for k, leg in enumerate(LEGS)}
-        self._arc_ends: list[tuple[str, int, str, int]] = []  # (from kind, leg, to kind, leg)
+        self.arc_ends: list[tuple[str, int, str, int]] = []  # (from kind, leg, to kind, leg)
         solids: list[SolidModel] = []
         arc_angles: list[float] = []
         g = geometry
@@ -81,9 +82,9 @@ class CollisionModel:
                     frozenset({f"{ends[0]}{ends[1]}", f"{ends[2]}{ends[3]}"}),
                 )
             )
-            self._arc_ends.append(ends)
+            self.arc_ends.append(ends)
             arc_angles.append(angle)
-        self._arc_radius = np.array([lk.radius_mm for lk in g.links])
+        self.arc_radius = np.array([lk.radius_mm for lk in g.links])
         self._arc_angle = np.array(arc_angles)
         for rad in g.radials:
             joints = frozenset() if rad.axis == "ee_z" else frozenset({f"u{'ABC'.index(rad.axis[-1])}"})
@@ -108,7 +109,7 @@ class CollisionModel:
         self.pairs = tuple(pairs)
         # Segment-level index arrays for the numpy back-end.
         offsets = np.cumsum([0] + [s.n_segments for s in solids])
-        self._seg_offset = offsets
+        self.seg_offset = offsets
         seg_a, seg_b, pair_of = [], [], []
         for k, (a, b) in enumerate(self.pairs):
             for i in range(solids[a].n_segments):
@@ -122,20 +123,22 @@ class CollisionModel:
         self._seg_radius = np.concatenate([[s.capsule_radius] * s.n_segments for s in solids])
         self._radius_sum = self._seg_radius[self._seg_a] + self._seg_radius[self._seg_b]
         self._pair_start = np.searchsorted(self._pair_of, np.arange(len(self.pairs)))
-        n_arcs = len(self._arc_ends)
-        self._bounded_pairs = [k for k, (ia, ib) in enumerate(self.pairs) if ia < n_arcs <= ib]
-        self._bounded_ia = np.array([self.pairs[k][0] for k in self._bounded_pairs], dtype=int)
-        self._bounded_ib = np.array([self.pairs[k][1] for k in self._bounded_pairs], dtype=int)
+        n_arcs = len(self.arc_ends)
+        self.bounded_pairs = [k for k, (ia, ib) in enumerate(self.pairs) if ia < n_arcs <= ib]
+        self._bounded_ia = np.array([self.pairs[k][0] for k in self.bounded_pairs], dtype=int)
+        self._bounded_ib = np.array([self.pairs[k][1] for k in self.bounded_pairs], dtype=int)
         # sagitta (chain vs true arc) + both capsule radii, per bounded pair
-        self._bound_slack = np.array(
+        self.bound_slack = np.array(
             [
-                self._arc_radius[ia] * (1 - math.cos(self._arc_angle[ia] / solids[ia].n_segments / 2))
+                self.arc_radius[ia] * (1 - math.cos(self._arc_angle[ia] / solids[ia].n_segments / 2))
                 + solids[ia].capsule_radius
                 + solids[ib].capsule_radius
-                for ia, ib in (self.pairs[k] for k in self._bounded_pairs)
+                for ia, ib in (self.pairs[k] for k in self.bounded_pairs)
             ]
         )
-        self._fcl: list[fcl.CollisionObject] | None = None
+        # FCL objects carry mutable transforms: one set per thread, so concurrent planner
+        # calls (query callbacks, reset workers) never move each other's capsules.
+        self._fcl_local = threading.local()
         # Plain-list views for the FCL loop (numpy scalars are slow to index with).
         self._pair_of_list = self._pair_of.tolist()
         self._seg_a_list = self._seg_a.tolist()
@@ -154,7 +157,7 @@ class CollisionModel:
             "w": self.kin.intermediate_axes(q),
             "v": self.kin.platform_axes(r),
         }
-        out = [(axes[e[0]][:, e[1]], axes[e[2]][:, e[3]]) for e in self._arc_ends]
+        out = [(axes[e[0]][:, e[1]], axes[e[2]][:, e[3]]) for e in self.arc_ends]
         ee_z = self.kin.ee_rotation(r)[:, :, 2]
         for rad in self.radials:
             d = ee_z if rad.axis == "ee_z" else np.broadcast_to(self.kin.u["ABC".index(rad.axis[-1])], ee_z.shape)
@@ -168,10 +171,10 @@ class CollisionModel:
         return np.concatenate([self._solid_segments(k, a, b) for k, (a, b) in enumerate(self._directions(q, r))], axis=1)
 
     def _solid_segments(self, k: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        if k < len(self._arc_ends):
-            pts = _slerp_points(a, b, self.solids[k].n_segments) * self._arc_radius[k]
+        if k < len(self.arc_ends):
+            pts = _slerp_points(a, b, self.solids[k].n_segments) * self.arc_radius[k]
             return np.stack([pts[:, :-1], pts[:, 1:]], axis=2)
-        rad = self.radials[k - len(self._arc_ends)]
+        rad = self.radials[k - len(self.arc_ends)]
         return np.stack([a * rad.from_mm, a * rad.to_mm], axis=1)[:, None]
 
     # ----- numpy back-end ---------------------------------------------------------------
@@ -202,9 +205,9 @@ class CollisionModel:
         if self.pairs and n:
             dirs = self._directions(q, r)
             exact_rows: list[np.ndarray] = [np.arange(n)] * len(self.pairs)
-            if self._bounded_pairs:
+            if self.bounded_pairs:
                 lb = self._arc_radial_bounds(dirs)  # (n, n_bounded)
-                for col, k in enumerate(self._bounded_pairs):
+                for col, k in enumerate(self.bounded_pairs):
                     out[:, k] = np.maximum(lb[:, col], min(cutoff, 1e300))
                     exact_rows[k] = np.flatnonzero(lb[:, col] < cutoff)
             for k, (ia, ib) in enumerate(self.pairs):
@@ -227,18 +230,21 @@ class CollisionModel:
         b = np.stack([dirs[i][1] for i in ia], axis=1)
         d = np.stack([dirs[i][0] for i in ib], axis=1)
         beta = np.minimum(_angle_to_arc(d, a, b), _angle_to_arc(-d, a, b))
-        return self._arc_radius[ia] * np.sin(beta) - self._bound_slack
+        return self.arc_radius[ia] * np.sin(beta) - self.bound_slack
 
     # ----- FCL back-end -----------------------------------------------------------------
     def _fcl_objects(self) -> list[fcl.CollisionObject]:
-        """One FCL capsule per segment; chord lengths are fixed per solid, so build once."""
-        if self._fcl is None:
+        """This thread's FCL capsules, one per segment (chord lengths are fixed per solid, so
+        each thread builds its set once and only moves it)."""
+        objs = getattr(self._fcl_local, "objects", None)
+        if objs is None:
             seg = self.segments(self.geometry.q_home[None], np.eye(3)[None])[0]
-            self._fcl = [
+            objs = [
                 fcl.CollisionObject(fcl.Capsule(float(self._seg_radius[k]), float(np.linalg.norm(p1 - p0))), fcl.Transform())
                 for k, (p0, p1) in enumerate(seg)
             ]
-        return self._fcl
+            self._fcl_local.objects = objs
+        return objs
 
     def fcl_pair_distances(self, q: np.ndarray, r: np.ndarray) -> np.ndarray:
         """Exact FCL signed distances for one state (q (3,), r (3, 3)), per checked pair."""
@@ -271,9 +277,9 @@ class CollisionModel:
             segs = [self._solid_segments(i, dirs[i][0], dirs[i][1])[0] for i in solids]
             seg = np.concatenate(segs)
             rots_all, mids_all = _rotations_z_to(seg[:, 1] - seg[:, 0]), (seg[:, 0] + seg[:, 1]) / 2
-            index = np.concatenate([self._seg_offset[i] + np.arange(self.solids[i].n_segments) for i in solids])
+            index = np.concatenate([self.seg_offset[i] + np.arange(self.solids[i].n_segments) for i in solids])
         else:
-            index = np.concatenate([self._seg_offset[i] + np.arange(self.solids[i].n_segments) for i in solids])
+            index = np.concatenate([self.seg_offset[i] + np.arange(self.solids[i].n_segments) for i in solids])
             rots_all, mids_all = frames[0][index], frames[1][index]
         for k, rot, mid in zip(index.tolist(), rots_all, mids_all):
             objs[k].setTransform(fcl.Transform(rot, mid))

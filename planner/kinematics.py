@@ -50,8 +50,8 @@ class Kinematics:
         self.ee_offset = zxz_to_matrix(g.ee_offset_zxz)
         self._mode_lookup = {tuple(int(s) for s in row): k + 1 for k, row in enumerate(g.mode_signs)}
         # Terms of w_i(theta) = w0 cos + (u x w0) sin + u (u.w0)(1 - cos), per leg.
-        self._uxw0 = np.cross(self.u, self.w0)
-        self._uw0 = np.sum(self.u * self.w0, axis=1)
+        self.uxw0 = np.cross(self.u, self.w0)
+        self.uw0 = np.sum(self.u * self.w0, axis=1)
 
     # ----- joint-side geometry -------------------------------------------------------
     def model_angles(self, q: np.ndarray) -> np.ndarray:
@@ -61,7 +61,7 @@ class Kinematics:
         """w_i(Q), shape (N, 3 legs, 3)."""
         th = self.model_angles(q)[..., None]
         c, s = np.cos(th), np.sin(th)
-        return self.w0 * c + self._uxw0 * s + self.u * self._uw0[:, None] * (1 - c)
+        return self.w0 * c + self.uxw0 * s + self.u * self.uw0[:, None] * (1 - c)
 
     def platform_axes(self, r: np.ndarray) -> np.ndarray:
         """v_i = R v0_i, shape (N, 3 legs, 3)."""
@@ -91,9 +91,9 @@ class Kinematics:
         """All 8 working-mode solutions for platform rotations r: Q of shape (N, 8, 3), NaN where none."""
         v = self.platform_axes(r)  # (N, 3, 3)
         uv = np.einsum("kj,nkj->nk", self.u, v)
-        pc = np.einsum("kj,nkj->nk", self.w0, v) - self._uw0 * uv
-        sc = np.einsum("kj,nkj->nk", self._uxw0, v)
-        t = self.cos_a2 - self._uw0 * uv
+        pc = np.einsum("kj,nkj->nk", self.w0, v) - self.uw0 * uv
+        sc = np.einsum("kj,nkj->nk", self.uxw0, v)
+        t = self.cos_a2 - self.uw0 * uv
         rho = np.hypot(pc, sc)
         with np.errstate(invalid="ignore", divide="ignore"):
             ratio = t / rho

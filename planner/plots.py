@@ -6,8 +6,9 @@ from pathlib import Path
 
 import numpy as np
 
-from planner.aspect import TABLE1_DEG, Aspect
+from planner.aspect import Aspect
 from planner.geometry import Geometry
+from planner.paper import TABLE1_DEG
 
 MAX_POINTS_PNG = 25000
 MAX_POINTS_HTML = 60000

@@ -17,8 +17,8 @@ import numpy as np
 from scipy import sparse
 from scipy.sparse import csgraph
 
-from planner.aspect import Aspect
-from planner.heuristic import GridScreen
+from planner.aspect import Aspect, GridScreen
+from planner.planners.geodesic import shorten_path
 
 
 class GeodesicReference:
@@ -83,81 +83,3 @@ class GeodesicReference:
 
     def shorten(self, pts: np.ndarray) -> np.ndarray:
         return shorten_path(self.screen, pts)
-
-
-def shorten_path(screen: GridScreen, pts: np.ndarray, reach: int = 400) -> np.ndarray:
-    """Greedy any-angle shortening inside A3 (grid check): from each kept vertex jump to the
-    farthest of the next `reach` vertices that a straight segment reaches."""
-    out = [pts[0]]
-    i, n = 0, len(pts)
-    while i < n - 1:
-        later = np.arange(i + 1, min(n, i + 1 + reach))
-        segs = np.stack([np.broadcast_to(pts[i], (len(later), 3)), pts[later]], axis=1)
-        ok = screen.paths_inside(segs)
-        j = int(later[np.flatnonzero(ok)[-1]]) if ok.any() else i + 1
-        out.append(pts[j])
-        i = j
-    return np.array(out)
-
-
-class GridField:
-    """Face-connected BFS distance (in cells) from one goal cell over A3, on A3's bounding box.
-
-    A3 is face-connected by construction, so every A3 cell has a finite distance: descending
-    the field from any start gives a grid path to the goal. This is the complete safety net
-    behind the sampling planner, and for the reset goal Q_C it is computed once.
-    """
-
-    def __init__(self, aspect: Aspect, goal_q: np.ndarray) -> None:
-        self.aspect = aspect
-        cells = np.stack(np.unravel_index(aspect.cells, aspect.shape), axis=1)
-        # Bounding box of A3 plus one empty cell on every side, so neighbours are plain
-        # linear-index offsets with no bounds checks.
-        self.lo = cells.min(axis=0) - 1
-        hi = cells.max(axis=0) + 2
-        padded = np.zeros(tuple(hi - self.lo), dtype=bool)
-        first = np.maximum(self.lo, 0)
-        last = np.minimum(hi, np.array(aspect.shape))
-        src = [slice(int(a), int(b)) for a, b in zip(first, last)]
-        dst = [slice(int(a - o), int(b - o)) for a, b, o in zip(first, last, self.lo)]
-        padded[tuple(dst)] = aspect.mask[tuple(src)]
-        self.shape = padded.shape
-        flat = padded.reshape(-1)
-        self.strides = np.array([self.shape[1] * self.shape[2], self.shape[2], 1])
-        self.offsets = np.concatenate([self.strides, -self.strides])
-        goal = aspect.index_of(goal_q[None])[0] - self.lo
-        if not (np.all(goal >= 0) and np.all(goal < self.shape) and padded[tuple(goal)]):
-            raise ValueError("the goal is not in A3")
-        dist = np.full(flat.size, -1, dtype=np.int32)
-        frontier = np.array([int(goal @ self.strides)])
-        dist[frontier] = 0
-        level = 0
-        while len(frontier):
-            level += 1
-            nb = (frontier[:, None] + self.offsets[None]).ravel()
-            nb = nb[flat[nb] & (dist[nb] < 0)]
-            dist[nb] = level  # duplicates write the same value
-            frontier = np.unique(nb)
-        self.dist = dist
-        self.goal_q = goal_q
-
-    def cell_path(self, start_q: np.ndarray) -> np.ndarray | None:
-        """Joint-space centres of a shortest face-connected cell path start -> goal."""
-        idx = self.aspect.index_of(start_q[None])[0] - self.lo
-        if not (np.all(idx >= 0) and np.all(idx < self.shape)):
-            return None
-        lin = int(idx @ self.strides)
-        d = int(self.dist[lin])
-        if d < 0:
-            return None
-        path = [lin]
-        while d > 0:
-            nb = lin + self.offsets
-            lin = int(nb[np.flatnonzero(self.dist[nb] == d - 1)[0]])
-            d -= 1
-            path.append(lin)
-        ijk = np.stack(np.unravel_index(np.array(path), self.shape), axis=1)
-        return self.aspect.centre(ijk + self.lo)
-
-
-_FACES = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]])

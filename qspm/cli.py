@@ -258,7 +258,8 @@ def cmd_check(ctx: Context, args: argparse.Namespace) -> int:
 
 # ----- aspect --------------------------------------------------------------------------------
 def _aspect_summary(ctx: Context, aspect, samples: int, seed: int) -> dict:
-    from planner.aspect import TABLE1_DEG, nonconvexity_share
+    from planner.aspect import nonconvexity_share
+    from planner.paper import TABLE1_DEG
 
     rng = np.random.default_rng(seed)
     pts = aspect.sample_boundary(samples, rng)
@@ -397,11 +398,11 @@ def _bench_table(rep: dict) -> str:
     lines.append(f"{'morphology':<14}{'n':>6}{'p50 ms':>10}{'p99 ms':>10}{'mean ms':>10}{'paper mean':>12}")
     paper = rep["paper_table2_ms"]
     for name, row in rep["ours"]["by_morphology"].items():
-        t = row["total_ms"]
+        t = row["wall_ms"]
         if t["n"]:
             ref = paper.get(name, ("", ""))[0]
             lines.append(f"{name:<14}{t['n']:>6}{t['p50']:>10.3f}{t['p99']:>10.3f}{t['mean']:>10.3f}{ref!s:>12}")
-    rr = rep["rrtconnect"]["by_morphology"]["general"]["total_ms"]
+    rr = rep["rrtconnect"]["by_morphology"]["general"]["wall_ms"]
     lines.append(f"RRT-Connect alone: p50 {rr.get('p50')} ms, p99 {rr.get('p99')} ms")
     speed, length = rep["rrt_over_ours_time_ratio"].get("p50"), rep["ours_over_rrt_length_ratio"].get("p50")
     lines.append(f"RRT time / ours: p50 {speed}; ours length / RRT: p50 {length}")

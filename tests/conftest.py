@@ -16,14 +16,13 @@ import pytest
 
 from planner.aspect import load_or_build
 from planner.geometry import load_geometry
+from planner.paper import Q_C_DEG, TABLE1_DEG  # noqa: F401 - re-exported for the tests
 from planner.validity import ValidityChecker
 
 REPO = Path(__file__).resolve().parents[1]
 TEST_CACHE = REPO / ".cache" / "test"
 os.environ["QSPM_CACHE_DIR"] = str(TEST_CACHE)
 
-TABLE1_DEG = np.array([[-71.4, 16.1, -74.4], [-29.3, -32.1, -72.7], [-59.4, 10.8, -52.0], [-89.3, 36.1, -97.4]])
-Q_C_DEG = np.array([-45.0, 11.9, -101.9])
 # Found by a seeded search: the handle shaft cuts through proximal link C by about 13 mm.
 KNOWN_COLLIDING_DEG = np.array([-1.2, -34.6, -20.4])
 

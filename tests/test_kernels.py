@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from planner.heuristic import GridScreen
+from planner.aspect import GridScreen
 from planner.kernels import Kernels, grid_seeds
 
 

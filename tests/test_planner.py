@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from planner.api import Planner, PlanRequest
-from planner.heuristic import candidate_lengths, candidate_waypoints
+from planner.planners.heuristic import candidate_lengths, candidate_waypoints
 from tests.conftest import KNOWN_COLLIDING_DEG, Q_C_DEG, TABLE1_DEG, run_cli
 
 
@@ -131,7 +131,7 @@ def test_geodesic_safety_net_reaches_a_thin_region(planner):
 
 
 def test_grid_field_covers_all_of_a3(aspect, geometry):
-    from planner.reference import GridField
+    from planner.planners.geodesic import GridField
 
     field = GridField(aspect, geometry.q_home)
     assert int((field.dist >= 0).sum()) == len(aspect.cells)

@@ -1,4 +1,4 @@
-"""The paper's planner (2.3.2, eq. 5-7c): direct segment, else k = 2 via points, cis or trans.
+"""The paper's heuristic (2.3.2, eq. 5-7c): k = 2 via points, cis or trans.
 
 Q1, Q2 lie on the planes at 1/3 and 2/3 of Q0f (C3), in one plane of the bundle around the
 axis Q0f at angle zeta (C4), with equal deviation delta (C5). For a given |delta| the path
@@ -6,25 +6,25 @@ length does not depend on zeta, and cis is shorter than trans, so every candidat
 is known before it is checked. All candidates are screened in that order against the
 aspect grid by a compiled loop that drops a candidate at its first point outside A3
 (every 8th point first), so infeasible ones cost a handful of lookups; the first survivor
-is the shortest, and wins and is refined by
-bisection on delta. Only the winner goes to the exact certifier.
+is the shortest, wins and is refined by bisection on
+delta. Only the winner goes to the exact certifier.
 """
 
 from __future__ import annotations
 
 import math
+import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
 
-from planner import kernels
-from planner.aspect import Aspect
+from planner.aspect import GridScreen
+from planner.planners.base import Path, PathPlanner, Query
 
 ZETA_STEPS = 24  # zeta in [0, 2 pi): with delta > 0 this covers delta in (-pi/2, pi/2), zeta in [0, pi)
 DELTA_DEG = np.arange(2.0, 80.1, 2.0)
-CHECK_SPACING_CELLS = 0.7
 REFINE_STEPS = 8  # delta refinement: 2 deg / 8 = 0.25 deg
-COARSE_STRIDE = 8
 
 
 @dataclass(frozen=True)
@@ -67,52 +67,6 @@ def candidate_lengths(length: float, delta: np.ndarray, trans: np.ndarray) -> np
     side = 2 * third / np.cos(delta)
     middle = np.where(trans, np.sqrt(third**2 + (2 * third * np.tan(delta)) ** 2), third)
     return side + middle
-
-
-class GridScreen:
-    """Vectorised segment checks against the aspect grid (the fast, approximate check)."""
-
-    def __init__(self, aspect: Aspect) -> None:
-        self.aspect = aspect
-        # One empty cell of padding on every face: out-of-grid points are clamped onto the
-        # padding (never in A3) instead of being bounds-checked, which halves a lookup's cost.
-        padded = np.zeros(tuple(s + 2 for s in aspect.shape), dtype=bool)
-        padded[1:-1, 1:-1, 1:-1] = aspect.mask
-        self.flat = padded.reshape(-1)
-        self.hi = np.array(padded.shape) - 1
-        self.strides = np.array([padded.shape[1] * padded.shape[2], padded.shape[2], 1])
-        self.inv_res = 1.0 / aspect.resolution
-        self.origin = aspect.lower - aspect.resolution  # centre of padded cell 0
-        self._args = (
-            self.flat,
-            np.ascontiguousarray(self.origin),
-            float(self.inv_res),
-            self.hi.astype(np.int64),
-            self.strides.astype(np.int64),
-        )
-        self._spacing = CHECK_SPACING_CELLS * aspect.resolution
-
-    def inside(self, pts: np.ndarray) -> np.ndarray:
-        idx = np.rint((pts - self.origin) * self.inv_res).astype(np.int64)
-        np.clip(idx, 0, self.hi, out=idx)
-        return self.flat[idx @ self.strides]
-
-    def point_inside(self, x: float, y: float, z: float) -> bool:
-        """One state, compiled: the sampling planner's validity callback."""
-        return bool(kernels.point_inside(*self._args, x, y, z))
-
-    def paths_inside(self, wps: np.ndarray) -> np.ndarray:
-        """For polylines (M, K, 3): whether every point at <= 0.7 cell spacing is inside A3."""
-        wps = np.ascontiguousarray(wps, dtype=float)
-        return kernels.all_inside(*self._args, wps, self._spacing, COARSE_STRIDE)
-
-    def first_inside(self, wps: np.ndarray) -> int | None:
-        """Index of the first polyline (they come cheapest first) fully inside A3.
-
-        Compiled: each candidate is dropped at its first point outside A3, points every
-        COARSE_STRIDE-th first, so infeasible candidates cost a handful of lookups."""
-        k = kernels.first_inside(*self._args, np.ascontiguousarray(wps, dtype=float), self._spacing, COARSE_STRIDE)
-        return None if k < 0 else int(k)
 
 
 def candidate_metric(wps: np.ndarray, metric: str) -> np.ndarray:
@@ -159,8 +113,8 @@ def search(screen: GridScreen, q0: np.ndarray, qf: np.ndarray, metric: str = "le
         return None
     if metric == "length":
         e1, e2 = _basis(d / length)
-        k = kernels.first_template(*screen._args, q0, qf, e1, e2, LENGTH_COEF, screen._spacing, COARSE_STRIDE)
-        if k < 0:
+        k = screen.first_template(q0, qf, e1, e2, LENGTH_COEF)
+        if k is None:
             return None
         zz, dd, tt = LENGTH_PARAMS[:, 0], LENGTH_PARAMS[:, 1], LENGTH_PARAMS[:, 2] > 0.5
         best = int(k)
@@ -198,3 +152,27 @@ def ranked_candidates(
     return [
         Candidate(wps[k], "trans" if tt[k] else "cis", float(zz[k]), float(dd[k]), float(lk)) for k, lk in zip(alive, lengths)
     ]
+
+
+class PaperHeuristic(PathPlanner):
+    """The paper's cis/trans family, searched on the grid cheapest first."""
+
+    name = "heuristic"
+    failure_message = "no certified cis/trans path"
+
+    def solve(self, query: Query, deadline: float) -> Path | None:
+        best = search(self.space.screen, query.q0, query.qf, query.metric)
+        return None if best is None else Path(best.waypoints, best.morphology)
+
+    def alternatives(self, query: Query, deadline: float) -> Iterator[Path]:
+        """The next cheapest grid-feasible candidates (the grid winner failed the exact check)."""
+        for cand in ranked_candidates(self.space.screen, query.q0, query.qf, metric=query.metric):
+            if time.perf_counter() > deadline:
+                return
+            yield Path(cand.waypoints, cand.morphology)
+
+    def warm_up(self) -> None:
+        q0 = self.space.home + np.radians([5.0, -5.0, 5.0])
+        for metric in ("length", "time"):
+            search(self.space.screen, q0, self.space.home, metric)
+        ranked_candidates(self.space.screen, q0, self.space.home, limit=1)

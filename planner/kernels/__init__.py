@@ -1,0 +1,111 @@
+"""Compiled (numba) kernels for the hot loops: the exact per-state check, certification and the
+grid screen.
+
+They compute exactly what the numpy code in kinematics.py, validity.py and collision.py
+computes (that code stays the reference, and the tests hold the two equal); they only
+avoid numpy's per-call overhead, which dominates at the few hundred states a path has.
+
+A geometry reaches the kernels as one `KernelGeometry`: a typed, named pack of plain arrays
+built once from the public attributes of `Kinematics` and `CollisionModel`. The kernels take
+its fields splatted (`*pack`), because numba types a tuple of 17 arrays anew on every call
+(about 0.4 ms), while flat arguments dispatch in microseconds.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from planner.kernels.certify import certify_path
+from planner.kernels.grid import all_inside, first_inside, first_template, grid_seeds, point_inside, sample_polyline
+from planner.kernels.state import KIND_EE, KIND_U, KIND_V, KIND_W, _evaluate, capsule_frames
+from planner.validity import COLLISION, JOINT_BOX, NO_ASSEMBLY, OUTSIDE_WORKSPACE, SINGULAR, WRONG_MODE, ValidityChecker
+
+__all__ = [
+    "KernelGeometry",
+    "Kernels",
+    "all_inside",
+    "capsule_frames",
+    "certify_path",
+    "first_inside",
+    "first_template",
+    "grid_seeds",
+    "point_inside",
+    "sample_polyline",
+]
+
+# The kernels hard-code the reason bits; keep them equal to validity.py's.
+assert (JOINT_BOX, NO_ASSEMBLY, WRONG_MODE, OUTSIDE_WORKSPACE, SINGULAR, COLLISION) == (1, 2, 4, 8, 16, 32)
+
+
+class KernelGeometry(NamedTuple):
+    """One geometry as the kernels read it (radians, mm; rows per leg A, B, C)."""
+
+    u: np.ndarray  # (3, 3) base axes
+    w0: np.ndarray  # (3, 3) intermediate axes at model angle 0
+    uxw0: np.ndarray  # (3, 3) u x w0 (Rodrigues term)
+    uw0: np.ndarray  # (3,) u . w0
+    v0: np.ndarray  # (3, 3) platform axes in the platform frame
+    cos_a2: np.ndarray  # (3,) cos of the distal link angles
+    offsets: np.ndarray  # (3,) joint zero offsets
+    ee_off: np.ndarray  # (3, 3) platform -> end-effector rotation
+    mode_signs: np.ndarray  # (3,) sign triple of the operating mode
+    ws: np.ndarray  # (3, 3) W_app: centre, lower, upper (relative pose)
+    jbox: np.ndarray  # (2, 3) joint box: lower, upper
+    eta_thr: float
+    margin: float  # clearance margin, mm
+    sol_i: np.ndarray  # (n_solids, 5) [kind_a, leg_a, kind_b, leg_b, n_segments] (-1: radial)
+    sol_f: np.ndarray  # (n_solids, 3) [arc radius or from, to, capsule radius]
+    pairs: np.ndarray  # (n_pairs, 2) checked solid pairs
+    pair_slack: np.ndarray  # (n_pairs,) arc-radial bound slack, NaN where not bounded
+
+
+def pack_geometry(checker: ValidityChecker) -> KernelGeometry:
+    """The checker's geometry, kinematics and solids as contiguous arrays."""
+    g, kin, cm = checker.geometry, checker.kin, checker.collision
+    c = np.ascontiguousarray
+    kinds = {"u": KIND_U, "w": KIND_W, "v": KIND_V}
+    n_arcs = len(cm.arc_ends)
+    sol_i = np.zeros((len(cm.solids), 5), dtype=np.int64)
+    sol_f = np.zeros((len(cm.solids), 3))
+    for k, s in enumerate(cm.solids):
+        if k < n_arcs:
+            e = cm.arc_ends[k]
+            sol_i[k] = (kinds[e[0]], e[1], kinds[e[2]], e[3], s.n_segments)
+            sol_f[k] = (cm.arc_radius[k], 0.0, s.capsule_radius)
+        else:
+            rad = cm.radials[k - n_arcs]
+            kind, leg = (KIND_EE, 0) if rad.axis == "ee_z" else (KIND_U, "ABC".index(rad.axis[-1]))
+            sol_i[k] = (kind, leg, kind, leg, -1)
+            sol_f[k] = (rad.from_mm, rad.to_mm, rad.radius_mm)
+    pairs = np.array(cm.pairs, dtype=np.int64).reshape(-1, 2)
+    slack = np.full(len(pairs), np.nan)
+    for col, k in enumerate(cm.bounded_pairs):
+        slack[k] = cm.bound_slack[col]
+    return KernelGeometry(
+        u=c(kin.u), w0=c(kin.w0), uxw0=c(kin.uxw0), uw0=c(kin.uw0), v0=c(kin.v0), cos_a2=c(kin.cos_a2),
+        offsets=c(g.joint_offsets), ee_off=c(kin.ee_offset), mode_signs=c(g.mode_signs[g.operating_mode - 1]),
+        ws=c(np.vstack([g.workspace_centre, g.workspace_lower, g.workspace_upper])),
+        jbox=c(np.vstack([g.joint_lower, g.joint_upper])), eta_thr=float(g.eta_threshold), margin=float(g.margin_mm),
+        sol_i=sol_i, sol_f=sol_f, pairs=pairs, pair_slack=slack,
+    )  # fmt: skip
+
+
+class Kernels:
+    """One geometry packed for the kernels, plus the batched state check the planner calls."""
+
+    def __init__(self, checker: ValidityChecker) -> None:
+        self.checker = checker
+        self.pack = pack_geometry(checker)
+        self.seg_offset = np.asarray(checker.collision.seg_offset, dtype=np.int64)
+
+    def evaluate(self, q: np.ndarray, r_seed: np.ndarray, cutoff: float, newton_iters: int = 8):
+        """Assemble (Newton from seeds) and check states: (R, reasons, eta, sigma_max, clearance, pair_clearance)."""
+        q = np.ascontiguousarray(np.atleast_2d(q), dtype=float)
+        r_seed = np.ascontiguousarray(np.asarray(r_seed, dtype=float).reshape(-1, 3, 3))
+        return _evaluate(q, r_seed, *self.pack, float(cutoff), int(newton_iters))
+
+    def capsule_frames(self, q: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """FCL placement (rotations, midpoints) of every capsule of one assembled state."""
+        return capsule_frames(q, r, *self.pack, self.seg_offset)

@@ -1,0 +1,163 @@
+"""Compiled adaptive certification of a sampled path (the bound is stated in planner/certify.py)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from planner.kernels.state import _eval_one, _work
+
+
+@njit(cache=True)
+def _rot_angle(ra, rb):
+    """Angle of rb ra^T."""
+    tr = 0.0
+    for i in range(3):
+        for k in range(3):
+            tr += rb[i, k] * ra[i, k]
+    return math.acos(min(1.0, max(-1.0, (tr - 1.0) / 2.0)))
+
+
+@njit(cache=True)
+def _grow(a, n):
+    """A copy of a with twice the rows, the first n kept (the sample pool is append-only)."""
+    out = np.empty((2 * a.shape[0],) + a.shape[1:])
+    out[:n] = a[:n]
+    return out
+
+
+@njit(cache=True)
+def _record(m, pq, pr, pe, ps, pc, geo, work, cutoff, iters, row, best_row, q_min, r_min, min_clear):
+    """Check pool sample m (seed in pr[m]) and store its numbers; track the closest sample.
+    Returns (reason bits, the minimum clearance so far)."""
+    bits, e, sg, c = _eval_one(pq[m], pr[m], geo, work, cutoff, iters, row)
+    if bits != 0:
+        return bits, min_clear
+    pe[m], ps[m], pc[m] = e, sg, c
+    if c < min_clear:
+        min_clear = c
+        q_min[:] = pq[m]
+        r_min[:, :] = pr[m]
+        best_row[:] = row
+    return 0, min_clear
+
+
+@njit(cache=True)
+def certify_path(
+    q0,
+    r0,
+    u,
+    w0,
+    uxw0,
+    uw0,
+    v0,
+    cos_a2,
+    offsets,
+    ee_off,
+    mode_signs,
+    ws,
+    jbox,
+    eta_thr,
+    margin,
+    sol_i,
+    sol_f,
+    pairs,
+    pair_slack,
+    cutoff,
+    iters,
+    r_max,
+    sigma_safety,
+    eta_near,
+    eta_fine,
+    min_step,
+    max_samples,
+):
+    """Adaptive exact certification of a sampled path (see certify.py for the bound).
+
+    q0, r0: initial samples (waypoints included) and their seeds. Returns
+    (status, bits, fail_q, n_samples, max_h, min_eta, min_clear, continuous, max_sigma,
+    q_min, r_min, pairs_min) with status 0 ok, 1 invalid sample, 2 not certifiable below
+    min_step (3: rotation step), 4 sample budget exhausted."""
+    geo = (u, w0, uxw0, uw0, v0, cos_a2, offsets, ee_off, mode_signs, ws, jbox, eta_thr, margin, sol_i, sol_f, pairs, pair_slack)
+    margin = geo[12]
+    n_pairs = geo[15].shape[0]
+    cap = max(4 * q0.shape[0], 64)
+    pq = np.empty((cap, 3))
+    pr = np.empty((cap, 3, 3))
+    pe = np.empty(cap)
+    ps = np.empty(cap)
+    pc = np.empty(cap)
+    row = np.empty(n_pairs)
+    best_row = np.full(n_pairs, np.inf)
+    work = _work(geo[13].shape[0])
+    fail_q = np.zeros(3)
+    q_min = np.zeros(3)
+    r_min = np.eye(3)
+    min_clear = np.inf
+    n = 0
+    for k in range(q0.shape[0]):
+        pq[n] = q0[k]
+        pr[n] = r0[k]
+        bits, min_clear = _record(n, pq, pr, pe, ps, pc, geo, work, cutoff, iters, row, best_row, q_min, r_min, min_clear)
+        if bits != 0:
+            fail_q[:] = q0[k]
+            return 1, bits, fail_q, n + 1, 0.0, 0.0, 0.0, 0.0, 0.0, q_min, r_min, best_row
+        n += 1
+    stack = np.empty((2 * cap + 64, 2), dtype=np.int64)
+    top = 0
+    for k in range(q0.shape[0] - 1, 0, -1):  # intervals, left first when popped
+        stack[top, 0] = k - 1
+        stack[top, 1] = k
+        top += 1
+    max_h = 0.0
+    cont = np.inf
+    while top > 0:
+        top -= 1
+        a, b = stack[top, 0], stack[top, 1]
+        h = math.sqrt((pq[b, 0] - pq[a, 0]) ** 2 + (pq[b, 1] - pq[a, 1]) ** 2 + (pq[b, 2] - pq[a, 2]) ** 2)
+        s_j = sigma_safety * max(ps[a], ps[b])
+        rate = 4.0 * r_max * max(1.0, s_j)
+        slack = pc[a] + pc[b] - rate * h
+        rot = _rot_angle(pr[a], pr[b])
+        # Split when the bound fails, when the rotation step exceeds what J allows, near a
+        # singularity (fine steps), or when sigma_max differs by > 10 % between the ends
+        # (then J may vary inside by more than the 1.25 safety factor covers).
+        split = slack < margin or rot > s_j * h + 1e-9 or (min(pe[a], pe[b]) < eta_near and h > eta_fine)
+        split = split or (max(ps[a], ps[b]) > 1.1 * min(ps[a], ps[b]) and h > eta_fine)
+        if not split:
+            if h > max_h:
+                max_h = h
+            if slack / 2 < cont:
+                cont = slack / 2
+            continue
+        if h < min_step:
+            fail_q[:] = pq[a]
+            return 3 if rot > s_j * h + 1e-9 else 2, 0, fail_q, n, max_h, 0.0, 0.0, 0.0, 0.0, q_min, r_min, best_row
+        if n >= max_samples:
+            return 4, 0, fail_q, n, max_h, 0.0, 0.0, 0.0, 0.0, q_min, r_min, best_row
+        if n == pq.shape[0]:  # grow the pool
+            pq, pr, pe, ps, pc = _grow(pq, n), _grow(pr, n), _grow(pe, n), _grow(ps, n), _grow(pc, n)
+        if top + 2 > stack.shape[0]:
+            st2 = np.empty((2 * stack.shape[0], 2), dtype=np.int64)
+            st2[:top] = stack[:top]
+            stack = st2
+        m = n
+        for c in range(3):
+            pq[m, c] = 0.5 * (pq[a, c] + pq[b, c])
+        pr[m] = pr[a]  # continuation: seeded by the left neighbour's exact rotation
+        bits, min_clear = _record(m, pq, pr, pe, ps, pc, geo, work, cutoff, iters, row, best_row, q_min, r_min, min_clear)
+        if bits != 0:
+            fail_q[:] = pq[m]
+            return 1, bits, fail_q, n + 1, max_h, 0.0, 0.0, 0.0, 0.0, q_min, r_min, best_row
+        n += 1
+        stack[top, 0], stack[top, 1] = m, b
+        stack[top + 1, 0], stack[top + 1, 1] = a, m
+        top += 2
+    min_eta = np.inf
+    max_sigma = 0.0
+    for k in range(n):
+        min_eta = min(min_eta, pe[k])
+        max_sigma = max(max_sigma, ps[k])
+    return 0, 0, fail_q, n, max_h, min_eta, min_clear, cont, max_sigma, q_min, r_min, best_row

@@ -1,0 +1,158 @@
+"""Compiled grid screen over the aspect A3 (membership of points and polylines), grid seeds
+for the platform rotation, and the certifier's initial sampling of a polyline."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from planner.kernels.linalg import _dot
+
+
+@njit(cache=True)
+def _inside(flat, origin, inv_res, hi, strides, x, y, z):
+    i0 = int(round((x - origin[0]) * inv_res))
+    i1 = int(round((y - origin[1]) * inv_res))
+    i2 = int(round((z - origin[2]) * inv_res))
+    i0 = min(max(i0, 0), hi[0])
+    i1 = min(max(i1, 0), hi[1])
+    i2 = min(max(i2, 0), hi[2])
+    return flat[i0 * strides[0] + i1 * strides[1] + i2 * strides[2]]
+
+
+point_inside = _inside
+
+
+@njit(cache=True)
+def _polyline_inside(flat, origin, inv_res, hi, strides, wp, spacing, coarse):
+    """All points of the polyline at <= spacing inside A3; stride-`coarse` points first."""
+    k = wp.shape[0]
+    for i in range(k):
+        if not _inside(flat, origin, inv_res, hi, strides, wp[i, 0], wp[i, 1], wp[i, 2]):
+            return False
+    for phase in range(2):
+        for s in range(k - 1):
+            a = wp[s]
+            b = wp[s + 1]
+            length = math.sqrt((b[0] - a[0]) ** 2 + (b[1] - a[1]) ** 2 + (b[2] - a[2]) ** 2)
+            m = max(1, int(math.ceil(length / spacing)))
+            for t_i in range(1, m):
+                if (t_i % coarse == 0) != (phase == 0):
+                    continue
+                t = t_i / m
+                if not _inside(
+                    flat,
+                    origin,
+                    inv_res,
+                    hi,
+                    strides,
+                    a[0] + t * (b[0] - a[0]),
+                    a[1] + t * (b[1] - a[1]),
+                    a[2] + t * (b[2] - a[2]),
+                ):
+                    return False
+    return True
+
+
+@njit(cache=True)
+def first_inside(flat, origin, inv_res, hi, strides, wps, spacing, coarse):
+    """Index of the first polyline (candidates come cheapest first) fully inside A3, or -1."""
+    for c in range(wps.shape[0]):
+        if _polyline_inside(flat, origin, inv_res, hi, strides, wps[c], spacing, coarse):
+            return c
+    return -1
+
+
+@njit(cache=True)
+def all_inside(flat, origin, inv_res, hi, strides, wps, spacing, coarse):
+    out = np.zeros(wps.shape[0], dtype=np.bool_)
+    for c in range(wps.shape[0]):
+        out[c] = _polyline_inside(flat, origin, inv_res, hi, strides, wps[c], spacing, coarse)
+    return out
+
+
+@njit(cache=True)
+def first_template(flat, origin, inv_res, hi, strides, q0, qf, e1, e2, coef, spacing, coarse):
+    """first_inside for the cis/trans family generated on the fly (no arrays per candidate).
+
+    coef rows are (c1, c2, trans) sorted by path length: Q1 = Q0 + d/3 + L*(c1 e1 + c2 e2),
+    Q2 = Q0 + 2d/3 +/- L*(c1 e1 + c2 e2). Returns the first feasible row, or -1."""
+    d = qf - q0
+    length = math.sqrt(_dot(d, d))
+    wp = np.empty((4, 3))
+    wp[0, :] = q0
+    wp[3, :] = qf
+    for c in range(coef.shape[0]):
+        sign = -1.0 if coef[c, 2] > 0.5 else 1.0
+        for k in range(3):
+            h = length * (coef[c, 0] * e1[k] + coef[c, 1] * e2[k])
+            wp[1, k] = q0[k] + d[k] / 3.0 + h
+            wp[2, k] = q0[k] + 2.0 * d[k] / 3.0 + sign * h
+        if _polyline_inside(flat, origin, inv_res, hi, strides, wp, spacing, coarse):
+            return c
+    return -1
+
+
+@njit(cache=True)
+def grid_seeds(q, lower, inv_res, shape, cells, quats, neighbours):
+    """Platform-rotation seeds from the nearest A3 cell or an A3 neighbour (as Aspect.seeds)."""
+    n = q.shape[0]
+    out = np.empty((n, 3, 3))
+    found = np.zeros(n, dtype=np.bool_)
+    for s in range(n):
+        i0 = int(round((q[s, 0] - lower[0]) * inv_res))
+        i1 = int(round((q[s, 1] - lower[1]) * inv_res))
+        i2 = int(round((q[s, 2] - lower[2]) * inv_res))
+        for o in range(neighbours.shape[0] + 1):
+            j0, j1, j2 = i0, i1, i2
+            if o > 0:
+                j0 += neighbours[o - 1, 0]
+                j1 += neighbours[o - 1, 1]
+                j2 += neighbours[o - 1, 2]
+            if j0 < 0 or j1 < 0 or j2 < 0 or j0 >= shape[0] or j1 >= shape[1] or j2 >= shape[2]:
+                continue
+            lin = (j0 * shape[1] + j1) * shape[2] + j2
+            pos = np.searchsorted(cells, lin)
+            if pos < cells.shape[0] and cells[pos] == lin:
+                w, x, y, z = float(quats[pos, 0]), float(quats[pos, 1]), float(quats[pos, 2]), float(quats[pos, 3])
+                nq = math.sqrt(w * w + x * x + y * y + z * z)
+                w, x, y, z = w / nq, x / nq, y / nq, z / nq
+                out[s, 0, 0] = 1 - 2 * (y * y + z * z)
+                out[s, 0, 1] = 2 * (x * y - z * w)
+                out[s, 0, 2] = 2 * (x * z + y * w)
+                out[s, 1, 0] = 2 * (x * y + z * w)
+                out[s, 1, 1] = 1 - 2 * (x * x + z * z)
+                out[s, 1, 2] = 2 * (y * z - x * w)
+                out[s, 2, 0] = 2 * (x * z - y * w)
+                out[s, 2, 1] = 2 * (y * z + x * w)
+                out[s, 2, 2] = 1 - 2 * (x * x + y * y)
+                found[s] = True
+                break
+        if not found[s]:
+            for a in range(3):
+                for b in range(3):
+                    out[s, a, b] = 1.0 if a == b else 0.0
+    return out, found
+
+
+@njit(cache=True)
+def sample_polyline(wp, step):
+    """Points along the polyline with L2 spacing <= step, waypoints included: the
+    certifier's initial samples."""
+    total = 1
+    for k in range(wp.shape[0] - 1):
+        seg = math.sqrt(_dot(wp[k + 1] - wp[k], wp[k + 1] - wp[k]))
+        total += max(1, int(math.ceil(seg / step)))
+    out = np.empty((total, 3))
+    out[0] = wp[0]
+    i = 1
+    for k in range(wp.shape[0] - 1):
+        d = wp[k + 1] - wp[k]
+        n = max(1, int(math.ceil(math.sqrt(_dot(d, d)) / step)))
+        for j in range(1, n + 1):
+            for c in range(3):
+                out[i, c] = wp[k, c] + d[c] * j / n
+            i += 1
+    return out

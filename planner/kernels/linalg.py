@@ -1,0 +1,88 @@
+"""Small fixed-size linear algebra for the compiled kernels (3-vectors, 3x3 matrices)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, inline="always")
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+@njit(cache=True, inline="always")
+def _cross(a, b, out):
+    out[0] = a[1] * b[2] - a[2] * b[1]
+    out[1] = a[2] * b[0] - a[0] * b[2]
+    out[2] = a[0] * b[1] - a[1] * b[0]
+
+
+@njit(cache=True)
+def _inv3(m, out):
+    """Inverse of a 3x3; returns the determinant (0 when singular, out untouched)."""
+    c00 = m[1, 1] * m[2, 2] - m[1, 2] * m[2, 1]
+    c01 = m[1, 2] * m[2, 0] - m[1, 0] * m[2, 2]
+    c02 = m[1, 0] * m[2, 1] - m[1, 1] * m[2, 0]
+    det = m[0, 0] * c00 + m[0, 1] * c01 + m[0, 2] * c02
+    if abs(det) <= 1e-12:
+        return 0.0
+    inv = 1.0 / det
+    out[0, 0] = c00 * inv
+    out[1, 0] = c01 * inv
+    out[2, 0] = c02 * inv
+    out[0, 1] = (m[0, 2] * m[2, 1] - m[0, 1] * m[2, 2]) * inv
+    out[1, 1] = (m[0, 0] * m[2, 2] - m[0, 2] * m[2, 0]) * inv
+    out[2, 1] = (m[0, 1] * m[2, 0] - m[0, 0] * m[2, 1]) * inv
+    out[0, 2] = (m[0, 1] * m[1, 2] - m[0, 2] * m[1, 1]) * inv
+    out[1, 2] = (m[0, 2] * m[1, 0] - m[0, 0] * m[1, 2]) * inv
+    out[2, 2] = (m[0, 0] * m[1, 1] - m[0, 1] * m[1, 0]) * inv
+    return det
+
+
+@njit(cache=True)
+def _expmap_left(delta, r):
+    """r <- exp([delta]x) r (Rodrigues)."""
+    th = math.sqrt(_dot(delta, delta))
+    if th < 1e-15:
+        return
+    kx, ky, kz = delta[0] / th, delta[1] / th, delta[2] / th
+    s, c = math.sin(th), 1.0 - math.cos(th)
+    m = np.empty((3, 3))  # small; Newton runs it a few times per state
+    m[0, 0] = 1.0 - c * (ky * ky + kz * kz)
+    m[0, 1] = -s * kz + c * kx * ky
+    m[0, 2] = s * ky + c * kx * kz
+    m[1, 0] = s * kz + c * kx * ky
+    m[1, 1] = 1.0 - c * (kx * kx + kz * kz)
+    m[1, 2] = -s * kx + c * ky * kz
+    m[2, 0] = -s * ky + c * kx * kz
+    m[2, 1] = s * kx + c * ky * kz
+    m[2, 2] = 1.0 - c * (kx * kx + ky * ky)
+    r[:, :] = m @ r
+
+
+@njit(cache=True)
+def _sym3_eig_minmax(m):
+    """Smallest and largest eigenvalue of a symmetric 3x3 (closed form, Smith 1961)."""
+    p1 = m[0, 1] ** 2 + m[0, 2] ** 2 + m[1, 2] ** 2
+    q = (m[0, 0] + m[1, 1] + m[2, 2]) / 3.0
+    if p1 <= 1e-30 * max(1.0, q * q):
+        e = (m[0, 0], m[1, 1], m[2, 2])
+        return min(e[0], min(e[1], e[2])), max(e[0], max(e[1], e[2]))
+    p2 = (m[0, 0] - q) ** 2 + (m[1, 1] - q) ** 2 + (m[2, 2] - q) ** 2 + 2.0 * p1
+    p = math.sqrt(p2 / 6.0)
+    b00, b11, b22 = (m[0, 0] - q) / p, (m[1, 1] - q) / p, (m[2, 2] - q) / p
+    b01, b02, b12 = m[0, 1] / p, m[0, 2] / p, m[1, 2] / p
+    det_b = b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02)
+    r = min(1.0, max(-1.0, det_b / 2.0))
+    phi = math.acos(r) / 3.0
+    e_max = q + 2.0 * p * math.cos(phi)
+    e_min = q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
+    return e_min, e_max
+
+
+@njit(cache=True, inline="always")
+def _wrap(a):
+    return math.pi - ((math.pi - a) % (2 * math.pi))

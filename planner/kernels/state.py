@@ -1,0 +1,363 @@
+"""Compiled geometry of one state: intermediate and platform axes, Newton assembly, the
+solids' capsule segments, and the exact per-state check (the numpy reference is
+kinematics.py + validity.py + collision.py; tests hold the two equal)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from planner.kernels.linalg import _cross, _dot, _expmap_left, _inv3, _sym3_eig_minmax, _wrap
+
+KIND_U, KIND_W, KIND_V, KIND_EE = 0, 1, 2, 3
+
+
+@njit(cache=True)
+def _w_axes(q, u, w0, uxw0, uw0, offsets, w):
+    for i in range(3):
+        th = q[i] - offsets[i]
+        c, s = math.cos(th), math.sin(th)
+        for k in range(3):
+            w[i, k] = w0[i, k] * c + uxw0[i, k] * s + u[i, k] * uw0[i] * (1 - c)
+
+
+@njit(cache=True)
+def _v_axes(r, v0, v):
+    for i in range(3):
+        for k in range(3):
+            v[i, k] = r[k, 0] * v0[i, 0] + r[k, 1] * v0[i, 1] + r[k, 2] * v0[i, 2]
+
+
+@njit(cache=True)
+def _newton(q, r, u, w0, uxw0, uw0, v0, cos_a2, offsets, iters, w, v, jac, inv, f, delta, row):
+    """Loop closure by Newton from the seed in r (updated in place); True when converged.
+    w, v, jac, inv (3x3) and f, delta, row (3) are caller-owned work buffers."""
+    _w_axes(q, u, w0, uxw0, uw0, offsets, w)
+    for _ in range(iters):
+        _v_axes(r, v0, v)
+        fmax = 0.0
+        for i in range(3):
+            f[i] = _dot(w[i], v[i]) - cos_a2[i]
+            fmax = max(fmax, abs(f[i]))
+            _cross(v[i], w[i], row)
+            jac[i, :] = row
+        if fmax < 1e-11:
+            break
+        if _inv3(jac, inv) == 0.0:
+            return False
+        for k in range(3):
+            delta[k] = -(inv[k, 0] * f[0] + inv[k, 1] * f[1] + inv[k, 2] * f[2])
+        step = math.sqrt(_dot(delta, delta))
+        if step > 0.5:
+            for k in range(3):
+                delta[k] *= 0.5 / step
+        _expmap_left(delta, r)
+    _v_axes(r, v0, v)
+    for i in range(3):
+        if abs(_dot(w[i], v[i]) - cos_a2[i]) >= 1e-9:
+            return False
+    return True
+
+
+@njit(cache=True)
+def _seg_dist(p1, q1, p2, q2):
+    """Distance between segments (Ericson, RTCD 5.1.9), as collision.segment_distance."""
+    d1 = q1 - p1
+    d2 = q2 - p2
+    r = p1 - p2
+    a = _dot(d1, d1)
+    e = _dot(d2, d2)
+    f = _dot(d2, r)
+    c = _dot(d1, r)
+    b = _dot(d1, d2)
+    denom = a * e - b * b
+    s = 0.0
+    if denom > 1e-12 * a * e:
+        s = min(1.0, max(0.0, (b * f - c * e) / denom))
+    t = (b * s + f) / e
+    if t < 0.0:
+        s = min(1.0, max(0.0, -c / a))
+    elif t > 1.0:
+        s = min(1.0, max(0.0, (b - c) / a))
+    t = min(1.0, max(0.0, t))
+    dx = r[0] + d1[0] * s - d2[0] * t
+    dy = r[1] + d1[1] * s - d2[1] * t
+    dz = r[2] + d1[2] * s - d2[2] * t
+    return math.sqrt(dx * dx + dy * dy + dz * dz)
+
+
+@njit(cache=True)
+def _angle_to_arc(dx, dy, dz, a, b):
+    """Angular distance from direction d to the great-circle arc a -> b (scalar math, no arrays)."""
+    nx = a[1] * b[2] - a[2] * b[1]
+    ny = a[2] * b[0] - a[0] * b[2]
+    nz = a[0] * b[1] - a[1] * b[0]
+    nn = max(math.sqrt(nx * nx + ny * ny + nz * nz), 1e-15)
+    nx, ny, nz = nx / nn, ny / nn, nz / nn
+    dn = dx * nx + dy * ny + dz * nz
+    px, py, pz = dx - dn * nx, dy - dn * ny, dz - dn * nz
+    # (a x p) . n >= 0 and (p x b) . n >= 0: the foot of d lies on the arc.
+    s1 = (a[1] * pz - a[2] * py) * nx + (a[2] * px - a[0] * pz) * ny + (a[0] * py - a[1] * px) * nz
+    s2 = (py * b[2] - pz * b[1]) * nx + (pz * b[0] - px * b[2]) * ny + (px * b[1] - py * b[0]) * nz
+    if s1 >= 0 and s2 >= 0:
+        return math.atan2(abs(dn), math.sqrt(px * px + py * py + pz * pz))
+    da = dx * a[0] + dy * a[1] + dz * a[2]
+    db = dx * b[0] + dy * b[1] + dz * b[2]
+    return math.acos(min(1.0, max(-1.0, max(da, db))))
+
+
+@njit(cache=True)
+def _solid_dirs(k, sol_i, u, w, v, ee_z, a, b):
+    ka, la, kb, lb = sol_i[k, 0], sol_i[k, 1], sol_i[k, 2], sol_i[k, 3]
+    for idx in range(2):
+        kind = ka if idx == 0 else kb
+        leg = la if idx == 0 else lb
+        out = a if idx == 0 else b
+        for c in range(3):
+            if kind == 0:
+                out[c] = u[leg, c]
+            elif kind == 1:
+                out[c] = w[leg, c]
+            elif kind == 2:
+                out[c] = v[leg, c]
+            else:
+                out[c] = ee_z[c]
+
+
+@njit(cache=True)
+def _solid_segments(k, sol_i, sol_f, a, b):
+    """Capsule axis end points of solid k from its end directions: (n, 2, 3)."""
+    n = sol_i[k, 4]
+    if n < 0:  # radial
+        seg = np.empty((1, 2, 3))
+        for c in range(3):
+            seg[0, 0, c] = a[c] * sol_f[k, 0]
+            seg[0, 1, c] = a[c] * sol_f[k, 1]
+        return seg
+    cab = min(1.0, max(-1.0, _dot(a, b)))
+    ang = math.acos(cab)
+    perp = np.empty(3)
+    for c in range(3):
+        perp[c] = b[c] - a[c] * cab
+    pn = max(math.sqrt(_dot(perp, perp)), 1e-15)
+    pts = np.empty((n + 1, 3))
+    for j in range(n + 1):
+        t = ang * j / n
+        ct, st = math.cos(t), math.sin(t)
+        for c in range(3):
+            pts[j, c] = (a[c] * ct + perp[c] / pn * st) * sol_f[k, 0]
+    seg = np.empty((n, 2, 3))
+    for j in range(n):
+        seg[j, 0, :] = pts[j]
+        seg[j, 1, :] = pts[j + 1]
+    return seg
+
+
+@njit(cache=True)
+def _work(n_sol):
+    """Per-call work buffers for _eval_one (allocated once, reused for every state)."""
+    m33 = (np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)),
+           np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)))  # fmt: skip
+    v3 = (np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(3))
+    return m33, v3, np.empty((n_sol, 3)), np.empty((n_sol, 3))
+
+
+@njit(cache=True)
+def _eval_one(qs, r, geo, work, cutoff, iters, pair_row):
+    """Assemble one state from the seed in r (in place) and check it.
+    Returns (reason bits, eta, sigma_max, clearance); per-pair clearances go to pair_row."""
+    u, w0, uxw0, uw0, v0, cos_a2, offsets, ee_off, mode_signs, ws, jbox, eta_thr, margin, sol_i, sol_f, pairs, pair_slack = geo
+    (w, v, am, ainv, j, jac_b, inv_b, re, jtj), (tmp, ee_z, f_b, delta_b, row_b, bdiag), da, db = work
+    n_pairs = pairs.shape[0]
+    n_sol = sol_i.shape[0]
+    bits = 0
+    for i in range(3):
+        if qs[i] < jbox[0, i] or qs[i] > jbox[1, i]:
+            bits |= 1  # JOINT_BOX
+    if not _newton(qs, r, u, w0, uxw0, uw0, v0, cos_a2, offsets, iters, w, v, jac_b, inv_b, f_b, delta_b, row_b):
+        bits |= 2  # NO_ASSEMBLY
+    _w_axes(qs, u, w0, uxw0, uw0, offsets, w)
+    _v_axes(r, v0, v)
+    mode_ok = True
+    for i in range(3):
+        _cross(u[i], w[i], tmp)
+        bdiag[i] = _dot(tmp, v[i])
+        sgn = 1.0 if bdiag[i] > 0 else (-1.0 if bdiag[i] < 0 else 0.0)
+        if sgn != mode_signs[i]:
+            mode_ok = False
+        _cross(w[i], v[i], tmp)
+        am[i, :] = tmp
+    if not mode_ok:
+        bits |= 4  # WRONG_MODE
+    for a_ in range(3):
+        for c in range(3):
+            re[a_, c] = r[a_, 0] * ee_off[0, c] + r[a_, 1] * ee_off[1, c] + r[a_, 2] * ee_off[2, c]
+    theta = math.acos(min(1.0, max(-1.0, re[2, 2])))
+    psi = _wrap(math.atan2(re[0, 2], -re[1, 2]))
+    phi = _wrap(math.atan2(re[2, 0], re[2, 1]))
+    pose = (psi, theta, phi)
+    for i in range(3):
+        pr = _wrap(pose[i] - ws[0, i])
+        if pr < ws[1, i] - 1e-12 or pr > ws[2, i] + 1e-12:
+            bits |= 8  # OUTSIDE_WORKSPACE
+            break
+    eta = 0.0
+    sigma = np.inf
+    det = _inv3(am, ainv)
+    if det != 0.0 and abs(bdiag[0]) > 1e-9 and abs(bdiag[1]) > 1e-9 and abs(bdiag[2]) > 1e-9:
+        for a_ in range(3):
+            for c in range(3):
+                j[a_, c] = ainv[a_, c] * bdiag[c]
+        # Singular values of J from the eigenvalues of J^T J (ascending).
+        for a_ in range(3):
+            for c in range(3):
+                jtj[a_, c] = j[0, a_] * j[0, c] + j[1, a_] * j[1, c] + j[2, a_] * j[2, c]
+        e_min, e_max = _sym3_eig_minmax(jtj)
+        smax = math.sqrt(max(e_max, 0.0))
+        smin = math.sqrt(max(e_min, 0.0))
+        eta = smin / smax if smax > 0 else 0.0
+        sigma = smax
+    if eta < eta_thr:
+        bits |= 16  # SINGULAR
+    clearance = np.nan
+    for p in range(n_pairs):
+        pair_row[p] = np.nan
+    if bits == 0 and n_pairs > 0:
+        for c in range(3):
+            ee_z[c] = re[c, 2]
+        for k in range(n_sol):
+            _solid_dirs(k, sol_i, u, w, v, ee_z, da[k], db[k])
+        cmin = np.inf
+        for p in range(n_pairs):
+            ia, ib = pairs[p, 0], pairs[p, 1]
+            val = np.inf
+            exact = True
+            if not math.isnan(pair_slack[p]):
+                dx, dy, dz = da[ib, 0], da[ib, 1], da[ib, 2]
+                beta = min(_angle_to_arc(dx, dy, dz, da[ia], db[ia]), _angle_to_arc(-dx, -dy, -dz, da[ia], db[ia]))
+                lb = sol_f[ia, 0] * math.sin(beta) - pair_slack[p]
+                if lb >= cutoff:
+                    val = max(lb, cutoff)
+                    exact = False
+            if exact:
+                sa = _solid_segments(ia, sol_i, sol_f, da[ia], db[ia])
+                sb = _solid_segments(ib, sol_i, sol_f, da[ib], db[ib])
+                best = np.inf
+                for x in range(sa.shape[0]):
+                    for y in range(sb.shape[0]):
+                        d = _seg_dist(sa[x, 0], sa[x, 1], sb[y, 0], sb[y, 1])
+                        if d < best:
+                            best = d
+                val = best - sol_f[ia, 2] - sol_f[ib, 2]
+            pair_row[p] = val
+            if val < cmin:
+                cmin = val
+        clearance = cmin
+        if cmin < margin:
+            bits |= 32  # COLLISION
+    return bits, eta, sigma, clearance
+
+
+@njit(cache=True)
+def _evaluate(
+    q,
+    r_seed,
+    u,
+    w0,
+    uxw0,
+    uw0,
+    v0,
+    cos_a2,
+    offsets,
+    ee_off,
+    mode_signs,
+    ws,
+    jbox,
+    eta_thr,
+    margin,
+    sol_i,
+    sol_f,
+    pairs,
+    pair_slack,
+    cutoff,
+    iters,
+):
+    geo = (u, w0, uxw0, uw0, v0, cos_a2, offsets, ee_off, mode_signs, ws, jbox, eta_thr, margin, sol_i, sol_f, pairs, pair_slack)
+    n = q.shape[0]
+    n_pairs = geo[15].shape[0]
+    r_out = r_seed.copy()
+    reasons = np.zeros(n, dtype=np.int64)
+    eta = np.zeros(n)
+    sigma = np.full(n, np.inf)
+    clearance = np.full(n, np.nan)
+    pair_c = np.full((n, n_pairs), np.nan)
+    work = _work(geo[13].shape[0])
+    for s in range(n):
+        bits, e, sg, c = _eval_one(q[s], r_out[s], geo, work, cutoff, iters, pair_c[s])
+        reasons[s] = bits
+        eta[s] = e
+        sigma[s] = sg
+        clearance[s] = c
+    return r_out, reasons, eta, sigma, clearance, pair_c
+
+
+@njit(cache=True)
+def capsule_frames(
+    q,
+    r,
+    u,
+    w0,
+    uxw0,
+    uw0,
+    v0,
+    cos_a2,
+    offsets,
+    ee_off,
+    mode_signs,
+    ws,
+    jbox,
+    eta_thr,
+    margin,
+    sol_i,
+    sol_f,
+    pairs,
+    pair_slack,
+    seg_offset,
+):
+    """FCL placement of every capsule for one assembled state: rotations taking e_z onto each
+    capsule axis (as collision._rotations_z_to) and the axis midpoints."""
+    n_sol = sol_i.shape[0]
+    w = np.empty((3, 3))
+    v = np.empty((3, 3))
+    _w_axes(q, u, w0, uxw0, uw0, offsets, w)
+    _v_axes(r, v0, v)
+    re = r @ ee_off
+    ee_z = np.array([re[0, 2], re[1, 2], re[2, 2]])
+    total = seg_offset[n_sol]
+    rots = np.empty((total, 3, 3))
+    mids = np.empty((total, 3))
+    a = np.empty(3)
+    b = np.empty(3)
+    x = np.empty(3)
+    y = np.empty(3)
+    for k in range(n_sol):
+        _solid_dirs(k, sol_i, u, w, v, ee_z, a, b)
+        seg = _solid_segments(k, sol_i, sol_f, a, b)
+        for j in range(seg.shape[0]):
+            i = seg_offset[k] + j
+            z = seg[j, 1] - seg[j, 0]
+            z /= math.sqrt(_dot(z, z))
+            hx, hy, hz = (1.0, 0.0, 0.0) if abs(z[0]) < 0.9 else (0.0, 1.0, 0.0)
+            x[0] = hy * z[2] - hz * z[1]
+            x[1] = hz * z[0] - hx * z[2]
+            x[2] = hx * z[1] - hy * z[0]
+            x /= math.sqrt(_dot(x, x))
+            _cross(z, x, y)
+            for c in range(3):
+                rots[i, c, 0] = x[c]
+                rots[i, c, 1] = y[c]
+                rots[i, c, 2] = z[c]
+                mids[i, c] = 0.5 * (seg[j, 0, c] + seg[j, 1, c])
+    return rots, mids

@@ -1,0 +1,42 @@
+"""Planners behind one interface (`PathPlanner.solve(query, deadline) -> Path | None`).
+
+The registry maps every name of planner.names.PATH_PLANNERS to its class; `auto` is a
+configured list of `AutoStep`s over these names, run in order by the pipeline (planner/api.py).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from planner.names import PATH_PLANNERS
+from planner.planners.base import Path, PathPlanner, PlanningSpace, Query
+from planner.planners.direct import DirectPlanner
+from planner.planners.geodesic import GeodesicPlanner
+from planner.planners.heuristic import PaperHeuristic
+from planner.planners.rrt import RRTConnectPlanner
+
+REGISTRY: dict[str, type[PathPlanner]] = {
+    cls.name: cls for cls in (DirectPlanner, PaperHeuristic, RRTConnectPlanner, GeodesicPlanner)
+}
+assert tuple(REGISTRY) == PATH_PLANNERS, "planner.names.PATH_PLANNERS and the registry must agree"
+
+
+@dataclass(frozen=True)
+class AutoStep:
+    """One planner of the auto chain, with an optional time budget of its own."""
+
+    planner: str
+    budget_s: float | None = None  # None: until the request's deadline
+
+    def __post_init__(self) -> None:
+        if self.planner not in REGISTRY:
+            raise ValueError(f"unknown planner {self.planner!r} in the auto chain; use one of {', '.join(REGISTRY)}")
+        if self.budget_s is not None and not self.budget_s > 0:
+            raise ValueError(f"auto step {self.planner}: budget_s must be > 0")
+
+
+# RRT-Connect solves the queries it can in tens of ms; one it has not solved in 0.2 s is in a
+# thin part of A3, where the complete grid geodesic behind it answers sooner.
+DEFAULT_AUTO = (AutoStep("direct"), AutoStep("heuristic"), AutoStep("rrtconnect", 0.2), AutoStep("geodesic"))
+
+__all__ = ["DEFAULT_AUTO", "REGISTRY", "AutoStep", "Path", "PathPlanner", "PlanningSpace", "Query"]

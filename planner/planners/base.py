@@ -1,0 +1,66 @@
+"""The one interface every planner answers (OMPL's `Planner::solve(ptc)`, MoveIt's pipeline).
+
+A planner gets a `Query` and a deadline and returns a `Path` or None. It searches on the
+aspect grid only; the pipeline in planner/api.py validates the request, chains planners
+(auto is a configured list of them) and certifies whatever they propose. When the first
+proposal fails certification, the pipeline asks `alternatives` for more, cheapest first.
+Planners hold no state that changes between calls, so one instance serves many threads.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+
+from planner.aspect import Aspect, GridScreen
+
+
+@dataclass(frozen=True)
+class Query:
+    q0: np.ndarray  # (3,) rad, a valid state of A3
+    qf: np.ndarray  # (3,) rad, a valid state of A3
+    metric: str = "length"  # length | time (planner.names.METRICS)
+    seed: int = 0  # for randomised planners: the same query and seed give the same path
+
+
+@dataclass(frozen=True)
+class Path:
+    waypoints: np.ndarray  # (K, 3) rad, q0 first and qf last
+    morphology: str  # planner.names.MORPHOLOGIES
+
+
+@dataclass(frozen=True)
+class PlanningSpace:
+    """What planners search in: the aspect grid and its screen (shared, read-only)."""
+
+    aspect: Aspect
+    screen: GridScreen
+    home: np.ndarray
+
+
+class PathPlanner(ABC):
+    """A planner: `solve` within a deadline (time.perf_counter() seconds) or give up."""
+
+    name: ClassVar[str]
+    # What the pipeline reports when this planner, asked alone, finds nothing certifiable.
+    failure_code: ClassVar[str] = "NO_PATH"
+    failure_message: ClassVar[str] = "no path"
+
+    def __init__(self, space: PlanningSpace) -> None:
+        self.space = space
+
+    @abstractmethod
+    def solve(self, query: Query, deadline: float) -> Path | None:
+        """The planner's best path on the grid, or None."""
+
+    def alternatives(self, query: Query, deadline: float) -> Iterator[Path]:
+        """Further paths to try, best first, when `solve`'s path fails certification."""
+        return iter(())
+
+    def warm_up(self) -> None:
+        """Pay one-time costs (compilation, precomputed fields) before any deadline runs."""
+        return None
