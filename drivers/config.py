@@ -6,18 +6,18 @@ Validated at load, naming the bad field, like the geometry file.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
+import numpy as np
+
 from drivers.encoder_protocol import EncoderCalibration
+from schemas.fields import FieldError, Fields, parse_toml
 
 
-class ConfigError(ValueError):
-    def __init__(self, field: str, message: str) -> None:
-        super().__init__(f"device config field '{field}': {message}")
-        self.field = field
+class ConfigError(FieldError):
+    kind = "device config"
 
 
 @dataclass(frozen=True)
@@ -68,67 +68,36 @@ def default_device_path() -> Path:
     return Path(str(resources.files("drivers") / "data" / "device_sim.toml"))
 
 
-def _num(t: dict, key: str, prefix: str, lo: float | None = None, integer: bool = False) -> float:
-    if key not in t:
-        raise ConfigError(prefix + key, "missing")
-    v = t[key]
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or (integer and not isinstance(v, int)):
-        raise ConfigError(prefix + key, f"expected a finite {'integer' if integer else 'number'}, got {v!r}")
-    if lo is not None and v <= lo:
-        raise ConfigError(prefix + key, f"must be > {lo}, got {v}")
-    return v
-
-
-def _list(t: dict, key: str, prefix: str, n: int) -> list:
-    v = t.get(key)
-    if not isinstance(v, list) or len(v) != n:
-        raise ConfigError(prefix + key, f"expected a list of {n}")
-    return v
-
-
 def parse_device(text: str, source: str = "<string>") -> DeviceConfig:
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError("<file>", f"not valid TOML: {exc}") from None
-    if doc.get("meta", {}).get("schema_version") != 1:
+    doc = Fields(parse_toml(text, ConfigError), "", ConfigError)
+    if doc.sub("meta", {}).get("schema_version", None) != 1:
         raise ConfigError("meta.schema_version", "expected 1")
-    e = doc.get("encoders")
-    m = doc.get("motors")
-    if not isinstance(e, dict):
-        raise ConfigError("encoders", "missing")
-    if not isinstance(m, dict):
-        raise ConfigError("motors", "missing")
-    try:
-        cal = EncoderCalibration(
-            tuple(int(s) for s in _list(e, "sign", "encoders.", 4)),
-            tuple(int(z) for z in _list(e, "zero_counts", "encoders.", 4)),
-            tuple(math.radians(float(h)) for h in _list(e, "home_deg", "encoders.", 4)),
-        )
-    except (TypeError, ValueError) as exc:
-        if isinstance(exc, ConfigError):
-            raise
-        raise ConfigError("encoders", str(exc)) from None
-    enc = EncoderConfig(int(_num(e, "baudrate", "encoders.", 0, True)), _num(e, "rate_hz", "encoders.", 0), cal,
-                        _num(e, "stale_after_s", "encoders.", 0))  # fmt: skip
-    parity = m.get("parity")
-    if parity not in ("N", "E", "O"):
-        raise ConfigError("motors.parity", f"must be N, E or O, got {parity!r}")
-    ids = _list(m, "slave_ids", "motors.", 3)
-    if not all(isinstance(i, int) and 1 <= i <= 247 for i in ids) or len(set(ids)) != 3:
+    e, m = doc.sub("encoders"), doc.sub("motors")
+    sign = e.array("sign", (4,), "a list of 4")
+    zero = e.array("zero_counts", (4,), "a list of 4")
+    home = e.array("home_deg", (4,), "a list of 4")
+    if not np.all(np.isin(sign, (-1, 1))):
+        raise ConfigError("encoders.sign", "each sign must be +1 or -1")
+    if not np.all((zero >= 0) & (zero < 4096) & (zero == np.round(zero))):
+        raise ConfigError("encoders.zero_counts", "counts must be integers 0..4095")
+    cal = EncoderCalibration(tuple(int(x) for x in sign), tuple(int(x) for x in zero), tuple(math.radians(h) for h in home))
+    enc = EncoderConfig(e.integer("baudrate", 0), float(e.number("rate_hz", 0)), cal, float(e.number("stale_after_s", 0)))
+    ids = m.get("slave_ids")
+    if not isinstance(ids, list) or len(ids) != 3 or len(set(ids)) != 3 or not all(
+        isinstance(i, int) and not isinstance(i, bool) and 1 <= i <= 247 for i in ids
+    ):
         raise ConfigError("motors.slave_ids", "three distinct Modbus ids in 1..247")
-    cpr = int(_num(m, "counts_per_rev", "motors.", 0, True))
+    cpr = m.integer("counts_per_rev", 0)
     if cpr not in (4096, 8192, 16384):
         raise ConfigError("motors.counts_per_rev", "must be 4096, 8192 or 16384 (options register bits 12-15)")
     mot = MotorConfig(
-        int(_num(m, "baudrate", "motors.", 0, True)), parity, int(_num(m, "bytesize", "motors.", 4, True)),
-        int(_num(m, "stopbits", "motors.", 0, True)), _num(m, "timeout_s", "motors.", 0),
-        int(_num(m, "retries", "motors.", -1, True)), (ids[0], ids[1], ids[2]), _num(m, "gear_ratio", "motors.", 0),
-        cpr, _num(m, "torque_max_mNm", "motors.", 0), _num(m, "quick_stop_torque_mNm", "motors.", 0),
-        _num(m, "speed_max_rpm", "motors.", 0), _num(m, "accel_max_rpm_s", "motors.", 0),
-        _num(m, "full_torque_mNm", "motors.", 0),
+        m.integer("baudrate", 0), m.string("parity", choices=("N", "E", "O")), m.integer("bytesize", 4),
+        m.integer("stopbits", 0), float(m.number("timeout_s", 0)), m.integer("retries", -1), (ids[0], ids[1], ids[2]),
+        float(m.number("gear_ratio", 0)), cpr, float(m.number("torque_max_mNm", 0)),
+        float(m.number("quick_stop_torque_mNm", 0)), float(m.number("speed_max_rpm", 0)),
+        float(m.number("accel_max_rpm_s", 0)), float(m.number("full_torque_mNm", 0)),
     )  # fmt: skip
-    return DeviceConfig(str(doc["meta"].get("name", "device")), source, enc, mot)
+    return DeviceConfig(str(doc.sub("meta").get("name", "device")), source, enc, mot)
 
 
 def load_device(path: str | Path | None = None) -> DeviceConfig:

@@ -15,7 +15,7 @@ import numpy as np
 
 from drivers.config import DeviceConfig
 from drivers.encoder import EncoderDriver
-from drivers.simplex import MODE_POSITION_RAMP, STATUS_TARGET_REACHED, MotorBus, MotorError, trapezoid_time
+from drivers.simplex import MODE_POSITION_RAMP, STATUS_TARGET_REACHED, JointFrame, MotorBus, MotorError, trapezoid_time
 from planner.geometry import Geometry
 
 SETTLE_TOL_DEG = 0.1
@@ -63,25 +63,24 @@ def probe(ports: dict, device: DeviceConfig, geometry: Geometry, seconds: float 
                 "ok": False,
                 "error": {"code": "NO_ENCODER_DATA", "message": f"no valid frame from {ports['encoder']} in {seconds} s"},
             }
-        home = tuple(float(x) for x in geometry.q_home)
-        with MotorBus(ports["modbus"], device.motors, home) as bus:
+        frame = JointFrame.of(geometry.q_home, geometry.joint_lower, geometry.joint_upper)
+        with MotorBus(ports["modbus"], device.motors, frame) as bus:
             rtts = [bus.timed_read(joint) * 1e3 for _ in range(rtt_samples)]
             bus.configure(joint)
             start = float(enc.latest.angles[joint])
             target = start + math.radians(move_deg)
-            lo, hi = float(geometry.joint_lower[joint]), float(geometry.joint_upper[joint])
             bus.set_mode(joint, MODE_POSITION_RAMP)
             v, a = bus.limits.joint_speed(device.motors.gear_ratio), bus.limits.joint_accel(device.motors.gear_ratio)
             predicted = trapezoid_time(target - start, v, a)
             t0 = time.monotonic()
-            bus.move_to(joint, target, lo, hi)
+            bus.move_to(joint, target)
             measured = _wait_reached(bus, joint, t0, predicted * 3 + 2)
             settle, _ = _wait_until(enc, joint, target, math.radians(SETTLE_TOL_DEG), 2.0)
             time.sleep(0.1)
             enc.poll(0.02)
             final_error = math.degrees(float(enc.latest.angles[joint]) - target)
             t0 = time.monotonic()
-            bus.move_to(joint, start, lo, hi)  # and back
+            bus.move_to(joint, start)  # and back
             back = _wait_reached(bus, joint, t0, predicted * 3 + 2)
             _, back_err = _wait_until(enc, joint, start, math.radians(SETTLE_TOL_DEG), 2.0)
         return {

@@ -104,15 +104,37 @@ def table_a3_limits(cfg: MotorConfig) -> Limits:
     return Limits(speed, accel, int(cfg.torque_max_mNm))
 
 
-class MotorBus:
-    """Three SC040B drives on one Modbus RTU line, in joint units (rad, rad/s, N m)."""
+@dataclass(frozen=True)
+class JointFrame:
+    """Where the joints sit on the motor shafts: the angle at zero counts (home) and the range
+    a target may take (the geometry's joint box), rad per joint."""
 
-    def __init__(self, port: str, cfg: MotorConfig, joint_home_rad: tuple[float, float, float]) -> None:
+    home: tuple[float, float, float]
+    lower: tuple[float, float, float]
+    upper: tuple[float, float, float]
+
+    @classmethod
+    def of(cls, home, lower, upper) -> JointFrame:
+        t = lambda v: tuple(float(x) for x in v)  # noqa: E731
+        return cls(t(home), t(lower), t(upper))
+
+
+class MotorBus:
+    """Three SC040B drives on one Modbus RTU line, in joint units (rad, rad/s, N m).
+
+    The bus owns its limits (Table A3 ramps and torque from the device file, the joint range
+    from `frame`) and checks every write against them in one place, `_check`, before it is
+    sent. The target register means counts in position modes and torque in torque mode, so
+    the bus tracks the mode it set on each drive."""
+
+    def __init__(self, port: str, cfg: MotorConfig, frame: JointFrame) -> None:
         from pymodbus.client import ModbusSerialClient
 
         self.cfg = cfg
         self.limits = table_a3_limits(cfg)
-        self.home = joint_home_rad
+        self.frame = frame
+        self.home = frame.home
+        self._mode: dict[int, int] = {}  # slave -> the mode this bus last set
         self.client = ModbusSerialClient(
             port,
             baudrate=cfg.baudrate,
@@ -123,6 +145,8 @@ class MotorBus:
             retries=0,  # retried here, where we know what is safe
         )
         self._counts_per_rad = cfg.counts_per_rev * cfg.gear_ratio / (2 * math.pi)
+        self._torque_raw_max = int(self.limits.torque_max_mNm / cfg.full_torque_mNm * 32767)
+        self._joint_of = {sid: j for j, sid in enumerate(cfg.slave_ids)}
 
     # ----- lifecycle -----------------------------------------------------------------
     def connect(self) -> None:
@@ -171,27 +195,45 @@ class MotorBus:
 
     def write(self, slave: int, name: str, value: int) -> None:
         """Write one register after the checks (absolute values: safe to retry)."""
-        self._check(name, value)
+        self._check(slave, name, value)
         reg = REGISTERS[name]
         words = to_words(int(value), reg)
         self._exchange(slave, f"write {name}={value}", lambda: self.client.write_registers(reg.address, words, device_id=slave))
+        if name == "mode":
+            self._mode[slave] = int(value)
 
-    def _check(self, name: str, value: int) -> None:
+    def _check(self, slave: int, name: str, value: int) -> None:
+        """The one place every write is judged: writable register, integer, within the limits."""
         if not isinstance(value, int) or isinstance(value, bool):
-            raise MotorError("OUT_OF_RANGE", f"{name} must be an integer, got {value!r}")
+            raise MotorError("OUT_OF_RANGE", f"{name} must be an integer, got {value!r}", slave)
+        if slave not in self._joint_of:
+            raise MotorError("OUT_OF_RANGE", f"slave {slave} is not one of this bus's drives {self.cfg.slave_ids}", slave)
         lim = self.limits
-        bad = {
-            "mode": value not in MODES,
-            "ramp_speed_max": not 0 < value <= lim.ramp_speed_raw,
-            "ramp_accel_max": not 0 < value <= lim.ramp_accel_raw,
-            "ramp_decel_max": not 0 < value <= lim.ramp_accel_raw,
-            "torque_max": not 0 < value <= lim.torque_max_mNm,
-            "target_select": value != 0,
-        }.get(name)
-        if bad is None and name != "target":
-            raise MotorError("NOT_WRITABLE", f"register {name} is not written by this driver")
+        if name == "target":
+            bad, what = self._target_out_of_range(slave, value)
+        else:
+            bad = {
+                "mode": value not in MODES,
+                "ramp_speed_max": not 0 < value <= lim.ramp_speed_raw,
+                "ramp_accel_max": not 0 < value <= lim.ramp_accel_raw,
+                "ramp_decel_max": not 0 < value <= lim.ramp_accel_raw,
+                "torque_max": not 0 < value <= lim.torque_max_mNm,
+                "target_select": value != 0,
+            }.get(name)
+            what = "the Table A3 limits"
+        if bad is None:
+            raise MotorError("NOT_WRITABLE", f"register {name} is not written by this driver", slave)
         if bad:
-            raise MotorError("OUT_OF_RANGE", f"{name}={value} is outside the Table A3 limits")
+            raise MotorError("OUT_OF_RANGE", f"{name}={value} is outside {what}", slave)
+
+    def _target_out_of_range(self, slave: int, value: int) -> tuple[bool, str]:
+        """Torque mode: |target| within the torque limit; any other mode: counts within the
+        joint range (so a target written before a mode change is safe in both readings)."""
+        if self._mode.get(slave) == MODE_TORQUE:
+            return abs(value) > self._torque_raw_max, f"the {self.limits.torque_max_mNm} mNm torque limit"
+        j = self._joint_of[slave]
+        lo, hi = sorted((self.joint_to_counts(j, self.frame.lower[j]), self.joint_to_counts(j, self.frame.upper[j])))
+        return not lo <= value <= hi, f"joint {j}'s range [{lo}, {hi}] counts"
 
     # ----- joint-level API -------------------------------------------------------------
     def slave(self, joint: int) -> int:
@@ -222,7 +264,9 @@ class MotorBus:
         self.set_mode(joint, MODE_POSITION_RAMP)
 
     def enable_torque(self, joint: int) -> None:
-        """Torque mode with a zero target first, so enabling never jerks the joint."""
+        """Torque mode with a zero target first, so enabling never jerks the joint. The drive
+        is switched off first: in a position mode a zero target would mean "go home"."""
+        self.set_mode(joint, MODE_OFF)
         self.write(self.slave(joint), "target", 0)
         self.set_mode(joint, MODE_TORQUE)
 
@@ -243,12 +287,13 @@ class MotorBus:
                 failures.append(exc)
         return failures
 
-    def move_to(self, joint: int, angle: float, joint_lower: float, joint_upper: float) -> None:
-        """Position-with-ramp target; refused (never sent) outside the joint range."""
-        if not math.isfinite(angle) or not joint_lower <= angle <= joint_upper:
+    def move_to(self, joint: int, angle: float) -> None:
+        """Position target; refused (never sent) outside the bus's joint range."""
+        if not math.isfinite(angle):
+            raise MotorError("OUT_OF_RANGE", f"joint {joint} target is not finite")
+        if not self.frame.lower[joint] <= angle <= self.frame.upper[joint]:
             raise MotorError("OUT_OF_RANGE", f"joint {joint} target {math.degrees(angle):.3f} deg is outside the joint range")
-        counts = self.joint_to_counts(joint, angle)
-        self.write(self.slave(joint), "target", counts)
+        self.write(self.slave(joint), "target", self.joint_to_counts(joint, angle))
 
     def set_torque(self, joint: int, torque_nm: float) -> None:
         """Torque-mode target at the joint, refused beyond the Table A3 torque limit."""
@@ -257,6 +302,8 @@ class MotorBus:
             raise MotorError(
                 "OUT_OF_RANGE", f"joint {joint} torque {torque_nm:.4f} N m exceeds the {self.limits.torque_max_mNm} mNm limit"
             )
+        if self._mode.get(self.slave(joint)) != MODE_TORQUE:
+            raise MotorError("INVALID_STATE", f"joint {joint} is not in torque mode")
         raw = int(round(motor_mnm / self.cfg.full_torque_mNm * 32767))
         self.write(self.slave(joint), "target", raw)
 

@@ -8,23 +8,22 @@ from __future__ import annotations
 
 import hashlib
 import math
-import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
+from schemas.fields import FieldError, Fields, parse_toml
+
 LEGS = ("A", "B", "C")
 DEFAULT_GEOMETRY_NAME = "qspm_standin.toml"
 
 
-class GeometryError(ValueError):
+class GeometryError(FieldError):
     """A geometry file that cannot describe a real device; `field` names the culprit."""
 
-    def __init__(self, field_name: str, message: str) -> None:
-        super().__init__(f"geometry field '{field_name}': {message}")
-        self.field = field_name
+    kind = "geometry"
 
 
 @dataclass(frozen=True)
@@ -91,21 +90,12 @@ def default_geometry_path() -> Path:
 
 
 def _get(table: dict, key: str, prefix: str):
-    if key not in table:
-        raise GeometryError(f"{prefix}{key}", "missing")
-    return table[key]
+    return Fields(table, prefix, GeometryError).get(key)
 
 
 def _vectors(table: dict, key: str, prefix: str) -> np.ndarray:
-    raw = _get(table, key, prefix)
-    try:
-        arr = np.asarray(raw, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise GeometryError(prefix + key, f"not a list of numbers ({exc})") from None
-    if arr.shape != (3, 3):
-        raise GeometryError(prefix + key, f"expected 3 vectors of 3 numbers, got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise GeometryError(prefix + key, "contains a non-finite number")
+    """Three unit vectors (normalised exactly)."""
+    arr = Fields(table, prefix, GeometryError).array(key, (3, 3), "3 vectors of 3 numbers")
     norms = np.linalg.norm(arr, axis=1)
     if np.any(np.abs(norms - 1.0) > 1e-6):
         raise GeometryError(prefix + key, f"vectors must be unit length, norms are {norms.round(6).tolist()}")
@@ -113,41 +103,15 @@ def _vectors(table: dict, key: str, prefix: str) -> np.ndarray:
 
 
 def _triple(table: dict, key: str, prefix: str, lo: float | None = None, hi: float | None = None) -> np.ndarray:
-    raw = _get(table, key, prefix)
-    try:
-        arr = np.asarray(raw, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise GeometryError(prefix + key, f"not a list of numbers ({exc})") from None
-    if arr.shape != (3,):
-        raise GeometryError(prefix + key, f"expected 3 numbers, got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise GeometryError(prefix + key, "contains a non-finite number")
-    if lo is not None and np.any(arr <= lo):
-        raise GeometryError(prefix + key, f"values must be > {lo}")
-    if hi is not None and np.any(arr >= hi):
-        raise GeometryError(prefix + key, f"values must be < {hi}")
-    return arr
+    return Fields(table, prefix, GeometryError).array(key, (3,), "3 numbers", lo, hi)
 
 
 def _number(table: dict, key: str, prefix: str, lo: float | None = None, hi: float | None = None) -> float:
-    raw = _get(table, key, prefix)
-    if isinstance(raw, bool) or not isinstance(raw, (int, float)) or not math.isfinite(raw):
-        raise GeometryError(prefix + key, f"expected a finite number, got {raw!r}")
-    if lo is not None and raw <= lo:
-        raise GeometryError(prefix + key, f"must be > {lo}, got {raw}")
-    if hi is not None and raw >= hi:
-        raise GeometryError(prefix + key, f"must be < {hi}, got {raw}")
-    return float(raw)
+    return float(Fields(table, prefix, GeometryError).number(key, lo, hi))
 
 
 def _interval(table: dict, key: str, prefix: str) -> tuple[float, float]:
-    raw = _get(table, key, prefix)
-    if not isinstance(raw, list) or len(raw) != 2:
-        raise GeometryError(prefix + key, "expected [lower, upper]")
-    lo, hi = (float(x) for x in raw)
-    if not (math.isfinite(lo) and math.isfinite(hi)) or lo >= hi:
-        raise GeometryError(prefix + key, f"need finite lower < upper, got {raw}")
-    return lo, hi
+    return Fields(table, prefix, GeometryError).interval(key)
 
 
 def _parse_links(raw: list, prefix: str) -> tuple[LinkSolid, ...]:
@@ -205,10 +169,7 @@ def _parse_radials(raw: list, prefix: str, taken: set[str]) -> tuple[RadialSolid
 
 def parse_geometry(text: str, source: str = "<string>") -> Geometry:
     """Parse and validate geometry TOML text."""
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise GeometryError("<file>", f"not valid TOML: {exc}") from None
+    doc = parse_toml(text, GeometryError)
     sha = hashlib.sha256(text.encode()).hexdigest()
     meta = _get(doc, "meta", "")
     kin = _get(doc, "kinematics", "")

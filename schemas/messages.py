@@ -13,6 +13,8 @@ from typing import Annotated, Literal, TypeVar
 
 import msgspec
 
+from planner.names import METRICS, PLANNERS
+
 VERSION = 1
 MSGPACK = "application/msgpack"
 JSON = "application/json"
@@ -120,9 +122,10 @@ class PlanRequestMsg(Base, kw_only=True):
 
     q0: Joint3 | None = None  # None: the latest measured state
     qf: Joint3 | None = None  # None: Q_C
-    planner: Literal["auto", "direct", "heuristic", "rrtconnect", "geodesic"] = "auto"
-    metric: Literal["length", "time"] = "length"
+    planner: Literal[PLANNERS] = "auto"
+    metric: Literal[METRICS] = "length"
     timeout: Annotated[float, msgspec.Meta(gt=0, le=60)] = 1.0
+    seed: Annotated[int, msgspec.Meta(ge=0, le=2**31 - 1)] | None = None  # None: derived from q0, qf
 
 
 class Certificate(msgspec.Struct, forbid_unknown_fields=True):

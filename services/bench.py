@@ -11,64 +11,71 @@ import math
 import sys
 import threading
 import time
-import uuid
 from pathlib import Path
 
 import msgpack
 import numpy as np
 import zenoh
 
-from schemas.messages import MSGPACK, PlanRequestMsg, ResetRequest, ResetStatus, decode, encode, mime_of
-from services.common import Keys, load_config, zenoh_config
-
-TABLE1_DEG = [(-71.4, 16.1, -74.4), (-29.3, -32.1, -72.7), (-59.4, 10.8, -52.0), (-89.3, 36.1, -97.4)]
-Q_C_DEG = (-45.0, 11.9, -101.9)
-PAPER_TABLE3 = {  # settling t_s,5 (s) per joint, residual mean error (deg) per joint
-    1: {"settling_s": [4.5, 3.9, 4.9], "residual_deg": [0.68, 0.01, 0.19]},
-    2: {"settling_s": [5.0, 7.0, 5.3], "residual_deg": [-0.28, 0.10, -0.32]},
-    3: {"settling_s": [4.6, 4.4, 7.8], "residual_deg": [0.89, 0.27, 0.71]},
-    4: {"settling_s": [6.8, 5.2, 4.2], "residual_deg": [0.86, -0.12, -0.17]},
-    "avg": {"settling_s": [5.2, 5.1, 5.6], "residual_deg": [0.54, 0.07, 0.10]},
-}
+from planner.paper import Q_C_DEG, TABLE1_DEG, TABLE3
+from schemas.messages import PlanReply, PlanRequestMsg, ResetStatus, decode, mime_of
+from services import client
+from services.config import load_config, with_endpoint
+from services.keys import Keys
+from services.stack import SERVICES
 
 
 class Running:
-    """`qspm up` as a child process for the duration of a `with` block; yields a client session."""
+    """`qspm up` as a child process for the duration of a `with` block; yields a client session.
 
-    def __init__(self, port: int, start_deg=None, record: Path | None = None) -> None:
+    Ready when every service's liveliness token is up (services.client.wait_ready)."""
+
+    def __init__(self, port: int, start_deg=None, record: Path | None = None, cli_args: list[str] | None = None,
+                 up_args: list[str] | None = None) -> None:  # fmt: skip
         self.port = port
         self.start_deg = start_deg
         self.record = record
+        self.cli_args = cli_args or []  # before `up`, e.g. --geometry FILE
+        self.up_args = up_args or []  # after `up`, e.g. --device FILE
+        self.info: dict = {}
 
     def __enter__(self) -> zenoh.Session:
         import subprocess
-        import sys
 
-        argv = [sys.executable, "-m", "qspm", "--quiet", "up", "--port", str(self.port)]
+        argv = [sys.executable, "-m", "qspm", "--quiet", *self.cli_args, "up", "--port", str(self.port), *self.up_args]
         if self.start_deg is not None:
             argv += ["--start", *(str(x) for x in self.start_deg)]
         if self.record is not None:
             argv += ["--record", str(self.record)]
         self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.cfg = with_endpoint(load_config(), f"tcp/127.0.0.1:{self.port}")
+        self.keys = Keys(self.cfg.dev)
         t0 = time.monotonic()
-        line = ""
-        while "running" not in line:
-            line = self.proc.stdout.readline()
-            if (not line and self.proc.poll() is not None) or time.monotonic() - t0 > 120:
-                self.proc.kill()
-                raise RuntimeError(f"the stack did not come up: {line}")
-        from dataclasses import replace
-
-        cfg = replace(load_config(), connect=(f"tcp/127.0.0.1:{self.port}",))
-        self.session = zenoh.open(zenoh_config(cfg))
+        try:
+            self.session = client.open_session(self.cfg, wait_s=60.0)
+        except zenoh.ZError:
+            self.proc.kill()
+            raise RuntimeError(f"no router on port {self.port}: {self.proc.communicate(timeout=10)[0]}") from None
+        while client.alive(self.session, self.keys) != set(SERVICES):
+            if self.proc.poll() is not None or time.monotonic() - t0 > 120:
+                self.__exit__()
+                raise RuntimeError(f"the stack did not come up: {self.output()}")
+            time.sleep(0.2)
+        # `qspm up` announces itself in one JSON line (router, pids, log folder) once all are up.
+        self.info = json.loads(self.proc.stdout.readline())
         return self.session
+
+    def output(self) -> str:
+        """What `qspm up` printed (after it ended)."""
+        return self.proc.stdout.read() if self.proc.poll() is not None and self.proc.stdout else ""
 
     def __exit__(self, *exc) -> None:
         import signal
         import subprocess
 
         self.session.close()
-        self.proc.send_signal(signal.SIGINT)
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
         try:
             self.proc.wait(timeout=30)
         except subprocess.TimeoutExpired:
@@ -121,11 +128,12 @@ class Trace:
         raise TimeoutError(f"reset {rid}: no {phases}")
 
 
-def reset(session, keys, trace, target=None, strategy="paper") -> tuple[ResetStatus, float]:
-    rid = uuid.uuid4().hex[:12]
-    t0 = time.monotonic()
-    session.put(keys.reset, encode(ResetRequest(request_id=rid, target=target, strategy=strategy)), encoding=MSGPACK)
-    return trace.wait(rid), t0
+def reset(session, keys, target=None, strategy="paper", timeout: float = 200) -> tuple[ResetStatus, float]:
+    """One reset through the client; (final status, monotonic time of the request)."""
+    outcome = client.reset_and_wait(session, keys, target, strategy, timeout)
+    if outcome.final is None or outcome.final.phase not in client.TERMINAL:
+        raise TimeoutError(f"reset {outcome.request_id}: no outcome in {timeout} s")
+    return outcome.final, outcome.put_at
 
 
 def settling(t: np.ndarray, q: np.ndarray, q0: float, qf: float, band: float = 0.05) -> float:
@@ -144,7 +152,7 @@ def ex3(port: int = 17470, hold_s: float = 1.0, out: Path | None = None, strateg
             for strategy in strategies:
                 for k, point in enumerate(TABLE1_DEG, start=1):
                     print(f"ex3: trial {k}, {strategy}: moving to the start point", file=sys.stderr, flush=True)
-                    st, _ = reset(session, keys, tr, target=np.radians(point).tolist(), strategy="synchronized")
+                    st, _ = reset(session, keys, target=np.radians(point).tolist(), strategy="synchronized")
                     if st.phase != "done":
                         rows.append(
                             {"trial": k, "strategy": strategy, "ok": False, "error": st.error.code if st.error else st.phase}
@@ -152,7 +160,7 @@ def ex3(port: int = 17470, hold_s: float = 1.0, out: Path | None = None, strateg
                         continue
                     time.sleep(0.3)
                     print(f"ex3: trial {k}, {strategy}: reset", file=sys.stderr, flush=True)
-                    st, t0 = reset(session, keys, tr, strategy=strategy)
+                    st, t0 = reset(session, keys, strategy=strategy)
                     time.sleep(hold_s)
                     with tr.lock:
                         samples = [s for s in tr.samples if s[0] >= t0]
@@ -160,7 +168,7 @@ def ex3(port: int = 17470, hold_s: float = 1.0, out: Path | None = None, strateg
                     t = np.array([s[0] - t0 for s in samples])
                     q = np.degrees(np.array([s[1] for s in samples]))
                     th2 = np.degrees(np.array([s[2] for s in samples]))
-                    qc = np.array(Q_C_DEG)
+                    qc = Q_C_DEG
                     ts = [settling(t, q[:, j], point[j], qc[j]) for j in range(3)]
                     resid = [float(np.mean(q[t >= ts[j], j] - qc[j])) for j in range(3)]
                     rows.append(
@@ -176,7 +184,7 @@ def ex3(port: int = 17470, hold_s: float = 1.0, out: Path | None = None, strateg
                             "tube_deviation_deg": None
                             if st.tube_deviation is None
                             else round(math.degrees(st.tube_deviation), 4),
-                            "paper": PAPER_TABLE3[k],
+                            "paper": TABLE3[k],
                         }
                     )
                     traces.append({"trial": k, "strategy": strategy, "t": t, "q": q, "theta2c": th2,
@@ -192,7 +200,7 @@ def ex3(port: int = 17470, hold_s: float = 1.0, out: Path | None = None, strateg
                 "residual_deg_avg": np.round(np.mean([r["residual_deg"] for r in ok], axis=0), 4).tolist(),
                 "abs_residual_deg_avg": np.round(np.mean(np.abs([r["residual_deg"] for r in ok]), axis=0), 4).tolist(),
             }
-    report = {"ok": all(r.get("ok") for r in rows), "rows": rows, "summary": summary, "paper_avg": PAPER_TABLE3["avg"]}
+    report = {"ok": all(r.get("ok") for r in rows), "rows": rows, "summary": summary, "paper_avg": TABLE3["avg"]}
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "bench-ex3.json").write_text(json.dumps(report, indent=2))
@@ -247,12 +255,11 @@ def latency(port: int = 17471, n: int = 200) -> dict:
     with Running(port, start_deg=list(TABLE1_DEG[0])) as session:
         keys = Keys(load_config().dev)
         # Trial 1 has a direct reset path, so the round trip is mostly transport, not search.
-        req = encode(PlanRequestMsg(q0=np.radians(TABLE1_DEG[0]).tolist()))
+        req = PlanRequestMsg(q0=np.radians(TABLE1_DEG[0]).tolist())
         rtts = []
         for _ in range(n):
             t0 = time.perf_counter()
-            replies = [r for r in session.get(keys.plan, payload=req, encoding=MSGPACK, timeout=5) if r.ok]
-            if replies:
+            if isinstance(client.plan(session, keys, req, timeout=5), PlanReply):
                 rtts.append((time.perf_counter() - t0) * 1e3)
         first: dict[str, float] = {}
         lock = threading.Lock()
@@ -269,7 +276,7 @@ def latency(port: int = 17471, n: int = 200) -> dict:
         tr = Trace(session, keys)
         try:
             time.sleep(0.3)
-            st, t0 = reset(session, keys, tr)
+            st, t0 = reset(session, keys)
         finally:
             tr.close()
             for s in subs:

@@ -12,13 +12,14 @@ import time
 import numpy as np
 import zenoh
 
-from drivers.config import load_device
 from drivers.encoder import EncoderDriver
-from planner.geometry import load_geometry
 from planner.kinematics import Kinematics
 from planner.rotations import matrix_to_quat
 from schemas.messages import MSGPACK, ArmMeasuredCp, EncodersMeasuredJs, encode
-from services.common import Keys, StackConfig, read_ports, service_main
+from services.config import StackConfig, load_device_and_geometry
+from services.keys import Keys
+from services.log import EventLog
+from services.runtime import read_ports, service_main
 
 
 def measured_cp(kin: Kinematics, q: np.ndarray, theta2c: float, stamp: float) -> ArmMeasuredCp | None:
@@ -35,9 +36,9 @@ def measured_cp(kin: Kinematics, q: np.ndarray, theta2c: float, stamp: float) ->
     )
 
 
-def serve(cfg: StackConfig):
-    device = load_device(cfg.device_config or None)
-    kin = Kinematics(load_geometry(cfg.geometry or None))
+def serve(cfg: StackConfig, log: EventLog):
+    loaded = load_device_and_geometry(cfg)
+    device, kin = loaded.device, Kinematics(loaded.geometry)
     keys = Keys(cfg.dev)
 
     def loop(session: zenoh.Session, stop: threading.Event) -> None:
@@ -45,8 +46,12 @@ def serve(cfg: StackConfig):
         pub_js = session.declare_publisher(keys.encoders_js, encoding=MSGPACK)
         pub_cp = session.declare_publisher(keys.arm_cp, encoding=MSGPACK)
         drv = EncoderDriver(ports["encoder"], device.encoders)
+        connected = False
         try:
             while not stop.is_set():
+                if drv.connected != connected:
+                    connected = drv.connected
+                    log("encoder_connected" if connected else "encoder_lost", port=ports["encoder"], stats=drv.stats())
                 for s in drv.poll(0.02):
                     q = s.angles[:3]
                     pub_js.put(
@@ -69,9 +74,9 @@ def serve(cfg: StackConfig):
     return loop
 
 
-def main(argv: list[str] | None = None) -> None:
-    service_main("encoder", __doc__.splitlines()[0], lambda cfg, _args: serve(cfg), argv)
+def main(argv: list[str] | None = None) -> int:
+    return service_main("encoder", __doc__.splitlines()[0], lambda cfg, _args, log: serve(cfg, log), argv)
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -1,34 +1,23 @@
-"""Motor control service: owns the drives, executes certified paths, stops on stale data.
+"""Motor control service: owns the drives and runs services/motor_controller.py over Zenoh.
 
-Zenoh callbacks only validate messages and queue them; one control thread owns the Modbus
-bus, so commands never interleave. Safety rules:
-- a move_jp path is certified again against A3 here, and must start where the device is;
-- while enabled, no encoder sample for `watchdog_s` means quick stop and FAULT;
-- estop means quick stop and FAULT; only an explicit `enable` leaves FAULT;
-- every drive write is range-checked by the driver before it is sent.
-Execution strategies (SPEC 6): `paper` ramps each drive independently to each waypoint and
-switches when all joints are within the tolerance; `synchronized` scales each drive's ramp
-speed and acceleration per segment so all joints arrive together, following the straight
-certified segments. The tube deviation (distance of the measured state from the certified
-polyline) is reported.
+Zenoh callbacks only validate messages and queue them (encoder samples go to a latest-value
+slot, so 200 Hz of them never crowd a command out); one control thread owns the Modbus bus,
+feeds the controller, and executes the writes it returns in order. A failed write goes back
+to the controller as a `BusFailure`, which faults it (quick stop on every drive).
 """
 
 from __future__ import annotations
 
-import math
 import queue
 import threading
 import time
-from dataclasses import dataclass, field
 
 import numpy as np
 import zenoh
 
-from drivers.config import load_device
-from drivers.simplex import STATUS_TARGET_REACHED, MotorBus, MotorError
+from drivers.simplex import STATUS_TARGET_REACHED, JointFrame, MotorBus, MotorError, MotorFault
 from planner.aspect import load_or_build
 from planner.certify import Certifier
-from planner.geometry import load_geometry
 from planner.validity import ValidityChecker
 from schemas.messages import (
     MSGPACK,
@@ -45,191 +34,41 @@ from schemas.messages import (
     encode,
     mime_of,
 )
-from services.common import Keys, StackConfig, read_ports, service_main
+from services.config import StackConfig, load_device_and_geometry
+from services.keys import Keys
+from services.log import EventLog
+from services.motor_controller import BusFailure, MotorController, QuickStopReport, Refused, Write
+from services.runtime import read_ports, service_main
 
-START_TOLERANCE = math.radians(1.0)  # a path must start within this of the measured state
-
-
-def distance_to_polyline(q: np.ndarray, wp: np.ndarray) -> float:
-    a, b = wp[:-1], wp[1:]
-    d = b - a
-    t = np.clip(np.einsum("ij,ij->i", q - a, d) / np.maximum(np.einsum("ij,ij->i", d, d), 1e-18), 0, 1)
-    return float(np.min(np.linalg.norm(a + t[:, None] * d - q, axis=1)))
+COMMAND_WINDOW_S = 0.005  # per cycle, commands are taken for this long before the tick
 
 
-@dataclass
-class ActiveMove:
-    move_id: str
-    waypoints: np.ndarray
-    strategy: str
-    tolerance: float
-    index: int = 1  # the waypoint being approached
-    sent: bool = False
-    tube: float = 0.0
-    started: float = field(default_factory=time.monotonic)
-
-
-class MotorController:
-    """The control logic, bus-facing; `tick()` runs one control cycle. No Zenoh in here."""
-
-    def __init__(self, bus: MotorBus, certifier: Certifier, watchdog_s: float) -> None:
-        self.bus = bus
-        self.certifier = certifier
-        self.watchdog_s = watchdog_s
-        self.state = "DISABLED"
-        self.control = "off"
-        self.last_error: ErrorInfo | None = None
-        self.move: ActiveMove | None = None
-        self._latest: tuple[np.ndarray | None, float] = (None, 0.0)
-        self.limits = bus.limits
-        self.finished: list[str] = []  # moves completed (for the state message)
-
-    # ----- inputs ------------------------------------------------------------------------
-    def on_encoders(self, q: np.ndarray, stamp: float) -> None:
-        """Called from the Zenoh thread at the sensor rate: one atomic assignment, no queue,
-        so 200 Hz of samples can never crowd a command out."""
-        self._latest = (q, stamp)
-
-    @property
-    def q(self) -> np.ndarray | None:
-        return self._latest[0]
-
-    @property
-    def q_stamp(self) -> float:
-        return self._latest[1]
-
-    def fresh(self) -> bool:
-        return self.q is not None and time.monotonic() - self.q_stamp <= self.watchdog_s
-
-    def _error(self, code: str, message: str) -> None:
-        self.last_error = ErrorInfo(code, message)
-
-    def command(self, cmd: str) -> None:
+def execute(bus: MotorBus, writes: list[Write]) -> list:
+    """Carry the controller's writes out in order; the first failure stops the rest and is
+    returned as an event for the controller (with a quick-stop report, if drives were silent)."""
+    for w in writes:
         try:
-            if cmd == "enable":
-                if not self.fresh():
-                    return self._error("STALE_STATE", "no fresh encoder data: refusing to enable")
-                for j in range(3):
-                    self.bus.configure(j)
-                    self.bus.enable_position(j)
-                self.state, self.control, self.last_error = "ENABLED", "position", None
-            elif cmd == "disable":
-                self.move = None
-                for j in range(3):
-                    self.bus.disable(j)
-                self.state, self.control = "DISABLED", "off"
-            elif cmd in ("position_mode", "torque_mode"):
-                if self.state != "ENABLED":
-                    return self._error("INVALID_STATE", f"{cmd} needs the ENABLED state (now {self.state})")
-                wanted = "position" if cmd == "position_mode" else "torque"
-                if self.control == wanted:
-                    return None  # idempotent: a repeated mode command must not abort a running move
-                self.move = None
-                for j in range(3):
-                    self.bus.configure(j)
-                    (self.bus.enable_position if cmd == "position_mode" else self.bus.enable_torque)(j)
-                self.control = "position" if cmd == "position_mode" else "torque"
-            elif cmd == "stop":
-                self.move = None
-                self.bus.quick_stop_all()
-                if self.state == "ENABLED":
-                    self.state = "PAUSED"
+            if w.op == "quick_stop_all":
+                failures = bus.quick_stop_all()
+                if failures:
+                    return [QuickStopReport(len(failures))]
+            elif w.op == "ramp":
+                speed, accel = w.args
+                s = bus.slave(w.joint)
+                bus.write(s, "ramp_speed_max", speed)
+                bus.write(s, "ramp_accel_max", accel)
+                bus.write(s, "ramp_decel_max", accel)
+            else:
+                getattr(bus, w.op)(w.joint, *w.args)
         except MotorError as exc:
-            self._fault(exc.code, str(exc))
-
-    def estop(self, reason: str) -> None:
-        self.move = None
-        failures = self.bus.quick_stop_all()
-        self.state = "FAULT"
-        self._error("ESTOP", reason or "emergency stop" + (f"; {len(failures)} drives did not answer" if failures else ""))
-
-    def _fault(self, code: str, message: str) -> None:
-        self.move = None
-        self.bus.quick_stop_all()
-        self.state = "FAULT"
-        self._error(code, message)
-
-    def start_move(self, msg: MoveJp) -> None:
-        if self.state != "ENABLED" or self.control != "position":
-            return self._error("INVALID_STATE", f"move_jp needs ENABLED position control (now {self.state}/{self.control})")
-        if self.move is not None:
-            return self._error("BUSY", f"move {self.move.move_id} is running")
-        if not self.fresh():
-            return self._error("STALE_STATE", "no fresh encoder data")
-        wp = np.asarray(msg.waypoints, dtype=float)
-        if np.linalg.norm(wp[0] - self.q) > START_TOLERANCE:
-            return self._error("START_MISMATCH", "the path does not start at the measured state")
-        cert = self.certifier.certify(wp)  # never move along a path not certified here
-        if not cert.ok:
-            return self._error("PATH_NOT_CERTIFIED", f"path refused: {cert.failure}")
-        self.move = ActiveMove(msg.move_id, wp, msg.strategy, msg.tolerance)
-        self.last_error = None
-
-    def servo(self, effort: list[float]) -> None:
-        if self.state != "ENABLED" or self.control != "torque":
-            return self._error("INVALID_STATE", "servo_jf needs ENABLED torque control")
-        if not self.fresh():
-            return self._error("STALE_STATE", "no fresh encoder data")
-        try:
-            for j in range(3):
-                self.bus.set_torque(j, float(effort[j]))
-        except MotorError as exc:
-            self._error(exc.code, str(exc))
-
-    # ----- the control cycle -------------------------------------------------------------
-    def tick(self) -> None:
-        if self.state == "ENABLED" and not self.fresh():
-            return self._fault("STALE_STATE", "encoder data stale: motors stopped")
-        mv = self.move
-        if mv is None or self.q is None:
-            return
-        try:
-            mv.tube = max(mv.tube, distance_to_polyline(self.q, mv.waypoints))
-            goal = mv.waypoints[mv.index]
-            if not mv.sent:
-                self._send_segment(mv, goal)
-                mv.sent = True
-            if np.max(np.abs(self.q - goal)) <= mv.tolerance:
-                if mv.index + 1 < len(mv.waypoints):
-                    mv.index += 1
-                    mv.sent = False
-                elif all(self.bus.read(self.bus.slave(j), "status") & STATUS_TARGET_REACHED for j in range(3)):
-                    self.finished.append(mv.move_id)
-                    self.finished = self.finished[-16:]
-                    self.move = None
-        except MotorError as exc:
-            self._fault(exc.code, str(exc))
-
-    def _send_segment(self, mv: ActiveMove, goal: np.ndarray) -> None:
-        lo, hi = self.certifier.checker.geometry.joint_lower, self.certifier.checker.geometry.joint_upper
-        lim = self.limits
-        delta = np.abs(goal - self.q)
-        scale = delta / max(float(delta.max()), 1e-12) if mv.strategy == "synchronized" else np.ones(3)
-        for j in range(3):
-            s = self.bus.slave(j)
-            # Same-shape trapezoids scaled by each joint's share: all arrive together.
-            self.bus.write(s, "ramp_speed_max", max(1, int(lim.ramp_speed_raw * scale[j])))
-            self.bus.write(s, "ramp_accel_max", max(1, int(lim.ramp_accel_raw * scale[j])))
-            self.bus.write(s, "ramp_decel_max", max(1, int(lim.ramp_accel_raw * scale[j])))
-            self.bus.move_to(j, float(goal[j]), float(lo[j]), float(hi[j]))
-
-    def snapshot(self) -> OperatingState:
-        mv = self.move
-        return OperatingState(
-            stamp=time.monotonic(),
-            state=self.state,
-            is_busy=mv is not None,
-            control=self.control,
-            last_error=self.last_error,
-            move_id=mv.move_id if mv else (self.finished[-1] if self.finished else None),
-            move_progress=(mv.index - 1) / max(1, len(mv.waypoints) - 1) if mv else (1.0 if self.finished else 0.0),
-            tube_deviation=mv.tube if mv else None,
-        )
+            refused_torque = w.op == "set_torque" and not isinstance(exc, MotorFault)
+            return [BusFailure(exc.code, str(exc), fatal=not refused_torque)]
+    return []
 
 
-def serve(cfg: StackConfig):
-    device = load_device(cfg.device_config or None)
-    geometry = load_geometry(cfg.geometry or None)
+def serve(cfg: StackConfig, log: EventLog):
+    loaded = load_device_and_geometry(cfg)
+    device, geometry = loaded.device, loaded.geometry
     checker = ValidityChecker(geometry)
     aspect, _ = load_or_build(checker)
     certifier = Certifier(checker, aspect)
@@ -238,87 +77,103 @@ def serve(cfg: StackConfig):
     home = geometry.q_home
     certifier.certify(np.vstack([home + np.radians([2.0, -2.0, 2.0]), home]))
     keys = Keys(cfg.dev)
+    frame = JointFrame.of(geometry.q_home, geometry.joint_lower, geometry.joint_upper)
 
     def loop(session: zenoh.Session, stop: threading.Event) -> None:
         ports = read_ports(cfg.ports_file)
         inbox: queue.Queue = queue.Queue(maxsize=256)
-        bus = MotorBus(ports["modbus"], device.motors, tuple(float(x) for x in geometry.q_home))
+        bus = MotorBus(ports["modbus"], device.motors, frame)
         bus.connect()
-        ctl = MotorController(bus, certifier, cfg.watchdog_s)
+        ctl = MotorController(bus.limits, certifier.certify, cfg.watchdog_s, time.monotonic)
         pub_state = session.declare_publisher(keys.operating_state, encoding=MSGPACK)
         pub_js = session.declare_publisher(keys.motors_js, encoding=MSGPACK)
+
+        def on_encoders(sample: zenoh.Sample) -> None:
+            try:
+                msg = decode(sample.payload.to_bytes(), EncodersMeasuredJs, mime_of(sample.encoding))
+            except SchemaError:
+                return
+            ctl.on_encoders(np.asarray(msg.q), time.monotonic())
 
         def handler(kind):
             def on_sample(sample: zenoh.Sample) -> None:
                 try:
                     msg = decode(sample.payload.to_bytes(), kind, mime_of(sample.encoding))
                 except SchemaError as exc:
-                    if kind is Estop:  # an e-stop stops, whatever its payload
+                    log("refused", key=str(sample.key_expr), code=exc.code, message=exc.message)
+                    # An e-stop stops, whatever its payload; anything else is only remembered.
+                    if kind is Estop:
                         msg = Estop(reason=f"malformed e-stop honoured ({exc.message})")
                     else:
-                        if kind is not EncodersMeasuredJs:
-                            inbox.put_nowait(("error", exc))
-                        return
-                if kind is EncodersMeasuredJs:
-                    ctl.on_encoders(np.asarray(msg.q), time.monotonic())
-                    return
+                        msg = Refused(exc.code, exc.message)
                 try:
-                    inbox.put((kind.__name__, msg), timeout=0.5)  # commands are never dropped silently
-                except queue.Full:
+                    inbox.put(msg, timeout=0.5)  # commands are never dropped silently
+                except queue.Full:  # said in the state message and the log (an atomic assignment)
                     ctl.last_error = ErrorInfo("BUSY", f"command queue full: {kind.__name__} dropped")
+                    log("dropped", key=str(sample.key_expr))
 
             return on_sample
 
         subs = [
-            session.declare_subscriber(keys.encoders_js, handler(EncodersMeasuredJs)),
+            session.declare_subscriber(keys.encoders_js, on_encoders),
             session.declare_subscriber(keys.state_command, handler(StateCommand)),
             session.declare_subscriber(keys.move_jp, handler(MoveJp)),
             session.declare_subscriber(keys.servo_jf, handler(ServoJf)),
             session.declare_subscriber(keys.estop, handler(Estop)),
         ]
+
+        def apply(writes: list[Write]) -> None:
+            """Execute, feeding failures back; bounded: a fault's quick stop ends the chain."""
+            for _ in range(3):
+                events = execute(bus, writes)
+                if not events:
+                    return
+                before = (ctl.state, ctl.last_error)
+                writes = [w for ev in events for w in ctl.handle(ev)]
+                if ctl.state != before[0]:
+                    log("fault", code=ctl.last_error.code, message=ctl.last_error.message)
+
+        def step(msg) -> None:
+            before = (ctl.state, ctl.control)
+            apply(ctl.handle(msg))
+            if (ctl.state, ctl.control) != before:
+                log("state", state=ctl.state.value, control=ctl.control, cause=type(msg).__name__,
+                    error=None if ctl.last_error is None else ctl.last_error.code)  # fmt: skip
+            elif isinstance(msg, MoveJp):
+                ok = ctl.move is not None and ctl.move.move_id == msg.move_id
+                log("move_accepted" if ok else "move_refused", move_id=msg.move_id,
+                    error=None if ok or ctl.last_error is None else ctl.last_error.code)  # fmt: skip
+
         period = 1.0 / cfg.state_hz
         next_pub = 0.0
         try:
-            for j in range(3):
-                bus.configure(j)
-                bus.disable(j)
+            apply([w for j in range(3) for w in (Write("configure", j), Write("disable", j))])
             while not stop.is_set():
-                deadline = time.monotonic() + 0.005
+                deadline = time.monotonic() + COMMAND_WINDOW_S
                 while True:
                     try:
-                        kind, msg = inbox.get(timeout=max(0.0, deadline - time.monotonic()))
+                        msg = inbox.get(timeout=max(0.0, deadline - time.monotonic()))
                     except queue.Empty:
                         break
-                    if kind == "StateCommand":
-                        ctl.command(msg.command)
-                    elif kind == "MoveJp":
-                        ctl.start_move(msg)
-                    elif kind == "ServoJf":
-                        ctl.servo(msg.effort)
-                    elif kind == "Estop":
-                        ctl.estop(msg.reason)
-                    elif kind == "error":
-                        ctl.last_error = ErrorInfo(msg.code, msg.message)
-                ctl.tick()
+                    step(msg)
+                reached = None
+                if ctl.wants_drive_status():
+                    try:
+                        reached = all(bus.read(bus.slave(j), "status") & STATUS_TARGET_REACHED for j in range(3))
+                    except MotorError as exc:
+                        apply(ctl.handle(BusFailure(exc.code, str(exc))))
+                was = ctl.state
+                apply(ctl.tick(reached))
+                if ctl.state != was:
+                    log("state", state=ctl.state.value, control=ctl.control, cause="tick", error=ctl.last_error.code)
                 now = time.monotonic()
                 if now >= next_pub:
                     next_pub = now + period
                     pub_state.put(encode(ctl.snapshot()))
                     try:
-                        st = [bus.state(j) for j in range(3)]
-                        g = device.motors.gear_ratio
-                        pub_js.put(
-                            encode(
-                                MotorsMeasuredJs(
-                                    stamp=now,
-                                    position=[(s["position"] - geometry.q_home[j]) * g for j, s in enumerate(st)],
-                                    velocity=[s["velocity"] * g for s in st],
-                                    effort=[s["torque_mNm"] / 1000.0 for s in st],
-                                )
-                            )
-                        )
+                        pub_js.put(encode(_measured_js(bus, device.motors.gear_ratio, geometry.q_home, now)))
                     except MotorError as exc:
-                        ctl._fault(exc.code, str(exc))
+                        apply(ctl.handle(BusFailure(exc.code, str(exc))))
         finally:
             for s in subs:
                 s.undeclare()
@@ -334,9 +189,19 @@ def serve(cfg: StackConfig):
     return loop
 
 
-def main(argv: list[str] | None = None) -> None:
-    service_main("motor", __doc__.splitlines()[0], lambda cfg, _args: serve(cfg), argv)
+def _measured_js(bus: MotorBus, gear_ratio: float, home: np.ndarray, now: float) -> MotorsMeasuredJs:
+    st = [bus.state(j) for j in range(3)]
+    return MotorsMeasuredJs(
+        stamp=now,
+        position=[(s["position"] - home[j]) * gear_ratio for j, s in enumerate(st)],
+        velocity=[s["velocity"] * gear_ratio for s in st],
+        effort=[s["torque_mNm"] / 1000.0 for s in st],
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    return service_main("motor", __doc__.splitlines()[0], lambda cfg, _args, log: serve(cfg, log), argv)
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

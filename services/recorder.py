@@ -18,7 +18,10 @@ import msgspec
 import zenoh
 
 from schemas.messages import JSON, mime_of
-from services.common import Keys, StackConfig, service_main
+from services.config import StackConfig
+from services.keys import Keys
+from services.log import EventLog
+from services.runtime import service_main
 
 SCHEMA = json.dumps({"type": "object"}).encode()
 
@@ -32,7 +35,7 @@ def to_json_bytes(payload: bytes, mime: str) -> bytes:
         return msgspec.json.encode({"raw_hex": payload.hex(), "encoding": mime})
 
 
-def serve(cfg: StackConfig, out: Path):
+def serve(cfg: StackConfig, out: Path, log: EventLog):
     keys = Keys(cfg.dev)
 
     def loop(session: zenoh.Session, stop: threading.Event) -> None:
@@ -67,6 +70,7 @@ def serve(cfg: StackConfig, out: Path):
             finally:
                 sub.undeclare()
                 writer.finish()
+                log("recorded", file=str(out), channels=len(channels), dropped=dropped)
 
     return loop
 
@@ -152,15 +156,15 @@ def plot(mcap_file: Path, out_png: Path, dev: str = "qspm1") -> Path:
     return out_png
 
 
-def main(argv: list[str] | None = None) -> None:
-    service_main(
+def main(argv: list[str] | None = None) -> int:
+    return service_main(
         "recorder",
         __doc__.splitlines()[0],
-        lambda cfg, args: serve(cfg, Path(args.out)),
+        lambda cfg, args, log: serve(cfg, Path(args.out), log),
         argv,
         extra_args=lambda ap: ap.add_argument("--out", default="qspm-session.mcap", help="MCAP file to write"),
     )
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -1,9 +1,16 @@
 """`qspm up`: a Zenoh router (zenoh-python, router mode) on 127.0.0.1, the simulated device and
 every service as its own process, until Ctrl-C (or SIGTERM), then all of it stopped.
+
+Every child gets the same configuration through the environment (services/config.py), so
+the simulator and the services read the same device and geometry files. Readiness is the
+services' liveliness tokens. One host is one failure domain: when any process dies, the
+stack reports which one and its last log line, and stops (the motor service disables the
+drives as it goes); the container deployment restarts services instead.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -11,34 +18,44 @@ import sys
 import tempfile
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import replace
 from pathlib import Path
 
 import zenoh
 
-from services.common import Keys, load_config, zenoh_config
+from services.client import alive
+from services.config import StackConfig, env_for_children, load_config
+from services.keys import Keys
+from services.runtime import zenoh_config
 
-SERVICES = ("encoder", "motor", "planner", "recorder")
+SERVICES = ("encoder", "motor", "planner", "orchestrator", "recorder")
 MODULES = {
     "encoder": "services.encoder_service",
     "motor": "services.motor_service",
     "planner": "services.planner_service",
+    "orchestrator": "services.orchestrator_service",
     "recorder": "services.recorder",
 }
-
-
-@dataclass
-class Stack:
-    endpoint: str
-    dev: str
-    ports_file: Path
-    record_file: Path | None
-    procs: dict[str, subprocess.Popen] = field(default_factory=dict)
 
 
 def _spawn(name: str, argv: list[str], env: dict, log_dir: Path) -> subprocess.Popen:
     log = open(log_dir / f"{name}.log", "wb")  # noqa: SIM115 - closed with the process
     return subprocess.Popen(argv, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+
+
+def last_log_line(log_dir: Path, name: str) -> str:
+    """The last line a process wrote (its last JSON event, or a traceback's last line)."""
+    try:
+        lines = (log_dir / f"{name}.log").read_text(errors="replace").strip().splitlines()
+    except OSError:
+        return ""
+    return lines[-1] if lines else ""
+
+
+def _why(log_dir: Path, name: str, proc: subprocess.Popen) -> str:
+    code = proc.returncode
+    how = f"killed by signal {-code}" if code is not None and code < 0 else f"exit code {code}"
+    return f"{name} ({how}): {last_log_line(log_dir, name) or 'no output'}"
 
 
 def up(
@@ -51,68 +68,60 @@ def up(
     ready: threading.Event | None = None,
     timeout_s: float = 90.0,
     device: str | None = None,
+    geometry: str | None = None,
 ) -> int:
     """Run the whole stack until `stop` (or a signal). Returns an exit code."""
-    cfg = load_config(config)
     stop = stop or threading.Event()
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
     run_dir = Path(tempfile.mkdtemp(prefix="qspm-up-"))
     endpoint = f"tcp/127.0.0.1:{port}"
-    ports_file = run_dir / "ports.json"
-    env = dict(os.environ, QSPM_CONNECT=endpoint, QSPM_PORTS=str(ports_file), QSPM_DEV=cfg.dev)
-    if config:
-        env["QSPM_CONFIG"] = str(config)
-    if device:
-        env["QSPM_DEVICE"] = device
-    stack = Stack(endpoint, cfg.dev, ports_file, record)
-    router = zenoh.open(zenoh_config(cfg, mode="router", listen=[endpoint]))
+    flags = {"zenoh.connect": [endpoint], "device.ports_file": str(run_dir / "ports.json"),
+             "device.device_config": device, "device.geometry": geometry}  # fmt: skip
+    cfg: StackConfig = load_config(config, flags=flags)
+    env = dict(os.environ, **env_for_children(cfg))
+    procs: dict[str, subprocess.Popen] = {}
+    router = zenoh.open(zenoh_config(replace(cfg, zenoh=replace(cfg.zenoh, mode="router")), listen=[endpoint]))
     try:
-        sim = [sys.executable, "-m", "qspm", "--quiet", "sim", "--ports", str(ports_file)]
+        sim = [sys.executable, "-m", "qspm", "--quiet", "sim", "--ports", cfg.ports_file]
         if start_deg is not None:
             sim += ["--start", *(str(x) for x in start_deg)]
-        if device:
-            sim += ["--device", device]
-        stack.procs["sim"] = _spawn("sim", sim, env, run_dir)
+        procs["sim"] = _spawn("sim", sim, env, run_dir)
         for name in SERVICES:
             argv = [sys.executable, "-m", MODULES[name]]
             if name == "recorder":
                 argv += ["--out", str(record or run_dir / "session.mcap")]
-            stack.procs[name] = _spawn(name, argv, env, run_dir)
+            procs[name] = _spawn(name, argv, env, run_dir)
         keys = Keys(cfg.dev)
         t0 = time.monotonic()
-        alive: set[str] = set()
-        while alive != set(SERVICES):
-            for r in router.liveliness().get(keys.alive("*"), timeout=1.0):
-                if r.ok is not None:
-                    alive.add(str(r.ok.key_expr).rsplit("/", 1)[-1])
-            dead = [n for n, p in stack.procs.items() if p.poll() is not None]
+        while (up_now := alive(router, keys)) != set(SERVICES):
+            dead = [n for n, p in procs.items() if p.poll() is not None]
             if dead:
-                announce(f"qspm up: {', '.join(dead)} exited; logs in {run_dir}")
+                announce("qspm up: " + "; ".join(_why(run_dir, n, procs[n]) for n in dead) + f" (logs in {run_dir})")
                 return 1
             if time.monotonic() - t0 > timeout_s or stop.is_set():
-                announce(f"qspm up: services not all up after {timeout_s} s ({sorted(alive)}); logs in {run_dir}")
+                announce(f"qspm up: services not all up after {timeout_s} s ({sorted(up_now)}); logs in {run_dir}")
                 return 1
             time.sleep(0.1)
-        announce(
-            f"qspm up: router {endpoint}, device {cfg.dev}; sim + {', '.join(SERVICES)} running "
-            f"(pids {', '.join(f'{n}={p.pid}' for n, p in stack.procs.items())}); logs in {run_dir}; Ctrl-C stops"
-        )
+        announce(json.dumps({"event": "running", "router": endpoint, "device": cfg.dev, "logs": str(run_dir),
+                             "pids": {n: p.pid for n, p in procs.items()}}))  # fmt: skip
+        announce(f"qspm up: router {endpoint}, device {cfg.dev}; sim + {', '.join(SERVICES)} running; "
+                 f"logs in {run_dir}; Ctrl-C stops")  # fmt: skip
         if ready is not None:
             ready.set()
         while not stop.is_set():
-            dead = [n for n, p in stack.procs.items() if p.poll() is not None]
+            dead = [n for n, p in procs.items() if p.poll() is not None]
             if dead:
-                announce(f"qspm up: {', '.join(dead)} exited; stopping (logs in {run_dir})")
+                announce("qspm up: " + "; ".join(_why(run_dir, n, procs[n]) for n in dead) + f"; stopping (logs in {run_dir})")
                 return 1
             stop.wait(0.2)
         return 0
     finally:
-        for p in stack.procs.values():  # services first, then the device, then the router
+        for p in procs.values():  # services first, then the device, then the router
             if p.poll() is None:
                 p.send_signal(signal.SIGTERM)
-        for p in stack.procs.values():
+        for p in procs.values():
             try:
                 p.wait(timeout=8)
             except subprocess.TimeoutExpired:

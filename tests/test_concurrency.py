@@ -81,7 +81,7 @@ def test_four_threads_get_the_single_thread_certificates(planner):
 
 def test_the_seed_belongs_to_the_request(planner):
     """Same request and seed: same path, however many other plans ran in between; another
-    seed: (almost surely) another RRT-Connect path."""
+    seed: another RRT-Connect path (seeds 11 and 12 give different ones, deterministically)."""
     q0 = np.radians([-59.4, 10.8, -52.0])  # Table 1 trial 3: only sampling planners reach it
 
     def rrt(seed):
@@ -93,7 +93,7 @@ def test_the_seed_belongs_to_the_request(planner):
     for s in (12, 13):
         rrt(s)
     assert np.array_equal(first, rrt(11))
-    assert not np.array_equal(first, rrt(12)) or not np.array_equal(first, rrt(13))
+    assert not np.array_equal(first, rrt(12))
     # No seed: derived from the request, so it is reproducible too.
     a = planner.plan(PlanRequest(q0, planner="rrtconnect", timeout=10.0))
     planner.plan(PlanRequest(q0, planner="rrtconnect", timeout=10.0, seed=99))

@@ -17,7 +17,16 @@ import pytest
 from drivers.config import load_device
 from drivers.encoder import EncoderDriver
 from drivers.encoder_protocol import format_frame
-from drivers.simplex import MODE_POSITION_RAMP, MotorBus, MotorError, MotorFault, trapezoid_time
+from drivers.simplex import (
+    MODE_OFF,
+    MODE_POSITION_RAMP,
+    MODE_TORQUE,
+    JointFrame,
+    MotorBus,
+    MotorError,
+    MotorFault,
+    trapezoid_time,
+)
 from tests.conftest import REPO, TABLE1_DEG, run_cli
 
 DEVICE = load_device()
@@ -135,7 +144,7 @@ def _bus(ports):
     from planner.geometry import load_geometry
 
     g = load_geometry()
-    return MotorBus(ports["modbus"], DEVICE.motors, tuple(float(x) for x in g.q_home)), g
+    return MotorBus(ports["modbus"], DEVICE.motors, JointFrame.of(g.q_home, g.joint_lower, g.joint_upper)), g
 
 
 def test_modbus_read_write_and_ramp_move_timing(sim):
@@ -154,7 +163,7 @@ def test_modbus_read_write_and_ramp_move_timing(sim):
         v, a = bus.limits.joint_speed(DEVICE.motors.gear_ratio), bus.limits.joint_accel(DEVICE.motors.gear_ratio)
         predicted = trapezoid_time(target - start, v, a)
         t0 = time.monotonic()
-        bus.move_to(joint, target, float(g.joint_lower[joint]), float(g.joint_upper[joint]))
+        bus.move_to(joint, target)
         while not bus.read(bus.slave(joint), "status") & 1 and time.monotonic() - t0 < 10:
             pass
         elapsed = time.monotonic() - t0
@@ -163,7 +172,7 @@ def test_modbus_read_write_and_ramp_move_timing(sim):
         # The twin runs the drive's trapezoid: the move takes the predicted time (loose
         # bounds: the machine is shared; the benchmark-like number is `drivers probe`).
         assert 0.8 * predicted < elapsed < 1.5 * predicted + 0.3
-        bus.move_to(joint, start, float(g.joint_lower[joint]), float(g.joint_upper[joint]))
+        bus.move_to(joint, start)
 
 
 def test_out_of_range_commands_are_refused_before_sending(sim):
@@ -173,7 +182,7 @@ def test_out_of_range_commands_are_refused_before_sending(sim):
         s = bus.slave(0)
         before = bus.read(s, "target")
         with pytest.raises(MotorError) as err:
-            bus.move_to(0, float(g.joint_upper[0]) + 0.1, float(g.joint_lower[0]), float(g.joint_upper[0]))
+            bus.move_to(0, float(g.joint_upper[0]) + 0.1)
         assert err.value.code == "OUT_OF_RANGE"
         for name, value in (("mode", 7), ("ramp_speed_max", bus.limits.ramp_speed_raw + 1), ("torque_max", 500)):
             with pytest.raises(MotorError):
@@ -181,8 +190,25 @@ def test_out_of_range_commands_are_refused_before_sending(sim):
         with pytest.raises(MotorError):
             bus.set_torque(0, 5.0)  # far beyond 100 mNm at the motor
         with pytest.raises(MotorError):
-            bus.move_to(0, float("nan"), -10, 10)
+            bus.move_to(0, float("nan"))
         assert bus.read(s, "target") == before  # nothing reached the drive
+        # The raw register path is checked in the same place: a position target beyond the
+        # joint range, a torque target beyond the torque limit, a slave not on this bus.
+        bus.set_mode(0, MODE_POSITION_RAMP)
+        far = bus.joint_to_counts(0, float(g.joint_upper[0]) + 0.01)
+        with pytest.raises(MotorError) as err:
+            bus.write(s, "target", far)
+        assert err.value.code == "OUT_OF_RANGE" and "range" in str(err.value)
+        with pytest.raises(MotorError) as err:
+            bus.set_torque(0, 0.1)  # not in torque mode
+        assert err.value.code == "INVALID_STATE"
+        bus.enable_torque(0)  # off, zero torque target, torque mode
+        with pytest.raises(MotorError):
+            bus.write(s, "target", 32767)  # full torque: beyond the 100 mNm limit
+        with pytest.raises(MotorError):
+            bus.write(99, "mode", 0)
+        assert bus.read(s, "target") == 0
+        bus.disable(0)
 
 
 def test_silent_drive_is_a_fault(sim):
@@ -190,7 +216,7 @@ def test_silent_drive_is_a_fault(sim):
     from dataclasses import replace
 
     cfg = replace(DEVICE.motors, slave_ids=(1, 2, 99), timeout_s=0.05, retries=1)
-    bus = MotorBus(ports["modbus"], cfg, (0.0, 0.0, 0.0))
+    bus = MotorBus(ports["modbus"], cfg, JointFrame.of((0, 0, 0), (-1, -1, -1), (1, 1, 1)))
     with bus, pytest.raises(MotorFault) as err:
         bus.read(bus.slave(2), "status")
     assert err.value.code == "NO_ANSWER" and err.value.slave == 99
@@ -221,7 +247,7 @@ def test_probe_with_bad_ports_file_is_a_structured_error(tmp_path):
 def test_twin_torque_mode_and_quick_stop():
     """Physics of the twin without ports: torque accelerates the joint, quick stop brakes it."""
     from drivers.sim.twin import MechanismTwin
-    from drivers.simplex import MODE_QUICK_STOP, MODE_TORQUE, REGISTERS, to_words
+    from drivers.simplex import MODE_QUICK_STOP, REGISTERS, to_words
     from planner.geometry import load_geometry
 
     g = load_geometry()
@@ -243,7 +269,7 @@ def test_twin_torque_mode_and_quick_stop():
 
 
 def test_bus_enable_disable_quick_stop(sim):
-    from drivers.simplex import MODE_OFF, MODE_QUICK_STOP, MODE_TORQUE
+    from drivers.simplex import MODE_QUICK_STOP
 
     ports, _ = sim
     bus, _ = _bus(ports)

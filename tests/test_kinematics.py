@@ -39,7 +39,8 @@ def test_fk_of_ik_is_identity_for_1000_poses_in_every_mode(kin, geometry):
         assert ok.mean() > 0.5, f"IK of mode {m + 1} missing too often"
         q, rr, pp = q[ok], r[ok], poses[ok]
         # The branch really is mode m+1, and the loop closes.
-        assert np.all(kin.modes(q, rr) == m + 1) or np.mean(kin.modes(q, rr) == m + 1) > 0.999
+        # (a sample right at a serial singularity has an ambiguous sign: allow 1 in 1000)
+        assert np.mean(kin.modes(q, rr) == m + 1) > 0.999
         assert np.abs(kin.constraint(q, rr)).max() < 1e-9
         # FK from the full reading (Q, theta_2C) in the mode is unique and returns the pose.
         t2c = kin.theta2c(q, rr)

@@ -58,16 +58,16 @@ def test_heuristic_geometry_matches_constraints():
         assert np.isclose(length, candidate_lengths(L, delta[k : k + 1], trans[k : k + 1])[0])
 
 
-@pytest.mark.parametrize("name", ["direct", "heuristic", "rrtconnect"])
-def test_each_planner_returns_certified_or_says_why(planner, name):
-    res = planner.plan(PlanRequest(np.radians(TABLE1_DEG[2]), planner=name, timeout=3.0, seed=3))
-    if res.ok:
-        assert res.certificate.ok
-        assert res.morphology in (
-            ("direct",) if name == "direct" else ("cis", "trans") if name == "heuristic" else ("rrtconnect",)
-        )
-    else:
-        assert res.error.code in ("NO_PATH", "TIMEOUT")
+@pytest.mark.parametrize(("name", "code"), [("direct", "NO_PATH"), ("heuristic", "NO_PATH")])
+def test_planners_that_cannot_reach_trial_3_say_why(planner, name, code):
+    """Trial 3's straight segment and every k = 2 path of the paper's family leave A3."""
+    res = planner.plan(PlanRequest(np.radians(TABLE1_DEG[2]), planner=name, timeout=3.0))
+    assert not res.ok and res.error.code == code
+
+
+def test_rrtconnect_alone_returns_a_certified_path(planner):
+    res = planner.plan(PlanRequest(np.radians(TABLE1_DEG[2]), planner="rrtconnect", timeout=3.0, seed=3))
+    assert res.ok and res.certificate.ok and res.morphology == "rrtconnect"
 
 
 def test_rrtconnect_finds_path_where_straight_line_fails(planner, aspect):

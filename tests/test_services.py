@@ -8,7 +8,6 @@ import math
 import os
 import signal
 import subprocess
-import sys
 import threading
 import time
 
@@ -17,6 +16,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from planner.names import MORPHOLOGIES
 from schemas.messages import (
     JSON,
     MSGPACK,
@@ -26,12 +26,16 @@ from schemas.messages import (
     PlanReply,
     ResetRequest,
     ResetStatus,
+    StateCommand,
     decode,
     encode,
     mime_of,
 )
-from services.common import Keys, load_config, zenoh_config
-from tests.conftest import KNOWN_COLLIDING_DEG, Q_C_DEG, REPO, TABLE1_DEG
+from services.bench import Running
+from services.config import load_config, with_endpoint
+from services.keys import Keys
+from services.runtime import zenoh_config
+from tests.conftest import KNOWN_COLLIDING_DEG, Q_C_DEG, TABLE1_DEG
 
 PORT = 17461
 ENDPOINT = f"tcp/127.0.0.1:{PORT}"
@@ -41,36 +45,14 @@ pytestmark = pytest.mark.timeout(400)
 
 @pytest.fixture(scope="module")
 def stack():
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "qspm", "--quiet", "up", "--start", *map(str, TABLE1_DEG[0]), "--port", str(PORT)],
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-    line = ""
-    try:
-        t0 = time.monotonic()
-        while "running" not in line:
-            line = proc.stdout.readline()
-            assert line or proc.poll() is None, "qspm up exited"
-            assert time.monotonic() - t0 < 120, "stack did not come up"
-        yield proc
-    finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=10)
+    """The whole stack on the simulated device, ready by its liveliness tokens."""
+    with Running(PORT, start_deg=list(TABLE1_DEG[0])) as _session:
+        yield
 
 
 @pytest.fixture()
 def session(stack):
-    from dataclasses import replace
-
-    cfg = replace(load_config(), connect=(ENDPOINT,))
-    s = zenoh.open(zenoh_config(cfg))
+    s = zenoh.open(zenoh_config(with_endpoint(load_config(), ENDPOINT)))
     try:
         yield s
     finally:
@@ -176,7 +158,9 @@ def test_plan_query_msgpack_and_json_clients(session):
     assert mime_of(r.ok.encoding) == JSON
     rep = json.loads(r.ok.payload.to_bytes())
     assert rep["ok"] is True and rep["certificate"]["min_clearance_mm"] >= 2.0
-    assert decode(r.ok.payload.to_bytes(), PlanReply, JSON).morphology in ("direct", "cis", "trans", "rrtconnect", "geodesic")
+    # Trial 3 needs a sampling planner; auto gives RRT-Connect a time budget, so on a loaded
+    # machine the grid geodesic behind it may answer instead: any named morphology is right.
+    assert decode(r.ok.payload.to_bytes(), PlanReply, JSON).morphology in MORPHOLOGIES
     # Outside A3: a structured error in the request's encoding.
     bad = json.dumps({"q0": np.radians(KNOWN_COLLIDING_DEG).tolist()}).encode()
     [r] = [r for r in session.get(KEYS.plan, payload=bad, encoding=zenoh.Encoding.APPLICATION_JSON, timeout=10) if r.ok]
@@ -202,15 +186,19 @@ def test_malformed_payloads_get_errors_and_no_motion(session):
             time.sleep(0.3)
             with w.lock:
                 assert w.op.last_error is not None and w.op.last_error.code == "INVALID_REQUEST", key
-        # A well-formed but uncertified path (through a collision) is refused too.
+        # A well-formed but uncertified path (through a collision) is refused too; the motors
+        # are enabled first, so the refusal is the certifier's and not the state's.
+        session.put(KEYS.state_command, encode(StateCommand(command="enable")), encoding=MSGPACK)
+        time.sleep(0.4)
         with w.lock:
             q = w.q.tolist()
+            assert w.op.state == "ENABLED"
         session.put(
             KEYS.move_jp, encode(MoveJp(move_id="bad", waypoints=[q, np.radians(KNOWN_COLLIDING_DEG).tolist()])), encoding=MSGPACK
         )
         time.sleep(0.4)
         with w.lock:
-            assert w.op.last_error.code in ("PATH_NOT_CERTIFIED", "INVALID_STATE")
+            assert w.op.last_error.code == "PATH_NOT_CERTIFIED"
             assert not w.op.is_busy
         session.put(KEYS.reset, b"\x93\x01", encoding=MSGPACK)
         st = w.wait_status("invalid", timeout=5)
@@ -236,7 +224,9 @@ def test_estop_stops_a_reset(session):
         time.sleep(0.5)
         session.put(KEYS.estop, b"", encoding=MSGPACK)  # even a malformed e-stop is honoured
         st = w.wait_status("estop-a", timeout=10)
-        assert st.phase in ("aborted", "failed")
+        # Two services see the e-stop: the orchestrator (aborted) and the motor service, whose
+        # FAULT may reach the orchestrator first (failed). Either way the cause is the e-stop.
+        assert st.phase in ("aborted", "failed") and st.error.code == "ESTOP", st
         time.sleep(0.5)
         with w.lock:
             assert w.op.state == "FAULT" and not w.op.is_busy
@@ -289,18 +279,13 @@ def test_reset_to_where_the_device_is_completes(session):
 
 def test_recorder_writes_every_key_to_mcap(tmp_path):
     """A short stack of its own with --record: the MCAP opens and converts to CSV per key."""
-    from services.bench import Running, Trace
     from services.bench import reset as bench_reset
     from services.recorder import to_csv
 
     mcap_file = tmp_path / "session.mcap"
     with Running(17462, start_deg=list(TABLE1_DEG[0]), record=mcap_file) as s:
-        tr = Trace(s, KEYS)
-        try:
-            st, _ = bench_reset(s, KEYS, tr)
-            assert st.phase == "done", st.error
-        finally:
-            tr.close()
+        st, _ = bench_reset(s, KEYS)
+        assert st.phase == "done", st.error
     files = {p.name for p in to_csv(mcap_file, tmp_path / "csv")}
     for key in (KEYS.encoders_js, KEYS.arm_cp, KEYS.motors_js, KEYS.operating_state, KEYS.reset, KEYS.reset_status, KEYS.move_jp):
         assert key.replace("/", "__") + ".csv" in files, key

@@ -41,6 +41,8 @@ def test_singular_configuration(checker, kin):
         r = rr[0]
         if kin.eta(qq[None], rr)[0] < 0.02:
             rep = checker.check(qq, seed=r)
+            # Where eta drops below the threshold the mode's sign triple is about to flip: the
+            # checker must name the singularity, and may already see the other mode.
             assert "singular" in rep.reasons or "wrong_working_mode" in rep.reasons
             return
     pytest.fail("no singular configuration reached by turning joint A")

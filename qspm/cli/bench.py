@@ -1,0 +1,93 @@
+"""`qspm bench ex1|ex2|ex3|latency`: the paper's experiments and the running stack's latency."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from qspm.cli.common import EXIT_FAILED, EXIT_OK, BenchProgress, CliError, Context, add_json, emit
+
+BOUNDARY_POINTS = 50
+LATENCY_QUERIES = 200
+
+
+def cmd_bench(ctx: Context, args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from planner import bench
+
+    if args.experiment in ("ex3", "latency"):
+        from services import bench as live
+
+        if args.experiment == "ex3":
+            out = live.ex3(port=args.port, out=Path(args.out) if args.out else None)
+            rows = [
+                f"trial {r['trial']} {r['strategy']:12s} settling {r.get('settling_s')} s, residual {r.get('residual_deg')} deg"
+                for r in out["rows"]
+            ]
+            text = "\n".join(rows + [f"summary {out['summary']}", f"paper avg {out['paper_avg']}"])
+        else:
+            out = live.latency(port=args.port, n=args.n or LATENCY_QUERIES)
+            text = json.dumps(out)
+        emit(args, out, text)
+        return EXIT_OK if out.get("ok") else EXIT_FAILED
+
+    args.n = args.n or BOUNDARY_POINTS
+    if args.n < 2:
+        raise CliError("INVALID_REQUEST", "--n must be at least 2")
+    from planner.api import Planner
+
+    planner = Planner(ctx.checker, ctx.aspect())
+    with BenchProgress(ctx.quiet) as prog:
+        report = bench.run(
+            planner,
+            args.experiment,
+            args.n,
+            seed=args.seed,
+            timeout=args.timeout,
+            progress=prog.update,
+            with_reference=not args.no_reference,
+        )
+    files = bench.write_outputs(report, Path(args.out)) if args.out else []
+    public = {k: v for k, v in report.items() if not k.startswith("_")}
+    public["files"] = [str(f) for f in files]
+    public["ok"] = True
+    emit(args, public, _bench_table(public))
+    return EXIT_OK
+
+
+def _bench_table(rep: dict) -> str:
+    """Human summary: one row per morphology, ours next to the paper's Table 2 and RRT-Connect."""
+    ours = rep["ours"]
+    lines = [f"{rep['experiment']}: {ours['queries']} queries, success {ours['success_rate']:.1%}, share {ours['share']}"]
+    lines.append(f"{'morphology':<14}{'n':>6}{'p50 ms':>10}{'p99 ms':>10}{'mean ms':>10}{'paper mean':>12}")
+    paper = rep["paper_table2_ms"]
+    for name, row in rep["ours"]["by_morphology"].items():
+        t = row["wall_ms"]
+        if t["n"]:
+            ref = paper.get(name, ("", ""))[0]
+            lines.append(f"{name:<14}{t['n']:>6}{t['p50']:>10.3f}{t['p99']:>10.3f}{t['mean']:>10.3f}{ref!s:>12}")
+    rr = rep["rrtconnect"]["by_morphology"]["general"]["wall_ms"]
+    lines.append(f"RRT-Connect alone: p50 {rr.get('p50')} ms, p99 {rr.get('p99')} ms")
+    speed, length = rep["rrt_over_ours_time_ratio"].get("p50"), rep["ours_over_rrt_length_ratio"].get("p50")
+    lines.append(f"RRT time / ours: p50 {speed}; ours length / RRT: p50 {length}")
+    if "reference" in rep:
+        r = rep["reference"]["ours_over_reference_length"]
+        lines.append(f"ours length / reference: p50 {r.get('p50')}, p95 {r.get('p95')}")
+    return "\n".join(lines)
+
+
+
+
+def register(sub) -> None:
+    bn = sub.add_parser("bench", help="benchmarks: ex1, ex2 (planner); ex3, latency (the running stack)")
+    bn.add_argument("experiment", choices=("ex1", "ex2", "ex3", "latency"))
+    bn.add_argument("--port", type=int, default=17470, help="ex3/latency: router port of the stack they start")
+    bn.add_argument("--n", type=int, help=f"ex1/ex2: boundary points (ex2: n*(n-1) pairs; default {BOUNDARY_POINTS}); "
+                    f"latency: plan queries (default {LATENCY_QUERIES})")  # fmt: skip
+    bn.add_argument("--seed", type=int, default=0)
+    bn.add_argument("--timeout", type=float, default=1.0, help="per-query timeout, seconds")
+    bn.add_argument("--out", metavar="DIR", help="write bench-<exp>.json and a Fig. 9-like PNG here")
+    bn.add_argument("--no-reference", action="store_true", help="skip the near-optimal reference paths")
+    add_json(bn)
+    bn.set_defaults(func=cmd_bench)

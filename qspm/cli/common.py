@@ -1,0 +1,154 @@
+"""What every `qspm` command shares: structured errors, degree helpers, output, the lazily
+built geometry context, and progress displays on stderr."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from planner.geometry import GeometryError, load_geometry
+
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+
+
+class CliError(Exception):
+    """An expected failure reported to the user as a structured error."""
+
+    def __init__(self, code: str, message: str, exit_code: int = EXIT_BAD_INPUT) -> None:
+        super().__init__(message)
+        self.code = code
+        self.message = message
+        self.exit_code = exit_code
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse that raises a CliError instead of printing usage and exiting."""
+
+    def error(self, message: str) -> None:
+        raise CliError("INVALID_REQUEST", f"{self.prog}: {message}")
+
+
+def deg(x: np.ndarray | float) -> Any:
+    return np.round(np.degrees(x), 6).tolist()
+
+
+def finite_triple(values: Sequence[float], what: str) -> np.ndarray:
+    arr = np.asarray(values, dtype=float)
+    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise CliError("INVALID_REQUEST", f"{what} needs three finite numbers, got {list(values)}")
+    return arr
+
+
+def emit(args: argparse.Namespace, payload: dict, text: str) -> None:
+    if args.json:
+        print(json.dumps(payload))
+    else:
+        print(text)
+
+
+# ----- shared context -------------------------------------------------------------------
+class Context:
+    """Lazily built kinematics/checker/aspect for one geometry (no global state)."""
+
+    def __init__(self, geometry_path: str | None, quiet: bool) -> None:
+        self.geometry_path = geometry_path
+        try:
+            self.geometry = load_geometry(geometry_path)
+        except GeometryError as exc:
+            raise CliError("GEOMETRY_ERROR", str(exc)) from None
+        self.quiet = quiet
+        self._checker = None
+        self._aspect = None
+
+    @property
+    def checker(self):
+        if self._checker is None:
+            from planner.validity import ValidityChecker
+
+            self._checker = ValidityChecker(self.geometry)
+        return self._checker
+
+    @property
+    def kin(self):
+        return self.checker.kin
+
+    def aspect(self, rebuild: bool = False, resolution: float | None = None):
+        if self._aspect is None or rebuild:
+            from planner.aspect import load_or_build
+
+            with BuildProgress(self.quiet) as progress:
+                self._aspect, self.aspect_built = load_or_build(self.checker, resolution, rebuild, progress.update)
+        return self._aspect
+
+
+class BuildProgress:
+    """A rich progress display on stderr while the aspect is flood-filled."""
+
+    def __init__(self, quiet: bool) -> None:
+        self.quiet = quiet or not sys.stderr.isatty()
+        self._progress = None
+
+    def __enter__(self) -> BuildProgress:
+        if not self.quiet:
+            from rich.console import Console
+            from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+            self._progress = Progress(
+                SpinnerColumn(),
+                TextColumn("{task.description}"),
+                TimeElapsedColumn(),
+                console=Console(stderr=True),
+                transient=True,
+            )
+            self._progress.start()
+            self._task = self._progress.add_task("building aspect A3", total=None)
+        return self
+
+    def update(self, wave: int, evaluated: int, valid: int) -> None:
+        if self._progress is not None:
+            self._progress.update(
+                self._task, description=f"building aspect A3: wavefront {wave}, {evaluated:,} cells checked, {valid:,} in A3"
+            )
+        elif not self.quiet and wave % 50 == 0:
+            print(f"aspect: wavefront {wave}, {evaluated} checked, {valid} valid", file=sys.stderr)
+
+    def __exit__(self, *exc: object) -> None:
+        if self._progress is not None:
+            self._progress.stop()
+
+
+
+class BenchProgress:
+    def __init__(self, quiet: bool) -> None:
+        self.quiet = quiet or not sys.stderr.isatty()
+        self._p = None
+
+    def __enter__(self) -> BenchProgress:
+        if not self.quiet:
+            from rich.console import Console
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
+
+            self._p = Progress(
+                BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=Console(stderr=True), transient=True
+            )
+            self._p.start()
+            self._t = self._p.add_task("queries", total=None)
+        return self
+
+    def update(self, done: int, total: int) -> None:
+        if self._p is not None:
+            self._p.update(self._t, completed=done, total=total)
+
+    def __exit__(self, *exc: object) -> None:
+        if self._p is not None:
+            self._p.stop()
+
+
+
+def add_json(sp: argparse.ArgumentParser) -> None:
+    sp.add_argument("--json", action="store_true", help="machine-readable JSON on stdout")

@@ -1,0 +1,162 @@
+"""One configuration path for every process: the stack file, the device file, the geometry file.
+
+Precedence, for every value: the file < the environment < command-line flags. The stack
+TOML (`services/data/stack.toml`, or `--config` / `QSPM_CONFIG`) names the device and
+geometry files; `load` resolves all three into typed structs, so the simulator, the encoder,
+motor, planner and orchestrator services and the CLI all read the same numbers. A bad value
+is a `ConfigError` naming the file's field (`stack config field 'motors.watchdog_s': ...`).
+
+Environment: QSPM_CONNECT (comma-separated endpoints), QSPM_ZENOH_MODE, QSPM_ZENOH_CONFIG
+(a zenohd-format JSON5 file), QSPM_DEV, QSPM_PORTS, QSPM_DEVICE, QSPM_GEOMETRY.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass, replace
+from importlib import resources
+from pathlib import Path
+
+from schemas.fields import FieldError, Fields, parse_toml
+
+ZENOH_MODES = ("client", "peer", "router")
+
+
+class ConfigError(FieldError):
+    kind = "stack config"
+
+
+@dataclass(frozen=True)
+class ZenohSettings:
+    mode: str
+    connect: tuple[str, ...]
+    listen: tuple[str, ...]
+    lease_ms: int
+    config_file: str  # zenohd-format JSON5 base config; "" = none
+
+
+@dataclass(frozen=True)
+class StackConfig:
+    zenoh: ZenohSettings
+    dev: str
+    ports_file: str
+    device_file: str  # "" = the built-in simulated device
+    geometry_file: str  # "" = the built-in stand-in geometry
+    state_hz: float
+    watchdog_s: float
+    reset_timeout_s: float
+    plan_timeout_s: float
+    source: str
+
+
+# (environment variable, dotted field): the one table of overrides, shared by env and flags.
+ENV_FIELDS = {
+    "QSPM_CONNECT": "zenoh.connect",
+    "QSPM_ZENOH_MODE": "zenoh.mode",
+    "QSPM_ZENOH_CONFIG": "zenoh.config_file",
+    "QSPM_DEV": "device.name",
+    "QSPM_PORTS": "device.ports_file",
+    "QSPM_DEVICE": "device.device_config",
+    "QSPM_GEOMETRY": "device.geometry",
+}
+
+
+def default_config_path() -> Path:
+    return Path(str(resources.files("services") / "data" / "stack.toml"))
+
+
+def _apply(doc: dict, field: str, value) -> None:
+    table, key = field.split(".")
+    doc.setdefault(table, {})[key] = value
+
+
+def load_config(
+    path: str | Path | None = None, env: Mapping[str, str] | None = None, flags: Mapping[str, object] | None = None
+) -> StackConfig:
+    """The stack config: file, then environment, then flags ({dotted field: value})."""
+    env = os.environ if env is None else env
+    p = Path(path or env.get("QSPM_CONFIG") or default_config_path())
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise ConfigError("<file>", f"cannot read {p}: {exc.strerror}") from None
+    doc = parse_toml(text, ConfigError)
+    for var, field in ENV_FIELDS.items():
+        if env.get(var):
+            _apply(doc, field, env[var].split(",") if field == "zenoh.connect" else env[var])
+    for field, value in (flags or {}).items():
+        if value is not None:
+            _apply(doc, field, list(value) if field in ("zenoh.connect", "zenoh.listen") else value)
+    return _parse(doc, str(p))
+
+
+def _parse(doc: dict, source: str) -> StackConfig:
+    top = Fields(doc, "", ConfigError)
+    z, d, m, r = top.sub("zenoh"), top.sub("device"), top.sub("motors", {}), top.sub("reset", {})
+    pl = top.sub("planner", {})
+    zs = ZenohSettings(
+        mode=z.string("mode", "client", ZENOH_MODES),
+        connect=z.strings("connect", []),
+        listen=z.strings("listen", []),
+        lease_ms=z.integer("lease_ms", 0, default=1000),
+        config_file=z.string("config_file", ""),
+    )
+    if zs.mode == "client" and not zs.connect and not zs.config_file:
+        raise ConfigError("zenoh.connect", "a client needs at least one router endpoint")
+    return StackConfig(
+        zenoh=zs,
+        dev=_device_name(d),
+        ports_file=d.string("ports_file", "qspm-sim-ports.json"),
+        device_file=d.string("device_config", ""),
+        geometry_file=d.string("geometry", ""),
+        state_hz=float(m.number("state_hz", 0, 1000, default=20)),
+        watchdog_s=float(m.number("watchdog_s", 0, 10, default=0.1)),
+        reset_timeout_s=float(r.number("timeout_s", 0, default=120)),
+        plan_timeout_s=float(pl.number("timeout_s", 0, 60.001, default=2.0)),
+        source=source,
+    )
+
+
+def _device_name(d: Fields) -> str:
+    name = d.string("name", "qspm1")
+    if not name or any(c in name for c in "/*$?# "):
+        raise ConfigError("device.name", f"a device name is one Zenoh key chunk (no / * $ ? # or spaces), got {name!r}")
+    return name
+
+
+@dataclass(frozen=True)
+class Loaded:
+    """Everything a process needs, from one stack config."""
+
+    stack: StackConfig
+    device: object  # drivers.config.DeviceConfig
+    geometry: object  # planner.geometry.Geometry
+
+
+def load_device_and_geometry(cfg: StackConfig) -> Loaded:
+    """The device and geometry files the stack config names (errors name their fields)."""
+    from drivers.config import load_device
+    from planner.geometry import load_geometry
+
+    return Loaded(cfg, load_device(cfg.device_file or None), load_geometry(cfg.geometry_file or None))
+
+
+def with_endpoint(cfg: StackConfig, endpoint: str) -> StackConfig:
+    """The same config, connecting to one router endpoint (tests, benchmarks, `qspm up`)."""
+    return replace(cfg, zenoh=replace(cfg.zenoh, connect=(endpoint,)))
+
+
+def env_for_children(cfg: StackConfig) -> dict[str, str]:
+    """Environment that makes a child process load exactly this configuration."""
+    out = {
+        "QSPM_CONFIG": cfg.source,
+        "QSPM_CONNECT": ",".join(cfg.zenoh.connect),
+        "QSPM_DEV": cfg.dev,
+        "QSPM_PORTS": cfg.ports_file,
+        "QSPM_DEVICE": cfg.device_file,
+        "QSPM_GEOMETRY": cfg.geometry_file,
+    }
+    if cfg.zenoh.config_file:
+        out["QSPM_ZENOH_CONFIG"] = cfg.zenoh.config_file
+    return {k: v for k, v in out.items() if v}  # "" means the built-in file: say nothing

@@ -1,0 +1,24 @@
+"""The SPEC 4 key names for one device (`qspm/{dev}/...`)."""
+
+from __future__ import annotations
+
+
+class Keys:
+    def __init__(self, dev: str) -> None:
+        base = f"qspm/{dev}"
+        self.base = base
+        self.encoders_js = f"{base}/encoders/measured_js"
+        self.arm_cp = f"{base}/arm/measured_cp"
+        self.motors_js = f"{base}/motors/measured_js"
+        self.operating_state = f"{base}/motors/operating_state"
+        self.state_command = f"{base}/motors/state_command"
+        self.move_jp = f"{base}/motors/move_jp"
+        self.servo_jf = f"{base}/motors/servo_jf"
+        self.plan = f"{base}/planner/plan"
+        self.reset = f"{base}/reset"
+        self.reset_status = f"{base}/reset/status"
+        self.estop = f"{base}/estop"
+        self.all = f"{base}/**"
+
+    def alive(self, service: str) -> str:
+        return f"{self.base}/alive/{service}"

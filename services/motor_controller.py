@@ -1,0 +1,267 @@
+"""The motor controller as a state machine: commands and sensor inputs in, drive writes out.
+
+No Zenoh and no bus in here (ros2_control's lifecycle, CRTK's operating states): `handle`
+takes one validated command and returns the writes to send; `tick` runs one control cycle
+on the latest inputs and returns writes too. The motor service executes the writes on the
+bus in order and reports a failed write back as a `BusFailure`, which faults the machine.
+
+Safety rules, each a transition below:
+- a move_jp path is certified again here and must start within 1 degree of the measured state;
+- while ENABLED, no encoder sample for `watchdog_s` means quick stop and FAULT;
+- an e-stop means quick stop and FAULT; only an explicit `enable` leaves FAULT;
+- the bus range-checks every write before it is sent (drivers/simplex.py).
+Execution strategies (SPEC 6): `paper` ramps each drive independently to each waypoint and
+switches when all joints are within the tolerance; `synchronized` scales each drive's ramp
+speed and acceleration per segment so all joints arrive together, following the straight
+certified segments. The tube deviation (distance of the measured state from the certified
+polyline) is reported.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers.simplex import Limits
+from schemas.messages import ErrorInfo, Estop, MoveJp, OperatingState, ServoJf, StateCommand
+
+START_TOLERANCE = math.radians(1.0)  # a path must start within this of the measured state
+FINISHED_KEPT = 16
+
+
+class State(enum.Enum):
+    DISABLED = "DISABLED"
+    ENABLED = "ENABLED"
+    PAUSED = "PAUSED"
+    FAULT = "FAULT"
+
+
+@dataclass(frozen=True)
+class Write:
+    """One bus operation: op is a MotorBus method (`ramp` writes the three ramp registers)."""
+
+    op: str  # configure | enable_position | enable_torque | disable | quick_stop_all | ramp | move_to | set_torque
+    joint: int | None = None
+    args: tuple = ()
+
+
+@dataclass(frozen=True)
+class BusFailure:
+    """A write the bus refused (never sent) or a drive that stopped answering. `fatal` False
+    only for a refused torque target: the drives are as they were, so no fault."""
+
+    code: str
+    message: str
+    fatal: bool = True
+
+
+@dataclass(frozen=True)
+class QuickStopReport:
+    """How many drives did not answer an emergency quick stop."""
+
+    silent_drives: int
+
+
+@dataclass(frozen=True)
+class Refused:
+    """A message that failed its schema: remembered as the last error, nothing else."""
+
+    code: str
+    message: str
+
+
+Command = StateCommand | MoveJp | ServoJf | Estop | BusFailure | QuickStopReport | Refused
+
+
+@dataclass
+class ActiveMove:
+    move_id: str
+    waypoints: np.ndarray
+    strategy: str
+    tolerance: float
+    index: int = 1  # the waypoint being approached
+    sent: bool = False
+    tube: float = 0.0
+    at_last: bool = False  # within tolerance of the final waypoint, waiting for the drives
+
+
+def distance_to_polyline(q: np.ndarray, wp: np.ndarray) -> float:
+    a, b = wp[:-1], wp[1:]
+    d = b - a
+    t = np.clip(np.einsum("ij,ij->i", q - a, d) / np.maximum(np.einsum("ij,ij->i", d, d), 1e-18), 0, 1)
+    return float(np.min(np.linalg.norm(a + t[:, None] * d - q, axis=1)))
+
+
+def _all(op: str) -> list[Write]:
+    return [Write(op, j) for j in range(3)]
+
+
+class MotorController:
+    """CRTK operating state, control mode, the active move; all transitions in one place."""
+
+    def __init__(self, limits: Limits, certify: Callable[[np.ndarray], object], watchdog_s: float,
+                 clock: Callable[[], float]) -> None:  # fmt: skip
+        self.limits = limits
+        self.certify = certify  # waypoints -> certificate with .ok and .failure
+        self.watchdog_s = watchdog_s
+        self.clock = clock
+        self.state = State.DISABLED
+        self.control = "off"
+        self.last_error: ErrorInfo | None = None
+        self.move: ActiveMove | None = None
+        self.finished: list[str] = []  # moves completed (for the state message)
+        self._latest: tuple[np.ndarray | None, float] = (None, -math.inf)
+
+    # ----- inputs ------------------------------------------------------------------------
+    def on_encoders(self, q: np.ndarray, stamp: float) -> None:
+        """The latest joint reading (stamp from `clock`): one atomic assignment, so the sensor
+        thread never waits for the control thread."""
+        self._latest = (q, stamp)
+
+    @property
+    def q(self) -> np.ndarray | None:
+        return self._latest[0]
+
+    def fresh(self) -> bool:
+        q, stamp = self._latest
+        return q is not None and self.clock() - stamp <= self.watchdog_s
+
+    def _error(self, code: str, message: str) -> list[Write]:
+        self.last_error = ErrorInfo(code, message)
+        return []
+
+    # ----- commands ----------------------------------------------------------------------
+    def handle(self, cmd: Command) -> list[Write]:
+        """One command in, the writes it needs out."""
+        if isinstance(cmd, StateCommand):
+            return self._state_command(cmd.command)
+        if isinstance(cmd, MoveJp):
+            return self._start_move(cmd)
+        if isinstance(cmd, ServoJf):
+            return self._servo(cmd.effort)
+        if isinstance(cmd, Estop):
+            return self._fault("ESTOP", cmd.reason or "emergency stop")
+        if isinstance(cmd, BusFailure):
+            return self._fault(cmd.code, cmd.message) if cmd.fatal else self._error(cmd.code, cmd.message)
+        if isinstance(cmd, QuickStopReport):
+            if cmd.silent_drives and self.last_error is not None:
+                msg = f"{self.last_error.message}; {cmd.silent_drives} drives did not answer"
+                self.last_error = ErrorInfo(self.last_error.code, msg)
+            return []
+        if isinstance(cmd, Refused):
+            return self._error(cmd.code, cmd.message)
+        raise TypeError(f"not a motor command: {cmd!r}")
+
+    def _state_command(self, cmd: str) -> list[Write]:
+        if cmd == "enable":
+            if not self.fresh():
+                return self._error("STALE_STATE", "no fresh encoder data: refusing to enable")
+            self.state, self.control, self.last_error, self.move = State.ENABLED, "position", None, None
+            return [w for j in range(3) for w in (Write("configure", j), Write("enable_position", j))]
+        if cmd == "disable":
+            self.state, self.control, self.move = State.DISABLED, "off", None
+            return _all("disable")
+        if cmd == "stop":
+            self.move = None
+            if self.state == State.ENABLED:
+                self.state = State.PAUSED
+            return [Write("quick_stop_all")]
+        wanted = {"position_mode": "position", "torque_mode": "torque"}[cmd]
+        if self.state != State.ENABLED:
+            return self._error("INVALID_STATE", f"{cmd} needs the ENABLED state (now {self.state.value})")
+        if self.control == wanted:
+            return []  # idempotent: a repeated mode command must not abort a running move
+        self.move, self.control = None, wanted
+        enable = "enable_position" if wanted == "position" else "enable_torque"
+        return [w for j in range(3) for w in (Write("configure", j), Write(enable, j))]
+
+    def _fault(self, code: str, message: str) -> list[Write]:
+        self.move = None
+        self.state = State.FAULT
+        self.last_error = ErrorInfo(code, message)
+        return [Write("quick_stop_all")]
+
+    def _start_move(self, msg: MoveJp) -> list[Write]:
+        if self.state != State.ENABLED or self.control != "position":
+            return self._error("INVALID_STATE",
+                               f"move_jp needs ENABLED position control (now {self.state.value}/{self.control})")  # fmt: skip
+        if self.move is not None:
+            return self._error("BUSY", f"move {self.move.move_id} is running")
+        if not self.fresh():
+            return self._error("STALE_STATE", "no fresh encoder data")
+        wp = np.asarray(msg.waypoints, dtype=float)
+        if np.linalg.norm(wp[0] - self.q) > START_TOLERANCE:
+            return self._error("START_MISMATCH", "the path does not start at the measured state")
+        cert = self.certify(wp)  # never move along a path not certified here
+        if not cert.ok:
+            return self._error("PATH_NOT_CERTIFIED", f"path refused: {cert.failure}")
+        self.move = ActiveMove(msg.move_id, wp, msg.strategy, msg.tolerance)
+        self.last_error = None
+        return []
+
+    def _servo(self, effort: list[float]) -> list[Write]:
+        if self.state != State.ENABLED or self.control != "torque":
+            return self._error("INVALID_STATE", "servo_jf needs ENABLED torque control")
+        if not self.fresh():
+            return self._error("STALE_STATE", "no fresh encoder data")
+        return [Write("set_torque", j, (float(effort[j]),)) for j in range(3)]
+
+    # ----- the control cycle -------------------------------------------------------------
+    def tick(self, drives_reached: bool | None = None) -> list[Write]:
+        """One control cycle on the latest reading. `drives_reached` answers `wants_drive_status`
+        (every drive reports its target reached), read by the caller only when asked."""
+        if self.state == State.ENABLED and not self.fresh():
+            return self._fault("STALE_STATE", "encoder data stale: motors stopped")
+        mv, q = self.move, self.q
+        if mv is None or q is None:
+            return []
+        mv.tube = max(mv.tube, distance_to_polyline(q, mv.waypoints))
+        goal = mv.waypoints[mv.index]
+        writes: list[Write] = []
+        if not mv.sent:
+            writes = self._segment_writes(mv, q, goal)
+            mv.sent = True
+        mv.at_last = False
+        if np.max(np.abs(q - goal)) <= mv.tolerance:
+            if mv.index + 1 < len(mv.waypoints):
+                mv.index += 1
+                mv.sent = False
+            elif drives_reached:
+                self.finished = (self.finished + [mv.move_id])[-FINISHED_KEPT:]
+                self.move = None
+            else:
+                mv.at_last = True
+        return writes
+
+    def wants_drive_status(self) -> bool:
+        """Whether the next tick needs to know if every drive reached its target."""
+        return self.move is not None and self.move.at_last
+
+    def _segment_writes(self, mv: ActiveMove, q: np.ndarray, goal: np.ndarray) -> list[Write]:
+        delta = np.abs(goal - q)
+        scale = delta / max(float(delta.max()), 1e-12) if mv.strategy == "synchronized" else np.ones(3)
+        lim = self.limits
+        writes = []
+        for j in range(3):
+            # Same-shape trapezoids scaled by each joint's share: all arrive together.
+            speed = max(1, int(lim.ramp_speed_raw * scale[j]))
+            accel = max(1, int(lim.ramp_accel_raw * scale[j]))
+            writes += [Write("ramp", j, (speed, accel)), Write("move_to", j, (float(goal[j]),))]
+        return writes
+
+    def snapshot(self) -> OperatingState:
+        mv = self.move
+        return OperatingState(
+            stamp=self.clock(),
+            state=self.state.value,
+            is_busy=mv is not None,
+            control=self.control,
+            last_error=self.last_error,
+            move_id=mv.move_id if mv else (self.finished[-1] if self.finished else None),
+            move_progress=(mv.index - 1) / max(1, len(mv.waypoints) - 1) if mv else (1.0 if self.finished else 0.0),
+            tube_deviation=mv.tube if mv else None,
+        )
