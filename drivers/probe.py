@@ -44,6 +44,8 @@ def _wait_until(enc: EncoderDriver, joint: int, target: float, tol: float, timeo
 
 def probe(ports: dict, device: DeviceConfig, geometry: Geometry, seconds: float = 2.0, joint: int = 0, move_deg: float = 3.0,
           rtt_samples: int = 50) -> dict:  # fmt: skip
+    """Encoder rate, Modbus round trips, one move and back, as one report. One sequence of
+    measurements on the same two open ports: kept in one function on purpose."""
     enc = EncoderDriver(ports["encoder"], device.encoders)
     try:
         t_end = time.monotonic() + seconds

@@ -224,19 +224,17 @@ class Planner:
                      else p.failure_message)  # fmt: skip
 
     def _run(self, planner: PathPlanner, query: Query, deadline: float, timer: _Timer) -> PlanResult | None:
-        """One planner: its path, then its alternatives, until one is certified."""
-        t = time.perf_counter()
-        path = planner.solve(query, deadline)
-        timer.search_s += time.perf_counter() - t
-        if path is None:
-            return None
-        cert = timer.certify(path)
-        if cert.ok:
-            return timer.result(path, cert)
-        more = planner.alternatives(query, deadline)
+        """One planner: its path, then (only if that fails certification) its alternatives,
+        until one is certified. Search time is what the planner takes to propose."""
+
+        def proposals():
+            yield planner.solve(query, deadline)
+            yield from planner.alternatives(query, deadline)
+
+        stream = proposals()
         while True:
             t = time.perf_counter()
-            path = next(more, None)
+            path = next(stream, None)
             timer.search_s += time.perf_counter() - t
             if path is None:
                 return None

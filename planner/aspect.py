@@ -194,7 +194,10 @@ class Aspect:
 
 
 def build_aspect(checker: ValidityChecker, resolution: float | None = None, progress: ProgressFn | None = None) -> Aspect:
-    """Flood-fill A3 from the isotropic home over valid face-neighbouring cells."""
+    """Flood-fill A3 from the isotropic home over valid face-neighbouring cells.
+
+    One loop over wavefronts whose state (visited mask, frontier, rotations) is local to it:
+    kept in one function on purpose."""
     g = checker.geometry
     kin = checker.kin
     res = resolution if resolution is not None else g.aspect_resolution

@@ -48,66 +48,23 @@ class CollisionModel:
     def __init__(self, geometry: Geometry, kinematics: Kinematics | None = None) -> None:
         self.geometry = geometry
         self.kin = kinematics or Kinematics(geometry)
-        leg_index = {leg: k for k, leg in enumerate(LEGS)}
-        self.arc_ends: list[tuple[str, int, str, int]] = []  # (from kind, leg, to kind, leg)
-        solids: list[SolidModel] = []
-        arc_angles: list[float] = []
-        g = geometry
-        for link in g.links:
-            if link.segment == "proximal":
-                i = leg_index[link.legs[0]]
-                ends = ("u", i, "w", i)
-                angle = g.alpha1[i]
-            elif link.segment == "distal":
-                i = leg_index[link.legs[0]]
-                ends = ("w", i, "v", i)
-                angle = g.alpha2[i]
-            else:
-                i, j = leg_index[link.legs[0]], leg_index[link.legs[1]]
-                ends = ("v", i, "v", j)
-                angle = math.acos(float(np.clip(g.platform_axes[i] @ g.platform_axes[j], -1, 1)))
-            n = max(1, math.ceil(angle / (math.pi / 2) * g.arc_segments_per_90deg - 1e-9))
-            half_step = angle / n / 2
-            sagitta = link.radius_mm * (1 - math.cos(half_step))
-            rho = math.hypot(*link.section_mm) / 2 + sagitta
-            solids.append(
-                SolidModel(
-                    link.name,
-                    _body_of_link(link.segment, link.legs),
-                    "arc",
-                    n,
-                    rho,
-                    link.radius_mm * math.cos(half_step) - rho,
-                    link.radius_mm + rho,
-                    frozenset({f"{ends[0]}{ends[1]}", f"{ends[2]}{ends[3]}"}),
-                )
-            )
-            self.arc_ends.append(ends)
-            arc_angles.append(angle)
-        self.arc_radius = np.array([lk.radius_mm for lk in g.links])
-        self._arc_angle = np.array(arc_angles)
-        for rad in g.radials:
-            joints = frozenset() if rad.axis == "ee_z" else frozenset({f"u{'ABC'.index(rad.axis[-1])}"})
-            solids.append(
-                SolidModel(
-                    rad.name, rad.body, "radial", 1, rad.radius_mm, rad.from_mm - rad.radius_mm, rad.to_mm + rad.radius_mm, joints
-                )
-            )
-        self.solids = tuple(solids)
-        self.radials = g.radials
-        margin = g.margin_mm
-        pairs = []
-        for a in range(len(solids)):
-            for b in range(a + 1, len(solids)):
-                sa, sb = solids[a], solids[b]
-                if sa.body == sb.body or sa.joints & sb.joints:
-                    continue  # one rigid body, or two solids that meet at a joint by design
-                gap = max(sa.r_min - sb.r_max, sb.r_min - sa.r_max)
-                if gap >= margin:
-                    continue  # radial shells too far apart to ever come within the margin
-                pairs.append((a, b))
-        self.pairs = tuple(pairs)
-        # Segment-level index arrays for the numpy back-end.
+        self.radials = geometry.radials
+        arcs = [_arc_solid(link, geometry) for link in geometry.links]
+        self.arc_ends: list[tuple[str, int, str, int]] = [ends for _, ends, _ in arcs]  # (from kind, leg, to kind, leg)
+        self.arc_radius = np.array([lk.radius_mm for lk in geometry.links])
+        self._arc_angle = np.array([angle for _, _, angle in arcs])
+        self.solids = tuple([solid for solid, _, _ in arcs] + [_radial_solid(rad) for rad in geometry.radials])
+        self.pairs = _checked_pairs(self.solids, geometry.margin_mm)
+        self._index_segments()
+        self._index_bounds()
+        # FCL objects carry mutable transforms: one set per thread, so concurrent planner
+        # calls (query callbacks, reset workers) never move each other's capsules.
+        self._fcl_local = threading.local()
+
+    def _index_segments(self) -> None:
+        """Segment-level index arrays for the numpy back-end (and plain lists for FCL's loop:
+        numpy scalars are slow to index with)."""
+        solids = self.solids
         offsets = np.cumsum([0] + [s.n_segments for s in solids])
         self.seg_offset = offsets
         seg_a, seg_b, pair_of = [], [], []
@@ -123,27 +80,27 @@ class CollisionModel:
         self._seg_radius = np.concatenate([[s.capsule_radius] * s.n_segments for s in solids])
         self._radius_sum = self._seg_radius[self._seg_a] + self._seg_radius[self._seg_b]
         self._pair_start = np.searchsorted(self._pair_of, np.arange(len(self.pairs)))
-        n_arcs = len(self.arc_ends)
-        self.bounded_pairs = [k for k, (ia, ib) in enumerate(self.pairs) if ia < n_arcs <= ib]
-        self._bounded_ia = np.array([self.pairs[k][0] for k in self.bounded_pairs], dtype=int)
-        self._bounded_ib = np.array([self.pairs[k][1] for k in self.bounded_pairs], dtype=int)
-        # sagitta (chain vs true arc) + both capsule radii, per bounded pair
-        self.bound_slack = np.array(
-            [
-                self.arc_radius[ia] * (1 - math.cos(self._arc_angle[ia] / solids[ia].n_segments / 2))
-                + solids[ia].capsule_radius
-                + solids[ib].capsule_radius
-                for ia, ib in (self.pairs[k] for k in self.bounded_pairs)
-            ]
-        )
-        # FCL objects carry mutable transforms: one set per thread, so concurrent planner
-        # calls (query callbacks, reset workers) never move each other's capsules.
-        self._fcl_local = threading.local()
-        # Plain-list views for the FCL loop (numpy scalars are slow to index with).
         self._pair_of_list = self._pair_of.tolist()
         self._seg_a_list = self._seg_a.tolist()
         self._seg_b_list = self._seg_b.tolist()
         self._rows_of_pair = [np.flatnonzero(self._pair_of == k).tolist() for k in range(len(self.pairs))]
+
+    def _index_bounds(self) -> None:
+        """Arc-versus-radial pairs, bounded by spherical geometry before any exact distance:
+        slack = sagitta (chain versus true arc) + both capsule radii."""
+        n_arcs = len(self.arc_ends)
+        self.bounded_pairs = [k for k, (ia, ib) in enumerate(self.pairs) if ia < n_arcs <= ib]
+        self._bounded_ia = np.array([self.pairs[k][0] for k in self.bounded_pairs], dtype=int)
+        self._bounded_ib = np.array([self.pairs[k][1] for k in self.bounded_pairs], dtype=int)
+        sol = self.solids
+        self.bound_slack = np.array(
+            [
+                self.arc_radius[ia] * (1 - math.cos(self._arc_angle[ia] / sol[ia].n_segments / 2))
+                + sol[ia].capsule_radius
+                + sol[ib].capsule_radius
+                for ia, ib in (self.pairs[k] for k in self.bounded_pairs)
+            ]
+        )
 
     @property
     def pair_names(self) -> list[tuple[str, str]]:
@@ -299,6 +256,49 @@ class CollisionModel:
             return math.inf, None
         k = int(np.argmin(d))
         return float(d[k]), self.pair_names[k]
+
+
+def _arc_solid(link, g: Geometry) -> tuple[SolidModel, tuple[str, int, str, int], float]:
+    """An arc link as a capsule chain: the solid, its end axes (kind, leg) x 2, its angle."""
+    leg_index = {leg: k for k, leg in enumerate(LEGS)}
+    if link.segment == "proximal":
+        i = leg_index[link.legs[0]]
+        ends, angle = ("u", i, "w", i), g.alpha1[i]
+    elif link.segment == "distal":
+        i = leg_index[link.legs[0]]
+        ends, angle = ("w", i, "v", i), g.alpha2[i]
+    else:
+        i, j = leg_index[link.legs[0]], leg_index[link.legs[1]]
+        ends = ("v", i, "v", j)
+        angle = math.acos(float(np.clip(g.platform_axes[i] @ g.platform_axes[j], -1, 1)))
+    n = max(1, math.ceil(angle / (math.pi / 2) * g.arc_segments_per_90deg - 1e-9))
+    half_step = angle / n / 2
+    sagitta = link.radius_mm * (1 - math.cos(half_step))
+    rho = math.hypot(*link.section_mm) / 2 + sagitta
+    joints = frozenset({f"{ends[0]}{ends[1]}", f"{ends[2]}{ends[3]}"})
+    solid = SolidModel(link.name, _body_of_link(link.segment, link.legs), "arc", n, rho,
+                       link.radius_mm * math.cos(half_step) - rho, link.radius_mm + rho, joints)  # fmt: skip
+    return solid, ends, float(angle)
+
+
+def _radial_solid(rad) -> SolidModel:
+    joints = frozenset() if rad.axis == "ee_z" else frozenset({f"u{'ABC'.index(rad.axis[-1])}"})
+    return SolidModel(rad.name, rad.body, "radial", 1, rad.radius_mm, rad.from_mm - rad.radius_mm,
+                      rad.to_mm + rad.radius_mm, joints)  # fmt: skip
+
+
+def _checked_pairs(solids: tuple[SolidModel, ...], margin: float) -> tuple[tuple[int, int], ...]:
+    pairs = []
+    for a in range(len(solids)):
+        for b in range(a + 1, len(solids)):
+            sa, sb = solids[a], solids[b]
+            if sa.body == sb.body or sa.joints & sb.joints:
+                continue  # one rigid body, or two solids that meet at a joint by design
+            gap = max(sa.r_min - sb.r_max, sb.r_min - sa.r_max)
+            if gap >= margin:
+                continue  # radial shells too far apart to ever come within the margin
+            pairs.append((a, b))
+    return tuple(pairs)
 
 
 def _rotations_z_to(d: np.ndarray) -> np.ndarray:

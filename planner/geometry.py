@@ -167,21 +167,8 @@ def _parse_radials(raw: list, prefix: str, taken: set[str]) -> tuple[RadialSolid
     return tuple(out)
 
 
-def parse_geometry(text: str, source: str = "<string>") -> Geometry:
-    """Parse and validate geometry TOML text."""
-    doc = parse_toml(text, GeometryError)
-    sha = hashlib.sha256(text.encode()).hexdigest()
-    meta = _get(doc, "meta", "")
-    kin = _get(doc, "kinematics", "")
-    modes = _get(doc, "modes", "")
-    ws = _get(doc, "workspace", "")
-    joints = _get(doc, "joints", "")
-    col = _get(doc, "collision", "")
-    asp = _get(doc, "aspect", "")
-
-    if meta.get("schema_version") != 1:
-        raise GeometryError("meta.schema_version", f"unsupported version {meta.get('schema_version')!r}, expected 1")
-
+def _parse_kinematics(kin: dict) -> dict:
+    """Axes, link angles (checked against the axes at home), offsets."""
     u = _vectors(kin, "base_axes", "kinematics.")
     w0 = _vectors(kin, "intermediate_axes_home", "kinematics.")
     v0 = _vectors(kin, "platform_axes", "kinematics.")
@@ -200,12 +187,16 @@ def parse_geometry(text: str, source: str = "<string>") -> Geometry:
             "kinematics.alpha2_deg",
             f"angle(w_i at home, v_i) is {np.degrees(got_a2).round(4).tolist()} deg: the home pose is not assembled",
         )
-    offsets = np.radians(_triple(kin, "joint_offsets_deg", "kinematics."))
-    t2c_off = math.radians(_number(kin, "theta2c_offset_deg", "kinematics."))
-    ee_off = np.radians(_triple(kin, "ee_offset_zxz_deg", "kinematics."))
+    return dict(
+        base_axes=u, intermediate_axes_home=w0, platform_axes=v0, alpha1=a1, alpha2=a2,
+        joint_offsets=np.radians(_triple(kin, "joint_offsets_deg", "kinematics.")),
+        theta2c_offset=math.radians(_number(kin, "theta2c_offset_deg", "kinematics.")),
+        ee_offset_zxz=np.radians(_triple(kin, "ee_offset_zxz_deg", "kinematics.")),
+    )  # fmt: skip
 
-    signs_raw = _get(modes, "signs", "modes.")
-    signs = np.asarray(signs_raw)
+
+def _parse_modes(modes: dict) -> dict:
+    signs = np.asarray(_get(modes, "signs", "modes."))
     if signs.shape != (8, 3) or not np.all(np.isin(signs, (-1, 1))):
         raise GeometryError("modes.signs", "expected 8 triples of +1/-1 (one per working mode)")
     if len({tuple(s) for s in signs.tolist()}) != 8:
@@ -213,7 +204,10 @@ def parse_geometry(text: str, source: str = "<string>") -> Geometry:
     operating = _get(modes, "operating", "modes.")
     if not isinstance(operating, int) or not 1 <= operating <= 8:
         raise GeometryError("modes.operating", f"must be a mode number 1..8, got {operating!r}")
+    return dict(mode_signs=signs.astype(float), operating_mode=operating)
 
+
+def _parse_workspace(ws: dict) -> dict:
     centre = np.radians(_triple(ws, "centre_zxz_deg", "workspace."))
     bounds = [_interval(ws, k, "workspace.") for k in ("psi_r_deg", "theta_r_deg", "phi_r_deg")]
     ws_lo = np.radians([b[0] for b in bounds])
@@ -221,7 +215,10 @@ def parse_geometry(text: str, source: str = "<string>") -> Geometry:
     if np.any(ws_lo > 0) or np.any(ws_hi < 0):
         raise GeometryError("workspace", "W_app must contain its own centre (P_r = 0)")
     eta_thr = _number(ws, "eta_threshold", "workspace.", lo=0.0, hi=1.0)
+    return dict(workspace_centre=centre, workspace_lower=ws_lo, workspace_upper=ws_hi, eta_threshold=eta_thr)
 
+
+def _parse_joints(joints: dict, offsets: np.ndarray) -> dict:
     jl = np.radians(_triple(joints, "lower_deg", "joints."))
     ju = np.radians(_triple(joints, "upper_deg", "joints."))
     if np.any(jl >= ju):
@@ -230,44 +227,45 @@ def parse_geometry(text: str, source: str = "<string>") -> Geometry:
         raise GeometryError("joints", "a joint range wider than 360 deg makes angles ambiguous")
     if np.any(offsets < jl) or np.any(offsets > ju):
         raise GeometryError("kinematics.joint_offsets_deg", "the home joint reading lies outside the joint box")
+    return dict(joint_lower=jl, joint_upper=ju)
 
+
+def _parse_collision(col: dict) -> dict:
     margin = _number(col, "margin_mm", "collision.", lo=0.0)
     nseg = _get(col, "arc_segments_per_90deg", "collision.")
     if not isinstance(nseg, int) or not 1 <= nseg <= 90:
         raise GeometryError("collision.arc_segments_per_90deg", "must be an integer 1..90")
     links = _parse_links(_get(col, "links", "collision."), "collision.links")
     radials = _parse_radials(_get(col, "radial", "collision."), "collision.radial", {lk.name for lk in links})
+    return dict(margin_mm=margin, arc_segments_per_90deg=nseg, links=links, radials=radials)
 
+
+def _parse_resolution(asp: dict, jl: np.ndarray, ju: np.ndarray) -> float:
     res_deg = _number(asp, "resolution_deg", "aspect.", lo=0.0)
     span = np.degrees(ju - jl)
     if res_deg > 10 or np.any(np.abs(span / res_deg - np.round(span / res_deg)) > 1e-6):
         raise GeometryError("aspect.resolution_deg", "must be <= 10 and divide every joint range evenly")
+    return math.radians(res_deg)
 
+
+def parse_geometry(text: str, source: str = "<string>") -> Geometry:
+    """Parse and validate geometry TOML text, one table at a time."""
+    doc = parse_toml(text, GeometryError)
+    meta = _get(doc, "meta", "")
+    if meta.get("schema_version") != 1:
+        raise GeometryError("meta.schema_version", f"unsupported version {meta.get('schema_version')!r}, expected 1")
+    kin = _parse_kinematics(_get(doc, "kinematics", ""))
+    joints = _parse_joints(_get(doc, "joints", ""), kin["joint_offsets"])
     return Geometry(
         source=source,
-        sha256=sha,
+        sha256=hashlib.sha256(text.encode()).hexdigest(),
         name=str(meta.get("name", "unnamed")),
-        base_axes=u,
-        intermediate_axes_home=w0,
-        platform_axes=v0,
-        alpha1=a1,
-        alpha2=a2,
-        joint_offsets=offsets,
-        theta2c_offset=t2c_off,
-        ee_offset_zxz=ee_off,
-        mode_signs=signs.astype(float),
-        operating_mode=operating,
-        workspace_centre=centre,
-        workspace_lower=ws_lo,
-        workspace_upper=ws_hi,
-        eta_threshold=eta_thr,
-        joint_lower=jl,
-        joint_upper=ju,
-        margin_mm=margin,
-        arc_segments_per_90deg=nseg,
-        links=links,
-        radials=radials,
-        aspect_resolution=math.radians(res_deg),
+        **kin,
+        **_parse_modes(_get(doc, "modes", "")),
+        **_parse_workspace(_get(doc, "workspace", "")),
+        **joints,
+        **_parse_collision(_get(doc, "collision", "")),
+        aspect_resolution=_parse_resolution(_get(doc, "aspect", ""), joints["joint_lower"], joints["joint_upper"]),
     )
 
 

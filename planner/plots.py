@@ -24,15 +24,21 @@ def _boundary_points_deg(aspect: Aspect, limit: int, seed: int = 0) -> np.ndarra
 
 def plot_aspect(aspect: Aspect, geometry: Geometry, out: str | Path) -> list[Path]:
     """Write <out>.png (3-D boundary of A3 plus slices through Q_C) and <out>.html."""
+    out = Path(out)
+    png = out if out.suffix.lower() == ".png" else out.with_suffix(".png")
+    html = png.with_suffix(".html")
+    png.parent.mkdir(parents=True, exist_ok=True)
+    _png(aspect, geometry, png)
+    _html(aspect, geometry, html)
+    return [png, html]
+
+
+def _png(aspect: Aspect, geometry: Geometry, png: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    out = Path(out)
-    png = out if out.suffix.lower() == ".png" else out.with_suffix(".png")
-    html = png.with_suffix(".html")
-    png.parent.mkdir(parents=True, exist_ok=True)
     home = np.degrees(geometry.q_home)
     pts = _boundary_points_deg(aspect, MAX_POINTS_PNG)
 
@@ -51,36 +57,44 @@ def plot_aspect(aspect: Aspect, geometry: Geometry, out: str | Path) -> list[Pat
     ax.set_title(r"Aspect $A_3$ (boundary cells), mode $m_3$")
     ax.legend(loc="upper left")
 
-    home_idx = aspect.index_of(geometry.q_home[None])[0]
-    names = [r"$\theta_{1A}$", r"$\theta_{1B}$", r"$\theta_{1C}$"]
     for panel, axis in enumerate(range(3), start=2):
-        a2 = fig.add_subplot(2, 2, panel)
-        sl = [slice(None)] * 3
-        sl[axis] = int(home_idx[axis])
-        img = aspect.mask[tuple(sl)]
-        others = [k for k in range(3) if k != axis]
-        lo = np.degrees(aspect.lower[others])
-        hi = lo + np.degrees(aspect.resolution) * (np.array(aspect.shape)[others] - 1)
-        a2.imshow(img.T, origin="lower", extent=(lo[0], hi[0], lo[1], hi[1]), cmap="Reds", vmin=0, vmax=1.4, aspect="equal")
-        a2.plot(home[others[0]], home[others[1]], "ko")
-        a2.set_xlabel(names[others[0]] + " [°]")
-        a2.set_ylabel(names[others[1]] + " [°]")
-        a2.set_title(f"slice {names[axis]} = {home[axis]:.1f}° through $Q_C$")
-        rows = np.any(img, axis=1)
-        cols = np.any(img, axis=0)
-        if rows.any() and cols.any():
-            r = np.flatnonzero(rows)
-            c = np.flatnonzero(cols)
-            step = np.degrees(aspect.resolution)
-            a2.set_xlim(lo[0] + (r[0] - 5) * step, lo[0] + (r[-1] + 5) * step)
-            a2.set_ylim(lo[1] + (c[0] - 5) * step, lo[1] + (c[-1] + 5) * step)
+        _slice(fig.add_subplot(2, 2, panel), aspect, geometry, axis)
     fig.suptitle(f"qSPM aspect A3 — {len(aspect.cells):,} cells of {np.degrees(aspect.resolution):g}°, geometry {geometry.name}")
     fig.tight_layout()
     fig.savefig(png, dpi=110)
     plt.close(fig)
 
+
+def _slice(a2, aspect: Aspect, geometry: Geometry, axis: int) -> None:
+    """One panel: the A3 grid cut through Q_C across `axis`."""
+    home = np.degrees(geometry.q_home)
+    home_idx = aspect.index_of(geometry.q_home[None])[0]
+    names = [r"$\theta_{1A}$", r"$\theta_{1B}$", r"$\theta_{1C}$"]
+    sl = [slice(None)] * 3
+    sl[axis] = int(home_idx[axis])
+    img = aspect.mask[tuple(sl)]
+    others = [k for k in range(3) if k != axis]
+    lo = np.degrees(aspect.lower[others])
+    hi = lo + np.degrees(aspect.resolution) * (np.array(aspect.shape)[others] - 1)
+    a2.imshow(img.T, origin="lower", extent=(lo[0], hi[0], lo[1], hi[1]), cmap="Reds", vmin=0, vmax=1.4, aspect="equal")
+    a2.plot(home[others[0]], home[others[1]], "ko")
+    a2.set_xlabel(names[others[0]] + " [°]")
+    a2.set_ylabel(names[others[1]] + " [°]")
+    a2.set_title(f"slice {names[axis]} = {home[axis]:.1f}° through $Q_C$")
+    rows = np.any(img, axis=1)
+    cols = np.any(img, axis=0)
+    if rows.any() and cols.any():
+        r = np.flatnonzero(rows)
+        c = np.flatnonzero(cols)
+        step = np.degrees(aspect.resolution)
+        a2.set_xlim(lo[0] + (r[0] - 5) * step, lo[0] + (r[-1] + 5) * step)
+        a2.set_ylim(lo[1] + (c[0] - 5) * step, lo[1] + (c[-1] + 5) * step)
+
+
+def _html(aspect: Aspect, geometry: Geometry, html: Path) -> None:
     import plotly.graph_objects as go
 
+    home = np.degrees(geometry.q_home)
     hp = _boundary_points_deg(aspect, MAX_POINTS_HTML)
     fig3 = go.Figure(
         [
@@ -117,4 +131,3 @@ def plot_aspect(aspect: Aspect, geometry: Geometry, out: str | Path) -> list[Pat
         scene={"xaxis_title": "θ1A [°]", "yaxis_title": "θ1B [°]", "zaxis_title": "θ1C [°]", "aspectmode": "data"},
     )
     fig3.write_html(html, include_plotlyjs=True, full_html=True)
-    return [png, html]

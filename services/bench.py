@@ -144,6 +144,7 @@ def settling(t: np.ndarray, q: np.ndarray, q0: float, qf: float, band: float = 0
 
 
 def ex3(port: int = 17470, hold_s: float = 1.0, out: Path | None = None, strategies=("paper", "synchronized")) -> dict:
+    """Table 1 resets with each strategy on a stack of its own: Table 3's columns per trial."""
     rows, traces = [], []
     with Running(port, start_deg=list(TABLE1_DEG[0])) as session:
         keys = Keys(load_config().dev)
@@ -151,46 +152,56 @@ def ex3(port: int = 17470, hold_s: float = 1.0, out: Path | None = None, strateg
         try:
             for strategy in strategies:
                 for k, point in enumerate(TABLE1_DEG, start=1):
-                    print(f"ex3: trial {k}, {strategy}: moving to the start point", file=sys.stderr, flush=True)
-                    st, _ = reset(session, keys, target=np.radians(point).tolist(), strategy="synchronized")
-                    if st.phase != "done":
-                        rows.append(
-                            {"trial": k, "strategy": strategy, "ok": False, "error": st.error.code if st.error else st.phase}
-                        )
-                        continue
-                    time.sleep(0.3)
-                    print(f"ex3: trial {k}, {strategy}: reset", file=sys.stderr, flush=True)
-                    st, t0 = reset(session, keys, strategy=strategy)
-                    time.sleep(hold_s)
-                    with tr.lock:
-                        samples = [s for s in tr.samples if s[0] >= t0]
-                        poses = [p for p in tr.poses if p[0] >= t0]
-                    t = np.array([s[0] - t0 for s in samples])
-                    q = np.degrees(np.array([s[1] for s in samples]))
-                    th2 = np.degrees(np.array([s[2] for s in samples]))
-                    qc = Q_C_DEG
-                    ts = [settling(t, q[:, j], point[j], qc[j]) for j in range(3)]
-                    resid = [float(np.mean(q[t >= ts[j], j] - qc[j])) for j in range(3)]
-                    rows.append(
-                        {
-                            "trial": k,
-                            "strategy": strategy,
-                            "ok": st.phase == "done",
-                            "error": None if st.error is None else {"code": st.error.code, "message": st.error.message},
-                            "morphology": st.morphology,
-                            "duration_s": None if st.duration_s is None else round(st.duration_s, 3),
-                            "settling_s": [round(x, 3) for x in ts],
-                            "residual_deg": [round(x, 4) for x in resid],
-                            "tube_deviation_deg": None
-                            if st.tube_deviation is None
-                            else round(math.degrees(st.tube_deviation), 4),
-                            "paper": TABLE3[k],
-                        }
-                    )
-                    traces.append({"trial": k, "strategy": strategy, "t": t, "q": q, "theta2c": th2,
-                                   "path": np.degrees(st.path) if st.path else None, "poses": poses, "t0": t0})  # fmt: skip
+                    row, trace = _trial(session, keys, tr, k, point, strategy, hold_s)
+                    rows.append(row)
+                    if trace is not None:
+                        traces.append(trace)
         finally:
             tr.close()
+    report = {"ok": all(r.get("ok") for r in rows), "rows": rows, "summary": _summary(rows, strategies),
+              "paper_avg": TABLE3["avg"]}  # fmt: skip
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "bench-ex3.json").write_text(json.dumps(report, indent=2))
+        report["files"] = [str(out / "bench-ex3.json"), str(_figure(traces, out))]
+    return report
+
+
+def _trial(session, keys: Keys, tr: Trace, k: int, point, strategy: str, hold_s: float) -> tuple[dict, dict | None]:
+    """Move to Table 1 point k (synchronized PTP), reset from there, measure settling/residual."""
+    print(f"ex3: trial {k}, {strategy}: moving to the start point", file=sys.stderr, flush=True)
+    st, _ = reset(session, keys, target=np.radians(point).tolist(), strategy="synchronized")
+    if st.phase != "done":
+        return {"trial": k, "strategy": strategy, "ok": False, "error": st.error.code if st.error else st.phase}, None
+    time.sleep(0.3)
+    print(f"ex3: trial {k}, {strategy}: reset", file=sys.stderr, flush=True)
+    st, t0 = reset(session, keys, strategy=strategy)
+    time.sleep(hold_s)
+    with tr.lock:
+        samples = [s for s in tr.samples if s[0] >= t0]
+        poses = [p for p in tr.poses if p[0] >= t0]
+    t = np.array([s[0] - t0 for s in samples])
+    q = np.degrees(np.array([s[1] for s in samples]))
+    ts = [settling(t, q[:, j], point[j], Q_C_DEG[j]) for j in range(3)]
+    resid = [float(np.mean(q[t >= ts[j], j] - Q_C_DEG[j])) for j in range(3)]
+    row = {
+        "trial": k,
+        "strategy": strategy,
+        "ok": st.phase == "done",
+        "error": None if st.error is None else {"code": st.error.code, "message": st.error.message},
+        "morphology": st.morphology,
+        "duration_s": None if st.duration_s is None else round(st.duration_s, 3),
+        "settling_s": [round(x, 3) for x in ts],
+        "residual_deg": [round(x, 4) for x in resid],
+        "tube_deviation_deg": None if st.tube_deviation is None else round(math.degrees(st.tube_deviation), 4),
+        "paper": TABLE3[k],
+    }
+    trace = {"trial": k, "strategy": strategy, "t": t, "q": q, "theta2c": np.degrees(np.array([s[2] for s in samples])),
+             "path": np.degrees(st.path) if st.path else None, "poses": poses, "t0": t0}  # fmt: skip
+    return row, trace
+
+
+def _summary(rows: list[dict], strategies) -> dict:
     summary = {}
     for strategy in strategies:
         ok = [r for r in rows if r["strategy"] == strategy and r.get("ok")]
@@ -200,12 +211,7 @@ def ex3(port: int = 17470, hold_s: float = 1.0, out: Path | None = None, strateg
                 "residual_deg_avg": np.round(np.mean([r["residual_deg"] for r in ok], axis=0), 4).tolist(),
                 "abs_residual_deg_avg": np.round(np.mean(np.abs([r["residual_deg"] for r in ok]), axis=0), 4).tolist(),
             }
-    report = {"ok": all(r.get("ok") for r in rows), "rows": rows, "summary": summary, "paper_avg": TABLE3["avg"]}
-    if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "bench-ex3.json").write_text(json.dumps(report, indent=2))
-        report["files"] = [str(out / "bench-ex3.json"), str(_figure(traces, out))]
-    return report
+    return summary
 
 
 def _figure(traces: list[dict], out: Path) -> Path:

@@ -66,6 +66,124 @@ def execute(bus: MotorBus, writes: list[Write]) -> list:
     return []
 
 
+class MotorNode:
+    """The motor service's I/O around one MotorController: subscriptions in, bus writes and
+    state messages out. One control thread calls `cycle`; callbacks only queue."""
+
+    def __init__(self, cfg: StackConfig, session: zenoh.Session, bus: MotorBus, ctl: MotorController, log: EventLog,
+                 gear_ratio: float, home: np.ndarray) -> None:  # fmt: skip
+        self.cfg, self.session, self.bus, self.ctl, self.log = cfg, session, bus, ctl, log
+        self.gear_ratio, self.home = gear_ratio, home
+        self.keys = Keys(cfg.dev)
+        self.inbox: queue.Queue = queue.Queue(maxsize=256)
+        self.pub_state = session.declare_publisher(self.keys.operating_state, encoding=MSGPACK)
+        self.pub_js = session.declare_publisher(self.keys.motors_js, encoding=MSGPACK)
+        k = self.keys
+        self.subs = [
+            session.declare_subscriber(k.encoders_js, self.on_encoders),
+            session.declare_subscriber(k.state_command, self.command_handler(StateCommand)),
+            session.declare_subscriber(k.move_jp, self.command_handler(MoveJp)),
+            session.declare_subscriber(k.servo_jf, self.command_handler(ServoJf)),
+            session.declare_subscriber(k.estop, self.command_handler(Estop)),
+        ]
+        self.period = 1.0 / cfg.state_hz
+        self.next_pub = 0.0
+
+    # ----- callbacks (Zenoh threads) --------------------------------------------------------
+    def on_encoders(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = decode(sample.payload.to_bytes(), EncodersMeasuredJs, mime_of(sample.encoding))
+        except SchemaError:
+            return
+        self.ctl.on_encoders(np.asarray(msg.q), time.monotonic())
+
+    def command_handler(self, kind):
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                msg = decode(sample.payload.to_bytes(), kind, mime_of(sample.encoding))
+            except SchemaError as exc:
+                self.log("refused", key=str(sample.key_expr), code=exc.code, message=exc.message)
+                # An e-stop stops, whatever its payload; anything else is only remembered.
+                if kind is Estop:
+                    msg = Estop(reason=f"malformed e-stop honoured ({exc.message})")
+                else:
+                    msg = Refused(exc.code, exc.message)
+            try:
+                self.inbox.put(msg, timeout=0.5)  # commands are never dropped silently
+            except queue.Full:  # said in the state message and the log (an atomic assignment)
+                self.ctl.last_error = ErrorInfo("BUSY", f"command queue full: {kind.__name__} dropped")
+                self.log("dropped", key=str(sample.key_expr))
+
+        return on_sample
+
+    # ----- the control thread ----------------------------------------------------------------
+    def apply(self, writes: list[Write]) -> None:
+        """Execute, feeding failures back; bounded: a fault's quick stop ends the chain."""
+        for _ in range(3):
+            events = execute(self.bus, writes)
+            if not events:
+                return
+            state = self.ctl.state
+            writes = [w for ev in events for w in self.ctl.handle(ev)]
+            if self.ctl.state != state:
+                self.log("fault", code=self.ctl.last_error.code, message=self.ctl.last_error.message)
+
+    def step(self, msg) -> None:
+        ctl = self.ctl
+        before = (ctl.state, ctl.control)
+        self.apply(ctl.handle(msg))
+        err = None if ctl.last_error is None else ctl.last_error.code
+        if isinstance(msg, Estop):
+            self.log("estop", reason=msg.reason, state=ctl.state.value, error=err)
+        elif (ctl.state, ctl.control) != before:
+            self.log("state", state=ctl.state.value, control=ctl.control, cause=type(msg).__name__, error=err)
+        elif isinstance(msg, MoveJp):
+            ok = ctl.move is not None and ctl.move.move_id == msg.move_id
+            self.log("move_accepted" if ok else "move_refused", move_id=msg.move_id, error=None if ok else err)
+
+    def cycle(self) -> None:
+        """One control period: queued commands, the drives' status if asked, a tick, publish."""
+        ctl, bus = self.ctl, self.bus
+        deadline = time.monotonic() + COMMAND_WINDOW_S
+        while True:
+            try:
+                msg = self.inbox.get(timeout=max(0.0, deadline - time.monotonic()))
+            except queue.Empty:
+                break
+            self.step(msg)
+        reached = None
+        if ctl.wants_drive_status():
+            try:
+                reached = all(bus.read(bus.slave(j), "status") & STATUS_TARGET_REACHED for j in range(3))
+            except MotorError as exc:
+                self.apply(ctl.handle(BusFailure(exc.code, str(exc))))
+        state = ctl.state
+        self.apply(ctl.tick(reached))
+        if ctl.state != state:
+            self.log("state", state=ctl.state.value, control=ctl.control, cause="tick", error=ctl.last_error.code)
+        now = time.monotonic()
+        if now >= self.next_pub:
+            self.next_pub = now + self.period
+            self.pub_state.put(encode(ctl.snapshot()))
+            try:
+                self.pub_js.put(encode(_measured_js(bus, self.gear_ratio, self.home, now)))
+            except MotorError as exc:
+                self.apply(ctl.handle(BusFailure(exc.code, str(exc))))
+
+    def close(self) -> None:
+        """Stop and disable every drive, say DISABLED, release the bus."""
+        for s in self.subs:
+            s.undeclare()
+        try:
+            self.bus.quick_stop_all()
+            for j in range(3):
+                self.bus.disable(j)
+        except MotorError:
+            pass
+        self.pub_state.put(encode(OperatingState(stamp=time.monotonic(), state="DISABLED", is_busy=False, control="off")))
+        self.bus.close()
+
+
 def serve(cfg: StackConfig, log: EventLog):
     loaded = load_device_and_geometry(cfg)
     device, geometry = loaded.device, loaded.geometry
@@ -76,115 +194,20 @@ def serve(cfg: StackConfig, log: EventLog):
     # and the first move_jp must not wait seconds for its certification.
     home = geometry.q_home
     certifier.certify(np.vstack([home + np.radians([2.0, -2.0, 2.0]), home]))
-    keys = Keys(cfg.dev)
     frame = JointFrame.of(geometry.q_home, geometry.joint_lower, geometry.joint_upper)
 
     def loop(session: zenoh.Session, stop: threading.Event) -> None:
         ports = read_ports(cfg.ports_file)
-        inbox: queue.Queue = queue.Queue(maxsize=256)
         bus = MotorBus(ports["modbus"], device.motors, frame)
         bus.connect()
         ctl = MotorController(bus.limits, certifier.certify, cfg.watchdog_s, time.monotonic)
-        pub_state = session.declare_publisher(keys.operating_state, encoding=MSGPACK)
-        pub_js = session.declare_publisher(keys.motors_js, encoding=MSGPACK)
-
-        def on_encoders(sample: zenoh.Sample) -> None:
-            try:
-                msg = decode(sample.payload.to_bytes(), EncodersMeasuredJs, mime_of(sample.encoding))
-            except SchemaError:
-                return
-            ctl.on_encoders(np.asarray(msg.q), time.monotonic())
-
-        def handler(kind):
-            def on_sample(sample: zenoh.Sample) -> None:
-                try:
-                    msg = decode(sample.payload.to_bytes(), kind, mime_of(sample.encoding))
-                except SchemaError as exc:
-                    log("refused", key=str(sample.key_expr), code=exc.code, message=exc.message)
-                    # An e-stop stops, whatever its payload; anything else is only remembered.
-                    if kind is Estop:
-                        msg = Estop(reason=f"malformed e-stop honoured ({exc.message})")
-                    else:
-                        msg = Refused(exc.code, exc.message)
-                try:
-                    inbox.put(msg, timeout=0.5)  # commands are never dropped silently
-                except queue.Full:  # said in the state message and the log (an atomic assignment)
-                    ctl.last_error = ErrorInfo("BUSY", f"command queue full: {kind.__name__} dropped")
-                    log("dropped", key=str(sample.key_expr))
-
-            return on_sample
-
-        subs = [
-            session.declare_subscriber(keys.encoders_js, on_encoders),
-            session.declare_subscriber(keys.state_command, handler(StateCommand)),
-            session.declare_subscriber(keys.move_jp, handler(MoveJp)),
-            session.declare_subscriber(keys.servo_jf, handler(ServoJf)),
-            session.declare_subscriber(keys.estop, handler(Estop)),
-        ]
-
-        def apply(writes: list[Write]) -> None:
-            """Execute, feeding failures back; bounded: a fault's quick stop ends the chain."""
-            for _ in range(3):
-                events = execute(bus, writes)
-                if not events:
-                    return
-                before = (ctl.state, ctl.last_error)
-                writes = [w for ev in events for w in ctl.handle(ev)]
-                if ctl.state != before[0]:
-                    log("fault", code=ctl.last_error.code, message=ctl.last_error.message)
-
-        def step(msg) -> None:
-            before = (ctl.state, ctl.control)
-            apply(ctl.handle(msg))
-            if (ctl.state, ctl.control) != before:
-                log("state", state=ctl.state.value, control=ctl.control, cause=type(msg).__name__,
-                    error=None if ctl.last_error is None else ctl.last_error.code)  # fmt: skip
-            elif isinstance(msg, MoveJp):
-                ok = ctl.move is not None and ctl.move.move_id == msg.move_id
-                log("move_accepted" if ok else "move_refused", move_id=msg.move_id,
-                    error=None if ok or ctl.last_error is None else ctl.last_error.code)  # fmt: skip
-
-        period = 1.0 / cfg.state_hz
-        next_pub = 0.0
+        node = MotorNode(cfg, session, bus, ctl, log, device.motors.gear_ratio, geometry.q_home)
         try:
-            apply([w for j in range(3) for w in (Write("configure", j), Write("disable", j))])
+            node.apply([w for j in range(3) for w in (Write("configure", j), Write("disable", j))])
             while not stop.is_set():
-                deadline = time.monotonic() + COMMAND_WINDOW_S
-                while True:
-                    try:
-                        msg = inbox.get(timeout=max(0.0, deadline - time.monotonic()))
-                    except queue.Empty:
-                        break
-                    step(msg)
-                reached = None
-                if ctl.wants_drive_status():
-                    try:
-                        reached = all(bus.read(bus.slave(j), "status") & STATUS_TARGET_REACHED for j in range(3))
-                    except MotorError as exc:
-                        apply(ctl.handle(BusFailure(exc.code, str(exc))))
-                was = ctl.state
-                apply(ctl.tick(reached))
-                if ctl.state != was:
-                    log("state", state=ctl.state.value, control=ctl.control, cause="tick", error=ctl.last_error.code)
-                now = time.monotonic()
-                if now >= next_pub:
-                    next_pub = now + period
-                    pub_state.put(encode(ctl.snapshot()))
-                    try:
-                        pub_js.put(encode(_measured_js(bus, device.motors.gear_ratio, geometry.q_home, now)))
-                    except MotorError as exc:
-                        apply(ctl.handle(BusFailure(exc.code, str(exc))))
+                node.cycle()
         finally:
-            for s in subs:
-                s.undeclare()
-            try:
-                bus.quick_stop_all()
-                for j in range(3):
-                    bus.disable(j)
-            except MotorError:
-                pass
-            pub_state.put(encode(OperatingState(stamp=time.monotonic(), state="DISABLED", is_busy=False, control="off")))
-            bus.close()
+            node.close()
 
     return loop
 

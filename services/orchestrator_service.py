@@ -53,100 +53,116 @@ TICK_S = 0.02
 QUEUE_MAX = 256  # events waiting for the machine; reset floods beyond it are dropped and counted
 
 
-def serve(cfg: StackConfig, log: EventLog):
-    keys = Keys(cfg.dev)
+class OrchestratorNode:
+    """The orchestrator's I/O around one ResetMachine. Callbacks decode and queue events (an
+    e-stop sets a flag that is never queued behind anything); `cycle` runs the machine."""
 
-    def loop(session: zenoh.Session, stop: threading.Event) -> None:
-        machine = ResetMachine(time.monotonic, cfg.reset_timeout_s, cfg.plan_timeout_s)
-        events: queue.Queue = queue.Queue(maxsize=QUEUE_MAX)
-        estop = threading.Event()  # never queued behind anything
-        dropped = [0]
-        pub_status = session.declare_publisher(keys.reset_status, encoding=MSGPACK)
-
-        def offer(ev) -> None:
-            try:
-                events.put_nowait(ev)
-            except queue.Full:
-                dropped[0] += 1
-                log("dropped", event=type(ev).__name__, dropped_total=dropped[0])
-
-        def on_encoders(sample: zenoh.Sample) -> None:
-            try:
-                msg = decode(sample.payload.to_bytes(), EncodersMeasuredJs, mime_of(sample.encoding))
-            except SchemaError:
-                return
-            machine.on_encoders(np.asarray(msg.q), time.monotonic())
-
-        def on_state(sample: zenoh.Sample) -> None:
-            try:
-                offer(MotorsReported(decode(sample.payload.to_bytes(), OperatingState, mime_of(sample.encoding))))
-            except SchemaError:
-                return
-
-        def on_reset(sample: zenoh.Sample) -> None:
-            try:
-                req = decode(sample.payload.to_bytes(), ResetRequest, mime_of(sample.encoding))
-            except SchemaError as exc:
-                log("refused", key=keys.reset, code=exc.code, message=exc.message)
-                return offer(RequestRefused(exc.code, exc.message))
-            log("reset_requested", request_id=req.request_id, strategy=req.strategy, target=req.target)
-            offer(ResetRequested(req))
-
-        def on_estop(sample: zenoh.Sample) -> None:
-            try:
-                msg = decode(sample.payload.to_bytes(), Estop, mime_of(sample.encoding))
-                reason = msg.reason
-            except SchemaError as exc:
-                reason = f"malformed e-stop honoured ({exc.message})"  # an e-stop counts, whatever its payload
-            log("estop", reason=reason)
-            estop.set()
-
-        def ask(action: RequestPlan) -> None:
-            req = PlanRequestMsg(q0=action.q0, qf=action.qf, timeout=action.timeout)
-            try:
-                got = client.plan(session, keys, req)
-            except Exception as exc:  # a session error must still end the reset visibly
-                got = ErrorInfo("INTERNAL", f"{type(exc).__name__}: {exc}")
-            ok = isinstance(got, PlanReply)
-            offer(PlanAnswered(action.request_id, action.attempt, got if ok else None, None if ok else got))
-
-        def carry_out(actions) -> None:
-            for a in actions:
-                if isinstance(a, Publish):
-                    st = a.status
-                    pub_status.put(encode(st))
-                    log("reset_" + st.phase, request_id=st.request_id, morphology=st.morphology,
-                        error=None if st.error is None else st.error.code, duration_s=st.duration_s)  # fmt: skip
-                elif isinstance(a, SendStateCommand):
-                    session.put(keys.state_command, encode(a.command), encoding=MSGPACK)
-                    log("state_command", command=a.command.command)
-                elif isinstance(a, SendMove):
-                    session.put(keys.move_jp, encode(a.move), encoding=MSGPACK)
-                    log("move_sent", move_id=a.move.move_id, waypoints=len(a.move.waypoints), strategy=a.move.strategy)
-                elif isinstance(a, RequestPlan):
-                    threading.Thread(target=ask, args=(a,), daemon=True, name=f"plan-{a.request_id}").start()
-
-        subs = [
-            session.declare_subscriber(keys.encoders_js, on_encoders),
-            session.declare_subscriber(keys.operating_state, on_state),
-            session.declare_subscriber(keys.reset, on_reset),
-            session.declare_subscriber(keys.estop, on_estop),
+    def __init__(self, cfg: StackConfig, session: zenoh.Session, log: EventLog) -> None:
+        self.session, self.log = session, log
+        self.keys = k = Keys(cfg.dev)
+        self.machine = ResetMachine(time.monotonic, cfg.reset_timeout_s, cfg.plan_timeout_s)
+        self.events: queue.Queue = queue.Queue(maxsize=QUEUE_MAX)
+        self.estop = threading.Event()
+        self.dropped = 0
+        self.pub_status = session.declare_publisher(k.reset_status, encoding=MSGPACK)
+        self.subs = [
+            session.declare_subscriber(k.encoders_js, self.on_encoders),
+            session.declare_subscriber(k.operating_state, self.on_state),
+            session.declare_subscriber(k.reset, self.on_reset),
+            session.declare_subscriber(k.estop, self.on_estop),
         ]
+
+    # ----- callbacks (Zenoh threads) --------------------------------------------------------
+    def offer(self, event) -> None:
+        try:
+            self.events.put_nowait(event)
+        except queue.Full:
+            self.dropped += 1
+            self.log("dropped", event=type(event).__name__, dropped_total=self.dropped)
+
+    def on_encoders(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = decode(sample.payload.to_bytes(), EncodersMeasuredJs, mime_of(sample.encoding))
+        except SchemaError:
+            return
+        self.machine.on_encoders(np.asarray(msg.q), time.monotonic())
+
+    def on_state(self, sample: zenoh.Sample) -> None:
+        try:
+            self.offer(MotorsReported(decode(sample.payload.to_bytes(), OperatingState, mime_of(sample.encoding))))
+        except SchemaError:
+            return
+
+    def on_reset(self, sample: zenoh.Sample) -> None:
+        try:
+            req = decode(sample.payload.to_bytes(), ResetRequest, mime_of(sample.encoding))
+        except SchemaError as exc:
+            self.log("refused", key=self.keys.reset, code=exc.code, message=exc.message)
+            return self.offer(RequestRefused(exc.code, exc.message))
+        self.log("reset_requested", request_id=req.request_id, strategy=req.strategy, target=req.target)
+        self.offer(ResetRequested(req))
+
+    def on_estop(self, sample: zenoh.Sample) -> None:
+        try:
+            reason = decode(sample.payload.to_bytes(), Estop, mime_of(sample.encoding)).reason
+        except SchemaError as exc:
+            reason = f"malformed e-stop honoured ({exc.message})"  # an e-stop counts, whatever its payload
+        self.log("estop", reason=reason)
+        self.estop.set()
+
+    def ask(self, action: RequestPlan) -> None:
+        """A plan query on a worker thread; the answer comes back as an event."""
+        req = PlanRequestMsg(q0=action.q0, qf=action.qf, timeout=action.timeout)
+        try:
+            got = client.plan(self.session, self.keys, req)
+        except Exception as exc:  # a session error must still end the reset visibly
+            got = ErrorInfo("INTERNAL", f"{type(exc).__name__}: {exc}")
+        ok = isinstance(got, PlanReply)
+        self.offer(PlanAnswered(action.request_id, action.attempt, got if ok else None, None if ok else got))
+
+    # ----- the machine's thread -------------------------------------------------------------
+    def carry_out(self, actions) -> None:
+        k = self.keys
+        for a in actions:
+            if isinstance(a, Publish):
+                st = a.status
+                self.pub_status.put(encode(st))
+                self.log("reset_" + st.phase, request_id=st.request_id, morphology=st.morphology,
+                         error=None if st.error is None else st.error.code, duration_s=st.duration_s)  # fmt: skip
+            elif isinstance(a, SendStateCommand):
+                self.session.put(k.state_command, encode(a.command), encoding=MSGPACK)
+                self.log("state_command", command=a.command.command)
+            elif isinstance(a, SendMove):
+                self.session.put(k.move_jp, encode(a.move), encoding=MSGPACK)
+                self.log("move_sent", move_id=a.move.move_id, waypoints=len(a.move.waypoints), strategy=a.move.strategy)
+            elif isinstance(a, RequestPlan):
+                threading.Thread(target=self.ask, args=(a,), daemon=True, name=f"plan-{a.request_id}").start()
+
+    def cycle(self) -> None:
+        if self.estop.is_set():
+            self.estop.clear()
+            self.carry_out(self.machine.handle(EstopSeen()))
+        try:
+            self.carry_out(self.machine.handle(self.events.get(timeout=TICK_S)))
+        except queue.Empty:
+            pass
+        self.carry_out(self.machine.tick())
+
+    def close(self) -> None:
+        for s in self.subs:
+            s.undeclare()
+        self.carry_out(self.machine.handle(Shutdown()))  # a running reset is followed by nobody now: say so
+        self.pub_status.undeclare()
+
+
+def serve(cfg: StackConfig, log: EventLog):
+    def loop(session: zenoh.Session, stop: threading.Event) -> None:
+        node = OrchestratorNode(cfg, session, log)
         try:
             while not stop.is_set():
-                if estop.is_set():
-                    estop.clear()
-                    carry_out(machine.handle(EstopSeen()))
-                try:
-                    carry_out(machine.handle(events.get(timeout=TICK_S)))
-                except queue.Empty:
-                    pass
-                carry_out(machine.tick())
+                node.cycle()
         finally:
-            for s in subs:
-                s.undeclare()
-            carry_out(machine.handle(Shutdown()))  # a running reset is followed by nobody now: say so
-            pub_status.undeclare()
+            node.close()
 
     return loop
 

@@ -58,6 +58,19 @@ def _why(log_dir: Path, name: str, proc: subprocess.Popen) -> str:
     return f"{name} ({how}): {last_log_line(log_dir, name) or 'no output'}"
 
 
+def _spawn_all(procs: dict, cfg: StackConfig, env: dict, run_dir: Path, start_deg, record: Path | None) -> None:
+    """The simulated device, then every service, each its own process logging to run_dir."""
+    sim = [sys.executable, "-m", "qspm", "--quiet", "sim", "--ports", cfg.ports_file]
+    if start_deg is not None:
+        sim += ["--start", *(str(x) for x in start_deg)]
+    procs["sim"] = _spawn("sim", sim, env, run_dir)
+    for name in SERVICES:
+        argv = [sys.executable, "-m", MODULES[name]]
+        if name == "recorder":
+            argv += ["--out", str(record or run_dir / "session.mcap")]
+        procs[name] = _spawn(name, argv, env, run_dir)
+
+
 def up(
     start_deg: list[float] | None,
     port: int = 7447,
@@ -70,7 +83,10 @@ def up(
     device: str | None = None,
     geometry: str | None = None,
 ) -> int:
-    """Run the whole stack until `stop` (or a signal). Returns an exit code."""
+    """Run the whole stack until `stop` (or a signal). Returns an exit code.
+
+    One stack's whole life (start, wait for readiness, watch, stop) in one try/finally, so
+    every way out stops every process: kept in one function on purpose."""
     stop = stop or threading.Event()
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -84,15 +100,7 @@ def up(
     procs: dict[str, subprocess.Popen] = {}
     router = zenoh.open(zenoh_config(replace(cfg, zenoh=replace(cfg.zenoh, mode="router")), listen=[endpoint]))
     try:
-        sim = [sys.executable, "-m", "qspm", "--quiet", "sim", "--ports", cfg.ports_file]
-        if start_deg is not None:
-            sim += ["--start", *(str(x) for x in start_deg)]
-        procs["sim"] = _spawn("sim", sim, env, run_dir)
-        for name in SERVICES:
-            argv = [sys.executable, "-m", MODULES[name]]
-            if name == "recorder":
-                argv += ["--out", str(record or run_dir / "session.mcap")]
-            procs[name] = _spawn(name, argv, env, run_dir)
+        _spawn_all(procs, cfg, env, run_dir, start_deg, record)
         keys = Keys(cfg.dev)
         t0 = time.monotonic()
         while (up_now := alive(router, keys)) != set(SERVICES):

@@ -37,6 +37,21 @@ def _requests(planner, n=41):  # n prime, so every stride above is a permutation
     return reqs
 
 
+def _race(worker, threads: int = 4, timeout: float = 120) -> None:
+    """worker(0..threads-1) at once, switching threads as often as the interpreter can, so
+    that races show at once."""
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)
+    try:
+        pool = [threading.Thread(target=worker, args=(t,)) for t in range(threads)]
+        for th in pool:
+            th.start()
+        for th in pool:
+            th.join(timeout=timeout)
+    finally:
+        sys.setswitchinterval(old)
+
+
 def _fingerprint(res) -> str:
     d = res.as_dict()
     d.pop("plan_ms", None)  # timings differ, everything else must not
@@ -62,16 +77,7 @@ def test_four_threads_get_the_single_thread_certificates(planner):
         except BaseException as exc:  # surfaced below
             errors.append(exc)
 
-    old = sys.getswitchinterval()
-    sys.setswitchinterval(1e-6)  # switch threads as often as possible: races show at once
-    try:
-        threads = [threading.Thread(target=worker, args=(t,)) for t in range(4)]
-        for th in threads:
-            th.start()
-        for th in threads:
-            th.join(timeout=200)
-    finally:
-        sys.setswitchinterval(old)
+    _race(worker, timeout=200)
     assert not errors, errors
     assert sorted(results) == [0, 1, 2, 3]
     for t, out in results.items():
@@ -120,14 +126,5 @@ def test_fcl_distances_from_four_threads_are_exact(checker, aspect):
                 if not np.array_equal(cm.fcl_pairs(q[k], r[k], pairs), expected[k]):
                     wrong.append((t, k))
 
-    old = sys.getswitchinterval()
-    sys.setswitchinterval(1e-6)
-    try:
-        threads = [threading.Thread(target=worker, args=(t,)) for t in range(4)]
-        for th in threads:
-            th.start()
-        for th in threads:
-            th.join(timeout=120)
-    finally:
-        sys.setswitchinterval(old)
+    _race(worker, timeout=120)
     assert not wrong, f"{len(wrong)} calls saw another thread's capsules"

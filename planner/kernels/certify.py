@@ -79,7 +79,11 @@ def certify_path(
     q0, r0: initial samples (waypoints included) and their seeds. Returns
     (status, bits, fail_q, n_samples, max_h, min_eta, min_clear, continuous, max_sigma,
     q_min, r_min, pairs_min) with status 0 ok, 1 invalid sample, 2 not certifiable below
-    min_step (3: rotation step), 4 sample budget exhausted."""
+    min_step (3: rotation step), 4 sample budget exhausted.
+
+    Long on purpose: the bisection loop, its sample pool and the running minima stay in one
+    compiled function so numba keeps them local (a call per interval costs more than the
+    check it would wrap)."""
     geo = (u, w0, uxw0, uw0, v0, cos_a2, offsets, ee_off, mode_signs, ws, jbox, eta_thr, margin, sol_i, sol_f, pairs, pair_slack)
     margin = geo[12]
     n_pairs = geo[15].shape[0]

@@ -167,7 +167,11 @@ def _work(n_sol):
 @njit(cache=True)
 def _eval_one(qs, r, geo, work, cutoff, iters, pair_row):
     """Assemble one state from the seed in r (in place) and check it.
-    Returns (reason bits, eta, sigma_max, clearance); per-pair clearances go to pair_row."""
+    Returns (reason bits, eta, sigma_max, clearance); per-pair clearances go to pair_row.
+
+    Long on purpose: the checks run in the reference's order (joint box, assembly, mode,
+    W_app, eta, clearance) with early exits on a shared work area; split into functions, the
+    early exits and the work area would travel through every call."""
     u, w0, uxw0, uw0, v0, cos_a2, offsets, ee_off, mode_signs, ws, jbox, eta_thr, margin, sol_i, sol_f, pairs, pair_slack = geo
     (w, v, am, ainv, j, jac_b, inv_b, re, jtj), (tmp, ee_z, f_b, delta_b, row_b, bdiag), da, db = work
     n_pairs = pairs.shape[0]

@@ -1,9 +1,10 @@
 """Fallback: OMPL RRT-Connect in the joint box, validity = membership of the aspect A3.
 
 Motion validation resolution: OMPL checks a motion at a fraction of the space's maximum
-extent (the joint box diagonal). We set that fraction so the step is half a grid cell: the
-same density the heuristic's grid screen uses, so both planners see the same A3; the exact
-certifier then re-checks the result. OMPL's path simplifier shortcuts the result.
+extent (the joint box diagonal). We set that fraction so the step is half a grid cell, a
+little finer than the 0.7-cell spacing at which the grid screen checks the other planners'
+segments, so RRT-Connect sees the same A3. OMPL's path simplifier shortcuts the result; the
+exact certifier then re-checks it.
 
 Seeds: OMPL draws every RNG's seed from one process-global generator, which
 `RNG.setSeed` re-seeds (it logs an error once sampling has started, but the new seed
