@@ -85,3 +85,28 @@ def test_every_service_loads_the_device_and_geometry_qspm_up_was_given(tmp_path)
         start = next(e for e in events if e["event"] == "start")
         assert start["device"] == str(device) and start["geometry"] == str(geometry), (name, start)
         assert [e["event"] for e in events][-1] == "stopped", name
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("module", ["services.encoder_service", "services.orchestrator_service"])
+def test_a_service_with_a_bad_config_says_which_field_and_exits(tmp_path, module):
+    import subprocess
+    import sys
+
+    f = tmp_path / "stack.toml"
+    f.write_text(STACK.replace("lease_ms = 1000", "lease_ms = -5"))
+    proc = subprocess.run([sys.executable, "-m", module, "--config", str(f), "--connect", "tcp/127.0.0.1:9"],
+                          capture_output=True, text=True, timeout=50)  # fmt: skip
+    assert proc.returncode == 2
+    last = json.loads(proc.stderr.strip().splitlines()[-1])
+    assert last["event"] == "config_error" and "'zenoh.lease_ms'" in last["error"]
+
+
+def test_every_service_takes_the_zenoh_example_flags():
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "services.planner_service", "--help"], capture_output=True, text=True,
+                         timeout=50).stdout  # fmt: skip
+    for flag in ("--connect", "--mode", "--zenoh-config", "--listen", "--config", "--dev", "--device", "--geometry"):
+        assert flag in out, flag

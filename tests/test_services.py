@@ -31,6 +31,7 @@ from schemas.messages import (
     encode,
     mime_of,
 )
+from services import client
 from services.bench import Running
 from services.config import load_config, with_endpoint
 from services.keys import Keys
@@ -102,9 +103,11 @@ class Watch:
 
 
 def reset(session, watch, rid, target=None, strategy="paper", timeout=90.0):
-    req = ResetRequest(request_id=rid, target=None if target is None else list(target), strategy=strategy)
-    session.put(KEYS.reset, encode(req), encoding=MSGPACK)
-    return watch.wait_status(rid, timeout=timeout)
+    """One reset through the client every tool uses; the final status."""
+    target = None if target is None else list(target)
+    out = client.reset_and_wait(session, KEYS, target, strategy, timeout=timeout, request_id=rid)
+    assert out.final is not None, f"no status for {rid}"
+    return out.final
 
 
 def test_reset_from_every_table1_point_ends_at_q_c(session):
