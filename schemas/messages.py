@@ -82,7 +82,9 @@ class OperatingState(Base, kw_only=True):
     last_error: ErrorInfo | None = None
     move_id: str | None = None
     move_progress: float = 0.0  # waypoints reached / waypoints
-    tube_deviation: float | None = None  # rad, max distance from the certified path so far
+    tube_deviation: float | None = None  # rad, max distance from the certified curve so far
+    strategy: Literal["paper", "synchronized"] | None = None  # what the running move executes
+    notice: str | None = None  # e.g. why the move runs another strategy than asked
 
 
 # ----- commands ----------------------------------------------------------------------------
@@ -172,7 +174,8 @@ class ResetStatus(Base, kw_only=True):
     strategy: Strategy | None = None
     duration_s: float | None = None
     final_error: Vec3 | None = None  # rad, measured - target at the end
-    tube_deviation: float | None = None
+    tube_deviation: float | None = None  # rad, max distance from the certified curve
+    notice: str | None = None  # e.g. the motors executed another strategy than asked
 
 
 # ----- encoding ----------------------------------------------------------------------------

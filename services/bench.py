@@ -193,6 +193,8 @@ def _trial(session, keys: Keys, tr: Trace, k: int, point, strategy: str, hold_s:
         "duration_s": None if st.duration_s is None else round(st.duration_s, 3),
         "settling_s": [round(x, 3) for x in ts],
         "residual_deg": [round(x, 4) for x in resid],
+        "executed_strategy": st.strategy,
+        "notice": st.notice,
         "tube_deviation_deg": None if st.tube_deviation is None else round(math.degrees(st.tube_deviation), 4),
         "paper": TABLE3[k],
     }

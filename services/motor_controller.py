@@ -12,9 +12,11 @@ Safety rules, each a transition below:
 - the bus range-checks every write before it is sent (drivers/simplex.py).
 Execution strategies (SPEC 6): `paper` ramps each drive independently to each waypoint and
 switches when all joints are within the tolerance; `synchronized` scales each drive's ramp
-speed and acceleration per segment so all joints arrive together, following the straight
-certified segments. The tube deviation (distance of the measured state from the certified
-polyline) is reported.
+speed and acceleration per segment so all joints arrive together, following the segments.
+What is certified is the curve the drives will trace (services/trajectory.py predicts it
+from the drive model): a `paper` curve that fails falls back to `synchronized` (said in the
+state message), and a move whose curve fails both is refused. The tube deviation (distance
+of the measured state from the certified curve) is reported.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ import numpy as np
 
 from drivers.simplex import Limits
 from schemas.messages import ErrorInfo, Estop, MoveJp, OperatingState, ServoJf, StateCommand
+from services.trajectory import Execution, plan_execution
 
 START_TOLERANCE = math.radians(1.0)  # a path must start within this of the measured state
 FINISHED_KEPT = 16
@@ -80,13 +83,16 @@ Command = StateCommand | MoveJp | ServoJf | Estop | BusFailure | QuickStopReport
 @dataclass
 class ActiveMove:
     move_id: str
-    waypoints: np.ndarray
-    strategy: str
+    execution: Execution  # the segments to send and the certified curve
     tolerance: float
-    index: int = 1  # the waypoint being approached
+    index: int = 0  # the segment being run
     sent: bool = False
     tube: float = 0.0
-    at_last: bool = False  # within tolerance of the final waypoint, waiting for the drives
+    at_last: bool = False  # within tolerance of the final goal, waiting for the drives
+
+    @property
+    def strategy(self) -> str:
+        return self.execution.strategy
 
 
 def distance_to_polyline(q: np.ndarray, wp: np.ndarray) -> float:
@@ -104,14 +110,16 @@ class MotorController:
     """CRTK operating state, control mode, the active move; all transitions in one place."""
 
     def __init__(self, limits: Limits, certify: Callable[[np.ndarray], object], watchdog_s: float,
-                 clock: Callable[[], float]) -> None:  # fmt: skip
+                 clock: Callable[[], float], gear_ratio: float) -> None:  # fmt: skip
         self.limits = limits
+        self.gear_ratio = gear_ratio
         self.certify = certify  # waypoints -> certificate with .ok and .failure
         self.watchdog_s = watchdog_s
         self.clock = clock
         self.state = State.DISABLED
         self.control = "off"
         self.last_error: ErrorInfo | None = None
+        self.notice: str | None = None  # e.g. the strategy fallback of the current move
         self.move: ActiveMove | None = None
         self.finished: list[str] = []  # moves completed (for the state message)
         self._latest: tuple[np.ndarray | None, float] = (None, -math.inf)
@@ -194,14 +202,30 @@ class MotorController:
         if not self.fresh():
             return self._error("STALE_STATE", "no fresh encoder data")
         wp = np.asarray(msg.waypoints, dtype=float)
-        if np.linalg.norm(wp[0] - self.q) > START_TOLERANCE:
+        q = self.q.copy()
+        if np.linalg.norm(wp[0] - q) > START_TOLERANCE:
             return self._error("START_MISMATCH", "the path does not start at the measured state")
-        cert = self.certify(wp)  # never move along a path not certified here
-        if not cert.ok:
-            return self._error("PATH_NOT_CERTIFIED", f"path refused: {cert.failure}")
-        self.move = ActiveMove(msg.move_id, wp, msg.strategy, msg.tolerance)
+        # Never move along a curve not certified here: the one the drives will trace.
+        ex, failure = self._certified_execution(q, wp, msg.strategy, msg.tolerance)
+        if ex is None:
+            return self._error("PATH_NOT_CERTIFIED", f"path refused: {failure}")
+        self.notice = None if ex.strategy == msg.strategy else (
+            f"the {msg.strategy} curve is not certified ({failure}): executing {ex.strategy}")  # fmt: skip
+        self.move = ActiveMove(msg.move_id, ex, msg.tolerance)
         self.last_error = None
         return []
+
+    def _certified_execution(self, q: np.ndarray, wp: np.ndarray, strategy: str, tolerance: float):
+        """(execution, None) for the first certified curve of the strategy and then of
+        `synchronized`, or (None, why the last one failed)."""
+        failure = None
+        for s in dict.fromkeys((strategy, "synchronized")):
+            ex = plan_execution(q, wp, s, self.limits, self.gear_ratio, tolerance)
+            cert = self.certify(ex.curve)
+            if cert.ok:
+                return ex, failure
+            failure = f"{s}: {cert.failure}"
+        return None, failure
 
     def _servo(self, effort: list[float]) -> list[Write]:
         if self.state != State.ENABLED or self.control != "torque":
@@ -219,15 +243,17 @@ class MotorController:
         mv, q = self.move, self.q
         if mv is None or q is None:
             return []
-        mv.tube = max(mv.tube, distance_to_polyline(q, mv.waypoints))
-        goal = mv.waypoints[mv.index]
+        mv.tube = max(mv.tube, distance_to_polyline(q, mv.execution.curve))
+        segments = mv.execution.segments
+        seg = segments[mv.index]
         writes: list[Write] = []
         if not mv.sent:
-            writes = self._segment_writes(mv, q, goal)
+            writes = [w for j in range(3) for w in (Write("ramp", j, (seg.speed_raw[j], seg.accel_raw[j])),
+                                                    Write("move_to", j, (float(seg.goal[j]),)))]  # fmt: skip
             mv.sent = True
         mv.at_last = False
-        if np.max(np.abs(q - goal)) <= mv.tolerance:
-            if mv.index + 1 < len(mv.waypoints):
+        if np.max(np.abs(q - seg.goal)) <= mv.tolerance:
+            if mv.index + 1 < len(segments):
                 mv.index += 1
                 mv.sent = False
             elif drives_reached:
@@ -241,18 +267,6 @@ class MotorController:
         """Whether the next tick needs to know if every drive reached its target."""
         return self.move is not None and self.move.at_last
 
-    def _segment_writes(self, mv: ActiveMove, q: np.ndarray, goal: np.ndarray) -> list[Write]:
-        delta = np.abs(goal - q)
-        scale = delta / max(float(delta.max()), 1e-12) if mv.strategy == "synchronized" else np.ones(3)
-        lim = self.limits
-        writes = []
-        for j in range(3):
-            # Same-shape trapezoids scaled by each joint's share: all arrive together.
-            speed = max(1, int(lim.ramp_speed_raw * scale[j]))
-            accel = max(1, int(lim.ramp_accel_raw * scale[j]))
-            writes += [Write("ramp", j, (speed, accel)), Write("move_to", j, (float(goal[j]),))]
-        return writes
-
     def snapshot(self) -> OperatingState:
         mv = self.move
         return OperatingState(
@@ -262,6 +276,8 @@ class MotorController:
             control=self.control,
             last_error=self.last_error,
             move_id=mv.move_id if mv else (self.finished[-1] if self.finished else None),
-            move_progress=(mv.index - 1) / max(1, len(mv.waypoints) - 1) if mv else (1.0 if self.finished else 0.0),
+            move_progress=mv.index / len(mv.execution.segments) if mv else (1.0 if self.finished else 0.0),
             tube_deviation=mv.tube if mv else None,
+            strategy=mv.strategy if mv else None,
+            notice=self.notice,
         )

@@ -200,7 +200,7 @@ def serve(cfg: StackConfig, log: EventLog):
         ports = read_ports(cfg.ports_file)
         bus = MotorBus(ports["modbus"], device.motors, frame)
         bus.connect()
-        ctl = MotorController(bus.limits, certifier.certify, cfg.watchdog_s, time.monotonic)
+        ctl = MotorController(bus.limits, certifier.certify, cfg.watchdog_s, time.monotonic, device.motors.gear_ratio)
         node = MotorNode(cfg, session, bus, ctl, log, device.motors.gear_ratio, geometry.q_home)
         try:
             node.apply([w for j in range(3) for w in (Write("configure", j), Write("disable", j))])

@@ -122,6 +122,8 @@ class _Reset:
     path: list | None = None
     morphology: str | None = None
     tube: float = 0.0
+    executed: str | None = None  # the strategy the motors report running
+    notice: str | None = None
 
 
 class ResetMachine:
@@ -262,6 +264,8 @@ class ResetMachine:
         if self.phase == Phase.MOVING:
             if op.tube_deviation is not None:
                 run.tube = max(run.tube, op.tube_deviation)
+            if op.move_id == run.request.request_id and op.strategy is not None:
+                run.executed, run.notice = op.strategy, op.notice
             if op.state in ("FAULT", "PAUSED", "DISABLED"):
                 return self._end("failed", op.last_error or ErrorInfo("MOTORS", f"motors went {op.state}"))
             if op.move_id == run.request.request_id and not op.is_busy:
@@ -286,7 +290,7 @@ class ResetMachine:
     def _end(self, phase: str, error: ErrorInfo | None, **fields) -> list[Action]:
         run = self.run
         self.run, self.phase = None, Phase.IDLE
-        kw = dict(path=run.path, strategy=run.request.strategy)
+        kw = dict(path=run.path, strategy=run.executed or run.request.strategy, notice=run.notice)
         if run.morphology is not None:
             kw["morphology"] = run.morphology
         kw.update(fields)

@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 
 from drivers.config import load_device
-from drivers.simplex import table_a3_limits
+from drivers.simplex import ramp_limits, ramp_step, table_a3_limits
 from schemas.messages import Estop, MoveJp, ServoJf, StateCommand
-from services.motor_controller import BusFailure, MotorController, QuickStopReport, Refused, State, Write
+from services.motor_controller import BusFailure, MotorController, QuickStopReport, Refused, State, Write, distance_to_polyline
 
 HOME = np.radians([-45.0, 11.9, -101.9])
 LIMITS = table_a3_limits(load_device().motors)
-SPEED = math.radians(6.9)  # rad/s at full ramp speed (joint side)
+GEAR = load_device().motors.gear_ratio
 
 
 class FakeClock:
@@ -34,13 +34,16 @@ class Cert:
 
 
 class FakeBus:
-    """Joints that run at a speed proportional to their ramp register toward their target;
-    quick stop freezes them. Records every write; drives listed in `silent` do not answer."""
+    """Drives that run the drive model (drivers.simplex.ramp_step) at their ramp registers
+    toward their targets; quick stop freezes them. Records every write; drives listed in
+    `silent` do not answer."""
 
     def __init__(self, q: np.ndarray) -> None:
         self.q = q.astype(float).copy()
+        self.v = np.zeros(3)
         self.target = self.q.copy()
-        self.speed = np.full(3, float(LIMITS.ramp_speed_raw))
+        self.speed = [LIMITS.ramp_speed_raw] * 3
+        self.accel = [LIMITS.ramp_accel_raw] * 3
         self.writes: list[Write] = []
         self.silent: set[int] = set()
 
@@ -50,10 +53,11 @@ class FakeBus:
             self.writes.append(w)
             if w.op == "quick_stop_all":
                 self.target = self.q.copy()
+                self.v[:] = 0.0
                 if self.silent:
                     return [QuickStopReport(len(self.silent))]
             elif w.op == "ramp":
-                self.speed[w.joint] = w.args[0]
+                self.speed[w.joint], self.accel[w.joint] = w.args
             elif w.op == "move_to":
                 if w.joint in self.silent:
                     return [BusFailure("NO_ANSWER", f"slave {w.joint + 1} did not answer")]
@@ -61,17 +65,20 @@ class FakeBus:
         return []
 
     def advance(self, dt: float) -> None:
-        step = SPEED * self.speed / LIMITS.ramp_speed_raw * dt
-        self.q += np.clip(self.target - self.q, -step, step)
+        for _ in range(5):  # the drive model at a fifth of the control period
+            for j in range(3):
+                lim = ramp_limits(self.speed[j], self.accel[j], self.accel[j], GEAR)
+                self.q[j], self.v[j] = ramp_step(self.q[j], self.v[j], self.target[j], *lim, dt / 5)
 
     def reached(self) -> bool:
         return bool(np.allclose(self.q, self.target, atol=1e-9))
 
 
-def make(certified=True, q=HOME):
+def make(certified=True, q=HOME, certify=None):
     clock = FakeClock()
     bus = FakeBus(q)
-    ctl = MotorController(LIMITS, lambda wp: Cert(certified, None if certified else "self_collision"), 0.1, clock)
+    certify = certify or (lambda wp: Cert(certified, None if certified else "self_collision"))
+    ctl = MotorController(LIMITS, certify, 0.1, clock, GEAR)
     ctl.on_encoders(bus.q.copy(), clock())
     return ctl, bus, clock
 
@@ -125,7 +132,8 @@ def test_synchronized_scales_every_ramp_by_the_joints_share():
     writes = ctl.tick()
     ramps = {w.joint: w.args for w in writes if w.op == "ramp"}
     assert ramps[0][0] == LIMITS.ramp_speed_raw
-    assert ramps[1][0] == int(LIMITS.ramp_speed_raw * 0.5) and ramps[2][0] == int(LIMITS.ramp_speed_raw * 0.25)
+    # Rounded up, so no joint is slower than the slowest joint's own trapezoid.
+    assert ramps[1][0] == math.ceil(LIMITS.ramp_speed_raw * 0.5) and ramps[2][0] == math.ceil(LIMITS.ramp_speed_raw * 0.25)
     assert [w.args[0] for w in writes if w.op == "move_to"] == pytest.approx(goal.tolist())
 
 
@@ -206,3 +214,43 @@ def test_stop_pauses_and_disable_turns_every_drive_off():
     assert ctl.handle(StateCommand(command="stop")) == [Write("quick_stop_all")] and ctl.state == State.PAUSED
     assert ctl.handle(StateCommand(command="disable")) == [Write("disable", j) for j in range(3)]
     assert ctl.state == State.DISABLED and ctl.control == "off"
+
+
+def test_the_certified_curve_is_the_one_the_drives_trace_with_a_fallback():
+    """A certifier that accepts only curves within 0.5 deg of the straight segment: the paper
+    curve of this move bends by several degrees, so the move runs synchronized and says so;
+    a certifier that accepts nothing refuses the move."""
+    goal = HOME + np.radians([20.0, -5.0, 2.0])
+    seen = []
+
+    def near_segment(curve):
+        seen.append(curve)
+        dev = max(distance_to_polyline(p, np.vstack([HOME, goal])) for p in curve)
+        return Cert(dev <= math.radians(0.5), f"{math.degrees(dev):.2f} deg off the segment")
+
+    ctl, bus, clock = make(certify=near_segment)
+    enable(ctl, bus)
+    ctl.handle(MoveJp(move_id="f", waypoints=[HOME.tolist(), goal.tolist()], strategy="paper"))
+    assert len(seen) == 2 and ctl.move is not None and ctl.move.strategy == "synchronized"
+    snap = ctl.snapshot()
+    assert snap.strategy == "synchronized" and "paper curve is not certified" in snap.notice
+    run(ctl, bus, clock, 10.0)
+    assert ctl.move is None and np.allclose(bus.q, goal)
+
+    ctl, bus, clock = make(certified=False)
+    enable(ctl, bus)
+    ctl.handle(MoveJp(move_id="g", waypoints=[HOME.tolist(), goal.tolist()], strategy="paper"))
+    assert ctl.move is None and ctl.last_error.code == "PATH_NOT_CERTIFIED" and "synchronized" in ctl.last_error.message
+
+
+def test_measured_motion_stays_on_the_predicted_curve():
+    """The fake drives run the same trapezoid model the prediction uses: the tube deviation
+    against the certified curve stays within encoder resolution, for both strategies."""
+    goal = HOME + np.radians([12.0, -4.0, 7.0])
+    for strategy in ("paper", "synchronized"):
+        ctl, bus, clock = make()
+        enable(ctl, bus)
+        ctl.handle(MoveJp(move_id=strategy, waypoints=[HOME.tolist(), goal.tolist()], strategy=strategy))
+        mv = ctl.move
+        run(ctl, bus, clock, 10.0)
+        assert ctl.move is None and math.degrees(mv.tube) < 0.1, (strategy, math.degrees(mv.tube))

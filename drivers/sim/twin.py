@@ -17,7 +17,6 @@ import numpy as np
 
 from drivers.config import DeviceConfig
 from drivers.simplex import (
-    ACCEL_SCALE,
     MODE_OFF,
     MODE_POSITION,
     MODE_POSITION_RAMP,
@@ -30,6 +29,8 @@ from drivers.simplex import (
     STATUS_MOVING,
     STATUS_TARGET_REACHED,
     from_words,
+    ramp_limits,
+    ramp_step,
     table_a3_limits,
     to_words,
 )
@@ -93,10 +94,7 @@ class MechanismTwin:
         return self.home[k] + counts / self.counts_per_rad
 
     def _limits(self, d: DriveState) -> tuple[float, float, float]:
-        v = math.radians(d.ramp_speed_raw * SPEED_SCALE) / self.g
-        a = math.radians(d.ramp_accel_raw * ACCEL_SCALE) / self.g
-        dec = math.radians(d.ramp_decel_raw * ACCEL_SCALE) / self.g
-        return v, a, dec
+        return ramp_limits(d.ramp_speed_raw, d.ramp_accel_raw, d.ramp_decel_raw, self.g)
 
     # ----- physics -------------------------------------------------------------------
     def step(self, dt: float) -> None:
@@ -108,17 +106,7 @@ class MechanismTwin:
             if d.mode in (MODE_POSITION_RAMP, MODE_POSITION):
                 if d.mode == MODE_POSITION:
                     a_max, dec = 10 * a_max, 10 * dec
-                goal = self._counts_to_joint(k, d.target)
-                dist = goal - self.q[k]
-                # Online trapezoid: never faster than what still stops at the goal.
-                v_des = math.copysign(min(v_max, math.sqrt(2 * dec * abs(dist))), dist)
-                speeding_up = abs(v_des) > abs(v) and v_des * v >= 0
-                limit = (a_max if speeding_up else dec) * dt
-                v += max(-limit, min(limit, v_des - v))
-                nxt = self.q[k] + v * dt
-                if abs(dist) < 1e-9 or (goal - nxt) * dist <= 0:  # arrived, or would cross
-                    nxt, v = goal, 0.0
-                self.q[k] = nxt
+                self.q[k], v = ramp_step(self.q[k], v, self._counts_to_joint(k, d.target), v_max, a_max, dec, dt)
                 d.torque_mnm = JOINT_INERTIA * (v - self.qd[k]) / dt / self.g * 1000.0
             elif d.mode == MODE_TORQUE:
                 tau = d.target / 32767.0 * self.device.motors.full_torque_mNm

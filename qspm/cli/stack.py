@@ -74,6 +74,8 @@ def reset_summary(outcome, strategy: str, timeout: float) -> dict:
         "tube_deviation_deg": None if st.tube_deviation is None else round(math.degrees(st.tube_deviation), 4),
         "path_deg": None if st.path is None else np.round(np.degrees(st.path), 4).tolist(),
     }
+    if st.notice:
+        out["notice"] = st.notice
     if st.error is not None:
         out["error"] = {"code": st.error.code, "message": st.error.message}
     return out

@@ -1,0 +1,143 @@
+"""The curve the drives will trace for a path and a strategy, known before the move starts.
+
+The motor controller executes a path segment by segment: it writes each segment's ramp
+registers and targets, and switches to the next segment when every joint is within the
+tolerance of the current goal. Each drive then runs its own online trapezoid
+(drivers.simplex.ramp_step, the same model the simulated device moves by). So the joint
+curve is determined by the start state, the segments and the drive model, and this module
+predicts it by simulating exactly that: the controller's switching rule every control period,
+each drive's trapezoid every `dt`.
+
+- `paper`: every drive at the full Table A3 ramp limits; the curve leaves the straight
+  segments (each joint arrives on its own schedule).
+- `synchronized`: per segment, speed and acceleration registers scaled by each joint's
+  share of the segment, so all joints arrive together and the curve follows the segment
+  (up to the registers' integer quantisation, which the prediction includes).
+
+The predicted curve is then thinned to the points where it bends (Ramer-Douglas-Peucker at
+`CHORD_TOL`): between kept points the curve stays within CHORD_TOL of the chord, so the
+polyline is what the certifier checks. Why that is enough: a joint deviation d moves any
+point of any solid by at most r_max * K * d (the certifier's own bound, planner/certify.py);
+at CHORD_TOL = 0.005 deg and r_max * K below 600 mm that is under 0.06 mm, far inside the
+margin / 2 = 1 mm of clearance the certifier keeps for the continuous motion.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers.simplex import Limits, ramp_limits, ramp_step
+
+CHORD_TOL = math.radians(0.005)
+CONTROL_PERIOD_S = 0.005  # how often the controller checks the switching rule
+DT_S = 0.002  # drive model step
+MAX_DURATION_S = 600.0
+
+
+@dataclass(frozen=True)
+class Segment:
+    goal: np.ndarray  # (3,) rad
+    speed_raw: tuple[int, int, int]  # ramp speed register per joint
+    accel_raw: tuple[int, int, int]  # ramp accel (= decel) register per joint
+
+
+@dataclass(frozen=True)
+class Execution:
+    """A path as the drives will run it: the segments to send and the predicted curve."""
+
+    strategy: str
+    segments: tuple[Segment, ...]
+    t: np.ndarray  # (N,) s, predicted sample times from the first command
+    q: np.ndarray  # (N, 3) rad, predicted joint curve (every control period)
+    curve: np.ndarray  # (M, 3) rad, the thinned polyline that is certified and tracked
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.t[-1]) if len(self.t) else 0.0
+
+
+def segments_for(q_start: np.ndarray, waypoints: np.ndarray, strategy: str, limits: Limits) -> tuple[Segment, ...]:
+    """The ramp registers and goals of every segment (the motor controller sends these)."""
+    full = (limits.ramp_speed_raw,) * 3, (limits.ramp_accel_raw,) * 3
+    out = []
+    prev = np.asarray(q_start, dtype=float)
+    for goal in np.asarray(waypoints, dtype=float)[1:]:
+        if strategy == "synchronized":
+            delta = np.abs(goal - prev)
+            scale = delta / max(float(delta.max()), 1e-12)
+            # Same-shape trapezoids scaled by each joint's share: all arrive together. Rounded
+            # up (never past the limit, as scale <= 1), so no joint is slower than the slowest
+            # joint's own trapezoid: the segment takes exactly that time.
+            speed = tuple(max(1, math.ceil(limits.ramp_speed_raw * s - 1e-9)) for s in scale)
+            accel = tuple(max(1, math.ceil(limits.ramp_accel_raw * s - 1e-9)) for s in scale)
+            out.append(Segment(goal.copy(), speed, accel))
+        else:
+            out.append(Segment(goal.copy(), *full))
+        prev = goal
+    return tuple(out)
+
+
+def predict(q_start: np.ndarray, segments: tuple[Segment, ...], tolerance: float, gear_ratio: float,
+            dt: float = DT_S, control_period: float = CONTROL_PERIOD_S) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Simulate the controller's switching rule and the drives' trapezoids from rest at
+    q_start: (times, joint states), one sample per control period, the last at rest on the
+    final goal."""
+    q = np.asarray(q_start, dtype=float).copy()
+    v = np.zeros(3)
+    per_check = max(1, int(round(control_period / dt)))
+    k = 0
+    lim = [ramp_limits(s, a, a, gear_ratio) for s, a in zip(segments[0].speed_raw, segments[0].accel_raw)]
+    ts, qs = [0.0], [q.copy()]
+    for step in range(1, int(MAX_DURATION_S / dt) + 1):
+        goal = segments[k].goal
+        for j in range(3):
+            q[j], v[j] = ramp_step(q[j], v[j], goal[j], *lim[j], dt)
+        if step % per_check:
+            continue
+        ts.append(step * dt)
+        qs.append(q.copy())
+        if np.max(np.abs(q - goal)) <= tolerance:
+            if k + 1 < len(segments):
+                k += 1
+                seg = segments[k]
+                lim = [ramp_limits(s, a, a, gear_ratio) for s, a in zip(seg.speed_raw, seg.accel_raw)]
+            elif not v.any():
+                break
+    return np.array(ts), np.array(qs)
+
+
+def thin(q: np.ndarray, tol: float = CHORD_TOL) -> np.ndarray:
+    """Indices of the points to keep so that every dropped point lies within tol of the
+    chord between its kept neighbours (Ramer-Douglas-Peucker, iterative)."""
+    n = len(q)
+    if n <= 2:
+        return np.arange(n)
+    keep = np.zeros(n, dtype=bool)
+    keep[0] = keep[-1] = True
+    stack = [(0, n - 1)]
+    while stack:
+        a, b = stack.pop()
+        if b - a < 2:
+            continue
+        p = q[a + 1 : b]
+        d = q[b] - q[a]
+        L2 = float(d @ d)
+        t = np.clip(((p - q[a]) @ d) / L2, 0.0, 1.0) if L2 > 0 else np.zeros(len(p))
+        dist = np.linalg.norm(q[a] + t[:, None] * d - p, axis=1)
+        i = int(np.argmax(dist))
+        if dist[i] > tol:
+            m = a + 1 + i
+            keep[m] = True
+            stack += [(a, m), (m, b)]
+    return np.flatnonzero(keep)
+
+
+def plan_execution(q_start: np.ndarray, waypoints: np.ndarray, strategy: str, limits: Limits, gear_ratio: float,
+                   tolerance: float) -> Execution:  # fmt: skip
+    """The segments and the predicted, thinned curve of one move from rest at q_start."""
+    segments = segments_for(q_start, waypoints, strategy, limits)
+    t, q = predict(q_start, segments, tolerance, gear_ratio)
+    return Execution(strategy, segments, t, q, q[thin(q)])
