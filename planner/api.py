@@ -21,7 +21,7 @@ import numpy as np
 from planner.aspect import Aspect, GridScreen
 from planner.certify import Certificate, Certifier
 from planner.names import METRICS, PLANNERS
-from planner.planners import DEFAULT_AUTO, REGISTRY, AutoStep, Path, PathPlanner, PlanningSpace, Query
+from planner.planners import AUTO, REGISTRY, AutoStep, Path, PathPlanner, PlanningSpace, Query
 from planner.validity import ValidityChecker, reason_names
 
 MAX_TIMEOUT_S = 60.0
@@ -120,14 +120,14 @@ class _Timer:
 class Planner:
     """The pipeline over one checker and aspect: validation, planners, certification."""
 
-    def __init__(self, checker: ValidityChecker, aspect: Aspect, auto: Sequence[AutoStep] = DEFAULT_AUTO) -> None:
+    def __init__(self, checker: ValidityChecker, aspect: Aspect, auto: dict[str, Sequence[AutoStep]] = AUTO) -> None:
         self.checker = checker
         self.aspect = aspect
         self.screen = GridScreen(aspect)
         self.certifier = Certifier(checker, aspect)
         self.home = checker.geometry.q_home
-        self.auto = tuple(auto)
-        space = PlanningSpace(aspect, self.screen, self.home)
+        self.auto = {metric: tuple(steps) for metric, steps in auto.items()}  # one chain per metric
+        space = PlanningSpace(aspect, self.screen, self.home, checker.geometry)
         self.planners: dict[str, PathPlanner] = {name: cls(space) for name, cls in REGISTRY.items()}
         self._boundary_tree = None
         self._lock = threading.Lock()
@@ -161,7 +161,7 @@ class Planner:
         """The start or goal must be an exactly valid state inside A3 (the certifier checks
         it again as part of the path; this is for a precise error before any search)."""
         code = "START_OUTSIDE_ASPECT" if which == "start" else "GOAL_OUTSIDE_ASPECT"
-        if not self.screen.point_inside(*q):
+        if not self.aspect.touches(q)[0]:
             return _fail(code, f"the {which} is not in the aspect A3", nearest_valid_deg=self._nearest_valid(q))
         if bits:
             why = ", ".join(reason_names(bits))
@@ -206,15 +206,18 @@ class Planner:
             path = Path(np.vstack([q0, qf]), "direct")
             return timer.result(path, timer.certify(path))
         seed = request_seed(q0, qf) if req.seed is None else int(req.seed)
-        query = Query(q0, qf, req.metric, seed)
+        # Planners search the grid: an end whose own cell the grid left out (next to an A3
+        # cell, see Aspect.touches) is planned from that neighbour's centre and joined exactly.
+        query = Query(self._grid_end(q0), self._grid_end(qf), req.metric, seed)
+        ends = (q0, qf)
         deadline = timer.t0 + req.timeout
-        steps = self.auto if req.planner == "auto" else (AutoStep(req.planner),)
+        steps = self.auto[req.metric] if req.planner == "auto" else (AutoStep(req.planner),)
         for step in steps:
             now = time.perf_counter()
             if now > deadline:
                 return _fail("TIMEOUT", f"no path within {req.timeout} s")
             step_deadline = deadline if step.budget_s is None else min(deadline, now + step.budget_s)
-            found = self._run(self.planners[step.planner], query, step_deadline, timer)
+            found = self._run(self.planners[step.planner], query, step_deadline, timer, ends)
             if found is not None:
                 return found
         if req.planner == "auto":
@@ -223,13 +226,21 @@ class Planner:
         return _fail(p.failure_code, f"{p.failure_message} (timeout {req.timeout} s)" if p.failure_code == "TIMEOUT"
                      else p.failure_message)  # fmt: skip
 
-    def _run(self, planner: PathPlanner, query: Query, deadline: float, timer: _Timer) -> PlanResult | None:
+    def _grid_end(self, q: np.ndarray) -> np.ndarray:
+        if self.screen.point_inside(*q):
+            return q
+        entry = self.aspect.entry(q)
+        return q if entry is None else entry
+
+    def _run(self, planner: PathPlanner, query: Query, deadline: float, timer: _Timer,
+             ends: tuple[np.ndarray, np.ndarray]) -> PlanResult | None:  # fmt: skip
         """One planner: its path, then (only if that fails certification) its alternatives,
         until one is certified. Search time is what the planner takes to propose."""
 
         def proposals():
-            yield planner.solve(query, deadline)
-            yield from planner.alternatives(query, deadline)
+            yield from _joined(planner.solve(query, deadline), ends)
+            for path in planner.alternatives(query, deadline):
+                yield from _joined(path, ends)
 
         stream = proposals()
         while True:
@@ -241,3 +252,23 @@ class Planner:
             cert = timer.certify(path)
             if cert.ok:
                 return timer.result(path, cert)
+
+
+def _joined(path: Path | None, ends: tuple[np.ndarray, np.ndarray]):
+    """The path with its grid ends replaced by the request's exact ends; where they differ,
+    also with the exact ends added in front of / after the grid ends (certified either way)."""
+    if path is None:
+        yield None
+        return
+    q0, qf = ends
+    wp = path.waypoints
+    same = np.array_equal(wp[0], q0) and np.array_equal(wp[-1], qf)
+    if same:
+        yield path
+        return
+    swapped = wp.copy()
+    swapped[0], swapped[-1] = q0, qf
+    yield Path(swapped, path.morphology)
+    head = [] if np.array_equal(wp[0], q0) else [q0]
+    tail = [] if np.array_equal(wp[-1], qf) else [qf]
+    yield Path(np.vstack([*head, wp, *tail]), path.morphology)

@@ -115,6 +115,24 @@ class Aspect:
             r[found] = quat_to_matrix(self.quats[pos[found]].astype(float))
         return r, found
 
+    def touches(self, q: np.ndarray) -> np.ndarray:
+        """Whether each Q's cell or one of its 26 neighbours is an A3 cell. A valid state
+        there is connected to Q_C's component at the grid's resolution: that is what "in A3"
+        means for a state (a state on a certified path may sit in a cell the 1-degree grid
+        left out, next to one it kept)."""
+        return self.seeds(np.atleast_2d(q))[1]
+
+    def entry(self, q: np.ndarray) -> np.ndarray | None:
+        """For a state whose own cell is not in A3: the centre of the nearest A3 cell among
+        its 26 neighbours (where grid planners can start), or None."""
+        idx = self.index_of(np.asarray(q)[None])[0]
+        cand = idx + NEIGHBOUR_OFFSETS
+        found, _ = self._lookup(cand)
+        if not found.any():
+            return None
+        centres = self.centre(cand[found])
+        return centres[int(np.argmin(np.linalg.norm(centres - q, axis=1)))]
+
     def segment_inside(self, q0: np.ndarray, q1: np.ndarray, step: float | None = None) -> bool:
         """Grid check of the straight joint segment q0 -> q1 (samples every half cell)."""
         step = step or self.resolution / 2
@@ -297,12 +315,14 @@ def nonconvexity_share(aspect: Aspect, points: np.ndarray, target: np.ndarray) -
 class GridScreen:
     """Vectorised segment checks against the aspect grid (the fast, approximate check)."""
 
-    def __init__(self, aspect: Aspect) -> None:
+    def __init__(self, aspect: Aspect, mask: np.ndarray | None = None) -> None:
+        """`mask` (the aspect's shape) screens against a subset of A3 instead, e.g. A3 less
+        its boundary layer."""
         self.aspect = aspect
         # One empty cell of padding on every face: out-of-grid points are clamped onto the
         # padding (never in A3) instead of being bounds-checked, which halves a lookup's cost.
         padded = np.zeros(tuple(s + 2 for s in aspect.shape), dtype=bool)
-        padded[1:-1, 1:-1, 1:-1] = aspect.mask
+        padded[1:-1, 1:-1, 1:-1] = aspect.mask if mask is None else mask
         self.flat = padded.reshape(-1)
         self.hi = np.array(padded.shape) - 1
         self.strides = np.array([padded.shape[1] * padded.shape[2], padded.shape[2], 1])

@@ -100,6 +100,32 @@ def reference_lengths(planner: Planner, qs: list[tuple[np.ndarray, np.ndarray]],
     return out, certified
 
 
+def time_report(planner: Planner, qs: list[tuple[np.ndarray, np.ndarray]], results: list[PlanResult]) -> dict:
+    """Motion time against the grid's least-time bound: the L-inf travel of each path over
+    the time field's travel from its start to its goal (one field per distinct goal)."""
+    from planner.planners.timefield import TimeField
+
+    fields: dict[bytes, TimeField] = {}
+    ratios = []
+    for (a, b), res in zip(qs, results):
+        if not res.ok:
+            continue
+        key = b.tobytes()
+        if key not in fields:
+            if np.allclose(b, planner.home):
+                fields[key] = planner.planners["timefield"].field()
+            else:
+                fields[key] = TimeField(planner.aspect, b)
+        bound = fields[key].bound_rad(a)
+        if bound:
+            ratios.append(res.length_linf_sum / bound)
+    return {
+        "motion_over_bound": {**_stats(ratios), "max": round(max(ratios), 4) if ratios else None},
+        "bound": "26-connected L-inf distance on the A3 grid (cells x resolution), per goal",
+        "fields_built": len(fields),
+    }
+
+
 def run(
     planner: Planner,
     experiment: str,
@@ -108,6 +134,7 @@ def run(
     timeout: float = 1.0,
     progress: Callable[[int, int], None] | None = None,
     with_reference: bool = True,
+    metric: str = "length",
 ) -> dict:
     qs = queries(planner, experiment, n, seed)
     planner.warm_up()
@@ -115,7 +142,7 @@ def run(
     rrt: list[PlanResult] = []
     t0 = time.perf_counter()
     for k, (a, b) in enumerate(qs):
-        ours.append(planner.plan(PlanRequest(a, b, timeout=timeout, seed=seed + k)))
+        ours.append(planner.plan(PlanRequest(a, b, timeout=timeout, seed=seed + k, metric=metric)))
         rrt.append(planner.plan(PlanRequest(a, b, planner="rrtconnect", timeout=timeout, seed=seed + k)))
         if progress:
             progress(k + 1, len(qs))
@@ -134,9 +161,12 @@ def run(
         "rrt_over_ours_time_ratio": _stats(speed),  # whole requests (both include certification)
         "rrt_over_ours_search_ratio": _stats(search_speed),  # search alone
         "ours_over_rrt_length_ratio": _stats(length),
+        "metric": metric,
         "paper_table2_ms": TABLE2_MS[experiment],
         "_paths": [np.degrees(o.waypoints).tolist() for o in ours if o.ok],
     }
+    if metric == "time":
+        report["time"] = time_report(planner, qs, ours)
     if with_reference:
         ref_len, ref_ok = reference_lengths(planner, qs)
         ratio = [o.length_l2 / rl for o, rl in zip(ours, ref_len) if o.ok and math.isfinite(rl)]

@@ -157,6 +157,7 @@ class ResetRequest(Base, kw_only=True):
     request_id: RequestId
     target: Joint3 | None = None  # PTP target; None = Q_C
     strategy: Strategy = "paper"
+    metric: Literal[METRICS] = "time"  # what the path minimises: motion time (default) or length
 
 
 Phase = Literal["planning", "moving", "done", "failed", "aborted"]

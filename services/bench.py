@@ -128,12 +128,15 @@ class Trace:
         raise TimeoutError(f"reset {rid}: no {phases}")
 
 
-def reset(session, keys, target=None, strategy="paper", timeout: float = 200) -> tuple[ResetStatus, float]:
-    """One reset through the client; (final status, monotonic time of the request)."""
-    outcome = client.reset_and_wait(session, keys, target, strategy, timeout)
+def reset(session, keys, target=None, strategy="paper", timeout: float = 200, metric="time"):
+    """One reset through the client; (final status, monotonic time of the request, motion
+    seconds from the `moving` status to the `done` one or None)."""
+    outcome = client.reset_and_wait(session, keys, target, strategy, timeout, metric=metric)
     if outcome.final is None or outcome.final.phase not in client.TERMINAL:
         raise TimeoutError(f"reset {outcome.request_id}: no outcome in {timeout} s")
-    return outcome.final, outcome.put_at
+    moving = [s.stamp for s in outcome.statuses if s.phase == "moving"]
+    motion = outcome.final.stamp - moving[0] if moving and outcome.final.phase == "done" else None
+    return outcome.final, outcome.put_at, motion
 
 
 def settling(t: np.ndarray, q: np.ndarray, q0: float, qf: float, band: float = 0.05) -> float:
@@ -170,12 +173,12 @@ def ex3(port: int = 17470, hold_s: float = 1.0, out: Path | None = None, strateg
 def _trial(session, keys: Keys, tr: Trace, k: int, point, strategy: str, hold_s: float) -> tuple[dict, dict | None]:
     """Move to Table 1 point k (synchronized PTP), reset from there, measure settling/residual."""
     print(f"ex3: trial {k}, {strategy}: moving to the start point", file=sys.stderr, flush=True)
-    st, _ = reset(session, keys, target=np.radians(point).tolist(), strategy="synchronized")
+    st, _, _ = reset(session, keys, target=np.radians(point).tolist(), strategy="synchronized")
     if st.phase != "done":
         return {"trial": k, "strategy": strategy, "ok": False, "error": st.error.code if st.error else st.phase}, None
     time.sleep(0.3)
     print(f"ex3: trial {k}, {strategy}: reset", file=sys.stderr, flush=True)
-    st, t0 = reset(session, keys, strategy=strategy)
+    st, t0, motion_s = reset(session, keys, strategy=strategy)
     time.sleep(hold_s)
     with tr.lock:
         samples = [s for s in tr.samples if s[0] >= t0]
@@ -193,14 +196,50 @@ def _trial(session, keys: Keys, tr: Trace, k: int, point, strategy: str, hold_s:
         "duration_s": None if st.duration_s is None else round(st.duration_s, 3),
         "settling_s": [round(x, 3) for x in ts],
         "residual_deg": [round(x, 4) for x in resid],
+        "motion_s": None if motion_s is None else round(motion_s, 3),
+        **_time_bound(np.radians(point), st.path),
         "executed_strategy": st.strategy,
         "notice": st.notice,
         "tube_deviation_deg": None if st.tube_deviation is None else round(math.degrees(st.tube_deviation), 4),
         "paper": TABLE3[k],
     }
+    if row["motion_s"] is not None and row["bound_s"]:
+        row["ratio_to_bound_plus_ramps"] = round(row["motion_s"] / (row["bound_s"] + row["ramps_s"]), 4)
     trace = {"trial": k, "strategy": strategy, "t": t, "q": q, "theta2c": np.degrees(np.array([s[2] for s in samples])),
              "path": np.degrees(st.path) if st.path else None, "poses": poses, "t0": t0}  # fmt: skip
     return row, trace
+
+
+_FIELD: list = []
+
+
+def _time_bound(q_start: np.ndarray, path) -> dict:
+    """The least motion time from q_start to Q_C inside A3 (the time field's, at the joint
+    speed limit), the ramps the path's segments need (one v/a each), and the path's own
+    L-inf travel time."""
+    from drivers.config import load_device
+    from drivers.simplex import table_a3_limits
+    from planner.aspect import load_or_build
+    from planner.geometry import load_geometry
+    from planner.planners.timefield import TimeField
+    from planner.validity import ValidityChecker
+
+    if not _FIELD:
+        geometry = load_geometry()
+        aspect, _ = load_or_build(ValidityChecker(geometry))
+        motors = load_device().motors
+        lim = table_a3_limits(motors)
+        _FIELD.extend([TimeField.load_or_build(aspect, geometry, geometry.q_home), lim.joint_speed(motors.gear_ratio),
+                       lim.joint_accel(motors.gear_ratio)])  # fmt: skip
+    field, v, a = _FIELD
+    bound = field.bound_rad(q_start)
+    segments = 0 if path is None else len(path) - 1
+    travel = None if path is None else float(np.abs(np.diff(np.asarray(path), axis=0)).max(axis=1).sum())
+    return {
+        "bound_s": None if bound is None else round(bound / v, 3),
+        "ramps_s": round(segments * v / a, 3),
+        "path_linf_s": None if travel is None else round(travel / v, 3),
+    }
 
 
 def _summary(rows: list[dict], strategies) -> dict:
@@ -284,7 +323,7 @@ def latency(port: int = 17471, n: int = 200) -> dict:
         tr = Trace(session, keys)
         try:
             time.sleep(0.3)
-            st, t0 = reset(session, keys)
+            st, t0, _ = reset(session, keys)
         finally:
             tr.close()
             for s in subs:

@@ -99,6 +99,7 @@ def plan(session: zenoh.Session, keys: Keys, request: PlanRequestMsg, timeout: f
 class ResetOutcome:
     request_id: str
     phases: list[str] = field(default_factory=list)
+    statuses: list[ResetStatus] = field(default_factory=list)
     final: ResetStatus | None = None
     wall_s: float = 0.0
     put_at: float = 0.0  # time.monotonic() when the request was put
@@ -116,6 +117,7 @@ def reset_and_wait(
     timeout: float = 120.0,
     request_id: str | None = None,
     on_status=None,
+    metric: str = "time",
 ) -> ResetOutcome:
     """Put a reset request and follow its status until done / failed / aborted (or timeout:
     then `final` is the last status seen, or None)."""
@@ -133,6 +135,7 @@ def reset_and_wait(
             return
         with lock:
             out.phases.append(st.phase)
+            out.statuses.append(st)
             out.final = st
         if on_status is not None:
             on_status(st)
@@ -144,7 +147,8 @@ def reset_and_wait(
         # No wait needed: the subscription and the request travel on the same link to the
         # router, in order, so the router knows the subscriber before any status exists.
         t0 = out.put_at = time.monotonic()
-        session.put(keys.reset, encode(ResetRequest(request_id=rid, target=target, strategy=strategy)), encoding=MSGPACK)
+        req = ResetRequest(request_id=rid, target=target, strategy=strategy, metric=metric)
+        session.put(keys.reset, encode(req), encoding=MSGPACK)
         ended.wait(timeout)
         out.wall_s = time.monotonic() - t0
     finally:

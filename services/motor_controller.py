@@ -88,7 +88,7 @@ class ActiveMove:
     index: int = 0  # the segment being run
     sent: bool = False
     tube: float = 0.0
-    at_last: bool = False  # within tolerance of the final goal, waiting for the drives
+    at_last: bool = False  # within tolerance of a goal where the drives must come to rest
 
     @property
     def strategy(self) -> str:
@@ -120,6 +120,7 @@ class MotorController:
         self.control = "off"
         self.last_error: ErrorInfo | None = None
         self.notice: str | None = None  # e.g. the strategy fallback of the current move
+        self._ramps: list[tuple[int, int] | None] = [None] * 3  # ramp registers as last written
         self.move: ActiveMove | None = None
         self.finished: list[str] = []  # moves completed (for the state message)
         self._latest: tuple[np.ndarray | None, float] = (None, -math.inf)
@@ -169,6 +170,7 @@ class MotorController:
             if not self.fresh():
                 return self._error("STALE_STATE", "no fresh encoder data: refusing to enable")
             self.state, self.control, self.last_error, self.move = State.ENABLED, "position", None, None
+            self._ramps = [(self.limits.ramp_speed_raw, self.limits.ramp_accel_raw)] * 3  # what configure writes
             return [w for j in range(3) for w in (Write("configure", j), Write("enable_position", j))]
         if cmd == "disable":
             self.state, self.control, self.move = State.DISABLED, "off", None
@@ -184,6 +186,7 @@ class MotorController:
         if self.control == wanted:
             return []  # idempotent: a repeated mode command must not abort a running move
         self.move, self.control = None, wanted
+        self._ramps = [(self.limits.ramp_speed_raw, self.limits.ramp_accel_raw)] * 3  # what configure writes
         enable = "enable_position" if wanted == "position" else "enable_torque"
         return [w for j in range(3) for w in (Write("configure", j), Write(enable, j))]
 
@@ -248,20 +251,32 @@ class MotorController:
         seg = segments[mv.index]
         writes: list[Write] = []
         if not mv.sent:
-            writes = [w for j in range(3) for w in (Write("ramp", j, (seg.speed_raw[j], seg.accel_raw[j])),
-                                                    Write("move_to", j, (float(seg.goal[j]),)))]  # fmt: skip
+            writes = self._segment_writes(seg)
             mv.sent = True
         mv.at_last = False
         if np.max(np.abs(q - seg.goal)) <= mv.tolerance:
-            if mv.index + 1 < len(segments):
-                mv.index += 1
-                mv.sent = False
-            elif drives_reached:
+            last = mv.index + 1 == len(segments)
+            rest = last or mv.execution.rest_at_via_points  # the curve was predicted so
+            if rest and not drives_reached:
+                mv.at_last = True  # wait for every drive to report its target reached
+            elif last:
                 self.finished = (self.finished + [mv.move_id])[-FINISHED_KEPT:]
                 self.move = None
             else:
-                mv.at_last = True
+                mv.index += 1
+                mv.sent = False
         return writes
+
+    def _segment_writes(self, seg) -> list[Write]:
+        """Ramp registers that change, then the three targets back to back: the drives start
+        within a few milliseconds of each other, as the predicted curve assumes."""
+        writes = []
+        for j in range(3):
+            ramp = (seg.speed_raw[j], seg.accel_raw[j])
+            if self._ramps[j] != ramp:
+                writes.append(Write("ramp", j, ramp))
+                self._ramps[j] = ramp
+        return writes + [Write("move_to", j, (float(seg.goal[j]),)) for j in range(3)]
 
     def wants_drive_status(self) -> bool:
         """Whether the next tick needs to know if every drive reached its target."""

@@ -112,7 +112,7 @@ class OrchestratorNode:
 
     def ask(self, action: RequestPlan) -> None:
         """A plan query on a worker thread; the answer comes back as an event."""
-        req = PlanRequestMsg(q0=action.q0, qf=action.qf, timeout=action.timeout)
+        req = PlanRequestMsg(q0=action.q0, qf=action.qf, timeout=action.timeout, metric=action.metric)
         try:
             got = client.plan(self.session, self.keys, req)
         except Exception as exc:  # a session error must still end the reset visibly

@@ -94,6 +94,7 @@ class RequestPlan:
     q0: list[float]
     qf: list[float] | None
     timeout: float
+    metric: str = "time"
 
 
 @dataclass(frozen=True)
@@ -218,7 +219,7 @@ class ResetMachine:
         run.attempt += 1
         run.plan_asked = True
         target = None if run.request.target is None else list(run.request.target)
-        return [RequestPlan(run.request.request_id, run.attempt, q.tolist(), target, self.plan_timeout_s)]
+        return [RequestPlan(run.request.request_id, run.attempt, q.tolist(), target, self.plan_timeout_s, run.request.metric)]
 
     def _planned(self, ans: PlanAnswered) -> list[Action]:
         run = self.run

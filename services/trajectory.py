@@ -12,7 +12,11 @@ each drive's trapezoid every `dt`.
   segments (each joint arrives on its own schedule).
 - `synchronized`: per segment, speed and acceleration registers scaled by each joint's
   share of the segment, so all joints arrive together and the curve follows the segment
-  (up to the registers' integer quantisation, which the prediction includes).
+  (up to the registers' integer quantisation, which the prediction includes). The drives
+  come to rest at every via point before the next segment starts: each segment then starts
+  from a known state, so the curve does not depend on when the switch was seen (a switch on
+  the fly, with slowly decelerating joints, spreads the encoder's timing jitter over the
+  rest of the move). A via point costs exactly its ramps.
 
 The predicted curve is then thinned to the points where it bends (Ramer-Douglas-Peucker at
 `CHORD_TOL`): between kept points the curve stays within CHORD_TOL of the chord, so the
@@ -55,6 +59,10 @@ class Execution:
     curve: np.ndarray  # (M, 3) rad, the thinned polyline that is certified and tracked
 
     @property
+    def rest_at_via_points(self) -> bool:
+        return self.strategy == "synchronized"
+
+    @property
     def duration_s(self) -> float:
         return float(self.t[-1]) if len(self.t) else 0.0
 
@@ -81,7 +89,8 @@ def segments_for(q_start: np.ndarray, waypoints: np.ndarray, strategy: str, limi
 
 
 def predict(q_start: np.ndarray, segments: tuple[Segment, ...], tolerance: float, gear_ratio: float,
-            dt: float = DT_S, control_period: float = CONTROL_PERIOD_S) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+            rest_at_via_points: bool = False, dt: float = DT_S,
+            control_period: float = CONTROL_PERIOD_S) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """Simulate the controller's switching rule and the drives' trapezoids from rest at
     q_start: (times, joint states), one sample per control period, the last at rest on the
     final goal."""
@@ -99,7 +108,7 @@ def predict(q_start: np.ndarray, segments: tuple[Segment, ...], tolerance: float
             continue
         ts.append(step * dt)
         qs.append(q.copy())
-        if np.max(np.abs(q - goal)) <= tolerance:
+        if np.max(np.abs(q - goal)) <= tolerance and not (rest_at_via_points and v.any()):
             if k + 1 < len(segments):
                 k += 1
                 seg = segments[k]
@@ -139,5 +148,5 @@ def plan_execution(q_start: np.ndarray, waypoints: np.ndarray, strategy: str, li
                    tolerance: float) -> Execution:  # fmt: skip
     """The segments and the predicted, thinned curve of one move from rest at q_start."""
     segments = segments_for(q_start, waypoints, strategy, limits)
-    t, q = predict(q_start, segments, tolerance, gear_ratio)
+    t, q = predict(q_start, segments, tolerance, gear_ratio, rest_at_via_points=strategy == "synchronized")
     return Execution(strategy, segments, t, q, q[thin(q)])

@@ -131,7 +131,8 @@ def test_synchronized_scales_every_ramp_by_the_joints_share():
     ctl.handle(MoveJp(move_id="s", waypoints=[HOME.tolist(), goal.tolist()], strategy="synchronized"))
     writes = ctl.tick()
     ramps = {w.joint: w.args for w in writes if w.op == "ramp"}
-    assert ramps[0][0] == LIMITS.ramp_speed_raw
+    assert 0 not in ramps  # the slowest joint keeps the full limits `enable` configured
+    assert [w.op for w in writes][-3:] == ["move_to"] * 3  # the targets last, back to back
     # Rounded up, so no joint is slower than the slowest joint's own trapezoid.
     assert ramps[1][0] == math.ceil(LIMITS.ramp_speed_raw * 0.5) and ramps[2][0] == math.ceil(LIMITS.ramp_speed_raw * 0.25)
     assert [w.args[0] for w in writes if w.op == "move_to"] == pytest.approx(goal.tolist())

@@ -21,6 +21,7 @@ from schemas.messages import (
     JSON,
     MSGPACK,
     ErrorReply,
+    Estop,
     MoveJp,
     OperatingState,
     PlanReply,
@@ -287,7 +288,7 @@ def test_recorder_writes_every_key_to_mcap(tmp_path):
 
     mcap_file = tmp_path / "session.mcap"
     with Running(17462, start_deg=list(TABLE1_DEG[0]), record=mcap_file) as s:
-        st, _ = bench_reset(s, KEYS)
+        st, _, _ = bench_reset(s, KEYS)
         assert st.phase == "done", st.error
     files = {p.name for p in to_csv(mcap_file, tmp_path / "csv")}
     for key in (KEYS.encoders_js, KEYS.arm_cp, KEYS.motors_js, KEYS.operating_state, KEYS.reset, KEYS.reset_status, KEYS.move_jp):
@@ -298,3 +299,33 @@ def test_recorder_writes_every_key_to_mcap(tmp_path):
 
     png = plot(mcap_file, tmp_path / "rec.png")
     assert png.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_estop_anywhere_is_recoverable(session, checker, aspect):
+    """E-stops at 20 random instants across Table 1 resets, both strategies: each leaves the
+    device at a valid state in A3 (the drives stop close to the certified curve), and the
+    next reset from there succeeds."""
+    rng = np.random.default_rng(20)
+    w = Watch(session)
+    try:
+        for k in range(20):
+            point, strategy = TABLE1_DEG[k % 4], ("paper", "synchronized")[(k // 4) % 2]
+            # The recovery: a reset from where the last e-stop left the device, to the start point.
+            st = reset(session, w, f"es-to-{k}", target=np.radians(point), strategy="synchronized")
+            assert st.phase == "done", (k, st.error)
+            rid = f"es-{k}"
+            session.put(KEYS.reset, encode(ResetRequest(request_id=rid, strategy=strategy)), encoding=MSGPACK)
+            moving = w.wait_status(rid, phases=("moving",), timeout=20)
+            travel = np.abs(np.diff(np.asarray(moving.path), axis=0)).max(axis=1).sum()
+            time.sleep(0.2 + rng.uniform(0.0, 0.9) * travel / math.radians(6.9))
+            session.put(KEYS.estop, encode(Estop(reason=f"test {k}")), encoding=MSGPACK)
+            end = w.wait_status(rid, timeout=20)
+            assert end.phase in ("aborted", "failed", "done"), end  # done: the move ended before the e-stop
+            time.sleep(0.4)  # the quick stop and a fresh reading
+            with w.lock:
+                q = w.q.copy()
+            rep = checker.check(q, seed=aspect.seeds(q[None])[0][0])
+            assert rep.valid and aspect.touches(q[None])[0], (k, strategy, np.degrees(q).round(3), rep.reasons)
+        assert reset(session, w, "es-home").phase == "done"
+    finally:
+        w.close()

@@ -14,9 +14,10 @@ from planner.planners.direct import DirectPlanner
 from planner.planners.geodesic import GeodesicPlanner
 from planner.planners.heuristic import PaperHeuristic
 from planner.planners.rrt import RRTConnectPlanner
+from planner.planners.timefield import TimeFieldPlanner
 
 REGISTRY: dict[str, type[PathPlanner]] = {
-    cls.name: cls for cls in (DirectPlanner, PaperHeuristic, RRTConnectPlanner, GeodesicPlanner)
+    cls.name: cls for cls in (DirectPlanner, PaperHeuristic, RRTConnectPlanner, GeodesicPlanner, TimeFieldPlanner)
 }
 assert tuple(REGISTRY) == PATH_PLANNERS, "planner.names.PATH_PLANNERS and the registry must agree"
 
@@ -38,5 +39,10 @@ class AutoStep:
 # RRT-Connect solves the queries it can in tens of ms; one it has not solved in 0.2 s is in a
 # thin part of A3, where the complete grid geodesic behind it answers sooner.
 DEFAULT_AUTO = (AutoStep("direct"), AutoStep("heuristic"), AutoStep("rrtconnect", 0.2), AutoStep("geodesic"))
+# With the time metric: the straight segment is the fastest path there is when it is free
+# (its time is the L-inf distance itself); else the time field's descent for resets; the
+# sampling planner and the geodesic stay behind it for other goals.
+TIME_AUTO = (AutoStep("direct"), AutoStep("timefield"), AutoStep("rrtconnect", 0.2), AutoStep("geodesic"))
+AUTO = {"length": DEFAULT_AUTO, "time": TIME_AUTO}
 
-__all__ = ["DEFAULT_AUTO", "REGISTRY", "AutoStep", "Path", "PathPlanner", "PlanningSpace", "Query"]
+__all__ = ["AUTO", "DEFAULT_AUTO", "TIME_AUTO", "REGISTRY", "AutoStep", "Path", "PathPlanner", "PlanningSpace", "Query"]

@@ -40,6 +40,7 @@ class PlanningSpace:
     aspect: Aspect
     screen: GridScreen
     home: np.ndarray
+    geometry: object  # planner.geometry.Geometry (names the caches kept beside the aspect's)
 
 
 class PathPlanner(ABC):

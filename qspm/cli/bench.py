@@ -47,6 +47,7 @@ def cmd_bench(ctx: Context, args: argparse.Namespace) -> int:
             timeout=args.timeout,
             progress=prog.update,
             with_reference=not args.no_reference,
+            metric=args.metric,
         )
     files = bench.write_outputs(report, Path(args.out)) if args.out else []
     public = {k: v for k, v in report.items() if not k.startswith("_")}
@@ -71,6 +72,9 @@ def _bench_table(rep: dict) -> str:
     lines.append(f"RRT-Connect alone: p50 {rr.get('p50')} ms, p99 {rr.get('p99')} ms")
     speed, length = rep["rrt_over_ours_time_ratio"].get("p50"), rep["ours_over_rrt_length_ratio"].get("p50")
     lines.append(f"RRT time / ours: p50 {speed}; ours length / RRT: p50 {length}")
+    if "time" in rep:
+        r = rep["time"]["motion_over_bound"]
+        lines.append(f"motion time / grid bound: p50 {r.get('p50')}, p99 {r.get('p99')}, max {r.get('max')}")
     if "reference" in rep:
         r = rep["reference"]["ours_over_reference_length"]
         lines.append(f"ours length / reference: p50 {r.get('p50')}, p95 {r.get('p95')}")
@@ -89,5 +93,7 @@ def register(sub) -> None:
     bn.add_argument("--timeout", type=float, default=1.0, help="per-query timeout, seconds")
     bn.add_argument("--out", metavar="DIR", help="write bench-<exp>.json and a Fig. 9-like PNG here")
     bn.add_argument("--no-reference", action="store_true", help="skip the near-optimal reference paths")
+    bn.add_argument("--metric", choices=("length", "time"), default="length",
+                    help="ex1/ex2: what our planner minimises; time also reports motion time against the grid bound")  # fmt: skip
     add_json(bn)
     bn.set_defaults(func=cmd_bench)

@@ -95,7 +95,7 @@ def _check_one(ctx: Context, q_deg: Sequence[float]) -> dict:
     aspect = ctx.aspect()
     seed, found = aspect.seeds(q[None])
     rep = ctx.checker.check(q, seed=seed[0] if found[0] else None)
-    in_aspect = bool(rep.valid and aspect.contains(q[None])[0])
+    in_aspect = bool(rep.valid and aspect.touches(q[None])[0])  # valid and connected at the grid's resolution
     return {
         "ok": True,
         "q": deg(q),

@@ -88,7 +88,7 @@ def cmd_reset(ctx: Context, args: argparse.Namespace) -> int:
     target = None if args.to is None else np.radians(finite_triple(args.to, "--to")).tolist()
     cfg = client_config(args)
     with open_client(cfg) as session:
-        outcome = client.reset_and_wait(session, Keys(cfg.dev), target, args.strategy, args.timeout)
+        outcome = client.reset_and_wait(session, Keys(cfg.dev), target, args.strategy, args.timeout, metric=args.metric)
     out = reset_summary(outcome, args.strategy, args.timeout)
     if out["ok"]:
         text = (f"reset {out['request_id']}: {' -> '.join(out['phases'])}; {out['morphology']} path, {out['strategy']}, "
@@ -153,6 +153,7 @@ def register(sub) -> None:
     rs = sub.add_parser("reset", help="reset the device (to Q_C, or --to a point of A3) and wait for the outcome")
     rs.add_argument("--to", nargs=3, type=float, metavar=("A", "B", "C"))
     rs.add_argument("--strategy", choices=("paper", "synchronized"), default="paper")
+    rs.add_argument("--metric", choices=("time", "length"), default="time", help="minimise motion time (default) or length")
     rs.add_argument("--timeout", type=float, default=120.0)
     add_client_flags(rs)
     add_json(rs)

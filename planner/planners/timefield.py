@@ -1,0 +1,383 @@
+"""The time-optimal planner for resets: descent of a motion-time distance field to Q_C.
+
+Motion time of a joint path under per-joint speed limits is governed by the slowest joint:
+a segment takes max_j |dq_j| / v_max (plus its ramps), the L-inf metric. On the A3 grid with
+26-connectivity every neighbour step costs exactly one cell of L-inf travel, so the
+time-cost distance field is a breadth-first search over the 26 neighbours: dist(cell) x
+resolution / v_max is the least motion time from that cell to Q_C inside A3 (on the grid).
+Two fields: the plain one is the bound a reset is measured against; planning uses one
+whose diagonal steps never cut a corner (every cell of the box a step spans is in A3),
+because a straight diagonal between two A3 centres can pass through a cell outside A3,
+where the exact checker finds a collision. Both are built once per geometry and kept
+beside the aspect's cache.
+
+A query descends the field (one compiled loop: each step to a neighbour one level lower,
+among those the one farthest from A3's boundary, then nearest the goal: every such path is
+least-time, and this one keeps away from dA3 where it can), then shortens the cell path
+any-angle inside A3 less its boundary layer (the exact certifier passes such paths
+quickly and surely), or inside A3 itself. A straight segment's L-inf length never exceeds
+the L-inf length of the steps it replaces, so shortening never makes the path slower. The
+pipeline certifies it like any path. Goals other than Q_C are searched by A* on the same
+grid and metric (compiled weighted A*: within 5 % of the grid's least time).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Iterator
+from pathlib import Path as FilePath
+
+import numpy as np
+from numba import njit
+
+from planner.aspect import NEIGHBOUR_OFFSETS, Aspect, GridScreen, cache_path
+from planner.planners.base import Path, PathPlanner, PlanningSpace, Query
+from planner.planners.geodesic import collinear_pruned, shorten_path
+
+FIELD_FORMAT = 1
+UNREACHED = -1
+CLEAR_CAP = 3  # cells: beyond this far from dA3 the descent no longer prefers one cell to another
+
+
+class TimeField:
+    """26-connected BFS levels (cells of L-inf travel) from one goal cell over A3, on A3's
+    bounding box padded by one empty cell (neighbours need no bounds checks)."""
+
+    def __init__(self, aspect: Aspect, goal_q: np.ndarray, dist: np.ndarray | None = None, lo: np.ndarray | None = None,
+                 corners: bool = True) -> None:  # fmt: skip
+        """corners=True: steps must not cut corners (planning); False: the plain bound."""
+        self.aspect = aspect
+        self.corners = corners
+        self.goal_q = np.asarray(goal_q, dtype=float)
+        cells = np.stack(np.unravel_index(aspect.cells, aspect.shape), axis=1)
+        self.lo = cells.min(axis=0) - 1 if lo is None else lo
+        hi = cells.max(axis=0) + 2
+        self.shape = tuple(int(x) for x in hi - self.lo)
+        self.strides = np.array([self.shape[1] * self.shape[2], self.shape[2], 1], dtype=np.int64)
+        self.offsets = (NEIGHBOUR_OFFSETS @ self.strides).astype(np.int64)
+        self.box = _box_offsets(self.strides) if corners else np.zeros((26, 0), dtype=np.int64)
+        inside = np.zeros(int(np.prod(self.shape)), dtype=bool)
+        inside[(cells - self.lo) @ self.strides] = True
+        self.inside = inside
+        # Cells to the nearest cell outside A3 (chessboard), capped: the descent's tie-break.
+        from scipy.ndimage import distance_transform_cdt
+
+        clear = distance_transform_cdt(inside.reshape(self.shape), metric="chessboard")
+        self.clear = np.minimum(clear, CLEAR_CAP).astype(np.int8).reshape(-1)
+        self.dist = self._bfs() if dist is None else dist
+
+    def _lin(self, q: np.ndarray) -> int | None:
+        idx = self.aspect.index_of(np.asarray(q)[None])[0] - self.lo
+        if np.any(idx < 0) or np.any(idx >= np.array(self.shape)):
+            return None
+        return int(idx @ self.strides)
+
+    def _bfs(self) -> np.ndarray:
+        goal = self._lin(self.goal_q)
+        if goal is None or not self.inside[goal]:
+            raise ValueError("the goal is not in A3")
+        dist = np.full(self.inside.size, UNREACHED, dtype=np.int16)
+        dist[goal] = 0
+        frontier = np.array([goal], dtype=np.int64)
+        level = 0
+        while len(frontier):
+            level += 1
+            steps = []
+            for d, off in enumerate(self.offsets):
+                ok = np.ones(len(frontier), dtype=bool)
+                for b in self.box[d]:
+                    if b:
+                        ok &= self.inside[frontier + b]
+                steps.append(frontier[ok] + off)
+            nb = np.unique(np.concatenate(steps))
+            nb = nb[self.inside[nb] & (dist[nb] == UNREACHED)]
+            dist[nb] = level
+            frontier = nb
+        return dist
+
+    def levels(self, q: np.ndarray) -> int | None:
+        """Cells of L-inf travel from q's cell to the goal, or None outside the field."""
+        lin = self._lin(q)
+        if lin is None or self.dist[lin] == UNREACHED:
+            return None
+        return int(self.dist[lin])
+
+    def bound_rad(self, q: np.ndarray) -> float | None:
+        """The field's least L-inf joint travel from q to the goal (rad): levels x resolution."""
+        n = self.levels(q)
+        return None if n is None else n * self.aspect.resolution
+
+    def cell_path(self, start_q: np.ndarray) -> np.ndarray | None:
+        """Centres of a descent path start -> goal (each step one level down)."""
+        lin = self._lin(start_q)
+        if lin is None or self.dist[lin] == UNREACHED:
+            return None
+        goal_idx = self.aspect.index_of(self.goal_q[None])[0] - self.lo
+        path = _descend(self.dist, self.clear, self.inside, lin, self.offsets, self.box, self.strides, goal_idx.astype(np.int64))
+        ijk = np.stack(np.unravel_index(path, self.shape), axis=1)
+        return self.aspect.centre(ijk + self.lo)
+
+    # ----- cache ---------------------------------------------------------------------------
+    @staticmethod
+    def path_for(aspect: Aspect, geometry, corners: bool = True) -> FilePath:
+        p = cache_path(geometry, aspect.resolution)
+        return p.with_name(p.stem + ("-timefield.npz" if corners else "-timebound.npz"))
+
+    def save(self, path: FilePath) -> None:
+        tmp = path.with_suffix(".tmp.npz")
+        np.savez_compressed(tmp, format=FIELD_FORMAT, lo=self.lo, goal=self.goal_q, dist=self.dist, cells=len(self.aspect.cells))
+        tmp.replace(path)
+
+    @classmethod
+    def load_or_build(cls, aspect: Aspect, geometry, goal_q: np.ndarray, corners: bool = True) -> TimeField:
+        """From the cache beside the aspect when it matches this aspect and goal, else built and saved."""
+        path = cls.path_for(aspect, geometry, corners)
+        try:
+            with np.load(path) as z:
+                ok = int(z["format"]) == FIELD_FORMAT and int(z["cells"]) == len(aspect.cells)
+                if ok and np.allclose(z["goal"], goal_q):
+                    return cls(aspect, goal_q, z["dist"], z["lo"], corners)
+        except (OSError, KeyError, ValueError):
+            pass  # absent, stale or corrupt: rebuild
+        field = cls(aspect, goal_q, corners=corners)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            field.save(path)
+        except OSError:
+            pass  # a read-only cache still plans
+        return field
+
+
+def _box_offsets(strides: np.ndarray) -> np.ndarray:
+    """Per neighbour offset: the linear offsets of the other cells of the box it spans (its
+    nonzero components taken in every proper subset), 0-padded to 6."""
+    out = np.zeros((len(NEIGHBOUR_OFFSETS), 6), dtype=np.int64)
+    for d, off in enumerate(NEIGHBOUR_OFFSETS):
+        axes = np.flatnonzero(off)
+        subs = []
+        for mask in range(1, (1 << len(axes)) - 1):
+            sub = np.zeros(3, dtype=np.int64)
+            for bit, ax in enumerate(axes):
+                if mask >> bit & 1:
+                    sub[ax] = off[ax]
+            subs.append(int(sub @ strides))
+        out[d, : len(subs)] = subs
+    return out
+
+
+@njit(cache=True)
+def _free_step(inside, cur, d, box):
+    for b in box[d]:
+        if b != 0 and not inside[cur + b]:
+            return False
+    return True
+
+
+@njit(cache=True)
+def _descend(dist, clear, inside, start, offsets, box, strides, goal_idx):
+    """Steps one level down (never cutting a corner), each to the candidate farthest from dA3
+    (capped), then nearest the goal cell (ties: first)."""
+    n = int(dist[start])
+    out = np.empty(n + 1, dtype=np.int64)
+    out[0] = start
+    cur = start
+    for k in range(1, n + 1):
+        want = dist[cur] - 1
+        best, best_d = -1, 1e300
+        for di in range(offsets.shape[0]):
+            c = cur + offsets[di]
+            if dist[c] == want and _free_step(inside, cur, di, box):
+                i, rem = c // strides[0], c % strides[0]
+                j, m = rem // strides[1], rem % strides[1]
+                d = (i - goal_idx[0]) ** 2 + (j - goal_idx[1]) ** 2 + (m - goal_idx[2]) ** 2 - 1e6 * clear[c]
+                if d < best_d:
+                    best, best_d = c, d
+        out[k] = best
+        cur = best
+    return out
+
+
+class TimeFieldPlanner(PathPlanner):
+    """Resets (goal Q_C) by descent of the cached time field; other goals by A* on the grid."""
+
+    name = "timefield"
+    failure_message = "no least-time grid path"
+
+    def __init__(self, space: PlanningSpace) -> None:
+        super().__init__(space)
+        self._field: TimeField | None = None
+        self._search: GridSearch | None = None
+        self._inner: GridScreen | None = None
+        self._lock = threading.Lock()
+
+    def field(self) -> TimeField:
+        with self._lock:  # built (or loaded) once, by whichever thread needs it first
+            return self._field_unlocked()
+
+    def _field_unlocked(self) -> TimeField:
+        if self._field is None:
+            self._field = TimeField.load_or_build(self.space.aspect, self.space.geometry, self.space.home)
+        return self._field
+
+    def warm_up(self) -> None:
+        f = self.field()
+        q = self.space.home + np.radians([3.0, -3.0, 3.0])
+        f.cell_path(q)
+        self._raw(Query(self.space.home, q, "time"))  # compiles A*, allocates this thread's buffers
+        self.inner_screen()
+
+    def _raw(self, query: Query) -> np.ndarray | None:
+        if np.allclose(query.qf, self.space.home):
+            cells = self.field().cell_path(query.q0)
+        else:  # another goal: A* on the same grid, in the same metric
+            with self._lock:
+                if self._search is None:
+                    self._search = GridSearch(self._field_unlocked())
+            cells = self._search.cell_path(query.q0, query.qf)
+        return None if cells is None else np.vstack([query.q0, cells, query.qf])
+
+    def inner_screen(self):
+        """The grid screen of A3 less its boundary layer (cells all of whose 26 neighbours
+        are in A3), built on first use."""
+        with self._lock:
+            if self._inner is None:
+                f = self._field_unlocked()
+                mask = np.zeros(self.space.aspect.shape, dtype=bool)
+                keep = np.flatnonzero(f.clear >= 2)
+                ijk = np.stack(np.unravel_index(keep, f.shape), axis=1) + f.lo
+                mask[tuple(ijk.T)] = True
+                self._inner = GridScreen(self.space.aspect, mask)
+            return self._inner
+
+    def solve(self, query: Query, deadline: float) -> Path | None:
+        raw = self._raw(query)
+        return None if raw is None else Path(shorten_path(self.inner_screen(), raw), "timefield")
+
+    def alternatives(self, query: Query, deadline: float) -> Iterator[Path]:
+        """Shortened inside A3 itself (closer to dA3), then the raw cell path."""
+        raw = self._raw(query)
+        if raw is not None:
+            yield Path(shorten_path(self.space.screen, raw), "timefield")
+            yield Path(collinear_pruned(raw), "timefield")
+
+
+# ----- A* for goals other than Q_C --------------------------------------------------------------
+@njit(cache=True)
+def _heap_push(keys, nodes, size, key, node):
+    i = size
+    keys[i], nodes[i] = key, node
+    while i > 0:
+        parent = (i - 1) // 2
+        if keys[parent] <= keys[i]:
+            break
+        keys[parent], keys[i] = keys[i], keys[parent]
+        nodes[parent], nodes[i] = nodes[i], nodes[parent]
+        i = parent
+    return size + 1
+
+
+@njit(cache=True)
+def _heap_pop(keys, nodes, size):
+    key, node = keys[0], nodes[0]
+    size -= 1
+    keys[0], nodes[0] = keys[size], nodes[size]
+    i = 0
+    while True:
+        a, b, m = 2 * i + 1, 2 * i + 2, i
+        if a < size and keys[a] < keys[m]:
+            m = a
+        if b < size and keys[b] < keys[m]:
+            m = b
+        if m == i:
+            break
+        keys[m], keys[i] = keys[i], keys[m]
+        nodes[m], nodes[i] = nodes[i], nodes[m]
+        i = m
+    return key, node, size
+
+
+@njit(cache=True)
+def _astar(inside, start, goal, offsets, box, strides, g, came, seen, closed, stamp, max_expand, weight):
+    """26-connected A* with unit (one cell of L-inf travel) steps and the Chebyshev heuristic
+    inflated by `weight` >= 1 (weighted A*: the path costs at most `weight` times the least,
+    and far fewer cells are expanded on the L-inf metric's plateaus). Ties in f go to the
+    node nearest the goal (Euclidean). `seen`/`closed` hold the stamp of the query
+    that wrote them, so the buffers are reused without clearing. Returns the path (linear
+    indices, start first) or an empty array."""
+    gi, rem = goal // strides[0], goal % strides[0]
+    gj, gk = rem // strides[1], rem % strides[1]
+    cap = 1 << 20
+    keys = np.empty(cap)
+    nodes = np.empty(cap, dtype=np.int64)
+    seen[start] = stamp
+    g[start] = 0
+    size = _heap_push(keys, nodes, 0, 0.0, start)
+    expanded = 0
+    while size > 0 and expanded < max_expand:
+        _, cur, size = _heap_pop(keys, nodes, size)
+        if closed[cur] == stamp:
+            continue
+        closed[cur] = stamp
+        expanded += 1
+        if cur == goal:
+            n = int(g[cur])
+            out = np.empty(n + 1, dtype=np.int64)
+            node = cur
+            for k in range(n, -1, -1):
+                out[k] = node
+                if k:
+                    node -= offsets[came[node]]
+            return out
+        gc = g[cur] + 1
+        for d in range(offsets.shape[0]):
+            nb = cur + offsets[d]
+            if not inside[nb] or closed[nb] == stamp or not _free_step(inside, cur, d, box):
+                continue
+            if seen[nb] == stamp and g[nb] <= gc:
+                continue
+            seen[nb] = stamp
+            g[nb] = gc
+            came[nb] = d
+            i, r2 = nb // strides[0], nb % strides[0]
+            j, k2 = r2 // strides[1], r2 % strides[1]
+            di, dj, dk = abs(i - gi), abs(j - gj), abs(k2 - gk)
+            h = max(di, max(dj, dk))
+            if size >= cap:
+                return np.empty(0, dtype=np.int64)
+            size = _heap_push(keys, nodes, size, gc + weight * h + 1e-4 * math.sqrt(di * di + dj * dj + dk * dk), nb)
+    return np.empty(0, dtype=np.int64)
+
+
+class GridSearch:
+    """A* over the same padded box as the time field; per-thread buffers, reused by stamp."""
+
+    MAX_EXPAND = 3_000_000
+    WEIGHT = 1.05  # paths within 5 % of the grid's least time (the PTP target is 10 %)
+
+    def __init__(self, field: TimeField) -> None:
+        self.field = field
+        self._local = threading.local()
+
+    def _buffers(self):
+        b = getattr(self._local, "buffers", None)
+        if b is None or b[4] >= np.iinfo(np.int32).max - 1:
+            n = self.field.inside.size
+            b = [np.zeros(n, dtype=np.int16), np.zeros(n, dtype=np.int8), np.zeros(n, dtype=np.int32),
+                 np.zeros(n, dtype=np.int32), 0]  # fmt: skip
+            self._local.buffers = b
+        b[4] += 1
+        return b
+
+    def cell_path(self, q0: np.ndarray, qf: np.ndarray) -> np.ndarray | None:
+        f = self.field
+        a, b = f._lin(q0), f._lin(qf)
+        if a is None or b is None or not f.inside[a] or not f.inside[b]:
+            return None
+        g, came, seen, closed, stamp = self._buffers()
+        path = _astar(f.inside, a, b, f.offsets, f.box, f.strides, g, came, seen, closed, np.int32(stamp), self.MAX_EXPAND,
+                      self.WEIGHT)
+        if not len(path):
+            return None
+        ijk = np.stack(np.unravel_index(path, f.shape), axis=1)
+        return f.aspect.centre(ijk + f.lo)
