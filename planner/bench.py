@@ -112,16 +112,16 @@ def time_report(planner: Planner, qs: list[tuple[np.ndarray, np.ndarray]], resul
             continue
         key = b.tobytes()
         if key not in fields:
-            if np.allclose(b, planner.home):
-                fields[key] = planner.planners["timefield"].field()
+            if np.allclose(b, planner.home):  # the plain 26-connected bound, cached
+                fields[key] = TimeField.load_or_build(planner.aspect, planner.checker.geometry, b, corners=False)
             else:
-                fields[key] = TimeField(planner.aspect, b)
+                fields[key] = TimeField(planner.aspect, b, corners=False)
         bound = fields[key].bound_rad(a)
         if bound:
             ratios.append(res.length_linf_sum / bound)
     return {
         "motion_over_bound": {**_stats(ratios), "max": round(max(ratios), 4) if ratios else None},
-        "bound": "26-connected L-inf distance on the A3 grid (cells x resolution), per goal",
+        "bound": "26-connected L-inf distance on the A3 grid (cells x resolution, corners may be cut), per goal",
         "fields_built": len(fields),
     }
 

@@ -229,7 +229,8 @@ def _time_bound(q_start: np.ndarray, path) -> dict:
         aspect, _ = load_or_build(ValidityChecker(geometry))
         motors = load_device().motors
         lim = table_a3_limits(motors)
-        _FIELD.extend([TimeField.load_or_build(aspect, geometry, geometry.q_home), lim.joint_speed(motors.gear_ratio),
+        bound = TimeField.load_or_build(aspect, geometry, geometry.q_home, corners=False)  # the plain 26-connected bound
+        _FIELD.extend([bound, lim.joint_speed(motors.gear_ratio),
                        lim.joint_accel(motors.gear_ratio)])  # fmt: skip
     field, v, a = _FIELD
     bound = field.bound_rad(q_start)

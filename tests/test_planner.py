@@ -118,6 +118,10 @@ def test_bench_short_run(tmp_path):
     assert (tmp_path / "bench-ex1.json").exists() and (tmp_path / "bench-ex1-paths.png").exists()
     proc2 = run_cli("bench", "ex2", "--n", "3", "--json", timeout=300)
     assert json.loads(proc2.stdout)["ours"]["queries"] == 6
+    # The time metric reports motion time against the grid's least-time bound.
+    proc3 = run_cli("bench", "ex2", "--n", "3", "--metric", "time", "--no-reference", "--json", timeout=300)
+    t = json.loads(proc3.stdout)
+    assert t["metric"] == "time" and t["time"]["motion_over_bound"]["n"] == 6 and t["time"]["fields_built"] == 3
 
 
 def test_geodesic_safety_net_reaches_a_thin_region(planner):
