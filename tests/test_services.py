@@ -302,30 +302,37 @@ def test_recorder_writes_every_key_to_mcap(tmp_path):
 
 
 def test_estop_anywhere_is_recoverable(session, checker, aspect):
-    """E-stops at 20 random instants across Table 1 resets, both strategies: each leaves the
-    device at a valid state in A3 (the drives stop close to the certified curve), and the
-    next reset from there succeeds."""
+    """E-stops at 20 random instants across the Table 1 resets, both strategies: each leaves
+    the device at a valid state in A3 (the drives stop close to the certified curve), and
+    the next reset from there is accepted, planned, certified and moving; the last reset of
+    each trial runs to Q_C. Five e-stops per trial, strategies alternating."""
     rng = np.random.default_rng(20)
     w = Watch(session)
+    stops = 0
     try:
-        for k in range(20):
-            point, strategy = TABLE1_DEG[k % 4], ("paper", "synchronized")[(k // 4) % 2]
-            # The recovery: a reset from where the last e-stop left the device, to the start point.
+        for k, point in enumerate(TABLE1_DEG):
             st = reset(session, w, f"es-to-{k}", target=np.radians(point), strategy="synchronized")
             assert st.phase == "done", (k, st.error)
-            rid = f"es-{k}"
-            session.put(KEYS.reset, encode(ResetRequest(request_id=rid, strategy=strategy)), encoding=MSGPACK)
-            moving = w.wait_status(rid, phases=("moving",), timeout=20)
-            travel = np.abs(np.diff(np.asarray(moving.path), axis=0)).max(axis=1).sum()
-            time.sleep(0.2 + rng.uniform(0.0, 0.9) * travel / math.radians(6.9))
-            session.put(KEYS.estop, encode(Estop(reason=f"test {k}")), encoding=MSGPACK)
-            end = w.wait_status(rid, timeout=20)
-            assert end.phase in ("aborted", "failed", "done"), end  # done: the move ended before the e-stop
-            time.sleep(0.4)  # the quick stop and a fresh reading
-            with w.lock:
-                q = w.q.copy()
-            rep = checker.check(q, seed=aspect.seeds(q[None])[0][0])
-            assert rep.valid and aspect.touches(q[None])[0], (k, strategy, np.degrees(q).round(3), rep.reasons)
-        assert reset(session, w, "es-home").phase == "done"
+            for n in range(5):
+                strategy = ("paper", "synchronized")[(k + n) % 2]
+                rid = f"es-{k}-{n}"
+                session.put(KEYS.reset, encode(ResetRequest(request_id=rid, strategy=strategy)), encoding=MSGPACK)
+                moving = w.wait_status(rid, phases=("moving",), timeout=20)
+                travel = np.abs(np.diff(np.asarray(moving.path), axis=0)).max(axis=1).sum()
+                time.sleep(rng.uniform(0.05, 0.8) * travel / math.radians(6.9))
+                session.put(KEYS.estop, encode(Estop(reason=f"test {k}.{n}")), encoding=MSGPACK)
+                end = w.wait_status(rid, timeout=20)
+                # aborted (the orchestrator saw the e-stop first) or failed (the motors' FAULT
+                # reached it first); done only if the move ended before the e-stop.
+                assert end.phase in ("aborted", "failed", "done"), end
+                stops += 1
+                time.sleep(0.3)  # the quick stop and a fresh reading
+                with w.lock:
+                    q = w.q.copy()
+                rep = checker.check(q, seed=aspect.seeds(q[None])[0][0])
+                assert rep.valid and aspect.touches(q[None])[0], (k, n, strategy, np.degrees(q).round(3), rep.reasons)
+            st = reset(session, w, f"es-home-{k}")
+            assert st.phase == "done", (k, st.error)
+        assert stops == 20
     finally:
         w.close()
