@@ -48,6 +48,17 @@ def aspect(checker):
     return a
 
 
+@pytest.fixture(scope="session")
+def planner(checker, aspect):
+    """One warmed-up planner (compiled kernels, fields) shared by the planning tests: it keeps
+    no state between calls, which test_concurrency checks."""
+    from planner.api import Planner
+
+    p = Planner(checker, aspect)
+    p.warm_up()
+    return p
+
+
 def run_cli(*args: str, stdin: str | None = None, timeout: float = 120) -> subprocess.CompletedProcess:
     """Run the real `qspm` entry point in a subprocess."""
     env = dict(os.environ, QSPM_CACHE_DIR=str(TEST_CACHE))

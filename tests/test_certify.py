@@ -4,17 +4,9 @@ path never finds a state closer than margin/2, and paths through obstacles are r
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
-from planner.api import Planner, PlanRequest
+from planner.api import PlanRequest
 from tests.conftest import KNOWN_COLLIDING_DEG, Q_C_DEG, TABLE1_DEG
-
-
-@pytest.fixture(scope="module")
-def planner(checker, aspect):
-    p = Planner(checker, aspect)
-    p.warm_up()
-    return p
 
 
 def _dense_recheck(checker, aspect, waypoints, step_deg=0.02):

@@ -13,16 +13,9 @@ import threading
 import numpy as np
 import pytest
 
-from planner.api import Planner, PlanRequest
+from planner.api import PlanRequest
 
 pytestmark = pytest.mark.timeout(240)
-
-
-@pytest.fixture(scope="module")
-def planner(checker, aspect):
-    p = Planner(checker, aspect)
-    p.warm_up()
-    return p
 
 
 def _requests(planner, n=41):  # n prime, so every stride above is a permutation

@@ -6,16 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from planner.api import Planner, PlanRequest
+from planner.api import PlanRequest
 
 pytestmark = pytest.mark.timeout(300)
-
-
-@pytest.fixture(scope="module")
-def planner(checker, aspect):
-    p = Planner(checker, aspect)
-    p.warm_up()
-    return p
 
 
 def _densify(wp: np.ndarray, step: float) -> np.ndarray:

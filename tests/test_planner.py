@@ -7,14 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from planner.api import Planner, PlanRequest
+from planner.api import PlanRequest
 from planner.planners.heuristic import candidate_lengths, candidate_waypoints
 from tests.conftest import KNOWN_COLLIDING_DEG, Q_C_DEG, TABLE1_DEG, run_cli
-
-
-@pytest.fixture(scope="module")
-def planner(checker, aspect):
-    return Planner(checker, aspect)
 
 
 @pytest.mark.parametrize("q", TABLE1_DEG.tolist())
