@@ -69,6 +69,7 @@ class Watch:
         self.op: OperatingState | None = None
         self.q: np.ndarray | None = None
         self.statuses: list[ResetStatus] = []
+        self.phases: dict[str, list[str]] = {}  # per reset run through the client
         self.subs = [
             session.declare_subscriber(KEYS.operating_state, self._op),
             session.declare_subscriber(KEYS.encoders_js, self._q),
@@ -108,6 +109,7 @@ def reset(session, watch, rid, target=None, strategy="paper", timeout=90.0):
     target = None if target is None else list(target)
     out = client.reset_and_wait(session, KEYS, target, strategy, timeout=timeout, request_id=rid)
     assert out.final is not None, f"no status for {rid}"
+    watch.phases[rid] = out.phases  # as the client heard them
     return out.final
 
 
@@ -120,8 +122,7 @@ def test_reset_from_every_table1_point_ends_at_q_c(session):
                 assert st.phase == "done", st.error
             st = reset(session, w, f"home-{k}", strategy="paper" if k % 2 == 0 else "synchronized")
             assert st.phase == "done", st.error
-            phases = [s.phase for s in w.statuses if s.request_id == f"home-{k}"]
-            assert phases == ["planning", "moving", "done"]
+            assert w.phases[f"home-{k}"] == ["planning", "moving", "done"]
             assert np.max(np.abs(np.degrees(st.final_error))) <= 0.5
             time.sleep(0.3)
             with w.lock:
