@@ -86,68 +86,52 @@ class Context:
         return self._aspect
 
 
-class BuildProgress:
-    """A rich progress display on stderr while the aspect is flood-filled."""
+class StderrProgress:
+    """A transient rich progress display on stderr; nothing when quiet or not a terminal."""
 
-    def __init__(self, quiet: bool) -> None:
+    def __init__(self, quiet: bool, description: str, bar: bool) -> None:
         self.quiet = quiet or not sys.stderr.isatty()
+        self.description, self.bar = description, bar
         self._progress = None
 
-    def __enter__(self) -> BuildProgress:
+    def __enter__(self):
         if not self.quiet:
             from rich.console import Console
-            from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
-            self._progress = Progress(
-                SpinnerColumn(),
-                TextColumn("{task.description}"),
-                TimeElapsedColumn(),
-                console=Console(stderr=True),
-                transient=True,
-            )
+            cols = (BarColumn(), MofNCompleteColumn()) if self.bar else (SpinnerColumn(), TextColumn("{task.description}"))
+            self._progress = Progress(*cols, TimeElapsedColumn(), console=Console(stderr=True), transient=True)
             self._progress.start()
-            self._task = self._progress.add_task("building aspect A3", total=None)
+            self._task = self._progress.add_task(self.description, total=None)
         return self
 
-    def update(self, wave: int, evaluated: int, valid: int) -> None:
+    def show(self, **fields) -> None:
         if self._progress is not None:
-            self._progress.update(
-                self._task, description=f"building aspect A3: wavefront {wave}, {evaluated:,} cells checked, {valid:,} in A3"
-            )
-        elif not self.quiet and wave % 50 == 0:
-            print(f"aspect: wavefront {wave}, {evaluated} checked, {valid} valid", file=sys.stderr)
+            self._progress.update(self._task, **fields)
 
     def __exit__(self, *exc: object) -> None:
         if self._progress is not None:
             self._progress.stop()
 
 
+class BuildProgress(StderrProgress):
+    """While the aspect is flood-filled: wavefront and cell counts."""
 
-class BenchProgress:
     def __init__(self, quiet: bool) -> None:
-        self.quiet = quiet or not sys.stderr.isatty()
-        self._p = None
+        super().__init__(quiet, "building aspect A3", bar=False)
 
-    def __enter__(self) -> BenchProgress:
-        if not self.quiet:
-            from rich.console import Console
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
+    def update(self, wave: int, evaluated: int, valid: int) -> None:
+        self.show(description=f"building aspect A3: wavefront {wave}, {evaluated:,} cells checked, {valid:,} in A3")
 
-            self._p = Progress(
-                BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=Console(stderr=True), transient=True
-            )
-            self._p.start()
-            self._t = self._p.add_task("queries", total=None)
-        return self
+
+class BenchProgress(StderrProgress):
+    """While a benchmark runs: queries done of all."""
+
+    def __init__(self, quiet: bool) -> None:
+        super().__init__(quiet, "queries", bar=True)
 
     def update(self, done: int, total: int) -> None:
-        if self._p is not None:
-            self._p.update(self._t, completed=done, total=total)
-
-    def __exit__(self, *exc: object) -> None:
-        if self._p is not None:
-            self._p.stop()
-
+        self.show(completed=done, total=total)
 
 
 def add_json(sp: argparse.ArgumentParser) -> None:
