@@ -202,6 +202,20 @@ class MotorBus:
         if name == "mode":
             self._mode[slave] = int(value)
 
+    def write_run(self, slave: int, values: dict[str, int]) -> None:
+        """Write registers that follow each other in the map in one exchange, each checked
+        first like `write` (one Modbus frame instead of several: a via point's ramp change)."""
+        regs = sorted(((REGISTERS[n], n, v) for n, v in values.items()), key=lambda t: t[0].number)
+        for (a, _, _), (b, _, _) in zip(regs, regs[1:]):
+            if b.number != a.number + a.words:
+                raise MotorError("NOT_WRITABLE", f"registers {a.number} and {b.number} are not contiguous", slave)
+        for _, name, value in regs:
+            self._check(slave, name, value)
+        words = [w for reg, _, value in regs for w in to_words(int(value), reg)]
+        first = regs[0][0]
+        what = ", ".join(f"{n}={v}" for _, n, v in regs)
+        self._exchange(slave, f"write {what}", lambda: self.client.write_registers(first.address, words, device_id=slave))
+
     def _check(self, slave: int, name: str, value: int) -> None:
         """The one place every write is judged: writable register, integer, within the limits."""
         if not isinstance(value, int) or isinstance(value, bool):

@@ -56,8 +56,7 @@ def execute(bus: MotorBus, writes: list[Write]) -> list:
                 speed, accel = w.args
                 s = bus.slave(w.joint)
                 bus.write(s, "ramp_speed_max", speed)
-                bus.write(s, "ramp_accel_max", accel)
-                bus.write(s, "ramp_decel_max", accel)
+                bus.write_run(s, {"ramp_accel_max": accel, "ramp_decel_max": accel})  # 353-354: one frame
             else:
                 getattr(bus, w.op)(w.joint, *w.args)
         except MotorError as exc:

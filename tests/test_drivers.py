@@ -156,6 +156,10 @@ def test_modbus_read_write_and_ramp_move_timing(sim):
         joint = 1
         bus.configure(joint)
         assert bus.read(bus.slave(joint), "ramp_speed_max") == bus.limits.ramp_speed_raw
+        half = bus.limits.ramp_accel_raw // 2
+        bus.write_run(bus.slave(joint), {"ramp_accel_max": half, "ramp_decel_max": half})  # 353-354 in one frame
+        assert bus.read_block(bus.slave(joint), "ramp_accel_max", 2) == [half, half]
+        bus.configure(joint)
         start = bus.state(joint)["position"]
         assert math.isclose(math.degrees(start), TABLE1_DEG[0][joint], abs_tol=0.01)
         bus.set_mode(joint, MODE_POSITION_RAMP)
@@ -207,6 +211,12 @@ def test_out_of_range_commands_are_refused_before_sending(sim):
             bus.write(s, "target", 32767)  # full torque: beyond the 100 mNm limit
         with pytest.raises(MotorError):
             bus.write(99, "mode", 0)
+        with pytest.raises(MotorError) as err:  # 351 and 353 are not neighbours
+            bus.write_run(s, {"ramp_speed_max": 1, "ramp_accel_max": 1})
+        assert err.value.code == "NOT_WRITABLE"
+        with pytest.raises(MotorError) as err:
+            bus.write_run(s, {"ramp_accel_max": 1, "ramp_decel_max": bus.limits.ramp_accel_raw + 1})
+        assert err.value.code == "OUT_OF_RANGE"
         assert bus.read(s, "target") == 0
         bus.disable(0)
 
