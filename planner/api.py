@@ -237,12 +237,7 @@ class Planner:
         """One planner: its path, then (only if that fails certification) its alternatives,
         until one is certified. Search time is what the planner takes to propose."""
 
-        def proposals():
-            yield from _joined(planner.solve(query, deadline), ends)
-            for path in planner.alternatives(query, deadline):
-                yield from _joined(path, ends)
-
-        stream = proposals()
+        stream = (joined for path in planner.proposals(query, deadline) for joined in _joined(path, ends))
         while True:
             t = time.perf_counter()
             path = next(stream, None)
@@ -254,12 +249,9 @@ class Planner:
                 return timer.result(path, cert)
 
 
-def _joined(path: Path | None, ends: tuple[np.ndarray, np.ndarray]):
+def _joined(path: Path, ends: tuple[np.ndarray, np.ndarray]):
     """The path with its grid ends replaced by the request's exact ends; where they differ,
     also with the exact ends added in front of / after the grid ends (certified either way)."""
-    if path is None:
-        yield None
-        return
     q0, qf = ends
     wp = path.waypoints
     same = np.array_equal(wp[0], q0) and np.array_equal(wp[-1], qf)

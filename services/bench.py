@@ -6,6 +6,7 @@ through Zenoh as any client would, and stop it. Numbers go to JSON, nothing is a
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import sys
@@ -56,11 +57,11 @@ class Running:
         except zenoh.ZError:
             self.proc.kill()
             raise RuntimeError(f"no router on port {self.port}: {self.proc.communicate(timeout=10)[0]}") from None
-        while client.alive(self.session, self.keys) != set(SERVICES):
-            if self.proc.poll() is not None or time.monotonic() - t0 > 120:
-                self.__exit__()
-                raise RuntimeError(f"the stack did not come up: {self.output()}")
-            time.sleep(0.2)
+        left = max(1.0, 120 - (time.monotonic() - t0))
+        up = client.wait_ready(self.session, self.keys, SERVICES, left, give_up=lambda: self.proc.poll() is not None)
+        if not set(SERVICES) <= up:
+            self.__exit__()
+            raise RuntimeError(f"the stack did not come up: {self.output()}")
         # `qspm up` announces itself in one JSON line (router, pids, log folder) once all are up.
         self.info = json.loads(self.proc.stdout.readline())
         return self.session
@@ -210,13 +211,10 @@ def _trial(session, keys: Keys, tr: Trace, k: int, point, strategy: str, hold_s:
     return row, trace
 
 
-_FIELD: list = []
-
-
-def _time_bound(q_start: np.ndarray, path) -> dict:
-    """The least motion time from q_start to Q_C inside A3 (the time field's, at the joint
-    speed limit), the ramps the path's segments need (one v/a each), and the path's own
-    L-inf travel time."""
+@functools.cache
+def _bound_field():
+    """(the plain 26-connected time field to Q_C, joint speed limit, joint accel limit),
+    loaded once per benchmark process."""
     from drivers.config import load_device
     from drivers.simplex import table_a3_limits
     from planner.aspect import load_or_build
@@ -224,15 +222,19 @@ def _time_bound(q_start: np.ndarray, path) -> dict:
     from planner.planners.timefield import TimeField
     from planner.validity import ValidityChecker
 
-    if not _FIELD:
-        geometry = load_geometry()
-        aspect, _ = load_or_build(ValidityChecker(geometry))
-        motors = load_device().motors
-        lim = table_a3_limits(motors)
-        bound = TimeField.load_or_build(aspect, geometry, geometry.q_home, corners=False)  # the plain 26-connected bound
-        _FIELD.extend([bound, lim.joint_speed(motors.gear_ratio),
-                       lim.joint_accel(motors.gear_ratio)])  # fmt: skip
-    field, v, a = _FIELD
+    geometry = load_geometry()
+    aspect, _ = load_or_build(ValidityChecker(geometry))
+    motors = load_device().motors
+    lim = table_a3_limits(motors)
+    field = TimeField.load_or_build(aspect, geometry, geometry.q_home, corners=False)
+    return field, lim.joint_speed(motors.gear_ratio), lim.joint_accel(motors.gear_ratio)
+
+
+def _time_bound(q_start: np.ndarray, path) -> dict:
+    """The least motion time from q_start to Q_C inside A3 (the time field's, at the joint
+    speed limit), the ramps the path's segments need (one v/a each), and the path's own
+    L-inf travel time."""
+    field, v, a = _bound_field()
     bound = field.bound_rad(q_start)
     segments = 0 if path is None else len(path) - 1
     travel = None if path is None else float(np.abs(np.diff(np.asarray(path), axis=0)).max(axis=1).sum())

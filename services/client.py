@@ -61,12 +61,14 @@ def alive(session: zenoh.Session, keys: Keys, timeout: float = 1.0) -> set[str]:
     return out
 
 
-def wait_ready(session: zenoh.Session, keys: Keys, services: set[str] | tuple[str, ...], timeout: float = 60.0) -> set[str]:
-    """Wait until every named service is alive; returns the live set (check it: may be short)."""
+def wait_ready(session: zenoh.Session, keys: Keys, services: set[str] | tuple[str, ...], timeout: float = 60.0,
+               give_up=lambda: False) -> set[str]:  # fmt: skip
+    """Wait until every named service is alive, or `give_up()` says stop (e.g. a process of the
+    stack died); returns the live set (check it: may be short)."""
     wanted = set(services)
     end = time.monotonic() + timeout
     up: set[str] = set()
-    while time.monotonic() < end:
+    while time.monotonic() < end and not give_up():
         up = alive(session, keys, timeout=min(1.0, max(0.1, end - time.monotonic())))
         if wanted <= up:
             return up

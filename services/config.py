@@ -12,6 +12,7 @@ Environment: QSPM_CONNECT (comma-separated endpoints), QSPM_ZENOH_MODE, QSPM_ZEN
 
 from __future__ import annotations
 
+import argparse
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
@@ -60,6 +61,40 @@ ENV_FIELDS = {
     "QSPM_DEVICE": "device.device_config",
     "QSPM_GEOMETRY": "device.geometry",
 }
+
+
+def add_config_flags(ap: argparse.ArgumentParser) -> None:
+    """The configuration flags every service takes (highest precedence)."""
+    add_zenoh_flags(ap)
+    ap.add_argument("--device", metavar="FILE", help="device config TOML (env QSPM_DEVICE)")
+    ap.add_argument("--geometry", metavar="FILE", help="geometry TOML (env QSPM_GEOMETRY)")
+
+
+def add_zenoh_flags(ap: argparse.ArgumentParser) -> None:
+    """How a process reaches the stack: the stack file and the zenoh-python examples' flags
+    (clients of the CLI take these; `qspm --geometry` stays the CLI's own)."""
+    ap.add_argument("--config", help="stack TOML (default: built-in; env QSPM_CONFIG)")
+    ap.add_argument("-c", "--zenoh-config", metavar="FILE", help="zenohd-format JSON5 session config (env QSPM_ZENOH_CONFIG)")
+    ap.add_argument("--mode", choices=("client", "peer", "router"), help="Zenoh session mode (default client)")
+    ap.add_argument("-e", "--connect", action="append", metavar="ENDPOINT", help="router endpoint, e.g. tcp/127.0.0.1:7447")
+    ap.add_argument("-l", "--listen", action="append", metavar="ENDPOINT", help="endpoint to listen on")
+    ap.add_argument("--dev", help="device name in the keys qspm/{dev}/... (env QSPM_DEV)")
+
+
+def config_from_args(args: argparse.Namespace) -> StackConfig:
+    g = lambda name: getattr(args, name, None)  # noqa: E731 - not every parser has every flag
+    return load_config(
+        g("config"),
+        flags={
+            "zenoh.config_file": g("zenoh_config"),
+            "zenoh.mode": g("mode"),
+            "zenoh.connect": g("connect"),
+            "zenoh.listen": g("listen"),
+            "device.name": g("dev"),
+            "device.device_config": g("device"),
+            "device.geometry": g("geometry"),
+        },
+    )
 
 
 def default_config_path() -> Path:

@@ -170,8 +170,7 @@ class MotorController:
             if not self.fresh():
                 return self._error("STALE_STATE", "no fresh encoder data: refusing to enable")
             self.state, self.control, self.last_error, self.move = State.ENABLED, "position", None, None
-            self._ramps = [(self.limits.ramp_speed_raw, self.limits.ramp_accel_raw)] * 3  # what configure writes
-            return [w for j in range(3) for w in (Write("configure", j), Write("enable_position", j))]
+            return self._configure_and("enable_position")
         if cmd == "disable":
             self.state, self.control, self.move = State.DISABLED, "off", None
             return _all("disable")
@@ -186,8 +185,11 @@ class MotorController:
         if self.control == wanted:
             return []  # idempotent: a repeated mode command must not abort a running move
         self.move, self.control = None, wanted
+        return self._configure_and("enable_position" if wanted == "position" else "enable_torque")
+
+    def _configure_and(self, enable: str) -> list[Write]:
+        """Every drive configured (Table A3 ramps and torque limit), then enabled in a mode."""
         self._ramps = [(self.limits.ramp_speed_raw, self.limits.ramp_accel_raw)] * 3  # what configure writes
-        enable = "enable_position" if wanted == "position" else "enable_torque"
         return [w for j in range(3) for w in (Write("configure", j), Write(enable, j))]
 
     def _fault(self, code: str, message: str) -> list[Write]:

@@ -21,7 +21,7 @@ from pathlib import Path
 import zenoh
 
 from schemas.fields import FieldError
-from services.config import StackConfig, load_config
+from services.config import StackConfig, add_config_flags, config_from_args
 from services.keys import Keys
 from services.log import EventLog
 
@@ -41,34 +41,6 @@ def zenoh_config(cfg: StackConfig, mode: str | None = None, listen: list[str] | 
     c.insert_json5("scouting/multicast/enabled", "false")  # services find the router by its endpoint
     c.insert_json5("transport/link/tx/lease", str(z.lease_ms))
     return c
-
-
-def add_config_flags(ap: argparse.ArgumentParser) -> None:
-    """The configuration flags every process takes (highest precedence)."""
-    ap.add_argument("--config", help="stack TOML (default: built-in; env QSPM_CONFIG)")
-    ap.add_argument("-c", "--zenoh-config", metavar="FILE", help="zenohd-format JSON5 session config (env QSPM_ZENOH_CONFIG)")
-    ap.add_argument("--mode", choices=("client", "peer", "router"), help="Zenoh session mode (default client)")
-    ap.add_argument("-e", "--connect", action="append", metavar="ENDPOINT", help="router endpoint, e.g. tcp/127.0.0.1:7447")
-    ap.add_argument("-l", "--listen", action="append", metavar="ENDPOINT", help="endpoint to listen on")
-    ap.add_argument("--dev", help="device name in the keys qspm/{dev}/... (env QSPM_DEV)")
-    ap.add_argument("--device", metavar="FILE", help="device config TOML (env QSPM_DEVICE)")
-    ap.add_argument("--geometry", metavar="FILE", help="geometry TOML (env QSPM_GEOMETRY)")
-
-
-def config_from_args(args: argparse.Namespace) -> StackConfig:
-    g = lambda name: getattr(args, name, None)  # noqa: E731 - not every parser has every flag
-    return load_config(
-        g("config"),
-        flags={
-            "zenoh.config_file": g("zenoh_config"),
-            "zenoh.mode": g("mode"),
-            "zenoh.connect": g("connect"),
-            "zenoh.listen": g("listen"),
-            "device.name": g("dev"),
-            "device.device_config": g("device"),
-            "device.geometry": g("geometry"),
-        },
-    )
 
 
 def read_ports(path: str, wait_s: float = 30.0) -> dict:

@@ -17,13 +17,12 @@ import subprocess
 import sys
 import tempfile
 import threading
-import time
 from dataclasses import replace
 from pathlib import Path
 
 import zenoh
 
-from services.client import alive
+from services.client import wait_ready
 from services.config import StackConfig, env_for_children, load_config
 from services.keys import Keys
 from services.runtime import zenoh_config
@@ -101,17 +100,16 @@ def up(
     router = zenoh.open(zenoh_config(replace(cfg, zenoh=replace(cfg.zenoh, mode="router")), listen=[endpoint]))
     try:
         _spawn_all(procs, cfg, env, run_dir, start_deg, record)
-        keys = Keys(cfg.dev)
-        t0 = time.monotonic()
-        while (up_now := alive(router, keys)) != set(SERVICES):
-            dead = [n for n, p in procs.items() if p.poll() is not None]
-            if dead:
-                announce("qspm up: " + "; ".join(_why(run_dir, n, procs[n]) for n in dead) + f" (logs in {run_dir})")
-                return 1
-            if time.monotonic() - t0 > timeout_s or stop.is_set():
-                announce(f"qspm up: services not all up after {timeout_s} s ({sorted(up_now)}); logs in {run_dir}")
-                return 1
-            time.sleep(0.1)
+        def dead() -> list[str]:
+            return [n for n, p in procs.items() if p.poll() is not None]
+
+        up_now = wait_ready(router, Keys(cfg.dev), SERVICES, timeout_s, give_up=lambda: bool(dead()) or stop.is_set())
+        if dead():
+            announce("qspm up: " + "; ".join(_why(run_dir, n, procs[n]) for n in dead()) + f" (logs in {run_dir})")
+            return 1
+        if not set(SERVICES) <= up_now:
+            announce(f"qspm up: services not all up after {timeout_s} s ({sorted(up_now)}); logs in {run_dir}")
+            return 1
         announce(json.dumps({"event": "running", "router": endpoint, "device": cfg.dev, "logs": str(run_dir),
                              "pids": {n: p.pid for n, p in procs.items()}}))  # fmt: skip
         announce(f"qspm up: router {endpoint}, device {cfg.dev}; sim + {', '.join(SERVICES)} running; "
@@ -119,9 +117,8 @@ def up(
         if ready is not None:
             ready.set()
         while not stop.is_set():
-            dead = [n for n, p in procs.items() if p.poll() is not None]
-            if dead:
-                announce("qspm up: " + "; ".join(_why(run_dir, n, procs[n]) for n in dead) + f"; stopping (logs in {run_dir})")
+            if dead():
+                announce("qspm up: " + "; ".join(_why(run_dir, n, procs[n]) for n in dead()) + f"; stopping (logs in {run_dir})")
                 return 1
             stop.wait(0.2)
         return 0

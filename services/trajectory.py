@@ -62,10 +62,6 @@ class Execution:
     def rest_at_via_points(self) -> bool:
         return self.strategy == "synchronized"
 
-    @property
-    def duration_s(self) -> float:
-        return float(self.t[-1]) if len(self.t) else 0.0
-
 
 def segments_for(q_start: np.ndarray, waypoints: np.ndarray, strategy: str, limits: Limits) -> tuple[Segment, ...]:
     """The ramp registers and goals of every segment (the motor controller sends these)."""
@@ -88,6 +84,11 @@ def segments_for(q_start: np.ndarray, waypoints: np.ndarray, strategy: str, limi
     return tuple(out)
 
 
+def _drive_limits(seg: Segment, gear_ratio: float) -> list[tuple[float, float, float]]:
+    """Per joint (speed, accel, decel) of a segment's ramp registers (decel = accel)."""
+    return [ramp_limits(s, a, a, gear_ratio) for s, a in zip(seg.speed_raw, seg.accel_raw)]
+
+
 def predict(q_start: np.ndarray, segments: tuple[Segment, ...], tolerance: float, gear_ratio: float,
             rest_at_via_points: bool = False, dt: float = DT_S,
             control_period: float = CONTROL_PERIOD_S) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
@@ -98,7 +99,7 @@ def predict(q_start: np.ndarray, segments: tuple[Segment, ...], tolerance: float
     v = np.zeros(3)
     per_check = max(1, int(round(control_period / dt)))
     k = 0
-    lim = [ramp_limits(s, a, a, gear_ratio) for s, a in zip(segments[0].speed_raw, segments[0].accel_raw)]
+    lim = _drive_limits(segments[0], gear_ratio)
     ts, qs = [0.0], [q.copy()]
     for step in range(1, int(MAX_DURATION_S / dt) + 1):
         goal = segments[k].goal
@@ -111,8 +112,7 @@ def predict(q_start: np.ndarray, segments: tuple[Segment, ...], tolerance: float
         if np.max(np.abs(q - goal)) <= tolerance and not (rest_at_via_points and v.any()):
             if k + 1 < len(segments):
                 k += 1
-                seg = segments[k]
-                lim = [ramp_limits(s, a, a, gear_ratio) for s, a in zip(seg.speed_raw, seg.accel_raw)]
+                lim = _drive_limits(segments[k], gear_ratio)
             elif not v.any():
                 break
     return np.array(ts), np.array(qs)

@@ -3,7 +3,9 @@
 A planner gets a `Query` and a deadline and returns a `Path` or None. It searches on the
 aspect grid only; the pipeline in planner/api.py validates the request, chains planners
 (auto is a configured list of them) and certifies whatever they propose. When the first
-proposal fails certification, the pipeline asks `alternatives` for more, cheapest first.
+proposal fails certification, the pipeline asks `alternatives` for more, cheapest first;
+it pulls them through `proposals`, which a planner whose alternatives share work with its
+first path (a field descent) overrides to do that work once.
 Planners hold no state that changes between calls, so one instance serves many threads.
 """
 
@@ -61,6 +63,13 @@ class PathPlanner(ABC):
     def alternatives(self, query: Query, deadline: float) -> Iterator[Path]:
         """Further paths to try, best first, when `solve`'s path fails certification."""
         return iter(())
+
+    def proposals(self, query: Query, deadline: float) -> Iterator[Path]:
+        """`solve`'s path, then the alternatives, each computed only when it is pulled."""
+        path = self.solve(query, deadline)
+        if path is not None:
+            yield path
+            yield from self.alternatives(query, deadline)
 
     def warm_up(self) -> None:
         """Pay one-time costs (compilation, precomputed fields) before any deadline runs."""

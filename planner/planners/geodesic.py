@@ -14,6 +14,7 @@ import numpy as np
 
 from planner.aspect import Aspect, GridScreen
 from planner.planners.base import Path, PathPlanner, PlanningSpace, Query
+from planner.planners.fields import PaddedBox
 
 
 class GeodesicPlanner(PathPlanner):
@@ -41,13 +42,14 @@ class GeodesicPlanner(PathPlanner):
         return None if cells is None else np.vstack([query.q0, cells, query.qf])
 
     def solve(self, query: Query, deadline: float) -> Path | None:
-        raw = self._raw(query)
-        return None if raw is None else Path(shorten_path(self.space.screen, raw), "geodesic")
+        return next(self.proposals(query, deadline), None)
 
-    def alternatives(self, query: Query, deadline: float) -> Iterator[Path]:
-        """The raw cell path (collinear points merged): slower, but through cell centres."""
+    def proposals(self, query: Query, deadline: float) -> Iterator[Path]:
+        """The shortened cell path, then the raw one (collinear points merged): slower, but
+        through cell centres. One descent for both."""
         raw = self._raw(query)
         if raw is not None:
+            yield Path(shorten_path(self.space.screen, raw), "geodesic")
             yield Path(collinear_pruned(raw), "geodesic")
 
 
@@ -66,8 +68,8 @@ def shorten_path(screen: GridScreen, pts: np.ndarray, reach: int = 400) -> np.nd
     return np.array(out)
 
 
-class GridField:
-    """Face-connected BFS distance (in cells) from one goal cell over A3, on A3's bounding box.
+class GridField(PaddedBox):
+    """Face-connected BFS distance (in cells) from one goal cell over A3.
 
     A3 is face-connected by construction, so every A3 cell has a finite distance: descending
     the field from any start gives a grid path to the goal. This is the complete safety net
@@ -75,55 +77,27 @@ class GridField:
     """
 
     def __init__(self, aspect: Aspect, goal_q: np.ndarray) -> None:
-        self.aspect = aspect
-        cells = np.stack(np.unravel_index(aspect.cells, aspect.shape), axis=1)
-        # Bounding box of A3 plus one empty cell on every side, so neighbours are plain
-        # linear-index offsets with no bounds checks.
-        self.lo = cells.min(axis=0) - 1
-        hi = cells.max(axis=0) + 2
-        padded = np.zeros(tuple(hi - self.lo), dtype=bool)
-        first = np.maximum(self.lo, 0)
-        last = np.minimum(hi, np.array(aspect.shape))
-        src = [slice(int(a), int(b)) for a, b in zip(first, last)]
-        dst = [slice(int(a - o), int(b - o)) for a, b, o in zip(first, last, self.lo)]
-        padded[tuple(dst)] = aspect.mask[tuple(src)]
-        self.shape = padded.shape
-        flat = padded.reshape(-1)
-        self.strides = np.array([self.shape[1] * self.shape[2], self.shape[2], 1])
+        super().__init__(aspect)
         self.offsets = np.concatenate([self.strides, -self.strides])
-        goal = aspect.index_of(goal_q[None])[0] - self.lo
-        if not (np.all(goal >= 0) and np.all(goal < self.shape) and padded[tuple(goal)]):
+        goal = self.lin(goal_q)
+        if goal is None:
             raise ValueError("the goal is not in A3")
-        dist = np.full(flat.size, -1, dtype=np.int32)
-        frontier = np.array([int(goal @ self.strides)])
-        dist[frontier] = 0
-        level = 0
-        while len(frontier):
-            level += 1
-            nb = (frontier[:, None] + self.offsets[None]).ravel()
-            nb = nb[flat[nb] & (dist[nb] < 0)]
-            dist[nb] = level  # duplicates write the same value
-            frontier = np.unique(nb)
-        self.dist = dist
+        self.dist = self.bfs(goal, self.offsets)
         self.goal_q = goal_q
 
     def cell_path(self, start_q: np.ndarray) -> np.ndarray | None:
         """Joint-space centres of a shortest face-connected cell path start -> goal."""
-        idx = self.aspect.index_of(start_q[None])[0] - self.lo
-        if not (np.all(idx >= 0) and np.all(idx < self.shape)):
+        lin = self.lin(start_q)
+        if lin is None or self.dist[lin] < 0:
             return None
-        lin = int(idx @ self.strides)
         d = int(self.dist[lin])
-        if d < 0:
-            return None
         path = [lin]
         while d > 0:
             nb = lin + self.offsets
             lin = int(nb[np.flatnonzero(self.dist[nb] == d - 1)[0]])
             d -= 1
             path.append(lin)
-        ijk = np.stack(np.unravel_index(np.array(path), self.shape), axis=1)
-        return self.aspect.centre(ijk + self.lo)
+        return self.centres(np.array(path))
 
 
 def collinear_pruned(pts: np.ndarray) -> np.ndarray:

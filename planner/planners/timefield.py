@@ -26,6 +26,7 @@ from __future__ import annotations
 import math
 import threading
 from collections.abc import Iterator
+from functools import cached_property
 from pathlib import Path as FilePath
 
 import numpy as np
@@ -33,72 +34,46 @@ from numba import njit
 
 from planner.aspect import NEIGHBOUR_OFFSETS, Aspect, GridScreen, cache_path
 from planner.planners.base import Path, PathPlanner, PlanningSpace, Query
+from planner.planners.fields import UNREACHED, PaddedBox
 from planner.planners.geodesic import collinear_pruned, shorten_path
 
 FIELD_FORMAT = 1
-UNREACHED = -1
 CLEAR_CAP = 3  # cells: beyond this far from dA3 the descent no longer prefers one cell to another
 
 
-class TimeField:
-    """26-connected BFS levels (cells of L-inf travel) from one goal cell over A3, on A3's
-    bounding box padded by one empty cell (neighbours need no bounds checks)."""
+class TimeField(PaddedBox):
+    """26-connected BFS levels (cells of L-inf travel) from one goal cell over A3."""
 
-    def __init__(self, aspect: Aspect, goal_q: np.ndarray, dist: np.ndarray | None = None, lo: np.ndarray | None = None,
-                 corners: bool = True) -> None:  # fmt: skip
-        """corners=True: steps must not cut corners (planning); False: the plain bound."""
-        self.aspect = aspect
+    def __init__(self, aspect: Aspect, goal_q: np.ndarray, dist: np.ndarray | None = None, corners: bool = True) -> None:
+        """corners=True: steps must not cut corners (planning); False: the plain bound.
+        `dist`: levels loaded from the cache (else searched)."""
+        super().__init__(aspect)
         self.corners = corners
         self.goal_q = np.asarray(goal_q, dtype=float)
-        cells = np.stack(np.unravel_index(aspect.cells, aspect.shape), axis=1)
-        self.lo = cells.min(axis=0) - 1 if lo is None else lo
-        hi = cells.max(axis=0) + 2
-        self.shape = tuple(int(x) for x in hi - self.lo)
-        self.strides = np.array([self.shape[1] * self.shape[2], self.shape[2], 1], dtype=np.int64)
         self.offsets = (NEIGHBOUR_OFFSETS @ self.strides).astype(np.int64)
         self.box = _box_offsets(self.strides) if corners else np.zeros((26, 0), dtype=np.int64)
-        inside = np.zeros(int(np.prod(self.shape)), dtype=bool)
-        inside[(cells - self.lo) @ self.strides] = True
-        self.inside = inside
-        # Cells to the nearest cell outside A3 (chessboard), capped: the descent's tie-break.
+        if dist is None:
+            goal = self.lin(self.goal_q)
+            if goal is None:
+                raise ValueError("the goal is not in A3")
+            dist = self.bfs(goal, self.offsets, self.box if corners else None, dtype=np.int16)
+        elif dist.shape != self.inside.shape:
+            raise ValueError("the cached field does not fit this aspect's box")
+        self.dist = dist
+
+    @cached_property
+    def clear(self) -> np.ndarray:
+        """Cells to the nearest cell outside A3 (chessboard), capped: the descent's tie-break
+        and the inner screen's mask. Only the planning field needs it, so it is computed on
+        first use (two threads computing it at once get the same array)."""
         from scipy.ndimage import distance_transform_cdt
 
-        clear = distance_transform_cdt(inside.reshape(self.shape), metric="chessboard")
-        self.clear = np.minimum(clear, CLEAR_CAP).astype(np.int8).reshape(-1)
-        self.dist = self._bfs() if dist is None else dist
-
-    def _lin(self, q: np.ndarray) -> int | None:
-        idx = self.aspect.index_of(np.asarray(q)[None])[0] - self.lo
-        if np.any(idx < 0) or np.any(idx >= np.array(self.shape)):
-            return None
-        return int(idx @ self.strides)
-
-    def _bfs(self) -> np.ndarray:
-        goal = self._lin(self.goal_q)
-        if goal is None or not self.inside[goal]:
-            raise ValueError("the goal is not in A3")
-        dist = np.full(self.inside.size, UNREACHED, dtype=np.int16)
-        dist[goal] = 0
-        frontier = np.array([goal], dtype=np.int64)
-        level = 0
-        while len(frontier):
-            level += 1
-            steps = []
-            for d, off in enumerate(self.offsets):
-                ok = np.ones(len(frontier), dtype=bool)
-                for b in self.box[d]:
-                    if b:
-                        ok &= self.inside[frontier + b]
-                steps.append(frontier[ok] + off)
-            nb = np.unique(np.concatenate(steps))
-            nb = nb[self.inside[nb] & (dist[nb] == UNREACHED)]
-            dist[nb] = level
-            frontier = nb
-        return dist
+        clear = distance_transform_cdt(self.inside.reshape(self.shape), metric="chessboard")
+        return np.minimum(clear, CLEAR_CAP).astype(np.int8).reshape(-1)
 
     def levels(self, q: np.ndarray) -> int | None:
         """Cells of L-inf travel from q's cell to the goal, or None outside the field."""
-        lin = self._lin(q)
+        lin = self.lin(q)
         if lin is None or self.dist[lin] == UNREACHED:
             return None
         return int(self.dist[lin])
@@ -110,13 +85,12 @@ class TimeField:
 
     def cell_path(self, start_q: np.ndarray) -> np.ndarray | None:
         """Centres of a descent path start -> goal (each step one level down)."""
-        lin = self._lin(start_q)
+        lin = self.lin(start_q)
         if lin is None or self.dist[lin] == UNREACHED:
             return None
         goal_idx = self.aspect.index_of(self.goal_q[None])[0] - self.lo
         path = _descend(self.dist, self.clear, self.inside, lin, self.offsets, self.box, self.strides, goal_idx.astype(np.int64))
-        ijk = np.stack(np.unravel_index(path, self.shape), axis=1)
-        return self.aspect.centre(ijk + self.lo)
+        return self.centres(path)
 
     # ----- cache ---------------------------------------------------------------------------
     @staticmethod
@@ -126,7 +100,7 @@ class TimeField:
 
     def save(self, path: FilePath) -> None:
         tmp = path.with_suffix(".tmp.npz")
-        np.savez_compressed(tmp, format=FIELD_FORMAT, lo=self.lo, goal=self.goal_q, dist=self.dist, cells=len(self.aspect.cells))
+        np.savez_compressed(tmp, format=FIELD_FORMAT, goal=self.goal_q, dist=self.dist, cells=len(self.aspect.cells))
         tmp.replace(path)
 
     @classmethod
@@ -137,7 +111,7 @@ class TimeField:
             with np.load(path) as z:
                 ok = int(z["format"]) == FIELD_FORMAT and int(z["cells"]) == len(aspect.cells)
                 if ok and np.allclose(z["goal"], goal_q):
-                    return cls(aspect, goal_q, z["dist"], z["lo"], corners)
+                    return cls(aspect, goal_q, z["dist"], corners)
         except (OSError, KeyError, ValueError):
             pass  # absent, stale or corrupt: rebuild
         field = cls(aspect, goal_q, corners=corners)
@@ -251,13 +225,14 @@ class TimeFieldPlanner(PathPlanner):
             return self._inner
 
     def solve(self, query: Query, deadline: float) -> Path | None:
-        raw = self._raw(query)
-        return None if raw is None else Path(shorten_path(self.inner_screen(), raw), "timefield")
+        return next(self.proposals(query, deadline), None)
 
-    def alternatives(self, query: Query, deadline: float) -> Iterator[Path]:
-        """Shortened inside A3 itself (closer to dA3), then the raw cell path."""
+    def proposals(self, query: Query, deadline: float) -> Iterator[Path]:
+        """Shortened inside A3 less its boundary layer, then inside A3 itself (closer to dA3),
+        then the raw cell path. One descent (or A* search) for all three."""
         raw = self._raw(query)
         if raw is not None:
+            yield Path(shorten_path(self.inner_screen(), raw), "timefield")
             yield Path(shorten_path(self.space.screen, raw), "timefield")
             yield Path(collinear_pruned(raw), "timefield")
 
@@ -371,7 +346,7 @@ class GridSearch:
 
     def cell_path(self, q0: np.ndarray, qf: np.ndarray) -> np.ndarray | None:
         f = self.field
-        a, b = f._lin(q0), f._lin(qf)
+        a, b = f.lin(q0), f.lin(qf)
         if a is None or b is None or not f.inside[a] or not f.inside[b]:
             return None
         g, came, seen, closed, stamp = self._buffers()
@@ -379,5 +354,4 @@ class GridSearch:
                       self.WEIGHT)
         if not len(path):
             return None
-        ijk = np.stack(np.unravel_index(path, f.shape), axis=1)
-        return f.aspect.centre(ijk + f.lo)
+        return f.centres(path)

@@ -12,16 +12,15 @@ from qspm.cli.common import EXIT_FAILED, EXIT_OK, CliError, Context, add_json, e
 
 
 def add_client_flags(sp: argparse.ArgumentParser) -> None:
-    """How a client finds the stack (the services take the same flags)."""
-    sp.add_argument("--config", help="stack TOML (env QSPM_CONFIG)")
-    sp.add_argument("-e", "--connect", action="append", metavar="ENDPOINT", help="Zenoh router endpoint (env QSPM_CONNECT)")
-    sp.add_argument("-c", "--zenoh-config", metavar="FILE", help="zenohd-format JSON5 session config")
-    sp.add_argument("--dev", help="device name (env QSPM_DEV)")
+    """How a client finds the stack: the flags the services take (services/runtime.py)."""
+    from services.config import add_zenoh_flags  # no Zenoh import: the parser is built for every command
+
+    add_zenoh_flags(sp)
 
 
 def client_config(args: argparse.Namespace):
     from schemas.fields import FieldError
-    from services.runtime import config_from_args
+    from services.config import config_from_args
 
     try:
         return config_from_args(args)

@@ -1,0 +1,62 @@
+"""Distance fields over A3: its bounding box padded by one empty cell (neighbours are plain
+linear-index offsets with no bounds checks) and a breadth-first search of BFS levels on it.
+The grid geodesic (face neighbours) and the time field (26 neighbours) are both such fields.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from planner.aspect import Aspect
+
+UNREACHED = -1
+
+
+class PaddedBox:
+    """A3's cells on its bounding box plus one empty cell on every side, as a flat mask."""
+
+    def __init__(self, aspect: Aspect) -> None:
+        self.aspect = aspect
+        cells = np.stack(np.unravel_index(aspect.cells, aspect.shape), axis=1)
+        self.lo = cells.min(axis=0) - 1
+        self.shape = tuple(int(x) for x in cells.max(axis=0) + 2 - self.lo)
+        self.strides = np.array([self.shape[1] * self.shape[2], self.shape[2], 1], dtype=np.int64)
+        self.inside = np.zeros(int(np.prod(self.shape)), dtype=bool)
+        self.inside[(cells - self.lo) @ self.strides] = True
+
+    def lin(self, q: np.ndarray) -> int | None:
+        """Linear index of q's cell in the box, or None outside it."""
+        idx = self.aspect.index_of(np.asarray(q)[None])[0] - self.lo
+        if np.any(idx < 0) or np.any(idx >= np.array(self.shape)):
+            return None
+        return int(idx @ self.strides)
+
+    def centres(self, lins: np.ndarray) -> np.ndarray:
+        """Joint-space centres of box cells given by linear index."""
+        ijk = np.stack(np.unravel_index(np.asarray(lins), self.shape), axis=1)
+        return self.aspect.centre(ijk + self.lo)
+
+    def bfs(self, goal: int, offsets: np.ndarray, box: np.ndarray | None = None, dtype=np.int32) -> np.ndarray:
+        """BFS levels from the goal cell over A3 through `offsets`; with `box` (per offset, the
+        other cells of the box the step spans, 0-padded), a step is taken only when all of
+        them are in A3. Unreached cells hold UNREACHED."""
+        if not self.inside[goal]:
+            raise ValueError("the goal is not in A3")
+        dist = np.full(self.inside.size, UNREACHED, dtype=dtype)
+        dist[goal] = 0
+        frontier = np.array([goal], dtype=np.int64)
+        level = 0
+        while len(frontier):
+            level += 1
+            steps = []
+            for d, off in enumerate(offsets):
+                ok = np.ones(len(frontier), dtype=bool)
+                for b in () if box is None else box[d]:
+                    if b:
+                        ok &= self.inside[frontier + b]
+                steps.append(frontier[ok] + off)
+            nb = np.unique(np.concatenate(steps))
+            nb = nb[self.inside[nb] & (dist[nb] == UNREACHED)]
+            dist[nb] = level
+            frontier = nb
+        return dist
