@@ -359,6 +359,12 @@ class GridScreen:
         k = kernels.first_inside(*self._args, np.ascontiguousarray(wps, dtype=float), self._spacing, COARSE_STRIDE)
         return None if k < 0 else int(k)
 
+    def shortcut(self, pts: np.ndarray, reach: int) -> np.ndarray:
+        """Indices of a greedy any-angle shortening of a point path inside the screen (from
+        each kept point, the farthest of the next `reach` a straight segment reaches)."""
+        return kernels.shortcut_indices(*self._args, np.ascontiguousarray(pts, dtype=float), int(reach), self._spacing,
+                                        COARSE_STRIDE)  # fmt: skip
+
     def first_template(self, q0: np.ndarray, qf: np.ndarray, e1: np.ndarray, e2: np.ndarray, coef: np.ndarray) -> int | None:
         """Like first_inside for the heuristic's query-independent candidate template: row k of
         `coef` = (c1, c2, trans) is the 4-point path with offset h = |qf - q0| (c1 e1 + c2 e2)."""

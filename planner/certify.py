@@ -110,6 +110,8 @@ class Certifier:
 
     def certify(self, waypoints: np.ndarray) -> Certificate:
         wp = np.atleast_2d(np.asarray(waypoints, dtype=float))
+        if len(wp) > 1:  # a repeated waypoint is no motion: drop it
+            wp = wp[np.r_[True, np.any(wp[1:] != wp[:-1], axis=1)]]
         if len(wp) < 2:
             wp = np.vstack([wp, wp])
         q = sample_polyline(np.ascontiguousarray(wp), MAX_STEP)

@@ -206,6 +206,8 @@ def _trial(session, keys: Keys, tr: Trace, k: int, point, strategy: str, hold_s:
     }
     if row["motion_s"] is not None and row["bound_s"]:
         row["ratio_to_bound_plus_ramps"] = round(row["motion_s"] / (row["bound_s"] + row["ramps_s"]), 4)
+        # Stricter: as if the path were one segment (its via points' ramps counted as overhead).
+        row["ratio_to_bound_plus_one_ramp"] = round(row["motion_s"] / (row["bound_s"] + row["one_ramp_s"]), 4)
     trace = {"trial": k, "strategy": strategy, "t": t, "q": q, "theta2c": np.degrees(np.array([s[2] for s in samples])),
              "path": np.degrees(st.path) if st.path else None, "poses": poses, "t0": t0}  # fmt: skip
     return row, trace
@@ -241,6 +243,7 @@ def _time_bound(q_start: np.ndarray, path) -> dict:
     return {
         "bound_s": None if bound is None else round(bound / v, 3),
         "ramps_s": round(segments * v / a, 3),
+        "one_ramp_s": round(v / a, 3),
         "path_linf_s": None if travel is None else round(travel / v, 3),
     }
 

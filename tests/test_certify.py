@@ -53,3 +53,17 @@ def test_certificate_reports_what_was_checked(planner):
     assert d["ok"] and d["samples"] >= 2 and 0 < d["spacing_deg"] <= 2.0 + 1e-9
     assert d["min_clearance_mm"] >= 2.0 and d["fcl_min_clearance_mm"] >= 2.0 and d["min_eta"] >= 0.02
     assert d["continuous_clearance_mm"] >= 1.0 and "bound" in d
+
+
+def test_no_motion_and_tiny_steps_are_certified(planner, aspect):
+    """A path of one state, a repeated waypoint and a step of 1e-5 rad are motions (or none)
+    the certifier must pass at a valid state: a boundary sample that is exactly a cell
+    centre was refused (the rotation step of equal, slightly non-orthonormal float32 seeds
+    read 2e-4 rad), so a reset planned from there fell through to RRT-Connect."""
+    q = np.radians([-52.0, 37.9, -53.9])  # on dA3, a cell centre
+    assert planner.certifier.certify(np.vstack([q, q])).ok
+    step = q + np.radians([-1.0, 0.0, 1.0])
+    assert planner.certifier.certify(np.vstack([q, q, step])).ok
+    assert planner.certifier.certify(np.vstack([q, q + 1e-5, step])).ok
+    res = planner.plan(PlanRequest(q, q))
+    assert res.ok and res.morphology == "direct", res.error

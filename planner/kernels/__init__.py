@@ -18,7 +18,15 @@ from typing import NamedTuple
 import numpy as np
 
 from planner.kernels.certify import certify_path
-from planner.kernels.grid import all_inside, first_inside, first_template, grid_seeds, point_inside, sample_polyline
+from planner.kernels.grid import (
+    all_inside,
+    first_inside,
+    first_template,
+    grid_seeds,
+    point_inside,
+    sample_polyline,
+    shortcut_indices,
+)
 from planner.kernels.state import KIND_EE, KIND_U, KIND_V, KIND_W, _evaluate, capsule_frames
 from planner.validity import COLLISION, JOINT_BOX, NO_ASSEMBLY, OUTSIDE_WORKSPACE, SINGULAR, WRONG_MODE, ValidityChecker
 
@@ -33,6 +41,7 @@ __all__ = [
     "grid_seeds",
     "point_inside",
     "sample_polyline",
+    "shortcut_indices",
 ]
 
 # The kernels hard-code the reason bits; keep them equal to validity.py's.

@@ -12,12 +12,14 @@ from planner.kernels.state import _eval_one, _work
 
 @njit(cache=True)
 def _rot_angle(ra, rb):
-    """Angle of rb ra^T."""
-    tr = 0.0
+    """Angle of rb ra^T, from |rb - ra|_F = 2 sqrt(2) sin(angle / 2): exactly 0 for equal
+    matrices even when they are not quite orthonormal (seeds are stored in float32), where
+    acos((trace - 1) / 2) reads 2e-4 rad and would fail every step shorter than that."""
+    s = 0.0
     for i in range(3):
         for k in range(3):
-            tr += rb[i, k] * ra[i, k]
-    return math.acos(min(1.0, max(-1.0, (tr - 1.0) / 2.0)))
+            s += (rb[i, k] - ra[i, k]) ** 2
+    return 2.0 * math.asin(min(1.0, math.sqrt(s) / (2.0 * math.sqrt(2.0))))
 
 
 @njit(cache=True)

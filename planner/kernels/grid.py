@@ -66,6 +66,31 @@ def first_inside(flat, origin, inv_res, hi, strides, wps, spacing, coarse):
 
 
 @njit(cache=True)
+def shortcut_indices(flat, origin, inv_res, hi, strides, pts, reach, spacing, coarse):
+    """Greedy any-angle shortening of a point path: from each kept point, the farthest of the
+    next `reach` points a straight segment reaches inside the screen (else the next point).
+    Indices of the kept points, first and last included."""
+    n = pts.shape[0]
+    out = np.empty(n, dtype=np.int64)
+    out[0] = 0
+    kept = 1
+    seg = np.empty((2, 3))
+    i = 0
+    while i < n - 1:
+        j = i + 1
+        seg[0, :] = pts[i]
+        for cand in range(min(n - 1, i + reach), i + 1, -1):  # farthest first
+            seg[1, :] = pts[cand]
+            if _polyline_inside(flat, origin, inv_res, hi, strides, seg, spacing, coarse):
+                j = cand
+                break
+        out[kept] = j
+        kept += 1
+        i = j
+    return out[:kept]
+
+
+@njit(cache=True)
 def all_inside(flat, origin, inv_res, hi, strides, wps, spacing, coarse):
     out = np.zeros(wps.shape[0], dtype=np.bool_)
     for c in range(wps.shape[0]):

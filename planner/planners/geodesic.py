@@ -55,17 +55,8 @@ class GeodesicPlanner(PathPlanner):
 
 def shorten_path(screen: GridScreen, pts: np.ndarray, reach: int = 400) -> np.ndarray:
     """Greedy any-angle shortening inside A3 (grid check): from each kept vertex jump to the
-    farthest of the next `reach` vertices that a straight segment reaches."""
-    out = [pts[0]]
-    i, n = 0, len(pts)
-    while i < n - 1:
-        later = np.arange(i + 1, min(n, i + 1 + reach))
-        segs = np.stack([np.broadcast_to(pts[i], (len(later), 3)), pts[later]], axis=1)
-        ok = screen.paths_inside(segs)
-        j = int(later[np.flatnonzero(ok)[-1]]) if ok.any() else i + 1
-        out.append(pts[j])
-        i = j
-    return np.array(out)
+    farthest of the next `reach` vertices that a straight segment reaches (compiled)."""
+    return np.asarray(pts)[screen.shortcut(pts, reach)]
 
 
 class GridField(PaddedBox):

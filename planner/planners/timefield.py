@@ -17,8 +17,8 @@ least-time, and this one keeps away from dA3 where it can), then shortens the ce
 any-angle inside A3 less its boundary layer (the exact certifier passes such paths
 quickly and surely), or inside A3 itself. A straight segment's L-inf length never exceeds
 the L-inf length of the steps it replaces, so shortening never makes the path slower. The
-pipeline certifies it like any path. Goals other than Q_C are searched by A* on the same
-grid and metric (compiled weighted A*: within 5 % of the grid's least time).
+pipeline certifies it like any path. Goals other than Q_C are searched on the same grid and
+metric by planner/planners/gridsearch.py (weighted A* in a corridor found on a coarse grid).
 """
 
 from __future__ import annotations
@@ -36,9 +36,15 @@ from planner.aspect import NEIGHBOUR_OFFSETS, Aspect, GridScreen, cache_path
 from planner.planners.base import Path, PathPlanner, PlanningSpace, Query
 from planner.planners.fields import UNREACHED, PaddedBox
 from planner.planners.geodesic import collinear_pruned, shorten_path
+from planner.planners.gridsearch import GridSearch, free_step
 
 FIELD_FORMAT = 1
 CLEAR_CAP = 3  # cells: beyond this far from dA3 the descent no longer prefers one cell to another
+# What a via point costs in L-inf travel: a synchronized move comes to rest there, and each
+# extra rest-to-rest segment takes one more v/a of ramps, the time of v^2/a of travel. With
+# the default drives at the Table A3 limits (6.79 deg/s, 129 deg/s^2) that is 0.36 deg; the
+# ranking below needs only its order of magnitude.
+VIA_COST_RAD = math.radians(0.4)
 
 
 class TimeField(PaddedBox):
@@ -141,14 +147,6 @@ def _box_offsets(strides: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
-def _free_step(inside, cur, d, box):
-    for b in box[d]:
-        if b != 0 and not inside[cur + b]:
-            return False
-    return True
-
-
-@njit(cache=True)
 def _descend(dist, clear, inside, start, offsets, box, strides, goal_idx):
     """Steps one level down (never cutting a corner), each to the candidate farthest from dA3
     (capped), then nearest the goal cell (ties: first)."""
@@ -161,7 +159,7 @@ def _descend(dist, clear, inside, start, offsets, box, strides, goal_idx):
         best, best_d = -1, 1e300
         for di in range(offsets.shape[0]):
             c = cur + offsets[di]
-            if dist[c] == want and _free_step(inside, cur, di, box):
+            if dist[c] == want and free_step(inside, cur, di, box):
                 i, rem = c // strides[0], c % strides[0]
                 j, m = rem // strides[1], rem % strides[1]
                 d = (i - goal_idx[0]) ** 2 + (j - goal_idx[1]) ** 2 + (m - goal_idx[2]) ** 2 - 1e6 * clear[c]
@@ -207,7 +205,8 @@ class TimeFieldPlanner(PathPlanner):
         else:  # another goal: A* on the same grid, in the same metric
             with self._lock:
                 if self._search is None:
-                    self._search = GridSearch(self._field_unlocked())
+                    f = self._field_unlocked()
+                    self._search = GridSearch(f, f.box)
             cells = self._search.cell_path(query.q0, query.qf)
         return None if cells is None else np.vstack([query.q0, cells, query.qf])
 
@@ -228,130 +227,20 @@ class TimeFieldPlanner(PathPlanner):
         return next(self.proposals(query, deadline), None)
 
     def proposals(self, query: Query, deadline: float) -> Iterator[Path]:
-        """Shortened inside A3 less its boundary layer, then inside A3 itself (closer to dA3),
-        then the raw cell path. One descent (or A* search) for all three."""
+        """The cell path shortened inside A3 less its boundary layer (which the exact
+        certifier passes quickly and surely) and inside A3 itself (closer to dA3, often with
+        fewer via points), least motion time first, then the raw cell path. One descent (or
+        A* search) for all three."""
         raw = self._raw(query)
-        if raw is not None:
-            yield Path(shorten_path(self.inner_screen(), raw), "timefield")
-            yield Path(shorten_path(self.space.screen, raw), "timefield")
-            yield Path(collinear_pruned(raw), "timefield")
+        if raw is None:
+            return
+        shortened = [shorten_path(self.inner_screen(), raw), shorten_path(self.space.screen, raw)]
+        for wp in sorted(shortened, key=motion_cost):  # stable: the inner one on a tie
+            yield Path(wp, "timefield")
+        yield Path(collinear_pruned(raw), "timefield")
 
 
-# ----- A* for goals other than Q_C --------------------------------------------------------------
-@njit(cache=True)
-def _heap_push(keys, nodes, size, key, node):
-    i = size
-    keys[i], nodes[i] = key, node
-    while i > 0:
-        parent = (i - 1) // 2
-        if keys[parent] <= keys[i]:
-            break
-        keys[parent], keys[i] = keys[i], keys[parent]
-        nodes[parent], nodes[i] = nodes[i], nodes[parent]
-        i = parent
-    return size + 1
-
-
-@njit(cache=True)
-def _heap_pop(keys, nodes, size):
-    key, node = keys[0], nodes[0]
-    size -= 1
-    keys[0], nodes[0] = keys[size], nodes[size]
-    i = 0
-    while True:
-        a, b, m = 2 * i + 1, 2 * i + 2, i
-        if a < size and keys[a] < keys[m]:
-            m = a
-        if b < size and keys[b] < keys[m]:
-            m = b
-        if m == i:
-            break
-        keys[m], keys[i] = keys[i], keys[m]
-        nodes[m], nodes[i] = nodes[i], nodes[m]
-        i = m
-    return key, node, size
-
-
-@njit(cache=True)
-def _astar(inside, start, goal, offsets, box, strides, g, came, seen, closed, stamp, max_expand, weight):
-    """26-connected A* with unit (one cell of L-inf travel) steps and the Chebyshev heuristic
-    inflated by `weight` >= 1 (weighted A*: the path costs at most `weight` times the least,
-    and far fewer cells are expanded on the L-inf metric's plateaus). Ties in f go to the
-    node nearest the goal (Euclidean). `seen`/`closed` hold the stamp of the query
-    that wrote them, so the buffers are reused without clearing. Returns the path (linear
-    indices, start first) or an empty array."""
-    gi, rem = goal // strides[0], goal % strides[0]
-    gj, gk = rem // strides[1], rem % strides[1]
-    cap = 1 << 20
-    keys = np.empty(cap)
-    nodes = np.empty(cap, dtype=np.int64)
-    seen[start] = stamp
-    g[start] = 0
-    size = _heap_push(keys, nodes, 0, 0.0, start)
-    expanded = 0
-    while size > 0 and expanded < max_expand:
-        _, cur, size = _heap_pop(keys, nodes, size)
-        if closed[cur] == stamp:
-            continue
-        closed[cur] = stamp
-        expanded += 1
-        if cur == goal:
-            n = int(g[cur])
-            out = np.empty(n + 1, dtype=np.int64)
-            node = cur
-            for k in range(n, -1, -1):
-                out[k] = node
-                if k:
-                    node -= offsets[came[node]]
-            return out
-        gc = g[cur] + 1
-        for d in range(offsets.shape[0]):
-            nb = cur + offsets[d]
-            if not inside[nb] or closed[nb] == stamp or not _free_step(inside, cur, d, box):
-                continue
-            if seen[nb] == stamp and g[nb] <= gc:
-                continue
-            seen[nb] = stamp
-            g[nb] = gc
-            came[nb] = d
-            i, r2 = nb // strides[0], nb % strides[0]
-            j, k2 = r2 // strides[1], r2 % strides[1]
-            di, dj, dk = abs(i - gi), abs(j - gj), abs(k2 - gk)
-            h = max(di, max(dj, dk))
-            if size >= cap:
-                return np.empty(0, dtype=np.int64)
-            size = _heap_push(keys, nodes, size, gc + weight * h + 1e-4 * math.sqrt(di * di + dj * dj + dk * dk), nb)
-    return np.empty(0, dtype=np.int64)
-
-
-class GridSearch:
-    """A* over the same padded box as the time field; per-thread buffers, reused by stamp."""
-
-    MAX_EXPAND = 3_000_000
-    WEIGHT = 1.05  # paths within 5 % of the grid's least time (the PTP target is 10 %)
-
-    def __init__(self, field: TimeField) -> None:
-        self.field = field
-        self._local = threading.local()
-
-    def _buffers(self):
-        b = getattr(self._local, "buffers", None)
-        if b is None or b[4] >= np.iinfo(np.int32).max - 1:
-            n = self.field.inside.size
-            b = [np.zeros(n, dtype=np.int16), np.zeros(n, dtype=np.int8), np.zeros(n, dtype=np.int32),
-                 np.zeros(n, dtype=np.int32), 0]  # fmt: skip
-            self._local.buffers = b
-        b[4] += 1
-        return b
-
-    def cell_path(self, q0: np.ndarray, qf: np.ndarray) -> np.ndarray | None:
-        f = self.field
-        a, b = f.lin(q0), f.lin(qf)
-        if a is None or b is None or not f.inside[a] or not f.inside[b]:
-            return None
-        g, came, seen, closed, stamp = self._buffers()
-        path = _astar(f.inside, a, b, f.offsets, f.box, f.strides, g, came, seen, closed, np.int32(stamp), self.MAX_EXPAND,
-                      self.WEIGHT)
-        if not len(path):
-            return None
-        return f.centres(path)
+def motion_cost(wp: np.ndarray) -> float:
+    """A path's motion time in units of L-inf travel: its L-inf length plus the ramps of
+    every via point (VIA_COST_RAD each)."""
+    return float(np.abs(np.diff(wp, axis=0)).max(axis=1).sum()) + VIA_COST_RAD * (len(wp) - 2)
