@@ -2,6 +2,7 @@
 
 poll() reads what has arrived and returns the new samples; a port that errors or vanishes
 is closed and reopened with exponential back-off, and the damage is counted, never fatal.
+The port is a device path or a pyserial URL (`socket://host:port`).
 """
 
 from __future__ import annotations
@@ -52,7 +53,9 @@ class EncoderDriver:
         if now < self._next_try:
             return False
         try:
-            self._ser = serial.Serial(self.port, self.cfg.baudrate, timeout=0)
+            # A device path, or a pyserial URL (socket://host:port: a serial-to-TCP bridge,
+            # e.g. the simulated device in another container).
+            self._ser = serial.serial_for_url(self.port, self.cfg.baudrate, timeout=0)
         except (serial.SerialException, OSError):
             self._ser = None
             self._next_try = now + self._backoff

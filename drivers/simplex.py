@@ -119,6 +119,30 @@ class JointFrame:
         return cls(t(home), t(lower), t(upper))
 
 
+def _rtu_client(port: str, cfg: MotorConfig):
+    """Modbus RTU on a serial device, or RTU frames over TCP for `socket://host:port` (a
+    serial-to-Ethernet bridge, or the simulated device in another container)."""
+    if port.startswith("socket://"):
+        from pymodbus import FramerType
+        from pymodbus.client import ModbusTcpClient
+
+        host, _, tcp_port = port.removeprefix("socket://").rpartition(":")
+        if not host or not tcp_port.isdigit():
+            raise MotorFault("NO_BUS", f"bad Modbus URL {port!r}: use socket://HOST:PORT")
+        return ModbusTcpClient(host, port=int(tcp_port), framer=FramerType.RTU, timeout=cfg.timeout_s, retries=0)
+    from pymodbus.client import ModbusSerialClient
+
+    return ModbusSerialClient(
+        port,
+        baudrate=cfg.baudrate,
+        parity=cfg.parity,
+        bytesize=cfg.bytesize,
+        stopbits=cfg.stopbits,
+        timeout=cfg.timeout_s,
+        retries=0,  # retried here, where we know what is safe
+    )
+
+
 class MotorBus:
     """Three SC040B drives on one Modbus RTU line, in joint units (rad, rad/s, N m).
 
@@ -128,22 +152,13 @@ class MotorBus:
     the bus tracks the mode it set on each drive."""
 
     def __init__(self, port: str, cfg: MotorConfig, frame: JointFrame) -> None:
-        from pymodbus.client import ModbusSerialClient
-
         self.cfg = cfg
         self.limits = table_a3_limits(cfg)
         self.frame = frame
         self.home = frame.home
         self._mode: dict[int, int] = {}  # slave -> the mode this bus last set
-        self.client = ModbusSerialClient(
-            port,
-            baudrate=cfg.baudrate,
-            parity=cfg.parity,
-            bytesize=cfg.bytesize,
-            stopbits=cfg.stopbits,
-            timeout=cfg.timeout_s,
-            retries=0,  # retried here, where we know what is safe
-        )
+        self.port = port
+        self.client = _rtu_client(port, cfg)
         self._counts_per_rad = cfg.counts_per_rev * cfg.gear_ratio / (2 * math.pi)
         self._torque_raw_max = int(self.limits.torque_max_mNm / cfg.full_torque_mNm * 32767)
         self._joint_of = {sid: j for j, sid in enumerate(cfg.slave_ids)}
@@ -151,7 +166,7 @@ class MotorBus:
     # ----- lifecycle -----------------------------------------------------------------
     def connect(self) -> None:
         if not self.client.connect():
-            raise MotorFault("NO_BUS", f"cannot open the Modbus port {self.client.comm_params.host}")
+            raise MotorFault("NO_BUS", f"cannot open the Modbus port {self.port}")
 
     def close(self) -> None:
         self.client.close()

@@ -7,7 +7,13 @@ motor, planner and orchestrator services and the CLI all read the same numbers. 
 is a `ConfigError` naming the file's field (`stack config field 'motors.watchdog_s': ...`).
 
 Environment: QSPM_CONNECT (comma-separated endpoints), QSPM_ZENOH_MODE, QSPM_ZENOH_CONFIG
-(a zenohd-format JSON5 file), QSPM_DEV, QSPM_PORTS, QSPM_DEVICE, QSPM_GEOMETRY.
+(a zenohd-format JSON5 file), QSPM_DEV, QSPM_PORTS, QSPM_ENCODER_PORT, QSPM_MODBUS_PORT,
+QSPM_DEVICE, QSPM_GEOMETRY.
+
+The device's two lines are named by `device.encoder_port` / `device.modbus_port` (a device
+path such as /dev/ttyACM0, or socket://host:port for a serial-to-TCP bridge or the
+simulated device in another container); where they are empty, by the ports file `qspm sim`
+writes.
 """
 
 from __future__ import annotations
@@ -42,6 +48,8 @@ class StackConfig:
     zenoh: ZenohSettings
     dev: str
     ports_file: str
+    encoder_port: str  # "" = from the ports file
+    modbus_port: str  # "" = from the ports file
     device_file: str  # "" = the built-in simulated device
     geometry_file: str  # "" = the built-in stand-in geometry
     state_hz: float
@@ -58,6 +66,8 @@ ENV_FIELDS = {
     "QSPM_ZENOH_CONFIG": "zenoh.config_file",
     "QSPM_DEV": "device.name",
     "QSPM_PORTS": "device.ports_file",
+    "QSPM_ENCODER_PORT": "device.encoder_port",
+    "QSPM_MODBUS_PORT": "device.modbus_port",
     "QSPM_DEVICE": "device.device_config",
     "QSPM_GEOMETRY": "device.geometry",
 }
@@ -143,6 +153,8 @@ def _parse(doc: dict, source: str) -> StackConfig:
         zenoh=zs,
         dev=_device_name(d),
         ports_file=d.string("ports_file", "qspm-sim-ports.json"),
+        encoder_port=_port(d, "encoder_port"),
+        modbus_port=_port(d, "modbus_port"),
         device_file=d.string("device_config", ""),
         geometry_file=d.string("geometry", ""),
         state_hz=float(m.number("state_hz", 0, 1000, default=20)),
@@ -151,6 +163,17 @@ def _parse(doc: dict, source: str) -> StackConfig:
         plan_timeout_s=float(pl.number("timeout_s", 0, 60.001, default=2.0)),
         source=source,
     )
+
+
+def _port(d: Fields, name: str) -> str:
+    port = d.string(name, "")
+    if port.startswith("socket://"):
+        host, _, tcp = port.removeprefix("socket://").rpartition(":")
+        if not host or not tcp.isdigit() or not 0 < int(tcp) < 65536:
+            raise ConfigError(f"device.{name}", f"a TCP port is socket://HOST:PORT, got {port!r}")
+    elif port and not port.startswith("/"):
+        raise ConfigError(f"device.{name}", f"a device path (/dev/...) or socket://HOST:PORT, got {port!r}")
+    return port
 
 
 def _device_name(d: Fields) -> str:
@@ -189,6 +212,8 @@ def env_for_children(cfg: StackConfig) -> dict[str, str]:
         "QSPM_CONNECT": ",".join(cfg.zenoh.connect),
         "QSPM_DEV": cfg.dev,
         "QSPM_PORTS": cfg.ports_file,
+        "QSPM_ENCODER_PORT": cfg.encoder_port,
+        "QSPM_MODBUS_PORT": cfg.modbus_port,
         "QSPM_DEVICE": cfg.device_file,
         "QSPM_GEOMETRY": cfg.geometry_file,
     }

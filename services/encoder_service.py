@@ -19,7 +19,7 @@ from schemas.messages import MSGPACK, ArmMeasuredCp, EncodersMeasuredJs, encode
 from services.config import StackConfig, load_device_and_geometry
 from services.keys import Keys
 from services.log import EventLog
-from services.runtime import read_ports, service_main
+from services.runtime import device_port, service_main
 
 
 def measured_cp(kin: Kinematics, q: np.ndarray, theta2c: float, stamp: float) -> ArmMeasuredCp | None:
@@ -42,16 +42,16 @@ def serve(cfg: StackConfig, log: EventLog):
     keys = Keys(cfg.dev)
 
     def loop(session: zenoh.Session, stop: threading.Event) -> None:
-        ports = read_ports(cfg.ports_file)
+        port = device_port(cfg, "encoder")
         pub_js = session.declare_publisher(keys.encoders_js, encoding=MSGPACK)
         pub_cp = session.declare_publisher(keys.arm_cp, encoding=MSGPACK)
-        drv = EncoderDriver(ports["encoder"], device.encoders)
+        drv = EncoderDriver(port, device.encoders)
         connected = False
         try:
             while not stop.is_set():
                 if drv.connected != connected:
                     connected = drv.connected
-                    log("encoder_connected" if connected else "encoder_lost", port=ports["encoder"], stats=drv.stats())
+                    log("encoder_connected" if connected else "encoder_lost", port=port, stats=drv.stats())
                 for s in drv.poll(0.02):
                     q = s.angles[:3]
                     pub_js.put(

@@ -38,9 +38,11 @@ from services.config import StackConfig, load_device_and_geometry
 from services.keys import Keys
 from services.log import EventLog
 from services.motor_controller import BusFailure, MotorController, QuickStopReport, Refused, Write
-from services.runtime import read_ports, service_main
+from services.runtime import device_port, service_main
 
 COMMAND_WINDOW_S = 0.005  # per cycle, commands are taken for this long before the tick
+BUS_WAIT_S = 60.0  # at start, how long the drives' bus may take to appear
+BUS_RETRY_S = 0.5
 
 
 def execute(bus: MotorBus, writes: list[Write]) -> list:
@@ -183,6 +185,25 @@ class MotorNode:
         self.bus.close()
 
 
+def _connect(bus: MotorBus, log: EventLog, wait_s: float = BUS_WAIT_S) -> MotorBus:
+    """Open the bus, retrying for a while: in a container deployment the drives' bridge (or
+    the simulated device) may start after this service."""
+    deadline = time.monotonic() + wait_s
+    for attempt in range(int(wait_s / BUS_RETRY_S) + 1):
+        try:
+            bus.connect()
+            if attempt:
+                log("bus_connected", port=bus.port, after_attempts=attempt + 1)
+            return bus
+        except MotorError as exc:
+            if time.monotonic() > deadline:
+                raise
+            if attempt == 0:
+                log("bus_unavailable", port=bus.port, error=str(exc), retry_s=BUS_RETRY_S, wait_s=wait_s)
+            time.sleep(BUS_RETRY_S)
+    raise MotorError("NO_BUS", f"no Modbus bus at {bus.port} after {wait_s} s")
+
+
 def serve(cfg: StackConfig, log: EventLog):
     loaded = load_device_and_geometry(cfg)
     device, geometry = loaded.device, loaded.geometry
@@ -194,11 +215,10 @@ def serve(cfg: StackConfig, log: EventLog):
     home = geometry.q_home
     certifier.certify(np.vstack([home + np.radians([2.0, -2.0, 2.0]), home]))
     frame = JointFrame.of(geometry.q_home, geometry.joint_lower, geometry.joint_upper)
+    # The bus before the token: a motor service that cannot reach its drives is not ready.
+    bus = _connect(MotorBus(device_port(cfg, "modbus"), device.motors, frame), log)
 
     def loop(session: zenoh.Session, stop: threading.Event) -> None:
-        ports = read_ports(cfg.ports_file)
-        bus = MotorBus(ports["modbus"], device.motors, frame)
-        bus.connect()
         ctl = MotorController(bus.limits, certifier.certify, cfg.watchdog_s, time.monotonic, device.motors.gear_ratio)
         node = MotorNode(cfg, session, bus, ctl, log, device.motors.gear_ratio, geometry.q_home)
         try:

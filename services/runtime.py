@@ -43,6 +43,13 @@ def zenoh_config(cfg: StackConfig, mode: str | None = None, listen: list[str] | 
     return c
 
 
+def device_port(cfg: StackConfig, face: str, wait_s: float = 30.0) -> str:
+    """The port of one of the device's lines ("encoder" or "modbus"): the configured one, else
+    the ports file `qspm sim` writes (waited for)."""
+    explicit = cfg.encoder_port if face == "encoder" else cfg.modbus_port
+    return explicit or read_ports(cfg.ports_file, wait_s)[face]
+
+
 def read_ports(path: str, wait_s: float = 30.0) -> dict:
     """The device's port paths (written by `qspm sim`), waiting for the file to appear."""
     t0 = time.monotonic()

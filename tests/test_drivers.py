@@ -107,7 +107,8 @@ def sim(tmp_path_factory):
     ports_file = tmp_path_factory.mktemp("sim") / "ports.json"
     start = [str(x) for x in TABLE1_DEG[0]]
     proc = subprocess.Popen(
-        [sys.executable, "-m", "qspm", "--quiet", "sim", "--start", *start, "--ports", str(ports_file), "--json"],
+        [sys.executable, "-m", "qspm", "--quiet", "sim", "--start", *start, "--ports", str(ports_file), "--json",
+         "--encoder-tcp", "0", "--modbus-tcp", "0"],  # fmt: skip
         cwd=REPO,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
@@ -129,8 +130,19 @@ def sim(tmp_path_factory):
             proc.wait(timeout=5)
 
 
-def test_sim_encoders_read_the_start_pose(sim):
+@pytest.fixture(params=["pty", "tcp"])
+def line(request, sim):
+    """The device's two lines as a client opens them: pseudo-terminals, or the same faces
+    over TCP (socket:// URLs: pyserial for the encoders, RTU frames over TCP for Modbus)."""
     ports, _ = sim
+    if request.param == "pty":
+        return {"encoder": ports["encoder"], "modbus": ports["modbus"]}
+    assert ports["encoder_tcp"].startswith("socket://127.0.0.1:") and ports["modbus_tcp"].startswith("socket://")
+    return {"encoder": ports["encoder_tcp"], "modbus": ports["modbus_tcp"]}
+
+
+def test_sim_encoders_read_the_start_pose(line):
+    ports = line
     drv = EncoderDriver(ports["encoder"], DEVICE.encoders)
     try:
         got = _poll_until(drv, 20)
@@ -147,8 +159,8 @@ def _bus(ports):
     return MotorBus(ports["modbus"], DEVICE.motors, JointFrame.of(g.q_home, g.joint_lower, g.joint_upper)), g
 
 
-def test_modbus_read_write_and_ramp_move_timing(sim):
-    ports, _ = sim
+def test_modbus_read_write_and_ramp_move_timing(line):
+    ports = line
     bus, g = _bus(ports)
     with bus:
         for joint in range(3):
@@ -177,6 +189,9 @@ def test_modbus_read_write_and_ramp_move_timing(sim):
         # bounds: the machine is shared; the benchmark-like number is `drivers probe`).
         assert 0.8 * predicted < elapsed < 1.5 * predicted + 0.3
         bus.move_to(joint, start)
+        t0 = time.monotonic()  # back at the start before the next test (the device is shared)
+        while not bus.read(bus.slave(joint), "status") & 1 and time.monotonic() - t0 < 10:
+            time.sleep(0.01)
 
 
 def test_out_of_range_commands_are_refused_before_sending(sim):
@@ -221,8 +236,8 @@ def test_out_of_range_commands_are_refused_before_sending(sim):
         bus.disable(0)
 
 
-def test_silent_drive_is_a_fault(sim):
-    ports, _ = sim
+def test_silent_drive_is_a_fault(line):
+    ports = line
     from dataclasses import replace
 
     cfg = replace(DEVICE.motors, slave_ids=(1, 2, 99), timeout_s=0.05, retries=1)

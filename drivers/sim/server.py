@@ -6,6 +6,12 @@
   on one pty, relayed to a second pty that clients open, since each end of a serial link
   wants a device path. Reads see the twin's live registers; writes go to the twin.
 The services cannot tell it from hardware. Paths are printed and written to a JSON file.
+
+Pseudo-terminals do not cross containers, so both faces can also be served over TCP (what
+a serial-to-Ethernet converter does): the encoder lines as a raw byte stream to every
+connected client (pyserial opens it as `socket://host:port`), and the Modbus line as RTU
+frames over TCP, relayed to the same server (pymodbus's RTU framer over a socket). One
+Modbus master at a time, as on an RS-485 line: replies go to whoever sent the last request.
 """
 
 from __future__ import annotations
@@ -48,19 +54,45 @@ def open_pty() -> tuple[int, int, str]:
 class SimPorts:
     encoder: str
     modbus: str
+    encoder_tcp: str | None = None  # socket://host:port, when served over TCP
+    modbus_tcp: str | None = None
 
     def write(self, path: Path) -> None:
         tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps({"encoder": self.encoder, "modbus": self.modbus, "pid": os.getpid()}))
+        doc = {"encoder": self.encoder, "modbus": self.modbus, "pid": os.getpid()}
+        doc.update({k: v for k, v in (("encoder_tcp", self.encoder_tcp), ("modbus_tcp", self.modbus_tcp)) if v})
+        tmp.write_text(json.dumps(doc))
         os.replace(tmp, path)
+
+
+@dataclass(frozen=True)
+class TcpFaces:
+    """Where to serve the faces over TCP (port None: that face on its pty only)."""
+
+    host: str = "127.0.0.1"
+    encoder_port: int | None = None
+    modbus_port: int | None = None
+
+    @property
+    def any(self) -> bool:
+        return self.encoder_port is not None or self.modbus_port is not None
+
+
+ENCODER_CLIENT_BUFFER = 1 << 16  # bytes queued for a slow encoder client before its frames are dropped
 
 
 class SimulatedDevice:
     """Owns the twin and serves its two faces until stopped."""
 
-    def __init__(self, geometry: Geometry, device: DeviceConfig, start_q: np.ndarray, backlash_deg: float = 0.0) -> None:
+    def __init__(self, geometry: Geometry, device: DeviceConfig, start_q: np.ndarray, backlash_deg: float = 0.0,
+                 tcp: TcpFaces | None = None) -> None:  # fmt: skip
         self.twin = MechanismTwin(geometry, device, np.asarray(start_q, dtype=float), backlash_rad=np.radians(backlash_deg))
         self.device = device
+        self.tcp = tcp or TcpFaces()
+        self._encoder_clients: set[asyncio.StreamWriter] = set()
+        self._modbus_clients: set[asyncio.StreamWriter] = set()
+        self._modbus_reply_to: asyncio.StreamWriter | None = None  # None: the pty client
+        self._slave_ids = frozenset(device.motors.slave_ids)
         self._stop = asyncio.Event()
         self.enc_master, self.enc_slave, enc_path = open_pty()
         self.bus_master_srv, self.bus_slave_srv, self.bus_srv_path = open_pty()
@@ -89,6 +121,11 @@ class SimulatedDevice:
                 self.frames_sent += 1
             except (BlockingIOError, OSError):
                 self.frames_dropped += 1  # nobody reading and the buffer is full: like a USB CDC
+            for w in list(self._encoder_clients):
+                if w.transport.get_write_buffer_size() > ENCODER_CLIENT_BUFFER:
+                    self.frames_dropped += 1  # a client that does not read loses frames, not the others
+                else:
+                    w.write(frame)
             seq += 1
             nxt += period
             await asyncio.sleep(max(0.0, nxt - time.monotonic()))
@@ -112,21 +149,69 @@ class SimulatedDevice:
         as on a real RS-485 bus. (pymodbus 3.16 answers DEVICE_FAILURE for unknown ids when
         serving SimDevices, ignore_missing_devices notwithstanding.) A client writes each
         RTU request in one write, which the pty delivers in one read."""
-        ids = set(self.device.motors.slave_ids)
-
-        def pump(src: int, dst: int, from_client: bool) -> None:
+        def from_server() -> None:
             try:
-                data = os.read(src, 4096)
+                data = os.read(self.bus_master_srv, 4096)
             except (BlockingIOError, OSError):
                 return
-            if from_client and data and data[0] not in ids:
-                self.requests_dropped += 1
-                return
-            with contextlib.suppress(BlockingIOError, OSError):
-                os.write(dst, data)
+            w = self._modbus_reply_to
+            if w is None:
+                with contextlib.suppress(BlockingIOError, OSError):
+                    os.write(self.bus_master_cli, data)
+            elif not w.is_closing():
+                w.write(data)
 
-        loop.add_reader(self.bus_master_srv, pump, self.bus_master_srv, self.bus_master_cli, False)
-        loop.add_reader(self.bus_master_cli, pump, self.bus_master_cli, self.bus_master_srv, True)
+        def from_pty_client() -> None:
+            try:
+                data = os.read(self.bus_master_cli, 4096)
+            except (BlockingIOError, OSError):
+                return
+            self._request(data, None)
+
+        loop.add_reader(self.bus_master_srv, from_server)
+        loop.add_reader(self.bus_master_cli, from_pty_client)
+
+    def _request(self, data: bytes, reply_to: asyncio.StreamWriter | None) -> None:
+        """One RTU request from a master (the pty client or a TCP one) to the server."""
+        if data and data[0] not in self._slave_ids:
+            self.requests_dropped += 1
+            return
+        self._modbus_reply_to = reply_to
+        with contextlib.suppress(BlockingIOError, OSError):
+            os.write(self.bus_master_srv, data)
+
+    async def _encoder_tcp_client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        self._encoder_clients.add(writer)
+        try:
+            while await reader.read(4096):  # the encoder line takes no input; wait for EOF
+                pass
+        except (ConnectionError, OSError):
+            pass
+        finally:
+            self._encoder_clients.discard(writer)
+            writer.close()
+
+    async def _modbus_tcp_client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        """RTU frames over TCP. A master writes each request in one write; TCP may still
+        split or join them, so frames are cut by their length (function code and byte
+        count, as an RTU receiver does by its silent interval)."""
+        self._modbus_clients.add(writer)
+        buf = b""
+        try:
+            while chunk := await reader.read(4096):
+                buf += chunk
+                while (n := rtu_request_length(buf)) is not None and len(buf) >= n:
+                    self._request(buf[:n], writer)
+                    buf = buf[n:]
+                if len(buf) > 512:  # garbage: resynchronise like a receiver after a gap
+                    buf = b""
+        except (ConnectionError, OSError):
+            pass
+        finally:
+            self._modbus_clients.discard(writer)
+            if self._modbus_reply_to is writer:
+                self._modbus_reply_to = None
+            writer.close()
 
     def _devices(self):
         from pymodbus.constants import ExcCodes
@@ -165,6 +250,15 @@ class SimulatedDevice:
         )
         tasks = [asyncio.create_task(self._encoder_face()), asyncio.create_task(self._physics())]
         serve = asyncio.create_task(server.serve_forever())
+        tcp_servers = []
+        if self.tcp.encoder_port is not None:
+            srv = await asyncio.start_server(self._encoder_tcp_client, self.tcp.host, self.tcp.encoder_port)
+            self.ports.encoder_tcp = f"socket://{self.tcp.host}:{srv.sockets[0].getsockname()[1]}"
+            tcp_servers.append(srv)
+        if self.tcp.modbus_port is not None:
+            srv = await asyncio.start_server(self._modbus_tcp_client, self.tcp.host, self.tcp.modbus_port)
+            self.ports.modbus_tcp = f"socket://{self.tcp.host}:{srv.sockets[0].getsockname()[1]}"
+            tcp_servers.append(srv)
         if ports_file is not None:
             self.ports.write(ports_file)
         if ready is not None:
@@ -172,6 +266,10 @@ class SimulatedDevice:
         try:
             await self._stop.wait()
         finally:
+            for srv in tcp_servers:
+                srv.close()
+            for w in list(self._encoder_clients | self._modbus_clients):
+                w.close()
             await server.shutdown()
             for t in tasks + [serve]:
                 t.cancel()
@@ -190,13 +288,26 @@ class SimulatedDevice:
                     os.close(fd)
 
 
+def rtu_request_length(buf: bytes) -> int | None:
+    """Length of the RTU request at the start of buf (slave, function, ..., CRC), or None
+    while too little has arrived to tell. Functions the drives serve: 3/4 read, 6 write
+    one, 16 write many; any other is taken as an 8-byte frame (it gets an exception reply)."""
+    if len(buf) < 2:
+        return None
+    if buf[1] in (3, 4, 6):
+        return 8
+    if buf[1] == 16:
+        return None if len(buf) < 7 else 9 + buf[6]
+    return 8
+
+
 def run_sim(geometry: Geometry, device: DeviceConfig, start_q: np.ndarray, ports_file: Path | None, backlash_deg: float = 0.0,
-            announce=print) -> None:  # fmt: skip
+            announce=print, tcp: TcpFaces | None = None) -> None:  # fmt: skip
     """Blocking entry for `qspm sim`: runs until SIGINT/SIGTERM."""
     logging.getLogger("pymodbus").setLevel(logging.ERROR)
 
     async def main() -> None:
-        sim = SimulatedDevice(geometry, device, start_q, backlash_deg)
+        sim = SimulatedDevice(geometry, device, start_q, backlash_deg, tcp)
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, sim.stop)

@@ -24,7 +24,7 @@ def _device(args: argparse.Namespace):
 def cmd_sim(ctx: Context, args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from drivers.sim.server import run_sim
+    from drivers.sim.server import TcpFaces, run_sim
 
     start = np.radians(finite_triple(args.start, "--start")) if args.start else ctx.geometry.q_home
     g = ctx.geometry
@@ -34,6 +34,11 @@ def cmd_sim(ctx: Context, args: argparse.Namespace) -> int:
         raise CliError("INVALID_REQUEST", "--backlash must be in [0, 5] degrees")
     device = _device(args)
     ports_file = Path(args.ports)
+    for name in ("encoder_tcp", "modbus_tcp"):
+        port = getattr(args, name)
+        if port is not None and not 0 <= port <= 65535:
+            raise CliError("INVALID_REQUEST", f"--{name.replace('_', '-')} must be a TCP port (0 picks a free one)")
+    tcp = TcpFaces(args.tcp_host, args.encoder_tcp, args.modbus_tcp)
 
     def announce(ports) -> None:
         info = {
@@ -42,14 +47,21 @@ def cmd_sim(ctx: Context, args: argparse.Namespace) -> int:
             "modbus": ports.modbus,
             "ports_file": str(ports_file),
             "start_deg": deg(start),
+            **({"encoder_tcp": ports.encoder_tcp} if ports.encoder_tcp else {}),
+            **({"modbus_tcp": ports.modbus_tcp} if ports.modbus_tcp else {}),
         }
         if args.json:
             print(json.dumps(info), flush=True)
         else:
-            print(f"qspm sim: encoders on {ports.encoder}, Modbus RTU on {ports.modbus} (ports in {ports_file}); Ctrl-C stops",
-                  flush=True)  # fmt: skip
+            tcp_faces = "".join(f", {k} on {v}" for k, v in (("encoders", ports.encoder_tcp), ("Modbus RTU", ports.modbus_tcp))
+                                if v)  # fmt: skip
+            print(f"qspm sim: encoders on {ports.encoder}, Modbus RTU on {ports.modbus}{tcp_faces} (ports in {ports_file}); "
+                  "Ctrl-C stops", flush=True)  # fmt: skip
 
-    run_sim(g, device, start, ports_file, args.backlash, announce)
+    try:
+        run_sim(g, device, start, ports_file, args.backlash, announce, tcp)
+    except OSError as exc:  # a TCP port in use or not ours to bind
+        raise CliError("CONFIG_ERROR", f"cannot serve the device over TCP on {args.tcp_host}: {exc.strerror or exc}") from None
     return EXIT_OK
 
 
@@ -89,6 +101,10 @@ def register(sub) -> None:
     sim.add_argument("--ports", default="qspm-sim-ports.json", help="write the port paths here (JSON)")
     sim.add_argument("--device", metavar="FILE", help="device config TOML (default: the simulated device; env QSPM_DEVICE)")
     sim.add_argument("--backlash", type=float, default=0.0, metavar="DEG", help="joint backlash to simulate")
+    sim.add_argument("--encoder-tcp", type=int, metavar="PORT", help="also serve the encoder lines on this TCP port "
+                     "(clients open socket://HOST:PORT; 0: any free port)")  # fmt: skip
+    sim.add_argument("--modbus-tcp", type=int, metavar="PORT", help="also serve the Modbus RTU line on this TCP port")
+    sim.add_argument("--tcp-host", default="127.0.0.1", help="address the TCP faces listen on (0.0.0.0 in a container)")
     add_json(sim)
     sim.set_defaults(func=cmd_sim)
 
