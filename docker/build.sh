@@ -38,11 +38,26 @@ rm -f "$wheels"/qspm-*.whl
 echo "docker/build.sh: wheelhouse (offline first, then the package registry)" >&2
 "$py" -m pip wheel --quiet --no-index --find-links "$wheels" -w "$wheels" "$ctx/src" 2>/dev/null \
   || PYTHONWARNINGS=ignore "$py" -m pip wheel --quiet --find-links "$wheels" -w "$wheels" "$ctx/src"
-cp "$wheels"/*.whl "$ctx/wheelhouse/"
+# The dependencies' image, cached by a hash of their wheels.
+mkdir -p "$ctx/deps/wheelhouse"
+for w in "$wheels"/*.whl; do case "$(basename "$w")" in qspm-*) ;; *) cp "$w" "$ctx/deps/wheelhouse/" ;; esac; done
+deps_tag="qspm-deps:$( (docker image inspect -f '{{.Id}}' "$base"; cat "$root/docker/Dockerfile.deps"; ls "$ctx/deps/wheelhouse") | sha256sum | cut -c1-12)"
+if ! docker image inspect "$deps_tag" >/dev/null 2>&1; then
+  echo "docker/build.sh: building $deps_tag (the dependencies' environment)" >&2
+  cp "$root/docker/Dockerfile.deps" "$ctx/deps/Dockerfile"
+  docker build --quiet --build-arg "BASE_IMAGE=$base" -t "$deps_tag" "$ctx/deps" >/dev/null
+fi
+cp "$wheels"/qspm-*.whl "$ctx/wheelhouse/"
 cp "$root/docker/Dockerfile" "$ctx/Dockerfile"
-echo "docker/build.sh: building $tag (installs the wheels, builds the A3 cache and compiles the kernels)" >&2
+# The A3 grid and its time fields, built (or found) on the host for the default geometry:
+# the image build then only checks them (they are keyed by the geometry's hash).
+mkdir -p "$ctx/cache"
+cache="${QSPM_CACHE_DIR:-$root/.cache/test}"
+QSPM_CACHE_DIR="$cache" "$root/.venv/bin/qspm" --quiet aspect build --warm >/dev/null
+cp "$cache"/aspect-*.npz "$ctx/cache/"
+echo "docker/build.sh: building $tag (installs qspm, checks the A3 cache, compiles the kernels)" >&2
 t0=$(date +%s)
-docker build --quiet --build-arg "BASE_IMAGE=$base" --label "qspm.content=$hash" -t "$tag" "$ctx" >&2
+docker build --quiet --build-arg "DEPS_IMAGE=$deps_tag" --label "qspm.content=$hash" -t "$tag" "$ctx" >/dev/null
 docker tag "$tag" qspm:latest
 size=$(docker image inspect -f '{{.Size}}' "$tag" | awk '{printf "%.0f MB", $1/1e6}')
 echo "image $tag: built in $(( $(date +%s) - t0 )) s, $size" >&2

@@ -76,13 +76,14 @@ def wait_ready(session: zenoh.Session, keys: Keys, services: set[str] | tuple[st
     return up
 
 
-def plan(session: zenoh.Session, keys: Keys, request: PlanRequestMsg, timeout: float | None = None) -> PlanReply | ErrorInfo:
-    """Ask planner/plan; the first answer of any replica wins. Errors come back as ErrorInfo
-    (the planner's, or NO_PLANNER when nobody answered)."""
+def plan(session: zenoh.Session, keys: Keys, request: PlanRequestMsg, timeout: float | None = None,
+         key: str | None = None) -> PlanReply | ErrorInfo:  # fmt: skip
+    """Ask planner/plan (or one replica's key); the first answer wins. Errors come back as
+    ErrorInfo (the planner's, or NO_PLANNER when nobody answered)."""
     wait = (request.timeout + 2.0) if timeout is None else timeout
-    replies = session.get(
-        keys.plan, payload=encode(request), encoding=MSGPACK, timeout=wait, consolidation=zenoh.ConsolidationMode.NONE
-    )
+    key = key or keys.plan
+    replies = session.get(key, payload=encode(request), encoding=MSGPACK, timeout=wait,
+                          consolidation=zenoh.ConsolidationMode.NONE)  # fmt: skip
     for r in replies:
         if r.ok is None:
             continue
@@ -94,7 +95,61 @@ def plan(session: zenoh.Session, keys: Keys, request: PlanRequestMsg, timeout: f
                 return decode(data, ErrorReply, mime).error
             except SchemaError as exc:
                 return ErrorInfo("INVALID_REPLY", exc.message)
-    return ErrorInfo("NO_PLANNER", f"no planner answered on {keys.plan} within {wait:.1f} s")
+    return ErrorInfo("NO_PLANNER", f"no planner answered on {key} within {wait:.1f} s")
+
+
+class PlannerPool:
+    """Plan queries spread over the live planner replicas, one replica per query in turn.
+
+    The replicas are known from their liveliness tokens (planner/replicas/{zid}), kept up to
+    date by a subscriber; a replica that gave no answer is skipped and the query goes to the
+    next, so queries are answered while replicas come and go. With no replica known, the
+    shared planner/plan key. Thread-safe: several callers may plan at once."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys) -> None:
+        self.session, self.keys = session, keys
+        self._replicas: list[str] = []
+        self._next = 0
+        self.answered: dict[str, int] = {}  # replica key -> queries it answered (for benchmarks)
+        self._lock = threading.Lock()
+        self._sub = session.liveliness().declare_subscriber(keys.plan_replicas, self._on_token, history=True)
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT and key not in self._replicas:
+                self._replicas.append(key)
+                self._replicas.sort()
+            elif sample.kind == zenoh.SampleKind.DELETE and key in self._replicas:
+                self._replicas.remove(key)
+
+    def replicas(self) -> list[str]:
+        with self._lock:
+            return list(self._replicas)
+
+    def _turn(self) -> list[str]:
+        """This query's order of replicas: the next in turn first, then the others."""
+        with self._lock:
+            n = len(self._replicas)
+            if not n:
+                return []
+            k = self._next % n
+            self._next += 1
+            return self._replicas[k:] + self._replicas[:k]
+
+    def plan(self, request: PlanRequestMsg, timeout: float | None = None) -> PlanReply | ErrorInfo:
+        order = self._turn()
+        got: PlanReply | ErrorInfo = ErrorInfo("NO_PLANNER", "no planner replica")
+        for key in order:
+            got = plan(self.session, self.keys, request, timeout, key=key)
+            if not (isinstance(got, ErrorInfo) and got.code == "NO_PLANNER"):
+                with self._lock:
+                    self.answered[key] = self.answered.get(key, 0) + 1
+                return got
+        return got if order else plan(self.session, self.keys, request, timeout)
+
+    def close(self) -> None:
+        self._sub.undeclare()
 
 
 @dataclass

@@ -15,6 +15,7 @@ class Keys:
         self.move_jp = f"{base}/motors/move_jp"
         self.servo_jf = f"{base}/motors/servo_jf"
         self.plan = f"{base}/planner/plan"
+        self.plan_replicas = f"{base}/planner/replicas/*"  # one queryable + liveliness token per replica
         self.reset = f"{base}/reset"
         self.reset_status = f"{base}/reset/status"
         self.estop = f"{base}/estop"
@@ -22,3 +23,8 @@ class Keys:
 
     def alive(self, service: str) -> str:
         return f"{self.base}/alive/{service}"
+
+    def plan_replica(self, replica: str) -> str:
+        """One planner replica's own plan key (its session's zid): clients spread queries
+        over replicas by addressing them one at a time."""
+        return f"{self.base}/planner/replicas/{replica}"

@@ -86,11 +86,24 @@ class MotorNode:
             session.declare_subscriber(k.move_jp, self.command_handler(MoveJp)),
             session.declare_subscriber(k.servo_jf, self.command_handler(ServoJf)),
             session.declare_subscriber(k.estop, self.command_handler(Estop)),
+            session.liveliness().declare_subscriber(k.alive("orchestrator"), self.on_orchestrator),
         ]
         self.period = 1.0 / cfg.state_hz
         self.next_pub = 0.0
 
     # ----- callbacks (Zenoh threads) --------------------------------------------------------
+    def on_orchestrator(self, sample: zenoh.Sample) -> None:
+        """The orchestrator left (crash, restart, cut off). A move in progress was certified
+        whole, so it runs to its end; the drives then hold Q (ENABLED) until told otherwise.
+        Said in the log and in the state's notice, for whoever follows the device."""
+        if sample.kind != zenoh.SampleKind.DELETE:
+            return
+        mv = self.ctl.move
+        if mv is not None:
+            self.ctl.notice = f"orchestrator lost during move {mv.move_id}: finishing the certified move, then holding"
+        self.log("orchestrator_lost", move_id=None if mv is None else mv.move_id,
+                 action="finishing the certified move" if mv is not None else "holding")  # fmt: skip
+
     def on_encoders(self, sample: zenoh.Sample) -> None:
         try:
             msg = decode(sample.payload.to_bytes(), EncodersMeasuredJs, mime_of(sample.encoding))

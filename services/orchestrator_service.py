@@ -65,6 +65,7 @@ class OrchestratorNode:
         self.estop = threading.Event()
         self.dropped = 0
         self.pub_status = session.declare_publisher(k.reset_status, encoding=MSGPACK)
+        self.planners = client.PlannerPool(session, k)  # one replica per plan query, the next if it is gone
         self.subs = [
             session.declare_subscriber(k.encoders_js, self.on_encoders),
             session.declare_subscriber(k.operating_state, self.on_state),
@@ -114,7 +115,7 @@ class OrchestratorNode:
         """A plan query on a worker thread; the answer comes back as an event."""
         req = PlanRequestMsg(q0=action.q0, qf=action.qf, timeout=action.timeout, metric=action.metric)
         try:
-            got = client.plan(self.session, self.keys, req)
+            got = self.planners.plan(req)
         except Exception as exc:  # a session error must still end the reset visibly
             got = ErrorInfo("INTERNAL", f"{type(exc).__name__}: {exc}")
         ok = isinstance(got, PlanReply)
@@ -149,6 +150,7 @@ class OrchestratorNode:
         self.carry_out(self.machine.tick())
 
     def close(self) -> None:
+        self.planners.close()
         for s in self.subs:
             s.undeclare()
         self.carry_out(self.machine.handle(Shutdown()))  # a running reset is followed by nobody now: say so

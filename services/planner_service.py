@@ -4,6 +4,13 @@ PlanRequestMsg in, PlanReply or ErrorReply out, in the request's encoding (Messa
 JSON when asked in JSON). q0 defaults to the latest measured state, qf to Q_C. Each query is
 answered on the Zenoh callback thread that brought it; `Planner.plan` is safe to run from
 several at once. Resets are not run here: the orchestrator asks a planner like any client.
+
+Replicas: Zenoh does not spread queries. Queryables that do not say `complete` all get
+every query (N replicas, N times the work); complete ones get them all at the first one
+(measured: 60 of 60). So each replica serves planner/plan as complete (a plain client is
+answered by one replica, and by another when that one goes), and also its own key
+planner/replicas/{zid}, with a liveliness token there: qspm's clients (services/client.py,
+PlannerPool) list the replicas and take turns, and retry on the next when one is gone.
 """
 
 from __future__ import annotations
@@ -111,12 +118,18 @@ def serve(cfg: StackConfig, log: EventLog):
             if code != "OK":
                 log("plan_refused" if code == "INVALID_REQUEST" else "plan_failed", code=code)
 
+        replica = keys.plan_replica(str(session.zid()))
         sub = session.declare_subscriber(keys.encoders_js, on_encoders)
-        qable = session.declare_queryable(keys.plan, on_plan)
+        qables = [session.declare_queryable(keys.plan, on_plan, complete=True),
+                  session.declare_queryable(replica, on_plan, complete=True)]  # fmt: skip
+        token = session.liveliness().declare_token(replica)
+        log("replica", key=replica)
         try:
             stop.wait()
         finally:
-            qable.undeclare()
+            token.undeclare()
+            for q in qables:
+                q.undeclare()
             sub.undeclare()
 
     return loop

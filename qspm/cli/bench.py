@@ -1,4 +1,4 @@
-"""`qspm bench ex1|ex2|ex3|latency`: the paper's experiments and the running stack's latency."""
+"""`qspm bench ex1|ex2|ex3|latency|throughput`: the paper's experiments, the stack's latency and plan throughput."""
 
 from __future__ import annotations
 
@@ -16,6 +16,8 @@ def cmd_bench(ctx: Context, args: argparse.Namespace) -> int:
 
     from planner import bench
 
+    if args.experiment == "throughput":
+        return _throughput(args)
     if args.experiment in ("ex3", "latency"):
         from services import bench as live
 
@@ -81,11 +83,29 @@ def _bench_table(rep: dict) -> str:
     return "\n".join(lines)
 
 
+def _throughput(args: argparse.Namespace) -> int:
+    from qspm.cli.stack import client_config, open_client
+    from services import bench as live
+    from services.keys import Keys
+
+    if not (1 <= args.clients <= 256) or not (0 < args.seconds <= 3600):
+        raise CliError("INVALID_REQUEST", "--clients must be in [1, 256] and --seconds in (0, 3600]")
+    cfg = client_config(args)
+    session = open_client(cfg, wait_s=2.0)
+    try:
+        out = live.throughput(session, Keys(cfg.dev), clients=args.clients, seconds=args.seconds, seed=args.seed)
+    finally:
+        session.close()
+    text = (f"{out['queries_per_s']} plans/s with {out['clients']} clients over {out['replicas']} replicas; "
+            f"latency {out['latency_ms']}; per replica {out['per_replica']}; errors {out['errors']}")  # fmt: skip
+    emit(args, out, text)
+    return EXIT_OK if out.get("ok") else EXIT_FAILED
 
 
 def register(sub) -> None:
-    bn = sub.add_parser("bench", help="benchmarks: ex1, ex2 (planner); ex3, latency (the running stack)")
-    bn.add_argument("experiment", choices=("ex1", "ex2", "ex3", "latency"))
+    bn = sub.add_parser("bench", help="benchmarks: ex1, ex2 (planner); ex3, latency (a stack they start); "
+                        "throughput (a running stack)")  # fmt: skip
+    bn.add_argument("experiment", choices=("ex1", "ex2", "ex3", "latency", "throughput"))
     bn.add_argument("--port", type=int, default=17470, help="ex3/latency: router port of the stack they start")
     bn.add_argument("--n", type=int, help=f"ex1/ex2: boundary points (ex2: n*(n-1) pairs; default {BOUNDARY_POINTS}); "
                     f"latency: plan queries (default {LATENCY_QUERIES})")  # fmt: skip
@@ -95,5 +115,10 @@ def register(sub) -> None:
     bn.add_argument("--no-reference", action="store_true", help="skip the near-optimal reference paths")
     bn.add_argument("--metric", choices=("length", "time"), default="length",
                     help="ex1/ex2: what our planner minimises; time also reports motion time against the grid bound")  # fmt: skip
+    bn.add_argument("--clients", type=int, default=8, help="throughput: concurrent closed-loop clients")
+    bn.add_argument("--seconds", type=float, default=20.0, help="throughput: how long to load the stack")
+    from services.config import add_zenoh_flags
+
+    add_zenoh_flags(bn)
     add_json(bn)
     bn.set_defaults(func=cmd_bench)

@@ -1,0 +1,311 @@
+"""The container deployment, against running containers: a reset from the host, a planner
+replica killed mid-reset, the orchestrator killed mid-move, the encoder container paused
+mid-move, the router restarted, the motor container cut off the Zenoh network; and bad
+configuration. Each fault test measures its figure and leaves the stack healthy.
+
+Needs a Docker engine (skipped with the reason otherwise). The image is built by
+docker/build.sh, cached by a hash of the project's files.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import socket
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from schemas.messages import EncodersMeasuredJs, OperatingState, decode, mime_of
+from services import client
+from services.config import load_config, with_endpoint
+from services.keys import Keys
+from tests.conftest import REPO, TABLE1_DEG
+
+SERVICES = ("encoder", "motor", "planner", "orchestrator", "recorder")
+COMPOSE = REPO / "docker" / "compose.yaml"
+
+
+def _docker_reason() -> str | None:
+    if shutil.which("docker") is None or shutil.which("docker-compose") is None:
+        return "no docker / docker-compose on this machine"
+    try:
+        ok = subprocess.run(["docker", "info"], capture_output=True, timeout=30).returncode == 0
+    except (OSError, subprocess.TimeoutExpired):
+        ok = False
+    return None if ok else "the Docker engine does not answer (docker info)"
+
+
+REASON = _docker_reason()
+pytestmark = [pytest.mark.skipif(REASON is not None, reason=REASON or ""), pytest.mark.timeout(900)]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Stack:
+    """One compose project of the deployment, its router published on a free host port."""
+
+    def __init__(self, image: str, project: str, port: int) -> None:
+        self.image, self.project, self.port = image, project, port
+        self.env = {"QSPM_IMAGE": image, "QSPM_ROUTER_PORT": str(port), "PATH": "/usr/local/bin:/usr/bin:/bin"}
+        self.keys = Keys("qspm1")
+        self.session = None
+
+    def compose(self, *args: str, timeout: float = 180, check: bool = True) -> subprocess.CompletedProcess:
+        proc = subprocess.run(["docker-compose", "-p", self.project, "-f", str(COMPOSE), *args], env=self.env,
+                              capture_output=True, text=True, timeout=timeout)  # fmt: skip
+        if check and proc.returncode != 0:
+            raise AssertionError(f"docker-compose {' '.join(args)}: {proc.stderr[-2000:]}")
+        return proc
+
+    def container(self, service: str, index: int = 1) -> str:
+        return f"{self.project}_{service}_{index}"
+
+    def docker(self, *args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+        return subprocess.run(["docker", *args], capture_output=True, text=True, timeout=timeout)
+
+    def logs(self, service: str, index: int = 1) -> list[dict]:
+        out = self.docker("logs", self.container(service, index)).stderr
+        events = []
+        for line in out.splitlines():
+            try:
+                events.append(json.loads(line))
+            except ValueError:
+                pass
+        return events
+
+    def connect(self) -> None:
+        cfg = with_endpoint(load_config(), f"tcp/127.0.0.1:{self.port}")
+        self.session = client.open_session(cfg, wait_s=30)
+
+    def ready(self, timeout: float = 60) -> set[str]:
+        return client.wait_ready(self.session, self.keys, SERVICES, timeout)
+
+    def reset(self, **kw) -> client.ResetOutcome:
+        return client.reset_and_wait(self.session, self.keys, timeout=kw.pop("timeout", 60), **kw)
+
+    def away(self) -> None:
+        """Move to Table 1 trial 1, so that the next reset has a 4 s move to make."""
+        out = self.reset(target=np.radians(TABLE1_DEG[0]).tolist(), strategy="synchronized")
+        assert out.final is not None and out.final.phase == "done", out.phases
+        time.sleep(0.3)
+
+
+class Watch:
+    """Host-side record of the encoder stream and the motor state, with host times."""
+
+    def __init__(self, stack: Stack) -> None:
+        self.samples: list[tuple[float, np.ndarray]] = []
+        self.states: list[tuple[float, OperatingState]] = []
+        self.lock = threading.Lock()
+        s, k = stack.session, stack.keys
+        self.subs = [s.declare_subscriber(k.encoders_js, self._enc), s.declare_subscriber(k.operating_state, self._st)]
+
+    def _enc(self, sample) -> None:
+        msg = decode(sample.payload.to_bytes(), EncodersMeasuredJs, mime_of(sample.encoding))
+        with self.lock:
+            self.samples.append((time.time(), np.asarray(msg.q)))
+
+    def _st(self, sample) -> None:
+        msg = decode(sample.payload.to_bytes(), OperatingState, mime_of(sample.encoding))
+        with self.lock:
+            self.states.append((time.time(), msg))
+
+    def close(self) -> None:
+        for s in self.subs:
+            s.undeclare()
+
+
+def _reset_in_background(stack: Stack, **kw):
+    box: dict = {}
+    t = threading.Thread(target=lambda: box.setdefault("out", stack.reset(**kw)), daemon=True)
+    t.start()
+    return t, box
+
+
+def _wait_moving(stack: Stack, watch: Watch, timeout: float = 10) -> None:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        with watch.lock:
+            if watch.states and watch.states[-1][1].is_busy:
+                return
+        time.sleep(0.02)
+    raise AssertionError("the reset did not start moving")
+
+
+@pytest.fixture(scope="module")
+def stack():
+    build = subprocess.run([str(REPO / "docker" / "build.sh")], capture_output=True, text=True, timeout=1500)
+    assert build.returncode == 0, build.stderr[-3000:]
+    image = build.stdout.strip().splitlines()[-1]
+    st = Stack(image, f"qspmtest{int(time.time()) % 100000}", _free_port())
+    try:
+        t0 = time.monotonic()
+        st.compose("up", "-d")
+        st.connect()
+        up = st.ready(90)
+        st.start_to_ready_s = time.monotonic() - t0
+        assert set(SERVICES) <= up, up
+        yield st
+    finally:
+        if st.session is not None:
+            st.session.close()
+        st.compose("down", "-v", "-t", "5", check=False, timeout=120)
+
+
+def test_a_reset_from_the_host_against_the_containers(stack):
+    print(f"start-to-ready {stack.start_to_ready_s:.1f} s")
+    assert stack.start_to_ready_s < 60
+    out = stack.reset()
+    assert out.final.phase == "done", out.phases
+
+
+def test_planner_replica_killed_mid_reset(stack):
+    stack.compose("up", "-d", "--scale", "planner=2", "--no-recreate")
+    stack.ready()
+    stack.away()
+    watch = Watch(stack)
+    try:
+        t, box = _reset_in_background(stack)
+        _wait_moving(stack, watch)
+        assert stack.docker("kill", stack.container("planner", 2)).returncode == 0
+        t.join(60)
+        out = box["out"]
+        assert out.final is not None and out.final.phase in ("done", "failed"), out.phases
+        assert out.final.phase == "done"  # the plan was made: the move does not need the planner
+    finally:
+        watch.close()
+    # The restarted replica serves again and the next reset succeeds.
+    assert stack.docker("start", stack.container("planner", 2)).returncode == 0
+    stack.ready()
+    stack.away()
+    assert stack.reset().final.phase == "done"
+    stack.compose("up", "-d", "--scale", "planner=1", "--no-recreate")
+
+
+def test_orchestrator_killed_mid_move_the_motor_service_finishes_the_certified_move(stack):
+    stack.away()
+    watch = Watch(stack)
+    try:
+        t, _ = _reset_in_background(stack, timeout=15)
+        _wait_moving(stack, watch)
+        killed_at = time.time()
+        assert stack.docker("kill", stack.container("orchestrator")).returncode == 0
+        deadline = time.monotonic() + 15
+        while time.monotonic() < deadline:
+            with watch.lock:
+                last = watch.states[-1][1] if watch.states else None
+            if last is not None and not last.is_busy and watch.states[-1][0] > killed_at:
+                break
+            time.sleep(0.05)
+        assert last is not None and not last.is_busy and last.state == "ENABLED", last
+        with watch.lock:
+            q = watch.samples[-1][1]
+        assert np.degrees(np.abs(q - np.radians([-45.0, 11.9, -101.9]))).max() < 0.6  # Q_C: the move finished
+        events = [e for e in stack.logs("motor") if e.get("event") == "orchestrator_lost"]
+        assert events, "the motor service did not report the orchestrator's loss"
+        t.join(20)
+    finally:
+        watch.close()
+    assert stack.docker("start", stack.container("orchestrator")).returncode == 0
+    stack.ready()
+    stack.away()
+    assert stack.reset().final.phase == "done"
+
+
+def test_encoder_paused_mid_move_stops_the_drives_within_150_ms_of_the_last_sample(stack):
+    stack.away()
+    watch = Watch(stack)
+    try:
+        t, box = _reset_in_background(stack)
+        _wait_moving(stack, watch)
+        time.sleep(0.5)
+        assert stack.docker("pause", stack.container("encoder")).returncode == 0
+        time.sleep(1.0)
+        with watch.lock:
+            last_sample = watch.samples[-1][0]
+        faults = [e for e in stack.logs("motor") if e.get("event") == "state" and e.get("state") == "FAULT"]
+        assert faults, "the motor service did not stop"
+        delay_ms = (faults[-1]["ts"] - last_sample) * 1e3
+        print(f"quick stop {delay_ms:.0f} ms after the last encoder sample")
+        assert delay_ms < 150
+        assert stack.docker("unpause", stack.container("encoder")).returncode == 0
+        t.join(30)
+        assert box["out"].final.phase in ("failed", "aborted")
+        time.sleep(1.0)
+        with watch.lock:  # stopped short of Q_C and at rest
+            q1 = watch.samples[-1][1]
+        time.sleep(0.5)
+        with watch.lock:
+            q2 = watch.samples[-1][1]
+        assert np.abs(q2 - q1).max() < np.radians(0.05)
+        assert np.degrees(np.abs(q2 - np.radians([-45.0, 11.9, -101.9]))).max() > 1.0
+    finally:
+        watch.close()
+    assert stack.reset().final.phase == "done"  # recovers from where it stopped
+
+
+def test_router_restart_every_service_reconnects_by_itself(stack):
+    t0 = time.monotonic()
+    assert stack.docker("restart", "-t", "2", stack.container("router")).returncode == 0
+    stack.session.close()
+    stack.connect()
+    up = stack.ready(30)
+    took = time.monotonic() - t0
+    print(f"all services back {took:.1f} s after the router restart began")
+    assert set(SERVICES) <= up and took < 15
+    stack.away()
+    assert stack.reset().final.phase == "done"
+
+
+def test_motor_cut_off_the_fabric_mid_move_quick_stops(stack):
+    stack.away()
+    watch = Watch(stack)
+    network = f"{stack.project}_fabric"
+    try:
+        t, box = _reset_in_background(stack, timeout=20)
+        _wait_moving(stack, watch)
+        time.sleep(0.5)
+        assert stack.docker("network", "disconnect", network, stack.container("motor")).returncode == 0
+        time.sleep(1.5)
+        with watch.lock:
+            q1 = watch.samples[-1][1]
+        time.sleep(0.5)
+        with watch.lock:
+            q2 = watch.samples[-1][1]
+        assert np.abs(q2 - q1).max() < np.radians(0.05), "the drives kept moving"
+        assert np.degrees(np.abs(q2 - np.radians([-45.0, 11.9, -101.9]))).max() > 1.0
+    finally:
+        watch.close()
+        stack.docker("network", "connect", network, stack.container("motor"))
+    t.join(30)
+    stack.ready(30)
+    assert stack.reset().final.phase == "done"
+
+
+def test_bad_router_config_is_one_line_naming_the_file(stack, tmp_path: Path):
+    bad = tmp_path / "zenohd.json5"
+    bad.write_text('{ mode: "router", listen: { endpoints: ["tcp/0.0.0.0:7447"] ')
+    proc = stack.docker("run", "--rm", "-v", f"{bad}:/etc/qspm/zenohd.json5:ro", stack.image,
+                        "qspm-router", "-c", "/etc/qspm/zenohd.json5")  # fmt: skip
+    assert proc.returncode == 2
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "/etc/qspm/zenohd.json5" in lines[0] and "line:column" in lines[0], lines
+
+
+def test_router_port_in_use_fails_and_nothing_starts(stack):
+    busy = Stack(stack.image, stack.project + "b", stack.port)  # the running stack holds the port
+    try:
+        proc = busy.compose("up", "-d", check=False)
+        said = proc.stderr + proc.stdout
+        assert proc.returncode != 0 and str(stack.port) in said and "allocated" in said, said[-1500:]
+    finally:
+        busy.compose("down", "-v", "-t", "2", check=False)
