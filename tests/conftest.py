@@ -71,3 +71,24 @@ def run_cli(*args: str, stdin: str | None = None, timeout: float = 120) -> subpr
         env=env,
         cwd=REPO,
     )
+
+
+def pytest_collection_modifyitems(session, config, items):
+    """The container tests run last, and their image starts building now, in the background."""
+    docker = [it for it in items if it.nodeid.startswith("tests/test_docker.py")]
+    if not docker:
+        return
+    items[:] = [it for it in items if not it.nodeid.startswith("tests/test_docker.py")] + docker
+    from tests.test_docker import REASON
+
+    if REASON is None and not config.option.collectonly:
+        from tests import docker_image
+
+        docker_image.start_build()
+
+
+def pytest_sessionfinish(session, exitstatus):
+    import sys
+
+    if "tests.docker_image" in sys.modules:
+        sys.modules["tests.docker_image"].stop()

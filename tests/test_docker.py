@@ -28,6 +28,8 @@ from tests.conftest import REPO, TABLE1_DEG
 
 SERVICES = ("encoder", "motor", "planner", "orchestrator", "recorder")
 COMPOSE = REPO / "docker" / "compose.yaml"
+LAB = REPO / "docker" / "compose.lab.yaml"
+HARDWARE = REPO / "docker" / "compose.hardware.yaml"
 
 
 def _docker_reason() -> str | None:
@@ -59,8 +61,10 @@ class Stack:
         self.keys = Keys("qspm1")
         self.session = None
 
-    def compose(self, *args: str, timeout: float = 180, check: bool = True) -> subprocess.CompletedProcess:
-        proc = subprocess.run(["docker-compose", "-p", self.project, "-f", str(COMPOSE), *args], env=self.env,
+    def compose(self, *args: str, timeout: float = 180, check: bool = True, files=(COMPOSE,),
+                env: dict | None = None) -> subprocess.CompletedProcess:  # fmt: skip
+        flags = [x for f in files for x in ("-f", str(f))]
+        proc = subprocess.run(["docker-compose", "-p", self.project, *flags, *args], env={**self.env, **(env or {})},
                               capture_output=True, text=True, timeout=timeout)  # fmt: skip
         if check and proc.returncode != 0:
             raise AssertionError(f"docker-compose {' '.join(args)}: {proc.stderr[-2000:]}")
@@ -82,8 +86,8 @@ class Stack:
                 pass
         return events
 
-    def connect(self) -> None:
-        cfg = with_endpoint(load_config(), f"tcp/127.0.0.1:{self.port}")
+    def connect(self, port: int | None = None) -> None:
+        cfg = with_endpoint(load_config(), f"tcp/127.0.0.1:{port or self.port}")
         self.session = client.open_session(cfg, wait_s=30)
 
     def ready(self, timeout: float = 60) -> set[str]:
@@ -143,10 +147,9 @@ def _wait_moving(stack: Stack, watch: Watch, timeout: float = 10) -> None:
 
 @pytest.fixture(scope="module")
 def stack():
-    build = subprocess.run([str(REPO / "docker" / "build.sh")], capture_output=True, text=True, timeout=1500)
-    assert build.returncode == 0, build.stderr[-3000:]
-    image = build.stdout.strip().splitlines()[-1]
-    st = Stack(image, f"qspmtest{int(time.time()) % 100000}", _free_port())
+    from tests import docker_image
+
+    st = Stack(docker_image.image(), f"qspmtest{int(time.time()) % 100000}", _free_port())
     try:
         t0 = time.monotonic()
         st.compose("up", "-d")
@@ -158,7 +161,7 @@ def stack():
     finally:
         if st.session is not None:
             st.session.close()
-        st.compose("down", "-v", "-t", "5", check=False, timeout=120)
+        st.compose("down", "-v", "-t", "5", check=False, timeout=120, files=(COMPOSE, LAB))
 
 
 def test_a_reset_from_the_host_against_the_containers(stack):
@@ -309,3 +312,48 @@ def test_router_port_in_use_fails_and_nothing_starts(stack):
         assert proc.returncode != 0 and str(stack.port) in said and "allocated" in said, said[-1500:]
     finally:
         busy.compose("down", "-v", "-t", "2", check=False)
+
+
+def test_a_client_of_the_lab_router_only_plans_and_resets(stack):
+    """Two routers on two networks: the lab router peers with the device's; a client that
+    knows only the lab router's port sees the services, plans and resets."""
+    lab_port = _free_port()
+    env = {"QSPM_LAB_ROUTER_PORT": str(lab_port)}
+    stack.compose("up", "-d", "--no-recreate", "lab-router", files=(COMPOSE, LAB), env=env)
+    remote = Stack(stack.image, stack.project, stack.port)
+    try:
+        remote.connect(lab_port)
+        assert set(SERVICES) <= remote.ready(30)
+        pool = client.PlannerPool(remote.session, remote.keys)
+        try:
+            from schemas.messages import PlanReply, PlanRequestMsg
+
+            # Right after the lab router starts, queries through it time out for a few
+            # seconds while liveliness already passes (the routers' query routes settle).
+            t0 = time.monotonic()
+            req = PlanRequestMsg(q0=np.radians(TABLE1_DEG[2]).tolist(), metric="time")
+            for _ in range(10):
+                got = pool.plan(req, timeout=2.0)
+                if isinstance(got, PlanReply):
+                    break
+            print(f"first plan through the lab router {time.monotonic() - t0:.1f} s after it was up")
+            assert isinstance(got, PlanReply) and got.morphology == "timefield", got
+        finally:
+            pool.close()
+        remote.away()
+        assert remote.reset().final.phase == "done"
+    finally:
+        if remote.session is not None:
+            remote.session.close()
+        stack.compose("rm", "-s", "-f", "lab-router", files=(COMPOSE, LAB), check=False)
+
+
+def test_hardware_override_with_a_missing_device_names_it_and_starts_nothing(stack, tmp_path: Path):
+    hw = Stack(stack.image, stack.project + "hw", _free_port())
+    env = {"QSPM_ENCODER_TTY": "/dev/qspm-no-such-tty", "QSPM_DEVICE_FILE": str(REPO / "drivers" / "data" / "device_sim.toml")}
+    try:
+        proc = hw.compose("up", "-d", "--no-deps", "encoder", files=(COMPOSE, HARDWARE), env=env, check=False)
+        said = proc.stderr + proc.stdout
+        assert proc.returncode != 0 and "/dev/qspm-no-such-tty" in said, said[-1500:]
+    finally:
+        hw.compose("down", "-v", "-t", "2", files=(COMPOSE, HARDWARE), env=env, check=False)
