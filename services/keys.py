@@ -19,6 +19,7 @@ class Keys:
         self.reset = f"{base}/reset"
         self.reset_status = f"{base}/reset/status"
         self.estop = f"{base}/estop"
+        self.orchestrator_candidates = f"{base}/orchestrator/candidates"  # one liveliness token per orchestrator
         self.all = f"{base}/**"
 
     def alive(self, service: str) -> str:

@@ -1,6 +1,8 @@
 """Reset orchestrator: runs one device's resets (services/reset_machine.py) over Zenoh.
 
-Exactly one orchestrator owns a device's resets. It listens to `reset`, `estop`, the encoder
+Exactly one orchestrator owns a device's resets: several may run (a standby, or a scaled
+service by mistake), and the one that leads (services/leadership.py, by liveliness under
+`orchestrator/candidates`) takes the reset requests; the others log them and wait. It listens to `reset`, `estop`, the encoder
 feed and the motors' operating state, asks any planner replica over `planner/plan` like a
 remote client, commands the motor service (`state_command`, `move_jp`) and publishes
 `reset/status`. The Zenoh callbacks only decode and queue events; one thread runs the
@@ -33,6 +35,7 @@ from schemas.messages import (
 from services import client
 from services.config import StackConfig
 from services.keys import Keys
+from services.leadership import Leadership
 from services.log import EventLog
 from services.reset_machine import (
     EstopSeen,
@@ -66,6 +69,9 @@ class OrchestratorNode:
         self.dropped = 0
         self.pub_status = session.declare_publisher(k.reset_status, encoding=MSGPACK)
         self.planners = client.PlannerPool(session, k)  # one replica per plan query, the next if it is gone
+        me = str(session.zid())
+        self.leader = Leadership(session, k.orchestrator_candidates,
+                                 lambda leading: log("leading" if leading else "standby", candidate=me))  # fmt: skip
         self.subs = [
             session.declare_subscriber(k.encoders_js, self.on_encoders),
             session.declare_subscriber(k.operating_state, self.on_state),
@@ -95,6 +101,9 @@ class OrchestratorNode:
             return
 
     def on_reset(self, sample: zenoh.Sample) -> None:
+        if not self.leader.leading():
+            self.log("standby_ignored", key=self.keys.reset, leader=(self.leader.others() or ["?"])[0])
+            return
         try:
             req = decode(sample.payload.to_bytes(), ResetRequest, mime_of(sample.encoding))
         except SchemaError as exc:
@@ -150,6 +159,7 @@ class OrchestratorNode:
         self.carry_out(self.machine.tick())
 
     def close(self) -> None:
+        self.leader.close()
         self.planners.close()
         for s in self.subs:
             s.undeclare()

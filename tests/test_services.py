@@ -337,3 +337,33 @@ def test_estop_anywhere_is_recoverable(session, checker, aspect):
         assert stops == 20
     finally:
         w.close()
+
+
+def test_a_second_orchestrator_stands_by_and_takes_over(session):
+    """Two orchestrators on one device: exactly one runs each reset; when the leader goes,
+    the other leads and the next reset succeeds."""
+    import sys
+
+    env = dict(os.environ, QSPM_CONNECT=ENDPOINT)
+    extra = subprocess.Popen([sys.executable, "-m", "services.orchestrator_service"], env=env,
+                             stderr=subprocess.PIPE, text=True)  # fmt: skip
+    watch = Watch(session)
+    try:
+        t0 = time.monotonic()
+        while "orchestrator" not in client.alive(session, KEYS) or time.monotonic() - t0 < 3:
+            assert extra.poll() is None and time.monotonic() - t0 < 60
+            time.sleep(0.2)
+        rid = "two-orchestrators"
+        assert reset(session, watch, rid, target=np.radians(TABLE1_DEG[1])).phase == "done"
+        with watch.lock:
+            planning = [st for st in watch.statuses if st.request_id == rid and st.phase == "planning"]
+        assert len(planning) == 1, planning  # one orchestrator ran it
+    finally:
+        extra.terminate()
+        _, err = extra.communicate(timeout=20)
+        watch.close()
+    events = [json.loads(line)["event"] for line in err.splitlines() if line.startswith("{")]
+    # It led (and ran the reset), or stood by and said so when the request came.
+    assert ("leading" in events) != ("standby_ignored" in events), events
+    # Whichever led, the stack's own orchestrator leads now.
+    assert reset(session, Watch(session), "after-takeover").phase == "done"

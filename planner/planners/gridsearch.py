@@ -35,7 +35,7 @@ from planner.aspect import NEIGHBOUR_OFFSETS
 from planner.planners.fields import PaddedBox
 
 FACTOR = 4  # fine cells per coarse block edge
-HEAP_CAP = 1 << 21
+HEAP_CAP = 1 << 20  # open-list entries per search (a corridor search pushes tens of thousands)
 
 
 @njit(cache=True)
@@ -90,7 +90,7 @@ def _block_of(lin, strides, factor, cstrides):
 
 
 @njit(cache=True)
-def _astar(inside, start, goal, offsets, steps, box, strides, g, came, seen, closed, stamp, max_expand, weight,
+def _astar(inside, index, start, goal, offsets, steps, box, strides, g, came, seen, closed, stamp, max_expand, weight,
            corridor, cstamp, factor, block_i, block_j, block_k, bdist, keys, nodes):  # fmt: skip
     """26-connected A* with unit (one cell of L-inf travel) steps and the Chebyshev heuristic
     inflated by `weight` >= 1 (weighted A*: the path costs at most `weight` times the least,
@@ -106,31 +106,34 @@ def _astar(inside, start, goal, offsets, steps, box, strides, g, came, seen, clo
     gi, rem = goal // strides[0], goal % strides[0]
     gj, gk = rem // strides[1], rem % strides[1]
     cap = keys.shape[0]
-    seen[start] = stamp
-    g[start] = 0
+    s0 = index[start]
+    seen[s0] = stamp
+    g[s0] = 0
     size = _heap_push(keys, nodes, 0, 0.0, start)
     expanded = 0
     while size > 0 and expanded < max_expand:
         _, cur, size = _heap_pop(keys, nodes, size)
-        if closed[cur] == stamp:
+        cc = index[cur]
+        if closed[cc] == stamp:
             continue
-        closed[cur] = stamp
+        closed[cc] = stamp
         expanded += 1
         if cur == goal:
-            n = int(g[cur])
+            n = int(g[cc])
             out = np.empty(n + 1, dtype=np.int64)
             node = cur
             for k in range(n, -1, -1):
                 out[k] = node
                 if k:
-                    node -= offsets[came[node]]
+                    node -= offsets[came[index[node]]]
             return out
-        gc = g[cur] + 1
+        gc = g[cc] + 1
         ci, rem = cur // strides[0], cur % strides[0]
         cj, ck = rem // strides[1], rem % strides[1]
         for d in range(offsets.shape[0]):
             nb = cur + offsets[d]
-            if not inside[nb] or closed[nb] == stamp or (seen[nb] == stamp and g[nb] <= gc):
+            cn = index[nb]
+            if cn < 0 or closed[cn] == stamp or (seen[cn] == stamp and g[cn] <= gc):
                 continue
             i, j, k = ci + steps[d, 0], cj + steps[d, 1], ck + steps[d, 2]
             hb = 0
@@ -141,9 +144,9 @@ def _astar(inside, start, goal, offsets, steps, box, strides, g, came, seen, clo
                 hb = factor * (bdist[blk] - 1)
             if not free_step(inside, cur, d, box):
                 continue
-            seen[nb] = stamp
-            g[nb] = gc
-            came[nb] = d
+            seen[cn] = stamp
+            g[cn] = gc
+            came[cn] = d
             di, dj, dk = abs(i - gi), abs(j - gj), abs(k - gk)
             h = max(hb, max(di, max(dj, dk)))
             if size >= cap:
@@ -288,13 +291,17 @@ def _corridor(route_blocks, offsets, dilate, corridor, cstamp, bdist, queue):  #
 
 
 class _Buffers:
-    """One thread's search state for a box of n cells (reused by stamp, never cleared)."""
+    """One thread's search state for n nodes, reused by stamp and never cleared. Written
+    through once here, so a query finds its pages mapped (first-touch page faults of fresh
+    zeroed memory cost more than the search itself)."""
 
     def __init__(self, n: int) -> None:
-        self.g = np.zeros(n, dtype=np.int16)
-        self.came = np.zeros(n, dtype=np.int8)
+        self.g = np.ones(n, dtype=np.int16)
+        self.came = np.ones(n, dtype=np.int8)
         self.seen = np.zeros(n, dtype=np.int32)
         self.closed = np.zeros(n, dtype=np.int32)
+        for a in (self.seen, self.closed):
+            a.fill(0)
         self.stamp = 0
 
     def next_stamp(self) -> np.int32:
@@ -358,6 +365,10 @@ class GridSearch:
         self.steps = NEIGHBOUR_OFFSETS.astype(np.int64)
         self.dilate = self.coarse_offsets[np.abs(NEIGHBOUR_OFFSETS).sum(axis=1) <= self.DILATE_L1]
         self.block_axes = self.graph.block_axes
+        cells = np.flatnonzero(box.inside)
+        self.index = np.full(box.inside.size, -1, dtype=np.int32)  # box cell -> A3 cell number
+        self.index[cells] = np.arange(len(cells), dtype=np.int32)
+        self.n_cells = len(cells)
         self._local = threading.local()
         self.fallbacks = 0  # searches the corridor could not answer (run on the whole grid)
 
@@ -366,9 +377,9 @@ class GridSearch:
         if st is None or max(st[0].stamp, st[1].stamp) >= np.iinfo(np.int32).max - 2:
             nodes = self.graph.n_nodes
             blocks = int(np.prod(self.graph.cshape))
-            st = (_Buffers(self.fine.inside.size), _Buffers(nodes), np.zeros(nodes, dtype=np.int64),
+            st = (_Buffers(self.n_cells), _Buffers(nodes), np.zeros(nodes, dtype=np.int64),
                   np.zeros(blocks, dtype=np.int32), np.zeros(blocks, dtype=np.int32), np.empty(blocks, dtype=np.int64),
-                  np.empty(HEAP_CAP), np.empty(HEAP_CAP, dtype=np.int64))  # fmt: skip
+                  np.full(HEAP_CAP, 0.0), np.full(HEAP_CAP, 0, dtype=np.int64))  # fmt: skip
             self._local.state = st
         return st
 
@@ -393,6 +404,6 @@ class GridSearch:
 
     def _fine(self, a, b, buf: _Buffers, corridor, cstamp, bdist, factor, keys, nodes) -> np.ndarray:
         f = self.fine
-        return _astar(f.inside, a, b, self.fine_offsets, self.steps, self.fine_box, f.strides, buf.g, buf.came,
+        return _astar(f.inside, self.index, a, b, self.fine_offsets, self.steps, self.fine_box, f.strides, buf.g, buf.came,
                       buf.seen, buf.closed, buf.next_stamp(), self.MAX_EXPAND, self.WEIGHT, corridor, cstamp, factor,
                       *self.block_axes, bdist, keys, nodes)  # fmt: skip
