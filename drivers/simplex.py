@@ -8,6 +8,7 @@ absolute-value) writes are retried; a drive that stops answering is a fault.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from dataclasses import dataclass
 
@@ -159,6 +160,7 @@ class MotorBus:
         self._mode: dict[int, int] = {}  # slave -> the mode this bus last set
         self.port = port
         self.client = _rtu_client(port, cfg)
+        self._line = threading.Lock()
         self._counts_per_rad = cfg.counts_per_rev * cfg.gear_ratio / (2 * math.pi)
         self._torque_raw_max = int(self.limits.torque_max_mNm / cfg.full_torque_mNm * 32767)
         self._joint_of = {sid: j for j, sid in enumerate(cfg.slave_ids)}
@@ -180,10 +182,13 @@ class MotorBus:
 
     # ----- raw exchange ----------------------------------------------------------------
     def _exchange(self, slave: int, what: str, fn):
+        """One request and its answer, retried; one at a time on the line (the lock lets an
+        e-stop from another thread in between two exchanges of the control loop)."""
         last = None
         for _ in range(self.cfg.retries + 1):
             try:
-                rr = fn()
+                with self._line:
+                    rr = fn()
             except Exception as exc:  # pymodbus raises ModbusIOException & co. on timeouts
                 last = f"{type(exc).__name__}: {exc}"
                 continue

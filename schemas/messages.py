@@ -207,12 +207,27 @@ def encode(msg: msgspec.Struct, mime: str = MSGPACK) -> bytes:
     return _ENC[JSON if mime == JSON else MSGPACK].encode(msg)
 
 
+UNLABELLED = ("zenoh/bytes", "application/octet-stream", "text/plain")
+JSON_WHITESPACE = b" \t\r\n"
+
+
+def effective_mime(data: bytes, mime: str) -> str:
+    """What a payload is: its encoding header, or, when it has none (generic clients such as
+    zenoh-cli put and get with no header), JSON if it starts with '{' after whitespace, else
+    MessagePack. Unambiguous: every message is a map, and a MessagePack map never starts with
+    '{' (0x7b, a positive fixint) or a whitespace byte (fixints too)."""
+    if mime in UNLABELLED and data.lstrip(JSON_WHITESPACE)[:1] == b"{":
+        return JSON
+    return MSGPACK if mime in UNLABELLED else mime
+
+
 def decode(data: bytes, kind: type[T], mime: str = MSGPACK) -> T:
-    """Decode and validate; JSON only when the sender said so, else MessagePack."""
+    """Decode and validate, by the payload's effective encoding (`effective_mime`)."""
+    mime = effective_mime(data, mime)
     try:
         if mime == JSON:
             msg = msgspec.json.decode(data, type=kind)
-        elif mime in (MSGPACK, "zenoh/bytes", "application/octet-stream"):
+        elif mime == MSGPACK:
             msg = msgspec.msgpack.decode(data, type=kind)
         else:
             raise SchemaError("INVALID_REQUEST", f"unsupported encoding {mime!r}: use {MSGPACK} or {JSON}")

@@ -19,7 +19,18 @@ import numpy as np
 import zenoh
 
 from planner.paper import Q_C_DEG, TABLE1_DEG, TABLE3
-from schemas.messages import PlanReply, PlanRequestMsg, ResetStatus, decode, mime_of
+from schemas.messages import (
+    MSGPACK,
+    Estop,
+    OperatingState,
+    PlanReply,
+    PlanRequestMsg,
+    ResetStatus,
+    StateCommand,
+    decode,
+    encode,
+    mime_of,
+)
 from services import client
 from services.config import load_config, with_endpoint
 from services.keys import Keys
@@ -85,17 +96,20 @@ class Running:
 
 
 class Trace:
-    """Encoder samples (t, q, theta2c) and reset statuses, as they arrive."""
+    """Encoder samples (t, q, theta2c), reset statuses and the latest motor state, as they arrive."""
 
     def __init__(self, session: zenoh.Session, keys: Keys) -> None:
         self.lock = threading.Lock()
         self.samples: list[tuple[float, list[float], float]] = []
+        self.last_sample_wall: float | None = None  # time.time() of the latest sample (log time stamps' clock)
+        self.state: OperatingState | None = None
         self.poses: list[tuple[float, list[float]]] = []
         self.status: dict[str, list[ResetStatus]] = {}
         self.subs = [
             session.declare_subscriber(keys.encoders_js, self._js),
             session.declare_subscriber(keys.arm_cp, self._cp),
             session.declare_subscriber(keys.reset_status, self._st),
+            session.declare_subscriber(keys.operating_state, self._op),
         ]
         time.sleep(0.3)
 
@@ -103,6 +117,12 @@ class Trace:
         m = msgpack.unpackb(s.payload.to_bytes())
         with self.lock:
             self.samples.append((time.monotonic(), m["q"], m["theta2c"]))
+            self.last_sample_wall = time.time()
+
+    def _op(self, s) -> None:
+        st = decode(s.payload.to_bytes(), OperatingState, mime_of(s.encoding))
+        with self.lock:
+            self.state = st
 
     def _cp(self, s) -> None:
         m = msgpack.unpackb(s.payload.to_bytes())
@@ -303,9 +323,83 @@ def _figure(traces: list[dict], out: Path) -> Path:
     return path
 
 
-def latency(port: int = 17471, n: int = 200) -> dict:
-    """Plan-query round trip through the router, and reset put -> first motor command."""
-    with Running(port, start_deg=list(TABLE1_DEG[0])) as session:
+def _quick_stops(log_dir: Path) -> list[dict]:
+    """The motor service's quick_stop events (time stamp = every drive written), in order."""
+    out = []
+    for line in (log_dir / "motor.log").read_text(errors="replace").splitlines():
+        if line.startswith("{"):
+            ev = json.loads(line)
+            if ev.get("event") == "quick_stop":
+                out.append(ev)
+    return out
+
+
+def _enable(session, keys: Keys, watch: Trace, timeout: float = 5.0) -> bool:
+    session.put(keys.state_command, encode(StateCommand(command="enable")), encoding=MSGPACK)
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        with watch.lock:
+            st = watch.state
+        if st is not None and st.state == "ENABLED":
+            return True
+        time.sleep(0.01)
+    return False
+
+
+def estop_latency(running: Running, session, keys: Keys, trials: int = 50, stale_trials: int = 10) -> dict:
+    """E-stop put -> quick stop written to every drive (the motor service's quick_stop log
+    line, same clock), and encoder feed stopped (the encoder service frozen with SIGSTOP)
+    -> quick stop, from the last sample the host saw."""
+    import os
+    import signal
+
+    log_dir = Path(running.info["logs"])
+    tr = Trace(session, keys)
+    estop_ms, stale_ms = [], []
+    try:
+        for k in range(trials):
+            if not _enable(session, keys, tr):
+                continue
+            before = len(_quick_stops(log_dir))
+            t_put = time.time()
+            session.put(keys.estop, encode(Estop(reason=f"latency trial {k}")), encoding=MSGPACK)
+            t0 = time.monotonic()
+            while len(stops := _quick_stops(log_dir)) == before and time.monotonic() - t0 < 2:
+                time.sleep(0.005)
+            if len(stops) > before and stops[before].get("cause") == "ESTOP":
+                estop_ms.append((stops[before]["ts"] - t_put) * 1e3)
+        enc = running.info["pids"]["encoder"]
+        for _ in range(stale_trials):
+            time.sleep(0.3)
+            if not _enable(session, keys, tr):
+                continue
+            before = len(_quick_stops(log_dir))
+            os.kill(enc, signal.SIGSTOP)
+            try:
+                t0 = time.monotonic()
+                while len(stops := _quick_stops(log_dir)) == before and time.monotonic() - t0 < 2:
+                    time.sleep(0.005)
+                with tr.lock:
+                    last = tr.last_sample_wall
+            finally:
+                os.kill(enc, signal.SIGCONT)
+            if last is not None and len(stops) > before and stops[before].get("cause") == "STALE_STATE":
+                stale_ms.append((stops[before]["ts"] - last) * 1e3)
+    finally:
+        tr.close()
+
+    def stats(x):
+        return {"n": len(x), "p50": round(float(np.percentile(x, 50)), 2), "p99": round(float(np.percentile(x, 99)), 2),
+                "max": round(max(x), 2)} if x else {"n": 0}  # fmt: skip
+
+    return {"estop_to_quick_stop_ms": stats(estop_ms), "stale_encoder_to_quick_stop_ms": stats(stale_ms),
+            "targets_ms": {"estop": 20, "stale": 150}}  # fmt: skip
+
+
+def latency(port: int = 17471, n: int = 200, estop_trials: int = 50) -> dict:
+    """Plan-query round trip through the router, reset put -> first motor command, and the
+    e-stop and stale-encoder stop latencies."""
+    with (running := Running(port, start_deg=list(TABLE1_DEG[0]))) as session:
         keys = Keys(load_config().dev)
         # Trial 1 has a direct reset path, so the round trip is mostly transport, not search.
         req = PlanRequestMsg(q0=np.radians(TABLE1_DEG[0]).tolist())
@@ -334,7 +428,9 @@ def latency(port: int = 17471, n: int = 200) -> dict:
             tr.close()
             for s in subs:
                 s.undeclare()
+        stops = estop_latency(running, session, keys, estop_trials, max(1, estop_trials // 5)) if estop_trials else {}
     return {
+        **stops,
         "ok": bool(rtts) and st.phase == "done",
         "plan_rtt_ms": {
             "p50": round(float(np.percentile(rtts, 50)), 3),

@@ -113,6 +113,8 @@ class MotorNode:
 
     def command_handler(self, kind):
         def on_sample(sample: zenoh.Sample) -> None:
+            if kind is Estop:  # the drives first, from this thread, between two exchanges of the control loop
+                self.quick_stop_now()
             try:
                 msg = decode(sample.payload.to_bytes(), kind, mime_of(sample.encoding))
             except SchemaError as exc:
@@ -130,11 +132,20 @@ class MotorNode:
 
         return on_sample
 
+    def quick_stop_now(self) -> None:
+        """An e-stop's quick stop, written at once (not after the queued commands and the
+        control cycle's reads); the controller then takes the e-stop in order and faults."""
+        failures = self.bus.quick_stop_all()
+        self.log("quick_stop", cause="ESTOP", silent_drives=len(failures), path="e-stop callback")
+
     # ----- the control thread ----------------------------------------------------------------
     def apply(self, writes: list[Write]) -> None:
         """Execute, feeding failures back; bounded: a fault's quick stop ends the chain."""
         for _ in range(3):
             events = execute(self.bus, writes)
+            if any(w.op == "quick_stop_all" for w in writes):  # its time stamp is when every drive was told
+                self.log("quick_stop", cause=None if self.ctl.last_error is None else self.ctl.last_error.code,
+                         silent_drives=sum(getattr(ev, "silent_drives", 0) for ev in events))  # fmt: skip
             if not events:
                 return
             state = self.ctl.state

@@ -34,6 +34,7 @@ from schemas.messages import (
     PlanRequestMsg,
     SchemaError,
     decode,
+    effective_mime,
     encode,
     error_reply,
     mime_of,
@@ -69,7 +70,7 @@ def plan_reply(res: PlanResult) -> PlanReply:
 
 def answer(planner: Planner, payload: bytes | None, mime: str, latest_q) -> tuple[bytes, str, str]:
     """One query: (reply bytes, reply encoding, outcome code for the log). No Zenoh in here."""
-    reply_mime = JSON if mime == JSON else MSGPACK
+    reply_mime = JSON if effective_mime(payload or b"", mime) == JSON else MSGPACK  # JSON asked, JSON answered
     try:
         req = decode(payload if payload is not None else b"\x80", PlanRequestMsg, mime)
     except SchemaError as exc:

@@ -173,6 +173,46 @@ def test_plan_query_msgpack_and_json_clients(session):
     assert err.error.code == "START_OUTSIDE_ASPECT"
 
 
+def _zenoh_cli_argv(*args: str) -> list[str]:
+    """The real zenoh-cli (PyPI, a test dependency), as a client of the stack's router."""
+    import shutil
+    import sys
+
+    exe = shutil.which("zenoh", path=os.path.dirname(sys.executable))
+    assert exe, "zenoh-cli is a test dependency"
+    return [exe, "--mode", "client", "--connect", ENDPOINT, "--cfg", "scouting/multicast/enabled:false", *args]
+
+
+def _zenoh_cli(*args: str, timeout: float = 30) -> subprocess.CompletedProcess:
+    return subprocess.run(_zenoh_cli_argv(*args), capture_output=True, text=True, timeout=timeout)
+
+
+def test_generic_json_clients_without_an_encoding_header(session):
+    """zenoh-cli sends JSON with no encoding header: a plan query is answered in JSON, a reset
+    put runs a reset, and its status can be followed with our codec plugin (msgpack)."""
+    q0 = np.radians(TABLE1_DEG[1]).tolist()
+    got = _zenoh_cli("get", "-s", KEYS.plan, "-v", json.dumps({"q0": q0}), "--decoder", "json")
+    assert got.returncode == 0, got.stderr
+    rep = json.loads(got.stdout.strip().splitlines()[-1])
+    assert rep["ok"] is True and np.allclose(rep["waypoints"][0], q0)
+    watch = Watch(session)
+    statuses = subprocess.Popen(_zenoh_cli_argv("subscribe", "-k", KEYS.reset_status, "--decoder", "msgpack"),
+                                stdout=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        time.sleep(1.0)
+        target = np.radians(TABLE1_DEG[0]).tolist()
+        put = _zenoh_cli("put", "-k", KEYS.reset, "-v", json.dumps({"request_id": "zenoh-cli-1", "target": target}))
+        assert put.returncode == 0, put.stderr
+        st = watch.wait_status("zenoh-cli-1", timeout=60)
+        assert st.phase == "done", st
+    finally:
+        watch.close()
+        statuses.terminate()
+        out, _ = statuses.communicate(timeout=10)
+    shown = [json.loads(line) for line in out.splitlines() if line.startswith("{")]
+    assert any(m.get("request_id") == "zenoh-cli-1" and m.get("phase") == "done" for m in shown), out[-800:]
+
+
 def _still(w, seconds=1.0):
     with w.lock:
         q0 = None if w.q is None else w.q.copy()
