@@ -142,7 +142,7 @@ class PlannerPool:
         got: PlanReply | ErrorInfo = ErrorInfo("NO_PLANNER", "no planner replica")
         for key in order:
             got = plan(self.session, self.keys, request, timeout, key=key)
-            if not (isinstance(got, ErrorInfo) and got.code == "NO_PLANNER"):
+            if not (isinstance(got, ErrorInfo) and got.code in ("NO_PLANNER", "BUSY")):  # else: the next replica
                 with self._lock:
                     self.answered[key] = self.answered.get(key, 0) + 1
                 return got

@@ -8,6 +8,7 @@ to the controller as a `BusFailure`, which faults it (quick stop on every drive)
 
 from __future__ import annotations
 
+import math
 import queue
 import threading
 import time
@@ -37,11 +38,13 @@ from schemas.messages import (
 from services.config import StackConfig, load_device_and_geometry
 from services.keys import Keys
 from services.log import EventLog
-from services.motor_controller import BusFailure, MotorController, QuickStopReport, Refused, Write
+from services.motor_controller import BusFailure, MotorController, QuickStopReport, Refused, State, Write
 from services.runtime import device_port, service_main
 
 COMMAND_WINDOW_S = 0.005  # per cycle, commands are taken for this long before the tick
 BUS_WAIT_S = 60.0  # at start, how long the drives' bus may take to appear
+ESTOP_REPEAT_S = 0.2  # a repeated e-stop within this of the last written one, already in FAULT, is not rewritten
+REFUSALS_LOGGED = 100  # the first refusals are logged one by one, then every 100th
 BUS_RETRY_S = 0.5
 
 
@@ -77,6 +80,15 @@ class MotorNode:
         self.gear_ratio, self.home = gear_ratio, home
         self.keys = Keys(cfg.dev)
         self.inbox: queue.Queue = queue.Queue(maxsize=256)
+        self.estop: Estop | None = None  # an e-stop waiting for the control thread (never queued)
+        self.refused: Refused | None = None  # the latest refused message, for the state's last_error
+        self.refusals = 0
+        self.dropped = 0
+        self._estop_written = -math.inf
+        self.estop_now = threading.Event()
+        self._closing = threading.Event()
+        self._estop_worker = threading.Thread(target=self._estop_thread, daemon=True, name="estop")
+        self._estop_worker.start()
         self.pub_state = session.declare_publisher(self.keys.operating_state, encoding=MSGPACK)
         self.pub_js = session.declare_publisher(self.keys.motors_js, encoding=MSGPACK)
         k = self.keys
@@ -112,30 +124,61 @@ class MotorNode:
         self.ctl.on_encoders(np.asarray(msg.q), time.monotonic())
 
     def command_handler(self, kind):
+        """A Zenoh callback that never blocks (a blocked callback thread stops the session's
+        keep-alives, and a flood would then cost the service its lease). An e-stop stops the
+        drives here and now and is handed over as a flag, never queued behind anything; a
+        refused message is kept as the latest refusal (a flood of junk takes no queue room);
+        valid commands are queued, and one that finds the queue full is dropped and said."""
+
         def on_sample(sample: zenoh.Sample) -> None:
-            if kind is Estop:  # the drives first, from this thread, between two exchanges of the control loop
-                self.quick_stop_now()
+            if kind is Estop:
+                self.estop_now.set()  # the e-stop thread writes the quick stop (this thread never waits on the bus)
             try:
                 msg = decode(sample.payload.to_bytes(), kind, mime_of(sample.encoding))
             except SchemaError as exc:
-                self.log("refused", key=str(sample.key_expr), code=exc.code, message=exc.message)
+                self.refusals += 1
+                if self.refusals <= REFUSALS_LOGGED or self.refusals % REFUSALS_LOGGED == 0:
+                    self.log("refused", key=str(sample.key_expr), code=exc.code, message=exc.message[:200],
+                             refused_total=self.refusals)  # fmt: skip
                 # An e-stop stops, whatever its payload; anything else is only remembered.
-                if kind is Estop:
-                    msg = Estop(reason=f"malformed e-stop honoured ({exc.message})")
-                else:
-                    msg = Refused(exc.code, exc.message)
+                if kind is not Estop:
+                    self.refused = Refused(exc.code, exc.message)
+                    return
+                msg = Estop(reason=f"malformed e-stop honoured ({exc.message[:200]})")
+            if isinstance(msg, Estop):
+                self.estop = msg
+                return
             try:
-                self.inbox.put(msg, timeout=0.5)  # commands are never dropped silently
+                self.inbox.put_nowait(msg)
             except queue.Full:  # said in the state message and the log (an atomic assignment)
+                self.dropped += 1
                 self.ctl.last_error = ErrorInfo("BUSY", f"command queue full: {kind.__name__} dropped")
-                self.log("dropped", key=str(sample.key_expr))
+                self.log("dropped", key=str(sample.key_expr), dropped_total=self.dropped)
 
         return on_sample
 
+    def _estop_thread(self) -> None:
+        """Waits for e-stops and writes their quick stop at once, between two exchanges of
+        the control loop on the bus (MotorBus serialises exchanges)."""
+        while not self._closing.is_set():
+            if self.estop_now.wait(0.2):
+                self.estop_now.clear()
+                try:
+                    self.quick_stop_now()
+                except Exception as exc:  # the control thread's fault handling still follows
+                    self.log("quick_stop_failed", error=f"{type(exc).__name__}: {exc}")
+
     def quick_stop_now(self) -> None:
         """An e-stop's quick stop, written at once (not after the queued commands and the
-        control cycle's reads); the controller then takes the e-stop in order and faults."""
+        control cycle's reads); the controller then takes the e-stop first and faults. While
+        the controller is already in FAULT from an e-stop written less than ESTOP_REPEAT_S ago,
+        the drives are in quick stop already and a repeated e-stop is not written again (a
+        flood of e-stops must not keep this thread on the bus)."""
+        now = time.monotonic()
+        if self.ctl.state == State.FAULT and now - self._estop_written < ESTOP_REPEAT_S:
+            return
         failures = self.bus.quick_stop_all()
+        self._estop_written = now
         self.log("quick_stop", cause="ESTOP", silent_drives=len(failures), path="e-stop callback")
 
     # ----- the control thread ----------------------------------------------------------------
@@ -169,6 +212,21 @@ class MotorNode:
     def cycle(self) -> None:
         """One control period: queued commands, the drives' status if asked, a tick, publish."""
         ctl, bus = self.ctl, self.bus
+        estop, self.estop = self.estop, None
+        if estop is not None:  # before anything queued; what was queued before it is void
+            void = 0
+            while True:
+                try:
+                    self.inbox.get_nowait()
+                    void += 1
+                except queue.Empty:
+                    break
+            if void:
+                self.log("superseded", by="estop", commands=void)
+            self.step(estop)
+        refused, self.refused = self.refused, None
+        if refused is not None:
+            self.step(refused)
         deadline = time.monotonic() + COMMAND_WINDOW_S
         while True:
             try:
@@ -199,6 +257,8 @@ class MotorNode:
         """Stop and disable every drive, say DISABLED, release the bus."""
         for s in self.subs:
             s.undeclare()
+        self._closing.set()
+        self._estop_worker.join(timeout=2)
         try:
             self.bus.quick_stop_all()
             for j in range(3):

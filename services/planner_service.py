@@ -16,6 +16,7 @@ PlannerPool) list the replicas and take turns, and retry on the next when one is
 from __future__ import annotations
 
 import math
+import queue
 import threading
 import time
 
@@ -45,6 +46,8 @@ from services.log import EventLog
 from services.runtime import service_main
 
 STALE_S = 0.25  # a default q0 must be at most this old
+WORKERS = 2  # threads answering plan queries (Planner.plan is thread-safe; this machine kind has 2 cores)
+BACKLOG = 64  # queries waiting for a worker; beyond it a query is answered BUSY at once
 
 
 def plan_reply(res: PlanResult) -> PlanReply:
@@ -108,7 +111,33 @@ def serve(cfg: StackConfig, log: EventLog):
                 return
             latest[:] = [np.asarray(msg.q), time.monotonic()]
 
+        backlog: queue.Queue = queue.Queue(maxsize=BACKLOG)
+        counts = {"busy": 0, "refused": 0}
+
         def on_plan(query: zenoh.Query) -> None:
+            """On the Zenoh thread: only hand the query (kept alive) to a worker, or answer BUSY
+            at once when the backlog is full. A callback that planned here would hold the
+            session's thread, and a flood of queries would cost the replica its lease."""
+            try:
+                backlog.put_nowait(query)
+            except queue.Full:
+                payload = query.payload.to_bytes() if query.payload is not None else b""
+                mime = JSON if effective_mime(payload, mime_of(query.encoding)) == JSON else MSGPACK
+                query.reply(query.key_expr, encode(error_reply("BUSY", f"{BACKLOG} plan queries waiting"), mime),
+                            encoding=mime)  # fmt: skip
+                counts["busy"] += 1
+                if counts["busy"] % 100 == 1:
+                    log("plan_busy", busy_total=counts["busy"])
+
+        def work() -> None:
+            while not stop.is_set():
+                try:
+                    query = backlog.get(timeout=0.2)
+                except queue.Empty:
+                    continue
+                handle(query)
+
+        def handle(query: zenoh.Query) -> None:
             mime = mime_of(query.encoding) if query.payload is not None else MSGPACK
             payload = query.payload.to_bytes() if query.payload is not None else None
             try:
@@ -116,8 +145,16 @@ def serve(cfg: StackConfig, log: EventLog):
             except Exception as exc:  # a bug must still answer, never leave the client waiting
                 data, reply_mime, code = encode(error_reply("INTERNAL", f"{type(exc).__name__}: {exc}")), MSGPACK, "INTERNAL"
             query.reply(query.key_expr, data, encoding=reply_mime)
-            if code != "OK":
-                log("plan_refused" if code == "INVALID_REQUEST" else "plan_failed", code=code)
+            if code == "INVALID_REQUEST":
+                counts["refused"] += 1
+                if counts["refused"] <= 100 or counts["refused"] % 100 == 0:
+                    log("plan_refused", code=code, refused_total=counts["refused"])
+            elif code != "OK":
+                log("plan_failed", code=code)
+
+        workers = [threading.Thread(target=work, daemon=True, name=f"plan-worker-{k}") for k in range(WORKERS)]
+        for w in workers:
+            w.start()
 
         replica = keys.plan_replica(str(session.zid()))
         sub = session.declare_subscriber(keys.encoders_js, on_encoders)
@@ -132,6 +169,8 @@ def serve(cfg: StackConfig, log: EventLog):
             for q in qables:
                 q.undeclare()
             sub.undeclare()
+            for w in workers:
+                w.join(timeout=5)
 
     return loop
 

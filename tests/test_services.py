@@ -48,8 +48,9 @@ pytestmark = pytest.mark.timeout(400)
 @pytest.fixture(scope="module")
 def stack():
     """The whole stack on the simulated device, ready by its liveliness tokens."""
-    with Running(PORT, start_deg=list(TABLE1_DEG[0])) as _session:
-        yield
+    running = Running(PORT, start_deg=list(TABLE1_DEG[0]))
+    with running:
+        yield running
 
 
 @pytest.fixture()
@@ -407,3 +408,24 @@ def test_a_second_orchestrator_stands_by_and_takes_over(session):
     assert ("leading" in events) != ("standby_ignored" in events), events
     # Whichever led, the stack's own orchestrator leads now.
     assert reset(session, Watch(session), "after-takeover").phase == "done"
+
+
+def test_fuzz_campaign_moves_nothing_and_kills_nothing(session, stack):
+    """The CI campaign (the full one is `qspm fuzz`, 100 000 messages): hostile messages on
+    every input key; no motion, every service alive throughout, a valid query answered after,
+    memory before and after reported."""
+    from services import fuzz
+
+    out = fuzz.campaign(session, KEYS, n=5000, seed=7, pids=stack.info["pids"])
+    assert out["messages"] == 5000 and set(out["by_key"]) == {"reset", "estop", "state_command", "move_jp", "servo_jf", "plan"}
+    assert out["max_joint_motion_deg"] <= fuzz.STILL_DEG, out
+    assert not out["liveliness_lost"] and out["valid_query_after"], out
+    assert out["plan_replies"]["ok"] >= 0.99 * out["by_key"]["plan"]  # answered (errors are answers; the last may be in flight)
+    for name, kib in out["rss_kib_after"].items():
+        assert kib is not None and kib < 2 * out["rss_kib_before"][name] + 64_000, (name, out)
+    # The device still obeys a valid command after it.
+    watch = Watch(session)
+    try:
+        assert reset(session, watch, "after-fuzz").phase == "done"
+    finally:
+        watch.close()

@@ -13,10 +13,10 @@ import os
 import sys
 from collections.abc import Sequence
 
-from qspm.cli import aspect, bench, device, kin, plan, stack
+from qspm.cli import aspect, bench, device, fuzz, kin, plan, stack
 from qspm.cli.common import CliError, Context, Parser
 
-GROUPS = (kin, aspect, plan, bench, device, stack)
+GROUPS = (kin, aspect, plan, bench, device, stack, fuzz)
 
 
 def build_parser() -> argparse.ArgumentParser:

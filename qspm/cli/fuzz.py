@@ -1,0 +1,35 @@
+"""`qspm fuzz`: hostile messages on every input key of a stack it starts; no motion allowed."""
+
+from __future__ import annotations
+
+import argparse
+
+from qspm.cli.common import EXIT_FAILED, EXIT_OK, CliError, Context, add_json, emit
+
+
+def cmd_fuzz(ctx: Context, args: argparse.Namespace) -> int:
+    from planner.paper import TABLE1_DEG
+    from services import fuzz
+    from services.bench import Running
+
+    if not 1 <= args.messages <= 10_000_000 or not 0 < args.rate <= 1e6:
+        raise CliError("INVALID_REQUEST", "--messages must be in [1, 10 000 000] and --rate in (0, 1e6]")
+    running = Running(args.port, start_deg=list(TABLE1_DEG[0]))
+    with running as session:
+        out = fuzz.campaign(session, running.keys, n=args.messages, seed=args.seed, pids=running.info.get("pids"),
+                            rate=args.rate)  # fmt: skip
+    text = (f"{out['messages']} messages in {out['send_s']} s ({out['rate_per_s']}/s); joints moved "
+            f"{out['max_joint_motion_deg']} deg; liveliness lost {out['liveliness_lost']}; valid query after: "
+            f"{out['valid_query_after']}; RSS before {out['rss_kib_before']} after {out['rss_kib_after']} KiB")  # fmt: skip
+    emit(args, out, ("ok: " if out["ok"] else "FAILED: ") + text)
+    return EXIT_OK if out["ok"] else EXIT_FAILED
+
+
+def register(sub) -> None:
+    fz = sub.add_parser("fuzz", help="fuzz a stack it starts: hostile messages on every input key, no motion allowed")
+    fz.add_argument("--messages", type=int, default=100_000, help="how many (default 100 000; CI runs 5 000)")
+    fz.add_argument("--seed", type=int, default=0)
+    fz.add_argument("--rate", type=float, default=2000.0, help="messages per second")
+    fz.add_argument("--port", type=int, default=17472, help="router port of the stack it starts")
+    add_json(fz)
+    fz.set_defaults(func=cmd_fuzz)
