@@ -15,6 +15,7 @@ with the clock, and carries the returned actions out.
 from __future__ import annotations
 
 import enum
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -26,6 +27,7 @@ from schemas.messages import ErrorInfo, MoveJp, OperatingState, PlanReply, Reset
 STALE_S = 0.25  # a joint reading older than this is not a start state
 FRESH_WAIT_S = 1.5  # how long to wait for a fresh reading (a sensor that just reconnected)
 MODE_CHANGE_S = 3.0
+OP_FRESH_S = 0.5  # the motor service publishes its state at 20 Hz: older than this, it is not known
 MOVE_START_S = 10.0  # the motor service certifies the path before it starts
 SETTLE_S = 0.05  # after the drives report the move done, before the final error is read
 PLAN_MARGIN_S = 3.0  # a plan answer later than its timeout plus this is given up on
@@ -138,6 +140,7 @@ class ResetMachine:
         self.plan_timeout_s = plan_timeout_s
         self.phase = Phase.IDLE
         self.op: OperatingState | None = None
+        self.op_at = -math.inf  # when the latest operating state arrived (this clock)
         self.run: _Reset | None = None
         self._latest: tuple[np.ndarray | None, float] = (None, -np.inf)
 
@@ -160,7 +163,7 @@ class ResetMachine:
         if isinstance(event, RequestRefused):
             return [self._status("invalid", "failed", error=ErrorInfo(event.code, event.message))]
         if isinstance(event, MotorsReported):
-            self.op = event.state
+            self.op, self.op_at = event.state, self.clock()
             return self._on_motors() if self.run is not None else []
         if isinstance(event, PlanAnswered):
             return self._planned(event)
@@ -232,7 +235,9 @@ class ResetMachine:
         run.path, run.morphology = ans.reply.waypoints, ans.reply.morphology
         if self.phase == Phase.REPLANNING:
             return self._send_move()
-        op = self.op
+        # A motor state that has not been heard of lately is not believed (after a router
+        # restart it may predate it): the drives are then enabled again, which is harmless.
+        op = self.op if self.clock() - self.op_at <= OP_FRESH_S else None
         run.previous_control = op.control if op is not None else "off"
         state = op.state if op is not None else "DISABLED"
         # Mode changes only when needed, each confirmed by the state it produces.

@@ -97,8 +97,16 @@ class Stack:
         return client.reset_and_wait(self.session, self.keys, timeout=kw.pop("timeout", 60), **kw)
 
     def away(self) -> None:
-        """Move to Table 1 trial 1, so that the next reset has a 4 s move to make."""
-        out = self.reset(target=np.radians(TABLE1_DEG[0]).tolist(), strategy="synchronized")
+        """Move to Table 1 trial 1, so that the next reset has a 4 s move to make. A move
+        the motor service stopped for a gap of over 0.1 s in the encoder feed (it happens
+        on this 2-core machine with eight containers and a test run beside them: the
+        watchdog doing its job) is made again once: this is the next test's set-up."""
+        for attempt in range(2):
+            out = self.reset(target=np.radians(TABLE1_DEG[0]).tolist(), strategy="synchronized")
+            stale = out.final is not None and out.final.error is not None and out.final.error.code == "STALE_STATE"
+            if not stale:
+                break
+            print(f"set-up move stopped by the encoder watchdog (attempt {attempt + 1})")
         assert out.final is not None and out.final.phase == "done", out.phases
         time.sleep(0.3)
 

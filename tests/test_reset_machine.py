@@ -153,6 +153,7 @@ def test_motors_that_never_start_or_fault_mid_move_fail_the_reset():
     assert st.phase == "failed" and st.error.code == "PATH_NOT_CERTIFIED"
 
     m.on_encoders(np.array(START), clock())
+    m.handle(MotorsReported(op("ENABLED", "position")))  # the motor service publishes at 20 Hz
     m.handle(ResetRequested(ResetRequest(request_id="f")))
     m.handle(PlanAnswered("f", 1, reply([START, HOME]), None))
     m.handle(PlanAnswered("f", 2, reply([START, HOME]), None))
@@ -182,3 +183,18 @@ def test_estop_aborts_and_a_timeout_stops_the_motors():
     m.on_encoders(np.array(START), clock())
     m.handle(ResetRequested(ResetRequest(request_id="bye")))
     assert only(m.handle(Shutdown()), Publish).status.error.code == "SHUTDOWN"
+
+
+def test_a_motor_state_not_heard_lately_is_not_believed():
+    """After a router restart the last state heard may predate it: ENABLED then means
+    nothing, and the reset enables the drives again (harmless) instead of sending a move
+    a disabled motor service refuses."""
+    from services.reset_machine import OP_FRESH_S, SendStateCommand
+
+    m, clock = machine()
+    m.handle(MotorsReported(op("ENABLED", "position")))
+    clock.t += OP_FRESH_S + 0.1
+    m.on_encoders(np.array(START), clock())
+    m.handle(ResetRequested(ResetRequest(request_id="s")))
+    out = m.handle(PlanAnswered("s", 1, reply([START, HOME]), None))
+    assert only(out, SendStateCommand).command.command == "enable"
