@@ -21,7 +21,6 @@ import zenoh
 from planner.paper import Q_C_DEG, TABLE1_DEG, TABLE3
 from schemas.messages import (
     MSGPACK,
-    Estop,
     OperatingState,
     PlanReply,
     PlanRequestMsg,
@@ -362,7 +361,7 @@ def estop_latency(running: Running, session, keys: Keys, trials: int = 50, stale
                 continue
             before = len(_quick_stops(log_dir))
             t_put = time.time()
-            session.put(keys.estop, encode(Estop(reason=f"latency trial {k}")), encoding=MSGPACK)
+            client.estop(session, keys, f"latency trial {k}")
             t0 = time.monotonic()
             while len(stops := _quick_stops(log_dir)) == before and time.monotonic() - t0 < 2:
                 time.sleep(0.005)

@@ -21,6 +21,7 @@ from schemas.messages import (
     EncodersMeasuredJs,
     ErrorInfo,
     ErrorReply,
+    Estop,
     OperatingState,
     PlanReply,
     PlanRequestMsg,
@@ -96,6 +97,14 @@ def plan(session: zenoh.Session, keys: Keys, request: PlanRequestMsg, timeout: f
             except SchemaError as exc:
                 return ErrorInfo("INVALID_REPLY", exc.message)
     return ErrorInfo("NO_PLANNER", f"no planner answered on {key} within {wait:.1f} s")
+
+
+def estop(session: zenoh.Session, keys: Keys, reason: str = "") -> None:
+    """Put an e-stop ahead of everything else the session sends: real-time priority (Zenoh
+    keeps one queue per priority, so a burst of other messages does not hold it back),
+    express (not batched) and never dropped under congestion."""
+    session.put(keys.estop, encode(Estop(reason=reason)), encoding=MSGPACK, priority=zenoh.Priority.REAL_TIME,
+                express=True, congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
 
 
 class PlannerPool:

@@ -26,6 +26,7 @@ import msgpack
 import numpy as np
 import zenoh
 
+from planner.paper import TABLE1_DEG
 from schemas.messages import (
     JSON,
     MSGPACK,
@@ -269,6 +270,100 @@ def campaign(session: zenoh.Session, keys: Keys, n: int = 100_000, seed: int = 0
         "alive_after": sorted(alive),
         "plan_replies": got,
         "valid_query_after": isinstance(probe, PlanReply),
+        "rss_kib_before": before,
+        "rss_kib_after": after,
+    }
+
+
+def _events(path: Path, event: str) -> list[dict]:
+    """A service log's JSON events of one kind (lines that are not JSON, e.g. a library's
+    own messages, are skipped)."""
+    out = []
+    for line in path.read_text(errors="replace").splitlines():
+        if f'"{event}"' in line:
+            try:
+                out.append(json.loads(line))
+            except ValueError:
+                pass
+    return [e for e in out if e.get("event") == event]
+
+
+def flood(session: zenoh.Session, keys: Keys, log_dir: Path, n: int = 10_000, pids: dict[str, int] | None = None) -> dict:
+    """A burst of n valid reset requests while one reset runs: how many got BUSY, how many the
+    orchestrator dropped (its counter), whether the motor service's 20 Hz state kept its
+    cadence, and an e-stop's latency at the end of the burst (put -> quick stop on every drive)."""
+    from schemas.messages import OperatingState, ResetStatus, encode, mime_of
+
+    lock = threading.Lock()
+    statuses: dict[str, list[str]] = {}
+    state_times: list[float] = []
+
+    def on_status(sample: zenoh.Sample) -> None:
+        st = decode(sample.payload.to_bytes(), ResetStatus, mime_of(sample.encoding))
+        with lock:
+            statuses.setdefault(st.request_id, []).append(st.phase if st.error is None else f"{st.phase}:{st.error.code}")
+
+    def on_state(sample: zenoh.Sample) -> None:
+        decode(sample.payload.to_bytes(), OperatingState, mime_of(sample.encoding))
+        with lock:
+            state_times.append(time.monotonic())
+
+    subs = [session.declare_subscriber(keys.reset_status, on_status),
+            session.declare_subscriber(keys.operating_state, on_state)]  # fmt: skip
+    try:
+        time.sleep(0.5)
+        before = {name: rss_kib(pid) for name, pid in (pids or {}).items()}
+        target = np.radians(TABLE1_DEG[1]).tolist()  # a PTP move of several seconds from trial 1
+        session.put(keys.reset, encode(ResetRequest(request_id="flood-main", target=target)), encoding=MSGPACK)
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 10:
+            with lock:
+                if "moving" in statuses.get("flood-main", []):
+                    break
+            time.sleep(0.01)
+        burst_t0 = time.monotonic()
+        for i in range(n):  # BLOCK: every request reaches the router (DROP, the default, sheds a burst at the sender)
+            session.put(keys.reset, encode(ResetRequest(request_id=f"flood-{i}")), encoding=MSGPACK,
+                        congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
+        burst_s = time.monotonic() - burst_t0
+        stops_before = len(_events(log_dir / "motor.log", "quick_stop"))
+        t_put = time.time()
+        client.estop(session, keys, "end of the flood")
+        estop_ms = None
+        t1 = time.monotonic()
+        while time.monotonic() - t1 < 3:
+            lines = _events(log_dir / "motor.log", "quick_stop")
+            if len(lines) > stops_before:
+                estop_ms = (lines[stops_before]["ts"] - t_put) * 1e3
+                break
+            time.sleep(0.002)
+        time.sleep(3.0)  # the orchestrator works through what it queued
+        after = {name: rss_kib(pid) for name, pid in (pids or {}).items()}
+        orch = log_dir / "orchestrator.log"
+        time.sleep(0.5)
+        dropped = max([e.get("dropped_total", 0) for e in _events(orch, "dropped")], default=0)
+        busy_counted = max([e.get("busy_total", 0) for e in _events(orch, "reset_busy")], default=0)
+        voided = sum(e.get("reset_requests", 0) for e in _events(orch, "superseded"))
+        with lock:
+            st = dict(statuses)
+            window = [t for t in state_times if burst_t0 - 0.5 <= t <= burst_t0 + burst_s + 0.5]
+    finally:
+        for s in subs:
+            s.undeclare()
+    busy = sum(1 for k, v in st.items() if k.startswith("flood-") and k != "flood-main" and any("BUSY" in p for p in v))
+    gaps = np.diff(window) * 1e3 if len(window) > 1 else np.array([math.nan])
+    return {
+        "requests": n,
+        "burst_s": round(burst_s, 3),
+        "main_reset": st.get("flood-main"),
+        "busy_statuses_heard": busy,
+        "orchestrator_busy_total": busy_counted,  # logged every 100th: a lower bound
+        "voided_by_the_estop": voided,
+        "others_ran": sum(1 for k, v in st.items() if k.startswith("flood-") and k != "flood-main" and "moving" in v),
+        "orchestrator_dropped": dropped,
+        "unaccounted": n - max(busy, busy_counted) - dropped - voided,
+        "motor_state_gap_ms": {"p50": round(float(np.percentile(gaps, 50)), 1), "max": round(float(gaps.max()), 1)},
+        "estop_to_quick_stop_ms": None if estop_ms is None else round(estop_ms, 2),
         "rss_kib_before": before,
         "rss_kib_after": after,
     }

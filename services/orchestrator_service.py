@@ -67,6 +67,7 @@ class OrchestratorNode:
         self.events: queue.Queue = queue.Queue(maxsize=QUEUE_MAX)
         self.estop = threading.Event()
         self.dropped = 0
+        self.busy = 0  # reset requests answered BUSY
         self.pub_status = session.declare_publisher(k.reset_status, encoding=MSGPACK)
         self.planners = client.PlannerPool(session, k)  # one replica per plan query, the next if it is gone
         me = str(session.zid())
@@ -137,6 +138,11 @@ class OrchestratorNode:
             if isinstance(a, Publish):
                 st = a.status
                 self.pub_status.put(encode(st))
+                if st.error is not None and st.error.code == "BUSY":  # a flood must not flood the log
+                    self.busy += 1
+                    if self.busy <= 10 or self.busy % 100 == 0:
+                        self.log("reset_busy", request_id=st.request_id, busy_total=self.busy)
+                    continue
                 self.log("reset_" + st.phase, request_id=st.request_id, morphology=st.morphology,
                          error=None if st.error is None else st.error.code, duration_s=st.duration_s)  # fmt: skip
             elif isinstance(a, SendStateCommand):
@@ -151,12 +157,31 @@ class OrchestratorNode:
     def cycle(self) -> None:
         if self.estop.is_set():
             self.estop.clear()
+            self._void_queued_resets()
             self.carry_out(self.machine.handle(EstopSeen()))
         try:
             self.carry_out(self.machine.handle(self.events.get(timeout=TICK_S)))
         except queue.Empty:
             pass
         self.carry_out(self.machine.tick())
+
+    def _void_queued_resets(self) -> None:
+        """Reset requests waiting when an e-stop comes are void: nothing asked before an
+        e-stop may start moving after it. Other events stay, in order."""
+        keep, void = [], 0
+        while True:
+            try:
+                ev = self.events.get_nowait()
+            except queue.Empty:
+                break
+            if isinstance(ev, ResetRequested):
+                void += 1
+            else:
+                keep.append(ev)
+        for ev in keep:
+            self.offer(ev)
+        if void:
+            self.log("superseded", by="estop", reset_requests=void)
 
     def close(self) -> None:
         self.leader.close()

@@ -27,6 +27,7 @@ from schemas.messages import ErrorInfo, MoveJp, OperatingState, PlanReply, Reset
 STALE_S = 0.25  # a joint reading older than this is not a start state
 FRESH_WAIT_S = 1.5  # how long to wait for a fresh reading (a sensor that just reconnected)
 MODE_CHANGE_S = 3.0
+ESTOP_HOLDOFF_S = 1.0  # after an e-stop, reset requests are refused for this long
 OP_FRESH_S = 0.5  # the motor service publishes its state at 20 Hz: older than this, it is not known
 MOVE_START_S = 10.0  # the motor service certifies the path before it starts
 SETTLE_S = 0.05  # after the drives report the move done, before the final error is read
@@ -141,6 +142,7 @@ class ResetMachine:
         self.phase = Phase.IDLE
         self.op: OperatingState | None = None
         self.op_at = -math.inf  # when the latest operating state arrived (this clock)
+        self.estop_at = -math.inf  # when the latest e-stop was seen
         self.run: _Reset | None = None
         self._latest: tuple[np.ndarray | None, float] = (None, -np.inf)
 
@@ -168,6 +170,7 @@ class ResetMachine:
         if isinstance(event, PlanAnswered):
             return self._planned(event)
         if isinstance(event, EstopSeen):
+            self.estop_at = self.clock()
             return self._end("aborted", ErrorInfo("ESTOP", "reset aborted")) if self.run is not None else []
         if isinstance(event, Shutdown):
             return self._end("aborted", ErrorInfo("SHUTDOWN", "the orchestrator stopped")) if self.run is not None else []
@@ -201,6 +204,11 @@ class ResetMachine:
     def _requested(self, req: ResetRequest) -> list[Action]:
         if self.run is not None:
             return [self._status(req.request_id, "failed", error=ErrorInfo("BUSY", f"reset {self.busy} is running"))]
+        if self.clock() - self.estop_at < ESTOP_HOLDOFF_S:
+            # E-stops travel at real-time priority and overtake what was sent before them: a
+            # reset arriving just after one may have been asked before it, and must not move.
+            msg = f"an e-stop {self.clock() - self.estop_at:.2f} s ago; resets are taken again after {ESTOP_HOLDOFF_S} s"
+            return [self._status(req.request_id, "failed", error=ErrorInfo("ESTOP_HOLDOFF", msg))]
         now = self.clock()
         self.run = _Reset(req, now, now)
         self.phase = Phase.PLANNING

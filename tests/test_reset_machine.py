@@ -171,7 +171,9 @@ def test_estop_aborts_and_a_timeout_stops_the_motors():
     assert st.phase == "aborted" and st.error.code == "ESTOP" and m.busy is None
     assert m.handle(EstopSeen()) == []  # nothing running: nothing to report
 
+    clock.t += 1.1  # past the e-stop hold-off
     m.on_encoders(np.array(START), clock())
+    m.handle(MotorsReported(op("ENABLED", "position")))
     m.handle(ResetRequested(ResetRequest(request_id="slow")))
     m.handle(PlanAnswered("slow", 1, reply([START, HOME]), None))
     m.handle(PlanAnswered("slow", 2, reply([START, HOME]), None))
@@ -198,3 +200,20 @@ def test_a_motor_state_not_heard_lately_is_not_believed():
     m.handle(ResetRequested(ResetRequest(request_id="s")))
     out = m.handle(PlanAnswered("s", 1, reply([START, HOME]), None))
     assert only(out, SendStateCommand).command.command == "enable"
+
+
+def test_resets_arriving_just_after_an_estop_are_refused():
+    """E-stops overtake other messages (real-time priority): a reset that arrives within the
+    hold-off after one may have been asked before it and must not start."""
+    from services.reset_machine import ESTOP_HOLDOFF_S
+
+    m, clock = machine()
+    m.handle(MotorsReported(op("ENABLED", "position")))
+    m.handle(EstopSeen())
+    st = only(m.handle(ResetRequested(ResetRequest(request_id="h"))), Publish).status
+    assert st.phase == "failed" and st.error.code == "ESTOP_HOLDOFF"
+    clock.t += ESTOP_HOLDOFF_S + 0.01
+    m.on_encoders(np.array(START), clock())
+    m.handle(MotorsReported(op("ENABLED", "position")))
+    out = m.handle(ResetRequested(ResetRequest(request_id="h2")))
+    assert only(out, Publish).status.phase == "planning"

@@ -36,6 +36,7 @@ from services import client
 from services.bench import Running
 from services.config import load_config, with_endpoint
 from services.keys import Keys
+from services.reset_machine import ESTOP_HOLDOFF_S
 from services.runtime import zenoh_config
 from tests.conftest import KNOWN_COLLIDING_DEG, Q_C_DEG, TABLE1_DEG
 
@@ -368,7 +369,7 @@ def test_estop_anywhere_is_recoverable(session, checker, aspect):
                 # reached it first); done only if the move ended before the e-stop.
                 assert end.phase in ("aborted", "failed", "done"), end
                 stops += 1
-                time.sleep(0.3)  # the quick stop and a fresh reading
+                time.sleep(ESTOP_HOLDOFF_S + 0.1)  # the quick stop, a fresh reading, the orchestrator's e-stop hold-off
                 with w.lock:
                     q = w.q.copy()
                 rep = checker.check(q, seed=aspect.seeds(q[None])[0][0])

@@ -15,6 +15,13 @@ def cmd_fuzz(ctx: Context, args: argparse.Namespace) -> int:
     if not 1 <= args.messages <= 10_000_000 or not 0 < args.rate <= 1e6:
         raise CliError("INVALID_REQUEST", "--messages must be in [1, 10 000 000] and --rate in (0, 1e6]")
     running = Running(args.port, start_deg=list(TABLE1_DEG[0]))
+    if args.flood:
+        from pathlib import Path
+
+        with running as session:
+            out = fuzz.flood(session, running.keys, Path(running.info["logs"]), n=args.flood, pids=running.info.get("pids"))
+        emit(args, out, str(out))
+        return EXIT_OK
     with running as session:
         out = fuzz.campaign(session, running.keys, n=args.messages, seed=args.seed, pids=running.info.get("pids"),
                             rate=args.rate)  # fmt: skip
@@ -30,6 +37,7 @@ def register(sub) -> None:
     fz.add_argument("--messages", type=int, default=100_000, help="how many (default 100 000; CI runs 5 000)")
     fz.add_argument("--seed", type=int, default=0)
     fz.add_argument("--rate", type=float, default=2000.0, help="messages per second")
+    fz.add_argument("--flood", type=int, metavar="N", help="instead: N valid reset requests in one burst while a reset runs")
     fz.add_argument("--port", type=int, default=17472, help="router port of the stack it starts")
     add_json(fz)
     fz.set_defaults(func=cmd_fuzz)
