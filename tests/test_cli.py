@@ -125,3 +125,36 @@ def test_aspect_plot_writes_png_and_html(tmp_path):
     assert out["files"] == [str(png), str(html)]
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20000
     assert "plotly" in html.read_text()[:200000].lower()
+
+
+def test_certs_init_makes_a_ca_and_one_certificate_per_principal(tmp_path):
+    import stat
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    out_dir = tmp_path / "pki"
+    proc = run_cli("certs", "init", str(out_dir), "--operators", "alice,bob", "--observers", "eve", "--json")
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    ca = x509.load_pem_x509_certificate((out_dir / "ca.pem").read_bytes())
+    names = {p["name"]: p["role"] for p in out["principals"]}
+    assert names == {"qspm-router": "router", "qspm-encoder": "encoder", "qspm-motor": "motor", "qspm-planner": "planner",
+                     "qspm-orchestrator": "orchestrator", "qspm-recorder": "observer", "operator-alice": "operator",
+                     "operator-bob": "operator", "observer-eve": "observer"}  # fmt: skip
+    for p in out["principals"]:
+        cert = x509.load_pem_x509_certificate(open(p["certificate"], "rb").read())
+        assert cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value == p["name"]
+        ca.public_key().verify(cert.signature, cert.tbs_certificate_bytes, ec.ECDSA(cert.signature_hash_algorithm))
+        assert stat.S_IMODE((out_dir / f"{p['name']}-key.pem").stat().st_mode) == 0o600
+    assert stat.S_IMODE((out_dir / "ca-key.pem").stat().st_mode) == 0o600
+    router = x509.load_pem_x509_certificate((out_dir / "qspm-router.pem").read_bytes())
+    san = router.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert "router" in san.get_values_for_type(x509.DNSName)
+    assert [str(a) for a in san.get_values_for_type(x509.IPAddress)] == ["127.0.0.1"]
+    # Nothing is overwritten unless asked; a bad name is a structured error.
+    again = run_cli("certs", "init", str(out_dir), "--json")
+    assert again.returncode != 0 and json.loads(again.stdout)["error"]["code"] == "EXISTS"
+    bad = run_cli("certs", "init", str(tmp_path / "other"), "--operators", "a/b", "--json")
+    assert bad.returncode != 0 and json.loads(bad.stdout)["error"]["code"] == "INVALID_REQUEST"

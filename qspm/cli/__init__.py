@@ -13,10 +13,10 @@ import os
 import sys
 from collections.abc import Sequence
 
-from qspm.cli import aspect, bench, device, fuzz, kin, plan, stack
+from qspm.cli import aspect, bench, certs, device, fuzz, kin, plan, stack
 from qspm.cli.common import CliError, Context, Parser
 
-GROUPS = (kin, aspect, plan, bench, device, stack, fuzz)
+GROUPS = (kin, aspect, plan, bench, device, stack, fuzz, certs)
 
 
 def build_parser() -> argparse.ArgumentParser:

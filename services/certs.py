@@ -1,0 +1,111 @@
+"""A lab's certificates for Zenoh over TLS: one CA, then one key and certificate per service,
+per operator and per observer (`qspm certs init DIR`).
+
+The certificate's common name is the principal's name (`qspm-motor`, `operator-alice`,
+...), which is what the router's access control matches (`cert_common_names`, SPEC 7); the
+router's certificate also names the hosts and addresses clients dial (subject alternative
+names). Keys are ECDSA P-256, written with mode 0600; nothing is overwritten unless asked.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import ipaddress
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+SERVICES = ("encoder", "motor", "planner", "orchestrator", "recorder")
+ROLE_OF_SERVICE = {"encoder": "encoder", "motor": "motor", "planner": "planner", "orchestrator": "orchestrator",
+                   "recorder": "observer"}  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Principal:
+    name: str  # the certificate's common name
+    role: str  # router, encoder, motor, planner, orchestrator, operator, observer
+    server: bool = False
+
+
+def principals(operators: list[str], observers: list[str]) -> list[Principal]:
+    out = [Principal("qspm-router", "router", server=True)]
+    out += [Principal(f"qspm-{s}", ROLE_OF_SERVICE[s]) for s in SERVICES]
+    out += [Principal(f"operator-{n}", "operator") for n in operators]
+    out += [Principal(f"observer-{n}", "observer") for n in observers]
+    return out
+
+
+def _write(path: Path, data: bytes, private: bool) -> None:
+    """Written whole and, for a key, created 0600 (never readable by others, not even briefly)."""
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600 if private else 0o644)
+    with os.fdopen(fd, "wb") as fh:
+        fh.write(data)
+    os.replace(tmp, path)
+
+
+def init(directory: Path, operators: list[str], observers: list[str], hosts: list[str], days: int = 825,
+         force: bool = False) -> dict:  # fmt: skip
+    """Create the CA and every principal's key and certificate in `directory`."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    everyone = principals(operators, observers)
+    names = [p.name for p in everyone]
+    if len(set(names)) != len(names):
+        raise ValueError("operator and observer names must be unique")
+    for n in operators + observers:
+        if not n or not all(c.isalnum() or c in "-_." for c in n):
+            raise ValueError(f"a name is letters, digits, '-', '_' or '.', got {n!r}")
+    directory.mkdir(parents=True, exist_ok=True)
+    files = [directory / "ca.pem", directory / "ca-key.pem"]
+    files += [directory / f"{p.name}{suffix}" for p in everyone for suffix in (".pem", "-key.pem")]
+    existing = [str(f) for f in files if f.exists()]
+    if existing and not force:
+        raise FileExistsError(f"{len(existing)} files exist already (first: {existing[0]}); --force replaces them")
+
+    now = dt.datetime.now(dt.UTC)
+    pem_key = serialization.Encoding.PEM
+
+    def key_bytes(key) -> bytes:
+        return key.private_bytes(pem_key, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
+
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "qspm lab CA")])
+    ca = (x509.CertificateBuilder().subject_name(ca_name).issuer_name(ca_name).public_key(ca_key.public_key())
+          .serial_number(x509.random_serial_number()).not_valid_before(now - dt.timedelta(minutes=5))
+          .not_valid_after(now + dt.timedelta(days=days))
+          .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+          .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True, content_commitment=False,
+                                       key_encipherment=False, data_encipherment=False, key_agreement=False,
+                                       encipher_only=False, decipher_only=False), critical=True)
+          .sign(ca_key, hashes.SHA256()))  # fmt: skip
+    _write(directory / "ca-key.pem", key_bytes(ca_key), private=True)
+    _write(directory / "ca.pem", ca.public_bytes(pem_key), private=False)
+
+    alt: list[x509.GeneralName] = []
+    for h in hosts:
+        try:
+            alt.append(x509.IPAddress(ipaddress.ip_address(h)))
+        except ValueError:
+            alt.append(x509.DNSName(h))
+    made = []
+    for p in everyone:
+        key = ec.generate_private_key(ec.SECP256R1())
+        usage = [ExtendedKeyUsageOID.CLIENT_AUTH] + ([ExtendedKeyUsageOID.SERVER_AUTH] if p.server else [])
+        b = (x509.CertificateBuilder().subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, p.name)]))
+             .issuer_name(ca_name).public_key(key.public_key()).serial_number(x509.random_serial_number())
+             .not_valid_before(now - dt.timedelta(minutes=5)).not_valid_after(now + dt.timedelta(days=days))
+             .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+             .add_extension(x509.ExtendedKeyUsage(usage), critical=False))  # fmt: skip
+        if p.server:  # the names and addresses clients dial (a router in a container: its service name too)
+            b = b.add_extension(x509.SubjectAlternativeName(alt), critical=False)
+        cert = b.sign(ca_key, hashes.SHA256())
+        _write(directory / f"{p.name}-key.pem", key_bytes(key), private=True)
+        _write(directory / f"{p.name}.pem", cert.public_bytes(pem_key), private=False)
+        made.append({"name": p.name, "role": p.role, "certificate": str(directory / f"{p.name}.pem"),
+                     "key": str(directory / f"{p.name}-key.pem")})  # fmt: skip
+    return {"ok": True, "ca": str(directory / "ca.pem"), "ca_key": str(directory / "ca-key.pem"), "principals": made,
+            "router_names": hosts, "valid_days": days}  # fmt: skip
