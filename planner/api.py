@@ -22,6 +22,7 @@ from planner.aspect import Aspect, GridScreen
 from planner.certify import Certificate, Certifier
 from planner.names import METRICS, PLANNERS
 from planner.planners import AUTO, REGISTRY, AutoStep, Path, PathPlanner, PlanningSpace, Query
+from planner.planners.base import linf_length
 from planner.validity import ValidityChecker, reason_names
 
 MAX_TIMEOUT_S = 60.0
@@ -80,8 +81,7 @@ class PlanResult:
 
 
 def path_lengths(wp: np.ndarray) -> tuple[float, float]:
-    d = np.diff(wp, axis=0)
-    return float(np.linalg.norm(d, axis=1).sum()), float(np.abs(d).max(axis=1).sum()) if len(d) else 0.0
+    return float(np.linalg.norm(np.diff(wp, axis=0), axis=1).sum()), linf_length(wp)
 
 
 def request_seed(q0: np.ndarray, qf: np.ndarray) -> int:

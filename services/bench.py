@@ -33,6 +33,7 @@ from schemas.messages import (
 from services import client
 from services.config import load_config, with_endpoint
 from services.keys import Keys
+from services.log import read_events, wait_event
 from services.stack import SERVICES
 
 
@@ -255,10 +256,12 @@ def _time_bound(q_start: np.ndarray, path) -> dict:
     """The least motion time from q_start to Q_C inside A3 (the time field's, at the joint
     speed limit), the ramps the path's segments need (one v/a each), and the path's own
     L-inf travel time."""
+    from planner.planners.base import linf_length
+
     field, v, a = _bound_field()
     bound = field.bound_rad(q_start)
     segments = 0 if path is None else len(path) - 1
-    travel = None if path is None else float(np.abs(np.diff(np.asarray(path), axis=0)).max(axis=1).sum())
+    travel = None if path is None else linf_length(path)
     return {
         "bound_s": None if bound is None else round(bound / v, 3),
         "ramps_s": round(segments * v / a, 3),
@@ -322,17 +325,6 @@ def _figure(traces: list[dict], out: Path) -> Path:
     return path
 
 
-def _quick_stops(log_dir: Path) -> list[dict]:
-    """The motor service's quick_stop events (time stamp = every drive written), in order."""
-    out = []
-    for line in (log_dir / "motor.log").read_text(errors="replace").splitlines():
-        if line.startswith("{"):
-            ev = json.loads(line)
-            if ev.get("event") == "quick_stop":
-                out.append(ev)
-    return out
-
-
 def _enable(session, keys: Keys, watch: Trace, timeout: float = 5.0) -> bool:
     session.put(keys.state_command, encode(StateCommand(command="enable")), encoding=MSGPACK)
     t0 = time.monotonic()
@@ -352,38 +344,34 @@ def estop_latency(running: Running, session, keys: Keys, trials: int = 50, stale
     import os
     import signal
 
-    log_dir = Path(running.info["logs"])
+    motor_log = Path(running.info["logs"]) / "motor.log"
     tr = Trace(session, keys)
     estop_ms, stale_ms = [], []
     try:
         for k in range(trials):
             if not _enable(session, keys, tr):
                 continue
-            before = len(_quick_stops(log_dir))
+            before = len(read_events(motor_log, "quick_stop"))
             t_put = time.time()
             client.estop(session, keys, f"latency trial {k}")
-            t0 = time.monotonic()
-            while len(stops := _quick_stops(log_dir)) == before and time.monotonic() - t0 < 2:
-                time.sleep(0.005)
-            if len(stops) > before and stops[before].get("cause") == "ESTOP":
-                estop_ms.append((stops[before]["ts"] - t_put) * 1e3)
+            stop = wait_event(motor_log, "quick_stop", before)
+            if stop is not None and stop.get("cause") == "ESTOP":
+                estop_ms.append((stop["ts"] - t_put) * 1e3)
         enc = running.info["pids"]["encoder"]
         for _ in range(stale_trials):
             time.sleep(0.3)
             if not _enable(session, keys, tr):
                 continue
-            before = len(_quick_stops(log_dir))
+            before = len(read_events(motor_log, "quick_stop"))
             os.kill(enc, signal.SIGSTOP)
             try:
-                t0 = time.monotonic()
-                while len(stops := _quick_stops(log_dir)) == before and time.monotonic() - t0 < 2:
-                    time.sleep(0.005)
+                stop = wait_event(motor_log, "quick_stop", before)
                 with tr.lock:
                     last = tr.last_sample_wall
             finally:
                 os.kill(enc, signal.SIGCONT)
-            if last is not None and len(stops) > before and stops[before].get("cause") == "STALE_STATE":
-                stale_ms.append((stops[before]["ts"] - last) * 1e3)
+            if last is not None and stop is not None and stop.get("cause") == "STALE_STATE":
+                stale_ms.append((stop["ts"] - last) * 1e3)
     finally:
         tr.close()
 

@@ -42,6 +42,7 @@ from schemas.messages import (
 )
 from services import client
 from services.keys import Keys
+from services.log import read_events, wait_event
 from services.stack import SERVICES
 
 MOTION_KEYS = ("reset", "state_command", "move_jp", "servo_jf")
@@ -275,19 +276,6 @@ def campaign(session: zenoh.Session, keys: Keys, n: int = 100_000, seed: int = 0
     }
 
 
-def _events(path: Path, event: str) -> list[dict]:
-    """A service log's JSON events of one kind (lines that are not JSON, e.g. a library's
-    own messages, are skipped)."""
-    out = []
-    for line in path.read_text(errors="replace").splitlines():
-        if f'"{event}"' in line:
-            try:
-                out.append(json.loads(line))
-            except ValueError:
-                pass
-    return [e for e in out if e.get("event") == event]
-
-
 def flood(session: zenoh.Session, keys: Keys, log_dir: Path, n: int = 10_000, pids: dict[str, int] | None = None) -> dict:
     """A burst of n valid reset requests while one reset runs: how many got BUSY, how many the
     orchestrator dropped (its counter), whether the motor service's 20 Hz state kept its
@@ -326,24 +314,19 @@ def flood(session: zenoh.Session, keys: Keys, log_dir: Path, n: int = 10_000, pi
             session.put(keys.reset, encode(ResetRequest(request_id=f"flood-{i}")), encoding=MSGPACK,
                         congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
         burst_s = time.monotonic() - burst_t0
-        stops_before = len(_events(log_dir / "motor.log", "quick_stop"))
+        motor_log = log_dir / "motor.log"
+        stops_before = len(read_events(motor_log, "quick_stop"))
         t_put = time.time()
         client.estop(session, keys, "end of the flood")
-        estop_ms = None
-        t1 = time.monotonic()
-        while time.monotonic() - t1 < 3:
-            lines = _events(log_dir / "motor.log", "quick_stop")
-            if len(lines) > stops_before:
-                estop_ms = (lines[stops_before]["ts"] - t_put) * 1e3
-                break
-            time.sleep(0.002)
+        stop = wait_event(motor_log, "quick_stop", stops_before, timeout=3.0)
+        estop_ms = None if stop is None else (stop["ts"] - t_put) * 1e3
         time.sleep(3.0)  # the orchestrator works through what it queued
         after = {name: rss_kib(pid) for name, pid in (pids or {}).items()}
         orch = log_dir / "orchestrator.log"
         time.sleep(0.5)
-        dropped = max([e.get("dropped_total", 0) for e in _events(orch, "dropped")], default=0)
-        busy_counted = max([e.get("busy_total", 0) for e in _events(orch, "reset_busy")], default=0)
-        voided = sum(e.get("reset_requests", 0) for e in _events(orch, "superseded"))
+        dropped = max([e.get("dropped_total", 0) for e in read_events(orch, "dropped")], default=0)
+        busy_counted = max([e.get("busy_total", 0) for e in read_events(orch, "reset_busy")], default=0)
+        voided = sum(e.get("reset_requests", 0) for e in read_events(orch, "superseded"))
         with lock:
             st = dict(statuses)
             window = [t for t in state_times if burst_t0 - 0.5 <= t <= burst_t0 + burst_s + 0.5]

@@ -11,6 +11,7 @@ import json
 import sys
 import threading
 import time
+from pathlib import Path
 from typing import Any, TextIO
 
 
@@ -26,3 +27,29 @@ class EventLog:
             stream = self.stream or sys.stderr
             stream.write(line + "\n")
             stream.flush()
+
+
+def read_events(path: Path, event: str) -> list[dict]:
+    """One service log's events of one kind, in order (lines that are not JSON, e.g. a
+    library's own messages, are skipped): what benchmarks read the services' timing from."""
+    out = []
+    for line in path.read_text(errors="replace").splitlines():
+        if f'"{event}"' in line:
+            try:
+                ev = json.loads(line)
+            except ValueError:
+                continue
+            if ev.get("event") == event:
+                out.append(ev)
+    return out
+
+
+def wait_event(path: Path, event: str, seen: int, timeout: float = 2.0) -> dict | None:
+    """The first `event` after the `seen` already in the log, once it is written (or None)."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        events = read_events(path, event)
+        if len(events) > seen:
+            return events[seen]
+        time.sleep(0.002)
+    return None

@@ -39,7 +39,7 @@ from services.config import StackConfig, load_device_and_geometry
 from services.keys import Keys
 from services.log import EventLog
 from services.motor_controller import BusFailure, MotorController, QuickStopReport, Refused, State, Write
-from services.runtime import device_port, service_main
+from services.runtime import device_port, drain, service_main
 
 COMMAND_WINDOW_S = 0.005  # per cycle, commands are taken for this long before the tick
 BUS_WAIT_S = 60.0  # at start, how long the drives' bus may take to appear
@@ -125,8 +125,9 @@ class MotorNode:
 
     def command_handler(self, kind):
         """A Zenoh callback that never blocks (a blocked callback thread stops the session's
-        keep-alives, and a flood would then cost the service its lease). An e-stop stops the
-        drives here and now and is handed over as a flag, never queued behind anything; a
+        keep-alives, and a flood would then cost the service its lease). An e-stop wakes the
+        e-stop thread, which stops the drives at once, and reaches the controller as a flag,
+        never queued behind anything; a
         refused message is kept as the latest refusal (a flood of junk takes no queue room);
         valid commands are queued, and one that finds the queue full is dropped and said."""
 
@@ -214,14 +215,7 @@ class MotorNode:
         ctl, bus = self.ctl, self.bus
         estop, self.estop = self.estop, None
         if estop is not None:  # before anything queued; what was queued before it is void
-            void = 0
-            while True:
-                try:
-                    self.inbox.get_nowait()
-                    void += 1
-                except queue.Empty:
-                    break
-            if void:
+            if void := len(drain(self.inbox)):
                 self.log("superseded", by="estop", commands=void)
             self.step(estop)
         refused, self.refused = self.refused, None

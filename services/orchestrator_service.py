@@ -2,11 +2,11 @@
 
 Exactly one orchestrator owns a device's resets: several may run (a standby, or a scaled
 service by mistake), and the one that leads (services/leadership.py, by liveliness under
-`orchestrator/candidates`) takes the reset requests; the others log them and wait. It listens to `reset`, `estop`, the encoder
-feed and the motors' operating state, asks any planner replica over `planner/plan` like a
-remote client, commands the motor service (`state_command`, `move_jp`) and publishes
-`reset/status`. The Zenoh callbacks only decode and queue events; one thread runs the
-machine, so its transitions never interleave.
+`orchestrator/candidates`) takes the reset requests; the others log them and wait. It
+listens to `reset`, `estop`, the encoder feed and the motors' operating state, asks a
+planner replica over `planner/plan` like a remote client, commands the motor service
+(`state_command`, `move_jp`) and publishes `reset/status`. The Zenoh callbacks only decode
+and queue events; one thread runs the machine, so its transitions never interleave.
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ from services.reset_machine import (
     SendStateCommand,
     Shutdown,
 )
-from services.runtime import service_main
+from services.runtime import drain, service_main
 
 TICK_S = 0.02
 QUEUE_MAX = 256  # events waiting for the machine; reset floods beyond it are dropped and counted
@@ -168,18 +168,11 @@ class OrchestratorNode:
     def _void_queued_resets(self) -> None:
         """Reset requests waiting when an e-stop comes are void: nothing asked before an
         e-stop may start moving after it. Other events stay, in order."""
-        keep, void = [], 0
-        while True:
-            try:
-                ev = self.events.get_nowait()
-            except queue.Empty:
-                break
-            if isinstance(ev, ResetRequested):
-                void += 1
-            else:
-                keep.append(ev)
-        for ev in keep:
-            self.offer(ev)
+        waiting = drain(self.events)
+        void = sum(isinstance(ev, ResetRequested) for ev in waiting)
+        for ev in waiting:
+            if not isinstance(ev, ResetRequested):
+                self.offer(ev)
         if void:
             self.log("superseded", by="estop", reset_requests=void)
 

@@ -1,9 +1,10 @@
 """Planning service: the queryable planner/plan, stateless, so it can run as many replicas.
 
 PlanRequestMsg in, PlanReply or ErrorReply out, in the request's encoding (MessagePack, or
-JSON when asked in JSON). q0 defaults to the latest measured state, qf to Q_C. Each query is
-answered on the Zenoh callback thread that brought it; `Planner.plan` is safe to run from
-several at once. Resets are not run here: the orchestrator asks a planner like any client.
+JSON when asked in JSON). q0 defaults to the latest measured state, qf to Q_C. The Zenoh
+callback only hands each query to WORKERS threads through a bounded backlog (BUSY when it is
+full); `Planner.plan` is safe to run from several at once. Resets are not run here: the
+orchestrator asks a planner like any client.
 
 Replicas: Zenoh does not spread queries. Queryables that do not say `complete` all get
 every query (N replicas, N times the work); complete ones get them all at the first one

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import queue
 import signal
 import threading
 import time
@@ -41,6 +42,17 @@ def zenoh_config(cfg: StackConfig, mode: str | None = None, listen: list[str] | 
     c.insert_json5("scouting/multicast/enabled", "false")  # services find the router by its endpoint
     c.insert_json5("transport/link/tx/lease", str(z.lease_ms))
     return c
+
+
+def drain(q: queue.Queue) -> list:
+    """Everything waiting in a queue, taken out now, in order (an e-stop voids what was
+    queued before it)."""
+    out = []
+    while True:
+        try:
+            out.append(q.get_nowait())
+        except queue.Empty:
+            return out
 
 
 def device_port(cfg: StackConfig, face: str, wait_s: float = 30.0) -> str:

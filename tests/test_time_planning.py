@@ -13,6 +13,7 @@ from drivers.config import load_device
 from drivers.simplex import table_a3_limits
 from planner.api import PlanRequest
 from planner.aspect import NEIGHBOUR_OFFSETS
+from planner.planners.base import linf_length
 from planner.planners.gridsearch import GridSearch
 from planner.planners.timefield import TimeField
 from services.trajectory import plan_execution
@@ -32,10 +33,6 @@ def search(planner):
     return tf._search
 
 
-def _linf(wp: np.ndarray) -> float:
-    return float(np.abs(np.diff(wp, axis=0)).max(axis=1).sum())
-
-
 def test_resets_are_within_5_percent_of_the_grid_bound_and_repeatable(planner, aspect, checker, bound_field):
     starts = np.vstack([np.radians(TABLE1_DEG), aspect.sample_boundary(40, np.random.default_rng(9), checker=checker)])
     for q0 in starts:
@@ -44,7 +41,7 @@ def test_resets_are_within_5_percent_of_the_grid_bound_and_repeatable(planner, a
         bound = bound_field.bound_rad(q0)
         # The bound is in whole cells from q0's cell centre; q0 itself may sit up to half a
         # cell (per axis) nearer the goal.
-        assert _linf(res.waypoints) <= 1.05 * bound + aspect.resolution / 2, np.degrees(q0)
+        assert linf_length(res.waypoints) <= 1.05 * bound + aspect.resolution / 2, np.degrees(q0)
         again = planner.plan(PlanRequest(q0, metric="time"))
         assert np.array_equal(again.waypoints, res.waypoints)
 

@@ -73,10 +73,6 @@ class TcpFaces:
     encoder_port: int | None = None
     modbus_port: int | None = None
 
-    @property
-    def any(self) -> bool:
-        return self.encoder_port is not None or self.modbus_port is not None
-
 
 ENCODER_CLIENT_BUFFER = 1 << 16  # bytes queued for a slow encoder client before its frames are dropped
 

@@ -21,6 +21,13 @@ import numpy as np
 from planner.aspect import Aspect, GridScreen
 
 
+def linf_length(wp: np.ndarray) -> float:
+    """A joint path's L-inf length: the sum over segments of the largest joint travel, which
+    at the joint speed limit is its motion time (ramps aside)."""
+    d = np.diff(np.asarray(wp, dtype=float), axis=0)
+    return float(np.abs(d).max(axis=1).sum()) if len(d) else 0.0
+
+
 @dataclass(frozen=True)
 class Query:
     q0: np.ndarray  # (3,) rad, a valid state of A3

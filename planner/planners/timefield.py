@@ -33,7 +33,7 @@ import numpy as np
 from numba import njit
 
 from planner.aspect import NEIGHBOUR_OFFSETS, Aspect, GridScreen, cache_path
-from planner.planners.base import Path, PathPlanner, PlanningSpace, Query
+from planner.planners.base import Path, PathPlanner, PlanningSpace, Query, linf_length
 from planner.planners.fields import UNREACHED, PaddedBox
 from planner.planners.geodesic import collinear_pruned, shorten_path
 from planner.planners.gridsearch import GridSearch, free_step
@@ -243,4 +243,4 @@ class TimeFieldPlanner(PathPlanner):
 def motion_cost(wp: np.ndarray) -> float:
     """A path's motion time in units of L-inf travel: its L-inf length plus the ramps of
     every via point (VIA_COST_RAD each)."""
-    return float(np.abs(np.diff(wp, axis=0)).max(axis=1).sum()) + VIA_COST_RAD * (len(wp) - 2)
+    return linf_length(wp) + VIA_COST_RAD * (len(wp) - 2)
