@@ -12,6 +12,7 @@ import math
 import sys
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import msgpack
@@ -43,8 +44,9 @@ class Running:
     Ready when every service's liveliness token is up (services.client.wait_ready)."""
 
     def __init__(self, port: int, start_deg=None, record: Path | None = None, cli_args: list[str] | None = None,
-                 up_args: list[str] | None = None) -> None:  # fmt: skip
+                 up_args: list[str] | None = None, insecure: bool = True) -> None:  # fmt: skip
         self.port = port
+        self.insecure = insecure  # the benchmarks' and tests' own stacks talk plain TCP unless asked
         self.start_deg = start_deg
         self.record = record
         self.cli_args = cli_args or []  # before `up`, e.g. --geometry FILE
@@ -55,12 +57,15 @@ class Running:
         import subprocess
 
         argv = [sys.executable, "-m", "qspm", "--quiet", *self.cli_args, "up", "--port", str(self.port), *self.up_args]
+        argv += ["--insecure"] if self.insecure else []
         if self.start_deg is not None:
             argv += ["--start", *(str(x) for x in self.start_deg)]
         if self.record is not None:
             argv += ["--record", str(self.record)]
         self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        self.cfg = with_endpoint(load_config(), f"tcp/127.0.0.1:{self.port}")
+        self.cfg = with_endpoint(load_config(), f"{'tcp' if self.insecure else 'tls'}/127.0.0.1:{self.port}")
+        if not self.insecure:  # the client presents the router's certificate (all rights), as `qspm up` does
+            self.cfg = replace(self.cfg, security=replace(self.cfg.security, principal="qspm-router"))
         self.keys = Keys(self.cfg.dev)
         t0 = time.monotonic()
         try:
@@ -74,7 +79,14 @@ class Running:
             self.__exit__()
             raise RuntimeError(f"the stack did not come up: {self.output()}")
         # `qspm up` announces itself in one JSON line (router, pids, log folder) once all are up.
-        self.info = json.loads(self.proc.stdout.readline())
+        for _ in range(20):  # before it, notices such as the --insecure warning
+            line = self.proc.stdout.readline()
+            if line.startswith("{"):
+                self.info = json.loads(line)
+                break
+        if not self.info:
+            self.__exit__()
+            raise RuntimeError(f"qspm up did not announce itself: {self.output()}")
         return self.session
 
     def output(self) -> str:
@@ -485,7 +497,8 @@ def throughput(session, keys: Keys, clients: int = 8, seconds: float = 20.0, see
         "errors": errors,
         "queries_per_s": round(len(lat) / wall, 2),
         "latency_ms": {"p50": round(float(np.percentile(lat, 50)), 2), "p99": round(float(np.percentile(lat, 99)), 2)}
-        if lat else None,
+        if lat
+        else None,
         "per_replica": dict(sorted(pool.answered.items())),
         "spread": "one replica per query, in turn (PlannerPool over the replicas' liveliness tokens)",
     }

@@ -5,6 +5,8 @@ The certificate's common name is the principal's name (`qspm-motor`, `operator-a
 ...), which is what the router's access control matches (`cert_common_names`, SPEC 7); the
 router's certificate also names the hosts and addresses clients dial (subject alternative
 names). Keys are ECDSA P-256, written with mode 0600; nothing is overwritten unless asked.
+The directory also gets the router's access-control config for exactly these principals
+(services/access.py), so a certificate and its rights are made together.
 """
 
 from __future__ import annotations
@@ -15,15 +17,17 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+from services.access import ACL_FILE, write_acl
+
 SERVICES = ("encoder", "motor", "planner", "orchestrator", "recorder")
 ROLE_OF_SERVICE = {"encoder": "encoder", "motor": "motor", "planner": "planner", "orchestrator": "orchestrator",
-                   "recorder": "observer"}  # fmt: skip
+                   "recorder": "recorder"}  # fmt: skip
 
 
 @dataclass(frozen=True)
 class Principal:
     name: str  # the certificate's common name
-    role: str  # router, encoder, motor, planner, orchestrator, operator, observer
+    role: str  # a role of services/access.py
     server: bool = False
 
 
@@ -60,7 +64,7 @@ def init(directory: Path, operators: list[str], observers: list[str], hosts: lis
         if not n or not all(c.isalnum() or c in "-_." for c in n):
             raise ValueError(f"a name is letters, digits, '-', '_' or '.', got {n!r}")
     directory.mkdir(parents=True, exist_ok=True)
-    files = [directory / "ca.pem", directory / "ca-key.pem"]
+    files = [directory / "ca.pem", directory / "ca-key.pem", directory / ACL_FILE]
     files += [directory / f"{p.name}{suffix}" for p in everyone for suffix in (".pem", "-key.pem")]
     existing = [str(f) for f in files if f.exists()]
     if existing and not force:
@@ -107,5 +111,10 @@ def init(directory: Path, operators: list[str], observers: list[str], hosts: lis
         _write(directory / f"{p.name}.pem", cert.public_bytes(pem_key), private=False)
         made.append({"name": p.name, "role": p.role, "certificate": str(directory / f"{p.name}.pem"),
                      "key": str(directory / f"{p.name}-key.pem")})  # fmt: skip
-    return {"ok": True, "ca": str(directory / "ca.pem"), "ca_key": str(directory / "ca-key.pem"), "principals": made,
+    members: dict[str, list[str]] = {}
+    for p in everyone:
+        members.setdefault(p.role, []).append(p.name)
+    write_acl(directory / ACL_FILE, members)
+    return {"ok": True, "ca": str(directory / "ca.pem"), "access_control": str(directory / ACL_FILE),
+            "ca_key": str(directory / "ca-key.pem"), "principals": made,
             "router_names": hosts, "valid_days": days}  # fmt: skip

@@ -8,7 +8,12 @@ is a `ConfigError` naming the file's field (`stack config field 'motors.watchdog
 
 Environment: QSPM_CONNECT (comma-separated endpoints), QSPM_ZENOH_MODE, QSPM_ZENOH_CONFIG
 (a zenohd-format JSON5 file), QSPM_DEV, QSPM_PORTS, QSPM_ENCODER_PORT, QSPM_MODBUS_PORT,
-QSPM_DEVICE, QSPM_GEOMETRY.
+QSPM_DEVICE, QSPM_GEOMETRY, QSPM_CERTS, QSPM_PRINCIPAL.
+
+Security follows the endpoint: a `tls/...` endpoint is TLS with mutual authentication, with
+the certificates in `security.certs` (`qspm certs init`; default ~/.config/qspm/certs), the
+process presenting `{principal}.pem` (a service: qspm-{service}; a client: `security.principal`,
+default operator-local). A `tcp/...` endpoint is plain and unauthenticated (`--insecure`).
 
 The device's two lines are named by `device.encoder_port` / `device.modbus_port` (a device
 path such as /dev/ttyACM0, or socket://host:port for a serial-to-TCP bridge or the
@@ -42,10 +47,22 @@ class ZenohSettings:
     lease_ms: int
     config_file: str  # zenohd-format JSON5 base config; "" = none
 
+    @property
+    def tls(self) -> bool:
+        """Whether this session speaks TLS (security follows the endpoints' scheme)."""
+        return any(e.startswith("tls/") for e in (*self.connect, *self.listen))
+
+
+@dataclass(frozen=True)
+class SecuritySettings:
+    certs: str  # the directory `qspm certs init` wrote
+    principal: str  # whose certificate a client presents (services present their own)
+
 
 @dataclass(frozen=True)
 class StackConfig:
     zenoh: ZenohSettings
+    security: SecuritySettings
     dev: str
     ports_file: str
     encoder_port: str  # "" = from the ports file
@@ -70,6 +87,8 @@ ENV_FIELDS = {
     "QSPM_MODBUS_PORT": "device.modbus_port",
     "QSPM_DEVICE": "device.device_config",
     "QSPM_GEOMETRY": "device.geometry",
+    "QSPM_CERTS": "security.certs",
+    "QSPM_PRINCIPAL": "security.principal",
 }
 
 
@@ -89,6 +108,9 @@ def add_zenoh_flags(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("-e", "--connect", action="append", metavar="ENDPOINT", help="router endpoint, e.g. tcp/127.0.0.1:7447")
     ap.add_argument("-l", "--listen", action="append", metavar="ENDPOINT", help="endpoint to listen on")
     ap.add_argument("--dev", help="device name in the keys qspm/{dev}/... (env QSPM_DEV)")
+    ap.add_argument("--certs", metavar="DIR", help="certificates for tls/ endpoints (qspm certs init; env QSPM_CERTS)")
+    ap.add_argument("--as", dest="principal", metavar="NAME",
+                    help="whose certificate to present, e.g. operator-alice (env QSPM_PRINCIPAL)")  # fmt: skip
 
 
 def config_from_args(args: argparse.Namespace) -> StackConfig:
@@ -103,8 +125,15 @@ def config_from_args(args: argparse.Namespace) -> StackConfig:
             "device.name": g("dev"),
             "device.device_config": g("device"),
             "device.geometry": g("geometry"),
+            "security.certs": g("certs"),
+            "security.principal": g("principal"),
         },
     )
+
+
+def default_certs_dir() -> Path:
+    """Where `qspm up` keeps (and on first use makes) the lab's certificates."""
+    return Path(os.environ.get("XDG_CONFIG_HOME") or Path.home() / ".config") / "qspm" / "certs"
 
 
 def default_config_path() -> Path:
@@ -139,7 +168,7 @@ def load_config(
 def _parse(doc: dict, source: str) -> StackConfig:
     top = Fields(doc, "", ConfigError)
     z, d, m, r = top.sub("zenoh"), top.sub("device"), top.sub("motors", {}), top.sub("reset", {})
-    pl = top.sub("planner", {})
+    pl, sec = top.sub("planner", {}), top.sub("security", {})
     zs = ZenohSettings(
         mode=z.string("mode", "client", ZENOH_MODES),
         connect=z.strings("connect", []),
@@ -149,8 +178,12 @@ def _parse(doc: dict, source: str) -> StackConfig:
     )
     if zs.mode == "client" and not zs.connect and not zs.config_file:
         raise ConfigError("zenoh.connect", "a client needs at least one router endpoint")
+    principal = sec.string("principal", "operator-local")
+    if not principal or not all(c.isalnum() or c in "-_." for c in principal):
+        raise ConfigError("security.principal", f"a principal is letters, digits, '-', '_' or '.', got {principal!r}")
     return StackConfig(
         zenoh=zs,
+        security=SecuritySettings(certs=sec.string("certs", "") or str(default_certs_dir()), principal=principal),
         dev=_device_name(d),
         ports_file=d.string("ports_file", "qspm-sim-ports.json"),
         encoder_port=_port(d, "encoder_port"),
@@ -216,6 +249,8 @@ def env_for_children(cfg: StackConfig) -> dict[str, str]:
         "QSPM_MODBUS_PORT": cfg.modbus_port,
         "QSPM_DEVICE": cfg.device_file,
         "QSPM_GEOMETRY": cfg.geometry_file,
+        "QSPM_CERTS": cfg.security.certs,
+        "QSPM_PRINCIPAL": cfg.security.principal,
     }
     if cfg.zenoh.config_file:
         out["QSPM_ZENOH_CONFIG"] = cfg.zenoh.config_file

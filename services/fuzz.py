@@ -149,7 +149,7 @@ def _bytewise(rng: np.random.Generator, data: bytes) -> bytes:
             i = int(rng.integers(len(b)))
             b[i] ^= 1 << int(rng.integers(8))
         elif op == 1 and b:
-            del b[int(rng.integers(len(b))):]
+            del b[int(rng.integers(len(b))) :]
         elif op == 2:
             i = int(rng.integers(len(b) + 1))
             b[i:i] = rng.bytes(int(rng.integers(1, 16)))

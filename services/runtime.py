@@ -29,19 +29,40 @@ from services.log import EventLog
 Serve = Callable[[zenoh.Session, threading.Event], None]
 
 
-def zenoh_config(cfg: StackConfig, mode: str | None = None, listen: list[str] | None = None) -> zenoh.Config:
-    """The session config: the JSON5 file if one is named, then our keys over it."""
+class CertificateError(FieldError):
+    kind = "certificates"
+
+
+def zenoh_config(cfg: StackConfig, principal: str | None = None) -> zenoh.Config:
+    """The session config: the JSON5 file if one is named, then our keys over it; over `tls/`
+    endpoints, mutual TLS presenting `principal`'s certificate (default: the configured one)."""
     z = cfg.zenoh
     c = zenoh.Config.from_file(z.config_file) if z.config_file else zenoh.Config()
-    mode = mode or z.mode
-    c.insert_json5("mode", json.dumps(mode))
-    if mode != "router" and z.connect:
+    c.insert_json5("mode", json.dumps(z.mode))
+    if z.mode != "router" and z.connect:
         c.insert_json5("connect/endpoints", json.dumps(list(z.connect)))
-    if listen or z.listen:
-        c.insert_json5("listen/endpoints", json.dumps(list(listen or z.listen)))
+    if z.listen:
+        c.insert_json5("listen/endpoints", json.dumps(list(z.listen)))
     c.insert_json5("scouting/multicast/enabled", "false")  # services find the router by its endpoint
     c.insert_json5("transport/link/tx/lease", str(z.lease_ms))
+    if z.tls:
+        for key, value in tls_settings(Path(cfg.security.certs), principal or cfg.security.principal).items():
+            c.insert_json5(f"transport/link/tls/{key}", json.dumps(value))
     return c
+
+
+def tls_settings(certs: Path, principal: str, listen: bool = False) -> dict:
+    """Zenoh's TLS keys for one principal: the lab CA, its certificate and key, mTLS on. A
+    missing file is a CertificateError saying which, and how to make it."""
+    cert, key, ca = certs / f"{principal}.pem", certs / f"{principal}-key.pem", certs / "ca.pem"
+    for f in (ca, cert, key):
+        if not f.is_file():
+            have = sorted(p.stem for p in certs.glob("*.pem") if not p.stem.endswith("-key") and p.stem != "ca")
+            raise CertificateError(str(f), f"missing: tls/ endpoints need the lab CA and {principal}'s certificate and key"
+                                   f" (qspm certs init {certs}; principals there: {have or 'none'}; or --as NAME)")  # fmt: skip
+    side = "listen" if listen else "connect"
+    return {"root_ca_certificate": str(ca), "enable_mtls": True, f"{side}_certificate": str(cert),
+            f"{side}_private_key": str(key)}  # fmt: skip
 
 
 def drain(q: queue.Queue) -> list:
@@ -74,12 +95,16 @@ def read_ports(path: str, wait_s: float = 30.0) -> dict:
             time.sleep(0.1)
 
 
-def run_service(name: str, cfg: StackConfig, serve: Serve, log: EventLog) -> None:
+def run_service(name: str, cfg: StackConfig, serve: Serve, log: EventLog) -> int:
     """Open a session, declare the liveliness token, serve until signalled, close."""
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    session = zenoh.open(zenoh_config(cfg))
+    try:
+        session = zenoh.open(zenoh_config(cfg, principal=f"qspm-{name}"))
+    except zenoh.ZError as exc:  # no router there, or it refused our certificate
+        log("open_error", error=" ".join(str(exc).split())[:300], connect=list(cfg.zenoh.connect), tls=cfg.zenoh.tls)
+        return 1
     try:
         token = session.liveliness().declare_token(Keys(cfg.dev).alive(name))
         log("ready", token=Keys(cfg.dev).alive(name))
@@ -90,6 +115,7 @@ def run_service(name: str, cfg: StackConfig, serve: Serve, log: EventLog) -> Non
     finally:
         session.close()
         log("stopped")
+    return 0
 
 
 def service_main(
@@ -111,11 +137,10 @@ def service_main(
     try:
         cfg = config_from_args(args)
         log("start", config=cfg.source, dev=cfg.dev, connect=list(cfg.zenoh.connect), mode=cfg.zenoh.mode,
-            device=cfg.device_file or "<built-in>", geometry=cfg.geometry_file or "<built-in>")  # fmt: skip
+            tls=cfg.zenoh.tls, device=cfg.device_file or "<built-in>", geometry=cfg.geometry_file or "<built-in>")  # fmt: skip
+        zenoh_config(cfg, principal=f"qspm-{name}")  # the certificates, checked before anything loads
         serve = make_serve(cfg, args, log)
-    except FieldError as exc:  # the stack, device or geometry file: the message names the field
+    except FieldError as exc:  # the stack, device, geometry file or certificates: the message names it
         log("config_error", error=str(exc))
         return 2
-    run_service(name, cfg, serve, log)
-    return 0
-
+    return run_service(name, cfg, serve, log)

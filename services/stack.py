@@ -1,5 +1,10 @@
-"""`qspm up`: a Zenoh router (zenoh-python, router mode) on 127.0.0.1, the simulated device and
-every service as its own process, until Ctrl-C (or SIGTERM), then all of it stopped.
+"""`qspm up`: a Zenoh router (`qspm-router`) on 127.0.0.1, the simulated device and every
+service as its own process, until Ctrl-C (or SIGTERM), then all of it stopped.
+
+Secure by default: the router listens on `tls/127.0.0.1:PORT` with mutual TLS and the access
+control of the certificates directory (services/access.py); the first `qspm up` with no
+certificates makes them (`qspm certs init`, into ~/.config/qspm/certs). `insecure=True`
+(`qspm up --insecure`) listens on plain `tcp/` for local development and says so loudly.
 
 Every child gets the same configuration through the environment (services/config.py), so
 the simulator and the services read the same device and geometry files. Readiness is the
@@ -22,10 +27,13 @@ from pathlib import Path
 
 import zenoh
 
-from services.client import wait_ready
+from services.client import open_session, wait_ready
 from services.config import StackConfig, env_for_children, load_config
 from services.keys import Keys
-from services.runtime import zenoh_config
+from services.log import read_events
+
+INSECURE_WARNING = ("qspm up: INSECURE: plain TCP, no authentication, no access control: any process that reaches "
+                    "{endpoint} can move the device (development only; drop --insecure for TLS)")  # fmt: skip
 
 SERVICES = ("encoder", "motor", "planner", "orchestrator", "recorder")
 MODULES = {
@@ -57,6 +65,18 @@ def _why(log_dir: Path, name: str, proc: subprocess.Popen) -> str:
     return f"{name} ({how}): {last_log_line(log_dir, name) or 'no output'}"
 
 
+def ensure_certs(certs: Path, announce) -> None:
+    """The lab's certificates, made on first use (an operator and an observer named `local`)."""
+    from services import certs as lab_certs
+    from services.access import ACL_FILE
+
+    if (certs / "ca.pem").exists() and (certs / ACL_FILE).exists():
+        return
+    announce(f"qspm up: no certificates in {certs}; making a lab CA and one certificate per service there "
+             "(qspm certs init)")  # fmt: skip
+    lab_certs.init(certs, ["local"], ["local"], ["localhost", "127.0.0.1"], force=True)
+
+
 def _spawn_all(procs: dict, cfg: StackConfig, env: dict, run_dir: Path, start_deg, record: Path | None) -> None:
     """The simulated device, then every service, each its own process logging to run_dir."""
     sim = [sys.executable, "-m", "qspm", "--quiet", "sim", "--ports", cfg.ports_file]
@@ -81,6 +101,7 @@ def up(
     timeout_s: float = 90.0,
     device: str | None = None,
     geometry: str | None = None,
+    insecure: bool = False,
 ) -> int:
     """Run the whole stack until `stop` (or a signal). Returns an exit code.
 
@@ -91,19 +112,42 @@ def up(
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
     run_dir = Path(tempfile.mkdtemp(prefix="qspm-up-"))
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = f"{'tcp' if insecure else 'tls'}/127.0.0.1:{port}"
     flags = {"zenoh.connect": [endpoint], "device.ports_file": str(run_dir / "ports.json"),
              "device.device_config": device, "device.geometry": geometry}  # fmt: skip
     cfg: StackConfig = load_config(config, flags=flags)
+    certs = Path(cfg.security.certs)
+    router_argv = [sys.executable, "-m", "services.router", "--listen", endpoint]
+    if insecure:
+        print(INSECURE_WARNING.format(endpoint=endpoint), file=sys.stderr, flush=True)
+    else:
+        ensure_certs(certs, announce)
+        router_argv += ["--certs", str(certs)]
     env = dict(os.environ, **env_for_children(cfg))
-    procs: dict[str, subprocess.Popen] = {}
-    router = zenoh.open(zenoh_config(replace(cfg, zenoh=replace(cfg.zenoh, mode="router")), listen=[endpoint]))
+    procs: dict[str, subprocess.Popen] = {"router": _spawn("router", router_argv, env, run_dir)}
+    session = None
     try:
+        # The supervisor's own session (readiness by liveliness) presents the router's certificate.
+        supervisor = replace(cfg, security=replace(cfg.security, principal="qspm-router"))
+        # Our router, not one that already listens there: its `ready` line first, then a session.
+        while not read_events(run_dir / "router.log", "ready") and procs["router"].poll() is None and not stop.is_set():
+            stop.wait(0.05)
+        while session is None and procs["router"].poll() is None and not stop.is_set():
+            try:
+                session = open_session(supervisor, wait_s=0.5)
+            except zenoh.ZError:
+                pass
+        if session is None:
+            if stop.is_set():
+                return 0
+            announce(f"qspm up: {_why(run_dir, 'router', procs['router'])} (logs in {run_dir})")
+            return 1
         _spawn_all(procs, cfg, env, run_dir, start_deg, record)
+
         def dead() -> list[str]:
             return [n for n, p in procs.items() if p.poll() is not None]
 
-        up_now = wait_ready(router, Keys(cfg.dev), SERVICES, timeout_s, give_up=lambda: bool(dead()) or stop.is_set())
+        up_now = wait_ready(session, Keys(cfg.dev), SERVICES, timeout_s, give_up=lambda: bool(dead()) or stop.is_set())
         if dead():
             announce("qspm up: " + "; ".join(_why(run_dir, n, procs[n]) for n in dead()) + f" (logs in {run_dir})")
             return 1
@@ -111,8 +155,10 @@ def up(
             announce(f"qspm up: services not all up after {timeout_s} s ({sorted(up_now)}); logs in {run_dir}")
             return 1
         announce(json.dumps({"event": "running", "router": endpoint, "device": cfg.dev, "logs": str(run_dir),
+                             "tls": not insecure, "certs": None if insecure else str(certs),
                              "pids": {n: p.pid for n, p in procs.items()}}))  # fmt: skip
-        announce(f"qspm up: router {endpoint}, device {cfg.dev}; sim + {', '.join(SERVICES)} running; "
+        how = "INSECURE (plain TCP)" if insecure else f"mutual TLS, access control, certificates in {certs}"
+        announce(f"qspm up: router {endpoint} ({how}), device {cfg.dev}; sim + {', '.join(SERVICES)} running; "
                  f"logs in {run_dir}; Ctrl-C stops")  # fmt: skip
         if ready is not None:
             ready.set()
@@ -123,13 +169,20 @@ def up(
             stop.wait(0.2)
         return 0
     finally:
-        for p in procs.values():  # services first, then the device, then the router
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        for p in procs.values():
-            try:
-                p.wait(timeout=8)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(timeout=5)
-        router.close()
+        _stop([p for n, p in procs.items() if n != "router"])  # the services and the device first
+        if session is not None:
+            session.close()  # clients before the router (SPEC 7)
+        _stop([procs["router"]])
+
+
+def _stop(group: list[subprocess.Popen]) -> None:
+    """SIGTERM to each, then wait; whoever does not stop in 8 s is killed."""
+    for p in group:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    for p in group:
+        try:
+            p.wait(timeout=8)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(timeout=5)

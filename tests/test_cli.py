@@ -141,7 +141,7 @@ def test_certs_init_makes_a_ca_and_one_certificate_per_principal(tmp_path):
     ca = x509.load_pem_x509_certificate((out_dir / "ca.pem").read_bytes())
     names = {p["name"]: p["role"] for p in out["principals"]}
     assert names == {"qspm-router": "router", "qspm-encoder": "encoder", "qspm-motor": "motor", "qspm-planner": "planner",
-                     "qspm-orchestrator": "orchestrator", "qspm-recorder": "observer", "operator-alice": "operator",
+                     "qspm-orchestrator": "orchestrator", "qspm-recorder": "recorder", "operator-alice": "operator",
                      "operator-bob": "operator", "observer-eve": "observer"}  # fmt: skip
     for p in out["principals"]:
         cert = x509.load_pem_x509_certificate(open(p["certificate"], "rb").read())

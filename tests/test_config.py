@@ -20,11 +20,14 @@ def test_precedence_file_then_environment_then_flags(tmp_path):
     f = tmp_path / "stack.toml"
     f.write_text(STACK.replace('name = "qspm1"', 'name = "labdev"'))
     cfg = load_config(f, env={})
-    assert cfg.dev == "labdev" and cfg.zenoh.connect == ("tcp/127.0.0.1:7447",) and cfg.source == str(f)
-    env = {"QSPM_DEV": "envdev", "QSPM_CONNECT": "tcp/127.0.0.1:1,tcp/127.0.0.1:2", "QSPM_DEVICE": "/x/dev.toml"}
+    assert cfg.dev == "labdev" and cfg.zenoh.connect == ("tls/127.0.0.1:7447",) and cfg.source == str(f)
+    assert cfg.zenoh.tls and cfg.security.principal == "operator-local"  # TLS by default
+    env = {"QSPM_DEV": "envdev", "QSPM_CONNECT": "tcp/127.0.0.1:1,tcp/127.0.0.1:2", "QSPM_DEVICE": "/x/dev.toml",
+           "QSPM_CERTS": "/lab/certs", "QSPM_PRINCIPAL": "operator-alice"}  # fmt: skip
     cfg = load_config(f, env=env)
-    assert cfg.dev == "envdev" and cfg.zenoh.connect == ("tcp/127.0.0.1:1", "tcp/127.0.0.1:2")
+    assert cfg.dev == "envdev" and cfg.zenoh.connect == ("tcp/127.0.0.1:1", "tcp/127.0.0.1:2") and not cfg.zenoh.tls
     assert cfg.device_file == "/x/dev.toml"
+    assert cfg.security.certs == "/lab/certs" and cfg.security.principal == "operator-alice"
     cfg = load_config(f, env=env, flags={"device.name": "flagdev", "zenoh.connect": ["tcp/127.0.0.1:3"], "zenoh.mode": None})
     assert cfg.dev == "flagdev" and cfg.zenoh.connect == ("tcp/127.0.0.1:3",) and cfg.zenoh.mode == "client"
     # A child process given env_for_children loads exactly the same configuration.
@@ -37,7 +40,8 @@ def test_precedence_file_then_environment_then_flags(tmp_path):
         (('watchdog_s = 0.1', 'watchdog_s = "soon"'), "motors.watchdog_s"),
         (('watchdog_s = 0.1', 'watchdog_s = -1'), "motors.watchdog_s"),
         (('mode = "client"', 'mode = "satellite"'), "zenoh.mode"),
-        (('connect = ["tcp/127.0.0.1:7447"]', "connect = []"), "zenoh.connect"),
+        (('connect = ["tls/127.0.0.1:7447"]', "connect = []"), "zenoh.connect"),
+        (('principal = "operator-local"', 'principal = "operator/all"'), "security.principal"),
         (('name = "qspm1"', 'name = "qspm/1"'), "device.name"),
         (("[zenoh]", "[zenoh\n"), "<file>"),
     ],

@@ -26,6 +26,7 @@ def cmd_certs(ctx: Context, args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise CliError("INVALID_REQUEST", str(exc)) from None
     lines = [f"CA: {out['ca']} (its key {out['ca_key']}: keep it off the lab machines)"]
+    lines.append(f"access control: {out['access_control']} (the router's; deny by default, allow per role)")
     lines += [f"{p['role']:<13}{p['name']:<22}{p['certificate']}" for p in out["principals"]]
     emit(args, out, "\n".join(lines))
     return EXIT_OK
@@ -35,8 +36,8 @@ def register(sub) -> None:
     c = sub.add_parser("certs", help="certificates for Zenoh over TLS: a lab CA and one per service and person")
     c.add_argument("action", choices=("init",))
     c.add_argument("dir", help="where to write them (keys 0600)")
-    c.add_argument("--operators", default="operator", help="comma-separated operator names (certificate CN operator-NAME)")
-    c.add_argument("--observers", default="observer", help="comma-separated observer names (CN observer-NAME)")
+    c.add_argument("--operators", default="local", help="operator names, comma-separated (CN operator-NAME; default: local)")
+    c.add_argument("--observers", default="local", help="comma-separated observer names (CN observer-NAME; default: local)")
     c.add_argument("--hosts", default="localhost,127.0.0.1,router",
                    help="names and addresses in the router's certificate (what clients dial)")  # fmt: skip
     c.add_argument("--days", type=int, default=825, help="validity")

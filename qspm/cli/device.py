@@ -93,8 +93,6 @@ def cmd_drivers_probe(ctx: Context, args: argparse.Namespace) -> int:
     return EXIT_OK if out.get("ok") else EXIT_FAILED
 
 
-
-
 def register(sub) -> None:
     sim = sub.add_parser("sim", help="run the simulated device (digital twin) on two pseudo-terminals")
     sim.add_argument("--start", nargs=3, type=float, metavar=("A", "B", "C"), help="start joint values (default Q_C)")

@@ -144,8 +144,6 @@ def cmd_check(ctx: Context, args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-
-
 def register(sub) -> None:
     kin = sub.add_parser("kin", help="kinematics: ik, fk, jac")
     ksub = kin.add_subparsers(dest="kin_command", required=True, parser_class=Parser)

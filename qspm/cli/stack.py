@@ -50,7 +50,7 @@ def cmd_up(ctx: Context, args: argparse.Namespace) -> int:
     geometry = ctx.geometry_path  # `qspm --geometry X up`: every process loads X
     try:
         return up(start, port=args.port, config=args.config, record=Path(args.record) if args.record else None,
-                  device=args.device or os.environ.get("QSPM_DEVICE"), geometry=geometry)  # fmt: skip
+                  device=args.device or os.environ.get("QSPM_DEVICE"), geometry=geometry, insecure=args.insecure)  # fmt: skip
     except FieldError as exc:
         raise CliError("CONFIG_ERROR", str(exc)) from None
 
@@ -141,12 +141,14 @@ def cmd_record(ctx: Context, args: argparse.Namespace) -> int:
 
 
 def register(sub) -> None:
-    upp = sub.add_parser("up", help="router + simulated device + all services on 127.0.0.1 until Ctrl-C")
+    upp = sub.add_parser("up", help="router + simulated device + all services on 127.0.0.1 until Ctrl-C (mutual TLS by default)")
     upp.add_argument("--start", nargs=3, type=float, metavar=("A", "B", "C"), help="simulated start pose (default Q_C)")
     upp.add_argument("--port", type=int, default=7447, help="router TCP port on 127.0.0.1")
     upp.add_argument("--config", help="stack TOML")
     upp.add_argument("--device", metavar="FILE", help="device config TOML for the simulator and every service (env QSPM_DEVICE)")
     upp.add_argument("--record", metavar="FILE", help="MCAP file for the recorder")
+    upp.add_argument("--insecure", action="store_true",
+                     help="plain TCP, no authentication, no access control (local development only)")  # fmt: skip
     upp.set_defaults(func=cmd_up, json=False)
 
     rs = sub.add_parser("reset", help="reset the device (to Q_C, or --to a point of A3) and wait for the outcome")

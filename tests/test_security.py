@@ -1,0 +1,242 @@
+"""Only authorized clients move the device: the whole stack under mutual TLS and the router's
+access control (services/access.py), driven by real sessions presenting real certificates."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from schemas.messages import (
+    MSGPACK,
+    Estop,
+    MoveJp,
+    OperatingState,
+    PlanReply,
+    PlanRequestMsg,
+    ResetRequest,
+    ServoJf,
+    StateCommand,
+    decode,
+    encode,
+)
+from services import certs, client
+from services.access import ACL_FILE, GRANTS, acl_config
+from services.bench import Running
+from services.config import load_config, with_endpoint
+from services.keys import Keys
+from services.log import read_events
+from services.runtime import CertificateError, zenoh_config
+from tests.conftest import TABLE1_DEG
+
+PORT = 17463
+ENDPOINT = f"tls/127.0.0.1:{PORT}"
+KEYS = Keys("qspm1")
+pytestmark = pytest.mark.timeout(300)
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory):
+    """A lab CA with an operator (alice) and an observer (bob), and a stack using it."""
+    certs_dir = tmp_path_factory.mktemp("certs")
+    certs.init(certs_dir, ["alice"], ["bob"], ["localhost", "127.0.0.1"])
+    old = os.environ.get("QSPM_CERTS")
+    os.environ["QSPM_CERTS"] = str(certs_dir)
+    try:
+        running = Running(PORT, start_deg=list(TABLE1_DEG[0]), insecure=False)
+        with running:
+            yield certs_dir, running
+    finally:
+        if old is None:
+            os.environ.pop("QSPM_CERTS")
+        else:
+            os.environ["QSPM_CERTS"] = old
+
+
+def cfg_as(certs_dir: Path, principal: str, endpoint: str = ENDPOINT):
+    cfg = with_endpoint(load_config(), endpoint)
+    return replace(cfg, security=replace(cfg.security, certs=str(certs_dir), principal=principal))
+
+
+def open_as(certs_dir: Path, principal: str) -> zenoh.Session:
+    return zenoh.open(zenoh_config(cfg_as(certs_dir, principal)))
+
+
+class Feed:
+    """The encoder feed and the motor state, as an observer sees them."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.lock = threading.Lock()
+        self.q: list[np.ndarray] = []
+        self.op: OperatingState | None = None
+        self.subs = [
+            session.declare_subscriber(KEYS.encoders_js, self._q),
+            session.declare_subscriber(KEYS.operating_state, self._op),
+        ]
+        time.sleep(0.4)
+
+    def _q(self, s) -> None:
+        with self.lock:
+            self.q.append(np.asarray(msgpack.unpackb(s.payload.to_bytes())["q"]))
+
+    def _op(self, s) -> None:
+        with self.lock:
+            self.op = decode(s.payload.to_bytes(), OperatingState, "application/msgpack")
+
+    def latest(self) -> np.ndarray:
+        with self.lock:
+            return self.q[-1].copy()
+
+    def since(self, n: int) -> np.ndarray:
+        with self.lock:
+            return np.array(self.q[n:])
+
+    def close(self) -> None:
+        for s in self.subs:
+            s.undeclare()
+
+
+def router_denials(running: Running) -> list[dict]:
+    return read_events(Path(running.info["logs"]) / "router.log", "denied")
+
+
+def test_the_access_control_denies_by_default_and_names_every_role():
+    acl = acl_config({"motor": ["qspm-motor"], "operator": ["operator-a"], "observer": ["observer-b"]})
+    assert acl["enabled"] and acl["default_permission"] == "deny"
+    assert {s["id"] for s in acl["subjects"]} == {"motor", "operator", "observer", "everyone"}
+    everyone = next(s for s in acl["subjects"] if s["id"] == "everyone")
+    assert set(everyone["cert_common_names"]) == {"qspm-motor", "operator-a", "observer-b"}  # the e-stop
+    observer_rules = [r for r in acl["rules"] if r["id"].startswith("observer-")]
+    assert observer_rules and all(r["flows"] == ["egress"] or not {"put", "query", "liveliness_token"} & set(r["messages"])
+                                  for r in observer_rules)  # fmt: skip
+    with pytest.raises(ValueError, match="unknown roles"):
+        acl_config({"admin": ["x"]})
+    assert set(GRANTS) >= {"motor", "encoder", "planner", "orchestrator", "operator", "observer", "everyone"}
+
+
+def test_a_missing_certificate_is_a_clear_error(tmp_path):
+    with pytest.raises(CertificateError, match="qspm certs init"):
+        zenoh_config(cfg_as(tmp_path, "operator-nobody"))
+
+
+def test_clients_without_a_lab_certificate_cannot_connect(lab, tmp_path):
+    certs_dir, _ = lab
+    plain = with_endpoint(load_config(), f"tcp/127.0.0.1:{PORT}")  # no TLS at all
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(zenoh_config(plain))
+    no_client_cert = zenoh_config(cfg_as(certs_dir, "operator-alice"))  # the CA, but no certificate of ours
+    for side in ("connect_certificate", "connect_private_key"):
+        no_client_cert.insert_json5(f"transport/link/tls/{side}", "null")
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(no_client_cert)
+    other_lab = tmp_path / "other"  # a certificate from another CA, same common name
+    certs.init(other_lab, ["alice"], [], ["127.0.0.1"])
+    foreign = zenoh_config(cfg_as(other_lab, "operator-alice"))
+    foreign.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(certs_dir / "ca.pem")))
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(foreign)
+
+
+def test_an_observer_moves_nothing_and_the_router_logs_it(lab):
+    certs_dir, running = lab
+    observer = open_as(certs_dir, "observer-bob")
+    try:
+        feed = Feed(observer)
+        try:
+            assert feed.q, "an observer receives the encoder feed"
+            q0 = feed.latest()
+            n0 = len(feed.q)
+            target = np.radians(TABLE1_DEG[1])
+            # Valid, schema-correct commands that would move the device from anyone allowed to send them.
+            observer.put(KEYS.reset, encode(ResetRequest(request_id="observer-reset", target=target.tolist())), encoding=MSGPACK)
+            observer.put(KEYS.state_command, encode(StateCommand(command="enable")), encoding=MSGPACK)
+            observer.put(KEYS.move_jp, encode(MoveJp(move_id="observer-move", waypoints=[q0.tolist(), target.tolist()])),
+                         encoding=MSGPACK)  # fmt: skip
+            observer.put(KEYS.servo_jf, encode(ServoJf(effort=[1.0, 1.0, 1.0])), encoding=MSGPACK)
+            time.sleep(2.0)
+            moved = np.abs(feed.since(n0) - q0).max()
+            assert len(feed.since(n0)) > 20 and moved < math.radians(0.05), math.degrees(moved)
+            with feed.lock:
+                assert feed.op is not None and feed.op.state == "DISABLED"
+        finally:
+            feed.close()
+    finally:
+        observer.close()
+    denied = {(d["principal"], d["key"]) for d in router_denials(running) if d["code"] == "ACCESS_DENIED"}
+    for key in (KEYS.reset, KEYS.state_command, KEYS.move_jp, KEYS.servo_jf):
+        assert ("observer-bob", key) in denied, (key, denied)
+
+
+def test_an_operator_resets_but_cannot_command_the_motors(lab):
+    certs_dir, running = lab
+    operator = open_as(certs_dir, "operator-alice")
+    try:
+        feed = Feed(operator)
+        try:
+            out = client.reset_and_wait(operator, KEYS, np.radians(TABLE1_DEG[3]).tolist(), "paper", timeout=60)
+            assert out.final is not None and out.final.phase == "done", out.final
+            reply = client.plan(operator, KEYS, PlanRequestMsg(q0=list(np.radians(TABLE1_DEG[3]))), timeout=10)
+            assert isinstance(reply, PlanReply), reply  # an operator may query plans
+            q0, n0, home = feed.latest(), len(feed.q), np.radians(TABLE1_DEG[0]).tolist()
+            operator.put(KEYS.state_command, encode(StateCommand(command="enable")), encoding=MSGPACK)
+            operator.put(KEYS.move_jp, encode(MoveJp(move_id="operator-move", waypoints=[q0.tolist(), home])),
+                         encoding=MSGPACK)  # fmt: skip
+            time.sleep(1.5)
+            assert np.abs(feed.since(n0) - q0).max() < math.radians(0.05)
+        finally:
+            feed.close()
+    finally:
+        operator.close()
+    denied = {(d["principal"], d["key"]) for d in router_denials(running)}
+    assert ("operator-alice", KEYS.move_jp) in denied and ("operator-alice", KEYS.state_command) in denied
+
+
+def test_every_principal_may_estop(lab):
+    certs_dir, _ = lab
+    operator, observer = open_as(certs_dir, "operator-alice"), open_as(certs_dir, "observer-bob")
+    try:
+        feed = Feed(observer)
+        try:
+            operator.put(KEYS.reset, encode(ResetRequest(request_id="estop-me", target=np.radians(TABLE1_DEG[0]).tolist(),
+                                                         strategy="synchronized")), encoding=MSGPACK)  # fmt: skip
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 20:
+                with feed.lock:
+                    if feed.op is not None and feed.op.is_busy:
+                        break
+                time.sleep(0.02)
+            observer.put(KEYS.estop, encode(Estop(reason="observer saw a hand")), encoding=MSGPACK)
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 5:
+                with feed.lock:
+                    if feed.op is not None and feed.op.state == "FAULT":
+                        break
+                time.sleep(0.02)
+            with feed.lock:
+                assert feed.op is not None and feed.op.state == "FAULT" and not feed.op.is_busy
+        finally:
+            feed.close()
+        time.sleep(1.2)  # the orchestrator's e-stop hold-off
+        out = client.reset_and_wait(operator, KEYS, None, "synchronized", timeout=60)
+        assert out.final is not None and out.final.phase == "done", out.final
+    finally:
+        observer.close()
+        operator.close()
+
+
+def test_certs_init_writes_the_access_control_for_its_principals(tmp_path):
+    out = certs.init(tmp_path, ["alice"], ["bob"], ["127.0.0.1"])
+    acl = json.loads("\n".join(line for line in (tmp_path / ACL_FILE).read_text().splitlines() if not line.startswith("//")))
+    names = {s["id"]: set(s["cert_common_names"]) for s in acl["subjects"]}
+    assert names["operator"] == {"operator-alice"} and names["observer"] == {"observer-bob"}
+    assert names["motor"] == {"qspm-motor"} and names["recorder"] == {"qspm-recorder"}
+    assert "operator-alice" in names["everyone"] and out["access_control"] == str(tmp_path / ACL_FILE)
