@@ -44,6 +44,7 @@ class MotorConfig:
     speed_max_rpm: float
     accel_max_rpm_s: float
     full_torque_mNm: float
+    broadcast_quick_stop: bool = False  # one broadcast frame (id 0) stops every drive at once
 
     @property
     def joint_speed_max(self) -> float:
@@ -96,6 +97,7 @@ def parse_device(text: str, source: str = "<string>") -> DeviceConfig:
         float(m.number("gear_ratio", 0)), cpr, float(m.number("torque_max_mNm", 0)),
         float(m.number("quick_stop_torque_mNm", 0)), float(m.number("speed_max_rpm", 0)),
         float(m.number("accel_max_rpm_s", 0)), float(m.number("full_torque_mNm", 0)),
+        m.boolean("broadcast_quick_stop", default=False),
     )  # fmt: skip
     return DeviceConfig(str(doc.sub("meta").get("name", "device")), source, enc, mot)
 

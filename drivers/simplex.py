@@ -164,6 +164,7 @@ class MotorBus:
         self._counts_per_rad = cfg.counts_per_rev * cfg.gear_ratio / (2 * math.pi)
         self._torque_raw_max = int(self.limits.torque_max_mNm / cfg.full_torque_mNm * 32767)
         self._joint_of = {sid: j for j, sid in enumerate(cfg.slave_ids)}
+        self.last_quick_stop: dict = {}  # how the last quick_stop_all went: broadcast_ts (all took it), retold
 
     # ----- lifecycle -----------------------------------------------------------------
     def connect(self) -> None:
@@ -312,9 +313,60 @@ class MotorBus:
         self.set_mode(joint, MODE_QUICK_STOP)
 
     def quick_stop_all(self) -> list[MotorError]:
-        """Quick stop on every drive, continuing past failures (returned), for e-stops."""
-        failures = []
+        """Quick stop on every drive, continuing past failures (returned), for e-stops.
+
+        With `broadcast_quick_stop`, one broadcast frame tells every drive at once (about a
+        millisecond on the line instead of three exchanges), then each drive is read back and
+        told again on its own if it is not in quick stop: the broadcast is the fast path, the
+        per-drive writes stay the guarantee."""
+        if self.cfg.broadcast_quick_stop:
+            told = self.broadcast_quick_stop()
+            missed = self.missed_quick_stop()
+            self.last_quick_stop = {"broadcast_ts": None if missed else told, "retold": len(missed)}
+            return self._each_quick_stop(missed)
+        self.last_quick_stop = {"broadcast_ts": None, "retold": 3}
+        return self._each_quick_stop(range(3))
+
+    def broadcast_quick_stop(self) -> float | None:
+        """Mode 5 to Modbus id 0: every drive on the line, no answer (none may answer a
+        broadcast). Returns when it was sent (wall clock, the logs' clock), None if it was not."""
+        from pymodbus.framer import FramerRTU
+
+        reg = REGISTERS["mode"]
+        pdu = bytes([0, 6]) + reg.address.to_bytes(2, "big") + MODE_QUICK_STOP.to_bytes(2, "big")
+        frame = pdu + FramerRTU.compute_CRC(pdu).to_bytes(2, "big")
+        # Written as raw bytes: pymodbus's client waits out its timeout for the answer a
+        # broadcast never gets (no_response_expected notwithstanding, 3.16).
+        with self._line:
+            try:
+                line = self.client.socket
+                if hasattr(line, "sendall"):  # RTU over TCP
+                    line.sendall(frame)
+                else:
+                    line.write(frame)
+                    line.flush()
+            except Exception:  # noqa: BLE001 - the per-drive read-back is the guarantee
+                return None
+            told = time.time()
+            time.sleep(3.5 * 11 / self.cfg.baudrate)  # the RTU silent interval before the next frame
+        for slave in self.cfg.slave_ids:
+            self._mode[slave] = MODE_QUICK_STOP
+        return told
+
+    def missed_quick_stop(self) -> list[int]:
+        """The joints whose drive does not read back quick stop (or does not answer)."""
+        missed = []
         for joint in range(3):
+            try:
+                if self.read(self.slave(joint), "mode") != MODE_QUICK_STOP:
+                    missed.append(joint)
+            except MotorError:
+                missed.append(joint)
+        return missed
+
+    def _each_quick_stop(self, joints) -> list[MotorError]:
+        failures = []
+        for joint in joints:
             try:
                 self.quick_stop(joint)
             except MotorError as exc:

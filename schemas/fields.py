@@ -81,6 +81,12 @@ class Fields:
             raise self.fail(key, f"must be one of {', '.join(choices)}, got {raw!r}")
         return raw
 
+    def boolean(self, key: str, default: bool | None = None) -> bool:
+        v = self.get(key, default)
+        if not isinstance(v, bool):
+            raise self.fail(key, f"must be true or false, got {v!r}")
+        return v
+
     def strings(self, key: str, default: list[str] | None = None) -> tuple[str, ...]:
         raw = self.get(key, default if default is not None else ...)
         if not isinstance(raw, list) or not all(isinstance(x, str) for x in raw):

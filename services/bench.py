@@ -351,7 +351,8 @@ def _enable(session, keys: Keys, watch: Trace, timeout: float = 5.0) -> bool:
 
 def estop_latency(running: Running, session, keys: Keys, trials: int = 50, stale_trials: int = 10) -> dict:
     """E-stop put -> quick stop written to every drive (the motor service's quick_stop log
-    line, same clock), and encoder feed stopped (the encoder service frozen with SIGSTOP)
+    line, same clock: the broadcast's time when every drive read it back, else the line's),
+    and encoder feed stopped (the encoder service frozen with SIGSTOP)
     -> quick stop, from the last sample the host saw."""
     import os
     import signal
@@ -367,8 +368,8 @@ def estop_latency(running: Running, session, keys: Keys, trials: int = 50, stale
             t_put = time.time()
             client.estop(session, keys, f"latency trial {k}")
             stop = wait_event(motor_log, "quick_stop", before)
-            if stop is not None and stop.get("cause") == "ESTOP":
-                estop_ms.append((stop["ts"] - t_put) * 1e3)
+            if stop is not None and stop.get("cause") == "ESTOP":  # the broadcast all read back, else the last write
+                estop_ms.append(((stop.get("broadcast_ts") or stop["ts"]) - t_put) * 1e3)
         enc = running.info["pids"]["encoder"]
         for _ in range(stale_trials):
             time.sleep(0.3)

@@ -180,7 +180,7 @@ class MotorNode:
             return
         failures = self.bus.quick_stop_all()
         self._estop_written = now
-        self.log("quick_stop", cause="ESTOP", silent_drives=len(failures), path="e-stop callback")
+        self.log("quick_stop", cause="ESTOP", silent_drives=len(failures), path="e-stop callback", **self.bus.last_quick_stop)
 
     # ----- the control thread ----------------------------------------------------------------
     def apply(self, writes: list[Write]) -> None:
@@ -189,7 +189,8 @@ class MotorNode:
             events = execute(self.bus, writes)
             if any(w.op == "quick_stop_all" for w in writes):  # its time stamp is when every drive was told
                 self.log("quick_stop", cause=None if self.ctl.last_error is None else self.ctl.last_error.code,
-                         silent_drives=sum(getattr(ev, "silent_drives", 0) for ev in events))  # fmt: skip
+                         silent_drives=sum(getattr(ev, "silent_drives", 0) for ev in events),
+                         **self.bus.last_quick_stop)  # fmt: skip
             if not events:
                 return
             state = self.ctl.state

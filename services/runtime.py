@@ -118,6 +118,26 @@ def run_service(name: str, cfg: StackConfig, serve: Serve, log: EventLog) -> int
     return 0
 
 
+# The processes on the motion's path (the encoder feed, the motor loop and its e-stop thread)
+# run ahead of the rest: a flood of requests on the planner or orchestrator must not delay
+# a quick stop. Lower nice values need CAP_SYS_NICE (root, or compose `cap_add`).
+NICE_OF = {"motor": -10, "encoder": -5}
+
+
+def raise_priority(name: str, log: EventLog) -> None:
+    """The service's CPU priority from NICE_OF, best effort, and what it got in the log."""
+    want = NICE_OF.get(name)
+    if want is None:
+        return
+    import os
+
+    try:
+        got = os.nice(want - os.nice(0))
+        log("priority", nice=got)
+    except OSError as exc:
+        log("priority", nice=os.nice(0), wanted=want, error=exc.strerror)
+
+
 def service_main(
     name: str,
     description: str,
@@ -140,6 +160,7 @@ def service_main(
             tls=cfg.zenoh.tls, device=cfg.device_file or "<built-in>", geometry=cfg.geometry_file or "<built-in>")  # fmt: skip
         zenoh_config(cfg, principal=f"qspm-{name}")  # the certificates, checked before anything loads
         serve = make_serve(cfg, args, log)
+        raise_priority(name, log)
     except FieldError as exc:  # the stack, device, geometry file or certificates: the message names it
         log("config_error", error=str(exc))
         return 2

@@ -74,7 +74,7 @@ def ensure_certs(certs: Path, announce) -> None:
         return
     announce(f"qspm up: no certificates in {certs}; making a lab CA and one certificate per service there "
              "(qspm certs init)")  # fmt: skip
-    lab_certs.init(certs, ["local"], ["local"], ["localhost", "127.0.0.1"], force=True)
+    lab_certs.init(certs, ["local"], ["local"], ["localhost", "127.0.0.1", "router"], force=True)
 
 
 def _spawn_all(procs: dict, cfg: StackConfig, env: dict, run_dir: Path, start_deg, record: Path | None) -> None:

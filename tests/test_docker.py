@@ -15,15 +15,18 @@ import socket
 import subprocess
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 
 from schemas.messages import EncodersMeasuredJs, OperatingState, decode, mime_of
 from services import client
 from services.config import load_config, with_endpoint
 from services.keys import Keys
+from services.runtime import zenoh_config
 from tests.conftest import REPO, TABLE1_DEG
 
 SERVICES = ("encoder", "motor", "planner", "orchestrator", "recorder")
@@ -55,9 +58,10 @@ def _free_port() -> int:
 class Stack:
     """One compose project of the deployment, its router published on a free host port."""
 
-    def __init__(self, image: str, project: str, port: int) -> None:
-        self.image, self.project, self.port = image, project, port
-        self.env = {"QSPM_IMAGE": image, "QSPM_ROUTER_PORT": str(port), "PATH": "/usr/local/bin:/usr/bin:/bin"}
+    def __init__(self, image: str, project: str, port: int, certs: Path) -> None:
+        self.image, self.project, self.port, self.certs = image, project, port, certs
+        self.env = {"QSPM_IMAGE": image, "QSPM_ROUTER_PORT": str(port), "QSPM_CERTS_DIR": str(certs),
+                    "PATH": "/usr/local/bin:/usr/bin:/bin"}  # fmt: skip
         self.keys = Keys("qspm1")
         self.session = None
 
@@ -86,9 +90,13 @@ class Stack:
                 pass
         return events
 
+    def client_config(self, port: int | None = None):
+        """The host's client: mutual TLS as the lab's operator."""
+        cfg = with_endpoint(load_config(), f"tls/127.0.0.1:{port or self.port}")
+        return replace(cfg, security=replace(cfg.security, certs=str(self.certs), principal="operator-local"))
+
     def connect(self, port: int | None = None) -> None:
-        cfg = with_endpoint(load_config(), f"tcp/127.0.0.1:{port or self.port}")
-        self.session = client.open_session(cfg, wait_s=30)
+        self.session = client.open_session(self.client_config(port), wait_s=30)
 
     def ready(self, timeout: float = 60) -> set[str]:
         return client.wait_ready(self.session, self.keys, SERVICES, timeout)
@@ -154,10 +162,13 @@ def _wait_moving(stack: Stack, watch: Watch, timeout: float = 10) -> None:
 
 
 @pytest.fixture(scope="module")
-def stack():
+def stack(tmp_path_factory):
+    from services import certs
     from tests import docker_image
 
-    st = Stack(docker_image.image(), f"qspmtest{int(time.time()) % 100000}", _free_port())
+    lab = tmp_path_factory.mktemp("certs")
+    certs.init(lab, ["local"], ["local"], ["localhost", "127.0.0.1", "router"])
+    st = Stack(docker_image.image(), f"qspmtest{int(time.time()) % 100000}", _free_port(), lab)
     try:
         t0 = time.monotonic()
         st.compose("up", "-d")
@@ -177,6 +188,11 @@ def test_a_reset_from_the_host_against_the_containers(stack):
     assert stack.start_to_ready_s < 60
     out = stack.reset()
     assert out.final.phase == "done", out.phases
+    # TLS only: a plain client of the published port gets nowhere; the router says how it listens.
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(zenoh_config(with_endpoint(load_config(), f"tcp/127.0.0.1:{stack.port}")))
+    ready = [e for e in stack.logs("router") if e.get("event") == "ready"]
+    assert ready and ready[-1]["tls"] and ready[-1]["listen"] == ["tls/0.0.0.0:7447"], ready
 
 
 def test_planner_replica_killed_mid_reset(stack):
@@ -313,7 +329,7 @@ def test_bad_router_config_is_one_line_naming_the_file(stack, tmp_path: Path):
 
 
 def test_router_port_in_use_fails_and_nothing_starts(stack):
-    busy = Stack(stack.image, stack.project + "b", stack.port)  # the running stack holds the port
+    busy = Stack(stack.image, stack.project + "b", stack.port, stack.certs)  # the running stack holds the port
     try:
         proc = busy.compose("up", "-d", check=False)
         said = proc.stderr + proc.stdout
@@ -328,7 +344,7 @@ def test_a_client_of_the_lab_router_only_plans_and_resets(stack):
     lab_port = _free_port()
     env = {"QSPM_LAB_ROUTER_PORT": str(lab_port)}
     stack.compose("up", "-d", "--no-recreate", "lab-router", files=(COMPOSE, LAB), env=env)
-    remote = Stack(stack.image, stack.project, stack.port)
+    remote = Stack(stack.image, stack.project, stack.port, stack.certs)
     try:
         remote.connect(lab_port)
         assert set(SERVICES) <= remote.ready(30)
@@ -357,7 +373,7 @@ def test_a_client_of_the_lab_router_only_plans_and_resets(stack):
 
 
 def test_hardware_override_with_a_missing_device_names_it_and_starts_nothing(stack, tmp_path: Path):
-    hw = Stack(stack.image, stack.project + "hw", _free_port())
+    hw = Stack(stack.image, stack.project + "hw", _free_port(), stack.certs)
     env = {"QSPM_ENCODER_TTY": "/dev/qspm-no-such-tty", "QSPM_DEVICE_FILE": str(REPO / "drivers" / "data" / "device_sim.toml")}
     try:
         proc = hw.compose("up", "-d", "--no-deps", "encoder", files=(COMPOSE, HARDWARE), env=env, check=False)

@@ -27,6 +27,7 @@ from drivers.simplex import (
     MotorFault,
     trapezoid_time,
 )
+from planner.geometry import load_geometry
 from tests.conftest import REPO, TABLE1_DEG, run_cli
 
 DEVICE = load_device()
@@ -107,8 +108,22 @@ def sim(tmp_path_factory):
     ports_file = tmp_path_factory.mktemp("sim") / "ports.json"
     start = [str(x) for x in TABLE1_DEG[0]]
     proc = subprocess.Popen(
-        [sys.executable, "-m", "qspm", "--quiet", "sim", "--start", *start, "--ports", str(ports_file), "--json",
-         "--encoder-tcp", "0", "--modbus-tcp", "0"],  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "qspm",
+            "--quiet",
+            "sim",
+            "--start",
+            *start,
+            "--ports",
+            str(ports_file),
+            "--json",
+            "--encoder-tcp",
+            "0",
+            "--modbus-tcp",
+            "0",
+        ],  # fmt: skip
         cwd=REPO,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
@@ -306,6 +321,45 @@ def test_bus_enable_disable_quick_stop(sim):
         bus.disable(2)
         assert bus.read(bus.slave(2), "mode") == MODE_OFF
         bus.enable_position(2)
+
+
+@pytest.mark.parametrize("broadcast", [True, False])
+def test_quick_stop_all_by_broadcast_or_drive_by_drive(line, broadcast):
+    """The e-stop's fast path, one broadcast frame (id 0) over the real line (pty and TCP),
+    reaches every drive (read back, nobody told twice); without it, three exchanges."""
+    from dataclasses import replace
+
+    from drivers.simplex import MODE_QUICK_STOP
+
+    g = load_geometry()
+    cfg = replace(DEVICE.motors, broadcast_quick_stop=broadcast)
+    with MotorBus(line["modbus"], cfg, JointFrame.of(g.q_home, g.joint_lower, g.joint_upper)) as bus:
+        for j in range(3):
+            bus.enable_position(j)
+        assert bus.quick_stop_all() == []
+        assert all(bus.read(bus.slave(j), "mode") == MODE_QUICK_STOP for j in range(3))
+        assert bus.last_quick_stop["retold"] == (0 if broadcast else 3)
+        assert (bus.last_quick_stop["broadcast_ts"] is not None) == broadcast
+        for j in range(3):
+            bus.disable(j)
+
+
+def test_a_broadcast_with_a_bad_crc_is_ignored(sim):
+    """A corrupted broadcast moves no drive into quick stop, so the read-back catches it and
+    tells each drive on its own."""
+    from drivers.simplex import MODE_OFF, MODE_QUICK_STOP
+
+    ports, _ = sim
+    bus, _ = _bus(ports)
+    with bus:
+        for j in range(3):
+            bus.disable(j)
+        bad = bytes([0, 6, 0x01, 0x8F, 0, MODE_QUICK_STOP, 0xDE, 0xAD])  # register 400, mode 5, wrong CRC
+        bus.client.socket.write(bad)
+        bus.client.socket.flush()
+        time.sleep(0.05)
+        assert all(bus.read(bus.slave(j), "mode") == MODE_OFF for j in range(3))
+        assert sorted(bus.missed_quick_stop()) == [0, 1, 2]
 
 
 def test_twin_backlash_makes_the_encoder_lag_on_reversal():

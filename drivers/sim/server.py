@@ -89,6 +89,7 @@ class SimulatedDevice:
         self._modbus_clients: set[asyncio.StreamWriter] = set()
         self._modbus_reply_to: asyncio.StreamWriter | None = None  # None: the pty client
         self._slave_ids = frozenset(device.motors.slave_ids)
+        self.broadcasts = 0
         self._stop = asyncio.Event()
         self.enc_master, self.enc_slave, enc_path = open_pty()
         self.bus_master_srv, self.bus_slave_srv, self.bus_srv_path = open_pty()
@@ -145,6 +146,7 @@ class SimulatedDevice:
         as on a real RS-485 bus. (pymodbus 3.16 answers DEVICE_FAILURE for unknown ids when
         serving SimDevices, ignore_missing_devices notwithstanding.) A client writes each
         RTU request in one write, which the pty delivers in one read."""
+
         def from_server() -> None:
             try:
                 data = os.read(self.bus_master_srv, 4096)
@@ -169,12 +171,35 @@ class SimulatedDevice:
 
     def _request(self, data: bytes, reply_to: asyncio.StreamWriter | None) -> None:
         """One RTU request from a master (the pty client or a TCP one) to the server."""
+        if data and data[0] == 0:  # a broadcast: every drive executes a write, none answers
+            self._broadcast(data)
+            return
         if data and data[0] not in self._slave_ids:
             self.requests_dropped += 1
             return
         self._modbus_reply_to = reply_to
         with contextlib.suppress(BlockingIOError, OSError):
             os.write(self.bus_master_srv, data)
+
+    def _broadcast(self, frame: bytes) -> None:
+        """Modbus broadcast (id 0): a write (function 6 or 16) with a good CRC goes to every
+        drive's registers; anything else is ignored, as a drive ignores a broadcast read."""
+        from pymodbus.framer import FramerRTU
+
+        if len(frame) < 8 or not FramerRTU.check_CRC(frame[:-2], int.from_bytes(frame[-2:], "big")):
+            self.requests_dropped += 1
+            return
+        address = int.from_bytes(frame[2:4], "big")
+        if frame[1] == 6:
+            values = [int.from_bytes(frame[4:6], "big")]
+        elif frame[1] == 16 and len(frame) == 9 + frame[6]:
+            values = [int.from_bytes(frame[7 + 2 * i : 9 + 2 * i], "big") for i in range(frame[6] // 2)]
+        else:
+            self.requests_dropped += 1
+            return
+        for k in range(len(self.device.motors.slave_ids)):
+            self.twin.write_register(k, address + 1, values)
+        self.broadcasts += 1
 
     async def _encoder_tcp_client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         self._encoder_clients.add(writer)
