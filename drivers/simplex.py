@@ -46,6 +46,7 @@ REGISTERS: dict[str, Register] = {
 
 MODE_OFF, MODE_RESET, MODE_QUICK_STOP, MODE_POSITION, MODE_POSITION_RAMP, MODE_TORQUE = 0, 1, 5, 20, 21, 40
 MODES = {MODE_OFF, MODE_RESET, MODE_QUICK_STOP, MODE_POSITION, MODE_POSITION_RAMP, MODE_TORQUE}
+MOTION_MODES = {MODE_POSITION, MODE_POSITION_RAMP, MODE_TORQUE}
 STATUS_TARGET_REACHED = 1 << 0
 STATUS_MOVING = 1 << 1
 SPEED_SCALE = 16 * 360 / 4096  # deg/s per raw unit
@@ -161,10 +162,18 @@ class MotorBus:
         self.port = port
         self.client = _rtu_client(port, cfg)
         self._line = threading.Lock()
+        # An e-stop's exchanges go first: Python's locks are not fair, and a control loop that
+        # releases and re-takes the line between exchanges could keep an e-stop waiting for many.
+        self._gate = threading.Condition()
+        self._urgent_owner: int | None = None  # the thread whose exchanges go first
         self._counts_per_rad = cfg.counts_per_rev * cfg.gear_ratio / (2 * math.pi)
         self._torque_raw_max = int(self.limits.torque_max_mNm / cfg.full_torque_mNm * 32767)
         self._joint_of = {sid: j for j, sid in enumerate(cfg.slave_ids)}
         self.last_quick_stop: dict = {}  # how the last quick_stop_all went: broadcast_ts (all took it), retold
+        # The stop latch: after a quick stop, no target or motion mode is written until the
+        # controller has taken the stop in and is enabled again on purpose (clear_stops).
+        self.stops = 0
+        self._stops_cleared = 0
 
     # ----- lifecycle -----------------------------------------------------------------
     def connect(self) -> None:
@@ -187,6 +196,7 @@ class MotorBus:
         e-stop from another thread in between two exchanges of the control loop)."""
         last = None
         for _ in range(self.cfg.retries + 1):
+            self._wait_for_urgent()
             try:
                 with self._line:
                     rr = fn()
@@ -197,6 +207,13 @@ class MotorBus:
                 raise MotorError("MODBUS_EXCEPTION", f"slave {slave} refused {what}: {rr}", slave)
             return rr
         raise MotorFault("NO_ANSWER", f"slave {slave} did not answer {what} ({last})", slave)
+
+    def _wait_for_urgent(self) -> None:
+        """Another thread's e-stop exchanges in progress: wait until they are done."""
+        me = threading.get_ident()
+        with self._gate:
+            while self._urgent_owner is not None and self._urgent_owner != me:
+                self._gate.wait(0.05)
 
     def read(self, slave: int, name: str) -> int:
         reg = REGISTERS[name]
@@ -238,7 +255,10 @@ class MotorBus:
         self._exchange(slave, f"write {what}", lambda: self.client.write_registers(first.address, words, device_id=slave))
 
     def _check(self, slave: int, name: str, value: int) -> None:
-        """The one place every write is judged: writable register, integer, within the limits."""
+        """The one place every write is judged: writable register, integer, within the limits,
+        and no motion while the stop latch is set."""
+        if self.stops > self._stops_cleared and (name == "target" or (name == "mode" and value in MOTION_MODES)):
+            raise MotorFault("STOP_LATCHED", f"{name}={value} refused: quick-stopped and not enabled since", slave)
         if not isinstance(value, int) or isinstance(value, bool):
             raise MotorError("OUT_OF_RANGE", f"{name} must be an integer, got {value!r}", slave)
         if slave not in self._joint_of:
@@ -319,13 +339,30 @@ class MotorBus:
         millisecond on the line instead of three exchanges), then each drive is read back and
         told again on its own if it is not in quick stop: the broadcast is the fast path, the
         per-drive writes stay the guarantee."""
-        if self.cfg.broadcast_quick_stop:
-            told = self.broadcast_quick_stop()
-            missed = self.missed_quick_stop()
-            self.last_quick_stop = {"broadcast_ts": None if missed else told, "retold": len(missed)}
-            return self._each_quick_stop(missed)
-        self.last_quick_stop = {"broadcast_ts": None, "retold": 3}
-        return self._each_quick_stop(range(3))
+        self.stops += 1  # latched before the first frame: nothing written after it may undo it
+        me = threading.get_ident()
+        with self._gate:
+            nested = self._urgent_owner == me
+            while self._urgent_owner is not None and not nested:  # another thread's e-stop: wait for it
+                self._gate.wait(0.05)
+            self._urgent_owner = me
+        try:
+            if self.cfg.broadcast_quick_stop:
+                told = self.broadcast_quick_stop()
+                missed = self.missed_quick_stop()
+                self.last_quick_stop = {"broadcast_ts": None if missed else told, "retold": len(missed)}
+                return self._each_quick_stop(missed)
+            self.last_quick_stop = {"broadcast_ts": None, "retold": 3}
+            return self._each_quick_stop(range(3))
+        finally:
+            if not nested:
+                with self._gate:
+                    self._urgent_owner = None
+                    self._gate.notify_all()
+
+    def clear_stops(self) -> None:
+        """The controller enables again after a stop it has handled: motion writes are allowed."""
+        self._stops_cleared = self.stops
 
     def broadcast_quick_stop(self) -> float | None:
         """Mode 5 to Modbus id 0: every drive on the line, no answer (none may answer a

@@ -276,10 +276,14 @@ def campaign(session: zenoh.Session, keys: Keys, n: int = 100_000, seed: int = 0
     }
 
 
-def flood(session: zenoh.Session, keys: Keys, log_dir: Path, n: int = 10_000, pids: dict[str, int] | None = None) -> dict:
-    """A burst of n valid reset requests while one reset runs: how many got BUSY, how many the
-    orchestrator dropped (its counter), whether the motor service's 20 Hz state kept its
-    cadence, and an e-stop's latency at the end of the burst (put -> quick stop on every drive)."""
+def flood(session: zenoh.Session, probe: zenoh.Session, keys: Keys, log_dir: Path, n: int = 10_000,
+          pids: dict[str, int] | None = None) -> dict:  # fmt: skip
+    """A burst of n valid reset requests from one client (`session`) while a reset runs, and,
+    from another client (`probe`, as a surgeon's console would be), the motor service's 20 Hz
+    state watched and an e-stop sent while the burst is being delivered: how many requests got
+    BUSY, how many the orchestrator dropped or did not publish (its counters), the motor
+    state's largest delay beyond its period, the e-stop's latency (put -> quick stop on every
+    drive), and every service's memory before and after."""
     from schemas.messages import OperatingState, ResetStatus, encode, mime_of
 
     lock = threading.Lock()
@@ -296,57 +300,77 @@ def flood(session: zenoh.Session, keys: Keys, log_dir: Path, n: int = 10_000, pi
         with lock:
             state_times.append(time.monotonic())
 
-    subs = [session.declare_subscriber(keys.reset_status, on_status),
-            session.declare_subscriber(keys.operating_state, on_state)]  # fmt: skip
+    subs = [probe.declare_subscriber(keys.reset_status, on_status),
+            probe.declare_subscriber(keys.operating_state, on_state)]  # fmt: skip
+    motor_log = log_dir / "motor.log"
     try:
         time.sleep(0.5)
         before = {name: rss_kib(pid) for name, pid in (pids or {}).items()}
         target = np.radians(TABLE1_DEG[1]).tolist()  # a PTP move of several seconds from trial 1
-        session.put(keys.reset, encode(ResetRequest(request_id="flood-main", target=target)), encoding=MSGPACK)
+        probe.put(keys.reset, encode(ResetRequest(request_id="flood-main", target=target)), encoding=MSGPACK)
         t0 = time.monotonic()
         while time.monotonic() - t0 < 10:
             with lock:
                 if "moving" in statuses.get("flood-main", []):
                     break
             time.sleep(0.01)
-        burst_t0 = time.monotonic()
-        for i in range(n):  # BLOCK: every request reaches the router (DROP, the default, sheds a burst at the sender)
-            session.put(keys.reset, encode(ResetRequest(request_id=f"flood-{i}")), encoding=MSGPACK,
-                        congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
-        burst_s = time.monotonic() - burst_t0
-        motor_log = log_dir / "motor.log"
         stops_before = len(read_events(motor_log, "quick_stop"))
-        t_put = time.time()
-        client.estop(session, keys, "end of the flood")
+        payloads = [encode(ResetRequest(request_id=f"flood-{i}")) for i in range(n)]
+        sent = threading.Event()
+
+        def burst() -> None:
+            for p in payloads:  # BLOCK: every request reaches the router (DROP, the default, sheds a burst at the sender)
+                session.put(keys.reset, p, encoding=MSGPACK, congestion_control=zenoh.CongestionControl.BLOCK)
+            sent.set()
+
+        burst_t0 = time.monotonic()
+        sender = threading.Thread(target=burst, daemon=True)
+        sender.start()
+        time.sleep(0.02)  # the burst is on its way: the e-stop goes in the middle of it
+        t_put, t_put_mono = time.time(), time.monotonic()
+        estop_during_burst = not sent.is_set()
+        client.estop(probe, keys, "during the flood")
+        sender.join(60)
+        burst_s = time.monotonic() - burst_t0
         stop = wait_event(motor_log, "quick_stop", stops_before, timeout=3.0)
-        estop_ms = None if stop is None else (stop["ts"] - t_put) * 1e3
+        estop_ms = None if stop is None else ((stop.get("broadcast_ts") or stop["ts"]) - t_put) * 1e3
         time.sleep(3.0)  # the orchestrator works through what it queued
         after = {name: rss_kib(pid) for name, pid in (pids or {}).items()}
         orch = log_dir / "orchestrator.log"
         time.sleep(0.5)
+        busy_log = read_events(orch, "reset_busy")
         dropped = max([e.get("dropped_total", 0) for e in read_events(orch, "dropped")], default=0)
-        busy_counted = max([e.get("busy_total", 0) for e in read_events(orch, "reset_busy")], default=0)
+        busy_counted = max([e.get("busy_total", 0) for e in busy_log], default=0)
+        unpublished = max([e.get("unpublished_total", 0) for e in busy_log], default=0)
         voided = sum(e.get("reset_requests", 0) for e in read_events(orch, "superseded"))
         with lock:
             st = dict(statuses)
-            window = [t for t in state_times if burst_t0 - 0.5 <= t <= burst_t0 + burst_s + 0.5]
+            window = [t for t in state_times if burst_t0 - 0.5 <= t <= burst_t0 + burst_s + 1.0]
     finally:
         for s in subs:
             s.undeclare()
     busy = sum(1 for k, v in st.items() if k.startswith("flood-") and k != "flood-main" and any("BUSY" in p for p in v))
     gaps = np.diff(window) * 1e3 if len(window) > 1 else np.array([math.nan])
+    period_ms = 1e3 / 20
     return {
         "requests": n,
         "burst_s": round(burst_s, 3),
         "main_reset": st.get("flood-main"),
         "busy_statuses_heard": busy,
         "orchestrator_busy_total": busy_counted,  # logged every 100th: a lower bound
+        "busy_unpublished": unpublished,  # beyond 50 BUSY answers a second, counted instead
         "voided_by_the_estop": voided,
         "others_ran": sum(1 for k, v in st.items() if k.startswith("flood-") and k != "flood-main" and "moving" in v),
         "orchestrator_dropped": dropped,
         "unaccounted": n - max(busy, busy_counted) - dropped - voided,
         "motor_state_gap_ms": {"p50": round(float(np.percentile(gaps, 50)), 1), "max": round(float(gaps.max()), 1)},
+        "motor_state_delay_ms": round(max(0.0, float(gaps.max()) - period_ms), 1),
+        # where the largest gap ended, from the e-stop's put (negative: before it)
+        "motor_state_gap_end_after_estop_ms": round((window[int(np.argmax(gaps)) + 1] - t_put_mono) * 1e3, 1)
+        if len(window) > 1 else None,
+        "estop_sent_during_burst": estop_during_burst,
         "estop_to_quick_stop_ms": None if estop_ms is None else round(estop_ms, 2),
+        "target_ms": 20,
         "rss_kib_before": before,
         "rss_kib_after": after,
     }

@@ -29,6 +29,27 @@ class EventLog:
             stream.flush()
 
 
+class Throttle:
+    """At most `per_s` events a second get through (a flood must not flood the log or the
+    network); the rest are counted in `suppressed`."""
+
+    def __init__(self, per_s: int) -> None:
+        self.per_s = per_s
+        self.window_start = -1.0
+        self.in_window = 0
+        self.suppressed = 0
+
+    def allow(self, now: float | None = None) -> bool:
+        now = time.monotonic() if now is None else now
+        if now - self.window_start >= 1.0:
+            self.window_start, self.in_window = now, 0
+        self.in_window += 1
+        if self.in_window <= self.per_s:
+            return True
+        self.suppressed += 1
+        return False
+
+
 def read_events(path: Path, event: str) -> list[dict]:
     """One service log's events of one kind, in order (lines that are not JSON, e.g. a
     library's own messages, are skipped): what benchmarks read the services' timing from."""

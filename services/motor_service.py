@@ -81,6 +81,7 @@ class MotorNode:
         self.keys = Keys(cfg.dev)
         self.inbox: queue.Queue = queue.Queue(maxsize=256)
         self.estop: Estop | None = None  # an e-stop waiting for the control thread (never queued)
+        self.estop_received: float | None = None  # when the latest e-stop reached this process (wall clock)
         self.refused: Refused | None = None  # the latest refused message, for the state's last_error
         self.refusals = 0
         self.dropped = 0
@@ -133,6 +134,7 @@ class MotorNode:
 
         def on_sample(sample: zenoh.Sample) -> None:
             if kind is Estop:
+                self.estop_received = time.time()
                 self.estop_now.set()  # the e-stop thread writes the quick stop (this thread never waits on the bus)
             try:
                 msg = decode(sample.payload.to_bytes(), kind, mime_of(sample.encoding))
@@ -180,7 +182,8 @@ class MotorNode:
             return
         failures = self.bus.quick_stop_all()
         self._estop_written = now
-        self.log("quick_stop", cause="ESTOP", silent_drives=len(failures), path="e-stop callback", **self.bus.last_quick_stop)
+        self.log("quick_stop", cause="ESTOP", silent_drives=len(failures), path="e-stop callback",
+                 received_ts=self.estop_received, **self.bus.last_quick_stop)  # fmt: skip
 
     # ----- the control thread ----------------------------------------------------------------
     def apply(self, writes: list[Write]) -> None:
@@ -201,6 +204,8 @@ class MotorNode:
     def step(self, msg) -> None:
         ctl = self.ctl
         before = (ctl.state, ctl.control)
+        if isinstance(msg, StateCommand) and msg.command == "enable" and self.estop is None and not self.estop_now.is_set():
+            self.bus.clear_stops()  # an explicit enable, with no e-stop pending, lifts the stop latch
         self.apply(ctl.handle(msg))
         err = None if ctl.last_error is None else ctl.last_error.code
         if isinstance(msg, Estop):

@@ -36,7 +36,7 @@ from services import client
 from services.config import StackConfig
 from services.keys import Keys
 from services.leadership import Leadership
-from services.log import EventLog
+from services.log import EventLog, Throttle
 from services.reset_machine import (
     EstopSeen,
     MotorsReported,
@@ -54,6 +54,8 @@ from services.runtime import drain, service_main
 
 TICK_S = 0.02
 QUEUE_MAX = 256  # events waiting for the machine; reset floods beyond it are dropped and counted
+BUSY_STATUS_PER_S = 50  # BUSY answers published per second; the rest of a flood is counted (reset_busy log)
+REQUESTS_LOGGED_PER_S = 50  # reset requests logged one by one per second; the rest are counted
 
 
 class OrchestratorNode:
@@ -68,6 +70,8 @@ class OrchestratorNode:
         self.estop = threading.Event()
         self.dropped = 0
         self.busy = 0  # reset requests answered BUSY
+        self.busy_published = Throttle(BUSY_STATUS_PER_S)  # beyond it, BUSY answers are counted, not published
+        self.requests_logged = Throttle(REQUESTS_LOGGED_PER_S)
         self.pub_status = session.declare_publisher(k.reset_status, encoding=MSGPACK)
         self.planners = client.PlannerPool(session, k)  # one replica per plan query, the next if it is gone
         me = str(session.zid())
@@ -86,7 +90,8 @@ class OrchestratorNode:
             self.events.put_nowait(event)
         except queue.Full:
             self.dropped += 1
-            self.log("dropped", event=type(event).__name__, dropped_total=self.dropped)
+            if self.dropped <= 10 or self.dropped % 100 == 0:
+                self.log("dropped", event=type(event).__name__, dropped_total=self.dropped)
 
     def on_encoders(self, sample: zenoh.Sample) -> None:
         try:
@@ -110,7 +115,8 @@ class OrchestratorNode:
         except SchemaError as exc:
             self.log("refused", key=self.keys.reset, code=exc.code, message=exc.message)
             return self.offer(RequestRefused(exc.code, exc.message))
-        self.log("reset_requested", request_id=req.request_id, strategy=req.strategy, target=req.target)
+        if self.requests_logged.allow():
+            self.log("reset_requested", request_id=req.request_id, strategy=req.strategy, target=req.target)
         self.offer(ResetRequested(req))
 
     def on_estop(self, sample: zenoh.Sample) -> None:
@@ -137,12 +143,16 @@ class OrchestratorNode:
         for a in actions:
             if isinstance(a, Publish):
                 st = a.status
-                self.pub_status.put(encode(st))
-                if st.error is not None and st.error.code == "BUSY":  # a flood must not flood the log
+                if st.error is not None and st.error.code == "BUSY":  # a flood must not flood the log or the fabric
                     self.busy += 1
+                    if self.busy_published.allow():
+                        self.pub_status.put(encode(st))
                     if self.busy <= 10 or self.busy % 100 == 0:
-                        self.log("reset_busy", request_id=st.request_id, busy_total=self.busy)
+                        self.log("reset_busy", request_id=st.request_id, busy_total=self.busy,
+                                 unpublished_total=self.busy_published.suppressed,
+                                 unlogged_requests_total=self.requests_logged.suppressed)  # fmt: skip
                     continue
+                self.pub_status.put(encode(st))
                 self.log("reset_" + st.phase, request_id=st.request_id, morphology=st.morphology,
                          error=None if st.error is None else st.error.code, duration_s=st.duration_s)  # fmt: skip
             elif isinstance(a, SendStateCommand):

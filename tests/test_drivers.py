@@ -320,6 +320,10 @@ def test_bus_enable_disable_quick_stop(sim):
         assert all(bus.read(bus.slave(j), "mode") == MODE_QUICK_STOP for j in range(3))
         bus.disable(2)
         assert bus.read(bus.slave(2), "mode") == MODE_OFF
+        with pytest.raises(MotorFault, match="STOP_LATCHED|quick-stopped"):  # the stop latch: no motion until cleared
+            bus.enable_position(2)
+        assert bus.read(bus.slave(2), "mode") == MODE_OFF  # refused before sending
+        bus.clear_stops()  # the controller enables again on purpose
         bus.enable_position(2)
 
 

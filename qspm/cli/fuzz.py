@@ -18,8 +18,15 @@ def cmd_fuzz(ctx: Context, args: argparse.Namespace) -> int:
     if args.flood:
         from pathlib import Path
 
+        from services import client
+
         with running as session:
-            out = fuzz.flood(session, running.keys, Path(running.info["logs"]), n=args.flood, pids=running.info.get("pids"))
+            probe = client.open_session(running.cfg)  # a second client: the e-stop and the watch
+            try:
+                out = fuzz.flood(session, probe, running.keys, Path(running.info["logs"]), n=args.flood,
+                                 pids=running.info.get("pids"))  # fmt: skip
+            finally:
+                probe.close()
         emit(args, out, str(out))
         return EXIT_OK
     with running as session:
