@@ -132,15 +132,27 @@ class Planner:
         self._boundary_tree = None
         self._lock = threading.Lock()
 
+    def compile_kernels(self) -> None:
+        """Every compiled kernel a request may need (the certifier's, the validity checks',
+        OMPL's first load), and nothing that builds fields: what a one-shot command runs
+        before its request's deadline starts, so compilation never times a request out.
+        Seconds once per install (numba caches the machine code), then a fraction of one."""
+        q0 = self.home + np.radians([5.0, -5.0, 5.0])
+        self.validate(PlanRequest(q0))
+        self.certifier.certify(np.vstack([q0, self.home]))
+        from planner.planners.rrt import rrt_connect
+
+        rrt = self.planners.get("rrtconnect")
+        if rrt is not None:
+            rrt_connect(rrt.space, q0, self.home, 0.05, 1)
+
     def warm_up(self) -> None:
         """Pay the one-time costs now instead of on the first request that needs them: every
         compiled kernel and the grid-geodesic field to Q_C (about a second). Services call this
         at start."""
         for p in self.planners.values():
             p.warm_up()
-        q0 = self.home + np.radians([5.0, -5.0, 5.0])
-        self.validate(PlanRequest(q0))
-        self.certifier.certify(np.vstack([q0, self.home]))
+        self.compile_kernels()
 
     # ----- input validation ----------------------------------------------------------
     def _nearest_valid(self, q: np.ndarray) -> list[float]:

@@ -203,3 +203,25 @@ def write_outputs(report: dict, out_dir: Path) -> list[Path]:
     fig.savefig(png, dpi=110)
     plt.close(fig)
     return [js, png]
+
+
+def machine_info() -> dict:
+    """What a number was measured on: cores, Python and the versions of what does the work
+    (benchmarks on a shared 2-core machine are only comparable with this beside them)."""
+    import os
+    import platform
+    from importlib import metadata
+
+    def version(dist: str) -> str | None:
+        try:
+            return metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            return None
+
+    return {
+        "cores": os.cpu_count(),
+        "cores_usable": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+        "machine": platform.machine(),
+        "python": platform.python_version(),
+        "versions": {d: version(d) for d in ("numba", "numpy", "ompl", "eclipse-zenoh", "python-fcl", "pymodbus")},
+    }

@@ -341,6 +341,7 @@ def flood(session: zenoh.Session, probe: zenoh.Session, keys: Keys, log_dir: Pat
         busy_log = read_events(orch, "reset_busy")
         dropped = max([e.get("dropped_total", 0) for e in read_events(orch, "dropped")], default=0)
         busy_counted = max([e.get("busy_total", 0) for e in busy_log], default=0)
+        holdoff = max([e.get("holdoff_total", 0) for e in busy_log], default=0)
         unpublished = max([e.get("unpublished_total", 0) for e in busy_log], default=0)
         voided = sum(e.get("reset_requests", 0) for e in read_events(orch, "superseded"))
         with lock:
@@ -360,9 +361,10 @@ def flood(session: zenoh.Session, probe: zenoh.Session, keys: Keys, log_dir: Pat
         "orchestrator_busy_total": busy_counted,  # logged every 100th: a lower bound
         "busy_unpublished": unpublished,  # beyond 50 BUSY answers a second, counted instead
         "voided_by_the_estop": voided,
+        "refused_in_the_estop_holdoff": holdoff,  # logged every 100th: a lower bound
         "others_ran": sum(1 for k, v in st.items() if k.startswith("flood-") and k != "flood-main" and "moving" in v),
         "orchestrator_dropped": dropped,
-        "unaccounted": n - max(busy, busy_counted) - dropped - voided,
+        "unaccounted": n - max(busy, busy_counted) - holdoff - dropped - voided,  # up to 100 from the logging step
         "motor_state_gap_ms": {"p50": round(float(np.percentile(gaps, 50)), 1), "max": round(float(gaps.max()), 1)},
         "motor_state_delay_ms": round(max(0.0, float(gaps.max()) - period_ms), 1),
         # where the largest gap ended, from the e-stop's put (negative: before it)

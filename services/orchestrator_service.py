@@ -54,6 +54,7 @@ from services.runtime import drain, service_main
 
 TICK_S = 0.02
 QUEUE_MAX = 256  # events waiting for the machine; reset floods beyond it are dropped and counted
+FLOOD_ANSWERS = ("BUSY", "ESTOP_HOLDOFF")  # refusals a flood of requests gets: counted, published 50 a second
 BUSY_STATUS_PER_S = 50  # BUSY answers published per second; the rest of a flood is counted (reset_busy log)
 REQUESTS_LOGGED_PER_S = 50  # reset requests logged one by one per second; the rest are counted
 
@@ -70,6 +71,7 @@ class OrchestratorNode:
         self.estop = threading.Event()
         self.dropped = 0
         self.busy = 0  # reset requests answered BUSY
+        self.holdoff = 0  # reset requests refused in the hold-off after an e-stop
         self.busy_published = Throttle(BUSY_STATUS_PER_S)  # beyond it, BUSY answers are counted, not published
         self.requests_logged = Throttle(REQUESTS_LOGGED_PER_S)
         self.pub_status = session.declare_publisher(k.reset_status, encoding=MSGPACK)
@@ -143,12 +145,13 @@ class OrchestratorNode:
         for a in actions:
             if isinstance(a, Publish):
                 st = a.status
-                if st.error is not None and st.error.code == "BUSY":  # a flood must not flood the log or the fabric
-                    self.busy += 1
+                if st.error is not None and st.error.code in FLOOD_ANSWERS:  # a flood must not flood the log or the fabric
+                    self.busy += st.error.code == "BUSY"
+                    self.holdoff += st.error.code == "ESTOP_HOLDOFF"
                     if self.busy_published.allow():
                         self.pub_status.put(encode(st))
-                    if self.busy <= 10 or self.busy % 100 == 0:
-                        self.log("reset_busy", request_id=st.request_id, busy_total=self.busy,
+                    if (n := self.busy + self.holdoff) <= 10 or n % 100 == 0:
+                        self.log("reset_busy", request_id=st.request_id, busy_total=self.busy, holdoff_total=self.holdoff,
                                  unpublished_total=self.busy_published.suppressed,
                                  unlogged_requests_total=self.requests_logged.suppressed)  # fmt: skip
                     continue

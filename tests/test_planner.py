@@ -111,6 +111,9 @@ def test_bench_short_run(tmp_path):
     assert out["reference"]["certified"] >= 3 and out["ours"]["success_rate"] == 1.0
     assert "general" in out["ours"]["by_morphology"] and out["paper_table2_ms"]["general"] == [7.12, 2.01]
     assert (tmp_path / "bench-ex1.json").exists() and (tmp_path / "bench-ex1-paths.png").exists()
+    machine = out["machine"]  # what the numbers were measured on
+    assert machine["cores"] >= 1 and {"numba", "ompl", "eclipse-zenoh"} <= set(machine["versions"])
+    assert json.loads((tmp_path / "bench-ex1.json").read_text())["machine"] == machine
     proc2 = run_cli("bench", "ex2", "--n", "3", "--json", timeout=300)
     assert json.loads(proc2.stdout)["ours"]["queries"] == 6
     # The time metric reports motion time against the grid's least-time bound.

@@ -31,6 +31,7 @@ def cmd_bench(ctx: Context, args: argparse.Namespace) -> int:
         else:
             out = live.latency(port=args.port, n=args.n or LATENCY_QUERIES)
             text = json.dumps(out)
+        out["machine"] = bench.machine_info()
         emit(args, out, text)
         return EXIT_OK if out.get("ok") else EXIT_FAILED
 
@@ -51,6 +52,7 @@ def cmd_bench(ctx: Context, args: argparse.Namespace) -> int:
             with_reference=not args.no_reference,
             metric=args.metric,
         )
+    report["machine"] = bench.machine_info()
     files = bench.write_outputs(report, Path(args.out)) if args.out else []
     public = {k: v for k, v in report.items() if not k.startswith("_")}
     public["files"] = [str(f) for f in files]
@@ -96,6 +98,9 @@ def _throughput(args: argparse.Namespace) -> int:
         out = live.throughput(session, Keys(cfg.dev), clients=args.clients, seconds=args.seconds, seed=args.seed)
     finally:
         session.close()
+    from planner.bench import machine_info
+
+    out["machine"] = machine_info()
     text = (f"{out['queries_per_s']} plans/s with {out['clients']} clients over {out['replicas']} replicas; "
             f"latency {out['latency_ms']}; per replica {out['per_replica']}; errors {out['errors']}")  # fmt: skip
     emit(args, out, text)

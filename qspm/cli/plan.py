@@ -25,7 +25,12 @@ def cmd_plan(ctx: Context, args: argparse.Namespace) -> int:
         return cmd_plan_remote(ctx, args)
     q0 = np.radians(finite_triple(args.from_q, "--from"))
     qf = None if args.to is None else np.radians(finite_triple(args.to, "--to"))
-    res = _planner(ctx).plan(PlanRequest(q0, qf, planner=args.planner, metric=args.metric, timeout=args.timeout, seed=args.seed))
+    planner = _planner(ctx)
+    from qspm.cli.common import StderrProgress
+
+    with StderrProgress(ctx.quiet, "compiling the planner's kernels (the first run after an install takes a while)", bar=False):
+        planner.compile_kernels()  # before the request's deadline starts: compilation never times it out
+    res = planner.plan(PlanRequest(q0, qf, planner=args.planner, metric=args.metric, timeout=args.timeout, seed=args.seed))
     out = res.as_dict()
     if res.ok:
         text = (
