@@ -47,6 +47,7 @@ REGISTERS: dict[str, Register] = {
 MODE_OFF, MODE_RESET, MODE_QUICK_STOP, MODE_POSITION, MODE_POSITION_RAMP, MODE_TORQUE = 0, 1, 5, 20, 21, 40
 MODES = {MODE_OFF, MODE_RESET, MODE_QUICK_STOP, MODE_POSITION, MODE_POSITION_RAMP, MODE_TORQUE}
 MOTION_MODES = {MODE_POSITION, MODE_POSITION_RAMP, MODE_TORQUE}
+CONFIRMED_STOP_S = 0.2  # a quick stop asked again this soon after a confirmed one, still latched, is not rewritten
 STATUS_TARGET_REACHED = 1 << 0
 STATUS_MOVING = 1 << 1
 SPEED_SCALE = 16 * 360 / 4096  # deg/s per raw unit
@@ -174,6 +175,7 @@ class MotorBus:
         # controller has taken the stop in and is enabled again on purpose (clear_stops).
         self.stops = 0
         self._stops_cleared = 0
+        self._confirmed_at = -math.inf  # when every drive last took a quick stop
 
     # ----- lifecycle -----------------------------------------------------------------
     def connect(self) -> None:
@@ -339,6 +341,12 @@ class MotorBus:
         millisecond on the line instead of three exchanges), then each drive is read back and
         told again on its own if it is not in quick stop: the broadcast is the fast path, the
         per-drive writes stay the guarantee."""
+        if self.stops > self._stops_cleared and time.monotonic() - self._confirmed_at < CONFIRMED_STOP_S:
+            # Latched since a quick stop every drive confirmed a moment ago: no motion write can
+            # have been sent since, so the drives are still stopped (an e-stop is handled by the
+            # e-stop thread and then by the controller: the second one costs nothing).
+            self.last_quick_stop = {"broadcast_ts": None, "retold": 0, "already_stopped": True}
+            return []
         self.stops += 1  # latched before the first frame: nothing written after it may undo it
         me = threading.get_ident()
         with self._gate:
@@ -351,9 +359,13 @@ class MotorBus:
                 told = self.broadcast_quick_stop()
                 missed = self.missed_quick_stop()
                 self.last_quick_stop = {"broadcast_ts": None if missed else told, "retold": len(missed)}
-                return self._each_quick_stop(missed)
-            self.last_quick_stop = {"broadcast_ts": None, "retold": 3}
-            return self._each_quick_stop(range(3))
+                failures = self._each_quick_stop(missed)
+            else:
+                self.last_quick_stop = {"broadcast_ts": None, "retold": 3}
+                failures = self._each_quick_stop(range(3))
+            if not failures:
+                self._confirmed_at = time.monotonic()
+            return failures
         finally:
             if not nested:
                 with self._gate:

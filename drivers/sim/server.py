@@ -144,8 +144,7 @@ class SimulatedDevice:
 
         A request for a slave id that is not on the line is dropped, so nothing answers it,
         as on a real RS-485 bus. (pymodbus 3.16 answers DEVICE_FAILURE for unknown ids when
-        serving SimDevices, ignore_missing_devices notwithstanding.) A client writes each
-        RTU request in one write, which the pty delivers in one read."""
+        serving SimDevices, ignore_missing_devices notwithstanding.)"""
 
         def from_server() -> None:
             try:
@@ -159,12 +158,21 @@ class SimulatedDevice:
             elif not w.is_closing():
                 w.write(data)
 
+        pending = bytearray()
+
         def from_pty_client() -> None:
             try:
                 data = os.read(self.bus_master_cli, 4096)
             except (BlockingIOError, OSError):
                 return
-            self._request(data, None)
+            # Frames are cut by their length, as an RTU receiver does by its silent interval: a
+            # loaded host can deliver a broadcast and the next request in one read.
+            pending.extend(data)
+            while (n := rtu_request_length(bytes(pending))) is not None and len(pending) >= n:
+                self._request(bytes(pending[:n]), None)
+                del pending[:n]
+            if len(pending) > 512:  # garbage: resynchronise like a receiver after a gap
+                pending.clear()
 
         loop.add_reader(self.bus_master_srv, from_server)
         loop.add_reader(self.bus_master_cli, from_pty_client)
