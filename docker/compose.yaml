@@ -46,6 +46,7 @@ services:
     depends_on: []
     networks: [devicebus]
     # The device starts at the paper's Table 1 trial 1 (a reset has somewhere to go).
+    cap_add: [SYS_NICE]            # the simulated device stands for hardware: it runs ahead of the services
     command: qspm --quiet sim --tcp-host 0.0.0.0 --encoder-tcp 5001 --modbus-tcp 5002 --ports /tmp/ports.json --start ${QSPM_SIM_START:--71.4 16.1 -74.4}
 
   encoder:
