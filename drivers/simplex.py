@@ -7,6 +7,7 @@ absolute-value) writes are retried; a drive that stops answering is a fault.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 import time
@@ -210,12 +211,30 @@ class MotorBus:
             return rr
         raise MotorFault("NO_ANSWER", f"slave {slave} did not answer {what} ({last})", slave)
 
+    def _await_turn(self, me: int) -> None:
+        """With the gate held: wait while another thread's e-stop exchanges are in progress."""
+        while self._urgent_owner is not None and self._urgent_owner != me:
+            self._gate.wait(0.05)
+
     def _wait_for_urgent(self) -> None:
-        """Another thread's e-stop exchanges in progress: wait until they are done."""
+        with self._gate:
+            self._await_turn(threading.get_ident())
+
+    @contextlib.contextmanager
+    def _urgent(self):
+        """This thread's exchanges go first until the block ends (re-entrant in one thread)."""
         me = threading.get_ident()
         with self._gate:
-            while self._urgent_owner is not None and self._urgent_owner != me:
-                self._gate.wait(0.05)
+            nested = self._urgent_owner == me
+            self._await_turn(me)
+            self._urgent_owner = me
+        try:
+            yield
+        finally:
+            if not nested:
+                with self._gate:
+                    self._urgent_owner = None
+                    self._gate.notify_all()
 
     def read(self, slave: int, name: str) -> int:
         reg = REGISTERS[name]
@@ -341,20 +360,11 @@ class MotorBus:
         millisecond on the line instead of three exchanges), then each drive is read back and
         told again on its own if it is not in quick stop: the broadcast is the fast path, the
         per-drive writes stay the guarantee."""
-        if self.stops > self._stops_cleared and time.monotonic() - self._confirmed_at < CONFIRMED_STOP_S:
-            # Latched since a quick stop every drive confirmed a moment ago: no motion write can
-            # have been sent since, so the drives are still stopped (an e-stop is handled by the
-            # e-stop thread and then by the controller: the second one costs nothing).
+        if self.still_stopped():  # an e-stop is handled by the e-stop thread, then by the controller
             self.last_quick_stop = {"broadcast_ts": None, "retold": 0, "already_stopped": True}
             return []
         self.stops += 1  # latched before the first frame: nothing written after it may undo it
-        me = threading.get_ident()
-        with self._gate:
-            nested = self._urgent_owner == me
-            while self._urgent_owner is not None and not nested:  # another thread's e-stop: wait for it
-                self._gate.wait(0.05)
-            self._urgent_owner = me
-        try:
+        with self._urgent():
             if self.cfg.broadcast_quick_stop:
                 told = self.broadcast_quick_stop()
                 missed = self.missed_quick_stop()
@@ -366,11 +376,11 @@ class MotorBus:
             if not failures:
                 self._confirmed_at = time.monotonic()
             return failures
-        finally:
-            if not nested:
-                with self._gate:
-                    self._urgent_owner = None
-                    self._gate.notify_all()
+
+    def still_stopped(self) -> bool:
+        """Latched since a quick stop every drive confirmed a moment ago: no motion write can
+        have been sent since, so the drives are still stopped and need not be told again."""
+        return self.stops > self._stops_cleared and time.monotonic() - self._confirmed_at < CONFIRMED_STOP_S
 
     def clear_stops(self) -> None:
         """The controller enables again after a stop it has handled: motion writes are allowed."""

@@ -128,12 +128,3 @@ def write_acl(path: Path, members: dict[str, list[str]]) -> None:
               "// `qspm certs init` writes this file. The router loads it with `qspm-router --certs DIR`.\n")  # fmt: skip
     path.write_text(header + json.dumps(acl_config(members), indent=1) + "\n")
 
-
-def load_acl(path: Path) -> dict:
-    """The access-control section in a file written by `write_acl` (or edited by hand, as JSON5)."""
-    import zenoh
-
-    # zenoh parses JSON5: let it read the file (comments, trailing commas) as the router would.
-    cfg = zenoh.Config()
-    cfg.insert_json5("access_control", path.read_text())
-    return json.loads(cfg.get_json("access_control"))

@@ -8,7 +8,6 @@ to the controller as a `BusFailure`, which faults it (quick stop on every drive)
 
 from __future__ import annotations
 
-import math
 import queue
 import threading
 import time
@@ -38,12 +37,11 @@ from schemas.messages import (
 from services.config import StackConfig, load_device_and_geometry
 from services.keys import Keys
 from services.log import EventLog
-from services.motor_controller import BusFailure, MotorController, QuickStopReport, Refused, State, Write
+from services.motor_controller import BusFailure, MotorController, QuickStopReport, Refused, Write
 from services.runtime import device_port, drain, service_main
 
 COMMAND_WINDOW_S = 0.005  # per cycle, commands are taken for this long before the tick
 BUS_WAIT_S = 60.0  # at start, how long the drives' bus may take to appear
-ESTOP_REPEAT_S = 0.2  # a repeated e-stop within this of the last written one, already in FAULT, is not rewritten
 REFUSALS_LOGGED = 100  # the first refusals are logged one by one, then every 100th
 BUS_RETRY_S = 0.5
 
@@ -85,7 +83,6 @@ class MotorNode:
         self.refused: Refused | None = None  # the latest refused message, for the state's last_error
         self.refusals = 0
         self.dropped = 0
-        self._estop_written = -math.inf
         self.estop_now = threading.Event()
         self._closing = threading.Event()
         self._estop_worker = threading.Thread(target=self._estop_thread, daemon=True, name="estop")
@@ -173,15 +170,13 @@ class MotorNode:
 
     def quick_stop_now(self) -> None:
         """An e-stop's quick stop, written at once (not after the queued commands and the
-        control cycle's reads); the controller then takes the e-stop first and faults. While
-        the controller is already in FAULT from an e-stop written less than ESTOP_REPEAT_S ago,
-        the drives are in quick stop already and a repeated e-stop is not written again (a
-        flood of e-stops must not keep this thread on the bus)."""
-        now = time.monotonic()
-        if self.ctl.state == State.FAULT and now - self._estop_written < ESTOP_REPEAT_S:
+        control cycle's reads); the controller then takes the e-stop first and faults. A
+        repeated e-stop soon after a confirmed quick stop costs no bus time (MotorBus skips
+        it while latched) and is not logged again: a flood of e-stops must not keep this
+        thread on the bus or flood the log."""
+        if self.bus.still_stopped():
             return
         failures = self.bus.quick_stop_all()
-        self._estop_written = now
         self.log("quick_stop", cause="ESTOP", silent_drives=len(failures), path="e-stop callback",
                  received_ts=self.estop_received, **self.bus.last_quick_stop)  # fmt: skip
 

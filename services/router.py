@@ -22,6 +22,7 @@ import json
 import os
 import re
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -90,7 +91,6 @@ class DenialLog:
         self.pending: dict[tuple[str, str, str], int] = {}
         self.seen: set[tuple[str, str, str]] = set()
         self.caching: dict[str, tuple[str, set[str]]] = {}  # thread -> (key being cached, actions evaluated)
-        self.total = 0
 
     def start(self) -> None:
         """Route fd 1 (zenoh's log) through a pipe to a reader thread; keep Python's stdout."""
@@ -98,8 +98,6 @@ class DenialLog:
         keep = os.dup(1)
         os.dup2(write_fd, 1)
         os.close(write_fd)
-        import sys
-
         sys.stdout = os.fdopen(keep, "w", buffering=1)
         zenoh.init_log_from_env_or(f"error,{ACL_TARGET}=trace")
         threading.Thread(target=self._read, args=(os.fdopen(read_fd, "r", errors="replace"),), daemon=True).start()
@@ -131,7 +129,6 @@ class DenialLog:
         if flow != "ingress":  # what the router does not forward to a face: routine, not an attempt
             return
         what = (principal, m["action"], m["key"])
-        self.total += 1
         if what not in self.seen:
             self.seen.add(what)
             self.log("denied", principal=principal, action=m["action"], key=m["key"], code="ACCESS_DENIED", zid=m["zid"])

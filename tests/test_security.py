@@ -100,9 +100,24 @@ class Feed:
         with self.lock:
             return np.array(self.q[n:])
 
+    def wait_op(self, predicate, timeout: float) -> None:
+        """Until the latest motor state satisfies `predicate` (or the timeout)."""
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout:
+            with self.lock:
+                if self.op is not None and predicate(self.op):
+                    return
+            time.sleep(0.02)
+
     def close(self) -> None:
         for s in self.subs:
             s.undeclare()
+
+    def __enter__(self) -> Feed:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
 
 def router_denials(running: Running) -> list[dict]:
@@ -148,29 +163,22 @@ def test_clients_without_a_lab_certificate_cannot_connect(lab, tmp_path):
 
 def test_an_observer_moves_nothing_and_the_router_logs_it(lab):
     certs_dir, running = lab
-    observer = open_as(certs_dir, "observer-bob")
-    try:
-        feed = Feed(observer)
-        try:
-            assert feed.q, "an observer receives the encoder feed"
-            q0 = feed.latest()
-            n0 = len(feed.q)
-            target = np.radians(TABLE1_DEG[1])
-            # Valid, schema-correct commands that would move the device from anyone allowed to send them.
-            observer.put(KEYS.reset, encode(ResetRequest(request_id="observer-reset", target=target.tolist())), encoding=MSGPACK)
-            observer.put(KEYS.state_command, encode(StateCommand(command="enable")), encoding=MSGPACK)
-            observer.put(KEYS.move_jp, encode(MoveJp(move_id="observer-move", waypoints=[q0.tolist(), target.tolist()])),
-                         encoding=MSGPACK)  # fmt: skip
-            observer.put(KEYS.servo_jf, encode(ServoJf(effort=[1.0, 1.0, 1.0])), encoding=MSGPACK)
-            time.sleep(2.0)
-            moved = np.abs(feed.since(n0) - q0).max()
-            assert len(feed.since(n0)) > 20 and moved < math.radians(0.05), math.degrees(moved)
-            with feed.lock:
-                assert feed.op is not None and feed.op.state == "DISABLED"
-        finally:
-            feed.close()
-    finally:
-        observer.close()
+    with open_as(certs_dir, "observer-bob") as observer, Feed(observer) as feed:
+        assert feed.q, "an observer receives the encoder feed"
+        q0 = feed.latest()
+        n0 = len(feed.q)
+        target = np.radians(TABLE1_DEG[1])
+        # Valid, schema-correct commands that would move the device from anyone allowed to send them.
+        observer.put(KEYS.reset, encode(ResetRequest(request_id="observer-reset", target=target.tolist())), encoding=MSGPACK)
+        observer.put(KEYS.state_command, encode(StateCommand(command="enable")), encoding=MSGPACK)
+        observer.put(KEYS.move_jp, encode(MoveJp(move_id="observer-move", waypoints=[q0.tolist(), target.tolist()])),
+                     encoding=MSGPACK)  # fmt: skip
+        observer.put(KEYS.servo_jf, encode(ServoJf(effort=[1.0, 1.0, 1.0])), encoding=MSGPACK)
+        time.sleep(2.0)
+        moved = np.abs(feed.since(n0) - q0).max()
+        assert len(feed.since(n0)) > 20 and moved < math.radians(0.05), math.degrees(moved)
+        with feed.lock:
+            assert feed.op is not None and feed.op.state == "DISABLED"
     denied = {(d["principal"], d["key"]) for d in router_denials(running) if d["code"] == "ACCESS_DENIED"}
     for key in (KEYS.reset, KEYS.state_command, KEYS.move_jp, KEYS.servo_jf):
         assert ("observer-bob", key) in denied, (key, denied)
@@ -178,59 +186,34 @@ def test_an_observer_moves_nothing_and_the_router_logs_it(lab):
 
 def test_an_operator_resets_but_cannot_command_the_motors(lab):
     certs_dir, running = lab
-    operator = open_as(certs_dir, "operator-alice")
-    try:
-        feed = Feed(operator)
-        try:
-            out = client.reset_and_wait(operator, KEYS, np.radians(TABLE1_DEG[3]).tolist(), "paper", timeout=60)
-            assert out.final is not None and out.final.phase == "done", out.final
-            reply = client.plan(operator, KEYS, PlanRequestMsg(q0=list(np.radians(TABLE1_DEG[3]))), timeout=10)
-            assert isinstance(reply, PlanReply), reply  # an operator may query plans
-            q0, n0, home = feed.latest(), len(feed.q), np.radians(TABLE1_DEG[0]).tolist()
-            operator.put(KEYS.state_command, encode(StateCommand(command="enable")), encoding=MSGPACK)
-            operator.put(KEYS.move_jp, encode(MoveJp(move_id="operator-move", waypoints=[q0.tolist(), home])),
-                         encoding=MSGPACK)  # fmt: skip
-            time.sleep(1.5)
-            assert np.abs(feed.since(n0) - q0).max() < math.radians(0.05)
-        finally:
-            feed.close()
-    finally:
-        operator.close()
+    with open_as(certs_dir, "operator-alice") as operator, Feed(operator) as feed:
+        out = client.reset_and_wait(operator, KEYS, np.radians(TABLE1_DEG[3]).tolist(), "paper", timeout=60)
+        assert out.final is not None and out.final.phase == "done", out.final
+        reply = client.plan(operator, KEYS, PlanRequestMsg(q0=list(np.radians(TABLE1_DEG[3]))), timeout=10)
+        assert isinstance(reply, PlanReply), reply  # an operator may query plans
+        q0, n0, home = feed.latest(), len(feed.q), np.radians(TABLE1_DEG[0]).tolist()
+        operator.put(KEYS.state_command, encode(StateCommand(command="enable")), encoding=MSGPACK)
+        operator.put(KEYS.move_jp, encode(MoveJp(move_id="operator-move", waypoints=[q0.tolist(), home])), encoding=MSGPACK)
+        time.sleep(1.5)
+        assert np.abs(feed.since(n0) - q0).max() < math.radians(0.05)
     denied = {(d["principal"], d["key"]) for d in router_denials(running)}
     assert ("operator-alice", KEYS.move_jp) in denied and ("operator-alice", KEYS.state_command) in denied
 
 
 def test_every_principal_may_estop(lab):
     certs_dir, _ = lab
-    operator, observer = open_as(certs_dir, "operator-alice"), open_as(certs_dir, "observer-bob")
-    try:
-        feed = Feed(observer)
-        try:
+    with open_as(certs_dir, "operator-alice") as operator, open_as(certs_dir, "observer-bob") as observer:
+        with Feed(observer) as feed:
             operator.put(KEYS.reset, encode(ResetRequest(request_id="estop-me", target=np.radians(TABLE1_DEG[0]).tolist(),
                                                          strategy="synchronized")), encoding=MSGPACK)  # fmt: skip
-            t0 = time.monotonic()
-            while time.monotonic() - t0 < 20:
-                with feed.lock:
-                    if feed.op is not None and feed.op.is_busy:
-                        break
-                time.sleep(0.02)
+            feed.wait_op(lambda op: op.is_busy, timeout=20)
             observer.put(KEYS.estop, encode(Estop(reason="observer saw a hand")), encoding=MSGPACK)
-            t0 = time.monotonic()
-            while time.monotonic() - t0 < 5:
-                with feed.lock:
-                    if feed.op is not None and feed.op.state == "FAULT":
-                        break
-                time.sleep(0.02)
+            feed.wait_op(lambda op: op.state == "FAULT", timeout=5)
             with feed.lock:
                 assert feed.op is not None and feed.op.state == "FAULT" and not feed.op.is_busy
-        finally:
-            feed.close()
         time.sleep(1.2)  # the orchestrator's e-stop hold-off
         out = client.reset_and_wait(operator, KEYS, None, "synchronized", timeout=60)
         assert out.final is not None and out.final.phase == "done", out.final
-    finally:
-        observer.close()
-        operator.close()
 
 
 def test_certs_init_writes_the_access_control_for_its_principals(tmp_path):
