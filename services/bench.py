@@ -339,11 +339,16 @@ def _figure(traces: list[dict], out: Path) -> Path:
 
 def _enable(session, keys: Keys, watch: Trace, timeout: float = 5.0) -> bool:
     session.put(keys.state_command, encode(StateCommand(command="enable")), encoding=MSGPACK)
+    return _wait_state(watch, "ENABLED", timeout)
+
+
+def _wait_state(watch: Trace, state: str, timeout: float = 2.0) -> bool:
+    """Until the motor service reports `state` (or the timeout)."""
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
         with watch.lock:
             st = watch.state
-        if st is not None and st.state == "ENABLED":
+        if st is not None and st.state == state:
             return True
         time.sleep(0.01)
     return False
@@ -370,6 +375,7 @@ def estop_latency(running: Running, session, keys: Keys, trials: int = 50, stale
             stop = wait_event(motor_log, "quick_stop", before)
             if stop is not None and stop.get("cause") == "ESTOP":  # the broadcast all read back, else the last write
                 estop_ms.append(((stop.get("broadcast_ts") or stop["ts"]) - t_put) * 1e3)
+            _wait_state(tr, "FAULT")  # the controller took it in: the next trial's ENABLED is fresh
         enc = running.info["pids"]["encoder"]
         for _ in range(stale_trials):
             time.sleep(0.3)

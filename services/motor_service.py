@@ -211,14 +211,22 @@ class MotorNode:
             ok = ctl.move is not None and ctl.move.move_id == msg.move_id
             self.log("move_accepted" if ok else "move_refused", move_id=msg.move_id, error=None if ok else err)
 
+    def take_estop(self, taken: int = 0) -> bool:
+        """A pending e-stop, handled before anything queued (what was queued before it is
+        void). Checked before every queued command, so a stream of commands cannot keep the
+        controller from an e-stop the e-stop thread has already written."""
+        estop, self.estop = self.estop, None
+        if estop is None:
+            return False
+        if void := taken + len(drain(self.inbox)):
+            self.log("superseded", by="estop", commands=void)
+        self.step(estop)
+        return True
+
     def cycle(self) -> None:
         """One control period: queued commands, the drives' status if asked, a tick, publish."""
         ctl, bus = self.ctl, self.bus
-        estop, self.estop = self.estop, None
-        if estop is not None:  # before anything queued; what was queued before it is void
-            if void := len(drain(self.inbox)):
-                self.log("superseded", by="estop", commands=void)
-            self.step(estop)
+        self.take_estop()
         refused, self.refused = self.refused, None
         if refused is not None:
             self.step(refused)
@@ -228,6 +236,8 @@ class MotorNode:
                 msg = self.inbox.get(timeout=max(0.0, deadline - time.monotonic()))
             except queue.Empty:
                 break
+            if self.take_estop(taken=1):  # arrived meanwhile: it goes first, and voids this command too
+                continue
             self.step(msg)
         reached = None
         if ctl.wants_drive_status():
