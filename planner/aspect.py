@@ -2,10 +2,12 @@
 
 Built once per geometry by a breadth-first flood fill from Q_C over face-neighbouring
 valid cells, so the result is the path-connected component of Q_C by construction. Each
-wavefront is evaluated as one numpy batch; the platform rotation of a new cell is found by
-Newton continuation from its parent, which keeps the assembly branch the device is in.
-The grid is cached on disk under a key made of the geometry file's hash and the
-resolution, and rebuilt when either changes.
+wavefront is evaluated as one batch by the compiled exact check (planner/kernels); the
+platform rotation of a new cell is found by Newton continuation from its parent, which
+keeps the assembly branch the device is in. Each cell then gets a certificate valid over
+the whole cell (planner/bounds.py), which lets the certifier pass the interior of A3 without
+forward kinematics. The grid is cached on disk under a key made of the geometry file's
+hash and the resolution, and rebuilt when either changes.
 """
 
 from __future__ import annotations
@@ -19,11 +21,12 @@ from pathlib import Path
 import numpy as np
 
 from planner import kernels
+from planner.bounds import SIGMA_RATIO, SIGMA_SAFETY, clearance_rate, half_diagonal, moving_r_max
 from planner.geometry import Geometry
 from planner.rotations import matrix_to_quat, quat_to_matrix
 from planner.validity import ValidityChecker
 
-CACHE_FORMAT = 1
+CACHE_FORMAT = 2  # 2: cell certificates
 FACE_OFFSETS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]])
 NEIGHBOUR_OFFSETS = np.array(
     sorted(
@@ -66,6 +69,16 @@ class Aspect:
     quats: np.ndarray  # (n, 4) float32 platform rotation of each valid cell (FK seeds)
     build_seconds: float
     evaluated: int
+    # Per cell (aligned with `cells`): lower bounds over the whole cell, and whether they
+    # certify it (planner/bounds.py).
+    clear_lb: np.ndarray  # float32, mm
+    eta_lb: np.ndarray  # float32
+    certified: np.ndarray  # bool
+
+    def __post_init__(self) -> None:
+        flat = np.zeros(int(np.prod(self.shape)), dtype=np.bool_)
+        flat[self.cells[self.certified]] = True
+        self.certified_flat = flat  # what the voxel traversal reads
 
     # ----- indexing ------------------------------------------------------------------
     @property
@@ -186,6 +199,9 @@ class Aspect:
             quats=self.quats,
             build_seconds=self.build_seconds,
             evaluated=self.evaluated,
+            clear_lb=self.clear_lb,
+            eta_lb=self.eta_lb,
+            certified=self.certified,
         )
         os.replace(tmp, path)  # atomic: a concurrent reader never sees half a file
 
@@ -196,28 +212,33 @@ class Aspect:
                 raise ValueError(f"aspect cache {path} has format {int(z['format'])}, expected {CACHE_FORMAT}")
             shape = tuple(int(s) for s in z["shape"])
             cells = z["cells"]
-            mask = np.zeros(int(np.prod(shape)), dtype=bool)
-            mask[cells] = True
             return cls(
                 geometry_sha256=str(z["geometry_sha256"]),
                 lower=z["lower"],
                 resolution=float(z["resolution"]),
                 shape=shape,  # type: ignore[arg-type]
-                mask=mask.reshape(shape),
+                mask=_mask(cells, shape),
                 cells=cells,
                 quats=z["quats"],
                 build_seconds=float(z["build_seconds"]),
                 evaluated=int(z["evaluated"]),
+                clear_lb=z["clear_lb"],
+                eta_lb=z["eta_lb"],
+                certified=z["certified"],
             )
 
 
-def build_aspect(checker: ValidityChecker, resolution: float | None = None, progress: ProgressFn | None = None) -> Aspect:
-    """Flood-fill A3 from the isotropic home over valid face-neighbouring cells.
+def _mask(cells: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
+    mask = np.zeros(int(np.prod(shape)), dtype=bool)
+    mask[cells] = True
+    return mask.reshape(shape)
 
-    One loop over wavefronts whose state (visited mask, frontier, rotations) is local to it:
-    kept in one function on purpose."""
+
+def build_aspect(checker: ValidityChecker, resolution: float | None = None, progress: ProgressFn | None = None) -> Aspect:
+    """Flood-fill A3 from the isotropic home over valid face-neighbouring cells (compiled,
+    kernels.flood_fill), then certify each cell over its whole extent (kernels.cell_bounds)."""
     g = checker.geometry
-    kin = checker.kin
+    pack = kernels.pack_geometry(checker)
     res = resolution if resolution is not None else g.aspect_resolution
     t0 = time.perf_counter()
     home = g.q_home
@@ -226,60 +247,45 @@ def build_aspect(checker: ValidityChecker, resolution: float | None = None, prog
     # Align the grid so that the home reading is a cell centre.
     home_idx = np.rint((home - g.joint_lower) / res).astype(np.int64)
     lower = home - home_idx * res
-    state = np.zeros(int(np.prod(shape)), dtype=np.uint8)  # 0 unseen, 1 valid, 2 invalid
     r_home, _ = checker.assemble(home)
     if r_home is None:
         raise ValueError("the home configuration does not assemble")
-    ev = checker.evaluate(home[None], r_home[None])
-    if not ev.valid[0]:
-        raise ValueError(f"the home configuration is not valid: {ev.reasons[0]}")
-    home_lin = int(np.ravel_multi_index(home_idx, shape))
-    state[home_lin] = 1
-    frontier_idx = home_idx[None]
-    frontier_r = r_home[None]
-    all_cells = [np.array([home_lin])]
-    all_quats = [matrix_to_quat(r_home[None]).astype(np.float32)]
-    evaluated, valid_count, wave = 1, 1, 0
-    dims = np.array(shape)
-    while len(frontier_idx):
-        wave += 1
-        nb = (frontier_idx[:, None, :] + FACE_OFFSETS[None]).reshape(-1, 3)
-        parent = np.repeat(np.arange(len(frontier_idx)), len(FACE_OFFSETS))
-        inb = np.all((nb >= 0) & (nb < dims), axis=1)
-        nb, parent = nb[inb], parent[inb]
-        lin = np.ravel_multi_index(nb.T, shape)
-        fresh = state[lin] == 0
-        lin, nb, parent = lin[fresh], nb[fresh], parent[fresh]
-        lin, first = np.unique(lin, return_index=True)
-        nb, parent = nb[first], parent[first]
-        if not len(lin):
-            break
-        q = lower + nb * res
-        r, converged = kin.fk_newton(q, frontier_r[parent], iters=6)
-        ev = checker.evaluate(q, r, assembled=converged)
-        ok = ev.valid
-        state[lin] = np.where(ok, 1, 2)
-        evaluated += len(lin)
-        valid_count += int(ok.sum())
-        frontier_idx, frontier_r = nb[ok], r[ok]
-        all_cells.append(lin[ok])
-        all_quats.append(matrix_to_quat(r[ok]).astype(np.float32))
-        if progress is not None:
-            progress(wave, evaluated, valid_count)
-    cells = np.concatenate(all_cells)
-    quats = np.concatenate(all_quats)
+    r_max = moving_r_max(checker.collision)
+    # Exact clearances up to what a cell with sigma_max(J) <= 2 needs; above, lower bounds.
+    cutoff = g.margin_mm + clearance_rate(r_max, 2.0) * half_diagonal(res)
+    if progress is not None:
+        progress(0, 0, 0)
+    cells, rots, eta, sigma, clear, evaluated = kernels.flood_fill(
+        home_idx, np.ascontiguousarray(r_home), np.ascontiguousarray(lower), float(res), np.array(shape, dtype=np.int64),
+        *pack, float(cutoff), 6,
+    )  # fmt: skip
+    if not len(cells):
+        raise ValueError("the home configuration is not valid")
+    if progress is not None:
+        progress(1, int(evaluated), len(cells))
     order = np.argsort(cells)
-    mask = (state == 1).reshape(shape)
+    cells, rots, eta, sigma, clear = cells[order], rots[order], eta[order], sigma[order], clear[order]
+    pos_map = np.full(int(np.prod(shape)), -1, dtype=np.int32)
+    pos_map[cells] = np.arange(len(cells), dtype=np.int32)
+    coords = np.stack(np.unravel_index(cells, shape), axis=1).astype(np.int64)
+    pose = kernels.relative_poses(rots, pack.ee_off, pack.ws)
+    clear_lb, eta_lb, _, certified = kernels.cell_bounds(
+        coords, np.array(shape, dtype=np.int64), pos_map, eta, sigma, clear, pose, pack.ws, float(res), r_max,
+        SIGMA_SAFETY, SIGMA_RATIO, float(g.margin_mm), float(g.eta_threshold),
+    )  # fmt: skip
     return Aspect(
         geometry_sha256=g.sha256,
         lower=lower,
         resolution=res,
         shape=shape,  # type: ignore[arg-type]
-        mask=mask,
-        cells=cells[order].astype(np.int64),
-        quats=quats[order],
+        mask=_mask(cells, shape),
+        cells=cells.astype(np.int64),
+        quats=matrix_to_quat(rots).astype(np.float32),
         build_seconds=time.perf_counter() - t0,
         evaluated=evaluated,
+        clear_lb=clear_lb,
+        eta_lb=eta_lb,
+        certified=certified,
     )
 
 

@@ -1,21 +1,24 @@
-"""Certification: every returned path is re-checked densely with the exact checker.
+"""Certification: every returned path is re-checked with the exact checker, except where it
+runs through certified cells of the aspect grid.
 
-The bound used (why the samples are enough):
-  A joint step dq moves a point at radius r of a proximal link by at most r*|dq|_inf and a
-  point of a platform-attached solid by at most r*sigma_max(J)*|dq|_2; a point inside an
-  arc link moves at most twice its end points' motion. So every point of every moving solid
-  at radius <= r_max moves at most r_max*K*|dq|_2, K = 2*max(1, 1.25*s_J), with s_J the
-  larger sigma_max(J) of the interval's two ends (intervals start at 2 deg and are split
-  wherever sigma_max differs by more than 10 % between the ends, so J changes little inside
-  one; the 1.25 covers that). Two solids approach each other by at most
-      rate = 2 * r_max * K  (mm per rad).
-  Between samples k and k+1, a distance h apart, with exact clearances c_k and c_k+1, the
-  clearance of the continuous motion is at least (c_k + c_k+1 - rate*h) / 2. Intervals are
-  bisected until rate*h <= c_k + c_k+1 - margin, so the whole motion keeps at least
-  margin/2 of clearance while every sample keeps the full margin. eta and W_app are checked
-  at every sample; where eta is below 1.5*eta_thr the samples are at most 0.1 deg apart.
-  The platform rotation of each new sample is found by Newton from its neighbour and the
-  rotation step must stay within what J allows, so the assembly branch cannot jump.
+Fast path: an exact voxel traversal of the polyline (kernels.uncovered) finds the parts that
+run only through certified cells (each a closed grid cell every state of which is valid with
+the full margin, planner/bounds.py): those need no forward kinematics at all. The other
+parts (near dA3) go to the adaptive exact certifier below. The certificate says how much of
+the length each way certified, and how many cells and exact parts it took.
+
+The exact certifier's bound (why its samples are enough): every point of every moving solid
+moves at most r_max*K*|dq|_2, so two solids approach at most rate = 2*r_max*K mm per rad
+(planner/bounds.py; s_J in K is the larger sigma_max(J) of an interval's two ends; intervals
+start at 2 deg and are split wherever sigma_max differs by more than 10 % between the ends,
+so J changes little inside one; the 1.25 covers that). Between samples k and k+1, a
+distance h apart, with exact clearances c_k and c_k+1, the clearance of the continuous
+motion is at least (c_k + c_k+1 - rate*h) / 2. Intervals are bisected until
+rate*h <= c_k + c_k+1 - margin, so the whole motion keeps at least margin/2 of clearance
+while every sample keeps the full margin. eta and W_app are checked at every sample; where
+eta is below 1.5*eta_thr the samples are at most 0.1 deg apart. The platform rotation of
+each new sample is found by Newton from its neighbour and the rotation step must stay within
+what J allows, so the assembly branch cannot jump.
 Samples are checked by the compiled kernel (kernels.certify_path: the same computation as
 the numpy checker and the same solids as FCL, all held equal by the tests); the closest
 sample is re-checked with FCL itself.
@@ -24,15 +27,15 @@ sample is re-checked with FCL itself.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from planner.aspect import NEIGHBOUR_OFFSETS, Aspect
-from planner.kernels import Kernels, certify_path, grid_seeds, sample_polyline
+from planner.bounds import SIGMA_SAFETY, moving_r_max
+from planner.kernels import Kernels, certify_path, grid_seeds, sample_polyline, uncovered
 from planner.validity import COLLISION, ValidityChecker, reason_names
 
-SIGMA_SAFETY = 1.25
 MAX_STEP = math.radians(2.0)
 ETA_FINE_STEP = math.radians(0.1)
 ETA_NEAR_FACTOR = 1.5
@@ -51,17 +54,23 @@ class Certificate:
     """What was checked and what was found, for the plan reply."""
 
     ok: bool
-    samples: int
-    spacing_deg: float  # largest joint-space (L2) spacing between consecutive samples
-    min_eta: float
-    min_clearance_mm: float  # at the samples
+    samples: int  # exact samples (0 when certified cells covered the whole path)
+    spacing_deg: float  # largest joint-space (L2) spacing between consecutive exact samples
+    min_eta: float  # at the samples, and the lower bounds of the certified cells passed
+    min_clearance_mm: float  # likewise
     continuous_clearance_mm: float  # lower bound over the whole continuous motion
-    fcl_min_clearance_mm: float
+    fcl_min_clearance_mm: float | None  # FCL at the closest exact sample; None: no FCL check needed
     max_sigma_j: float
     failure: str | None = None
     failure_at_deg: list[float] | None = None
+    cells: int = 0  # certified cells the path runs through
+    exact_parts: int = 0  # parts sent to the exact certifier
+    by_cells: float = 0.0  # share of the L2 length certified by cells
 
     def as_dict(self) -> dict:
+        def r(x: float | None, nd: int) -> float | None:
+            return None if x is None else round(x, nd)
+
         return {
             "ok": self.ok,
             "samples": self.samples,
@@ -69,12 +78,24 @@ class Certificate:
             "min_eta": round(self.min_eta, 6),
             "min_clearance_mm": round(self.min_clearance_mm, 4),
             "continuous_clearance_mm": round(self.continuous_clearance_mm, 4),
-            "fcl_min_clearance_mm": round(self.fcl_min_clearance_mm, 4),
+            "fcl_min_clearance_mm": r(self.fcl_min_clearance_mm, 4),
             "max_sigma_j": round(self.max_sigma_j, 4),
-            "bound": "(c_k + c_k+1 - 2 r_max K h) / 2 >= margin / 2, K = 2 max(1, 1.25 sigma_max(J))",
+            "cells": self.cells,
+            "exact_parts": self.exact_parts,
+            "by_cells": round(self.by_cells, 4),
+            "bound": "(c_k + c_k+1 - 2 r_max K h) / 2 >= margin / 2, K = 2 max(1, 1.25 sigma_max(J));"
+            " cells: centre - rate * half diagonal >= margin",
             "failure": self.failure,
             "failure_at_deg": self.failure_at_deg,
         }
+
+
+def _piece(wp: np.ndarray, row: np.ndarray) -> np.ndarray:
+    """The sub-polyline of wp from (segment, t) = row[0:2] to row[2:4]."""
+    s0, t0, s1, t1 = int(row[0]), float(row[1]), int(row[2]), float(row[3])
+    start = wp[s0] + t0 * (wp[s0 + 1] - wp[s0])
+    end = wp[s1] + t1 * (wp[s1 + 1] - wp[s1])
+    return np.vstack([start, wp[s0 + 1 : s1 + 1], end])
 
 
 class Certifier:
@@ -84,8 +105,7 @@ class Certifier:
         self.checker = checker
         self.aspect = aspect
         cm = checker.collision
-        moving = [s for s in cm.solids if s.body != "base"]
-        self.r_max = max(s.r_max for s in moving)
+        self.r_max = moving_r_max(cm)
         self.margin = checker.geometry.margin_mm
         self.eta_near = ETA_NEAR_FACTOR * checker.geometry.eta_threshold
         self.kernels = Kernels(checker)
@@ -98,6 +118,9 @@ class Certifier:
             np.ascontiguousarray(a.quats),
             NEIGHBOUR_OFFSETS.astype(np.int64),
         )
+        self._cell_args = (np.ascontiguousarray(a.lower), 1.0 / a.resolution, np.array(a.shape, dtype=np.int64),
+                           a.certified_flat, a.cells, a.clear_lb, a.eta_lb)  # fmt: skip
+        self.use_cells = True  # False: everything goes to the exact certifier (for comparisons)
 
     def seeds(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Platform-rotation seeds of states from the aspect grid (Aspect.seeds, compiled)."""
@@ -109,6 +132,38 @@ class Certifier:
         return Certificate(False, n, nan, nan, nan, nan, nan, nan, why, at)
 
     def certify(self, waypoints: np.ndarray) -> Certificate:
+        """Certified cells where the path runs through them, the exact certifier elsewhere."""
+        wp = np.ascontiguousarray(waypoints, dtype=float).reshape(-1, 3)
+        if len(wp) < 2:
+            wp = np.vstack([wp, wp])
+        if not self.use_cells:
+            return self.certify_exact(wp)
+        parts, n_cells, cell_clear, cell_eta, covered, length = uncovered(wp, *self._cell_args)
+        by_cells = min(1.0, covered / length) if length > 0 else float(n_cells > 0)
+        if not len(parts):  # the whole path in certified cells: no forward kinematics at all
+            return Certificate(True, 0, 0.0, float(cell_eta), float(cell_clear), float(cell_clear), None, math.nan,
+                               cells=int(n_cells), by_cells=by_cells)  # fmt: skip
+        certs = [self.certify_exact(_piece(wp, row)) for row in parts]
+        for c in certs:
+            if not c.ok:
+                return replace(c, cells=int(n_cells), exact_parts=len(certs), by_cells=by_cells)
+        fcl = [c.fcl_min_clearance_mm for c in certs if c.fcl_min_clearance_mm is not None]
+        return Certificate(
+            ok=True,
+            samples=sum(c.samples for c in certs),
+            spacing_deg=max(c.spacing_deg for c in certs),
+            min_eta=min([c.min_eta for c in certs] + [float(cell_eta)]),
+            min_clearance_mm=min([c.min_clearance_mm for c in certs] + [float(cell_clear)]),
+            continuous_clearance_mm=min([c.continuous_clearance_mm for c in certs] + [float(cell_clear)]),
+            fcl_min_clearance_mm=min(fcl) if fcl else None,
+            max_sigma_j=max(c.max_sigma_j for c in certs),
+            cells=int(n_cells),
+            exact_parts=len(certs),
+            by_cells=by_cells,
+        )
+
+    def certify_exact(self, waypoints: np.ndarray) -> Certificate:
+        """The adaptive exact certifier on the whole polyline."""
         wp = np.atleast_2d(np.asarray(waypoints, dtype=float))
         if len(wp) > 1:  # a repeated waypoint is no motion: drop it
             wp = wp[np.r_[True, np.any(wp[1:] != wp[:-1], axis=1)]]
@@ -140,7 +195,7 @@ class Certifier:
             frames = self.kernels.capsule_frames(q_min, r_min)
             fcl_min = float(self.checker.collision.fcl_pairs(q_min, r_min, sel, frames).min())
         else:
-            fcl_min = math.inf
-        if fcl_min < self.margin:
+            fcl_min = None
+        if fcl_min is not None and fcl_min < self.margin:
             return self._fail(int(n), reason_names(COLLISION)[0] + "_fcl", q_min)
         return Certificate(True, int(n), math.degrees(max_h), min_eta, min_clear, cont, fcl_min, max_sigma)

@@ -131,12 +131,18 @@ class PlanRequestMsg(Base, kw_only=True):
 
 
 class Certificate(msgspec.Struct, forbid_unknown_fields=True):
-    samples: int
-    spacing: float
-    min_eta: float
+    """How a plan was certified: certified cells of the aspect where the path runs through
+    them (no forward kinematics), the exact certifier's samples elsewhere."""
+
+    samples: int  # exact samples (0: certified cells covered the whole path)
+    spacing: float  # rad, the largest spacing between exact samples (0 without samples)
+    min_eta: float  # over the samples and the certified cells' lower bounds
     min_clearance_mm: float
     continuous_clearance_mm: float
-    fcl_min_clearance_mm: float
+    fcl_min_clearance_mm: float | None  # FCL at the closest sample; None: no FCL check needed
+    cells: int = 0  # certified cells passed
+    exact_parts: int = 0  # parts of the path certified by the exact certifier
+    by_cells: Annotated[float, msgspec.Meta(ge=0, le=1)] = 0.0  # share of the length certified by cells
 
 
 class PlanReply(Base, kw_only=True):

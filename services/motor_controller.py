@@ -77,7 +77,15 @@ class Refused:
     message: str
 
 
-Command = StateCommand | MoveJp | ServoJf | Estop | BusFailure | QuickStopReport | Refused
+@dataclass(frozen=True)
+class WatchdogStop:
+    """The encoder watchdog quick-stopped the drives (between two control cycles): the
+    controller faults, so its state says what the drives are doing."""
+
+    message: str
+
+
+Command = StateCommand | MoveJp | ServoJf | Estop | BusFailure | QuickStopReport | Refused | WatchdogStop
 
 
 @dataclass
@@ -139,6 +147,10 @@ class MotorController:
         q, stamp = self._latest
         return q is not None and self.clock() - stamp <= self.watchdog_s
 
+    def stale_in(self) -> float:
+        """Seconds until the latest reading goes stale (≤ 0: stale now), on `clock`."""
+        return self._latest[1] + self.watchdog_s - self.clock()
+
     def _error(self, code: str, message: str) -> list[Write]:
         self.last_error = ErrorInfo(code, message)
         return []
@@ -163,6 +175,8 @@ class MotorController:
             return []
         if isinstance(cmd, Refused):
             return self._error(cmd.code, cmd.message)
+        if isinstance(cmd, WatchdogStop):  # the drives are stopped; a new sample since changes nothing
+            return self._fault("STALE_STATE", cmd.message) if self.state == State.ENABLED else []
         raise TypeError(f"not a motor command: {cmd!r}")
 
     def _state_command(self, cmd: str) -> list[Write]:

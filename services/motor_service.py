@@ -37,13 +37,22 @@ from schemas.messages import (
 from services.config import StackConfig, load_device_and_geometry
 from services.keys import Keys
 from services.log import EventLog
-from services.motor_controller import BusFailure, MotorController, QuickStopReport, Refused, Write
+from services.motor_controller import (
+    BusFailure,
+    MotorController,
+    QuickStopReport,
+    Refused,
+    State,
+    WatchdogStop,
+    Write,
+)
 from services.runtime import device_port, drain, service_main
 
 COMMAND_WINDOW_S = 0.005  # per cycle, commands are taken for this long before the tick
 BUS_WAIT_S = 60.0  # at start, how long the drives' bus may take to appear
 REFUSALS_LOGGED = 100  # the first refusals are logged one by one, then every 100th
 BUS_RETRY_S = 0.5
+WATCHDOG_POLL_S = 0.02  # the watchdog's sleep while the drives are not enabled
 
 
 def execute(bus: MotorBus, writes: list[Write]) -> list:
@@ -84,6 +93,7 @@ class MotorNode:
         self.refusals = 0
         self.dropped = 0
         self.estop_now = threading.Event()
+        self.stale_stop: WatchdogStop | None = None  # set by the watchdog, taken by the control thread
         self._closing = threading.Event()
         self._estop_worker = threading.Thread(target=self._estop_thread, daemon=True, name="estop")
         self._estop_worker.start()
@@ -159,14 +169,29 @@ class MotorNode:
 
     def _estop_thread(self) -> None:
         """Waits for e-stops and writes their quick stop at once, between two exchanges of
-        the control loop on the bus (MotorBus serialises exchanges)."""
+        the control loop on the bus (MotorBus serialises exchanges). It is also the encoder
+        watchdog: while the drives are enabled it wakes when the latest reading goes stale,
+        not at the control cycle's next tick (which a bus exchange or a command may delay)."""
         while not self._closing.is_set():
-            if self.estop_now.wait(0.2):
+            if self.estop_now.wait(self._watchdog_wait()):
                 self.estop_now.clear()
-                try:
-                    self.quick_stop_now()
-                except Exception as exc:  # the control thread's fault handling still follows
-                    self.log("quick_stop_failed", error=f"{type(exc).__name__}: {exc}")
+                self._guarded(self.quick_stop_now)
+            elif self.ctl.state == State.ENABLED and self.ctl.stale_in() <= 0:
+                self._guarded(self.watchdog_stop)
+
+    def _watchdog_wait(self) -> float:
+        """How long the e-stop thread may sleep: until the reading goes stale while the drives
+        are enabled (plus a millisecond, so it wakes after, not before), else a short poll
+        that notices an enable soon enough."""
+        if self.ctl.state != State.ENABLED:
+            return WATCHDOG_POLL_S
+        return min(max(self.ctl.stale_in() + 0.001, 0.001), WATCHDOG_POLL_S)
+
+    def _guarded(self, stop) -> None:
+        try:
+            stop()
+        except Exception as exc:  # the control thread's fault handling still follows
+            self.log("quick_stop_failed", error=f"{type(exc).__name__}: {exc}")
 
     def quick_stop_now(self) -> None:
         """An e-stop's quick stop, written at once (not after the queued commands and the
@@ -179,6 +204,17 @@ class MotorNode:
         failures = self.bus.quick_stop_all()
         self.log("quick_stop", cause="ESTOP", silent_drives=len(failures), path="e-stop callback",
                  received_ts=self.estop_received, **self.bus.last_quick_stop)  # fmt: skip
+
+    def watchdog_stop(self) -> None:
+        """The encoder feed went stale with the drives enabled: quick stop now, and the
+        controller faults at its next cycle (even if a reading arrives meanwhile)."""
+        age_ms = round((self.ctl.watchdog_s - self.ctl.stale_in()) * 1e3, 1)
+        self.stale_stop = WatchdogStop(f"encoder data stale ({age_ms} ms old): motors stopped")
+        if self.bus.still_stopped():
+            return
+        failures = self.bus.quick_stop_all()
+        self.log("quick_stop", cause="STALE_STATE", silent_drives=len(failures), path="watchdog",
+                 reading_age_ms=age_ms, **self.bus.last_quick_stop)  # fmt: skip
 
     # ----- the control thread ----------------------------------------------------------------
     def apply(self, writes: list[Write]) -> None:
@@ -227,6 +263,9 @@ class MotorNode:
         """One control period: queued commands, the drives' status if asked, a tick, publish."""
         ctl, bus = self.ctl, self.bus
         self.take_estop()
+        stale, self.stale_stop = self.stale_stop, None
+        if stale is not None:
+            self.step(stale)
         refused, self.refused = self.refused, None
         if refused is not None:
             self.step(refused)

@@ -68,6 +68,9 @@ def plan_reply(res: PlanResult) -> PlanReply:
             min_clearance_mm=c.min_clearance_mm,
             continuous_clearance_mm=c.continuous_clearance_mm,
             fcl_min_clearance_mm=c.fcl_min_clearance_mm,
+            cells=c.cells,
+            exact_parts=c.exact_parts,
+            by_cells=min(1.0, c.by_cells),
         ),
     )
 

@@ -251,20 +251,25 @@ def test_orchestrator_killed_mid_move_the_motor_service_finishes_the_certified_m
 def test_encoder_paused_mid_move_stops_the_drives_within_150_ms_of_the_last_sample(stack):
     stack.away()
     watch = Watch(stack)
+    encoder = stack.container("encoder")
     try:
+        before = len([e for e in stack.logs("motor") if e.get("event") == "quick_stop"])
         t, box = _reset_in_background(stack)
         _wait_moving(stack, watch)
         time.sleep(0.5)
-        assert stack.docker("pause", stack.container("encoder")).returncode == 0
-        time.sleep(1.0)
-        with watch.lock:
-            last_sample = watch.samples[-1][0]
-        faults = [e for e in stack.logs("motor") if e.get("event") == "state" and e.get("state") == "FAULT"]
-        assert faults, "the motor service did not stop"
-        delay_ms = (faults[-1]["ts"] - last_sample) * 1e3
-        print(f"quick stop {delay_ms:.0f} ms after the last encoder sample")
+        assert stack.docker("pause", encoder).returncode == 0
+        try:
+            time.sleep(1.0)
+            with watch.lock:
+                last_sample = watch.samples[-1][0]
+            stops = [e for e in stack.logs("motor") if e.get("event") == "quick_stop"][before:]
+        finally:  # whatever is asserted here, the next tests get their encoder back
+            assert stack.docker("unpause", encoder).returncode == 0
+        assert stops and stops[0]["cause"] == "STALE_STATE", f"the motor service did not stop: {stops}"
+        # When every drive read the broadcast back, else when the last one was told.
+        delay_ms = ((stops[0].get("broadcast_ts") or stops[0]["ts"]) - last_sample) * 1e3
+        print(f"quick stop {delay_ms:.0f} ms after the last encoder sample the host saw ({stops[0]['path']})")
         assert delay_ms < 150
-        assert stack.docker("unpause", stack.container("encoder")).returncode == 0
         t.join(30)
         assert box["out"].final.phase in ("failed", "aborted")
         time.sleep(1.0)

@@ -12,7 +12,16 @@ import pytest
 from drivers.config import load_device
 from drivers.simplex import ramp_limits, ramp_step, table_a3_limits
 from schemas.messages import Estop, MoveJp, ServoJf, StateCommand
-from services.motor_controller import BusFailure, MotorController, QuickStopReport, Refused, State, Write, distance_to_polyline
+from services.motor_controller import (
+    BusFailure,
+    MotorController,
+    QuickStopReport,
+    Refused,
+    State,
+    WatchdogStop,
+    Write,
+    distance_to_polyline,
+)
 
 HOME = np.radians([-45.0, 11.9, -101.9])
 LIMITS = table_a3_limits(load_device().motors)
@@ -162,6 +171,20 @@ def test_stale_encoder_data_mid_move_quick_stops_and_faults():
     writes = ctl.tick()
     assert writes == [Write("quick_stop_all")]
     assert ctl.state == State.FAULT and ctl.last_error.code == "STALE_STATE" and ctl.move is None
+
+
+def test_a_watchdog_stop_faults_an_enabled_controller_even_after_a_new_reading():
+    """The watchdog thread quick-stopped the drives; a reading that arrives before the
+    control cycle takes the stop must not leave the controller ENABLED over stopped drives."""
+    ctl, bus, clock = make()
+    assert ctl.handle(WatchdogStop("stale")) == [] and ctl.state == State.DISABLED  # nothing to stop
+    enable(ctl, bus)
+    clock.t += 0.11
+    assert ctl.stale_in() < 0
+    ctl.on_encoders(HOME.copy(), clock.t)  # fresh again
+    assert ctl.stale_in() > 0
+    assert ctl.handle(WatchdogStop("stale")) == [Write("quick_stop_all")]
+    assert ctl.state == State.FAULT and ctl.last_error.code == "STALE_STATE"
 
 
 def test_estop_keeps_its_reason_and_counts_silent_drives():

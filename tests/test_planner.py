@@ -18,8 +18,13 @@ def test_reset_from_table1_is_certified(planner, q):
     assert res.ok, res.error
     assert np.allclose(res.waypoints[0], np.radians(q)) and np.allclose(res.waypoints[-1], np.radians(Q_C_DEG))
     cert = res.certificate
-    assert cert.ok and cert.min_eta >= 0.02 and cert.min_clearance_mm >= 2.0 and cert.fcl_min_clearance_mm >= 2.0
-    assert cert.spacing_deg > 0 and cert.samples >= 2
+    assert cert.ok and cert.min_eta >= 0.02 and cert.min_clearance_mm >= 2.0
+    # Certified cells where the path runs through them, exact samples (FCL-checked) elsewhere.
+    assert cert.cells > 0 or cert.exact_parts > 0
+    if cert.exact_parts:
+        assert cert.spacing_deg > 0 and cert.samples >= 2 and cert.fcl_min_clearance_mm >= 2.0
+    else:
+        assert cert.samples == 0 and cert.by_cells == pytest.approx(1.0)
 
 
 def test_boundary_queries_all_certified(planner, aspect, checker):

@@ -10,6 +10,7 @@ import signal
 import subprocess
 import threading
 import time
+from pathlib import Path
 
 import msgpack
 import numpy as np
@@ -36,6 +37,7 @@ from services import client
 from services.bench import Running
 from services.config import load_config, with_endpoint
 from services.keys import Keys
+from services.log import read_events
 from services.reset_machine import ESTOP_HOLDOFF_S
 from services.runtime import zenoh_config
 from tests.conftest import KNOWN_COLLIDING_DEG, Q_C_DEG, TABLE1_DEG
@@ -284,7 +286,9 @@ def test_estop_stops_a_reset(session):
 
 
 def test_stale_encoder_stream_stops_the_motors(session, stack):
-    """Freeze the encoder service mid-move: the motor watchdog must stop the drives."""
+    """Freeze the encoder service mid-move: the motor watchdog must stop the drives, from
+    its own thread (not a control cycle later), and the controller must fault."""
+    motor_log = Path(stack.info["logs"]) / "motor.log"
     w = Watch(session)
     try:
         session.put(
@@ -294,7 +298,8 @@ def test_stale_encoder_stream_stops_the_motors(session, stack):
         )
         w.wait_status("stale-a", phases=("moving",), timeout=20)
         time.sleep(0.5)
-        pid = int(subprocess.run(["pgrep", "-f", "services.encoder_service"], capture_output=True, text=True).stdout.split()[0])
+        pid = stack.info["pids"]["encoder"]
+        before = len(read_events(motor_log, "quick_stop"))
         os.kill(pid, signal.SIGSTOP)
         try:
             st = w.wait_status("stale-a", timeout=10)
@@ -302,6 +307,9 @@ def test_stale_encoder_stream_stops_the_motors(session, stack):
             time.sleep(0.3)
             with w.lock:
                 assert w.op.state == "FAULT" and w.op.last_error.code == "STALE_STATE"
+            stops = read_events(motor_log, "quick_stop")[before:]
+            assert stops and stops[0]["cause"] == "STALE_STATE" and stops[0]["path"] == "watchdog", stops
+            assert stops[0]["reading_age_ms"] >= 100, stops[0]  # never before the reading is stale
         finally:
             os.kill(pid, signal.SIGCONT)
         st = reset(session, w, "stale-home")

@@ -17,7 +17,9 @@ from typing import NamedTuple
 
 import numpy as np
 
+from planner.kernels.cells import cell_bounds, uncovered
 from planner.kernels.certify import certify_path
+from planner.kernels.flood import flood_fill
 from planner.kernels.grid import (
     all_inside,
     first_inside,
@@ -27,7 +29,7 @@ from planner.kernels.grid import (
     sample_polyline,
     shortcut_indices,
 )
-from planner.kernels.state import KIND_EE, KIND_U, KIND_V, KIND_W, _evaluate, capsule_frames
+from planner.kernels.state import KIND_EE, KIND_U, KIND_V, KIND_W, _evaluate, capsule_frames, relative_poses
 from planner.validity import COLLISION, JOINT_BOX, NO_ASSEMBLY, OUTSIDE_WORKSPACE, SINGULAR, WRONG_MODE, ValidityChecker
 
 __all__ = [
@@ -35,13 +37,17 @@ __all__ = [
     "Kernels",
     "all_inside",
     "capsule_frames",
+    "cell_bounds",
     "certify_path",
     "first_inside",
+    "flood_fill",
     "first_template",
     "grid_seeds",
     "point_inside",
+    "relative_poses",
     "sample_polyline",
     "shortcut_indices",
+    "uncovered",
 ]
 
 # The kernels hard-code the reason bits; keep them equal to validity.py's.

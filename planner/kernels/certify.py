@@ -97,7 +97,7 @@ def certify_path(
     pc = np.empty(cap)
     row = np.empty(n_pairs)
     best_row = np.full(n_pairs, np.inf)
-    work = _work(geo[13].shape[0])
+    work = _work(geo[13])
     fail_q = np.zeros(3)
     q_min = np.zeros(3)
     r_min = np.eye(3)

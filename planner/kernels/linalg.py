@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 from numba import njit
 
 
@@ -20,7 +19,7 @@ def _cross(a, b, out):
     out[2] = a[0] * b[1] - a[1] * b[0]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _inv3(m, out):
     """Inverse of a 3x3; returns the determinant (0 when singular, out untouched)."""
     c00 = m[1, 1] * m[2, 2] - m[1, 2] * m[2, 1]
@@ -42,7 +41,7 @@ def _inv3(m, out):
     return det
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _expmap_left(delta, r):
     """r <- exp([delta]x) r (Rodrigues)."""
     th = math.sqrt(_dot(delta, delta))
@@ -50,20 +49,18 @@ def _expmap_left(delta, r):
         return
     kx, ky, kz = delta[0] / th, delta[1] / th, delta[2] / th
     s, c = math.sin(th), 1.0 - math.cos(th)
-    m = np.empty((3, 3))  # small; Newton runs it a few times per state
-    m[0, 0] = 1.0 - c * (ky * ky + kz * kz)
-    m[0, 1] = -s * kz + c * kx * ky
-    m[0, 2] = s * ky + c * kx * kz
-    m[1, 0] = s * kz + c * kx * ky
-    m[1, 1] = 1.0 - c * (kx * kx + kz * kz)
-    m[1, 2] = -s * kx + c * ky * kz
-    m[2, 0] = -s * ky + c * kx * kz
-    m[2, 1] = s * kx + c * ky * kz
-    m[2, 2] = 1.0 - c * (kx * kx + ky * ky)
-    r[:, :] = m @ r
+    # In scalars: a 3x3 `@` in numba is a BLAS call and an allocation, most of a Newton step.
+    m00, m01, m02 = 1.0 - c * (ky * ky + kz * kz), -s * kz + c * kx * ky, s * ky + c * kx * kz
+    m10, m11, m12 = s * kz + c * kx * ky, 1.0 - c * (kx * kx + kz * kz), -s * kx + c * ky * kz
+    m20, m21, m22 = -s * ky + c * kx * kz, s * kx + c * ky * kz, 1.0 - c * (kx * kx + ky * ky)
+    for j in range(3):
+        r0, r1, r2 = r[0, j], r[1, j], r[2, j]
+        r[0, j] = m00 * r0 + m01 * r1 + m02 * r2
+        r[1, j] = m10 * r0 + m11 * r1 + m12 * r2
+        r[2, j] = m20 * r0 + m21 * r1 + m22 * r2
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _sym3_eig_minmax(m):
     """Smallest and largest eigenvalue of a symmetric 3x3 (closed form, Smith 1961)."""
     p1 = m[0, 1] ** 2 + m[0, 2] ** 2 + m[1, 2] ** 2

@@ -14,7 +14,7 @@ from planner.kernels.linalg import _cross, _dot, _expmap_left, _inv3, _sym3_eig_
 KIND_U, KIND_W, KIND_V, KIND_EE = 0, 1, 2, 3
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _w_axes(q, u, w0, uxw0, uw0, offsets, w):
     for i in range(3):
         th = q[i] - offsets[i]
@@ -23,7 +23,7 @@ def _w_axes(q, u, w0, uxw0, uw0, offsets, w):
             w[i, k] = w0[i, k] * c + uxw0[i, k] * s + u[i, k] * uw0[i] * (1 - c)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _v_axes(r, v0, v):
     for i in range(3):
         for k in range(3):
@@ -61,17 +61,18 @@ def _newton(q, r, u, w0, uxw0, uw0, v0, cos_a2, offsets, iters, w, v, jac, inv, 
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _seg_dist(p1, q1, p2, q2):
-    """Distance between segments (Ericson, RTCD 5.1.9), as collision.segment_distance."""
-    d1 = q1 - p1
-    d2 = q2 - p2
-    r = p1 - p2
-    a = _dot(d1, d1)
-    e = _dot(d2, d2)
-    f = _dot(d2, r)
-    c = _dot(d1, r)
-    b = _dot(d1, d2)
+    """Distance between segments (Ericson, RTCD 5.1.9), as collision.segment_distance; in
+    scalars, so that the hot loop allocates nothing."""
+    d1x, d1y, d1z = q1[0] - p1[0], q1[1] - p1[1], q1[2] - p1[2]
+    d2x, d2y, d2z = q2[0] - p2[0], q2[1] - p2[1], q2[2] - p2[2]
+    rx, ry, rz = p1[0] - p2[0], p1[1] - p2[1], p1[2] - p2[2]
+    a = d1x * d1x + d1y * d1y + d1z * d1z
+    e = d2x * d2x + d2y * d2y + d2z * d2z
+    f = d2x * rx + d2y * ry + d2z * rz
+    c = d1x * rx + d1y * ry + d1z * rz
+    b = d1x * d2x + d1y * d2y + d1z * d2z
     denom = a * e - b * b
     s = 0.0
     if denom > 1e-12 * a * e:
@@ -82,13 +83,13 @@ def _seg_dist(p1, q1, p2, q2):
     elif t > 1.0:
         s = min(1.0, max(0.0, (b - c) / a))
     t = min(1.0, max(0.0, t))
-    dx = r[0] + d1[0] * s - d2[0] * t
-    dy = r[1] + d1[1] * s - d2[1] * t
-    dz = r[2] + d1[2] * s - d2[2] * t
+    dx = rx + d1x * s - d2x * t
+    dy = ry + d1y * s - d2y * t
+    dz = rz + d1z * s - d2z * t
     return math.sqrt(dx * dx + dy * dy + dz * dz)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _angle_to_arc(dx, dy, dz, a, b):
     """Angular distance from direction d to the great-circle arc a -> b (scalar math, no arrays)."""
     nx = a[1] * b[2] - a[2] * b[1]
@@ -108,7 +109,7 @@ def _angle_to_arc(dx, dy, dz, a, b):
     return math.acos(min(1.0, max(-1.0, max(da, db))))
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _solid_dirs(k, sol_i, u, w, v, ee_z, a, b):
     ka, la, kb, lb = sol_i[k, 0], sol_i[k, 1], sol_i[k, 2], sol_i[k, 3]
     for idx in range(2):
@@ -126,42 +127,66 @@ def _solid_dirs(k, sol_i, u, w, v, ee_z, a, b):
                 out[c] = ee_z[c]
 
 
-@njit(cache=True)
-def _solid_segments(k, sol_i, sol_f, a, b):
-    """Capsule axis end points of solid k from its end directions: (n, 2, 3)."""
+@njit(cache=True, inline="always")
+def _solid_segments(k, sol_i, sol_f, a, b, pts):
+    """Capsule axis end points of solid k from its end directions, as a polyline written
+    into pts (segment j runs from pts[j] to pts[j + 1]); returns the number of segments."""
     n = sol_i[k, 4]
     if n < 0:  # radial
-        seg = np.empty((1, 2, 3))
         for c in range(3):
-            seg[0, 0, c] = a[c] * sol_f[k, 0]
-            seg[0, 1, c] = a[c] * sol_f[k, 1]
-        return seg
+            pts[0, c] = a[c] * sol_f[k, 0]
+            pts[1, c] = a[c] * sol_f[k, 1]
+        return 1
     cab = min(1.0, max(-1.0, _dot(a, b)))
     ang = math.acos(cab)
-    perp = np.empty(3)
-    for c in range(3):
-        perp[c] = b[c] - a[c] * cab
-    pn = max(math.sqrt(_dot(perp, perp)), 1e-15)
-    pts = np.empty((n + 1, 3))
+    px, py, pz = b[0] - a[0] * cab, b[1] - a[1] * cab, b[2] - a[2] * cab
+    pn = max(math.sqrt(px * px + py * py + pz * pz), 1e-15)
+    px, py, pz = px / pn, py / pn, pz / pn
+    radius = sol_f[k, 0]
     for j in range(n + 1):
         t = ang * j / n
         ct, st = math.cos(t), math.sin(t)
+        pts[j, 0] = (a[0] * ct + px * st) * radius
+        pts[j, 1] = (a[1] * ct + py * st) * radius
+        pts[j, 2] = (a[2] * ct + pz * st) * radius
+    return n
+
+
+@njit(cache=True, inline="always")
+def _relative_pose(r, ee_off, ws, re, out):
+    """The end-effector pose (psi, theta, phi) relative to W_app's centre, into out; re gets
+    the end-effector rotation."""
+    for a_ in range(3):
         for c in range(3):
-            pts[j, c] = (a[c] * ct + perp[c] / pn * st) * sol_f[k, 0]
-    seg = np.empty((n, 2, 3))
-    for j in range(n):
-        seg[j, 0, :] = pts[j]
-        seg[j, 1, :] = pts[j + 1]
-    return seg
+            re[a_, c] = r[a_, 0] * ee_off[0, c] + r[a_, 1] * ee_off[1, c] + r[a_, 2] * ee_off[2, c]
+    theta = math.acos(min(1.0, max(-1.0, re[2, 2])))
+    psi = _wrap(math.atan2(re[0, 2], -re[1, 2]))
+    phi = _wrap(math.atan2(re[2, 0], re[2, 1]))
+    out[0] = _wrap(psi - ws[0, 0])
+    out[1] = _wrap(theta - ws[0, 1])
+    out[2] = _wrap(phi - ws[0, 2])
 
 
 @njit(cache=True)
-def _work(n_sol):
+def relative_poses(r, ee_off, ws):
+    """Relative poses (n, 3) of assembled states (n, 3, 3): what W_app's faces are checked on."""
+    n = r.shape[0]
+    out = np.empty((n, 3))
+    re = np.empty((3, 3))
+    for s in range(n):
+        _relative_pose(r[s], ee_off, ws, re, out[s])
+    return out
+
+
+@njit(cache=True)
+def _work(sol_i):
     """Per-call work buffers for _eval_one (allocated once, reused for every state)."""
+    n_sol = sol_i.shape[0]
+    n_pts = max(1, np.max(sol_i[:, 4])) + 1
     m33 = (np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)),
            np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)))  # fmt: skip
     v3 = (np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(3))
-    return m33, v3, np.empty((n_sol, 3)), np.empty((n_sol, 3))
+    return m33, v3, np.empty((n_sol, 3)), np.empty((n_sol, 3)), np.empty((n_pts, 3)), np.empty((n_pts, 3))
 
 
 @njit(cache=True)
@@ -173,7 +198,7 @@ def _eval_one(qs, r, geo, work, cutoff, iters, pair_row):
     W_app, eta, clearance) with early exits on a shared work area; split into functions, the
     early exits and the work area would travel through every call."""
     u, w0, uxw0, uw0, v0, cos_a2, offsets, ee_off, mode_signs, ws, jbox, eta_thr, margin, sol_i, sol_f, pairs, pair_slack = geo
-    (w, v, am, ainv, j, jac_b, inv_b, re, jtj), (tmp, ee_z, f_b, delta_b, row_b, bdiag), da, db = work
+    (w, v, am, ainv, j, jac_b, inv_b, re, jtj), (tmp, ee_z, f_b, delta_b, row_b, bdiag), da, db, pa, pb = work
     n_pairs = pairs.shape[0]
     n_sol = sol_i.shape[0]
     bits = 0
@@ -195,16 +220,9 @@ def _eval_one(qs, r, geo, work, cutoff, iters, pair_row):
         am[i, :] = tmp
     if not mode_ok:
         bits |= 4  # WRONG_MODE
-    for a_ in range(3):
-        for c in range(3):
-            re[a_, c] = r[a_, 0] * ee_off[0, c] + r[a_, 1] * ee_off[1, c] + r[a_, 2] * ee_off[2, c]
-    theta = math.acos(min(1.0, max(-1.0, re[2, 2])))
-    psi = _wrap(math.atan2(re[0, 2], -re[1, 2]))
-    phi = _wrap(math.atan2(re[2, 0], re[2, 1]))
-    pose = (psi, theta, phi)
+    _relative_pose(r, ee_off, ws, re, tmp)
     for i in range(3):
-        pr = _wrap(pose[i] - ws[0, i])
-        if pr < ws[1, i] - 1e-12 or pr > ws[2, i] + 1e-12:
+        if tmp[i] < ws[1, i] - 1e-12 or tmp[i] > ws[2, i] + 1e-12:
             bits |= 8  # OUTSIDE_WORKSPACE
             break
     eta = 0.0
@@ -246,12 +264,12 @@ def _eval_one(qs, r, geo, work, cutoff, iters, pair_row):
                     val = max(lb, cutoff)
                     exact = False
             if exact:
-                sa = _solid_segments(ia, sol_i, sol_f, da[ia], db[ia])
-                sb = _solid_segments(ib, sol_i, sol_f, da[ib], db[ib])
+                na = _solid_segments(ia, sol_i, sol_f, da[ia], db[ia], pa)
+                nb = _solid_segments(ib, sol_i, sol_f, da[ib], db[ib], pb)
                 best = np.inf
-                for x in range(sa.shape[0]):
-                    for y in range(sb.shape[0]):
-                        d = _seg_dist(sa[x, 0], sa[x, 1], sb[y, 0], sb[y, 1])
+                for x in range(na):
+                    for y in range(nb):
+                        d = _seg_dist(pa[x], pa[x + 1], pb[y], pb[y + 1])
                         if d < best:
                             best = d
                 val = best - sol_f[ia, 2] - sol_f[ib, 2]
@@ -297,7 +315,7 @@ def _evaluate(
     sigma = np.full(n, np.inf)
     clearance = np.full(n, np.nan)
     pair_c = np.full((n, n_pairs), np.nan)
-    work = _work(geo[13].shape[0])
+    work = _work(geo[13])
     for s in range(n):
         bits, e, sg, c = _eval_one(q[s], r_out[s], geo, work, cutoff, iters, pair_c[s])
         reasons[s] = bits
@@ -346,12 +364,13 @@ def capsule_frames(
     b = np.empty(3)
     x = np.empty(3)
     y = np.empty(3)
+    pts = np.empty((max(1, np.max(sol_i[:, 4])) + 1, 3))
     for k in range(n_sol):
         _solid_dirs(k, sol_i, u, w, v, ee_z, a, b)
-        seg = _solid_segments(k, sol_i, sol_f, a, b)
-        for j in range(seg.shape[0]):
+        n_seg = _solid_segments(k, sol_i, sol_f, a, b, pts)
+        for j in range(n_seg):
             i = seg_offset[k] + j
-            z = seg[j, 1] - seg[j, 0]
+            z = pts[j + 1] - pts[j]
             z /= math.sqrt(_dot(z, z))
             hx, hy, hz = (1.0, 0.0, 0.0) if abs(z[0]) < 0.9 else (0.0, 1.0, 0.0)
             x[0] = hy * z[2] - hz * z[1]
@@ -363,5 +382,5 @@ def capsule_frames(
                 rots[i, c, 0] = x[c]
                 rots[i, c, 1] = y[c]
                 rots[i, c, 2] = z[c]
-                mids[i, c] = 0.5 * (seg[j, 0, c] + seg[j, 1, c])
+                mids[i, c] = 0.5 * (pts[j, c] + pts[j + 1, c])
     return rots, mids

@@ -1,0 +1,47 @@
+"""The motion bounds shared by the path certifier and the aspect's certified cells.
+
+Clearance: a joint step dq moves a point at radius r of a proximal link by at most
+r*|dq|_inf and a point of a platform-attached solid by at most r*sigma_max(J)*|dq|_2; a point
+inside an arc link moves at most twice its end points' motion. So every point of every moving
+solid at radius <= r_max moves at most r_max*K*|dq|_2, K = 2*max(1, SIGMA_SAFETY*s_J), with s_J
+the largest sigma_max(J) sampled where J changes by at most SIGMA_RATIO (the 1.25 covers the
+change between samples), and two solids approach each other by at most
+    rate = 2 * r_max * K   (mm per rad of |dq|_2).
+
+Certified cells (planner/aspect.py builds them, planner/certify.py uses them): every point q
+of a cell (the closed box of half-width res/2 around its centre c) is within the half
+diagonal h = sqrt(3)/2 * res of c. A cell is certified when all 26 neighbours are A3 cells,
+sigma_max(J) varies by at most SIGMA_RATIO over the 27 centres (s_J their largest), and
+    clearance(c) - rate * h            >= margin     (the bound above over |q - c|_2 <= h)
+    eta(c)       - SIGMA_SAFETY * L_eta * h  >= eta_thr
+    pose margin to W_app's faces at c - SIGMA_SAFETY * L_pose * h >= 0
+where L_eta and L_pose are the largest difference quotients of eta and of each relative pose
+angle between c and its 26 neighbours (1 to sqrt(3) cells away, finer than the certifier's
+2-degree samples), with the same 1.25 margin the certifier puts on sigma_max(J) between its
+samples. Every state of a certified cell is then valid with the full clearance margin (the
+certifier's samples keep the full margin too, the continuous motion between them margin/2),
+and its assembly branch is the cell's, found by continuation from Q_C. tests/test_cells.py
+holds this to the exact checker on 10 000 random segments re-checked every 0.02 degrees.
+"""
+
+from __future__ import annotations
+
+import math
+
+SIGMA_SAFETY = 1.25
+SIGMA_RATIO = 1.1  # the certifier splits intervals whose ends' sigma_max(J) differ by more
+
+
+def clearance_rate(r_max: float, sigma_max: float) -> float:
+    """How fast (mm per rad of |dq|_2) two solids can approach where sigma_max(J) <= sigma_max."""
+    return 2.0 * r_max * 2.0 * max(1.0, SIGMA_SAFETY * sigma_max)
+
+
+def half_diagonal(resolution: float) -> float:
+    """The largest L2 distance from a cell's centre to a point of the cell (rad)."""
+    return 0.5 * math.sqrt(3.0) * resolution
+
+
+def moving_r_max(collision) -> float:
+    """The largest radius (mm) of a point of a moving solid."""
+    return max(s.r_max for s in collision.solids if s.body != "base")

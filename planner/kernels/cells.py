@@ -1,0 +1,152 @@
+"""Compiled cell certificates of the aspect grid and the exact voxel traversal of polylines
+over them (planner/bounds.py has the argument)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, inline="always")
+def _angle_diff(a, b):
+    """a - b wrapped to [-pi, pi] for angles already in [-pi, pi] (one branch, no fmod)."""
+    d = a - b
+    if d > math.pi:
+        return d - 2.0 * math.pi
+    if d < -math.pi:
+        return d + 2.0 * math.pi
+    return d
+
+
+@njit(cache=True)
+def cell_bounds(coords, shape, pos_map, eta, sigma, clear, pose, ws, res, r_max, sigma_safety, sigma_ratio, margin, eta_thr):
+    """Lower bounds over each whole cell of A3 (cells given by grid coordinates, with the
+    compact arrays of their centre values). A cell gets bounds only if all 26 neighbours are
+    A3 cells and sigma_max(J) varies by at most `sigma_ratio` over the 27 centres; else its
+    bounds are -inf. Returns (clearance lower bound mm, eta lower bound, pose margin lower
+    bound rad, certified)."""
+    n = coords.shape[0]
+    h = 0.5 * math.sqrt(3.0) * res  # the cell's half diagonal (L2)
+    clear_lb = np.full(n, -np.inf, dtype=np.float32)
+    eta_lb = np.full(n, -np.inf, dtype=np.float32)
+    pose_lb = np.full(n, -np.inf, dtype=np.float32)
+    certified = np.zeros(n, dtype=np.bool_)
+    s1, s2 = shape[1] * shape[2], shape[2]
+    for c in range(n):
+        i, j, k = coords[c, 0], coords[c, 1], coords[c, 2]
+        if i < 1 or j < 1 or k < 1 or i >= shape[0] - 1 or j >= shape[1] - 1 or k >= shape[2] - 1:
+            continue
+        s_lo, s_hi = sigma[c], sigma[c]
+        l_eta = 0.0
+        l_pose = 0.0
+        whole = True
+        for di in range(-1, 2):
+            for dj in range(-1, 2):
+                for dk in range(-1, 2):
+                    if di == 0 and dj == 0 and dk == 0:
+                        continue
+                    p = pos_map[(i + di) * s1 + (j + dj) * s2 + (k + dk)]
+                    if p < 0:
+                        whole = False
+                        break
+                    dist = res * math.sqrt(di * di + dj * dj + dk * dk)
+                    s_lo = min(s_lo, sigma[p])
+                    s_hi = max(s_hi, sigma[p])
+                    l_eta = max(l_eta, abs(eta[p] - eta[c]) / dist)
+                    for a in range(3):
+                        l_pose = max(l_pose, abs(_angle_diff(pose[p, a], pose[c, a])) / dist)
+                if not whole:
+                    break
+            if not whole:
+                break
+        if not whole or s_hi > sigma_ratio * s_lo:
+            continue
+        rate = 2.0 * r_max * 2.0 * max(1.0, sigma_safety * s_hi)  # mm per rad, as the path certifier
+        clear_lb[c] = clear[c] - rate * h
+        eta_lb[c] = eta[c] - sigma_safety * l_eta * h
+        m = np.inf
+        for a in range(3):
+            m = min(m, pose[c, a] - ws[1, a], ws[2, a] - pose[c, a])
+        pose_lb[c] = m - sigma_safety * l_pose * h
+        certified[c] = clear_lb[c] >= margin and eta_lb[c] >= eta_thr and pose_lb[c] >= 0.0
+    return clear_lb, eta_lb, pose_lb, certified
+
+
+@njit(cache=True)
+def _push(out, m, row):
+    if m == out.shape[0]:
+        out = np.concatenate((out, np.empty_like(out)))
+    out[m, :] = row
+    return out
+
+
+@njit(cache=True)
+def uncovered(wp, lower, inv_res, shape, certified, cells, clear_lb, eta_lb):
+    """Exact voxel traversal (Amanatides-Woo) of the polyline over the grid's cells (cell
+    (i, j, k) is the closed box of half-width res/2 around its centre). Returns the parts
+    of the polyline in cells that are not certified, as rows (segment_from, t_from,
+    segment_to, t_to), a run of such cells merged across consecutive cells and segments;
+    and, over the certified cells passed, how many, the smallest clearance and eta bounds,
+    and the L2 length inside them; and the polyline's L2 length."""
+    out = np.empty((16, 4))
+    row = np.empty(4)
+    m = 0
+    open_seg, open_t = -1, 0.0  # the uncovered run in progress
+    n_cells, min_clear, min_eta, covered, total = 0, np.inf, np.inf, 0.0, 0.0
+    s1, s2 = shape[1] * shape[2], shape[2]
+    p = np.empty(3)
+    cell = np.empty(3, dtype=np.int64)
+    step = np.empty(3, dtype=np.int64)
+    t_max = np.empty(3)
+    t_delta = np.empty(3)
+    for s in range(wp.shape[0] - 1):
+        length = 0.0
+        for a in range(3):
+            p[a] = (wp[s, a] - lower[a]) * inv_res + 0.5  # cell index = floor(p)
+            d = (wp[s + 1, a] - lower[a]) * inv_res + 0.5 - p[a]
+            length += (wp[s + 1, a] - wp[s, a]) ** 2
+            cell[a] = int(math.floor(p[a]))
+            if d > 0:
+                step[a], t_delta[a], t_max[a] = 1, 1.0 / d, (cell[a] + 1 - p[a]) / d
+            elif d < 0:
+                step[a], t_delta[a], t_max[a] = -1, -1.0 / d, (cell[a] - p[a]) / d
+            else:
+                step[a], t_delta[a], t_max[a] = 0, np.inf, np.inf
+        length = math.sqrt(length)
+        total += length
+        t = 0.0
+        for _ in range(1 << 24):  # bounded: a segment crosses at most the grid's extent in cells
+            inside = 0 <= cell[0] < shape[0] and 0 <= cell[1] < shape[1] and 0 <= cell[2] < shape[2]
+            lin = cell[0] * s1 + cell[1] * s2 + cell[2]
+            ok = inside and certified[lin]
+            a = 0
+            if t_max[1] < t_max[a]:
+                a = 1
+            if t_max[2] < t_max[a]:
+                a = 2
+            t_out = min(t_max[a], 1.0)
+            if ok:
+                pos = np.searchsorted(cells, lin)
+                n_cells += 1
+                min_clear = min(min_clear, clear_lb[pos])
+                min_eta = min(min_eta, eta_lb[pos])
+                covered += (t_out - t) * length
+                if open_seg >= 0:
+                    row[0], row[1], row[2], row[3] = open_seg, open_t, s, t
+                    out = _push(out, m, row)
+                    m += 1
+                    open_seg = -1
+            elif open_seg < 0:
+                open_seg, open_t = s, t
+            if t_max[a] >= 1.0:
+                break
+            t = t_max[a]
+            cell[a] += step[a]
+            t_max[a] += t_delta[a]
+    if open_seg >= 0:
+        row[0], row[1], row[2], row[3] = open_seg, open_t, wp.shape[0] - 2, 1.0
+        out = _push(out, m, row)
+        m += 1
+    return out[:m], n_cells, min_clear, min_eta, covered, total
