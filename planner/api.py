@@ -139,7 +139,7 @@ class Planner:
         Seconds once per install (numba caches the machine code), then a fraction of one."""
         q0 = self.home + np.radians([5.0, -5.0, 5.0])
         self.validate(PlanRequest(q0))
-        self.certifier.certify(np.vstack([q0, self.home]))
+        self.certifier.compile(q0, self.home)
         from planner.planners.rrt import rrt_connect
 
         rrt = self.planners.get("rrtconnect")

@@ -15,6 +15,7 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,7 +25,7 @@ from planner import kernels
 from planner.bounds import SIGMA_RATIO, SIGMA_SAFETY, clearance_rate, half_diagonal, moving_r_max
 from planner.geometry import Geometry
 from planner.rotations import matrix_to_quat, quat_to_matrix
-from planner.validity import ValidityChecker
+from planner.validity import ValidityChecker, reason_names
 
 CACHE_FORMAT = 2  # 2: cell certificates
 FACE_OFFSETS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]])
@@ -235,8 +236,9 @@ def _mask(cells: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
 
 
 def build_aspect(checker: ValidityChecker, resolution: float | None = None, progress: ProgressFn | None = None) -> Aspect:
-    """Flood-fill A3 from the isotropic home over valid face-neighbouring cells (compiled,
-    kernels.flood_fill), then certify each cell over its whole extent (kernels.cell_bounds)."""
+    """Flood-fill A3 from the isotropic home over valid face-neighbouring cells, one
+    wavefront at a time (kernels.next_wave), its cells checked by the compiled exact check
+    on every core; then certify each cell over its whole extent (kernels.cell_bounds)."""
     g = checker.geometry
     pack = kernels.pack_geometry(checker)
     res = resolution if resolution is not None else g.aspect_resolution
@@ -253,16 +255,39 @@ def build_aspect(checker: ValidityChecker, resolution: float | None = None, prog
     r_max = moving_r_max(checker.collision)
     # Exact clearances up to what a cell with sigma_max(J) <= 2 needs; above, lower bounds.
     cutoff = g.margin_mm + clearance_rate(r_max, 2.0) * half_diagonal(res)
-    if progress is not None:
-        progress(0, 0, 0)
-    cells, rots, eta, sigma, clear, evaluated = kernels.flood_fill(
-        home_idx, np.ascontiguousarray(r_home), np.ascontiguousarray(lower), float(res), np.array(shape, dtype=np.int64),
-        *pack, float(cutoff), 6,
-    )  # fmt: skip
-    if not len(cells):
-        raise ValueError("the home configuration is not valid")
-    if progress is not None:
-        progress(1, int(evaluated), len(cells))
+    evaluate = kernels.Kernels(checker).evaluate
+    r, reasons, eta, sigma, clear, _ = evaluate(home[None], r_home[None], cutoff, 6)
+    if reasons[0]:
+        raise ValueError(f"the home configuration is not valid: {reason_names(int(reasons[0]))}")
+    home_lin = int(np.ravel_multi_index(home_idx, shape))
+    seen = np.zeros(int(np.prod(shape)), dtype=np.bool_)
+    seen[home_lin] = True
+    frontier, frontier_r = np.array([home_lin]), r
+    kept = [(frontier, r, eta, sigma, clear)]
+    evaluated, valid_count, wave = 1, 1, 0
+    dims, lower_c = np.array(shape, dtype=np.int64), np.ascontiguousarray(lower)
+    workers = max(1, min(8, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1))
+
+    def check(chunk: tuple[np.ndarray, np.ndarray]):
+        return evaluate(chunk[0], chunk[1], cutoff, 6)  # compiled without the GIL: threads run in parallel
+
+    with ThreadPoolExecutor(workers, thread_name_prefix="aspect") as pool:
+        while len(frontier):
+            wave += 1
+            lin, parent, q = kernels.next_wave(frontier, seen, dims, lower_c, float(res))
+            if not len(lin):
+                break
+            seeds = frontier_r[parent]
+            parts = list(pool.map(check, zip(np.array_split(q, workers), np.array_split(seeds, workers), strict=True)))
+            r, reasons, eta, sigma, clear = (np.concatenate([p[i] for p in parts]) for i in range(5))
+            ok = reasons == 0
+            evaluated += len(lin)
+            valid_count += int(ok.sum())
+            frontier, frontier_r = lin[ok], r[ok]
+            kept.append((frontier, frontier_r, eta[ok], sigma[ok], clear[ok]))
+            if progress is not None:
+                progress(wave, evaluated, valid_count)
+    cells, rots, eta, sigma, clear = (np.concatenate(x) for x in zip(*kept, strict=True))
     order = np.argsort(cells)
     cells, rots, eta, sigma, clear = cells[order], rots[order], eta[order], sigma[order], clear[order]
     pos_map = np.full(int(np.prod(shape)), -1, dtype=np.int32)

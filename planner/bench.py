@@ -139,17 +139,25 @@ def run(
     qs = queries(planner, experiment, n, seed)
     planner.warm_up()
     ours: list[PlanResult] = []
+    exact: list[PlanResult] = []  # the same planner with the exact certifier only (before certified cells)
     rrt: list[PlanResult] = []
     t0 = time.perf_counter()
     for k, (a, b) in enumerate(qs):
         ours.append(planner.plan(PlanRequest(a, b, timeout=timeout, seed=seed + k, metric=metric)))
+        planner.certifier.use_cells = False
+        try:
+            exact.append(planner.plan(PlanRequest(a, b, timeout=timeout, seed=seed + k, metric=metric)))
+        finally:
+            planner.certifier.use_cells = True
         rrt.append(planner.plan(PlanRequest(a, b, planner="rrtconnect", timeout=timeout, seed=seed + k)))
         if progress:
             progress(k + 1, len(qs))
     both = [(o, r) for o, r in zip(ours, rrt) if o.ok and r.ok]
     speed = [r.wall_ms / o.wall_ms for o, r in both]
+    speed_exact = [r.wall_ms / e.wall_ms for e, r in zip(exact, rrt) if e.ok and r.ok]
     search_speed = [r.search_ms / o.search_ms for o, r in both if o.search_ms > 0]
     length = [o.length_l2 / r.length_l2 for o, r in both]
+    certs = [o.certificate for o in ours if o.ok and o.certificate is not None]
     report = {
         "experiment": experiment,
         "n_points": n,
@@ -157,8 +165,15 @@ def run(
         "timeout_s": timeout,
         "wall_s": round(time.perf_counter() - t0, 3),
         "ours": summarise(ours),
+        "ours_exact_certifier": summarise(exact),  # the previous figures, same queries, same run
         "rrtconnect": summarise(rrt),
         "rrt_over_ours_time_ratio": _stats(speed),  # whole requests (both include certification)
+        "rrt_over_ours_exact_certifier_time_ratio": _stats(speed_exact),
+        "certified_cells": {
+            "by_cells": _stats([c.by_cells for c in certs]),  # share of each path's length
+            "paths_without_exact_part": round(sum(c.exact_parts == 0 for c in certs) / max(1, len(certs)), 4),
+            "exact_parts": _stats([c.exact_parts for c in certs]),
+        },
         "rrt_over_ours_search_ratio": _stats(search_speed),  # search alone
         "ours_over_rrt_length_ratio": _stats(length),
         "metric": metric,
@@ -225,3 +240,43 @@ def machine_info() -> dict:
         "python": platform.python_version(),
         "versions": {d: version(d) for d in ("numba", "numpy", "ompl", "eclipse-zenoh", "python-fcl", "pymodbus")},
     }
+
+
+def aspect_build(checker, resolutions_deg: tuple[float, ...] = (1.0, 0.5), repeat: int = 3, progress=None) -> dict:
+    """Aspect build time (fresh, not from the cache), memory and size on disk per resolution.
+    The first build of the run also compiles the kernels if numba's cache is cold: its time
+    is reported apart, and the percentiles are over the builds after it."""
+    import resource
+    import tempfile
+
+    from planner.aspect import build_aspect
+
+    rows = []
+    for res_deg in resolutions_deg:
+        times, first = [], None
+        for k in range(repeat + (1 if not rows else 0)):
+            aspect = build_aspect(checker, math.radians(res_deg))
+            if not rows and k == 0:
+                first = aspect.build_seconds
+                continue
+            times.append(aspect.build_seconds)
+            if progress:
+                progress(len(times), repeat)
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / "aspect.npz"
+            aspect.save(path)
+            disk = path.stat().st_size
+        arrays = [aspect.mask, aspect.cells, aspect.quats, aspect.clear_lb, aspect.eta_lb, aspect.certified,
+                  aspect.certified_flat]  # fmt: skip
+        rows.append({
+            "resolution_deg": res_deg,
+            "build_s": _stats(times),
+            "first_build_s": None if first is None else round(first, 3),
+            "cells_in_aspect": int(len(aspect.cells)),
+            "cells_evaluated": int(aspect.evaluated),
+            "certified_share": round(float(aspect.certified.mean()), 4),
+            "memory_mb": round(sum(a.nbytes for a in arrays) / 2**20, 1),
+            "disk_mb": round(disk / 2**20, 1),
+            "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+        })
+    return {"experiment": "aspect", "repeat": repeat, "rows": rows, "target_s_at_1deg": 5.0}

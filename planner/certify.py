@@ -131,6 +131,15 @@ class Certifier:
         nan = math.nan
         return Certificate(False, n, nan, nan, nan, nan, nan, nan, why, at)
 
+    def compile(self, q: np.ndarray, goal: np.ndarray) -> None:
+        """Load (or compile) both certification paths now, the cells' traversal and the
+        exact certifier: a short path may run through certified cells only and leave the
+        exact certifier to be compiled by the first request that needs it, inside its
+        deadline."""
+        wp = np.vstack([q, goal])
+        self.certify(wp)
+        self.certify_exact(wp)
+
     def certify(self, waypoints: np.ndarray) -> Certificate:
         """Certified cells where the path runs through them, the exact certifier elsewhere."""
         wp = np.ascontiguousarray(waypoints, dtype=float).reshape(-1, 3)

@@ -341,7 +341,7 @@ def serve(cfg: StackConfig, log: EventLog):
     # Load the compiled kernels now: the liveliness token (declared after this) means ready,
     # and the first move_jp must not wait seconds for its certification.
     home = geometry.q_home
-    certifier.certify(np.vstack([home + np.radians([2.0, -2.0, 2.0]), home]))
+    certifier.compile(home + np.radians([2.0, -2.0, 2.0]), home)
     frame = JointFrame.of(geometry.q_home, geometry.joint_lower, geometry.joint_upper)
     # The bus before the token: a motor service that cannot reach its drives is not ready.
     bus = _connect(MotorBus(device_port(cfg, "modbus"), device.motors, frame), log)

@@ -73,3 +73,21 @@ def test_screen_agrees_with_grid_lookup(aspect, geometry):
         t = np.linspace(0, 1, n + 1)[:, None]
         assert ok == bool(aspect.contains(poly[0] + t * (poly[1] - poly[0])).all())
     assert fast.any() and not fast.all()
+
+
+def test_the_compiled_cache_is_dropped_when_any_kernel_source_changes(tmp_path):
+    """numba would keep a caller's cached code after an edit to a callee's file."""
+    from planner.kernels.cache import drop_stale_cache
+
+    (tmp_path / "state.py").write_text("x = 1\n")
+    cache = tmp_path / "__pycache__"
+    cache.mkdir()
+    (cache / "state._eval-1.py311.nbi").write_text("old")
+    drop_stale_cache(tmp_path)  # no stamp yet: dropped
+    assert not list(cache.glob("*.nbi")) and (cache / "kernels-sources.sha256").is_file()
+    (cache / "state._eval-1.py311.nbi").write_text("compiled from these sources")
+    drop_stale_cache(tmp_path)  # same sources: kept
+    assert list(cache.glob("*.nbi"))
+    (tmp_path / "linalg.py").write_text("y = 2\n")  # another file changed
+    drop_stale_cache(tmp_path)
+    assert not list(cache.glob("*.nbi"))

@@ -17,9 +17,10 @@ from typing import NamedTuple
 
 import numpy as np
 
+from planner.kernels.cache import drop_stale_cache
 from planner.kernels.cells import cell_bounds, uncovered
 from planner.kernels.certify import certify_path
-from planner.kernels.flood import flood_fill
+from planner.kernels.flood import next_wave
 from planner.kernels.grid import (
     all_inside,
     first_inside,
@@ -40,7 +41,7 @@ __all__ = [
     "cell_bounds",
     "certify_path",
     "first_inside",
-    "flood_fill",
+    "next_wave",
     "first_template",
     "grid_seeds",
     "point_inside",
@@ -49,6 +50,8 @@ __all__ = [
     "shortcut_indices",
     "uncovered",
 ]
+
+drop_stale_cache()  # before any kernel runs (numba loads its cache at the first call)
 
 # The kernels hard-code the reason bits; keep them equal to validity.py's.
 assert (JOINT_BOX, NO_ASSEMBLY, WRONG_MODE, OUTSIDE_WORKSPACE, SINGULAR, COLLISION) == (1, 2, 4, 8, 16, 32)

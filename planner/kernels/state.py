@@ -282,7 +282,7 @@ def _eval_one(qs, r, geo, work, cutoff, iters, pair_row):
     return bits, eta, sigma, clearance
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _evaluate(
     q,
     r_seed,

@@ -18,6 +18,8 @@ def cmd_bench(ctx: Context, args: argparse.Namespace) -> int:
 
     if args.experiment == "throughput":
         return _throughput(args)
+    if args.experiment == "aspect":
+        return _aspect(ctx, args, bench)
     if args.experiment in ("ex3", "latency"):
         from services import bench as live
 
@@ -85,6 +87,21 @@ def _bench_table(rep: dict) -> str:
     return "\n".join(lines)
 
 
+def _aspect(ctx: Context, args: argparse.Namespace, bench) -> int:
+    resolutions = tuple(args.resolution or (1.0, 0.5))
+    if not all(0.25 <= r <= 10 for r in resolutions) or not (1 <= (args.n or 3) <= 50):
+        raise CliError("INVALID_REQUEST", "--resolution must be in [0.25, 10] degrees and --n in [1, 50]")
+    with BenchProgress(ctx.quiet) as prog:
+        out = bench.aspect_build(ctx.checker, resolutions, repeat=args.n or 3, progress=prog.update)
+    out["machine"] = bench.machine_info()
+    out["ok"] = True
+    rows = [f"{r['resolution_deg']} deg: build p50 {r['build_s'].get('p50')} s, p99 {r['build_s'].get('p99')} s "
+            f"(first {r['first_build_s']} s), {r['cells_in_aspect']} cells, {r['certified_share']:.0%} certified, "
+            f"{r['memory_mb']} MB in memory, {r['disk_mb']} MB on disk" for r in out["rows"]]  # fmt: skip
+    emit(args, out, "\n".join(rows))
+    return EXIT_OK
+
+
 def _throughput(args: argparse.Namespace) -> int:
     from qspm.cli.stack import client_config, open_client
     from services import bench as live
@@ -108,13 +125,15 @@ def _throughput(args: argparse.Namespace) -> int:
 
 
 def register(sub) -> None:
-    bn = sub.add_parser("bench", help="benchmarks: ex1, ex2 (planner); ex3, latency (a stack they start); "
-                        "throughput (a running stack)")  # fmt: skip
-    bn.add_argument("experiment", choices=("ex1", "ex2", "ex3", "latency", "throughput"))
+    bn = sub.add_parser("bench", help="benchmarks: ex1, ex2 (planner); aspect (its build); ex3, latency (a stack "
+                        "they start); throughput (a running stack)")  # fmt: skip
+    bn.add_argument("experiment", choices=("ex1", "ex2", "aspect", "ex3", "latency", "throughput"))
     bn.add_argument("--port", type=int, default=17470, help="ex3/latency: router port of the stack they start")
     bn.add_argument("--n", type=int, help=f"ex1/ex2: boundary points (ex2: n*(n-1) pairs; default {BOUNDARY_POINTS}); "
                     f"latency: plan queries (default {LATENCY_QUERIES})")  # fmt: skip
     bn.add_argument("--seed", type=int, default=0)
+    bn.add_argument("--resolution", type=float, action="append", metavar="DEG",
+                    help="aspect: grid resolution to build at (repeatable; default 1 and 0.5); --n builds each")  # fmt: skip
     bn.add_argument("--timeout", type=float, default=1.0, help="per-query timeout, seconds")
     bn.add_argument("--out", metavar="DIR", help="write bench-<exp>.json and a Fig. 9-like PNG here")
     bn.add_argument("--no-reference", action="store_true", help="skip the near-optimal reference paths")
