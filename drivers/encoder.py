@@ -16,6 +16,8 @@ import serial
 from drivers.config import EncoderConfig
 from drivers.encoder_protocol import FrameParser
 
+READ_CHUNK = 4096  # bytes read at most per poll (about 0.2 s of frames at 200 Hz)
+
 
 @dataclass(frozen=True)
 class EncoderSample:
@@ -88,7 +90,10 @@ class EncoderDriver:
             while True:
                 n = self._ser.in_waiting
                 if n:
-                    chunks.append(self._ser.read(n))
+                    # Everything there is (the port never blocks: timeout 0). A socket:// bridge
+                    # says 1 for "readable" whatever it holds: reading only n bytes took the
+                    # stream a byte per poll, most of a core in the container deployment.
+                    chunks.append(self._ser.read(max(n, READ_CHUNK)))
                     break
                 if time.monotonic() >= deadline:
                     break

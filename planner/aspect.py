@@ -17,11 +17,11 @@ import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 
-from planner import kernels
 from planner.bounds import SIGMA_RATIO, SIGMA_SAFETY, clearance_rate, half_diagonal, moving_r_max
 from planner.geometry import Geometry
 from planner.rotations import matrix_to_quat, quat_to_matrix
@@ -65,7 +65,6 @@ class Aspect:
     lower: np.ndarray  # (3,) rad, centre of cell 0
     resolution: float  # rad
     shape: tuple[int, int, int]
-    mask: np.ndarray  # bool, shape
     cells: np.ndarray  # sorted linear indices of valid cells (int64)
     quats: np.ndarray  # (n, 4) float32 platform rotation of each valid cell (FK seeds)
     build_seconds: float
@@ -76,10 +75,16 @@ class Aspect:
     eta_lb: np.ndarray  # float32
     certified: np.ndarray  # bool
 
-    def __post_init__(self) -> None:
-        flat = np.zeros(int(np.prod(self.shape)), dtype=np.bool_)
-        flat[self.cells[self.certified]] = True
-        self.certified_flat = flat  # what the voxel traversal reads
+    # Dense grids, made on first use: a one-shot `qspm check` needs neither.
+    @cached_property
+    def mask(self) -> np.ndarray:
+        """bool, shape: which cells are in A3."""
+        return _mask(self.cells, self.shape)
+
+    @cached_property
+    def certified_flat(self) -> np.ndarray:
+        """bool, prod(shape): which cells are certified (what the voxel traversal reads)."""
+        return _mask(self.cells[self.certified], self.shape).reshape(-1)
 
     # ----- indexing ------------------------------------------------------------------
     @property
@@ -218,7 +223,6 @@ class Aspect:
                 lower=z["lower"],
                 resolution=float(z["resolution"]),
                 shape=shape,  # type: ignore[arg-type]
-                mask=_mask(cells, shape),
                 cells=cells,
                 quats=z["quats"],
                 build_seconds=float(z["build_seconds"]),
@@ -239,6 +243,8 @@ def build_aspect(checker: ValidityChecker, resolution: float | None = None, prog
     """Flood-fill A3 from the isotropic home over valid face-neighbouring cells, one
     wavefront at a time (kernels.next_wave), its cells checked by the compiled exact check
     on every core; then certify each cell over its whole extent (kernels.cell_bounds)."""
+    from planner import kernels  # numba, imported only by what builds or screens
+
     g = checker.geometry
     pack = kernels.pack_geometry(checker)
     res = resolution if resolution is not None else g.aspect_resolution
@@ -303,7 +309,6 @@ def build_aspect(checker: ValidityChecker, resolution: float | None = None, prog
         lower=lower,
         resolution=res,
         shape=shape,  # type: ignore[arg-type]
-        mask=_mask(cells, shape),
         cells=cells.astype(np.int64),
         quats=matrix_to_quat(rots).astype(np.float32),
         build_seconds=time.perf_counter() - t0,
@@ -349,6 +354,9 @@ class GridScreen:
     def __init__(self, aspect: Aspect, mask: np.ndarray | None = None) -> None:
         """`mask` (the aspect's shape) screens against a subset of A3 instead, e.g. A3 less
         its boundary layer."""
+        from planner import kernels
+
+        self.kernels = kernels
         self.aspect = aspect
         # One empty cell of padding on every face: out-of-grid points are clamped onto the
         # padding (never in A3) instead of being bounds-checked, which halves a lookup's cost.
@@ -375,29 +383,29 @@ class GridScreen:
 
     def point_inside(self, x: float, y: float, z: float) -> bool:
         """One state, compiled: the sampling planner's validity callback."""
-        return bool(kernels.point_inside(*self._args, x, y, z))
+        return bool(self.kernels.point_inside(*self._args, x, y, z))
 
     def paths_inside(self, wps: np.ndarray) -> np.ndarray:
         """For polylines (M, K, 3): whether every point at <= 0.7 cell spacing is inside A3."""
         wps = np.ascontiguousarray(wps, dtype=float)
-        return kernels.all_inside(*self._args, wps, self._spacing, COARSE_STRIDE)
+        return self.kernels.all_inside(*self._args, wps, self._spacing, COARSE_STRIDE)
 
     def first_inside(self, wps: np.ndarray) -> int | None:
         """Index of the first polyline (they come cheapest first) fully inside A3.
 
         Compiled: each candidate is dropped at its first point outside A3, points every
         COARSE_STRIDE-th first, so infeasible candidates cost a handful of lookups."""
-        k = kernels.first_inside(*self._args, np.ascontiguousarray(wps, dtype=float), self._spacing, COARSE_STRIDE)
+        k = self.kernels.first_inside(*self._args, np.ascontiguousarray(wps, dtype=float), self._spacing, COARSE_STRIDE)
         return None if k < 0 else int(k)
 
     def shortcut(self, pts: np.ndarray, reach: int) -> np.ndarray:
         """Indices of a greedy any-angle shortening of a point path inside the screen (from
         each kept point, the farthest of the next `reach` a straight segment reaches)."""
-        return kernels.shortcut_indices(*self._args, np.ascontiguousarray(pts, dtype=float), int(reach), self._spacing,
+        return self.kernels.shortcut_indices(*self._args, np.ascontiguousarray(pts, dtype=float), int(reach), self._spacing,
                                         COARSE_STRIDE)  # fmt: skip
 
     def first_template(self, q0: np.ndarray, qf: np.ndarray, e1: np.ndarray, e2: np.ndarray, coef: np.ndarray) -> int | None:
         """Like first_inside for the heuristic's query-independent candidate template: row k of
         `coef` = (c1, c2, trans) is the 4-point path with offset h = |qf - q0| (c1 e1 + c2 e2)."""
-        k = kernels.first_template(*self._args, q0, qf, e1, e2, coef, self._spacing, COARSE_STRIDE)
+        k = self.kernels.first_template(*self._args, q0, qf, e1, e2, coef, self._spacing, COARSE_STRIDE)
         return None if k < 0 else int(k)

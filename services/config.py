@@ -191,7 +191,7 @@ def _parse(doc: dict, source: str) -> StackConfig:
         device_file=d.string("device_config", ""),
         geometry_file=d.string("geometry", ""),
         state_hz=float(m.number("state_hz", 0, 1000, default=20)),
-        watchdog_s=float(m.number("watchdog_s", 0, 10, default=0.1)),
+        watchdog_s=float(m.number("watchdog_s", 0, 10, default=0.12)),
         reset_timeout_s=float(r.number("timeout_s", 0, default=120)),
         plan_timeout_s=float(pl.number("timeout_s", 0, 60.001, default=2.0)),
         source=source,

@@ -37,8 +37,8 @@ def test_precedence_file_then_environment_then_flags(tmp_path):
 @pytest.mark.parametrize(
     ("edit", "field"),
     [
-        (('watchdog_s = 0.1', 'watchdog_s = "soon"'), "motors.watchdog_s"),
-        (('watchdog_s = 0.1', 'watchdog_s = -1'), "motors.watchdog_s"),
+        (('watchdog_s = 0.12', 'watchdog_s = "soon"'), "motors.watchdog_s"),
+        (('watchdog_s = 0.12', 'watchdog_s = -1'), "motors.watchdog_s"),
         (('mode = "client"', 'mode = "satellite"'), "zenoh.mode"),
         (('connect = ["tls/127.0.0.1:7447"]', "connect = []"), "zenoh.connect"),
         (('principal = "operator-local"', 'principal = "operator/all"'), "security.principal"),

@@ -106,7 +106,7 @@ class Stack:
 
     def away(self) -> None:
         """Move to Table 1 trial 1, so that the next reset has a 4 s move to make. A move
-        the motor service stopped for a gap of over 0.1 s in the encoder feed (it happens
+        the motor service stopped for a gap in the encoder feed over its watchdog (it happens
         on this 2-core machine with eight containers and a test run beside them: the
         watchdog doing its job) is made again once: this is the next test's set-up."""
         for attempt in range(2):

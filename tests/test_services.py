@@ -245,9 +245,14 @@ def test_malformed_payloads_get_errors_and_no_motion(session):
         session.put(
             KEYS.move_jp, encode(MoveJp(move_id="bad", waypoints=[q, np.radians(KNOWN_COLLIDING_DEG).tolist()])), encoding=MSGPACK
         )
-        time.sleep(0.4)
+        deadline = time.monotonic() + 5  # the motor service predicts both strategies' curves first (~0.5 s)
+        while time.monotonic() < deadline:
+            with w.lock:
+                if w.op.last_error is not None:
+                    break
+            time.sleep(0.02)
         with w.lock:
-            assert w.op.last_error.code == "PATH_NOT_CERTIFIED"
+            assert w.op.last_error is not None and w.op.last_error.code == "PATH_NOT_CERTIFIED", w.op
             assert not w.op.is_busy
         session.put(KEYS.reset, b"\x93\x01", encoding=MSGPACK)
         st = w.wait_status("invalid", timeout=5)
@@ -309,7 +314,7 @@ def test_stale_encoder_stream_stops_the_motors(session, stack):
                 assert w.op.state == "FAULT" and w.op.last_error.code == "STALE_STATE"
             stops = read_events(motor_log, "quick_stop")[before:]
             assert stops and stops[0]["cause"] == "STALE_STATE" and stops[0]["path"] == "watchdog", stops
-            assert stops[0]["reading_age_ms"] >= 100, stops[0]  # never before the reading is stale
+            assert stops[0]["reading_age_ms"] >= load_config().watchdog_s * 1e3, stops[0]  # never before it is stale
         finally:
             os.kill(pid, signal.SIGCONT)
         st = reset(session, w, "stale-home")
