@@ -21,19 +21,25 @@ from services.keys import Keys
 from services.log import EventLog
 from services.runtime import device_port, service_main
 
+CP_BATCH_S = 0.02  # arm/measured_cp: every reading's pose, published in batches this far apart
 
-def measured_cp(kin: Kinematics, q: np.ndarray, theta2c: float, stamp: float) -> ArmMeasuredCp | None:
-    r, resid = kin.fk_theta2c(q[None], np.array([theta2c]))
-    if not np.isfinite(resid[0]) or resid[0] > 1e-2:
-        return None
-    pose = kin.pose(r)[0]
-    return ArmMeasuredCp(
-        stamp=stamp,
-        zxz=pose.tolist(),
-        quaternion=matrix_to_quat(kin.ee_rotation(r))[0].tolist(),
-        eta=float(kin.eta(q[None], r)[0]),
-        mode=int(kin.modes(q[None], r)[0]),
-    )
+
+def measured_cps(kin: Kinematics, q: np.ndarray, theta2c: np.ndarray, stamps: list[float]) -> list[ArmMeasuredCp | None]:
+    """The poses of a batch of readings, one vectorised forward kinematics: FK costs ~6 ms
+    per call whatever the batch, so one call per reading at 200 Hz took more than a core."""
+    r, resid = kin.fk_theta2c(q, theta2c)
+    good = np.isfinite(resid) & (resid <= 1e-2)
+    out: list[ArmMeasuredCp | None] = [None] * len(q)
+    if not good.any():
+        return out
+    idx = np.flatnonzero(good)
+    rg, qg = r[idx], q[idx]
+    pose, quat = kin.pose(rg), matrix_to_quat(kin.ee_rotation(rg))
+    eta, mode = kin.eta(qg, rg), kin.modes(qg, rg)
+    for k, i in enumerate(idx):
+        out[i] = ArmMeasuredCp(stamp=stamps[i], zxz=pose[k].tolist(), quaternion=quat[k].tolist(), eta=float(eta[k]),
+                               mode=int(mode[k]))  # fmt: skip
+    return out
 
 
 def serve(cfg: StackConfig, log: EventLog):
@@ -47,12 +53,14 @@ def serve(cfg: StackConfig, log: EventLog):
         pub_cp = session.declare_publisher(keys.arm_cp, encoding=MSGPACK)
         drv = EncoderDriver(port, device.encoders)
         connected = False
+        pending: list = []  # readings whose pose is not published yet
+        last_cp = 0.0
         try:
             while not stop.is_set():
                 if drv.connected != connected:
                     connected = drv.connected
                     log("encoder_connected" if connected else "encoder_lost", port=port, stats=drv.stats())
-                for s in drv.poll(0.02):
+                for s in drv.poll(0.02):  # the joint readings at once: the motor watchdog reads them
                     q = s.angles[:3]
                     pub_js.put(
                         encode(
@@ -61,9 +69,14 @@ def serve(cfg: StackConfig, log: EventLog):
                             )
                         )  # fmt: skip
                     )
-                    cp = measured_cp(kin, q, float(s.angles[3]), s.stamp)
-                    if cp is not None:
-                        pub_cp.put(encode(cp))
+                    pending.append(s)
+                if pending and time.monotonic() - last_cp >= CP_BATCH_S:  # every pose, in batches
+                    batch, pending = pending, []
+                    last_cp = time.monotonic()
+                    angles = np.array([s.angles for s in batch])
+                    for cp in measured_cps(kin, angles[:, :3], angles[:, 3], [s.stamp for s in batch]):
+                        if cp is not None:
+                            pub_cp.put(encode(cp))
                 if not drv.connected:
                     time.sleep(0.01)
         finally:

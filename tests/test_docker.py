@@ -240,9 +240,9 @@ def test_orchestrator_killed_mid_move_the_motor_service_finishes_the_certified_m
         events = [e for e in stack.logs("motor") if e.get("event") == "orchestrator_lost"]
         assert events, "the motor service did not report the orchestrator's loss"
         t.join(20)
-    finally:
+    finally:  # whatever is asserted here, the next tests get their orchestrator back
         watch.close()
-    assert stack.docker("start", stack.container("orchestrator")).returncode == 0
+        assert stack.docker("start", stack.container("orchestrator")).returncode == 0
     stack.ready()
     stack.away()
     assert stack.reset().final.phase == "done"
