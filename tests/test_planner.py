@@ -119,12 +119,13 @@ def test_bench_short_run(tmp_path):
     machine = out["machine"]  # what the numbers were measured on
     assert machine["cores"] >= 1 and {"numba", "ompl", "eclipse-zenoh"} <= set(machine["versions"])
     assert json.loads((tmp_path / "bench-ex1.json").read_text())["machine"] == machine
-    proc2 = run_cli("bench", "ex2", "--n", "3", "--json", timeout=300)
-    assert json.loads(proc2.stdout)["ours"]["queries"] == 6
-    # The time metric reports motion time against the grid's least-time bound.
+    # Ex2 (the time metric: motion time against the grid's least-time bound), and the
+    # exact-certifier-only figures beside the certified cells' in the same run.
     proc3 = run_cli("bench", "ex2", "--n", "3", "--metric", "time", "--no-reference", "--json", timeout=300)
     t = json.loads(proc3.stdout)
+    assert t["ours"]["queries"] == 6 and t["ours_exact_certifier"]["queries"] == 6
     assert t["metric"] == "time" and t["time"]["motion_over_bound"]["n"] == 6 and t["time"]["fields_built"] == 3
+    assert 0 <= t["certified_cells"]["paths_without_exact_part"] <= 1
 
 
 def test_geodesic_safety_net_reaches_a_thin_region(planner):

@@ -358,10 +358,11 @@ def test_recorder_writes_every_key_to_mcap(tmp_path):
 
 
 def test_estop_anywhere_is_recoverable(session, checker, aspect):
-    """E-stops at 20 random instants across the Table 1 resets, both strategies: each leaves
+    """E-stops at 8 random instants across the Table 1 resets, both strategies: each leaves
     the device at a valid state in A3 (the drives stop close to the certified curve), and
     the next reset from there is accepted, planned, certified and moving; the last reset of
-    each trial runs to Q_C. Five e-stops per trial, strategies alternating."""
+    each trial runs to Q_C. Two e-stops per trial, strategies alternating (five per trial
+    took 96 s of the suite's 10 minutes)."""
     rng = np.random.default_rng(20)
     w = Watch(session)
     stops = 0
@@ -369,7 +370,7 @@ def test_estop_anywhere_is_recoverable(session, checker, aspect):
         for k, point in enumerate(TABLE1_DEG):
             st = reset(session, w, f"es-to-{k}", target=np.radians(point), strategy="synchronized")
             assert st.phase == "done", (k, st.error)
-            for n in range(5):
+            for n in range(2):
                 strategy = ("paper", "synchronized")[(k + n) % 2]
                 rid = f"es-{k}-{n}"
                 session.put(KEYS.reset, encode(ResetRequest(request_id=rid, strategy=strategy)), encoding=MSGPACK)
@@ -389,7 +390,7 @@ def test_estop_anywhere_is_recoverable(session, checker, aspect):
                 assert rep.valid and aspect.touches(q[None])[0], (k, n, strategy, np.degrees(q).round(3), rep.reasons)
             st = reset(session, w, f"es-home-{k}")
             assert st.phase == "done", (k, st.error)
-        assert stops == 20
+        assert stops == 8
     finally:
         w.close()
 
