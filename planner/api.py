@@ -169,11 +169,12 @@ class Planner:
         _, k = tree.query(q)
         return np.round(np.degrees(centres[int(k)]), 4).tolist()
 
-    def _endpoint_error(self, q: np.ndarray, bits: int, which: str) -> PlanResult | None:
+    def _endpoint_error(self, q: np.ndarray, bits: int, touches: bool, which: str) -> PlanResult | None:
         """The start or goal must be an exactly valid state inside A3 (the certifier checks
-        it again as part of the path; this is for a precise error before any search)."""
+        it again as part of the path; this is for a precise error before any search).
+        `touches`: its cell or a neighbour is an A3 cell (Aspect.touches)."""
         code = "START_OUTSIDE_ASPECT" if which == "start" else "GOAL_OUTSIDE_ASPECT"
-        if not self.aspect.touches(q)[0]:
+        if not touches:
             return _fail(code, f"the {which} is not in the aspect A3", nearest_valid_deg=self._nearest_valid(q))
         if bits:
             why = ", ".join(reason_names(bits))
@@ -199,10 +200,10 @@ class Planner:
                 return _fail("INVALID_REQUEST", f"{name} must be three finite numbers, got {np.asarray(q).tolist()}")
             qs.append(arr)
         ends = np.vstack(qs)
-        seeds, _ = self.certifier.seeds(ends)
+        seeds, found = self.certifier.seeds(ends)  # compiled Aspect.seeds: found = Aspect.touches
         _, reasons, *_ = self.certifier.kernels.evaluate(ends, seeds, np.inf)
-        for q, bits, which in zip(qs, reasons, ("start", "goal")):
-            bad = self._endpoint_error(q, int(bits), which)
+        for q, bits, touches, which in zip(qs, reasons, found, ("start", "goal"), strict=True):
+            bad = self._endpoint_error(q, int(bits), bool(touches), which)
             if bad is not None:
                 return bad
         return qs[0], qs[1]

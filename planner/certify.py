@@ -152,11 +152,17 @@ class Certifier:
         if not len(parts):  # the whole path in certified cells: no forward kinematics at all
             return Certificate(True, 0, 0.0, float(cell_eta), float(cell_clear), float(cell_clear), None, math.nan,
                                cells=int(n_cells), by_cells=by_cells)  # fmt: skip
-        certs = [self.certify_exact(_piece(wp, row)) for row in parts]
+        exact = [self._exact(_piece(wp, row)) for row in parts]
+        certs = [c for c, _ in exact]
         for c in certs:
             if not c.ok:
                 return replace(c, cells=int(n_cells), exact_parts=len(certs), by_cells=by_cells)
-        fcl = [c.fcl_min_clearance_mm for c in certs if c.fcl_min_clearance_mm is not None]
+        # FCL once, at the closest sample of all the exact parts.
+        closest = min(exact, key=lambda e: e[0].min_clearance_mm)
+        checked = self._fcl_check(*closest)
+        if not checked.ok:
+            return replace(checked, cells=int(n_cells), exact_parts=len(certs), by_cells=by_cells)
+        fcl = [checked.fcl_min_clearance_mm] if checked.fcl_min_clearance_mm is not None else []
         return Certificate(
             ok=True,
             samples=sum(c.samples for c in certs),
@@ -172,7 +178,30 @@ class Certifier:
         )
 
     def certify_exact(self, waypoints: np.ndarray) -> Certificate:
-        """The adaptive exact certifier on the whole polyline."""
+        """The adaptive exact certifier on the whole polyline, FCL at its closest sample."""
+        cert, closest = self._exact(waypoints)
+        return self._fcl_check(cert, closest)
+
+    def _fcl_check(self, cert: Certificate, closest: tuple | None) -> Certificate:
+        """FCL itself at the closest approach, on every pair the kernel puts within reach
+        there and always the closest pair: the one place where the numbers decide."""
+        if not cert.ok or closest is None:
+            return cert
+        q_min, r_min, pairs_min = closest
+        sel = np.flatnonzero(pairs_min < self.margin + FCL_WINDOW_MM)
+        if not len(sel) and len(pairs_min):
+            sel = np.array([int(np.argmin(pairs_min))])
+        if not len(sel):
+            return cert
+        frames = self.kernels.capsule_frames(q_min, r_min)
+        fcl_min = float(self.checker.collision.fcl_pairs(q_min, r_min, sel, frames).min())
+        if fcl_min < self.margin:
+            return self._fail(cert.samples, reason_names(COLLISION)[0] + "_fcl", q_min)
+        return replace(cert, fcl_min_clearance_mm=fcl_min)
+
+    def _exact(self, waypoints: np.ndarray) -> tuple[Certificate, tuple | None]:
+        """The adaptive exact certifier, without FCL: (certificate, closest sample as
+        (q, R, per-pair clearances), for the FCL check)."""
         wp = np.atleast_2d(np.asarray(waypoints, dtype=float))
         if len(wp) > 1:  # a repeated waypoint is no motion: drop it
             wp = wp[np.r_[True, np.any(wp[1:] != wp[:-1], axis=1)]]
@@ -182,7 +211,7 @@ class Certifier:
         r_seed, found = self.seeds(q)
         if not found.all():
             k = int(np.flatnonzero(~found)[0])
-            return self._fail(len(q), "outside_aspect_grid", q[k])
+            return self._fail(len(q), "outside_aspect_grid", q[k]), None
         status, bits, fail_q, n, max_h, min_eta, min_clear, cont, max_sigma, q_min, r_min, pairs_min = certify_path(
             q, r_seed, *self.kernels.pack, CLEARANCE_CUTOFF_MM, 8, self.r_max, SIGMA_SAFETY, self.eta_near,
             ETA_FINE_STEP, MIN_STEP, MAX_SAMPLES,
@@ -194,17 +223,6 @@ class Certifier:
                 3: "assembly_branch_jump",
                 4: "sample_budget_exhausted",
             }[int(status)]
-            return self._fail(int(n), why, fail_q if status != 4 else None)
-        # FCL itself at the closest approach, on every pair the kernel puts within reach
-        # there and always the closest pair: the one place where the numbers decide.
-        sel = np.flatnonzero(pairs_min < self.margin + FCL_WINDOW_MM)
-        if not len(sel) and len(pairs_min):
-            sel = np.array([int(np.argmin(pairs_min))])
-        if len(sel):
-            frames = self.kernels.capsule_frames(q_min, r_min)
-            fcl_min = float(self.checker.collision.fcl_pairs(q_min, r_min, sel, frames).min())
-        else:
-            fcl_min = None
-        if fcl_min is not None and fcl_min < self.margin:
-            return self._fail(int(n), reason_names(COLLISION)[0] + "_fcl", q_min)
-        return Certificate(True, int(n), math.degrees(max_h), min_eta, min_clear, cont, fcl_min, max_sigma)
+            return self._fail(int(n), why, fail_q if status != 4 else None), None
+        cert = Certificate(True, int(n), math.degrees(max_h), min_eta, min_clear, cont, None, max_sigma)
+        return cert, (q_min, r_min, pairs_min)
