@@ -26,6 +26,7 @@ from schemas.messages import (
     MoveJp,
     OperatingState,
     PlanReply,
+    PlanRequestMsg,
     ResetRequest,
     ResetStatus,
     StateCommand,
@@ -344,6 +345,13 @@ def test_recorder_writes_every_key_to_mcap(tmp_path):
 
     mcap_file = tmp_path / "session.mcap"
     with Running(17462, start_deg=list(TABLE1_DEG[0]), record=mcap_file) as s:
+        # This second stack starts beside the module's: on two cores its planner's first
+        # answer once took over the orchestrator's 4 s plan timeout. The reset is what is
+        # tested here, so wait until a plan query is answered first (at most 30 s).
+        req = PlanRequestMsg(q0=np.radians(TABLE1_DEG[0]).tolist())
+        deadline = time.monotonic() + 30
+        while not isinstance(client.plan(s, KEYS, req, timeout=5), PlanReply) and time.monotonic() < deadline:
+            time.sleep(0.5)
         st, _, _ = bench_reset(s, KEYS)
         assert st.phase == "done", st.error
     files = {p.name for p in to_csv(mcap_file, tmp_path / "csv")}
