@@ -28,7 +28,6 @@ from planner.rotations import matrix_to_quat, quat_to_matrix
 from planner.validity import ValidityChecker, reason_names
 
 CACHE_FORMAT = 2  # 2: cell certificates
-FACE_OFFSETS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]])
 NEIGHBOUR_OFFSETS = np.array(
     sorted(
         ([i, j, k] for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if (i, j, k) != (0, 0, 0)),

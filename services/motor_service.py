@@ -181,11 +181,11 @@ class MotorNode:
 
     def _watchdog_wait(self) -> float:
         """How long the e-stop thread may sleep: until the reading goes stale while the drives
-        are enabled (plus a millisecond, so it wakes after, not before), else a short poll
-        that notices an enable soon enough."""
+        are enabled (plus a millisecond, so it wakes after, not before; a reading meanwhile
+        only moves that later), else a short poll that notices an enable soon enough."""
         if self.ctl.state != State.ENABLED:
             return WATCHDOG_POLL_S
-        return min(max(self.ctl.stale_in() + 0.001, 0.001), WATCHDOG_POLL_S)
+        return max(self.ctl.stale_in() + 0.001, 0.001)
 
     def _guarded(self, stop) -> None:
         try:
@@ -199,22 +199,22 @@ class MotorNode:
         repeated e-stop soon after a confirmed quick stop costs no bus time (MotorBus skips
         it while latched) and is not logged again: a flood of e-stops must not keep this
         thread on the bus or flood the log."""
-        if self.bus.still_stopped():
-            return
-        failures = self.bus.quick_stop_all()
-        self.log("quick_stop", cause="ESTOP", silent_drives=len(failures), path="e-stop callback",
-                 received_ts=self.estop_received, **self.bus.last_quick_stop)  # fmt: skip
+        self._quick_stop("ESTOP", path="e-stop callback", received_ts=self.estop_received)
 
     def watchdog_stop(self) -> None:
         """The encoder feed went stale with the drives enabled: quick stop now, and the
         controller faults at its next cycle (even if a reading arrives meanwhile)."""
         age_ms = round((self.ctl.watchdog_s - self.ctl.stale_in()) * 1e3, 1)
         self.stale_stop = WatchdogStop(f"encoder data stale ({age_ms} ms old): motors stopped")
+        self._quick_stop("STALE_STATE", path="watchdog", reading_age_ms=age_ms)
+
+    def _quick_stop(self, cause: str, **said) -> None:
+        """The e-stop thread's quick stop on every drive, and its log line; none while the
+        drives are still stopped by a confirmed one (MotorBus.still_stopped)."""
         if self.bus.still_stopped():
             return
         failures = self.bus.quick_stop_all()
-        self.log("quick_stop", cause="STALE_STATE", silent_drives=len(failures), path="watchdog",
-                 reading_age_ms=age_ms, **self.bus.last_quick_stop)  # fmt: skip
+        self.log("quick_stop", cause=cause, silent_drives=len(failures), **said, **self.bus.last_quick_stop)
 
     # ----- the control thread ----------------------------------------------------------------
     def apply(self, writes: list[Write]) -> None:
