@@ -129,6 +129,7 @@ def serve(cfg: StackConfig, log: EventLog):
                 mime = JSON if effective_mime(payload, mime_of(query.encoding)) == JSON else MSGPACK
                 query.reply(query.key_expr, encode(error_reply("BUSY", f"{BACKLOG} plan queries waiting"), mime),
                             encoding=mime)  # fmt: skip
+                query.drop()
                 counts["busy"] += 1
                 if counts["busy"] % 100 == 1:
                     log("plan_busy", busy_total=counts["busy"])
@@ -148,7 +149,14 @@ def serve(cfg: StackConfig, log: EventLog):
                 data, reply_mime, code = answer(planner, payload, mime, latest_q)
             except Exception as exc:  # a bug must still answer, never leave the client waiting
                 data, reply_mime, code = encode(error_reply("INTERNAL", f"{type(exc).__name__}: {exc}")), MSGPACK, "INTERNAL"
-            query.reply(query.key_expr, data, encoding=reply_mime)
+            try:
+                query.reply(query.key_expr, data, encoding=reply_mime)
+            finally:
+                # The final response goes when the query is dropped, not when Python lets go
+                # of it: work()'s loop variable kept the last query alive until the next one,
+                # and a client waiting for the end of its get (zenoh-cli, a list() of the
+                # replies) waited out its whole timeout.
+                query.drop()
             if code == "INVALID_REQUEST":
                 counts["refused"] += 1
                 if counts["refused"] <= 100 or counts["refused"] % 100 == 0:

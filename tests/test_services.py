@@ -158,7 +158,10 @@ def test_plan_query_msgpack_and_json_clients(session):
     # A plain msgpack-library client, not our schemas.
     q0 = np.radians(TABLE1_DEG[2]).tolist()
     payload = msgpack.packb({"v": 1, "q0": q0, "planner": "auto"})
-    [r] = [r for r in session.get(KEYS.plan, payload=payload, encoding=MSGPACK, timeout=10) if r.ok]
+    replies = list(session.get(KEYS.plan, payload=payload, encoding=MSGPACK, timeout=10))
+    # One reply and the get's end: no "Timeout" error from a planner that never ended the query.
+    assert [r.err.payload.to_bytes() for r in replies if r.ok is None] == []
+    [r] = replies
     assert mime_of(r.ok.encoding) == MSGPACK
     rep = msgpack.unpackb(r.ok.payload.to_bytes())
     assert rep["ok"] is True and np.allclose(rep["waypoints"][0], q0) and np.allclose(rep["waypoints"][-1], np.radians(Q_C_DEG))
