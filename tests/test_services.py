@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from drivers.config import load_device
 from planner.names import MORPHOLOGIES
 from schemas.messages import (
     JSON,
@@ -26,7 +27,6 @@ from schemas.messages import (
     MoveJp,
     OperatingState,
     PlanReply,
-    PlanRequestMsg,
     ResetRequest,
     ResetStatus,
     StateCommand,
@@ -118,20 +118,53 @@ def reset(session, watch, rid, target=None, strategy="paper", timeout=90.0):
     return out.final
 
 
-def test_reset_from_every_table1_point_ends_at_q_c(session):
+def _estopped_reset(session, w, rid, target, strategy, rng, checker, aspect) -> None:
+    """A reset e-stopped at a random instant of its motion: it ends aborted (the orchestrator
+    saw the e-stop first) or failed (the motors' FAULT reached it first), or done if the move
+    ended first; the device is left at a valid state in A3."""
+    session.put(KEYS.reset, encode(ResetRequest(request_id=rid, target=list(target), strategy=strategy)), encoding=MSGPACK)
+    moving = w.wait_status(rid, phases=("moving",), timeout=20)
+    travel = np.abs(np.diff(np.asarray(moving.path), axis=0)).max(axis=1).sum()
+    time.sleep(rng.uniform(0.05, 0.8) * travel / load_device().motors.joint_speed_max)
+    session.put(KEYS.estop, encode(Estop(reason=f"test {rid}")), encoding=MSGPACK)
+    end = w.wait_status(rid, timeout=20)
+    assert end.phase in ("aborted", "failed", "done"), end
+    time.sleep(ESTOP_HOLDOFF_S + 0.1)  # the quick stop, a fresh reading, the orchestrator's e-stop hold-off
+    with w.lock:
+        q = w.q.copy()
+    rep = checker.check(q, seed=aspect.seeds(q[None])[0][0])
+    assert rep.valid and aspect.touches(q[None])[0], (rid, strategy, np.degrees(q).round(3), rep.reasons)
+
+
+def test_table1_resets_end_at_q_c_and_estops_anywhere_are_recoverable(session, checker, aspect):
+    """Every Table 1 point: a PTP reset brings the device there, and the Table 1 reset from
+    there (strategies alternating) ends at Q_C, through planning, moving, done. On the way to
+    the next point, two e-stops at random instants (both strategies, 8 in all): each leaves
+    the device at a valid state in A3, and the next reset from there is accepted, planned,
+    certified and moving; the one after the second runs to the point. (Two tests once, with
+    their own moves: 132 s of the suite; sharing the moves takes about two thirds of that.)"""
+    rng = np.random.default_rng(20)
     w = Watch(session)
+    stops = 0
     try:
         for k, point in enumerate(TABLE1_DEG):
-            if k:  # bring the device to the Table 1 point first (a PTP move inside A3)
-                st = reset(session, w, f"to-{k}", target=np.radians(point))
-                assert st.phase == "done", st.error
+            st = reset(session, w, f"to-{k}", target=np.radians(point), strategy="synchronized")
+            assert st.phase == "done", (k, st.error)
             st = reset(session, w, f"home-{k}", strategy="paper" if k % 2 == 0 else "synchronized")
-            assert st.phase == "done", st.error
+            assert st.phase == "done", (k, st.error)
             assert w.phases[f"home-{k}"] == ["planning", "moving", "done"]
             assert np.max(np.abs(np.degrees(st.final_error))) <= 0.5
             time.sleep(0.3)
             with w.lock:
                 assert np.allclose(np.degrees(w.q), Q_C_DEG, atol=0.5)
+            following = np.radians(TABLE1_DEG[(k + 1) % len(TABLE1_DEG)])
+            for n in range(2):
+                strategy = ("paper", "synchronized")[(k + n) % 2]
+                _estopped_reset(session, w, f"es-{k}-{n}", following, strategy, rng, checker, aspect)
+                stops += 1
+        st = reset(session, w, "es-home")
+        assert st.phase == "done", st.error
+        assert stops == 8
     finally:
         w.close()
 
@@ -341,69 +374,43 @@ def test_reset_to_where_the_device_is_completes(session):
         w.close()
 
 
-def test_recorder_writes_every_key_to_mcap(tmp_path):
-    """A short stack of its own with --record: the MCAP opens and converts to CSV per key."""
-    from services.bench import reset as bench_reset
-    from services.recorder import to_csv
+def test_recorder_writes_every_key_to_mcap(session, tmp_path):
+    """A recorder process of its own beside the stack's (`qspm up --record` starts the same
+    one): across a reset, its MCAP gets every key, opens, and converts to CSV per key."""
+    import sys
+
+    from services.recorder import plot, to_csv
 
     mcap_file = tmp_path / "session.mcap"
-    with Running(17462, start_deg=list(TABLE1_DEG[0]), record=mcap_file) as s:
-        # This second stack starts beside the module's: on two cores its planner's first
-        # answer once took over the orchestrator's 4 s plan timeout. The reset is what is
-        # tested here, so wait until a plan query is answered first (at most 30 s).
-        req = PlanRequestMsg(q0=np.radians(TABLE1_DEG[0]).tolist())
-        deadline = time.monotonic() + 30
-        while not isinstance(client.plan(s, KEYS, req, timeout=5), PlanReply) and time.monotonic() < deadline:
-            time.sleep(0.5)
-        st, _, _ = bench_reset(s, KEYS)
+    env = dict(os.environ, QSPM_CONNECT=ENDPOINT)
+    rec = subprocess.Popen([sys.executable, "-m", "services.recorder", "--out", str(mcap_file)], env=env,
+                           stderr=subprocess.PIPE, text=True)  # fmt: skip
+    w = Watch(session)
+    try:
+        events = []
+        while "ready" not in events:
+            line = rec.stderr.readline()
+            assert line, f"the recorder ended: {events}"
+            events += [json.loads(line)["event"]] if line.startswith("{") else []
+        time.sleep(0.5)  # its subscriber is declared right after the token
+        with w.lock:
+            here = np.degrees(w.q)
+        # The nearest Table 1 point at least 10 deg away: a short reset that moves.
+        target = min((p for p in TABLE1_DEG if np.abs(p - here).max() >= 10), key=lambda p: np.abs(p - here).max())
+        st = reset(session, w, "recorded", target=np.radians(target))
         assert st.phase == "done", st.error
+    finally:
+        w.close()
+        rec.send_signal(signal.SIGINT)
+        rec.communicate(timeout=20)
+    assert rec.returncode == 0
     files = {p.name for p in to_csv(mcap_file, tmp_path / "csv")}
     for key in (KEYS.encoders_js, KEYS.arm_cp, KEYS.motors_js, KEYS.operating_state, KEYS.reset, KEYS.reset_status, KEYS.move_jp):
         assert key.replace("/", "__") + ".csv" in files, key
     rows = (tmp_path / "csv" / (KEYS.encoders_js.replace("/", "__") + ".csv")).read_text().splitlines()
     assert rows[0].startswith("log_time_s") and "q_0" in rows[0] and len(rows) > 100
-    from services.recorder import plot
-
     png = plot(mcap_file, tmp_path / "rec.png")
     assert png.read_bytes()[:4] == b"\x89PNG"
-
-
-def test_estop_anywhere_is_recoverable(session, checker, aspect):
-    """E-stops at 8 random instants across the Table 1 resets, both strategies: each leaves
-    the device at a valid state in A3 (the drives stop close to the certified curve), and
-    the next reset from there is accepted, planned, certified and moving; the last reset of
-    each trial runs to Q_C. Two e-stops per trial, strategies alternating (five per trial
-    took 96 s of the suite's 10 minutes)."""
-    rng = np.random.default_rng(20)
-    w = Watch(session)
-    stops = 0
-    try:
-        for k, point in enumerate(TABLE1_DEG):
-            st = reset(session, w, f"es-to-{k}", target=np.radians(point), strategy="synchronized")
-            assert st.phase == "done", (k, st.error)
-            for n in range(2):
-                strategy = ("paper", "synchronized")[(k + n) % 2]
-                rid = f"es-{k}-{n}"
-                session.put(KEYS.reset, encode(ResetRequest(request_id=rid, strategy=strategy)), encoding=MSGPACK)
-                moving = w.wait_status(rid, phases=("moving",), timeout=20)
-                travel = np.abs(np.diff(np.asarray(moving.path), axis=0)).max(axis=1).sum()
-                time.sleep(rng.uniform(0.05, 0.8) * travel / math.radians(6.9))
-                session.put(KEYS.estop, encode(Estop(reason=f"test {k}.{n}")), encoding=MSGPACK)
-                end = w.wait_status(rid, timeout=20)
-                # aborted (the orchestrator saw the e-stop first) or failed (the motors' FAULT
-                # reached it first); done only if the move ended before the e-stop.
-                assert end.phase in ("aborted", "failed", "done"), end
-                stops += 1
-                time.sleep(ESTOP_HOLDOFF_S + 0.1)  # the quick stop, a fresh reading, the orchestrator's e-stop hold-off
-                with w.lock:
-                    q = w.q.copy()
-                rep = checker.check(q, seed=aspect.seeds(q[None])[0][0])
-                assert rep.valid and aspect.touches(q[None])[0], (k, n, strategy, np.degrees(q).round(3), rep.reasons)
-            st = reset(session, w, f"es-home-{k}")
-            assert st.phase == "done", (k, st.error)
-        assert stops == 8
-    finally:
-        w.close()
 
 
 def test_a_second_orchestrator_stands_by_and_takes_over(session):
