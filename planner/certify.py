@@ -19,9 +19,9 @@ while every sample keeps the full margin. eta and W_app are checked at every sam
 eta is below 1.5*eta_thr the samples are at most 0.1 deg apart. The platform rotation of
 each new sample is found by Newton from its neighbour and the rotation step must stay within
 what J allows, so the assembly branch cannot jump.
-Samples are checked by the compiled kernel (kernels.certify_path: the same computation as
-the numpy checker and the same solids as FCL, all held equal by the tests); the closest
-sample is re-checked with FCL itself.
+Samples are checked by the compiled kernel (kernels.certify_parts: the same computation as
+the numpy checker and the same solids as FCL, all held equal by the tests); at the closest
+sample, every pair within FCL_WINDOW_MM of the margin is re-checked with FCL itself.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ import numpy as np
 
 from planner.aspect import NEIGHBOUR_OFFSETS, Aspect
 from planner.bounds import SIGMA_SAFETY, moving_r_max
-from planner.kernels import Kernels, certify_path, grid_seeds, sample_polyline, uncovered
+from planner.kernels import Kernels, certify_parts, grid_seeds, uncovered
 from planner.validity import COLLISION, ValidityChecker, reason_names
 
 MAX_STEP = math.radians(2.0)
@@ -45,7 +45,7 @@ MIN_STEP = 1e-5  # rad: an interval that still needs splitting below this is not
 # per sample rarely forces more than one split; below it distances are exact. (Measured side
 # by side: 2 deg / 20 mm certifies the same paths 27 % faster than 1 deg / 15 mm.)
 CLEARANCE_CUTOFF_MM = 20.0
-FCL_WINDOW_MM = 5.0  # pairs within margin + this at the closest sample (else the closest) go to FCL
+FCL_WINDOW_MM = 5.0  # pairs within margin + this at the closest sample go to FCL (none: no FCL call)
 MAX_SAMPLES = 200_000
 
 
@@ -88,14 +88,6 @@ class Certificate:
             "failure": self.failure,
             "failure_at_deg": self.failure_at_deg,
         }
-
-
-def _piece(wp: np.ndarray, row: np.ndarray) -> np.ndarray:
-    """The sub-polyline of wp from (segment, t) = row[0:2] to row[2:4]."""
-    s0, t0, s1, t1 = int(row[0]), float(row[1]), int(row[2]), float(row[3])
-    start = wp[s0] + t0 * (wp[s0 + 1] - wp[s0])
-    end = wp[s1] + t1 * (wp[s1 + 1] - wp[s1])
-    return np.vstack([start, wp[s0 + 1 : s1 + 1], end])
 
 
 class Certifier:
@@ -152,45 +144,26 @@ class Certifier:
         if not len(parts):  # the whole path in certified cells: no forward kinematics at all
             return Certificate(True, 0, 0.0, float(cell_eta), float(cell_clear), float(cell_clear), None, math.nan,
                                cells=int(n_cells), by_cells=by_cells)  # fmt: skip
-        exact = [self._exact(_piece(wp, row)) for row in parts]
-        certs = [c for c, _ in exact]
-        for c in certs:
-            if not c.ok:
-                return replace(c, cells=int(n_cells), exact_parts=len(certs), by_cells=by_cells)
-        # FCL once, at the closest sample of all the exact parts.
-        closest = min(exact, key=lambda e: e[0].min_clearance_mm)
-        checked = self._fcl_check(*closest)
-        if not checked.ok:
-            return replace(checked, cells=int(n_cells), exact_parts=len(certs), by_cells=by_cells)
-        fcl = [checked.fcl_min_clearance_mm] if checked.fcl_min_clearance_mm is not None else []
-        return Certificate(
-            ok=True,
-            samples=sum(c.samples for c in certs),
-            spacing_deg=max(c.spacing_deg for c in certs),
-            min_eta=min([c.min_eta for c in certs] + [float(cell_eta)]),
-            min_clearance_mm=min([c.min_clearance_mm for c in certs] + [float(cell_clear)]),
-            continuous_clearance_mm=min([c.continuous_clearance_mm for c in certs] + [float(cell_clear)]),
-            fcl_min_clearance_mm=min(fcl) if fcl else None,
-            max_sigma_j=max(c.max_sigma_j for c in certs),
-            cells=int(n_cells),
-            exact_parts=len(certs),
-            by_cells=by_cells,
-        )
+        cert, closest = self._exact(wp, parts, float(cell_clear), float(cell_eta))
+        return replace(self._fcl_check(cert, closest), cells=int(n_cells), exact_parts=len(parts), by_cells=by_cells)
 
     def certify_exact(self, waypoints: np.ndarray) -> Certificate:
         """The adaptive exact certifier on the whole polyline, FCL at its closest sample."""
-        cert, closest = self._exact(waypoints)
-        return self._fcl_check(cert, closest)
+        wp = np.ascontiguousarray(waypoints, dtype=float).reshape(-1, 3)
+        if len(wp) < 2:
+            wp = np.vstack([wp, wp])
+        whole = np.array([[0.0, 0.0, len(wp) - 2, 1.0]])
+        return self._fcl_check(*self._exact(wp, whole, math.inf, math.inf))
 
     def _fcl_check(self, cert: Certificate, closest: tuple | None) -> Certificate:
-        """FCL itself at the closest approach, on every pair the kernel puts within reach
-        there and always the closest pair: the one place where the numbers decide."""
+        """FCL itself at the closest approach, on every pair the kernel puts within
+        margin + FCL_WINDOW_MM there: the one place where the numbers could decide. Where no
+        pair comes that close, the kernel's distances (the same solids, held equal to FCL's
+        by the tests) are millimetres clear of the margin and FCL is not asked."""
         if not cert.ok or closest is None:
             return cert
         q_min, r_min, pairs_min = closest
         sel = np.flatnonzero(pairs_min < self.margin + FCL_WINDOW_MM)
-        if not len(sel) and len(pairs_min):
-            sel = np.array([int(np.argmin(pairs_min))])
         if not len(sel):
             return cert
         frames = self.kernels.capsule_frames(q_min, r_min)
@@ -199,22 +172,14 @@ class Certifier:
             return self._fail(cert.samples, reason_names(COLLISION)[0] + "_fcl", q_min)
         return replace(cert, fcl_min_clearance_mm=fcl_min)
 
-    def _exact(self, waypoints: np.ndarray) -> tuple[Certificate, tuple | None]:
-        """The adaptive exact certifier, without FCL: (certificate, closest sample as
-        (q, R, per-pair clearances), for the FCL check)."""
-        wp = np.atleast_2d(np.asarray(waypoints, dtype=float))
-        if len(wp) > 1:  # a repeated waypoint is no motion: drop it
-            wp = wp[np.r_[True, np.any(wp[1:] != wp[:-1], axis=1)]]
-        if len(wp) < 2:
-            wp = np.vstack([wp, wp])
-        q = sample_polyline(np.ascontiguousarray(wp), MAX_STEP)
-        r_seed, found = self.seeds(q)
-        if not found.all():
-            k = int(np.flatnonzero(~found)[0])
-            return self._fail(len(q), "outside_aspect_grid", q[k]), None
-        status, bits, fail_q, n, max_h, min_eta, min_clear, cont, max_sigma, q_min, r_min, pairs_min = certify_path(
-            q, r_seed, *self.kernels.pack, CLEARANCE_CUTOFF_MM, 8, self.r_max, SIGMA_SAFETY, self.eta_near,
-            ETA_FINE_STEP, MIN_STEP, MAX_SAMPLES,
+    def _exact(self, wp: np.ndarray, parts: np.ndarray, cell_clear: float, cell_eta: float) -> tuple[Certificate, tuple | None]:
+        """The adaptive exact certifier on the given parts of wp, in one compiled call
+        (kernels.certify_parts), without FCL: (certificate, closest sample as (q, R,
+        per-pair clearances), for the FCL check). cell_clear / cell_eta: the certified
+        cells' bounds, folded into the certificate's minima."""
+        status, bits, fail_q, n, max_h, min_eta, min_clear, cont, max_sigma, q_min, r_min, pairs_min, _ = certify_parts(
+            wp, np.ascontiguousarray(parts, dtype=float), *self._seed_args, *self.kernels.pack, CLEARANCE_CUTOFF_MM, 8,
+            self.r_max, SIGMA_SAFETY, self.eta_near, ETA_FINE_STEP, MIN_STEP, MAX_SAMPLES, MAX_STEP,
         )  # fmt: skip
         if status != 0:
             why = {
@@ -222,7 +187,9 @@ class Certifier:
                 2: "clearance_not_certifiable",
                 3: "assembly_branch_jump",
                 4: "sample_budget_exhausted",
+                5: "outside_aspect_grid",
             }[int(status)]
             return self._fail(int(n), why, fail_q if status != 4 else None), None
-        cert = Certificate(True, int(n), math.degrees(max_h), min_eta, min_clear, cont, None, max_sigma)
+        cert = Certificate(True, int(n), math.degrees(max_h), min(min_eta, cell_eta), min(min_clear, cell_clear),
+                           min(cont, cell_clear), None, max_sigma)  # fmt: skip
         return cert, (q_min, r_min, pairs_min)

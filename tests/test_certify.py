@@ -51,8 +51,28 @@ def test_certificate_reports_what_was_checked(planner):
     res = planner.plan(PlanRequest(np.radians(TABLE1_DEG[0])))
     d = res.certificate.as_dict()
     assert d["ok"] and d["samples"] >= 2 and 0 < d["spacing_deg"] <= 2.0 + 1e-9
-    assert d["min_clearance_mm"] >= 2.0 and d["fcl_min_clearance_mm"] >= 2.0 and d["min_eta"] >= 0.02
+    assert d["min_clearance_mm"] >= 2.0 and d["min_eta"] >= 0.02
+    assert d["fcl_min_clearance_mm"] is None or d["fcl_min_clearance_mm"] >= 2.0
     assert d["continuous_clearance_mm"] >= 1.0 and "bound" in d
+
+
+def test_fcl_is_asked_exactly_where_the_closest_pair_is_within_its_window(planner, aspect):
+    """FCL re-checks the closest sample whenever a pair there is within margin +
+    FCL_WINDOW_MM, and only then; both cases occur on paths from dA3 to Q_C."""
+    from planner.certify import FCL_WINDOW_MM
+
+    rng = np.random.default_rng(3)
+    margin = planner.checker.geometry.margin_mm
+    seen = set()
+    for q0 in aspect.sample_boundary(40, rng, checker=planner.checker):
+        cert = planner.certifier.certify_exact(np.vstack([q0, planner.home]))
+        if not cert.ok:
+            continue
+        asked = cert.fcl_min_clearance_mm is not None
+        assert asked == (cert.min_clearance_mm < margin + FCL_WINDOW_MM), cert
+        assert not asked or cert.fcl_min_clearance_mm >= margin
+        seen.add(asked)
+    assert seen == {True, False}
 
 
 def test_no_motion_and_tiny_steps_are_certified(planner, aspect):

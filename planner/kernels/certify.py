@@ -7,6 +7,7 @@ import math
 import numpy as np
 from numba import njit
 
+from planner.kernels.grid import grid_seeds, sample_polyline
 from planner.kernels.state import _eval_one, _work
 
 
@@ -167,3 +168,110 @@ def certify_path(
         min_eta = min(min_eta, pe[k])
         max_sigma = max(max_sigma, ps[k])
     return 0, 0, fail_q, n, max_h, min_eta, min_clear, cont, max_sigma, q_min, r_min, best_row
+
+
+@njit(cache=True)
+def _part(wp, s0, t0, s1, t1):
+    """The sub-polyline of wp from (segment s0, t0) to (segment s1, t1), repeated points
+    dropped (no motion); t = 0 and t = 1 give the waypoints themselves, bit for bit."""
+    out = np.empty((s1 - s0 + 2, 3))
+    for c in range(3):
+        out[0, c] = wp[s0, c] if t0 == 0.0 else (wp[s0 + 1, c] if t0 == 1.0 else wp[s0, c] + t0 * (wp[s0 + 1, c] - wp[s0, c]))
+    k = 1
+    for i in range(s0 + 1, s1 + 2):
+        for c in range(3):
+            if i <= s1:
+                v = wp[i, c]
+            elif t1 == 1.0:
+                v = wp[s1 + 1, c]
+            elif t1 == 0.0:
+                v = wp[s1, c]
+            else:
+                v = wp[s1, c] + t1 * (wp[s1 + 1, c] - wp[s1, c])
+            out[k, c] = v
+        if out[k, 0] != out[k - 1, 0] or out[k, 1] != out[k - 1, 1] or out[k, 2] != out[k - 1, 2]:
+            k += 1
+    if k == 1:  # no motion at all: the one state, twice
+        out[1] = out[0]
+        k = 2
+    return out[:k]
+
+
+@njit(cache=True)
+def certify_parts(
+    wp,
+    parts,
+    lower,
+    inv_res,
+    shape,
+    cells,
+    quats,
+    neighbours,
+    u,
+    w0,
+    uxw0,
+    uw0,
+    v0,
+    cos_a2,
+    offsets,
+    ee_off,
+    mode_signs,
+    ws,
+    jbox,
+    eta_thr,
+    margin,
+    sol_i,
+    sol_f,
+    pairs,
+    pair_slack,
+    cutoff,
+    iters,
+    r_max,
+    sigma_safety,
+    eta_near,
+    eta_fine,
+    min_step,
+    max_samples,
+    max_step,
+):
+    """Every part of a polyline (rows (s0, t0, s1, t1) of kernels.uncovered) through the
+    adaptive exact certifier, in one call: each part sampled at max_step, seeded from the
+    aspect grid (grid_seeds), certified by certify_path; the figures are combined over the
+    parts. Returns certify_path's tuple over all parts (status 5: a sample outside the
+    aspect grid), plus the index of the part that failed (-1)."""
+    n_total = 0
+    max_h = 0.0
+    min_eta = np.inf
+    min_clear = np.inf
+    cont = np.inf
+    max_sigma = 0.0
+    q_min = np.zeros(3)
+    r_min = np.eye(3)
+    pairs_min = np.full(pairs.shape[0], np.inf)
+    fail_q = np.zeros(3)
+    for p in range(parts.shape[0]):
+        piece = _part(wp, int(parts[p, 0]), parts[p, 1], int(parts[p, 2]), parts[p, 3])
+        q = sample_polyline(piece, max_step)
+        seeds, found = grid_seeds(q, lower, inv_res, shape, cells, quats, neighbours)
+        for k in range(q.shape[0]):
+            if not found[k]:
+                fail_q[:] = q[k]
+                return 5, 0, fail_q, n_total + q.shape[0], max_h, 0.0, 0.0, 0.0, 0.0, q_min, r_min, pairs_min, p
+        status, bits, fq, n, h, e, c, cn, sg, qm, rm, pm = certify_path(
+            q, seeds, u, w0, uxw0, uw0, v0, cos_a2, offsets, ee_off, mode_signs, ws, jbox, eta_thr, margin, sol_i,
+            sol_f, pairs, pair_slack, cutoff, iters, r_max, sigma_safety, eta_near, eta_fine, min_step,
+            max_samples - n_total,
+        )  # fmt: skip
+        n_total += n
+        if status != 0:
+            return status, bits, fq, n_total, max_h, 0.0, 0.0, 0.0, 0.0, q_min, r_min, pairs_min, p
+        max_h = max(max_h, h)
+        min_eta = min(min_eta, e)
+        cont = min(cont, cn)
+        max_sigma = max(max_sigma, sg)
+        if c < min_clear:
+            min_clear = c
+            q_min[:] = qm
+            r_min[:, :] = rm
+            pairs_min[:] = pm
+    return 0, 0, fail_q, n_total, max_h, min_eta, min_clear, cont, max_sigma, q_min, r_min, pairs_min, -1
