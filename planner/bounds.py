@@ -7,6 +7,9 @@ solid at radius <= r_max moves at most r_max*K*|dq|_2, K = 2*max(1, SIGMA_SAFETY
 the largest sigma_max(J) sampled where J changes by at most SIGMA_RATIO (the 1.25 covers the
 change between samples), and two solids approach each other by at most
     rate = 2 * r_max * K   (mm per rad of |dq|_2).
+The path certifier uses the same argument per checked pair (pair_rate_coefficients): the
+pair's own two reaches instead of twice the largest, so a pair with a static base solid or
+with a short link needs fewer samples.
 
 Certified cells (planner/aspect.py builds them, planner/certify.py uses them): every point q
 of a cell (the closed box of half-width res/2 around its centre c) is within the half
@@ -40,6 +43,24 @@ def clearance_rate(r_max: float, sigma_max: float) -> float:
 def half_diagonal(resolution: float) -> float:
     """The largest L2 distance from a cell's centre to a point of the cell (rad)."""
     return 0.5 * math.sqrt(3.0) * resolution
+
+
+def solid_reach(solid) -> float:
+    """How far (mm per rad of |dq|_2, before the sigma_max(J) factor) a point of one solid can
+    move: 0 for the base, r_max for a rigid radial solid, 2 r_max inside an arc link (twice
+    its end points' motion)."""
+    if solid.body == "base":
+        return 0.0
+    return (2.0 if solid.kind == "arc" else 1.0) * solid.r_max
+
+
+def pair_rate_coefficients(collision) -> list[float]:
+    """Per checked pair, the rate at which its two solids can approach, over
+    max(1, SIGMA_SAFETY * s_J): reach(a) + reach(b). The distance between two solids shrinks
+    at most by the sum of their points' motions, so this is the argument above applied to
+    each pair; it never exceeds the one-for-all 2 * r_max * 2 (clearance_rate), and is a
+    quarter of it for a pair with a base solid."""
+    return [solid_reach(collision.solids[a]) + solid_reach(collision.solids[b]) for a, b in collision.pairs]
 
 
 def moving_r_max(collision) -> float:

@@ -9,13 +9,15 @@ the length each way certified, and how many cells and exact parts it took.
 
 The exact certifier's bound (why its samples are enough): every point of every moving solid
 moves at most r_max*K*|dq|_2, so two solids approach at most rate = 2*r_max*K mm per rad
-(planner/bounds.py; s_J in K is the larger sigma_max(J) of an interval's two ends; intervals
-start at 2 deg and are split wherever sigma_max differs by more than 10 % between the ends,
-so J changes little inside one; the 1.25 covers that). Between samples k and k+1, a
-distance h apart, with exact clearances c_k and c_k+1, the clearance of the continuous
-motion is at least (c_k + c_k+1 - rate*h) / 2. Intervals are bisected until
-rate*h <= c_k + c_k+1 - margin, so the whole motion keeps at least margin/2 of clearance
-while every sample keeps the full margin. eta and W_app are checked at every sample; where
+(planner/bounds.py). Per checked pair the certifier uses that pair's own rate, the sum of
+its two solids' reaches times M = max(1, 1.25 s_J), never more than the one-for-all rate
+(s_J is the larger sigma_max(J) of an interval's two ends; intervals start at 2 deg and are
+split wherever sigma_max differs by more than 10 % between the ends, so J changes little
+inside one; the 1.25 covers that). Between samples k and k+1, a distance h apart, with
+exact clearances c_k and c_k+1 of a pair, that pair's clearance over the continuous motion
+is at least (c_k + c_k+1 - rate*h) / 2. Intervals are bisected until rate*h <= c_k + c_k+1 -
+margin for every pair, so the whole motion keeps at least margin/2 of clearance while every
+sample keeps the full margin. eta and W_app are checked at every sample; where
 eta is below 1.5*eta_thr the samples are at most 0.1 deg apart. The platform rotation of
 each new sample is found by Newton from its neighbour and the rotation step must stay within
 what J allows, so the assembly branch cannot jump.
@@ -32,7 +34,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from planner.aspect import NEIGHBOUR_OFFSETS, Aspect
-from planner.bounds import SIGMA_SAFETY, moving_r_max
+from planner.bounds import SIGMA_SAFETY, pair_rate_coefficients
 from planner.kernels import Kernels, certify_parts, grid_seeds, uncovered
 from planner.validity import COLLISION, ValidityChecker, reason_names
 
@@ -83,7 +85,7 @@ class Certificate:
             "cells": self.cells,
             "exact_parts": self.exact_parts,
             "by_cells": round(self.by_cells, 4),
-            "bound": "(c_k + c_k+1 - 2 r_max K h) / 2 >= margin / 2, K = 2 max(1, 1.25 sigma_max(J));"
+            "bound": "per pair (c_k + c_k+1 - (reach_a + reach_b) M h) / 2 >= margin / 2, M = max(1, 1.25 sigma_max(J));"
             " cells: centre - rate * half diagonal >= margin",
             "failure": self.failure,
             "failure_at_deg": self.failure_at_deg,
@@ -97,7 +99,7 @@ class Certifier:
         self.checker = checker
         self.aspect = aspect
         cm = checker.collision
-        self.r_max = moving_r_max(cm)
+        self.pair_coef = np.array(pair_rate_coefficients(cm), dtype=float)
         self.margin = checker.geometry.margin_mm
         self.eta_near = ETA_NEAR_FACTOR * checker.geometry.eta_threshold
         self.kernels = Kernels(checker)
@@ -179,7 +181,7 @@ class Certifier:
         cells' bounds, folded into the certificate's minima."""
         status, bits, fail_q, n, max_h, min_eta, min_clear, cont, max_sigma, q_min, r_min, pairs_min, _ = certify_parts(
             wp, np.ascontiguousarray(parts, dtype=float), *self._seed_args, *self.kernels.pack, CLEARANCE_CUTOFF_MM, 8,
-            self.r_max, SIGMA_SAFETY, self.eta_near, ETA_FINE_STEP, MIN_STEP, MAX_SAMPLES, MAX_STEP,
+            self.pair_coef, SIGMA_SAFETY, self.eta_near, ETA_FINE_STEP, MIN_STEP, MAX_SAMPLES, MAX_STEP,
         )  # fmt: skip
         if status != 0:
             why = {

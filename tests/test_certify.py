@@ -38,6 +38,33 @@ def test_certified_paths_keep_half_margin_everywhere(planner, checker, aspect, g
         assert ev.eta.min() >= geometry.eta_threshold
 
 
+def test_every_pair_approaches_no_faster_than_its_rate(planner, aspect, checker):
+    """The per-pair bound the certifier bisects on (bounds.pair_rate_coefficients): over
+    20 000 random 0.5-degree steps from A3 states, no checked pair's exact clearance changes
+    by more than its rate times the step (the rate taken at the larger sigma_max(J) of the
+    two ends, as the certifier takes it). The one-for-all rate is never below a pair's."""
+    from planner.bounds import SIGMA_SAFETY, clearance_rate, moving_r_max, pair_rate_coefficients
+
+    rng = np.random.default_rng(11)
+    coef = np.array(pair_rate_coefficients(checker.collision))
+    assert np.all(coef <= clearance_rate(moving_r_max(checker.collision), 0.0) + 1e-9)
+    q = aspect.centre(np.stack(np.unravel_index(rng.choice(aspect.cells, 20_000), aspect.shape), axis=1))
+    d = rng.normal(size=q.shape)
+    d *= np.radians(0.5) / np.linalg.norm(d, axis=1, keepdims=True)
+    kern = planner.certifier.kernels
+    ends = []
+    for x in (q, q + d):
+        seeds, found = aspect.seeds(x)
+        _, reasons, _, sigma, _, pairs = kern.evaluate(x, seeds, np.inf)
+        ends.append((reasons, sigma, pairs, found))
+    (ra, sa, pa, fa), (rb, sb, pb, fb) = ends
+    ok = (ra == 0) & (rb == 0) & fa & fb  # both ends assembled and valid: the pair rows are exact
+    assert ok.sum() > 10_000
+    factor = np.maximum(1.0, SIGMA_SAFETY * np.maximum(sa, sb))[ok] * np.radians(0.5)
+    change = np.abs(pb[ok] - pa[ok])
+    assert np.all(change <= coef[None, :] * factor[:, None] + 1e-9), (change / factor[:, None]).max(axis=0)
+
+
 def test_path_through_a_collision_is_refused(planner):
     # A straight line from Q_C through a known colliding configuration and back out.
     hit = np.radians(KNOWN_COLLIDING_DEG)

@@ -33,12 +33,13 @@ def _grow(a, n):
 
 @njit(cache=True)
 def _record(m, pq, pr, pe, ps, pc, geo, work, cutoff, iters, row, best_row, q_min, r_min, min_clear):
-    """Check pool sample m (seed in pr[m]) and store its numbers; track the closest sample.
-    Returns (reason bits, the minimum clearance so far)."""
+    """Check pool sample m (seed in pr[m]) and store its numbers (pc[m]: the per-pair
+    clearances); track the closest sample. Returns (reason bits, the minimum clearance so far)."""
     bits, e, sg, c = _eval_one(pq[m], pr[m], geo, work, cutoff, iters, row)
     if bits != 0:
         return bits, min_clear
-    pe[m], ps[m], pc[m] = e, sg, c
+    pe[m], ps[m] = e, sg
+    pc[m, :] = row
     if c < min_clear:
         min_clear = c
         q_min[:] = pq[m]
@@ -70,7 +71,7 @@ def certify_path(
     pair_slack,
     cutoff,
     iters,
-    r_max,
+    pair_coef,
     sigma_safety,
     eta_near,
     eta_fine,
@@ -79,7 +80,8 @@ def certify_path(
 ):
     """Adaptive exact certification of a sampled path (see certify.py for the bound).
 
-    q0, r0: initial samples (waypoints included) and their seeds. Returns
+    q0, r0: initial samples (waypoints included) and their seeds; pair_coef: per checked
+    pair, bounds.pair_rate_coefficients. Returns
     (status, bits, fail_q, n_samples, max_h, min_eta, min_clear, continuous, max_sigma,
     q_min, r_min, pairs_min) with status 0 ok, 1 invalid sample, 2 not certifiable below
     min_step (3: rotation step), 4 sample budget exhausted.
@@ -95,7 +97,7 @@ def certify_path(
     pr = np.empty((cap, 3, 3))
     pe = np.empty(cap)
     ps = np.empty(cap)
-    pc = np.empty(cap)
+    pc = np.empty((cap, n_pairs))
     row = np.empty(n_pairs)
     best_row = np.full(n_pairs, np.inf)
     work = _work(geo[13])
@@ -125,8 +127,12 @@ def certify_path(
         a, b = stack[top, 0], stack[top, 1]
         h = math.sqrt((pq[b, 0] - pq[a, 0]) ** 2 + (pq[b, 1] - pq[a, 1]) ** 2 + (pq[b, 2] - pq[a, 2]) ** 2)
         s_j = sigma_safety * max(ps[a], ps[b])
-        rate = 4.0 * r_max * max(1.0, s_j)
-        slack = pc[a] + pc[b] - rate * h
+        factor = max(1.0, s_j) * h
+        slack = np.inf  # the tightest pair: its two ends' clearances less its approach over h
+        for p in range(n_pairs):
+            sl = pc[a, p] + pc[b, p] - pair_coef[p] * factor
+            if sl < slack:
+                slack = sl
         rot = _rot_angle(pr[a], pr[b])
         # Split when the bound fails, when the rotation step exceeds what J allows, near a
         # singularity (fine steps), or when sigma_max differs by > 10 % between the ends
@@ -226,7 +232,7 @@ def certify_parts(
     pair_slack,
     cutoff,
     iters,
-    r_max,
+    pair_coef,
     sigma_safety,
     eta_near,
     eta_fine,
@@ -259,7 +265,7 @@ def certify_parts(
                 return 5, 0, fail_q, n_total + q.shape[0], max_h, 0.0, 0.0, 0.0, 0.0, q_min, r_min, pairs_min, p
         status, bits, fq, n, h, e, c, cn, sg, qm, rm, pm = certify_path(
             q, seeds, u, w0, uxw0, uw0, v0, cos_a2, offsets, ee_off, mode_signs, ws, jbox, eta_thr, margin, sol_i,
-            sol_f, pairs, pair_slack, cutoff, iters, r_max, sigma_safety, eta_near, eta_fine, min_step,
+            sol_f, pairs, pair_slack, cutoff, iters, pair_coef, sigma_safety, eta_near, eta_fine, min_step,
             max_samples - n_total,
         )  # fmt: skip
         n_total += n
