@@ -223,7 +223,7 @@ class MotorNode:
             events = execute(self.bus, writes)
             if any(w.op == "quick_stop_all" for w in writes):  # its time stamp is when every drive was told
                 self.log("quick_stop", cause=None if self.ctl.last_error is None else self.ctl.last_error.code,
-                         silent_drives=sum(getattr(ev, "silent_drives", 0) for ev in events),
+                         path="control cycle", silent_drives=sum(getattr(ev, "silent_drives", 0) for ev in events),
                          **self.bus.last_quick_stop)  # fmt: skip
             if not events:
                 return
