@@ -213,8 +213,7 @@ def test_planner_replica_killed_mid_reset(stack):
     # The restarted replica serves again and the next reset succeeds.
     assert stack.docker("start", stack.container("planner", 2)).returncode == 0
     stack.ready()
-    stack.away()
-    assert stack.reset().final.phase == "done"
+    stack.away()  # a reset that moves (away() asserts it is done), planned by either replica
     stack.compose("up", "-d", "--scale", "planner=1", "--no-recreate")
 
 
@@ -244,8 +243,7 @@ def test_orchestrator_killed_mid_move_the_motor_service_finishes_the_certified_m
         watch.close()
         assert stack.docker("start", stack.container("orchestrator")).returncode == 0
     stack.ready()
-    stack.away()
-    assert stack.reset().final.phase == "done"
+    stack.away()  # the restarted orchestrator runs a reset that moves (away() asserts it is done)
 
 
 def test_encoder_paused_mid_move_stops_the_drives_within_150_ms_of_the_last_sample(stack):
@@ -268,7 +266,7 @@ def test_encoder_paused_mid_move_stops_the_drives_within_150_ms_of_the_last_samp
         assert stops and stops[0]["cause"] == "STALE_STATE", f"the motor service did not stop: {stops}"
         # When every drive read the broadcast back, else when the last one was told.
         delay_ms = ((stops[0].get("broadcast_ts") or stops[0]["ts"]) - last_sample) * 1e3
-        print(f"quick stop {delay_ms:.0f} ms after the last encoder sample the host saw ({stops[0]['path']})")
+        print(f"quick stop {delay_ms:.0f} ms after the last encoder sample the host saw ({stops[0].get('path')})")
         assert delay_ms < 150
         t.join(30)
         assert box["out"].final.phase in ("failed", "aborted")
@@ -294,8 +292,7 @@ def test_router_restart_every_service_reconnects_by_itself(stack):
     took = time.monotonic() - t0
     print(f"all services back {took:.1f} s after the router restart began")
     assert set(SERVICES) <= up and took < 15
-    stack.away()
-    assert stack.reset().final.phase == "done"
+    stack.away()  # a reset that moves, through the restarted router (away() asserts it is done)
 
 
 def test_motor_cut_off_the_fabric_mid_move_quick_stops(stack):
@@ -369,7 +366,6 @@ def test_a_client_of_the_lab_router_only_plans_and_resets(stack):
             assert isinstance(got, PlanReply) and got.morphology == "timefield", got
         finally:
             pool.close()
-        remote.away()
         assert remote.reset().final.phase == "done"
     finally:
         if remote.session is not None:

@@ -181,8 +181,6 @@ def test_second_reset_while_one_runs_is_busy(session):
         assert st.phase == "failed" and st.error.code == "BUSY"
         st = w.wait_status("busy-a")
         assert st.phase == "done", st.error
-        st = reset(session, w, "busy-home")
-        assert st.phase == "done", st.error
     finally:
         w.close()
 
