@@ -276,19 +276,43 @@ def campaign(session: zenoh.Session, keys: Keys, n: int = 100_000, seed: int = 0
     }
 
 
-def flood(session: zenoh.Session, probe: zenoh.Session, keys: Keys, log_dir: Path, n: int = 10_000,
-          pids: dict[str, int] | None = None) -> dict:  # fmt: skip
-    """A burst of n valid reset requests from one client (`session`) while a reset runs, and,
-    from another client (`probe`, as a surgeon's console would be), the motor service's 20 Hz
-    state watched and an e-stop sent while the burst is being delivered: how many requests got
-    BUSY, how many the orchestrator dropped or did not publish (its counters), the motor
-    state's largest delay beyond its period, the e-stop's latency (put -> quick stop on every
-    drive), and every service's memory before and after."""
+def _burst(cfg, n: int, ready, go, done) -> None:
+    """The flooding client, a process of its own: n valid reset requests, sent as fast as the
+    session takes them once `go` is set. (A thread beside the probe would share its GIL: a
+    put loop holding it delays the probe's own e-stop put and its state callbacks, and the
+    measurement would be of the probe, not of the stack.)"""
+    from schemas.messages import encode
+
+    keys = Keys(cfg.dev)
+    session = client.open_session(cfg)
+    try:
+        payloads = [encode(ResetRequest(request_id=f"flood-{i}")) for i in range(n)]
+        ready.set()
+        if not go.wait(60):
+            return
+        for p in payloads:  # BLOCK: every request reaches the router (DROP, the default, sheds a burst at the sender)
+            session.put(keys.reset, p, encoding=MSGPACK, congestion_control=zenoh.CongestionControl.BLOCK)
+        done.set()
+    finally:
+        session.close()
+
+
+def flood(cfg, probe: zenoh.Session, keys: Keys, log_dir: Path, n: int = 10_000,
+          pids: dict[str, int] | None = None, estop: bool = True) -> dict:  # fmt: skip
+    """A burst of n valid reset requests from one client (a process of its own, from `cfg`)
+    while a reset runs, and, from another client (`probe`, as a surgeon's console would be),
+    the motor service's 20 Hz state watched and an e-stop sent while the burst is being
+    delivered: how many requests got BUSY, how many the orchestrator dropped or did not
+    publish (its counters), the motor state's largest delay beyond its period, the e-stop's
+    latency (put -> quick stop on every drive), and every service's memory before and after."""
+    import multiprocessing
+
     from schemas.messages import OperatingState, ResetStatus, encode, mime_of
 
     lock = threading.Lock()
     statuses: dict[str, list[str]] = {}
-    state_times: list[float] = []
+    state_times: list[float] = []  # when the probe got each motor state
+    state_stamps: list[float] = []  # when the motor service stamped it
 
     def on_status(sample: zenoh.Sample) -> None:
         st = decode(sample.payload.to_bytes(), ResetStatus, mime_of(sample.encoding))
@@ -296,14 +320,21 @@ def flood(session: zenoh.Session, probe: zenoh.Session, keys: Keys, log_dir: Pat
             statuses.setdefault(st.request_id, []).append(st.phase if st.error is None else f"{st.phase}:{st.error.code}")
 
     def on_state(sample: zenoh.Sample) -> None:
-        decode(sample.payload.to_bytes(), OperatingState, mime_of(sample.encoding))
+        msg = decode(sample.payload.to_bytes(), OperatingState, mime_of(sample.encoding))
         with lock:
             state_times.append(time.monotonic())
+            state_stamps.append(msg.stamp)  # the motor service's monotonic clock: the same as ours
 
     subs = [probe.declare_subscriber(keys.reset_status, on_status),
             probe.declare_subscriber(keys.operating_state, on_state)]  # fmt: skip
     motor_log = log_dir / "motor.log"
+    spawn = multiprocessing.get_context("spawn")
+    ready, go, sent = spawn.Event(), spawn.Event(), spawn.Event()
+    sender = spawn.Process(target=_burst, args=(cfg, n, ready, go, sent), daemon=True)
+    sender.start()
     try:
+        if not ready.wait(60):
+            raise RuntimeError("the flooding client did not start")
         time.sleep(0.5)
         before = {name: rss_kib(pid) for name, pid in (pids or {}).items()}
         target = np.radians(TABLE1_DEG[1]).tolist()  # a PTP move of several seconds from trial 1
@@ -315,24 +346,16 @@ def flood(session: zenoh.Session, probe: zenoh.Session, keys: Keys, log_dir: Pat
                     break
             time.sleep(0.01)
         stops_before = len(read_events(motor_log, "quick_stop"))
-        payloads = [encode(ResetRequest(request_id=f"flood-{i}")) for i in range(n)]
-        sent = threading.Event()
-
-        def burst() -> None:
-            for p in payloads:  # BLOCK: every request reaches the router (DROP, the default, sheds a burst at the sender)
-                session.put(keys.reset, p, encoding=MSGPACK, congestion_control=zenoh.CongestionControl.BLOCK)
-            sent.set()
-
         burst_t0 = time.monotonic()
-        sender = threading.Thread(target=burst, daemon=True)
-        sender.start()
+        go.set()
         time.sleep(0.02)  # the burst is on its way: the e-stop goes in the middle of it
         t_put, t_put_mono = time.time(), time.monotonic()
         estop_during_burst = not sent.is_set()
-        client.estop(probe, keys, "during the flood")
-        sender.join(60)
+        if estop:  # (without: the motor state's gaps are the flood's alone, not the e-stop's read-back too)
+            client.estop(probe, keys, "during the flood")
+        sent.wait(60)
         burst_s = time.monotonic() - burst_t0
-        stop = wait_event(motor_log, "quick_stop", stops_before, timeout=3.0)
+        stop = wait_event(motor_log, "quick_stop", stops_before, timeout=3.0) if estop else None
         estop_ms = None if stop is None else ((stop.get("broadcast_ts") or stop["ts"]) - t_put) * 1e3
         time.sleep(3.0)  # the orchestrator works through what it queued
         after = {name: rss_kib(pid) for name, pid in (pids or {}).items()}
@@ -346,10 +369,16 @@ def flood(session: zenoh.Session, probe: zenoh.Session, keys: Keys, log_dir: Pat
         voided = sum(e.get("reset_requests", 0) for e in read_events(orch, "superseded"))
         with lock:
             st = dict(statuses)
-            window = [t for t in state_times if burst_t0 - 0.5 <= t <= burst_t0 + burst_s + 1.0]
+            keep = [k for k, t in enumerate(state_times) if burst_t0 - 0.5 <= t <= burst_t0 + burst_s + 1.0]
+            window = [state_times[k] for k in keep]
+            stamps = np.array([state_stamps[k] for k in keep])
     finally:
         for s in subs:
             s.undeclare()
+        go.set()  # a sender still waiting ends now
+        sender.join(30)
+        if sender.is_alive():
+            sender.kill()
     busy = sum(1 for k, v in st.items() if k.startswith("flood-") and k != "flood-main" and any("BUSY" in p for p in v))
     gaps = np.diff(window) * 1e3 if len(window) > 1 else np.array([math.nan])
     period_ms = 1e3 / 20
@@ -367,11 +396,18 @@ def flood(session: zenoh.Session, probe: zenoh.Session, keys: Keys, log_dir: Pat
         "unaccounted": n - max(busy, busy_counted) - holdoff - dropped - voided,  # up to 100 from the logging step
         "motor_state_gap_ms": {"p50": round(float(np.percentile(gaps, 50)), 1), "max": round(float(gaps.max()), 1)},
         "motor_state_delay_ms": round(max(0.0, float(gaps.max()) - period_ms), 1),
+        # The same gap split: between the motor service's own stamps (how late it published)
+        # and from stamp to arrival (how long the fabric and the probe took).
+        "motor_state_stamp_gap_max_ms": round(float(np.diff(stamps).max()) * 1e3, 1) if len(stamps) > 1 else None,
+        "motor_state_transit_max_ms": round(float((np.array(window) - stamps).max()) * 1e3, 1) if len(stamps) else None,
         # where the largest gap ended, from the e-stop's put (negative: before it)
         "motor_state_gap_end_after_estop_ms": round((window[int(np.argmax(gaps)) + 1] - t_put_mono) * 1e3, 1)
         if len(window) > 1 else None,
         "estop_sent_during_burst": estop_during_burst,
         "estop_to_quick_stop_ms": None if estop_ms is None else round(estop_ms, 2),
+        # of which the fabric: the put until the motor service's e-stop callback had it
+        "estop_delivery_ms": None if stop is None or stop.get("received_ts") is None
+        else round((stop["received_ts"] - t_put) * 1e3, 2),
         "target_ms": 20,
         "rss_kib_before": before,
         "rss_kib_after": after,

@@ -23,8 +23,8 @@ def cmd_fuzz(ctx: Context, args: argparse.Namespace) -> int:
         with running as session:
             probe = client.open_session(running.cfg)  # a second client: the e-stop and the watch
             try:
-                out = fuzz.flood(session, probe, running.keys, Path(running.info["logs"]), n=args.flood,
-                                 pids=running.info.get("pids"))  # fmt: skip
+                out = fuzz.flood(running.cfg, probe, running.keys, Path(running.info["logs"]), n=args.flood,
+                                 pids=running.info.get("pids"), estop=not args.no_estop)  # fmt: skip
             finally:
                 probe.close()
         emit(args, out, str(out))
@@ -45,6 +45,8 @@ def register(sub) -> None:
     fz.add_argument("--seed", type=int, default=0)
     fz.add_argument("--rate", type=float, default=2000.0, help="messages per second")
     fz.add_argument("--flood", type=int, metavar="N", help="instead: N valid reset requests in one burst while a reset runs")
+    fz.add_argument("--no-estop", action="store_true",
+                    help="with --flood: no e-stop during the burst (the motor state's gaps are then the flood's alone)")
     fz.add_argument("--port", type=int, default=17472, help="router port of the stack it starts")
     add_json(fz)
     fz.set_defaults(func=cmd_fuzz)
