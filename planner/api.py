@@ -142,6 +142,12 @@ class Planner:
         self.certifier.compile(q0, self.home)
         from planner.planners.rrt import rrt_connect
 
+        # The grid screens the direct and cis/trans searches run (screen kernels only: no field).
+        for name in ("direct", "heuristic"):
+            if name in self.planners:
+                self.planners[name].solve(Query(q0, self.home), math.inf)
+        if "heuristic" in self.planners:
+            self.planners["heuristic"].warm_up()
         rrt = self.planners.get("rrtconnect")
         if rrt is not None:
             rrt_connect(rrt.space, q0, self.home, 0.05, 1)

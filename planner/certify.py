@@ -133,6 +133,11 @@ class Certifier:
         wp = np.vstack([q, goal])
         self.certify(wp)
         self.certify_exact(wp)
+        # FCL's capsule frames, needed only where a pair comes within the FCL window (the
+        # warm-up path above may come nowhere near one).
+        seeds, _ = self.seeds(wp[:1])
+        r, *_ = self.kernels.evaluate(wp[:1], seeds, np.inf)
+        self.kernels.capsule_frames(np.ascontiguousarray(wp[0]), np.ascontiguousarray(r[0]))
 
     def certify(self, waypoints: np.ndarray) -> Certificate:
         """Certified cells where the path runs through them, the exact certifier elsewhere."""

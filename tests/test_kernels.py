@@ -91,3 +91,48 @@ def test_the_compiled_cache_is_dropped_when_any_kernel_source_changes(tmp_path):
     (tmp_path / "linalg.py").write_text("y = 2\n")  # another file changed
     drop_stale_cache(tmp_path)
     assert not list(cache.glob("*.nbi"))
+
+
+COLD_START_PROBE = """
+import json, sys
+import numpy as np
+from numba.core.registry import CPUDispatcher
+from planner.api import Planner, PlanRequest
+from planner.aspect import load_or_build
+from planner.geometry import load_geometry
+from planner.paper import TABLE1_DEG
+from planner.validity import ValidityChecker
+
+checker = ValidityChecker(load_geometry())
+aspect, _ = load_or_build(checker)
+planner = Planner(checker, aspect)
+planner.compile_kernels()
+
+def loaded():
+    return {f"{name}.{k}": len(v.signatures) for name, mod in list(sys.modules.items()) if name.startswith("planner")
+            for k, v in vars(mod).items() if isinstance(v, CPUDispatcher)}
+
+before = loaded()
+starts = np.vstack([np.radians(TABLE1_DEG), aspect.sample_boundary(12, np.random.default_rng(5), checker=checker)])
+for q0 in starts:
+    for name in ("auto", "direct", "heuristic", "rrtconnect"):
+        planner.plan(PlanRequest(q0, planner=name, timeout=5.0))
+print(json.dumps({k: [before.get(k, 0), n] for k, n in loaded().items() if n != before.get(k, 0)}))
+"""
+
+
+def test_compile_kernels_loads_every_kernel_a_request_runs():
+    """A one-shot command compiles before its request's deadline starts (Planner.compile_kernels);
+    no kernel may then be compiled (or loaded from numba's cache) inside a request of the
+    planners that need no field: Table 1 and boundary starts, each planner. (A fresh clone's
+    first `qspm plan` from trial 3 once timed out compiling the grid screens inside its
+    1 s, and the next certified in 1.5 s, compiling FCL's capsule frames.)"""
+    import json
+    import subprocess
+    import sys
+
+    from tests.conftest import REPO
+
+    proc = subprocess.run([sys.executable, "-c", COLD_START_PROBE], capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert json.loads(proc.stdout.strip().splitlines()[-1]) == {}
