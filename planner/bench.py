@@ -143,12 +143,15 @@ def run(
     rrt: list[PlanResult] = []
     t0 = time.perf_counter()
     for k, (a, b) in enumerate(qs):
-        ours.append(planner.plan(PlanRequest(a, b, timeout=timeout, seed=seed + k, metric=metric)))
-        planner.certifier.use_cells = False
-        try:
-            exact.append(planner.plan(PlanRequest(a, b, timeout=timeout, seed=seed + k, metric=metric)))
-        finally:
-            planner.certifier.use_cells = True
+        # The two variants take turns going first: the second run of a query finds its grid
+        # cells and code in the CPU caches (measured: up to 20 % faster, search included).
+        for cells in (True, False) if k % 2 == 0 else (False, True):
+            planner.certifier.use_cells = cells
+            try:
+                res = planner.plan(PlanRequest(a, b, timeout=timeout, seed=seed + k, metric=metric))
+            finally:
+                planner.certifier.use_cells = True
+            (ours if cells else exact).append(res)
         rrt.append(planner.plan(PlanRequest(a, b, planner="rrtconnect", timeout=timeout, seed=seed + k)))
         if progress:
             progress(k + 1, len(qs))
