@@ -121,10 +121,7 @@ def run_service(name: str, cfg: StackConfig, serve: Serve, log: EventLog) -> int
 # The processes on the motion's path (the encoder feed, the motor loop and its e-stop thread)
 # run ahead of the rest: a flood of requests on the planner or orchestrator must not delay
 # a quick stop. Lower nice values need CAP_SYS_NICE (root, or compose `cap_add`).
-# All three (the simulated device too) at one level: with the groups' weights in force, the
-# device at -15 and the encoder at -5 starved the encoder feed under the test suite's load
-# (two watchdog stops in one run); the encoder feed is what the watchdog stops on.
-NICE_OF = {"motor": -10, "encoder": -10}
+NICE_OF = {"motor": -10, "encoder": -5}
 
 
 def raise_priority(name: str, log: EventLog) -> None:

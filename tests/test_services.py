@@ -174,7 +174,7 @@ def test_the_motion_path_runs_ahead_between_processes_too(stack):
     """Each service runs in a session of its own, and with autogroup scheduling the CPU is
     shared between sessions by their groups' nice values: the simulated device, the motor
     and the encoder service set theirs, not only their own (drivers/priority.py)."""
-    want = {"sim": -10, "motor": -10, "encoder": -10, "planner": 0, "orchestrator": 0}
+    want = {"sim": -15, "motor": -10, "encoder": -5, "planner": 0, "orchestrator": 0}
     for name, nice in want.items():
         pid = stack.info["pids"][name]
         autogroup = Path(f"/proc/{pid}/autogroup")
