@@ -125,14 +125,17 @@ NICE_OF = {"motor": -10, "encoder": -5}
 
 
 def raise_priority(name: str, log: EventLog) -> None:
-    """The service's CPU priority from NICE_OF (the process's and its autogroup's,
-    drivers/priority.py), best effort, and what it got in the log."""
+    """The service's CPU priority from NICE_OF, best effort, and what it got in the log."""
     want = NICE_OF.get(name)
     if want is None:
         return
-    from drivers.priority import raise_cpu_priority
+    import os
 
-    log("priority", **raise_cpu_priority(want))
+    try:
+        got = os.nice(want - os.nice(0))
+        log("priority", nice=got)
+    except OSError as exc:
+        log("priority", nice=os.nice(0), wanted=want, error=exc.strerror)
 
 
 def service_main(

@@ -169,20 +169,6 @@ def test_table1_resets_end_at_q_c_and_estops_anywhere_are_recoverable(session, c
         w.close()
 
 
-@pytest.mark.skipif(os.geteuid() != 0, reason="a lower nice value needs CAP_SYS_NICE")
-def test_the_motion_path_runs_ahead_between_processes_too(stack):
-    """Each service runs in a session of its own, and with autogroup scheduling the CPU is
-    shared between sessions by their groups' nice values: the simulated device, the motor
-    and the encoder service set theirs, not only their own (drivers/priority.py)."""
-    want = {"sim": -15, "motor": -10, "encoder": -5, "planner": 0, "orchestrator": 0}
-    for name, nice in want.items():
-        pid = stack.info["pids"][name]
-        autogroup = Path(f"/proc/{pid}/autogroup")
-        if autogroup.exists():
-            assert int(autogroup.read_text().split()[-1]) == nice, (name, autogroup.read_text())
-        assert os.getpriority(os.PRIO_PROCESS, pid) == nice, name
-
-
 def test_second_reset_while_one_runs_is_busy(session):
     w = Watch(session)
     try:

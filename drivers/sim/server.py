@@ -32,7 +32,6 @@ import numpy as np
 
 from drivers.config import DeviceConfig
 from drivers.encoder_protocol import format_frame
-from drivers.priority import raise_cpu_priority
 from drivers.sim.twin import MechanismTwin
 from drivers.simplex import REGISTERS
 from planner.geometry import Geometry
@@ -334,10 +333,11 @@ def rtu_request_length(buf: bytes) -> int | None:
 def run_sim(geometry: Geometry, device: DeviceConfig, start_q: np.ndarray, ports_file: Path | None, backlash_deg: float = 0.0,
             announce=print, tcp: TcpFaces | None = None) -> None:  # fmt: skip
     """Blocking entry for `qspm sim`: runs until SIGINT/SIGTERM. The simulated device stands
-    for hardware, which no load on the host slows: it runs ahead of every service (nice -15
-    for the process and its autogroup, best effort; lower values need CAP_SYS_NICE)."""
+    for hardware, which no load on the host slows: it runs ahead of every service (nice -15,
+    best effort; lower values need CAP_SYS_NICE)."""
     logging.getLogger("pymodbus").setLevel(logging.ERROR)
-    raise_cpu_priority(-15)  # and its autogroup's: drivers/priority.py
+    with contextlib.suppress(OSError):
+        os.nice(-15 - os.nice(0))
 
     async def main() -> None:
         sim = SimulatedDevice(geometry, device, start_q, backlash_deg, tcp)
