@@ -120,7 +120,9 @@ def run_service(name: str, cfg: StackConfig, serve: Serve, log: EventLog) -> int
 
 # The processes on the motion's path (the encoder feed, the motor loop and its e-stop thread)
 # run ahead of the rest: a flood of requests on the planner or orchestrator must not delay
-# a quick stop. Lower nice values need CAP_SYS_NICE (root, or compose `cap_add`).
+# a quick stop. Lower nice values need CAP_SYS_NICE (root, or compose `cap_add`). Under
+# autogroup scheduling these order only each process's own threads (README: the groups'
+# nice was tried and made the latencies worse).
 NICE_OF = {"motor": -10, "encoder": -5}
 
 
