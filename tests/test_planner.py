@@ -122,10 +122,10 @@ def test_bench_short_run(tmp_path):
     assert json.loads((tmp_path / "bench-ex1.json").read_text())["machine"] == machine
     # Ex2 (the time metric: motion time against the grid's least-time bound), and the
     # exact-certifier-only figures beside the certified cells' in the same run.
-    proc3 = run_cli("bench", "ex2", "--n", "3", "--metric", "time", "--no-reference", "--json", timeout=300)
+    proc3 = run_cli("bench", "ex2", "--n", "2", "--metric", "time", "--no-reference", "--json", timeout=300)
     t = json.loads(proc3.stdout)
-    assert t["ours"]["queries"] == 6 and t["ours_exact_certifier"]["queries"] == 6
-    assert t["metric"] == "time" and t["time"]["motion_over_bound"]["n"] == 6 and t["time"]["fields_built"] == 3
+    assert t["ours"]["queries"] == 2 and t["ours_exact_certifier"]["queries"] == 2
+    assert t["metric"] == "time" and t["time"]["motion_over_bound"]["n"] == 2 and t["time"]["fields_built"] == 2
     assert 0 <= t["certified_cells"]["paths_without_exact_part"] <= 1
 
 

@@ -55,8 +55,12 @@ class PaddedBox:
                     if b:
                         ok &= self.inside[frontier + b]
                 steps.append(frontier[ok] + off)
-            nb = np.unique(np.concatenate(steps))
+            # Most candidates are seen or outside: filter first, then keep each new cell once, in
+            # order (np.unique over every candidate took 10 of a time field's 11 s; same result).
+            nb = np.concatenate(steps)
             nb = nb[self.inside[nb] & (dist[nb] == UNREACHED)]
+            nb.sort()
+            nb = nb[np.r_[True, nb[1:] != nb[:-1]]] if len(nb) else nb
             dist[nb] = level
             frontier = nb
         return dist
