@@ -143,9 +143,8 @@ class Planner:
         from planner.planners.rrt import rrt_connect
 
         # The grid screens the direct and cis/trans searches run (screen kernels only: no field).
-        for name in ("direct", "heuristic"):
-            if name in self.planners:
-                self.planners[name].solve(Query(q0, self.home), math.inf)
+        if "direct" in self.planners:
+            self.planners["direct"].solve(Query(q0, self.home), math.inf)
         if "heuristic" in self.planners:
             self.planners["heuristic"].warm_up()
         rrt = self.planners.get("rrtconnect")

@@ -184,7 +184,7 @@ class Certifier:
         (kernels.certify_parts), without FCL: (certificate, closest sample as (q, R,
         per-pair clearances), for the FCL check). cell_clear / cell_eta: the certified
         cells' bounds, folded into the certificate's minima."""
-        status, bits, fail_q, n, max_h, min_eta, min_clear, cont, max_sigma, q_min, r_min, pairs_min, _ = certify_parts(
+        status, bits, fail_q, n, max_h, min_eta, min_clear, cont, max_sigma, q_min, r_min, pairs_min = certify_parts(
             wp, np.ascontiguousarray(parts, dtype=float), *self._seed_args, *self.kernels.pack, CLEARANCE_CUTOFF_MM, 8,
             self.pair_coef, SIGMA_SAFETY, self.eta_near, ETA_FINE_STEP, MIN_STEP, MAX_SAMPLES, MAX_STEP,
         )  # fmt: skip

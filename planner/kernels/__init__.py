@@ -19,7 +19,7 @@ import numpy as np
 
 from planner.kernels.cache import drop_stale_cache
 from planner.kernels.cells import cell_bounds, uncovered
-from planner.kernels.certify import certify_parts, certify_path
+from planner.kernels.certify import certify_parts
 from planner.kernels.flood import next_wave
 from planner.kernels.grid import (
     all_inside,
@@ -40,7 +40,6 @@ __all__ = [
     "capsule_frames",
     "cell_bounds",
     "certify_parts",
-    "certify_path",
     "first_inside",
     "next_wave",
     "first_template",

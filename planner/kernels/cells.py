@@ -63,7 +63,7 @@ def cell_bounds(coords, shape, pos_map, eta, sigma, clear, pose, ws, res, r_max,
                 break
         if not whole or s_hi > sigma_ratio * s_lo:
             continue
-        rate = 2.0 * r_max * 2.0 * max(1.0, sigma_safety * s_hi)  # mm per rad: bounds.clearance_rate, the path certifier's
+        rate = 2.0 * r_max * 2.0 * max(1.0, sigma_safety * s_hi)  # mm per rad: bounds.clearance_rate (one rate for all pairs)
         clear_lb[c] = clear[c] - rate * h
         eta_lb[c] = eta[c] - sigma_safety * l_eta * h
         m = np.inf

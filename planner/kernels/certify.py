@@ -52,23 +52,7 @@ def _record(m, pq, pr, pe, ps, pc, geo, work, cutoff, iters, row, best_row, q_mi
 def certify_path(
     q0,
     r0,
-    u,
-    w0,
-    uxw0,
-    uw0,
-    v0,
-    cos_a2,
-    offsets,
-    ee_off,
-    mode_signs,
-    ws,
-    jbox,
-    eta_thr,
-    margin,
-    sol_i,
-    sol_f,
-    pairs,
-    pair_slack,
+    geo,
     cutoff,
     iters,
     pair_coef,
@@ -80,8 +64,10 @@ def certify_path(
 ):
     """Adaptive exact certification of a sampled path (see certify.py for the bound).
 
-    q0, r0: initial samples (waypoints included) and their seeds; pair_coef: per checked
-    pair, bounds.pair_rate_coefficients. Returns
+    q0, r0: initial samples (waypoints included) and their seeds; geo: the KernelGeometry
+    fields as one tuple (called from certify_parts only: inside compiled code a tuple costs
+    nothing, unlike at a call from Python); pair_coef: per checked pair,
+    bounds.pair_rate_coefficients. Returns
     (status, bits, fail_q, n_samples, max_h, min_eta, min_clear, continuous, max_sigma,
     q_min, r_min, pairs_min) with status 0 ok, 1 invalid sample, 2 not certifiable below
     min_step (3: rotation step), 4 sample budget exhausted.
@@ -89,7 +75,6 @@ def certify_path(
     Long on purpose: the bisection loop, its sample pool and the running minima stay in one
     compiled function so numba keeps them local (a call per interval costs more than the
     check it would wrap)."""
-    geo = (u, w0, uxw0, uw0, v0, cos_a2, offsets, ee_off, mode_signs, ws, jbox, eta_thr, margin, sol_i, sol_f, pairs, pair_slack)
     margin = geo[12]
     n_pairs = geo[15].shape[0]
     cap = max(4 * q0.shape[0], 64)
@@ -244,7 +229,8 @@ def certify_parts(
     adaptive exact certifier, in one call: each part sampled at max_step, seeded from the
     aspect grid (grid_seeds), certified by certify_path; the figures are combined over the
     parts. Returns certify_path's tuple over all parts (status 5: a sample outside the
-    aspect grid), plus the index of the part that failed (-1)."""
+    aspect grid)."""
+    geo = (u, w0, uxw0, uw0, v0, cos_a2, offsets, ee_off, mode_signs, ws, jbox, eta_thr, margin, sol_i, sol_f, pairs, pair_slack)
     n_total = 0
     max_h = 0.0
     min_eta = np.inf
@@ -262,15 +248,13 @@ def certify_parts(
         for k in range(q.shape[0]):
             if not found[k]:
                 fail_q[:] = q[k]
-                return 5, 0, fail_q, n_total + q.shape[0], max_h, 0.0, 0.0, 0.0, 0.0, q_min, r_min, pairs_min, p
+                return 5, 0, fail_q, n_total + q.shape[0], max_h, 0.0, 0.0, 0.0, 0.0, q_min, r_min, pairs_min
         status, bits, fq, n, h, e, c, cn, sg, qm, rm, pm = certify_path(
-            q, seeds, u, w0, uxw0, uw0, v0, cos_a2, offsets, ee_off, mode_signs, ws, jbox, eta_thr, margin, sol_i,
-            sol_f, pairs, pair_slack, cutoff, iters, pair_coef, sigma_safety, eta_near, eta_fine, min_step,
-            max_samples - n_total,
-        )  # fmt: skip
+            q, seeds, geo, cutoff, iters, pair_coef, sigma_safety, eta_near, eta_fine, min_step, max_samples - n_total
+        )
         n_total += n
         if status != 0:
-            return status, bits, fq, n_total, max_h, 0.0, 0.0, 0.0, 0.0, q_min, r_min, pairs_min, p
+            return status, bits, fq, n_total, max_h, 0.0, 0.0, 0.0, 0.0, q_min, r_min, pairs_min
         max_h = max(max_h, h)
         min_eta = min(min_eta, e)
         cont = min(cont, cn)
@@ -280,4 +264,4 @@ def certify_parts(
             q_min[:] = qm
             r_min[:, :] = rm
             pairs_min[:] = pm
-    return 0, 0, fail_q, n_total, max_h, min_eta, min_clear, cont, max_sigma, q_min, r_min, pairs_min, -1
+    return 0, 0, fail_q, n_total, max_h, min_eta, min_clear, cont, max_sigma, q_min, r_min, pairs_min
