@@ -13,6 +13,7 @@ hash and the resolution, and rebuilt when either changes.
 from __future__ import annotations
 
 import os
+import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -191,10 +192,9 @@ class Aspect:
 
     # ----- persistence ---------------------------------------------------------------
     def save(self, path: Path) -> None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp.npz")
-        np.savez(
-            tmp,
+        save_npz_atomic(
+            path,
+            False,
             format=CACHE_FORMAT,
             geometry_sha256=self.geometry_sha256,
             lower=self.lower,
@@ -208,7 +208,6 @@ class Aspect:
             eta_lb=self.eta_lb,
             certified=self.certified,
         )
-        os.replace(tmp, path)  # atomic: a concurrent reader never sees half a file
 
     @classmethod
     def load(cls, path: Path) -> Aspect:
@@ -230,6 +229,20 @@ class Aspect:
                 eta_lb=z["eta_lb"],
                 certified=z["certified"],
             )
+
+
+def save_npz_atomic(path: Path, compressed: bool, **arrays) -> None:
+    """A cache file written whole or not at all: to a temporary file of this writer's own
+    (process and thread), then renamed. A concurrent reader never sees half a file, and two
+    processes building the same cache at once (the test suite and a CLI it starts, say) no
+    longer share one temporary name: the second rename found the file already moved."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.stem}.{os.getpid()}-{threading.get_ident()}.tmp.npz")
+    try:
+        (np.savez_compressed if compressed else np.savez)(tmp, **arrays)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def _mask(cells: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:

@@ -77,3 +77,32 @@ def test_corrupt_cache_is_rebuilt(tmp_path, monkeypatch):
 def test_coarse_and_fine_grids_have_similar_volume(aspect, checker):
     coarse = build_aspect(checker, resolution=np.radians(4.0))
     assert abs(coarse.volume_deg3 - aspect.volume_deg3) / aspect.volume_deg3 < 0.1
+
+
+def test_cache_writers_at_once_do_not_collide(tmp_path):
+    """Two builders of one cache file at once (the suite and a CLI it starts, once): each
+    writes a temporary file of its own, the renames are atomic, and the file always loads.
+    With one shared temporary name the second rename found the file already moved."""
+    import threading
+
+    from planner.aspect import save_npz_atomic
+
+    path = tmp_path / "cache.npz"
+    errors: list[BaseException] = []
+
+    def writer(k: int) -> None:
+        try:
+            for _ in range(20):
+                save_npz_atomic(path, k % 2 == 1, writer=k, data=np.full(100_000, k))
+        except BaseException as exc:  # noqa: BLE001 - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=writer, args=(k,)) for k in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    assert errors == []
+    with np.load(path) as z:
+        assert np.all(z["data"] == int(z["writer"]))
+    assert [p.name for p in tmp_path.iterdir()] == ["cache.npz"]  # no temporary left behind

@@ -32,7 +32,7 @@ from pathlib import Path as FilePath
 import numpy as np
 from numba import njit
 
-from planner.aspect import NEIGHBOUR_OFFSETS, Aspect, GridScreen, cache_path
+from planner.aspect import NEIGHBOUR_OFFSETS, Aspect, GridScreen, cache_path, save_npz_atomic
 from planner.planners.base import Path, PathPlanner, PlanningSpace, Query, linf_length
 from planner.planners.fields import UNREACHED, PaddedBox
 from planner.planners.geodesic import collinear_pruned, shorten_path
@@ -105,9 +105,7 @@ class TimeField(PaddedBox):
         return p.with_name(p.stem + ("-timefield.npz" if corners else "-timebound.npz"))
 
     def save(self, path: FilePath) -> None:
-        tmp = path.with_suffix(".tmp.npz")
-        np.savez_compressed(tmp, format=FIELD_FORMAT, goal=self.goal_q, dist=self.dist, cells=len(self.aspect.cells))
-        tmp.replace(path)
+        save_npz_atomic(path, True, format=FIELD_FORMAT, goal=self.goal_q, dist=self.dist, cells=len(self.aspect.cells))
 
     @classmethod
     def load_or_build(cls, aspect: Aspect, geometry, goal_q: np.ndarray, corners: bool = True) -> TimeField:
