@@ -416,8 +416,14 @@ class GridScreen:
         return self.kernels.shortcut_indices(*self._args, np.ascontiguousarray(pts, dtype=float), int(reach), self._spacing,
                                         COARSE_STRIDE)  # fmt: skip
 
-    def first_template(self, q0: np.ndarray, qf: np.ndarray, e1: np.ndarray, e2: np.ndarray, coef: np.ndarray) -> int | None:
-        """Like first_inside for the heuristic's query-independent candidate template: row k of
-        `coef` = (c1, c2, trans) is the 4-point path with offset h = |qf - q0| (c1 e1 + c2 e2)."""
-        k = self.kernels.first_template(*self._args, q0, qf, e1, e2, coef, self._spacing, COARSE_STRIDE)
-        return None if k < 0 else int(k)
+    def template_search(self, q0: np.ndarray, qf: np.ndarray, e1: np.ndarray, e2: np.ndarray, coef: np.ndarray,
+                        params: np.ndarray, step: float, refine: int) -> tuple[int, float, float, np.ndarray] | None:  # fmt: skip
+        """The heuristic's grid search over its query-independent candidate template, compiled
+        whole: row k of `coef` = (c1, c2, trans) is the 4-point path with offset
+        h = |qf - q0| (c1 e1 + c2 e2), rows cheapest first; the first feasible row's deviation
+        is then refined (kernels.template_search). (row, delta, length, waypoints (4, 3)), or
+        None."""
+        out = np.empty((4, 3))
+        k, delta, length = self.kernels.template_search(*self._args, q0, qf, e1, e2, coef, params, float(step), int(refine),
+                                                self._spacing, COARSE_STRIDE, out)  # fmt: skip
+        return None if k < 0 else (int(k), float(delta), float(length), out)

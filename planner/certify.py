@@ -35,7 +35,7 @@ import numpy as np
 
 from planner.aspect import NEIGHBOUR_OFFSETS, Aspect
 from planner.bounds import SIGMA_SAFETY, pair_rate_coefficients
-from planner.kernels import Kernels, certify_parts, grid_seeds, uncovered
+from planner.kernels import Kernels, certify_parts, grid_seeds, row_starts, uncovered
 from planner.validity import COLLISION, ValidityChecker, reason_names
 
 MAX_STEP = math.radians(2.0)
@@ -113,7 +113,7 @@ class Certifier:
             NEIGHBOUR_OFFSETS.astype(np.int64),
         )
         self._cell_args = (np.ascontiguousarray(a.lower), 1.0 / a.resolution, np.array(a.shape, dtype=np.int64),
-                           a.certified_flat, a.cells, a.clear_lb, a.eta_lb)  # fmt: skip
+                           a.certified_flat, a.cells, row_starts(a.cells, a.shape), a.clear_lb, a.eta_lb)  # fmt: skip
         self.use_cells = True  # False: everything goes to the exact certifier (for comparisons)
 
     def seeds(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -223,31 +223,28 @@ class CollisionModel:
         """Exact FCL signed distance of one state for the given pair indices.
 
         `frames` (rotations, midpoints of every capsule) may come precomputed, e.g. from
-        kernels.capsule_frames; otherwise they are computed here in numpy."""
+        kernels.capsule_frames; otherwise they are computed here in numpy. Only the capsules
+        of the asked pairs' segment rows are moved: the certifier asks one pair, often one
+        row, at one state, so this call's cost is FCL's, not Python's."""
         objs = self._fcl_objects()
-        rows = [row for p in pairs for row in self._rows_of_pair[int(p)]]
-        solids = sorted({int(i) for p in pairs for i in self.pairs[int(p)]})
+        rows = [self._rows_of_pair[int(p)] for p in pairs]
         if frames is None:
-            q = np.asarray(q, dtype=float).reshape(1, 3)
-            r = np.asarray(r, dtype=float).reshape(1, 3, 3)
-            dirs = self._directions(q, r)
-            segs = [self._solid_segments(i, dirs[i][0], dirs[i][1])[0] for i in solids]
-            seg = np.concatenate(segs)
-            rots_all, mids_all = _rotations_z_to(seg[:, 1] - seg[:, 0]), (seg[:, 0] + seg[:, 1]) / 2
-            index = np.concatenate([self.seg_offset[i] + np.arange(self.solids[i].n_segments) for i in solids])
-        else:
-            index = np.concatenate([self.seg_offset[i] + np.arange(self.solids[i].n_segments) for i in solids])
-            rots_all, mids_all = frames[0][index], frames[1][index]
-        for k, rot, mid in zip(index.tolist(), rots_all, mids_all):
-            objs[k].setTransform(fcl.Transform(rot, mid))
+            seg = self.segments(np.asarray(q, dtype=float).reshape(1, 3), np.asarray(r, dtype=float).reshape(1, 3, 3))[0]
+            frames = (_rotations_z_to(seg[:, 1] - seg[:, 0]), (seg[:, 0] + seg[:, 1]) / 2)
+        rots, mids = frames
+        moved = set()
+        for pair_rows in rows:
+            for row in pair_rows:
+                for k in (self._seg_a_list[row], self._seg_b_list[row]):
+                    if k not in moved:
+                        moved.add(k)
+                        objs[k].setTransform(fcl.Transform(rots[k], mids[k]))
         req = fcl.DistanceRequest()
-        out = {int(p): math.inf for p in pairs}
-        for row in rows:
-            k = self._pair_of_list[row]
-            out[k] = min(
-                out[k], fcl.distance(objs[self._seg_a_list[row]], objs[self._seg_b_list[row]], req, fcl.DistanceResult())
-            )
-        return np.array([out[int(p)] for p in pairs])
+        out = np.empty(len(rows))
+        for n, pair_rows in enumerate(rows):
+            out[n] = min(fcl.distance(objs[self._seg_a_list[row]], objs[self._seg_b_list[row]], req, fcl.DistanceResult())
+                         for row in pair_rows)  # fmt: skip  (every pair has a row)
+        return out
 
     def fcl_clearance(self, q: np.ndarray, r: np.ndarray) -> tuple[float, tuple[str, str] | None]:
         """Exact minimum clearance (mm) of one state and the closest pair."""

@@ -18,7 +18,7 @@ from typing import NamedTuple
 import numpy as np
 
 from planner.kernels.cache import drop_stale_cache
-from planner.kernels.cells import cell_bounds, uncovered
+from planner.kernels.cells import cell_bounds, cell_position, row_starts, uncovered
 from planner.kernels.certify import certify_parts
 from planner.kernels.flood import next_wave
 from planner.kernels.grid import (
@@ -29,6 +29,7 @@ from planner.kernels.grid import (
     point_inside,
     sample_polyline,
     shortcut_indices,
+    template_search,
 )
 from planner.kernels.state import KIND_EE, KIND_U, KIND_V, KIND_W, _evaluate, capsule_frames, relative_poses
 from planner.validity import COLLISION, JOINT_BOX, NO_ASSEMBLY, OUTSIDE_WORKSPACE, SINGULAR, WRONG_MODE, ValidityChecker
@@ -39,6 +40,7 @@ __all__ = [
     "all_inside",
     "capsule_frames",
     "cell_bounds",
+    "cell_position",
     "certify_parts",
     "first_inside",
     "next_wave",
@@ -46,8 +48,10 @@ __all__ = [
     "grid_seeds",
     "point_inside",
     "relative_poses",
+    "row_starts",
     "sample_polyline",
     "shortcut_indices",
+    "template_search",
     "uncovered",
 ]
 

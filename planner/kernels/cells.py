@@ -83,7 +83,31 @@ def _push(out, m, row):
 
 
 @njit(cache=True)
-def uncovered(wp, lower, inv_res, shape, certified, cells, clear_lb, eta_lb):
+def cell_position(cells, row_start, lin, n2):
+    """Where grid cell `lin` sits in the sorted `cells`, searched only among its own row's
+    cells (row_start[r] = first position of row r = lin // n2): a handful of cached
+    probes instead of a binary search over every A3 cell, which missed the cache at each
+    step."""
+    r = lin // n2
+    lo, hi = row_start[r], row_start[r + 1]
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        if cells[mid] < lin:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+def row_starts(cells: np.ndarray, shape) -> np.ndarray:
+    """cell_position's index: for each (i, j) row of the grid, the position in the sorted
+    `cells` of its first cell (one more entry for the end)."""
+    rows = np.arange(int(shape[0]) * int(shape[1]) + 1, dtype=np.int64) * int(shape[2])
+    return np.searchsorted(cells, rows).astype(np.int64)
+
+
+@njit(cache=True)
+def uncovered(wp, lower, inv_res, shape, certified, cells, row_start, clear_lb, eta_lb):
     """Exact voxel traversal (Amanatides-Woo) of the polyline over the grid's cells (cell
     (i, j, k) is the closed box of half-width res/2 around its centre). Returns the parts
     of the polyline in cells that are not certified, as rows (segment_from, t_from,
@@ -128,7 +152,7 @@ def uncovered(wp, lower, inv_res, shape, certified, cells, clear_lb, eta_lb):
                 a = 2
             t_out = min(t_max[a], 1.0)
             if ok:
-                pos = np.searchsorted(cells, lin)
+                pos = cell_position(cells, row_start, lin, shape[2])
                 n_cells += 1
                 min_clear = min(min_clear, clear_lb[pos])
                 min_eta = min(min_eta, eta_lb[pos])

@@ -28,18 +28,28 @@ point_inside = _inside
 @njit(cache=True)
 def _polyline_inside(flat, origin, inv_res, hi, strides, wp, spacing, coarse):
     """All points of the polyline at <= spacing inside A3; stride-`coarse` points first."""
-    k = wp.shape[0]
-    for i in range(k):
+    for i in range(wp.shape[0]):
         if not _inside(flat, origin, inv_res, hi, strides, wp[i, 0], wp[i, 1], wp[i, 2]):
             return False
+    return _segments_inside(flat, origin, inv_res, hi, strides, wp, spacing, coarse)
+
+
+@njit(cache=True)
+def _segments_inside(flat, origin, inv_res, hi, strides, wp, spacing, coarse):
+    """The polyline's points between its waypoints (the waypoints themselves are not
+    checked), every `coarse`-th of each segment first: an infeasible polyline is usually
+    dropped after a handful of lookups."""
+    k = wp.shape[0]
     for phase in range(2):
         for s in range(k - 1):
             a = wp[s]
             b = wp[s + 1]
             length = math.sqrt((b[0] - a[0]) ** 2 + (b[1] - a[1]) ** 2 + (b[2] - a[2]) ** 2)
             m = max(1, int(math.ceil(length / spacing)))
-            for t_i in range(1, m):
-                if (t_i % coarse == 0) != (phase == 0):
+            # phase 0: t_i = coarse, 2 coarse, ...; phase 1: the others
+            first, stride = (coarse, coarse) if phase == 0 else (1, 1)
+            for t_i in range(first, m, stride):
+                if phase == 1 and t_i % coarse == 0:
                     continue
                 t = t_i / m
                 if not _inside(
@@ -106,6 +116,10 @@ def first_template(flat, origin, inv_res, hi, strides, q0, qf, e1, e2, coef, spa
     Q2 = Q0 + 2d/3 +/- L*(c1 e1 + c2 e2). Returns the first feasible row, or -1."""
     d = qf - q0
     length = math.sqrt(_dot(d, d))
+    # The ends are every candidate's: checked once, then only Q1, Q2 and the segments.
+    if not (_inside(flat, origin, inv_res, hi, strides, q0[0], q0[1], q0[2])
+            and _inside(flat, origin, inv_res, hi, strides, qf[0], qf[1], qf[2])):  # fmt: skip
+        return -1
     wp = np.empty((4, 3))
     wp[0, :] = q0
     wp[3, :] = qf
@@ -115,9 +129,61 @@ def first_template(flat, origin, inv_res, hi, strides, q0, qf, e1, e2, coef, spa
             h = length * (coef[c, 0] * e1[k] + coef[c, 1] * e2[k])
             wp[1, k] = q0[k] + d[k] / 3.0 + h
             wp[2, k] = q0[k] + 2.0 * d[k] / 3.0 + sign * h
-        if _polyline_inside(flat, origin, inv_res, hi, strides, wp, spacing, coarse):
+        if not (_inside(flat, origin, inv_res, hi, strides, wp[1, 0], wp[1, 1], wp[1, 2])
+                and _inside(flat, origin, inv_res, hi, strides, wp[2, 0], wp[2, 1], wp[2, 2])):  # fmt: skip
+            continue
+        if _segments_inside(flat, origin, inv_res, hi, strides, wp, spacing, coarse):
             return c
     return -1
+
+
+@njit(cache=True)
+def _template_waypoints(q0, qf, e1, e2, c1, c2, sign, length, wp):
+    for k in range(3):
+        h = length * (c1 * e1[k] + c2 * e2[k])
+        wp[1, k] = q0[k] + (qf[k] - q0[k]) / 3.0 + h
+        wp[2, k] = q0[k] + 2.0 * (qf[k] - q0[k]) / 3.0 + sign * h
+
+
+@njit(cache=True)
+def _polyline_length(wp):
+    total = 0.0
+    for s in range(wp.shape[0] - 1):
+        total += math.sqrt(_dot(wp[s + 1] - wp[s], wp[s + 1] - wp[s]))
+    return total
+
+
+@njit(cache=True)
+def template_search(flat, origin, inv_res, hi, strides, q0, qf, e1, e2, coef, params, step, refine, spacing, coarse, out):
+    """The heuristic's whole grid search in one call: the first feasible template row (as
+    first_template), then its deviation refined between the previous step and the winner
+    (`refine` + 1 values, the winner last: it passed already) for its zeta and morphology,
+    keeping the shortest feasible. `params` rows are (zeta, delta, trans) of `coef`'s rows.
+    Writes the winner's 4 waypoints to `out`; returns (row, refined delta, path length), row
+    -1 if none."""
+    k = first_template(flat, origin, inv_res, hi, strides, q0, qf, e1, e2, coef, spacing, coarse)
+    if k < 0:
+        return -1, 0.0, 0.0
+    zeta, top, sign = params[k, 0], params[k, 1], -1.0 if params[k, 2] > 0.5 else 1.0
+    length = math.sqrt(_dot(qf - q0, qf - q0))
+    lo = max(1e-4, top - step)
+    wp = np.empty((4, 3))
+    wp[0, :] = q0
+    wp[3, :] = qf
+    out[0, :] = q0
+    out[3, :] = qf
+    best, best_len = top, math.inf
+    for i in range(refine + 1):
+        delta = top if i == refine else lo + i * (top - lo) / refine  # numpy.linspace's values
+        t = math.tan(delta) / 3.0
+        _template_waypoints(q0, qf, e1, e2, math.cos(zeta) * t, math.sin(zeta) * t, sign, length, wp)
+        if i < refine and not _polyline_inside(flat, origin, inv_res, hi, strides, wp, spacing, coarse):
+            continue
+        cost = _polyline_length(wp)
+        if cost < best_len:
+            best, best_len = delta, cost
+            out[1:3, :] = wp[1:3, :]
+    return k, best, best_len
 
 
 @njit(cache=True)

@@ -40,9 +40,12 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
+_UNIT = np.eye(3)
+
+
 def _basis(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Two unit vectors completing `axis` to an orthonormal frame (the bundle's plane normals)."""
-    helper = np.eye(3)[int(np.argmin(np.abs(axis)))]
+    helper = _UNIT[int(np.argmin(np.abs(axis)))]
     e1 = _cross(axis, helper)
     e1 /= np.linalg.norm(e1)
     return e1, _cross(axis, e1)
@@ -111,35 +114,33 @@ def search(screen: GridScreen, q0: np.ndarray, qf: np.ndarray, metric: str = "le
     length = float(np.linalg.norm(d))
     if length < 1e-9:
         return None
-    if metric == "length":
+    step = math.radians(DELTA_DEG[1] - DELTA_DEG[0])
+    if metric == "length":  # the whole search compiled: the template's first feasible row, refined
         e1, e2 = _basis(d / length)
-        k = screen.first_template(q0, qf, e1, e2, LENGTH_COEF)
-        if k is None:
+        found = screen.template_search(q0, qf, e1, e2, LENGTH_COEF, LENGTH_PARAMS, step, REFINE_STEPS)
+        if found is None:
             return None
-        zz, dd, tt = LENGTH_PARAMS[:, 0], LENGTH_PARAMS[:, 1], LENGTH_PARAMS[:, 2] > 0.5
-        best = int(k)
-    else:
-        zz, dd, tt, _, wps = _sorted_candidates(q0, qf, metric)
-        best = screen.first_inside(wps)
-        if best is None:
-            return None
+        k, delta, path_length, wp = found
+        zeta, trans = LENGTH_PARAMS[k, 0], LENGTH_PARAMS[k, 2] > 0.5
+        return Candidate(wp, "trans" if trans else "cis", float(zeta), delta, path_length)
+    zz, dd, tt, _, wps = _sorted_candidates(q0, qf, metric)
+    best = screen.first_inside(wps)
+    if best is None:
+        return None
     # Refine delta between the previous (infeasible) step and the winner, for the winner's
     # zeta and morphology, in one batch; keep the cheapest feasible of the refined set.
     z, tr, hi = zz[best], tt[best], dd[best]
-    step = math.radians(DELTA_DEG[1] - DELTA_DEG[0])
     fine = np.linspace(max(1e-4, hi - step), hi, REFINE_STEPS + 1)
     wps_fine = candidate_waypoints(q0, qf, np.full(len(fine), z), fine, np.full(len(fine), tr))
     ok = np.flatnonzero(screen.paths_inside(wps_fine[:-1]))
     ok = np.append(ok, len(fine) - 1)  # the winner itself passed already
     cost = candidate_metric(wps_fine[ok], metric)
     k = int(ok[np.argmin(cost)])
-    return Candidate(
-        wps_fine[k],
-        "trans" if tr else "cis",
-        float(z),
-        float(fine[k]),
-        float(np.linalg.norm(np.diff(wps_fine[k], axis=0), axis=1).sum()),
-    )
+    return Candidate(wps_fine[k], "trans" if tr else "cis", float(z), float(fine[k]), _length(wps_fine[k]))
+
+
+def _length(wp: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(wp, axis=0), axis=1).sum())
 
 
 def ranked_candidates(
