@@ -29,7 +29,7 @@ sample, every pair within FCL_WINDOW_MM of the margin is re-checked with FCL its
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -120,10 +120,10 @@ class Certifier:
         """Platform-rotation seeds of states from the aspect grid (Aspect.seeds, compiled)."""
         return grid_seeds(np.ascontiguousarray(q, dtype=float), *self._seed_args)
 
-    def _fail(self, n: int, why: str, q: np.ndarray | None) -> Certificate:
+    def _fail(self, n: int, why: str, q: np.ndarray | None, cover: tuple = (0, 0, 0.0)) -> Certificate:
         at = None if q is None else np.round(np.degrees(q), 4).tolist()
         nan = math.nan
-        return Certificate(False, n, nan, nan, nan, nan, nan, nan, why, at)
+        return Certificate(False, n, nan, nan, nan, nan, nan, nan, why, at, *cover)
 
     def compile(self, q: np.ndarray, goal: np.ndarray) -> None:
         """Load (or compile) both certification paths now, the cells' traversal and the
@@ -151,8 +151,8 @@ class Certifier:
         if not len(parts):  # the whole path in certified cells: no forward kinematics at all
             return Certificate(True, 0, 0.0, float(cell_eta), float(cell_clear), float(cell_clear), None, math.nan,
                                cells=int(n_cells), by_cells=by_cells)  # fmt: skip
-        cert, closest = self._exact(wp, parts, float(cell_clear), float(cell_eta))
-        return replace(self._fcl_check(cert, closest), cells=int(n_cells), exact_parts=len(parts), by_cells=by_cells)
+        cert, closest = self._exact(wp, parts, float(cell_clear), float(cell_eta), (int(n_cells), len(parts), by_cells))
+        return self._fcl_check(cert, closest)
 
     def certify_exact(self, waypoints: np.ndarray) -> Certificate:
         """The adaptive exact certifier on the whole polyline, FCL at its closest sample."""
@@ -175,15 +175,20 @@ class Certifier:
             return cert
         frames = self.kernels.capsule_frames(q_min, r_min)
         fcl_min = float(self.checker.collision.fcl_pairs(q_min, r_min, sel, frames).min())
+        c = cert
         if fcl_min < self.margin:
-            return self._fail(cert.samples, reason_names(COLLISION)[0] + "_fcl", q_min)
-        return replace(cert, fcl_min_clearance_mm=fcl_min)
+            return self._fail(c.samples, reason_names(COLLISION)[0] + "_fcl", q_min, (c.cells, c.exact_parts, c.by_cells))
+        # (built whole: dataclasses.replace cost as much as FCL's own call here)
+        return Certificate(True, c.samples, c.spacing_deg, c.min_eta, c.min_clearance_mm, c.continuous_clearance_mm,
+                           fcl_min, c.max_sigma_j, None, None, c.cells, c.exact_parts, c.by_cells)  # fmt: skip
 
-    def _exact(self, wp: np.ndarray, parts: np.ndarray, cell_clear: float, cell_eta: float) -> tuple[Certificate, tuple | None]:
+    def _exact(self, wp: np.ndarray, parts: np.ndarray, cell_clear: float, cell_eta: float,
+               cover: tuple = (0, 0, 0.0)) -> tuple[Certificate, tuple | None]:  # fmt: skip
         """The adaptive exact certifier on the given parts of wp, in one compiled call
         (kernels.certify_parts), without FCL: (certificate, closest sample as (q, R,
         per-pair clearances), for the FCL check). cell_clear / cell_eta: the certified
-        cells' bounds, folded into the certificate's minima."""
+        cells' bounds, folded into the certificate's minima; cover: the certificate's (cells,
+        exact_parts, by_cells)."""
         status, bits, fail_q, n, max_h, min_eta, min_clear, cont, max_sigma, q_min, r_min, pairs_min = certify_parts(
             wp, np.ascontiguousarray(parts, dtype=float), *self._seed_args, *self.kernels.pack, CLEARANCE_CUTOFF_MM, 8,
             self.pair_coef, SIGMA_SAFETY, self.eta_near, ETA_FINE_STEP, MIN_STEP, MAX_SAMPLES, MAX_STEP,
@@ -196,7 +201,7 @@ class Certifier:
                 4: "sample_budget_exhausted",
                 5: "outside_aspect_grid",
             }[int(status)]
-            return self._fail(int(n), why, fail_q if status != 4 else None), None
+            return self._fail(int(n), why, fail_q if status != 4 else None, cover), None
         cert = Certificate(True, int(n), math.degrees(max_h), min(min_eta, cell_eta), min(min_clear, cell_clear),
-                           min(cont, cell_clear), None, max_sigma)  # fmt: skip
+                           min(cont, cell_clear), None, max_sigma, None, None, *cover)  # fmt: skip
         return cert, (q_min, r_min, pairs_min)
