@@ -416,6 +416,11 @@ class GridScreen:
         return self.kernels.shortcut_indices(*self._args, np.ascontiguousarray(pts, dtype=float), int(reach), self._spacing,
                                         COARSE_STRIDE)  # fmt: skip
 
+    def template_feasible(self, q0: np.ndarray, qf: np.ndarray, e1: np.ndarray, e2: np.ndarray, coef: np.ndarray,
+                          limit: int) -> np.ndarray:  # fmt: skip
+        """The first `limit` feasible rows of the template (as template_search's rows), in order."""
+        return self.kernels.template_feasible(*self._args, q0, qf, e1, e2, coef, int(limit), self._spacing, COARSE_STRIDE)
+
     def template_search(self, q0: np.ndarray, qf: np.ndarray, e1: np.ndarray, e2: np.ndarray, coef: np.ndarray,
                         params: np.ndarray, step: float, refine: int) -> tuple[int, float, float, np.ndarray] | None:  # fmt: skip
         """The heuristic's grid search over its query-independent candidate template, compiled

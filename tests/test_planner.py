@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from planner.api import PlanRequest
+from planner.planners import heuristic
 from planner.planners.heuristic import candidate_lengths, candidate_waypoints
 from tests.conftest import KNOWN_COLLIDING_DEG, Q_C_DEG, TABLE1_DEG, run_cli
 
@@ -57,6 +58,38 @@ def test_heuristic_geometry_matches_constraints():
         assert (n1 @ n2 > 0) == (not trans[k])  # cis same side, trans opposite
         length = sum(np.linalg.norm(np.diff(wp[k], axis=0), axis=1))
         assert np.isclose(length, candidate_lengths(L, delta[k : k + 1], trans[k : k + 1])[0])
+
+
+def test_compiled_heuristic_search_matches_the_whole_candidate_set(planner, aspect, checker):
+    """The compiled search (template_search) and alternatives (template_feasible) against
+    every candidate's whole polyline screened in numpy: the winner is the cheapest feasible
+    candidate before refinement, refinement only shortens it, and the alternatives are the
+    first feasible candidates in order."""
+    screen = planner.screen
+    pts = aspect.sample_boundary(40, np.random.default_rng(3), checker=checker)
+    compared = 0
+    for q0 in pts:
+        qf = planner.home
+        d = qf - q0
+        length = np.linalg.norm(d)
+        e1, e2 = heuristic._basis(d / length)
+        every = heuristic._template_waypoints(q0, qf, e1, e2, heuristic.LENGTH_COEF, length)
+        feasible = np.flatnonzero(screen.paths_inside(every))
+        alternatives = heuristic.ranked_candidates(screen, q0, qf, limit=5)
+        lengths = [c.length for c in alternatives]
+        assert np.all(np.diff(lengths) >= -1e-12)  # cheapest first (equal lengths: to the ulp)
+        expected = every[feasible[:5]]
+        assert np.array_equal(np.array([c.waypoints for c in alternatives]).reshape(-1, 4, 3), expected)
+        best = heuristic.search(screen, q0, qf)
+        if not len(feasible):
+            assert best is None
+            continue
+        compared += 1
+        first = heuristic.LENGTH_PARAMS[feasible[0]]
+        assert best.zeta == first[0] and best.morphology == ("trans" if first[2] > 0.5 else "cis")
+        assert best.delta <= first[1] and best.length <= lengths[0] + 1e-12
+        assert screen.paths_inside(best.waypoints[None])[0]
+    assert compared >= 10
 
 
 @pytest.mark.parametrize(("name", "code"), [("direct", "NO_PATH"), ("heuristic", "NO_PATH")])

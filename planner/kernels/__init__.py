@@ -29,6 +29,7 @@ from planner.kernels.grid import (
     point_inside,
     sample_polyline,
     shortcut_indices,
+    template_feasible,
     template_search,
 )
 from planner.kernels.state import KIND_EE, KIND_U, KIND_V, KIND_W, _evaluate, capsule_frames, relative_poses
@@ -51,6 +52,7 @@ __all__ = [
     "row_starts",
     "sample_polyline",
     "shortcut_indices",
+    "template_feasible",
     "template_search",
     "uncovered",
 ]

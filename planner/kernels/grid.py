@@ -138,6 +138,22 @@ def first_template(flat, origin, inv_res, hi, strides, q0, qf, e1, e2, coef, spa
 
 
 @njit(cache=True)
+def template_feasible(flat, origin, inv_res, hi, strides, q0, qf, e1, e2, coef, limit, spacing, coarse):
+    """The first `limit` feasible rows of the template, in its (cheapest-first) order: the
+    heuristic's alternatives when its winner fails the exact check."""
+    out = np.empty(max(limit, 0), dtype=np.int64)
+    n, start = 0, 0
+    while n < limit and start < coef.shape[0]:
+        k = first_template(flat, origin, inv_res, hi, strides, q0, qf, e1, e2, coef[start:], spacing, coarse)
+        if k < 0:
+            break
+        out[n] = start + k
+        n += 1
+        start += k + 1
+    return out[:n]
+
+
+@njit(cache=True)
 def _template_waypoints(q0, qf, e1, e2, c1, c2, sign, length, wp):
     for k in range(3):
         h = length * (c1 * e1[k] + c2 * e2[k])

@@ -143,10 +143,32 @@ def _length(wp: np.ndarray) -> float:
     return float(np.linalg.norm(np.diff(wp, axis=0), axis=1).sum())
 
 
+def _template_waypoints(q0: np.ndarray, qf: np.ndarray, e1: np.ndarray, e2: np.ndarray, coef: np.ndarray,
+                        length: float) -> np.ndarray:  # fmt: skip
+    """Waypoints (M, 4, 3) of template rows, in the compiled screen's own arithmetic (so the
+    points the screen passed are these points, to the last bit)."""
+    d = qf - q0
+    h = length * (coef[:, 0:1] * e1 + coef[:, 1:2] * e2)
+    sign = np.where(coef[:, 2:3] > 0.5, -1.0, 1.0)
+    m = len(coef)
+    return np.stack([np.broadcast_to(q0, (m, 3)), q0 + d / 3.0 + h, q0 + 2.0 * d / 3.0 + sign * h,
+                     np.broadcast_to(qf, (m, 3))], axis=1)  # fmt: skip
+
+
 def ranked_candidates(
     screen: GridScreen, q0: np.ndarray, qf: np.ndarray, limit: int = 8, metric: str = "length"
 ) -> list[Candidate]:
-    """Several grid-feasible candidates, cheapest first (used when the best fails certification)."""
+    """Several grid-feasible candidates, cheapest first (used when the best fails certification).
+    For the length metric, the template's first feasible rows (compiled, each candidate
+    dropped at its first point outside A3, instead of every candidate's whole polyline)."""
+    d = qf - q0
+    length = float(np.linalg.norm(d))
+    if metric == "length" and length >= 1e-9:
+        e1, e2 = _basis(d / length)
+        rows = screen.template_feasible(q0, qf, e1, e2, LENGTH_COEF, limit)
+        zz, dd, tt = LENGTH_PARAMS[rows, 0], LENGTH_PARAMS[rows, 1], LENGTH_PARAMS[rows, 2] > 0.5
+        wps = _template_waypoints(q0, qf, e1, e2, LENGTH_COEF[rows], length)
+        return [Candidate(w, "trans" if t else "cis", float(z), float(dl), _length(w)) for w, z, dl, t in zip(wps, zz, dd, tt)]
     zz, dd, tt, _, wps = _sorted_candidates(q0, qf, metric)
     alive = np.flatnonzero(screen.paths_inside(wps))[:limit]
     lengths = np.linalg.norm(np.diff(wps[alive], axis=1), axis=-1).sum(axis=-1)
