@@ -109,11 +109,12 @@ class Certifier:
             1.0 / a.resolution,
             np.array(a.shape, dtype=np.int64),
             a.cells,
+            row_starts(a.cells, a.shape),
             np.ascontiguousarray(a.quats),
             NEIGHBOUR_OFFSETS.astype(np.int64),
         )
         self._cell_args = (np.ascontiguousarray(a.lower), 1.0 / a.resolution, np.array(a.shape, dtype=np.int64),
-                           a.certified_flat, a.cells, row_starts(a.cells, a.shape), a.clear_lb, a.eta_lb)  # fmt: skip
+                           a.certified_flat, a.cells, self._seed_args[4], a.clear_lb, a.eta_lb)  # fmt: skip
         self.use_cells = True  # False: everything goes to the exact certifier (for comparisons)
 
     def seeds(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -54,8 +54,10 @@ def test_kernel_newton_matches_numpy_from_grid_seeds(kernels, checker, aspect):
 
 def _seed_args(aspect):
     from planner.aspect import NEIGHBOUR_OFFSETS
+    from planner.kernels import row_starts
 
-    return (aspect.lower, 1.0 / aspect.resolution, np.array(aspect.shape), aspect.cells, aspect.quats, NEIGHBOUR_OFFSETS)
+    return (aspect.lower, 1.0 / aspect.resolution, np.array(aspect.shape), aspect.cells,
+            row_starts(aspect.cells, aspect.shape), aspect.quats, NEIGHBOUR_OFFSETS)  # fmt: skip
 
 
 def test_screen_agrees_with_grid_lookup(aspect, geometry):

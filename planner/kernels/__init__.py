@@ -18,15 +18,17 @@ from typing import NamedTuple
 import numpy as np
 
 from planner.kernels.cache import drop_stale_cache
-from planner.kernels.cells import cell_bounds, cell_position, row_starts, uncovered
+from planner.kernels.cells import cell_bounds, uncovered
 from planner.kernels.certify import certify_parts
 from planner.kernels.flood import next_wave
 from planner.kernels.grid import (
     all_inside,
+    cell_position,
     first_inside,
     first_template,
     grid_seeds,
     point_inside,
+    row_starts,
     sample_polyline,
     shortcut_indices,
     template_feasible,

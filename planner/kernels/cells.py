@@ -8,6 +8,8 @@ import math
 import numpy as np
 from numba import njit
 
+from planner.kernels.grid import cell_position
+
 
 @njit(cache=True, inline="always")
 def _angle_diff(a, b):
@@ -80,30 +82,6 @@ def _push(out, m, row):
         out = np.concatenate((out, np.empty_like(out)))
     out[m, :] = row
     return out
-
-
-@njit(cache=True)
-def cell_position(cells, row_start, lin, n2):
-    """Where grid cell `lin` sits in the sorted `cells`, searched only among its own row's
-    cells (row_start[r] = first position of row r = lin // n2): a handful of cached
-    probes instead of a binary search over every A3 cell, which missed the cache at each
-    step."""
-    r = lin // n2
-    lo, hi = row_start[r], row_start[r + 1]
-    while lo < hi:
-        mid = (lo + hi) >> 1
-        if cells[mid] < lin:
-            lo = mid + 1
-        else:
-            hi = mid
-    return lo
-
-
-def row_starts(cells: np.ndarray, shape) -> np.ndarray:
-    """cell_position's index: for each (i, j) row of the grid, the position in the sorted
-    `cells` of its first cell (one more entry for the end)."""
-    rows = np.arange(int(shape[0]) * int(shape[1]) + 1, dtype=np.int64) * int(shape[2])
-    return np.searchsorted(cells, rows).astype(np.int64)
 
 
 @njit(cache=True)

@@ -196,6 +196,7 @@ def certify_parts(
     inv_res,
     shape,
     cells,
+    row_start,
     quats,
     neighbours,
     u,
@@ -244,7 +245,7 @@ def certify_parts(
     for p in range(parts.shape[0]):
         piece = _part(wp, int(parts[p, 0]), parts[p, 1], int(parts[p, 2]), parts[p, 3])
         q = sample_polyline(piece, max_step)
-        seeds, found = grid_seeds(q, lower, inv_res, shape, cells, quats, neighbours)
+        seeds, found = grid_seeds(q, lower, inv_res, shape, cells, row_start, quats, neighbours)
         for k in range(q.shape[0]):
             if not found[k]:
                 fail_q[:] = q[k]

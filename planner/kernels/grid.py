@@ -203,7 +203,31 @@ def template_search(flat, origin, inv_res, hi, strides, q0, qf, e1, e2, coef, pa
 
 
 @njit(cache=True)
-def grid_seeds(q, lower, inv_res, shape, cells, quats, neighbours):
+def cell_position(cells, row_start, lin, n2):
+    """Where grid cell `lin` sits in the sorted `cells`, searched only among its own row's
+    cells (row_start[r] = first position of row r = lin // n2): a handful of cached
+    probes instead of a binary search over every A3 cell, which missed the cache at each
+    step."""
+    r = lin // n2
+    lo, hi = row_start[r], row_start[r + 1]
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        if cells[mid] < lin:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+def row_starts(cells: np.ndarray, shape) -> np.ndarray:
+    """cell_position's index: for each (i, j) row of the grid, the position in the sorted
+    `cells` of its first cell (one more entry for the end)."""
+    rows = np.arange(int(shape[0]) * int(shape[1]) + 1, dtype=np.int64) * int(shape[2])
+    return np.searchsorted(cells, rows).astype(np.int64)
+
+
+@njit(cache=True)
+def grid_seeds(q, lower, inv_res, shape, cells, row_start, quats, neighbours):
     """Platform-rotation seeds from the nearest A3 cell or an A3 neighbour (as Aspect.seeds)."""
     n = q.shape[0]
     out = np.empty((n, 3, 3))
@@ -221,7 +245,7 @@ def grid_seeds(q, lower, inv_res, shape, cells, quats, neighbours):
             if j0 < 0 or j1 < 0 or j2 < 0 or j0 >= shape[0] or j1 >= shape[1] or j2 >= shape[2]:
                 continue
             lin = (j0 * shape[1] + j1) * shape[2] + j2
-            pos = np.searchsorted(cells, lin)
+            pos = cell_position(cells, row_start, lin, shape[2])
             if pos < cells.shape[0] and cells[pos] == lin:
                 w, x, y, z = float(quats[pos, 0]), float(quats[pos, 1]), float(quats[pos, 2]), float(quats[pos, 3])
                 nq = math.sqrt(w * w + x * x + y * y + z * z)
