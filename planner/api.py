@@ -105,6 +105,9 @@ def _fail(code: str, message: str, **detail) -> PlanResult:
     return PlanResult(False, error=PlanError(code, message, detail))
 
 
+GOAL_VERDICTS = 4096  # goals whose exact check is kept (a few hundred kB at most)
+
+
 class _Timer:
     """Search and certification time of one request (one instance per call: thread-safe)."""
 
@@ -142,6 +145,7 @@ class Planner:
         self.planners: dict[str, PathPlanner] = {name: cls(space) for name, cls in REGISTRY.items()}
         self._boundary_tree = None
         self._lock = threading.Lock()
+        self._goal_verdicts: dict[bytes, tuple[int, bool]] = {}  # goal -> (reason bits, touches A3)
 
     def compile_kernels(self) -> None:
         """Every compiled kernel a request may need (the certifier's, the validity checks',
@@ -206,23 +210,31 @@ class Planner:
             return _fail("INVALID_REQUEST", f"timeout must be in (0, {MAX_TIMEOUT_S:g}] seconds")
         if req.seed is not None and (isinstance(req.seed, bool) or not isinstance(req.seed, int) or req.seed < 0):
             return _fail("INVALID_REQUEST", "seed must be a non-negative integer")
-        qs = []
-        for name, q in (("start", req.q0), ("goal", self.home if req.qf is None else req.qf)):
+        ends = np.empty((2, 3))
+        for row, (name, q) in enumerate((("start", req.q0), ("goal", self.home if req.qf is None else req.qf))):
             try:
                 arr = np.asarray(q, dtype=float).reshape(-1)
             except (TypeError, ValueError):
                 return _fail("INVALID_REQUEST", f"{name} must be three numbers")
-            if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+            if arr.shape != (3,) or not all(math.isfinite(x) for x in arr.tolist()):
                 return _fail("INVALID_REQUEST", f"{name} must be three finite numbers, got {np.asarray(q).tolist()}")
-            qs.append(arr)
-        ends = np.vstack(qs)
-        seeds, found = self.certifier.seeds(ends)  # compiled Aspect.seeds: found = Aspect.touches
-        _, reasons, *_ = self.certifier.kernels.evaluate(ends, seeds, np.inf)
-        for q, bits, touches, which in zip(qs, reasons, found, ("start", "goal"), strict=True):
-            bad = self._endpoint_error(q, int(bits), bool(touches), which)
+            ends[row] = arr
+        # The goal is usually one of a few (Q_C for every reset): its verdict is kept, since
+        # a state's validity depends on nothing else (the checker's geometry is fixed).
+        goal_key = ends[1].tobytes()
+        verdict = self._goal_verdicts.get(goal_key)
+        n = 1 if verdict is not None else 2
+        seeds, found = self.certifier.seeds(ends[:n])  # compiled Aspect.seeds: found = Aspect.touches
+        _, reasons, *_ = self.certifier.kernels.evaluate(ends[:n], seeds, np.inf)
+        if verdict is None:
+            verdict = (int(reasons[1]), bool(found[1]))
+            if len(self._goal_verdicts) < GOAL_VERDICTS:
+                self._goal_verdicts[goal_key] = verdict
+        for q, bits, touches, which in ((ends[0], int(reasons[0]), bool(found[0]), "start"), (ends[1], *verdict, "goal")):
+            bad = self._endpoint_error(q, bits, touches, which)
             if bad is not None:
                 return bad
-        return qs[0], qs[1]
+        return ends[0].copy(), ends[1].copy()
 
     # ----- planning ------------------------------------------------------------------
     def plan(self, req: PlanRequest) -> PlanResult:
@@ -283,13 +295,13 @@ def _joined(path: Path, ends: tuple[np.ndarray, np.ndarray]):
     also with the exact ends added in front of / after the grid ends (certified either way)."""
     q0, qf = ends
     wp = path.waypoints
-    same = np.array_equal(wp[0], q0) and np.array_equal(wp[-1], qf)
-    if same:
+    first_same, last_same = wp[0].tolist() == q0.tolist(), wp[-1].tolist() == qf.tolist()  # (cheaper than array_equal)
+    if first_same and last_same:
         yield path
         return
     swapped = wp.copy()
     swapped[0], swapped[-1] = q0, qf
     yield Path(swapped, path.morphology)
-    head = [] if np.array_equal(wp[0], q0) else [q0]
-    tail = [] if np.array_equal(wp[-1], qf) else [qf]
+    head = [] if first_same else [q0]
+    tail = [] if last_same else [qf]
     yield Path(np.vstack([*head, wp, *tail]), path.morphology)
