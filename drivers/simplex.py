@@ -168,6 +168,7 @@ class MotorBus:
         # releases and re-takes the line between exchanges could keep an e-stop waiting for many.
         self._gate = threading.Condition()
         self._urgent_owner: int | None = None  # the thread whose exchanges go first
+        self._line_dirty = False  # an answer was missed: a late one may still be on its way
         self._counts_per_rad = cfg.counts_per_rev * cfg.gear_ratio / (2 * math.pi)
         self._torque_raw_max = int(self.limits.torque_max_mNm / cfg.full_torque_mNm * 32767)
         self._joint_of = {sid: j for j, sid in enumerate(cfg.slave_ids)}
@@ -194,22 +195,61 @@ class MotorBus:
         self.close()
 
     # ----- raw exchange ----------------------------------------------------------------
-    def _exchange(self, slave: int, what: str, fn):
+    def _exchange(self, slave: int, what: str, fn, words: int | None = None):
         """One request and its answer, retried; one at a time on the line (the lock lets an
-        e-stop from another thread in between two exchanges of the control loop)."""
+        e-stop from another thread in between two exchanges of the control loop).
+
+        RTU answers carry no transaction id: an answer that comes after its request's
+        timeout would be read as the next request's (seen under load: a one-register answer
+        taken for a four-register read, which crashed the motor service). So after a missed
+        or malformed answer the line is drained for one timeout before the next request
+        (`_drain`), and a read's answer must hold the `words` registers asked for."""
         last = None
         for _ in range(self.cfg.retries + 1):
             self._wait_for_urgent()
+            if self._line_dirty and self._urgent_owner != threading.get_ident():
+                self._drain()  # (an e-stop's exchanges do not wait: their writes are re-checked)
             try:
                 with self._line:
                     rr = fn()
             except Exception as exc:  # pymodbus raises ModbusIOException & co. on timeouts
                 last = f"{type(exc).__name__}: {exc}"
+                self._line_dirty = True
                 continue
             if rr.isError():
                 raise MotorError("MODBUS_EXCEPTION", f"slave {slave} refused {what}: {rr}", slave)
+            if words is not None and len(getattr(rr, "registers", ())) != words:
+                last = f"answer with {len(getattr(rr, 'registers', ()))} registers, {words} asked"
+                self._line_dirty = True
+                continue
             return rr
         raise MotorFault("NO_ANSWER", f"slave {slave} did not answer {what} ({last})", slave)
+
+    def _drain(self) -> None:
+        """Wait one answer timeout, then discard whatever the line delivered meanwhile: a
+        late answer to a request already given up on. The line lock is not held while
+        waiting (an e-stop may use the line)."""
+        time.sleep(self.cfg.timeout_s)
+        with self._line:
+            self._line_dirty = False
+            sock = getattr(self.client, "socket", None)
+            if sock is None:
+                return
+            if hasattr(sock, "reset_input_buffer"):  # pyserial
+                with contextlib.suppress(Exception):
+                    sock.reset_input_buffer()
+                return
+            previous = sock.gettimeout()  # a TCP bridge: read until nothing is waiting
+            try:
+                sock.settimeout(0.0)
+                for _ in range(1024):  # bounded: at most 4 MB of stale bytes
+                    if not sock.recv(4096):
+                        break
+            except OSError:
+                pass
+            finally:
+                with contextlib.suppress(OSError):
+                    sock.settimeout(previous)
 
     def _await_turn(self, me: int) -> None:
         """With the gate held: wait while another thread's e-stop exchanges are in progress."""
@@ -239,7 +279,10 @@ class MotorBus:
     def read(self, slave: int, name: str) -> int:
         reg = REGISTERS[name]
         rr = self._exchange(
-            slave, f"read {name}", lambda: self.client.read_holding_registers(reg.address, count=reg.words, device_id=slave)
+            slave,
+            f"read {name}",
+            lambda: self.client.read_holding_registers(reg.address, count=reg.words, device_id=slave),
+            words=reg.words,
         )
         return from_words(list(rr.registers), reg)
 
@@ -249,6 +292,7 @@ class MotorBus:
             slave,
             f"read {count} from {first}",
             lambda: self.client.read_holding_registers(reg.address, count=count, device_id=slave),
+            words=count,
         )
         return list(rr.registers)
 

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 import tty
 
@@ -260,6 +262,71 @@ def test_silent_drive_is_a_fault(line):
     with bus, pytest.raises(MotorFault) as err:
         bus.read(bus.slave(2), "status")
     assert err.value.code == "NO_ANSWER" and err.value.slave == 99
+
+
+class LateSlave:
+    """A Modbus RTU slave on a pseudo-terminal that answers read-holding-registers requests
+    (every register reads 7) `delay_s` after they came, the first one `late_s` after: the
+    late answer a loaded host's drive or bridge gives after the master has timed out."""
+
+    def __init__(self, late_s: float, delay_s: float) -> None:
+        self.master, self.slave_fd, self.path = _pty()
+        self.late_s, self.delay_s = late_s, delay_s
+        self.requests = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._serve, daemon=True)
+        self._thread.start()
+
+    def _answer(self, request: bytes) -> bytes:
+        from pymodbus.framer import FramerRTU
+
+        count = int.from_bytes(request[4:6], "big")
+        body = bytes([request[0], 3, 2 * count]) + b"".join((7).to_bytes(2, "big") for _ in range(count))
+        return body + FramerRTU.compute_CRC(body).to_bytes(2, "big")
+
+    def _serve(self) -> None:
+        import select
+
+        pending = b""
+        while not self._stop.is_set():
+            if not select.select([self.master], [], [], 0.05)[0]:
+                continue
+            try:
+                pending += os.read(self.master, 256)
+            except OSError:
+                return
+            while len(pending) >= 8:  # function 3 requests are 8 bytes
+                request, pending = pending[:8], pending[8:]
+                self.requests += 1
+                delay = self.late_s if self.requests == 1 else self.delay_s
+                threading.Timer(delay, os.write, (self.master, self._answer(request))).start()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2)
+        for fd in (self.master, self.slave_fd):
+            with contextlib.suppress(OSError):
+                os.close(fd)
+
+
+def test_a_late_answer_is_never_read_as_the_next_requests():
+    """The first read (one register) times out and its answer comes late, while the next
+    read (four registers) waits for its own: the late answer must be drained, not taken for
+    the second one (it was, and the motor service crashed on the short answer)."""
+    from dataclasses import replace
+
+    cfg = replace(DEVICE.motors, timeout_s=0.1, retries=0)
+    line = LateSlave(late_s=0.12, delay_s=0.08)  # the late answer comes before the next one's
+    bus = MotorBus(line.path, cfg, JointFrame.of((0, 0, 0), (-1, -1, -1), (1, 1, 1)))
+    try:
+        with bus:
+            with pytest.raises(MotorFault) as err:
+                bus.read(bus.slave(0), "mode")
+            assert err.value.code == "NO_ANSWER"
+            assert bus.read_block(bus.slave(0), "position", 4) == [7, 7, 7, 7]
+            assert bus.state(0)["mode"] == 7  # and the line is in step again
+    finally:
+        line.close()
 
 
 def test_drivers_probe_cli(sim):
