@@ -8,6 +8,7 @@ to the controller as a `BusFailure`, which faults it (quick stop on every drive)
 
 from __future__ import annotations
 
+import contextlib
 import queue
 import threading
 import time
@@ -297,6 +298,26 @@ class MotorNode:
             except MotorError as exc:
                 self.apply(ctl.handle(BusFailure(exc.code, str(exc))))
 
+    def internal_error(self, exc: Exception) -> None:
+        """A control cycle raised: said in the log, and the controller faults as on a bus
+        failure (quick stop on every drive). Many in a row end the service (its supervisor
+        sees it go, and so does every client, by its liveliness token)."""
+        import traceback
+
+        now = time.monotonic()
+        self.internal_errors = [t for t in getattr(self, "internal_errors", []) if now - t < 1.0] + [now]
+        where = traceback.extract_tb(exc.__traceback__)[-1] if exc.__traceback__ else None
+        self.log("internal_error", error=f"{type(exc).__name__}: {exc}"[:300],
+                 at=None if where is None else f"{where.filename.rsplit('/', 1)[-1]}:{where.lineno}")  # fmt: skip
+        if len(self.internal_errors) > 10:
+            raise exc
+        try:
+            self.apply(self.ctl.handle(BusFailure("INTERNAL", f"control cycle failed: {type(exc).__name__}: {exc}"[:300])))
+        except Exception:  # the bus itself may be what failed: the quick stop is still tried
+            with contextlib.suppress(Exception):
+                self.bus.quick_stop_all()
+        time.sleep(self.period)
+
     def close(self) -> None:
         """Stop and disable every drive, say DISABLED, release the bus."""
         for s in self.subs:
@@ -352,7 +373,10 @@ def serve(cfg: StackConfig, log: EventLog):
         try:
             node.apply([w for j in range(3) for w in (Write("configure", j), Write("disable", j))])
             while not stop.is_set():
-                node.cycle()
+                try:
+                    node.cycle()
+                except Exception as exc:  # a bug, or a bus failure the cycle did not handle:
+                    node.internal_error(exc)  # never leave the drives on their last command
         finally:
             node.close()
 

@@ -454,3 +454,45 @@ def test_twin_backlash_makes_the_encoder_lag_on_reversal():
     lag_back = twin.q[0] - twin.encoder_angles()[0]
     assert math.isclose(lag_forward, math.radians(0.25), abs_tol=1e-9)  # slack taken up one way
     assert math.isclose(lag_back, -math.radians(0.25), abs_tol=1e-9)  # and the other way on reversal
+
+
+def test_a_failing_control_cycle_quick_stops_every_drive_and_faults(sim):
+    """A control cycle that raises (a bug, or a bus failure it did not handle: the short
+    answer above crashed the motor service) must not end the service with the drives on
+    their last command: the node logs it, quick-stops every drive and faults."""
+    import io
+
+    import zenoh
+
+    from drivers.simplex import MODE_QUICK_STOP
+    from services.config import load_config
+    from services.log import EventLog
+    from services.motor_controller import MotorController, State
+    from services.motor_service import MotorNode
+
+    ports, _ = sim
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    session = zenoh.open(conf)
+    bus = MotorBus(ports["modbus"], DEVICE.motors, JointFrame.of((0, 0, 0), (-3, -3, -3), (3, 3, 3)))
+    out = io.StringIO()
+    node = None
+    try:
+        bus.connect()
+        ctl = MotorController(bus.limits, lambda wp: None, 0.12, time.monotonic, DEVICE.motors.gear_ratio)
+        node = MotorNode(load_config(), session, bus, ctl, EventLog("motor", out), DEVICE.motors.gear_ratio, np.zeros(3))
+        try:
+            raise IndexError("list index out of range")
+        except IndexError as exc:
+            node.internal_error(exc)
+        assert ctl.state == State.FAULT and ctl.last_error.code == "INTERNAL"
+        assert all(bus.read(bus.slave(j), "mode") == MODE_QUICK_STOP for j in range(3))
+        events = [json.loads(line) for line in out.getvalue().splitlines()]
+        assert any(e["event"] == "internal_error" and "IndexError" in e["error"] for e in events), events
+    finally:
+        if node is not None:
+            node.close()
+        bus.close()
+        session.close()
