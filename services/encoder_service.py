@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 import zenoh
@@ -47,11 +48,12 @@ def serve(cfg: StackConfig, log: EventLog):
     device, kin = loaded.device, Kinematics(loaded.geometry)
     keys = Keys(cfg.dev)
 
-    def loop(session: zenoh.Session, stop: threading.Event) -> None:
+    def loop(session: zenoh.Session, stop: threading.Event, announce: Callable[[], None]) -> None:
         port = device_port(cfg, "encoder")
         pub_js = session.declare_publisher(keys.encoders_js, encoding=MSGPACK)
         pub_cp = session.declare_publisher(keys.arm_cp, encoding=MSGPACK)
         drv = EncoderDriver(port, device.encoders)
+        announce()
         connected = False
         pending: list = []  # readings whose pose is not published yet
         last_cp = 0.0

@@ -12,6 +12,7 @@ import contextlib
 import queue
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 import zenoh
@@ -367,11 +368,12 @@ def serve(cfg: StackConfig, log: EventLog):
     # The bus before the token: a motor service that cannot reach its drives is not ready.
     bus = _connect(MotorBus(device_port(cfg, "modbus"), device.motors, frame), log)
 
-    def loop(session: zenoh.Session, stop: threading.Event) -> None:
+    def loop(session: zenoh.Session, stop: threading.Event, announce: Callable[[], None]) -> None:
         ctl = MotorController(bus.limits, certifier.certify, cfg.watchdog_s, time.monotonic, device.motors.gear_ratio)
         node = MotorNode(cfg, session, bus, ctl, log, device.motors.gear_ratio, geometry.q_home)
         try:
             node.apply([w for j in range(3) for w in (Write("configure", j), Write("disable", j))])
+            announce()  # subscribed, and the drives configured and disabled
             while not stop.is_set():
                 try:
                     node.cycle()

@@ -14,6 +14,7 @@ from __future__ import annotations
 import queue
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 import zenoh
@@ -199,8 +200,9 @@ class OrchestratorNode:
 
 
 def serve(cfg: StackConfig, log: EventLog):
-    def loop(session: zenoh.Session, stop: threading.Event) -> None:
+    def loop(session: zenoh.Session, stop: threading.Event, announce: Callable[[], None]) -> None:
         node = OrchestratorNode(cfg, session, log)
+        announce()  # subscribed to resets, and leader or standby known
         try:
             while not stop.is_set():
                 node.cycle()

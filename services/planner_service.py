@@ -20,6 +20,7 @@ import math
 import queue
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 import zenoh
@@ -101,7 +102,7 @@ def serve(cfg: StackConfig, log: EventLog):
     planner.warm_up()  # compiled kernels and the field to Q_C, before the token says "ready"
     keys = Keys(cfg.dev)
 
-    def loop(session: zenoh.Session, stop: threading.Event) -> None:
+    def loop(session: zenoh.Session, stop: threading.Event, announce: Callable[[], None]) -> None:
         latest: list = [None, -math.inf]  # q, monotonic stamp: one atomic swap per sample
 
         def latest_q():
@@ -174,6 +175,7 @@ def serve(cfg: StackConfig, log: EventLog):
                   session.declare_queryable(replica, on_plan, complete=True)]  # fmt: skip
         token = session.liveliness().declare_token(replica)
         log("replica", key=replica)
+        announce()
         try:
             stop.wait()
         finally:

@@ -12,6 +12,7 @@ import json
 import queue
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import msgspec
@@ -38,7 +39,7 @@ def to_json_bytes(payload: bytes, mime: str) -> bytes:
 def serve(cfg: StackConfig, out: Path, log: EventLog):
     keys = Keys(cfg.dev)
 
-    def loop(session: zenoh.Session, stop: threading.Event) -> None:
+    def loop(session: zenoh.Session, stop: threading.Event, announce: Callable[[], None]) -> None:
         from mcap.writer import Writer
 
         inbox: queue.Queue = queue.Queue(maxsize=100_000)
@@ -58,6 +59,7 @@ def serve(cfg: StackConfig, out: Path, log: EventLog):
             schema_id = writer.register_schema(name="qspm", encoding="jsonschema", data=SCHEMA)
             channels: dict[str, int] = {}
             sub = session.declare_subscriber(keys.all, on_sample)
+            announce()
             try:
                 while not stop.is_set() or not inbox.empty():
                     try:

@@ -26,7 +26,9 @@ from services.config import StackConfig, add_config_flags, config_from_args
 from services.keys import Keys
 from services.log import EventLog
 
-Serve = Callable[[zenoh.Session, threading.Event], None]
+# A service's loop: (session, stop, announce); it calls announce() once it serves (its
+# subscribers and queryables declared), which declares its liveliness token: ready.
+Serve = Callable[[zenoh.Session, threading.Event, Callable[[], None]], None]
 
 
 class CertificateError(FieldError):
@@ -96,7 +98,10 @@ def read_ports(path: str, wait_s: float = 30.0) -> dict:
 
 
 def run_service(name: str, cfg: StackConfig, serve: Serve, log: EventLog) -> int:
-    """Open a session, declare the liveliness token, serve until signalled, close."""
+    """Open a session, serve until signalled, close. The liveliness token (what clients
+    and `qspm up` wait for) is declared when the service calls announce(), once its
+    subscribers and queryables exist: declared before them, a client that saw the token
+    could put a request nobody received yet (a reset lost after an orchestrator restart)."""
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -105,13 +110,19 @@ def run_service(name: str, cfg: StackConfig, serve: Serve, log: EventLog) -> int
     except zenoh.ZError as exc:  # no router there, or it refused our certificate
         log("open_error", error=" ".join(str(exc).split())[:300], connect=list(cfg.zenoh.connect), tls=cfg.zenoh.tls)
         return 1
+    tokens: list = []
+
+    def announce() -> None:
+        if not tokens:
+            tokens.append(session.liveliness().declare_token(Keys(cfg.dev).alive(name)))
+            log("ready", token=Keys(cfg.dev).alive(name))
+
     try:
-        token = session.liveliness().declare_token(Keys(cfg.dev).alive(name))
-        log("ready", token=Keys(cfg.dev).alive(name))
         try:
-            serve(session, stop)
+            serve(session, stop, announce)
         finally:
-            token.undeclare()
+            for token in tokens:
+                token.undeclare()
     finally:
         session.close()
         log("stopped")

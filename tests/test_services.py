@@ -465,3 +465,22 @@ def test_fuzz_campaign_moves_nothing_and_kills_nothing(session, stack):
         assert reset(session, watch, "after-fuzz").phase == "done"
     finally:
         watch.close()
+
+
+def test_a_service_is_ready_only_once_it_serves(stack):
+    """The liveliness token (what clients wait for) comes after the service's own set-up:
+    the orchestrator knows whether it leads (it subscribed to resets before that), the
+    planner serves its replica key. Declared first, a reset put at once after `ready` was
+    received by nobody (seen after an orchestrator restart in the Docker tests)."""
+    logs = Path(stack.info["logs"])
+
+    def order(service: str) -> list[str]:
+        events = [json.loads(line) for line in (logs / f"{service}.log").read_text().splitlines() if line.startswith("{")]
+        return [e["event"] for e in events]
+
+    orch = order("orchestrator")
+    assert orch.index("ready") > min(orch.index(e) for e in ("leading", "standby") if e in orch), orch
+    planner = order("planner")
+    assert planner.index("ready") > planner.index("replica"), planner
+    motor = order("motor")
+    assert "ready" in motor and "start" in motor and motor.index("ready") > motor.index("start")
