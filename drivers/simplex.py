@@ -218,8 +218,9 @@ class MotorBus:
                 continue
             if rr.isError():
                 raise MotorError("MODBUS_EXCEPTION", f"slave {slave} refused {what}: {rr}", slave)
-            if words is not None and len(getattr(rr, "registers", ())) != words:
-                last = f"answer with {len(getattr(rr, 'registers', ()))} registers, {words} asked"
+            got = len(getattr(rr, "registers", ()))
+            if words is not None and got != words:
+                last = f"answer with {got} registers, {words} asked"
                 self._line_dirty = True
                 continue
             return rr

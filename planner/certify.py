@@ -104,17 +104,18 @@ class Certifier:
         self.eta_near = ETA_NEAR_FACTOR * checker.geometry.eta_threshold
         self.kernels = Kernels(checker)
         a = aspect
+        row_start = row_starts(a.cells, a.shape)  # kernels.cell_position's index, shared by both
         self._seed_args = (
             np.ascontiguousarray(a.lower),
             1.0 / a.resolution,
             np.array(a.shape, dtype=np.int64),
             a.cells,
-            row_starts(a.cells, a.shape),
+            row_start,
             np.ascontiguousarray(a.quats),
             NEIGHBOUR_OFFSETS.astype(np.int64),
         )
         self._cell_args = (np.ascontiguousarray(a.lower), 1.0 / a.resolution, np.array(a.shape, dtype=np.int64),
-                           a.certified_flat, a.cells, self._seed_args[4], a.clear_lb, a.eta_lb)  # fmt: skip
+                           a.certified_flat, a.cells, row_start, a.clear_lb, a.eta_lb)  # fmt: skip
         self.use_cells = True  # False: everything goes to the exact certifier (for comparisons)
 
     def seeds(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

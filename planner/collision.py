@@ -80,7 +80,6 @@ class CollisionModel:
         self._seg_radius = np.concatenate([[s.capsule_radius] * s.n_segments for s in solids])
         self._radius_sum = self._seg_radius[self._seg_a] + self._seg_radius[self._seg_b]
         self._pair_start = np.searchsorted(self._pair_of, np.arange(len(self.pairs)))
-        self._pair_of_list = self._pair_of.tolist()
         self._seg_a_list = self._seg_a.tolist()
         self._seg_b_list = self._seg_b.tolist()
         self._rows_of_pair = [np.flatnonzero(self._pair_of == k).tolist() for k in range(len(self.pairs))]

@@ -96,6 +96,7 @@ class MotorNode:
         self.dropped = 0
         self.estop_now = threading.Event()
         self.stale_stop: WatchdogStop | None = None  # set by the watchdog, taken by the control thread
+        self.internal_errors: list[float] = []  # when control cycles raised, the last second's
         self._closing = threading.Event()
         self._estop_worker = threading.Thread(target=self._estop_thread, daemon=True, name="estop")
         self._estop_worker.start()
@@ -306,7 +307,7 @@ class MotorNode:
         import traceback
 
         now = time.monotonic()
-        self.internal_errors = [t for t in getattr(self, "internal_errors", []) if now - t < 1.0] + [now]
+        self.internal_errors = [t for t in self.internal_errors if now - t < 1.0] + [now]
         where = traceback.extract_tb(exc.__traceback__)[-1] if exc.__traceback__ else None
         self.log("internal_error", error=f"{type(exc).__name__}: {exc}"[:300],
                  at=None if where is None else f"{where.filename.rsplit('/', 1)[-1]}:{where.lineno}")  # fmt: skip

@@ -111,11 +111,12 @@ def run_service(name: str, cfg: StackConfig, serve: Serve, log: EventLog) -> int
         log("open_error", error=" ".join(str(exc).split())[:300], connect=list(cfg.zenoh.connect), tls=cfg.zenoh.tls)
         return 1
     tokens: list = []
+    alive = Keys(cfg.dev).alive(name)
 
     def announce() -> None:
         if not tokens:
-            tokens.append(session.liveliness().declare_token(Keys(cfg.dev).alive(name)))
-            log("ready", token=Keys(cfg.dev).alive(name))
+            tokens.append(session.liveliness().declare_token(alive))
+            log("ready", token=alive)
 
     try:
         try:

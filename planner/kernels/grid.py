@@ -109,6 +109,16 @@ def all_inside(flat, origin, inv_res, hi, strides, wps, spacing, coarse):
 
 
 @njit(cache=True)
+def _template_waypoints(q0, qf, e1, e2, c1, c2, sign, length, wp):
+    """Q1 and Q2 of the template row (c1, c2, sign) into wp (rows 1 and 2): Q1 = Q0 + d/3 +
+    h, Q2 = Q0 + 2d/3 + sign h, h = L (c1 e1 + c2 e2)."""
+    for k in range(3):
+        h = length * (c1 * e1[k] + c2 * e2[k])
+        wp[1, k] = q0[k] + (qf[k] - q0[k]) / 3.0 + h
+        wp[2, k] = q0[k] + 2.0 * (qf[k] - q0[k]) / 3.0 + sign * h
+
+
+@njit(cache=True)
 def first_template(flat, origin, inv_res, hi, strides, q0, qf, e1, e2, coef, spacing, coarse):
     """first_inside for the cis/trans family generated on the fly (no arrays per candidate).
 
@@ -124,11 +134,7 @@ def first_template(flat, origin, inv_res, hi, strides, q0, qf, e1, e2, coef, spa
     wp[0, :] = q0
     wp[3, :] = qf
     for c in range(coef.shape[0]):
-        sign = -1.0 if coef[c, 2] > 0.5 else 1.0
-        for k in range(3):
-            h = length * (coef[c, 0] * e1[k] + coef[c, 1] * e2[k])
-            wp[1, k] = q0[k] + d[k] / 3.0 + h
-            wp[2, k] = q0[k] + 2.0 * d[k] / 3.0 + sign * h
+        _template_waypoints(q0, qf, e1, e2, coef[c, 0], coef[c, 1], -1.0 if coef[c, 2] > 0.5 else 1.0, length, wp)
         if not (_inside(flat, origin, inv_res, hi, strides, wp[1, 0], wp[1, 1], wp[1, 2])
                 and _inside(flat, origin, inv_res, hi, strides, wp[2, 0], wp[2, 1], wp[2, 2])):  # fmt: skip
             continue
@@ -151,14 +157,6 @@ def template_feasible(flat, origin, inv_res, hi, strides, q0, qf, e1, e2, coef, 
         n += 1
         start += k + 1
     return out[:n]
-
-
-@njit(cache=True)
-def _template_waypoints(q0, qf, e1, e2, c1, c2, sign, length, wp):
-    for k in range(3):
-        h = length * (c1 * e1[k] + c2 * e2[k])
-        wp[1, k] = q0[k] + (qf[k] - q0[k]) / 3.0 + h
-        wp[2, k] = q0[k] + 2.0 * (qf[k] - q0[k]) / 3.0 + sign * h
 
 
 @njit(cache=True)
