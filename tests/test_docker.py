@@ -280,7 +280,8 @@ def test_encoder_paused_mid_move_stops_the_drives_within_150_ms_of_the_last_samp
         assert np.degrees(np.abs(q2 - np.radians([-45.0, 11.9, -101.9]))).max() > 1.0
     finally:
         watch.close()
-    assert stack.reset().final.phase == "done"  # recovers from where it stopped
+    out = stack.reset()
+    assert out.final.phase == "done", (out.phases, out.final.error)  # recovers from where it stopped
 
 
 def test_router_restart_every_service_reconnects_by_itself(stack):
@@ -317,7 +318,8 @@ def test_motor_cut_off_the_fabric_mid_move_quick_stops(stack):
         stack.docker("network", "connect", network, stack.container("motor"))
     t.join(30)
     stack.ready(30)
-    assert stack.reset().final.phase == "done"
+    out = stack.reset()
+    assert out.final.phase == "done", (out.phases, out.final.error)
 
 
 def test_bad_router_config_is_one_line_naming_the_file(stack, tmp_path: Path):
@@ -366,7 +368,8 @@ def test_a_client_of_the_lab_router_only_plans_and_resets(stack):
             assert isinstance(got, PlanReply) and got.morphology == "timefield", got
         finally:
             pool.close()
-        assert remote.reset().final.phase == "done"
+        out = remote.reset()
+        assert out.final.phase == "done", (out.phases, out.final.error)
     finally:
         if remote.session is not None:
             remote.session.close()
