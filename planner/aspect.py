@@ -23,12 +23,12 @@ from pathlib import Path
 
 import numpy as np
 
-from planner.bounds import SIGMA_RATIO, SIGMA_SAFETY, clearance_rate, half_diagonal, moving_r_max
+from planner.bounds import SIGMA_RATIO, SIGMA_SAFETY, clearance_rate, half_diagonal, moving_r_max, pair_rate_coefficients
 from planner.geometry import Geometry
 from planner.rotations import matrix_to_quat, quat_to_matrix
 from planner.validity import ValidityChecker, reason_names
 
-CACHE_FORMAT = 2  # 2: cell certificates
+CACHE_FORMAT = 3  # 2: cell certificates; 3: their clearance bound per pair
 NEIGHBOUR_OFFSETS = np.array(
     sorted(
         ([i, j, k] for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if (i, j, k) != (0, 0, 0)),
@@ -271,17 +271,18 @@ def build_aspect(checker: ValidityChecker, resolution: float | None = None, prog
     if r_home is None:
         raise ValueError("the home configuration does not assemble")
     r_max = moving_r_max(checker.collision)
+    pair_coef = np.array(pair_rate_coefficients(checker.collision), dtype=float).reshape(-1, 2)
     # Exact clearances up to what a cell with sigma_max(J) <= 2 needs; above, lower bounds.
     cutoff = g.margin_mm + clearance_rate(r_max, 2.0) * half_diagonal(res)
     evaluate = kernels.Kernels(checker).evaluate
-    r, reasons, eta, sigma, clear, _ = evaluate(home[None], r_home[None], cutoff, 6)
+    r, reasons, eta, sigma, _, pair_clear = evaluate(home[None], r_home[None], cutoff, 6)
     if reasons[0]:
         raise ValueError(f"the home configuration is not valid: {reason_names(int(reasons[0]))}")
     home_lin = int(np.ravel_multi_index(home_idx, shape))
     seen = np.zeros(int(np.prod(shape)), dtype=np.bool_)
     seen[home_lin] = True
     frontier, frontier_r = np.array([home_lin]), r
-    kept = [(frontier, r, eta, sigma, clear)]
+    kept = [(frontier, r, eta, sigma, pair_clear.astype(np.float32))]
     evaluated, valid_count, wave = 1, 1, 0
     dims, lower_c = np.array(shape, dtype=np.int64), np.ascontiguousarray(lower)
     workers = max(1, min(8, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1))
@@ -297,23 +298,23 @@ def build_aspect(checker: ValidityChecker, resolution: float | None = None, prog
                 break
             seeds = frontier_r[parent]
             parts = list(pool.map(check, zip(np.array_split(q, workers), np.array_split(seeds, workers), strict=True)))
-            r, reasons, eta, sigma, clear = (np.concatenate([p[i] for p in parts]) for i in range(5))
+            r, reasons, eta, sigma, _, pair_clear = (np.concatenate([p[i] for p in parts]) for i in range(6))
             ok = reasons == 0
             evaluated += len(lin)
             valid_count += int(ok.sum())
             frontier, frontier_r = lin[ok], r[ok]
-            kept.append((frontier, frontier_r, eta[ok], sigma[ok], clear[ok]))
+            kept.append((frontier, frontier_r, eta[ok], sigma[ok], pair_clear[ok].astype(np.float32)))
             if progress is not None:
                 progress(wave, evaluated, valid_count)
-    cells, rots, eta, sigma, clear = (np.concatenate(x) for x in zip(*kept, strict=True))
+    cells, rots, eta, sigma, pair_clear = (np.concatenate(x) for x in zip(*kept, strict=True))
     order = np.argsort(cells)
-    cells, rots, eta, sigma, clear = cells[order], rots[order], eta[order], sigma[order], clear[order]
+    cells, rots, eta, sigma, pair_clear = cells[order], rots[order], eta[order], sigma[order], pair_clear[order]
     pos_map = np.full(int(np.prod(shape)), -1, dtype=np.int32)
     pos_map[cells] = np.arange(len(cells), dtype=np.int32)
     coords = np.stack(np.unravel_index(cells, shape), axis=1).astype(np.int64)
     pose = kernels.relative_poses(rots, pack.ee_off, pack.ws)
     clear_lb, eta_lb, _, certified = kernels.cell_bounds(
-        coords, np.array(shape, dtype=np.int64), pos_map, eta, sigma, clear, pose, pack.ws, float(res), r_max,
+        coords, np.array(shape, dtype=np.int64), pos_map, eta, sigma, pair_clear, pose, pack.ws, float(res), pair_coef,
         SIGMA_SAFETY, SIGMA_RATIO, float(g.margin_mm), float(g.eta_threshold),
     )  # fmt: skip
     return Aspect(

@@ -1,21 +1,28 @@
 """The motion bounds shared by the path certifier and the aspect's certified cells.
 
 Clearance: a joint step dq moves a point at radius r of a proximal link by at most
-r*|dq|_inf and a point of a platform-attached solid by at most r*sigma_max(J)*|dq|_2; a point
-inside an arc link moves at most twice its end points' motion. So every point of every moving
-solid at radius <= r_max moves at most r_max*K*|dq|_2, K = 2*max(1, SIGMA_SAFETY*s_J), with s_J
-the largest sigma_max(J) sampled where J changes by at most SIGMA_RATIO (the 1.25 covers the
-change between samples), and two solids approach each other by at most
+r*|dq|_inf (the link, arc included, turns rigidly about its fixed base axis u_i by dq_i) and
+a point of a platform-attached solid by at most r*sigma_max(J)*|dq|_2 (the platform turns
+rigidly by at most that angle); a point inside a distal arc, whose two end axes both move,
+moves at most twice its end points' motion. So every point of every moving solid at radius
+<= r_max moves at most r_max*K*|dq|_2, K = 2*max(1, SIGMA_SAFETY*s_J), with s_J the largest
+sigma_max(J) sampled where J changes by at most SIGMA_RATIO (the 1.25 covers the change
+between samples), and two solids approach each other by at most
     rate = 2 * r_max * K   (mm per rad of |dq|_2).
 The path certifier uses the same argument per checked pair (pair_rate_coefficients): the
-pair's own two reaches instead of twice the largest, so a pair with a static base solid or
-with a short link needs fewer samples.
+sum of the pair's own two reaches, each in its own kind (a proximal link's r_max with no
+sigma factor, a platform solid's r_max and a distal arc's 2 r_max times
+M = max(1, SIGMA_SAFETY*s_J)), so a pair with a static base solid, a proximal link or a short
+link needs fewer samples. tests/test_certify.py holds every pair's clearance change to its
+rate on random steps.
 
 Certified cells (planner/aspect.py builds them, planner/certify.py uses them): every point q
 of a cell (the closed box of half-width res/2 around its centre c) is within the half
 diagonal h = sqrt(3)/2 * res of c. A cell is certified when all 26 neighbours are A3 cells,
 sigma_max(J) varies by at most SIGMA_RATIO over the 27 centres (s_J their largest), and
-    clearance(c) - rate * h            >= margin     (the bound above over |q - c|_2 <= h)
+    clearance_p(c) - rate_p * h        >= margin     for every checked pair p
+(the bound above over |q - c|_2 <= h, per pair as the path certifier applies it: rate_p is
+the pair's two reaches times max(1, SIGMA_SAFETY * s_J), at most the one-for-all rate), and
     eta(c)       - SIGMA_SAFETY * L_eta * h  >= eta_thr
     pose margin to W_app's faces at c - SIGMA_SAFETY * L_pose * h >= 0
 where L_eta and L_pose are the largest difference quotients of eta and of each relative pose
@@ -45,22 +52,32 @@ def half_diagonal(resolution: float) -> float:
     return 0.5 * math.sqrt(3.0) * resolution
 
 
-def solid_reach(solid) -> float:
-    """How far (mm per rad of |dq|_2, before the sigma_max(J) factor) a point of one solid can
-    move: 0 for the base, r_max for a rigid radial solid, 2 r_max inside an arc link (twice
-    its end points' motion)."""
+def solid_reach(solid) -> tuple[float, float]:
+    """How far (mm per rad of |dq|_2) a point of one solid can move, as (a part that does
+    not grow with sigma_max(J), a part to multiply by M = max(1, SIGMA_SAFETY * s_J)): 0 for
+    the base; r_max for a proximal link (it turns about its fixed axis by one joint's step);
+    r_max * M for a platform solid (it turns with the platform); 2 r_max * M inside a distal
+    arc (twice its end points' motion)."""
     if solid.body == "base":
-        return 0.0
-    return (2.0 if solid.kind == "arc" else 1.0) * solid.r_max
+        return 0.0, 0.0
+    if solid.body.startswith("proximal_"):
+        return solid.r_max, 0.0
+    if solid.body == "platform":
+        return 0.0, solid.r_max
+    return 0.0, (2.0 if solid.kind == "arc" else 1.0) * solid.r_max
 
 
-def pair_rate_coefficients(collision) -> list[float]:
-    """Per checked pair, the rate at which its two solids can approach, over
-    max(1, SIGMA_SAFETY * s_J): reach(a) + reach(b). The distance between two solids shrinks
-    at most by the sum of their points' motions, so this is the argument above applied to
-    each pair; it never exceeds the one-for-all 2 * r_max * 2 (clearance_rate), and is a
-    quarter of it for a pair with a base solid."""
-    return [solid_reach(collision.solids[a]) + solid_reach(collision.solids[b]) for a, b in collision.pairs]
+def pair_rate_coefficients(collision) -> list[tuple[float, float]]:
+    """Per checked pair, the rate at which its two solids can approach, as (joint part,
+    part times M): the rate is joint + platform * M mm per rad of |dq|_2. The distance between
+    two solids shrinks at most by the sum of their points' motions, so this is the argument
+    above applied to each pair; it never exceeds the one-for-all 2 * r_max * 2 * M
+    (clearance_rate)."""
+    out = []
+    for a, b in collision.pairs:
+        (ja, sa), (jb, sb) = solid_reach(collision.solids[a]), solid_reach(collision.solids[b])
+        out.append((ja + jb, sa + sb))
+    return out
 
 
 def moving_r_max(collision) -> float:

@@ -10,7 +10,9 @@ the length each way certified, and how many cells and exact parts it took.
 The exact certifier's bound (why its samples are enough): every point of every moving solid
 moves at most r_max*K*|dq|_2, so two solids approach at most rate = 2*r_max*K mm per rad
 (planner/bounds.py). Per checked pair the certifier uses that pair's own rate, the sum of
-its two solids' reaches times M = max(1, 1.25 s_J), never more than the one-for-all rate
+its two solids' reaches (a proximal link's r_max, which turns about a fixed axis; a platform
+solid's r_max times M; a distal arc's 2 r_max times M; M = max(1, 1.25 s_J)), never more
+than the one-for-all rate
 (s_J is the larger sigma_max(J) of an interval's two ends; intervals start at 2 deg and are
 split wherever sigma_max differs by more than 10 % between the ends, so J changes little
 inside one; the 1.25 covers that). Between samples k and k+1, a distance h apart, with
@@ -85,8 +87,9 @@ class Certificate:
             "cells": self.cells,
             "exact_parts": self.exact_parts,
             "by_cells": round(self.by_cells, 4),
-            "bound": "per pair (c_k + c_k+1 - (reach_a + reach_b) M h) / 2 >= margin / 2, M = max(1, 1.25 sigma_max(J));"
-            " cells: centre - rate * half diagonal >= margin",
+            "bound": "per pair (c_k + c_k+1 - rate h) / 2 >= margin / 2, rate = reach_a + reach_b (proximal links r_max,"
+            " platform solids r_max M, distal arcs 2 r_max M), M = max(1, 1.25 sigma_max(J));"
+            " cells: per pair, centre clearance - rate * half diagonal >= margin",
             "failure": self.failure,
             "failure_at_deg": self.failure_at_deg,
         }
@@ -99,7 +102,7 @@ class Certifier:
         self.checker = checker
         self.aspect = aspect
         cm = checker.collision
-        self.pair_coef = np.array(pair_rate_coefficients(cm), dtype=float)
+        self.pair_coef = np.array(pair_rate_coefficients(cm), dtype=float).reshape(-1, 2)
         self.margin = checker.geometry.margin_mm
         self.eta_near = ETA_NEAR_FACTOR * checker.geometry.eta_threshold
         self.kernels = Kernels(checker)

@@ -4,6 +4,7 @@ path never finds a state closer than margin/2, and paths through obstacles are r
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from planner.api import PlanRequest
 from tests.conftest import KNOWN_COLLIDING_DEG, Q_C_DEG, TABLE1_DEG
@@ -38,19 +39,22 @@ def test_certified_paths_keep_half_margin_everywhere(planner, checker, aspect, g
         assert ev.eta.min() >= geometry.eta_threshold
 
 
-def test_every_pair_approaches_no_faster_than_its_rate(planner, aspect, checker):
+@pytest.mark.parametrize("step_deg", [0.5, 2.0])
+def test_every_pair_approaches_no_faster_than_its_rate(planner, aspect, checker, step_deg):
     """The per-pair bound the certifier bisects on (bounds.pair_rate_coefficients): over
-    20 000 random 0.5-degree steps from A3 states, no checked pair's exact clearance changes
-    by more than its rate times the step (the rate taken at the larger sigma_max(J) of the
-    two ends, as the certifier takes it). The one-for-all rate is never below a pair's."""
+    20 000 random steps from A3 states (0.5 degrees, and the certifier's largest, 2), no
+    checked pair's exact clearance changes by more than its rate times the step (the
+    sigma_max(J) part taken at the larger sigma_max of the two ends, as the certifier takes
+    it). The one-for-all rate is never below a pair's."""
     from planner.bounds import SIGMA_SAFETY, clearance_rate, moving_r_max, pair_rate_coefficients
 
     rng = np.random.default_rng(11)
     coef = np.array(pair_rate_coefficients(checker.collision))
-    assert np.all(coef <= clearance_rate(moving_r_max(checker.collision), 0.0) + 1e-9)
+    assert np.all(coef.sum(axis=1) <= clearance_rate(moving_r_max(checker.collision), 0.0) + 1e-9)
     q = aspect.centre(np.stack(np.unravel_index(rng.choice(aspect.cells, 20_000), aspect.shape), axis=1))
     d = rng.normal(size=q.shape)
-    d *= np.radians(0.5) / np.linalg.norm(d, axis=1, keepdims=True)
+    h = np.radians(step_deg)
+    d *= h / np.linalg.norm(d, axis=1, keepdims=True)
     kern = planner.certifier.kernels
     ends = []
     for x in (q, q + d):
@@ -60,11 +64,33 @@ def test_every_pair_approaches_no_faster_than_its_rate(planner, aspect, checker)
     (ra, sa, pa, fa), (rb, sb, pb, fb) = ends
     ok = (ra == 0) & (rb == 0) & fa & fb  # both ends assembled and valid: the pair rows are exact
     assert ok.sum() > 10_000
-    factor = np.maximum(1.0, SIGMA_SAFETY * np.maximum(sa, sb))[ok] * np.radians(0.5)
+    m = np.maximum(1.0, SIGMA_SAFETY * np.maximum(sa, sb))[ok]
+    rate = coef[None, :, 0] + coef[None, :, 1] * m[:, None]
     change = np.abs(pb[ok] - pa[ok])
-    assert np.all(change <= coef[None, :] * factor[:, None] + 1e-9), (change / factor[:, None]).max(axis=0)
+    assert np.all(change <= rate * h + 1e-9), (change / (rate * h)).max(axis=0)
 
 
+def test_a_proximal_link_turns_rigidly_about_its_base_axis(checker, aspect):
+    """Why a proximal link's reach has no sigma_max(J) factor (bounds.solid_reach): every
+    capsule point of proximal link i moves by at most its radius times the joint step
+    |dq_i|, whatever the other joints and the platform do."""
+    cm = checker.collision
+    rng = np.random.default_rng(5)
+    q = aspect.centre(np.stack(np.unravel_index(rng.choice(aspect.cells, 2_000), aspect.shape), axis=1))
+    dq = rng.normal(scale=np.radians(3.0), size=q.shape)
+    eye = np.broadcast_to(np.eye(3), (len(q), 3, 3))  # a proximal link does not depend on the platform
+    before, after = cm.segments(q, eye), cm.segments(q + dq, eye)
+    offset = checked = 0
+    for solid in cm.solids:
+        end = offset + (solid.n_segments if solid.kind == "arc" else 1)
+        if solid.body.startswith("proximal_"):
+            leg = "ABC".index(solid.body[-1])
+            disp = np.linalg.norm(after[:, offset:end] - before[:, offset:end], axis=-1).max(axis=(1, 2))
+            assert np.all(disp <= solid.r_max * np.abs(dq[:, leg]) + 1e-9)
+            assert np.all(disp > 0.5 * solid.r_max * np.abs(dq[:, leg]) - 1e-9)  # it does turn with its joint
+            checked += 1
+        offset = end
+    assert checked == 3
 def test_path_through_a_collision_is_refused(planner):
     # A straight line from Q_C through a known colliding configuration and back out.
     hit = np.radians(KNOWN_COLLIDING_DEG)
@@ -76,11 +102,15 @@ def test_path_through_a_collision_is_refused(planner):
 
 def test_certificate_reports_what_was_checked(planner):
     res = planner.plan(PlanRequest(np.radians(TABLE1_DEG[0])))
-    d = res.certificate.as_dict()
-    assert d["ok"] and d["samples"] >= 2 and 0 < d["spacing_deg"] <= 2.0 + 1e-9
-    assert d["min_clearance_mm"] >= 2.0 and d["min_eta"] >= 0.02
-    assert d["fcl_min_clearance_mm"] is None or d["fcl_min_clearance_mm"] >= 2.0
-    assert d["continuous_clearance_mm"] >= 1.0 and "bound" in d
+    fast = res.certificate.as_dict()
+    exact = planner.certifier.certify_exact(res.waypoints).as_dict()  # the same path, every part sampled
+    assert exact["samples"] >= 2 and 0 < exact["spacing_deg"] <= 2.0 + 1e-9 and exact["by_cells"] == 0
+    for d in (fast, exact):
+        assert d["ok"] and d["min_clearance_mm"] >= 2.0 and d["min_eta"] >= 0.02
+        assert d["fcl_min_clearance_mm"] is None or d["fcl_min_clearance_mm"] >= 2.0
+        assert d["continuous_clearance_mm"] >= 1.0 and "bound" in d
+    if fast["samples"] == 0:  # certified cells carried the whole path
+        assert fast["by_cells"] == 1.0 and fast["cells"] > 0 and fast["exact_parts"] == 0
 
 
 def test_fcl_is_asked_exactly_where_the_closest_pair_is_within_its_window(planner, aspect):

@@ -23,12 +23,15 @@ def _angle_diff(a, b):
 
 
 @njit(cache=True)
-def cell_bounds(coords, shape, pos_map, eta, sigma, clear, pose, ws, res, r_max, sigma_safety, sigma_ratio, margin, eta_thr):
+def cell_bounds(coords, shape, pos_map, eta, sigma, pair_clear, pose, ws, res, pair_coef, sigma_safety, sigma_ratio, margin,
+                eta_thr):  # fmt: skip
     """Lower bounds over each whole cell of A3 (cells given by grid coordinates, with the
-    compact arrays of their centre values). A cell gets bounds only if all 26 neighbours are
-    A3 cells and sigma_max(J) varies by at most `sigma_ratio` over the 27 centres; else its
-    bounds are -inf. Returns (clearance lower bound mm, eta lower bound, pose margin lower
-    bound rad, certified)."""
+    compact arrays of their centre values; pair_clear: per checked pair, its clearance or a
+    lower bound of it). A cell gets bounds only if all 26 neighbours are A3 cells and
+    sigma_max(J) varies by at most `sigma_ratio` over the 27 centres; else its bounds are
+    -inf. The clearance bound is per pair, each with its own approach rate
+    (bounds.pair_rate_coefficients, as the path certifier does). Returns (clearance lower
+    bound mm, eta lower bound, pose margin lower bound rad, certified)."""
     n = coords.shape[0]
     h = 0.5 * math.sqrt(3.0) * res  # the cell's half diagonal (L2)
     clear_lb = np.full(n, -np.inf, dtype=np.float32)
@@ -65,8 +68,11 @@ def cell_bounds(coords, shape, pos_map, eta, sigma, clear, pose, ws, res, r_max,
                 break
         if not whole or s_hi > sigma_ratio * s_lo:
             continue
-        rate = 2.0 * r_max * 2.0 * max(1.0, sigma_safety * s_hi)  # mm per rad: bounds.clearance_rate (one rate for all pairs)
-        clear_lb[c] = clear[c] - rate * h
+        m = max(1.0, sigma_safety * s_hi)
+        lb = np.inf
+        for p in range(pair_clear.shape[1]):  # each pair's centre clearance less its own approach over h
+            lb = min(lb, pair_clear[c, p] - (pair_coef[p, 0] + pair_coef[p, 1] * m) * h)
+        clear_lb[c] = lb
         eta_lb[c] = eta[c] - sigma_safety * l_eta * h
         m = np.inf
         for a in range(3):

@@ -67,7 +67,7 @@ def certify_path(
     q0, r0: initial samples (waypoints included) and their seeds; geo: the KernelGeometry
     fields as one tuple (called from certify_parts only: inside compiled code a tuple costs
     nothing, unlike at a call from Python); pair_coef: per checked pair,
-    bounds.pair_rate_coefficients. Returns
+    bounds.pair_rate_coefficients (joint part, part times max(1, s_J)). Returns
     (status, bits, fail_q, n_samples, max_h, min_eta, min_clear, continuous, max_sigma,
     q_min, r_min, pairs_min) with status 0 ok, 1 invalid sample, 2 not certifiable below
     min_step (3: rotation step), 4 sample budget exhausted.
@@ -112,10 +112,10 @@ def certify_path(
         a, b = stack[top, 0], stack[top, 1]
         h = math.sqrt((pq[b, 0] - pq[a, 0]) ** 2 + (pq[b, 1] - pq[a, 1]) ** 2 + (pq[b, 2] - pq[a, 2]) ** 2)
         s_j = sigma_safety * max(ps[a], ps[b])
-        factor = max(1.0, s_j) * h
+        m_sig = max(1.0, s_j)
         slack = np.inf  # the tightest pair: its two ends' clearances less its approach over h
         for p in range(n_pairs):
-            sl = pc[a, p] + pc[b, p] - pair_coef[p] * factor
+            sl = pc[a, p] + pc[b, p] - (pair_coef[p, 0] + pair_coef[p, 1] * m_sig) * h
             if sl < slack:
                 slack = sl
         rot = _rot_angle(pr[a], pr[b])
