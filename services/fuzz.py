@@ -367,6 +367,8 @@ def flood(cfg, probe: zenoh.Session, keys: Keys, log_dir: Path, n: int = 10_000,
         holdoff = max([e.get("holdoff_total", 0) for e in busy_log], default=0)
         unpublished = max([e.get("unpublished_total", 0) for e in busy_log], default=0)
         voided = sum(e.get("reset_requests", 0) for e in read_events(orch, "superseded"))
+        limited = read_events(log_dir / "router.log", "rate_limited")  # the first of a kind alone, then counts
+        rate_limited = sum(e.get("count", 1) for e in limited if str(e.get("key", "")).endswith("/reset"))
         with lock:
             st = dict(statuses)
             keep = [k for k, t in enumerate(state_times) if burst_t0 - 0.5 <= t <= burst_t0 + burst_s + 1.0]
@@ -393,7 +395,8 @@ def flood(cfg, probe: zenoh.Session, keys: Keys, log_dir: Path, n: int = 10_000,
         "refused_in_the_estop_holdoff": holdoff,  # logged every 100th: a lower bound
         "others_ran": sum(1 for k, v in st.items() if k.startswith("flood-") and k != "flood-main" and "moving" in v),
         "orchestrator_dropped": dropped,
-        "unaccounted": n - max(busy, busy_counted) - holdoff - dropped - voided,  # up to 100 from the logging step
+        "rate_limited_at_router": rate_limited,  # per client session at the router's ingress (router.log)
+        "unaccounted": n - max(busy, busy_counted) - holdoff - dropped - voided - rate_limited,  # up to 100 from the logging step
         "motor_state_gap_ms": {"p50": round(float(np.percentile(gaps, 50)), 1), "max": round(float(gaps.max()), 1)},
         "motor_state_delay_ms": round(max(0.0, float(gaps.max()) - period_ms), 1),
         # The same gap split: between the motor service's own stamps (how late it published)

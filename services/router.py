@@ -13,12 +13,20 @@ denied message silently and reports it only in its trace log; the router turns t
 into `denied` log lines naming the principal (the certificate's common name), what it tried
 and on which key, the first of each kind at once and then a count per second, so a flood of
 hostile puts cannot flood the log. Without `--certs`, it logs loudly that it is insecure.
+
+Admission control at the edge: reset requests are rate-limited per client session at the
+router's ingress (zenoh's downsampling interceptor, `--reset-rate`, default RESET_RATE_HZ per
+session; 0: off). A burst of resets from one client then costs the router, not the
+orchestrator, the recorder and the CPU the motor loop needs; another client's reset still
+passes. The drops are counted from the same trace log: `rate_limited` lines (principal,
+key, the first at once, then a count per second).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import re
 import signal
@@ -35,6 +43,13 @@ from services.log import EventLog
 from services.runtime import tls_settings
 
 ACL_TARGET = "zenoh::net::routing::interceptor::access_control"
+DOWNSAMPLING_TARGET = "zenoh::net::routing::interceptor::downsampling"
+RESET_RATE_HZ = 20.0  # reset puts per second and client session (a person presses it once)
+RESET_KEYS = "qspm/*/reset"
+# 'New ingress downsampler on transport unicast Transport Unicast { zid: <zid>, ... }' (once per client session)
+DOWNSAMPLER = re.compile(r"New ingress downsampler on transport unicast .*?zid: (?P<zid>[0-9a-f]+)")
+# 'Message dropped by the downsampling interceptor: Push(qspm/qspm1/reset) from:south:0:client/134d093f:3'
+RATE_DROPPED = re.compile(r"dropped by the downsampling interceptor: \w+\((?P<key>[^)]*)\) from:\S*?/(?P<zid>[0-9a-f]+)")
 ANSI = re.compile(r"\x1b\[[0-9;]*m")
 # "<zid> on Interface(lo)+CertCommonName(observer-bob)+... is unauthorized to Put (ingress) on qspm/qspm1/reset"
 DENIED = re.compile(r"(?P<zid>[0-9a-f]+) on (?P<subject>\S+) is unauthorized to (?P<action>.+?) \((?P<flow>ingress|egress)\)"
@@ -42,6 +57,7 @@ DENIED = re.compile(r"(?P<zid>[0-9a-f]+) on (?P<subject>\S+) is unauthorized to 
 # later ones, from the permission cache: "Using cached result: <zid> is unauthorized to Put on qspm/qspm1/reset"
 DENIED_CACHED = re.compile(r"cached result: (?P<zid>[0-9a-f]+) is unauthorized to (?P<action>.+?) on (?P<key>\S+)")
 PRINCIPAL = re.compile(r"(?:CertCommonName|Username)\(([^)]*)\)")
+PRINCIPAL_TLS = re.compile(r'auth_identifier: (?:Tls|Quic)\(Some\("([^"]+)"\)\)')  # a link's certificate common name
 # When a key expression is declared, zenoh evaluates every action on it once, in a row, to
 # cache the answers ("caching permissions for `K` ..."): those lines are not attempts.
 CACHING = re.compile(r"ThreadId\((?P<thread>\d+)\).*caching permissions for `(?P<key>[^`]*)`")
@@ -59,8 +75,10 @@ def zenoh_error(exc: BaseException) -> str:
     return re.sub(r"\s+at /\S+\.rs:\d+\.?", "", " ".join(text.split())) or type(exc).__name__
 
 
-def router_config(path: str | None, listen: list[str], connect: list[str], certs: Path | None = None) -> zenoh.Config:
+def router_config(path: str | None, listen: list[str], connect: list[str], certs: Path | None = None,
+                  reset_rate_hz: float = RESET_RATE_HZ) -> zenoh.Config:  # fmt: skip
     """The router's config: the file (or zenoh's defaults), in router mode, plus endpoints;
+    the reset rate limit (unless the file has its own `downsampling`, or the rate is 0);
     with `certs`, mutual TLS and the access control there."""
     c = zenoh.Config.from_file(path) if path else zenoh.Config()
     c.insert_json5("mode", json.dumps("router"))
@@ -68,6 +86,10 @@ def router_config(path: str | None, listen: list[str], connect: list[str], certs
         c.insert_json5("listen/endpoints", json.dumps(listen))
     if connect:
         c.insert_json5("connect/endpoints", json.dumps(connect))
+    if not math.isfinite(reset_rate_hz) or reset_rate_hz < 0:
+        raise ValueError(f"--reset-rate must be a rate >= 0 per second, got {reset_rate_hz}")
+    if reset_rate_hz > 0 and json.loads(c.get_json("downsampling") or "null") in (None, []):
+        c.insert_json5("downsampling", json.dumps([reset_rate_rule(reset_rate_hz)]))
     if certs is not None:
         settings = tls_settings(certs, "qspm-router", listen=True)
         settings |= {"connect_certificate": settings["listen_certificate"], "connect_private_key": settings["listen_private_key"]}
@@ -81,15 +103,24 @@ def router_config(path: str | None, listen: list[str], connect: list[str], certs
     return c
 
 
-class DenialLog:
-    """Zenoh's access-control trace, read from this process's stdout (where zenoh writes its
-    log), as `denied` events: principal, action, key; a count per second after the first."""
+def reset_rate_rule(hz: float) -> dict:
+    """Zenoh's downsampling rule for reset puts: at most `hz` per second from each client
+    session, counted at the router's ingress (per transport, so one client's burst does not
+    use up another's)."""
+    return {"id": "reset-rate", "flows": ["ingress"], "messages": ["put"], "rules": [{"key_expr": RESET_KEYS, "freq": hz}]}
 
-    def __init__(self, log: EventLog, period_s: float = 1.0) -> None:
-        self.log, self.period_s = log, period_s
+
+class DenialLog:
+    """Zenoh's access-control and downsampling trace, read from this process's stdout (where
+    zenoh writes its log), as `denied` and `rate_limited` events: principal, action, key; a
+    count per second after the first of each kind."""
+
+    def __init__(self, log: EventLog, period_s: float = 1.0, reset_rate_hz: float = 0.0) -> None:
+        self.log, self.period_s, self.reset_rate_hz = log, period_s, reset_rate_hz
         self.principal_of: dict[str, str] = {}  # zid -> principal (the cached reports name only the zid)
-        self.pending: dict[tuple[str, str, str], int] = {}
-        self.seen: set[tuple[str, str, str]] = set()
+        self.session_of: dict[str, str] = {}  # the zid's first 8 digits (what a drop report names) -> principal
+        self.pending: dict[tuple[str, str, str, str], int] = {}  # (event, principal, action, key) -> count
+        self.seen: set[tuple[str, str, str, str]] = set()
         self.caching: dict[str, tuple[str, set[str]]] = {}  # thread -> (key being cached, actions evaluated)
 
     def start(self) -> None:
@@ -99,12 +130,15 @@ class DenialLog:
         os.dup2(write_fd, 1)
         os.close(write_fd)
         sys.stdout = os.fdopen(keep, "w", buffering=1)
-        zenoh.init_log_from_env_or(f"error,{ACL_TARGET}=trace")
+        zenoh.init_log_from_env_or(f"error,{ACL_TARGET}=trace,{DOWNSAMPLING_TARGET}=trace")
         threading.Thread(target=self._read, args=(os.fdopen(read_fd, "r", errors="replace"),), daemon=True).start()
         threading.Thread(target=self._flush_every_period, daemon=True).start()
 
     def feed(self, line: str) -> None:
         """One line of zenoh's log."""
+        if "downsampl" in line:
+            self._downsampling(ANSI.sub("", line))
+            return
         if "caching permissions" in line:
             c = CACHING.search(ANSI.sub("", line))
             if c:
@@ -128,12 +162,33 @@ class DenialLog:
             principal, flow = self.principal_of.get(m["zid"], f"zid {m['zid']}"), "ingress"
         if flow != "ingress":  # what the router does not forward to a face: routine, not an attempt
             return
-        what = (principal, m["action"], m["key"])
-        if what not in self.seen:
-            self.seen.add(what)
-            self.log("denied", principal=principal, action=m["action"], key=m["key"], code="ACCESS_DENIED", zid=m["zid"])
-        else:
+        self._count("denied", principal, m["action"], m["key"], zid=m["zid"])
+
+    def _downsampling(self, line: str) -> None:
+        """A client session's rate limiter set up (its zid and principal), or a drop by it."""
+        m = RATE_DROPPED.search(line)
+        if m is not None:
+            zid = m["zid"]
+            self._count("rate_limited", self.session_of.get(zid, f"zid {zid}"), "put", m["key"], zid=zid)
+            return
+        d = DOWNSAMPLER.search(line)
+        if d is not None:
+            cn = PRINCIPAL_TLS.search(line)
+            self.session_of[d["zid"][:8]] = cn.group(1) if cn else self.principal_of.get(d["zid"], f"zid {d['zid']}")
+
+    def _count(self, event: str, principal: str, action: str, key: str, zid: str) -> None:
+        """The first of each kind logged at once; the rest counted for the next flush."""
+        what = (event, principal, action, key)
+        if what in self.seen:
             self.pending[what] = self.pending.get(what, 0) + 1
+            return
+        self.seen.add(what)
+        self.log(event, principal=principal, action=action, key=key, zid=zid, **self._detail(event))
+
+    def _detail(self, event: str) -> dict:
+        if event == "denied":
+            return {"code": "ACCESS_DENIED"}
+        return {"code": "RATE_LIMITED", "limit_per_s": self.reset_rate_hz}
 
     def _is_cache_evaluation(self, line: str, m: re.Match) -> bool:
         """Whether a report is one of the evaluations that fill the cache for a key just declared
@@ -148,9 +203,9 @@ class DenialLog:
         return True
 
     def flush(self) -> None:
-        for (principal, action, key), n in list(self.pending.items()):
-            self.log("denied", principal=principal, action=action, key=key, code="ACCESS_DENIED", count=n,
-                     period_s=self.period_s)  # fmt: skip
+        for (event, principal, action, key), n in list(self.pending.items()):
+            self.log(event, principal=principal, action=action, key=key, count=n, period_s=self.period_s,
+                     **self._detail(event))  # fmt: skip
         self.pending.clear()
 
     def _read(self, stream) -> None:
@@ -169,11 +224,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("-l", "--listen", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/0.0.0.0:7447")
     ap.add_argument("-e", "--connect", action="append", default=[], metavar="ENDPOINT", help="another router to peer with")
     ap.add_argument("--certs", metavar="DIR", help="mutual TLS and access control from DIR (qspm certs init)")
+    ap.add_argument("--reset-rate", type=float, default=RESET_RATE_HZ, metavar="HZ",
+                    help=f"reset requests per second let through from each client session (default {RESET_RATE_HZ:g}; "
+                    "0: no limit; a downsampling section in the file replaces this)")  # fmt: skip
     args = ap.parse_args(argv)
     log = EventLog("router")
     certs = Path(args.certs) if args.certs else None
     try:
-        cfg = router_config(args.config, args.listen, args.connect, certs)
+        cfg = router_config(args.config, args.listen, args.connect, certs, args.reset_rate)
     except (zenoh.ZError, OSError, ValueError) as exc:
         log("config_error", file=args.config, error=zenoh_error(exc))
         return 2
@@ -186,8 +244,10 @@ def main(argv: list[str] | None = None) -> int:
     if certs is None or plain:
         log("insecure", warning="INSECURE: no TLS, no authentication, no access control on "
             f"{plain or listening or 'the default endpoints'}: anyone who reaches it can move the device")  # fmt: skip
-    if certs is not None:
-        DenialLog(log).start()
+    limits = json.loads(cfg.get_json("downsampling") or "null") or []
+    rate = next((r["freq"] for d in limits for r in d.get("rules", []) if r.get("key_expr") == RESET_KEYS), 0.0)
+    if certs is not None or limits:
+        DenialLog(log, reset_rate_hz=rate).start()
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -197,7 +257,7 @@ def main(argv: list[str] | None = None) -> int:
         log("open_error", file=args.config, error=zenoh_error(exc))
         return 2
     try:
-        log("ready", zid=str(session.zid()), config=args.config, listen=listening, tls=certs is not None,
+        log("ready", zid=str(session.zid()), config=args.config, listen=listening, tls=certs is not None, reset_rate_per_s=rate,
             access_control=str(certs / ACL_FILE) if certs else None)  # fmt: skip
         stop.wait()
     finally:

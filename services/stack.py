@@ -102,6 +102,7 @@ def up(
     device: str | None = None,
     geometry: str | None = None,
     insecure: bool = False,
+    reset_rate_hz: float | None = None,
 ) -> int:
     """Run the whole stack until `stop` (or a signal). Returns an exit code.
 
@@ -118,6 +119,8 @@ def up(
     cfg: StackConfig = load_config(config, flags=flags)
     certs = Path(cfg.security.certs)
     router_argv = [sys.executable, "-m", "services.router", "--listen", endpoint]
+    if reset_rate_hz is not None:
+        router_argv += ["--reset-rate", str(reset_rate_hz)]
     if insecure:
         print(INSECURE_WARNING.format(endpoint=endpoint), file=sys.stderr, flush=True)
     else:

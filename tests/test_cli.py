@@ -158,3 +158,9 @@ def test_certs_init_makes_a_ca_and_one_certificate_per_principal(tmp_path):
     assert again.returncode != 0 and json.loads(again.stdout)["error"]["code"] == "EXISTS"
     bad = run_cli("certs", "init", str(tmp_path / "other"), "--operators", "a/b", "--json")
     assert bad.returncode != 0 and json.loads(bad.stdout)["error"]["code"] == "INVALID_REQUEST"
+
+
+@pytest.mark.parametrize("rate", ["-1", "nan", "inf"])
+def test_up_refuses_a_reset_rate_that_is_not_one(rate):
+    proc = run_cli("up", "--insecure", "--port", "17999", "--reset-rate", rate)
+    assert proc.returncode == 2 and "INVALID_REQUEST" in proc.stderr and "--reset-rate" in proc.stderr

@@ -24,6 +24,7 @@ from schemas.messages import (
     PlanReply,
     PlanRequestMsg,
     ResetRequest,
+    ResetStatus,
     ServoJf,
     StateCommand,
     decode,
@@ -223,3 +224,46 @@ def test_certs_init_writes_the_access_control_for_its_principals(tmp_path):
     assert names["operator"] == {"operator-alice"} and names["observer"] == {"observer-bob"}
     assert names["motor"] == {"qspm-motor"} and names["recorder"] == {"qspm-recorder"}
     assert "operator-alice" in names["everyone"] and out["access_control"] == str(tmp_path / ACL_FILE)
+
+
+def test_a_burst_of_resets_is_rate_limited_at_the_router_and_counted(lab):
+    """Admission control at the edge (services/router.py): 2 000 reset requests in one burst
+    from an operator's session reach the orchestrator at the router's per-session rate; the
+    router logs the rest as `rate_limited` with the operator's principal and a count; a reset
+    from another session meanwhile still gets its answer; nothing moves."""
+    certs_dir, running = lab
+    n = 2000
+    outside = [math.radians(179.0)] * 3  # schema-valid, outside the joint box: answered, never moved to
+    heard: dict[str, str] = {}
+    lock = threading.Lock()
+
+    def on_status(sample: zenoh.Sample) -> None:
+        st = decode(sample.payload.to_bytes(), ResetStatus, MSGPACK)
+        with lock:
+            heard.setdefault(st.request_id, st.phase)
+
+    with open_as(certs_dir, "operator-alice") as operator, Feed(running.session) as feed:
+        sub = running.session.declare_subscriber(KEYS.reset_status, on_status)
+        try:
+            q0, n0 = feed.latest(), len(feed.q)
+            before = sum(e.get("count", 1) for e in read_events(Path(running.info["logs"]) / "router.log", "rate_limited"))
+            for i in range(n):
+                operator.put(KEYS.reset, encode(ResetRequest(request_id=f"burst-{i}", target=outside)), encoding=MSGPACK,
+                             congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
+            running.session.put(KEYS.reset, encode(ResetRequest(request_id="other-session", target=outside)),
+                                encoding=MSGPACK)  # fmt: skip
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline and "other-session" not in heard:
+                time.sleep(0.05)
+            time.sleep(2.5)  # the router's counts are flushed once a second
+        finally:
+            sub.undeclare()
+        moved = np.abs(feed.since(n0) - q0).max()
+    assert "other-session" in heard
+    answered = sum(1 for k in heard if k.startswith("burst-"))
+    assert 1 <= answered <= 100, answered  # 20 a second for as long as the burst lasts
+    limited = [e for e in read_events(Path(running.info["logs"]) / "router.log", "rate_limited")]
+    assert {e["principal"] for e in limited} == {"operator-alice"} and all(e["code"] == "RATE_LIMITED" for e in limited)
+    dropped = sum(e.get("count", 1) for e in limited) - before
+    assert n - answered - 5 <= dropped <= n - answered, (dropped, answered)
+    assert moved < math.radians(0.05)

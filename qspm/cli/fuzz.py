@@ -14,7 +14,9 @@ def cmd_fuzz(ctx: Context, args: argparse.Namespace) -> int:
 
     if not 1 <= args.messages <= 10_000_000 or not 0 < args.rate <= 1e6:
         raise CliError("INVALID_REQUEST", "--messages must be in [1, 10 000 000] and --rate in (0, 1e6]")
-    running = Running(args.port, start_deg=list(TABLE1_DEG[0]))
+    # The campaign runs its stack with no reset rate limit at the router, so every hostile
+    # message reaches the decoders; the flood runs with the deployed one (services/router.py).
+    running = Running(args.port, start_deg=list(TABLE1_DEG[0]), up_args=[] if args.flood else ["--reset-rate", "0"])
     if args.flood:
         from pathlib import Path
 
@@ -32,6 +34,7 @@ def cmd_fuzz(ctx: Context, args: argparse.Namespace) -> int:
     with running as session:
         out = fuzz.campaign(session, running.keys, n=args.messages, seed=args.seed, pids=running.info.get("pids"),
                             rate=args.rate)  # fmt: skip
+    out["router_reset_rate_per_s"] = 0  # off: every message reached a decoder
     text = (f"{out['messages']} messages in {out['send_s']} s ({out['rate_per_s']}/s); joints moved "
             f"{out['max_joint_motion_deg']} deg; liveliness lost {out['liveliness_lost']}; valid query after: "
             f"{out['valid_query_after']}; RSS before {out['rss_kib_before']} after {out['rss_kib_after']} KiB")  # fmt: skip

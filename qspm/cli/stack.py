@@ -47,10 +47,13 @@ def cmd_up(ctx: Context, args: argparse.Namespace) -> int:
     from services.stack import up
 
     start = list(finite_triple(args.start, "--start")) if args.start else None
+    if args.reset_rate is not None and not (math.isfinite(args.reset_rate) and args.reset_rate >= 0):
+        raise CliError("INVALID_REQUEST", f"--reset-rate must be a rate >= 0 per second (0: no limit), got {args.reset_rate}")
     geometry = ctx.geometry_path  # `qspm --geometry X up`: every process loads X
     try:
         return up(start, port=args.port, config=args.config, record=Path(args.record) if args.record else None,
-                  device=args.device or os.environ.get("QSPM_DEVICE"), geometry=geometry, insecure=args.insecure)  # fmt: skip
+                  device=args.device or os.environ.get("QSPM_DEVICE"), geometry=geometry, insecure=args.insecure,
+                  reset_rate_hz=args.reset_rate)  # fmt: skip
     except FieldError as exc:
         raise CliError("CONFIG_ERROR", str(exc)) from None
 
@@ -147,6 +150,9 @@ def register(sub) -> None:
     upp.add_argument("--config", help="stack TOML")
     upp.add_argument("--device", metavar="FILE", help="device config TOML for the simulator and every service (env QSPM_DEVICE)")
     upp.add_argument("--record", metavar="FILE", help="MCAP file for the recorder")
+    upp.add_argument("--reset-rate", type=float, metavar="HZ",
+                     help="reset requests per second the router lets through from each client session "
+                     "(default: services/router.py RESET_RATE_HZ, 20; 0: no limit)")
     upp.add_argument("--insecure", action="store_true",
                      help="plain TCP, no authentication, no access control (local development only)")  # fmt: skip
     upp.set_defaults(func=cmd_up, json=False)
