@@ -44,7 +44,9 @@ from services.runtime import tls_settings
 
 ACL_TARGET = "zenoh::net::routing::interceptor::access_control"
 DOWNSAMPLING_TARGET = "zenoh::net::routing::interceptor::downsampling"
-RESET_RATE_HZ = 20.0  # reset puts per second and client session (a person presses it once)
+# Reset puts per second and client session: zenoh's limiter keeps a minimum interval (no burst
+# allowance), so this is also how soon a client's second reset may follow its first (5 ms).
+RESET_RATE_HZ = 200.0
 RESET_KEYS = "qspm/*/reset"
 # 'New ingress downsampler on transport unicast Transport Unicast { zid: <zid>, ... }' (once per client session)
 DOWNSAMPLER = re.compile(r"New ingress downsampler on transport unicast .*?zid: (?P<zid>[0-9a-f]+)")
@@ -101,6 +103,14 @@ def router_config(path: str | None, listen: list[str], connect: list[str], certs
             raise ValueError(f"cannot read {certs / ACL_FILE}: {exc.strerror} (qspm certs init writes it)") from None
         c.insert_json5("access_control", acl)
     return c
+
+
+def short_zid(zid: str) -> str:
+    """A zid as zenoh's face names show it: its four most significant bytes, in hex with no
+    leading zeros (zenoh's ShortZenohIdProto)."""
+    v = int(zid, 16)
+    size = max(1, (v.bit_length() + 7) // 8)
+    return format(v >> (8 * max(0, size - 4)), "x")
 
 
 def reset_rate_rule(hz: float) -> dict:
@@ -174,7 +184,7 @@ class DenialLog:
         d = DOWNSAMPLER.search(line)
         if d is not None:
             cn = PRINCIPAL_TLS.search(line)
-            self.session_of[d["zid"][:8]] = cn.group(1) if cn else self.principal_of.get(d["zid"], f"zid {d['zid']}")
+            self.session_of[short_zid(d["zid"])] = cn.group(1) if cn else self.principal_of.get(d["zid"], f"zid {d['zid']}")
 
     def _count(self, event: str, principal: str, action: str, key: str, zid: str) -> None:
         """The first of each kind logged at once; the rest counted for the next flush."""

@@ -36,6 +36,7 @@ from services.bench import Running
 from services.config import load_config, with_endpoint
 from services.keys import Keys
 from services.log import read_events
+from services.router import RESET_RATE_HZ, short_zid
 from services.runtime import CertificateError, zenoh_config
 from tests.conftest import TABLE1_DEG
 
@@ -247,9 +248,11 @@ def test_a_burst_of_resets_is_rate_limited_at_the_router_and_counted(lab):
         try:
             q0, n0 = feed.latest(), len(feed.q)
             before = sum(e.get("count", 1) for e in read_events(Path(running.info["logs"]) / "router.log", "rate_limited"))
+            t0 = time.monotonic()
             for i in range(n):
                 operator.put(KEYS.reset, encode(ResetRequest(request_id=f"burst-{i}", target=outside)), encoding=MSGPACK,
                              congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
+            burst_s = time.monotonic() - t0
             running.session.put(KEYS.reset, encode(ResetRequest(request_id="other-session", target=outside)),
                                 encoding=MSGPACK)  # fmt: skip
             deadline = time.monotonic() + 10
@@ -261,9 +264,17 @@ def test_a_burst_of_resets_is_rate_limited_at_the_router_and_counted(lab):
         moved = np.abs(feed.since(n0) - q0).max()
     assert "other-session" in heard
     answered = sum(1 for k in heard if k.startswith("burst-"))
-    assert 1 <= answered <= 100, answered  # 20 a second for as long as the burst lasts
+    assert 1 <= answered <= RESET_RATE_HZ * (burst_s + 0.2) + 2 < n / 4, (answered, burst_s)  # the rate, while it lasts
     limited = [e for e in read_events(Path(running.info["logs"]) / "router.log", "rate_limited")]
     assert {e["principal"] for e in limited} == {"operator-alice"} and all(e["code"] == "RATE_LIMITED" for e in limited)
     dropped = sum(e.get("count", 1) for e in limited) - before
     assert n - answered - 5 <= dropped <= n - answered, (dropped, answered)
     assert moved < math.radians(0.05)
+
+
+def test_a_short_zid_is_what_zenoh_prints_for_a_face():
+    """zenoh names a face by its zid's four most significant bytes in hex, leading zeros
+    dropped (its own tests' examples, and a zid whose first digit is 0)."""
+    assert short_zid("a1b2c3d4e5f6") == "a1b2c3d4" and short_zid("a1b2") == "a1b2"
+    assert short_zid("0ae7ab2e65f4509345161c1b6e90ee79") == "ae7ab2e"
+    assert short_zid("134d093f85647859bd496a403fc3c5ed") == "134d093f"

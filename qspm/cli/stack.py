@@ -152,7 +152,7 @@ def register(sub) -> None:
     upp.add_argument("--record", metavar="FILE", help="MCAP file for the recorder")
     upp.add_argument("--reset-rate", type=float, metavar="HZ",
                      help="reset requests per second the router lets through from each client session "
-                     "(default: services/router.py RESET_RATE_HZ, 20; 0: no limit)")
+                     "(default: services/router.py RESET_RATE_HZ, 200; 0: no limit)")
     upp.add_argument("--insecure", action="store_true",
                      help="plain TCP, no authentication, no access control (local development only)")  # fmt: skip
     upp.set_defaults(func=cmd_up, json=False)
