@@ -497,10 +497,10 @@ class MotorBus:
         raw = int(round(motor_mnm / self.cfg.full_torque_mNm * 32767))
         self.write(self.slave(joint), "target", raw)
 
-    def state(self, joint: int) -> dict:
-        """Joint position (rad), velocity (rad/s), motor torque (mNm), mode, status, error."""
-        s = self.slave(joint)
-        w = self.read_block(s, "position", 4)  # 200-203: position (2), speed, torque
+    def motion(self, joint: int) -> dict:
+        """Joint position (rad), velocity (rad/s) and motor torque (mNm): one exchange (the
+        contiguous registers 200-203), what the 20 Hz measured feed needs."""
+        w = self.read_block(self.slave(joint), "position", 4)  # 200-203: position (2), speed, torque
         pos = from_words(w[0:2], REGISTERS["position"])
         speed = from_words(w[2:3], REGISTERS["speed"])
         torque = from_words(w[3:4], REGISTERS["torque"])
@@ -508,10 +508,14 @@ class MotorBus:
             "position": self.counts_to_joint(joint, pos),
             "velocity": math.radians(speed * SPEED_SCALE) / self.cfg.gear_ratio,
             "torque_mNm": torque,
-            "mode": self.read(s, "mode"),
-            "status": self.read(s, "status"),
-            "error": self.read(s, "error"),
         }
+
+    def state(self, joint: int) -> dict:
+        """motion() and the drive's mode, status and error: four exchanges (the three registers
+        are far apart, and a drive need not answer for the ones between)."""
+        s = self.slave(joint)
+        return {**self.motion(joint), "mode": self.read(s, "mode"), "status": self.read(s, "status"),
+                "error": self.read(s, "error")}  # fmt: skip
 
     def timed_read(self, joint: int) -> float:
         """One register round trip in seconds (for probes)."""

@@ -293,7 +293,9 @@ class MotorNode:
             self.log("state", state=ctl.state.value, control=ctl.control, cause="tick", error=ctl.last_error.code)
         now = time.monotonic()
         if now >= self.next_pub:
-            self.next_pub = now + self.period
+            # On a fixed grid (a late cycle does not push every later one back); after a stall
+            # of more than a period, a new grid from now.
+            self.next_pub = self.next_pub + self.period if now - self.next_pub < self.period else now + self.period
             self.pub_state.put(encode(ctl.snapshot()))
             try:
                 self.pub_js.put(encode(_measured_js(bus, self.gear_ratio, self.home, now)))
@@ -387,7 +389,7 @@ def serve(cfg: StackConfig, log: EventLog):
 
 
 def _measured_js(bus: MotorBus, gear_ratio: float, home: np.ndarray, now: float) -> MotorsMeasuredJs:
-    st = [bus.state(j) for j in range(3)]
+    st = [bus.motion(j) for j in range(3)]  # one exchange per drive: the control cycle stays short
     return MotorsMeasuredJs(
         stamp=now,
         position=[(s["position"] - home[j]) * gear_ratio for j, s in enumerate(st)],

@@ -202,6 +202,9 @@ def test_modbus_read_write_and_ramp_move_timing(line):
         elapsed = time.monotonic() - t0
         st = bus.state(joint)
         assert abs(st["position"] - target) < 1e-4 and st["velocity"] == 0
+        still = bus.motion(joint)  # the 20 Hz feed's one-exchange read: the same registers
+        assert set(still) == {"position", "velocity", "torque_mNm"}
+        assert (still["position"], still["velocity"]) == (st["position"], 0)
         # The twin runs the drive's trapezoid: the move takes the predicted time (loose
         # bounds: the machine is shared; the benchmark-like number is `drivers probe`).
         assert 0.8 * predicted < elapsed < 1.5 * predicted + 0.3
