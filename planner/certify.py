@@ -168,7 +168,7 @@ class Certifier:
         return self._fcl_check(*self._exact(wp, whole, math.inf, math.inf))
 
     def _fcl_check(self, cert: Certificate, closest: tuple | None) -> Certificate:
-        """FCL itself at the closest approach, on every pair the kernel puts within
+        """FCL itself at the closest approach, on every capsule pair the kernel puts within
         margin + FCL_WINDOW_MM there: the one place where the numbers could decide. Where no
         pair comes that close, the kernel's distances (the same solids, held equal to FCL's
         by the tests) are millimetres clear of the margin and FCL is not asked."""
@@ -178,8 +178,14 @@ class Certifier:
         sel = np.flatnonzero(pairs_min < self.margin + FCL_WINDOW_MM)
         if not len(sel):
             return cert
-        frames = self.kernels.capsule_frames(q_min, r_min)
-        fcl_min = float(self.checker.collision.fcl_pairs(q_min, r_min, sel, frames).min())
+        # Within those pairs, the capsule pairs (rows) the kernel also puts in the window: a
+        # pair's clearance is its closest row's, so that one is always among them.
+        cm = self.checker.collision
+        rows = cm.rows_of_pairs(sel)
+        *frames, row_dist = self.kernels.capsule_frames(q_min, r_min, rows)
+        near = rows[row_dist < self.margin + FCL_WINDOW_MM]
+        near = near if len(near) else rows  # (the same arithmetic as the pair's: never empty)
+        fcl_min = min(cm.fcl_rows(q_min, r_min, near.tolist(), frames))
         c = cert
         if fcl_min < self.margin:
             return self._fail(c.samples, reason_names(COLLISION)[0] + "_fcl", q_min, (c.cells, c.exact_parts, c.by_cells))

@@ -80,6 +80,9 @@ class CollisionModel:
         self._seg_radius = np.concatenate([[s.capsule_radius] * s.n_segments for s in solids])
         self._radius_sum = self._seg_radius[self._seg_a] + self._seg_radius[self._seg_b]
         self._pair_start = np.searchsorted(self._pair_of, np.arange(len(self.pairs)))
+        self.row_seg_a = self._seg_a.astype(np.int64)  # per capsule pair row: its two capsules, and their radii
+        self.row_seg_b = self._seg_b.astype(np.int64)
+        self.row_radii = self._radius_sum.astype(float)
         self._seg_a_list = self._seg_a.tolist()
         self._seg_b_list = self._seg_b.tolist()
         self._rows_of_pair = [np.flatnonzero(self._pair_of == k).tolist() for k in range(len(self.pairs))]
@@ -225,25 +228,35 @@ class CollisionModel:
         kernels.capsule_frames; otherwise they are computed here in numpy. Only the capsules
         of the asked pairs' segment rows are moved: the certifier asks one pair, often one
         row, at one state, so this call's cost is FCL's, not Python's."""
-        objs = self._fcl_objects()
         rows = [self._rows_of_pair[int(p)] for p in pairs]
+        flat = self.fcl_rows(q, r, [row for pair_rows in rows for row in pair_rows], frames)
+        out = np.empty(len(rows))
+        k = 0
+        for n, pair_rows in enumerate(rows):  # every pair has a row
+            out[n] = min(flat[k : k + len(pair_rows)])
+            k += len(pair_rows)
+        return out
+
+    def rows_of_pairs(self, pairs) -> np.ndarray:
+        """The capsule pair rows (fcl_rows, Kernels.capsule_frames) of the given checked pairs."""
+        return np.array([row for p in pairs for row in self._rows_of_pair[int(p)]], dtype=np.int64)
+
+    def fcl_rows(self, q: np.ndarray, r: np.ndarray, rows, frames: tuple | None = None) -> list[float]:
+        """Exact FCL distance of one state for the given capsule pair rows (a row: one capsule
+        of a checked pair's first solid and one of its second). Only their capsules are moved."""
+        objs = self._fcl_objects()
         if frames is None:
             seg = self.segments(np.asarray(q, dtype=float).reshape(1, 3), np.asarray(r, dtype=float).reshape(1, 3, 3))[0]
             frames = (_rotations_z_to(seg[:, 1] - seg[:, 0]), (seg[:, 0] + seg[:, 1]) / 2)
-        rots, mids = frames
+        rots, mids = frames[0], frames[1]
         moved = set()
-        for pair_rows in rows:
-            for row in pair_rows:
-                for k in (self._seg_a_list[row], self._seg_b_list[row]):
-                    if k not in moved:
-                        moved.add(k)
-                        objs[k].setTransform(fcl.Transform(rots[k], mids[k]))
+        for row in rows:
+            for k in (self._seg_a_list[row], self._seg_b_list[row]):
+                if k not in moved:
+                    moved.add(k)
+                    objs[k].setTransform(fcl.Transform(rots[k], mids[k]))
         req = fcl.DistanceRequest()
-        out = np.empty(len(rows))
-        for n, pair_rows in enumerate(rows):
-            out[n] = min(fcl.distance(objs[self._seg_a_list[row]], objs[self._seg_b_list[row]], req, fcl.DistanceResult())
-                         for row in pair_rows)  # fmt: skip  (every pair has a row)
-        return out
+        return [fcl.distance(objs[self._seg_a_list[row]], objs[self._seg_b_list[row]], req, fcl.DistanceResult()) for row in rows]
 
     def fcl_clearance(self, q: np.ndarray, r: np.ndarray) -> tuple[float, tuple[str, str] | None]:
         """Exact minimum clearance (mm) of one state and the closest pair."""

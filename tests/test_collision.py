@@ -57,3 +57,22 @@ def test_segment_distance_simple_cases():
     assert np.isclose(segment_distance(z, ex, z + [0, 0, 2], ey + [0, 0, 2]), 2.0)
     assert np.isclose(segment_distance(z, ex, ex * 3, ex * 4), 2.0)  # collinear, apart
     assert np.isclose(segment_distance(z, ex, ey * 0.5 + ex * 0.5, ey * 2 + ex * 0.5), 0.5)
+
+
+def test_the_kernels_capsule_rows_agree_with_fcl_row_by_row(checker, kin, geometry):
+    """What the certifier's FCL check relies on to skip rows: the compiled kernel's distance
+    of every capsule pair row equals FCL's for it, and a checked pair's distance is its
+    closest row's (so the rows within the window always include the one that decides)."""
+    from planner.kernels import Kernels
+
+    q, r = _states(kin, geometry, 150, seed=8)
+    cm = checker.collision
+    kern = Kernels(checker)
+    rows = cm.rows_of_pairs(range(len(cm.pairs)))
+    assert len(rows) == len(cm.row_seg_a)
+    for k in range(len(q)):
+        *frames, row_dist = kern.capsule_frames(np.ascontiguousarray(q[k]), np.ascontiguousarray(r[k]), rows)
+        fcl_rows = cm.fcl_rows(q[k], r[k], rows.tolist(), frames)
+        assert np.allclose(row_dist, fcl_rows, atol=1e-6), k
+        by_pair = [row_dist[np.isin(rows, cm.rows_of_pairs([p]))].min() for p in range(len(cm.pairs))]
+        assert np.allclose(by_pair, cm.fcl_pair_distances(q[k], r[k]), atol=1e-6), k

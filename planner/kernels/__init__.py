@@ -125,6 +125,8 @@ class Kernels:
         self.checker = checker
         self.pack = pack_geometry(checker)
         self.seg_offset = np.asarray(checker.collision.seg_offset, dtype=np.int64)
+        self.collision = checker.collision
+        self._no_rows = np.zeros(0, dtype=np.int64)
 
     def evaluate(self, q: np.ndarray, r_seed: np.ndarray, cutoff: float, newton_iters: int = 8):
         """Assemble (Newton from seeds) and check states: (R, reasons, eta, sigma_max, clearance, pair_clearance)."""
@@ -132,6 +134,9 @@ class Kernels:
         r_seed = np.ascontiguousarray(np.asarray(r_seed, dtype=float).reshape(-1, 3, 3))
         return _evaluate(q, r_seed, *self.pack, float(cutoff), int(newton_iters))
 
-    def capsule_frames(self, q: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """FCL placement (rotations, midpoints) of every capsule of one assembled state."""
-        return capsule_frames(q, r, *self.pack, self.seg_offset)
+    def capsule_frames(self, q: np.ndarray, r: np.ndarray, rows: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
+        """FCL placement (rotations, midpoints) of every capsule of one assembled state, and
+        the kernel's distance of each capsule pair row given (CollisionModel's rows)."""
+        rows = self._no_rows if rows is None else rows
+        cm = self.collision
+        return capsule_frames(q, r, *self.pack, self.seg_offset, cm.row_seg_a[rows], cm.row_seg_b[rows], cm.row_radii[rows])

@@ -347,9 +347,14 @@ def capsule_frames(
     pairs,
     pair_slack,
     seg_offset,
+    row_a,
+    row_b,
+    row_radii,
 ):
     """FCL placement of every capsule for one assembled state: rotations taking e_z onto each
-    capsule axis (as collision._rotations_z_to) and the axis midpoints."""
+    capsule axis (as collision._rotations_z_to) and the axis midpoints; and, for the capsule
+    pairs (row_a[i], row_b[i]), this kernel's distance between them (axes less row_radii[i],
+    the two capsule radii), so FCL is asked only about the ones that could matter."""
     n_sol = sol_i.shape[0]
     w = np.empty((3, 3))
     v = np.empty((3, 3))
@@ -365,11 +370,14 @@ def capsule_frames(
     x = np.empty(3)
     y = np.empty(3)
     pts = np.empty((max(1, np.max(sol_i[:, 4])) + 1, 3))
+    ends = np.empty((total, 2, 3))
     for k in range(n_sol):
         _solid_dirs(k, sol_i, u, w, v, ee_z, a, b)
         n_seg = _solid_segments(k, sol_i, sol_f, a, b, pts)
         for j in range(n_seg):
             i = seg_offset[k] + j
+            ends[i, 0] = pts[j]
+            ends[i, 1] = pts[j + 1]
             z = pts[j + 1] - pts[j]
             z /= math.sqrt(_dot(z, z))
             hx, hy, hz = (1.0, 0.0, 0.0) if abs(z[0]) < 0.9 else (0.0, 1.0, 0.0)
@@ -383,4 +391,8 @@ def capsule_frames(
                 rots[i, c, 1] = y[c]
                 rots[i, c, 2] = z[c]
                 mids[i, c] = 0.5 * (pts[j, c] + pts[j + 1, c])
-    return rots, mids
+    row_dist = np.empty(row_a.shape[0])
+    for n in range(row_a.shape[0]):
+        ia, ib = row_a[n], row_b[n]
+        row_dist[n] = _seg_dist(ends[ia, 0], ends[ia, 1], ends[ib, 0], ends[ib, 1]) - row_radii[n]
+    return rots, mids, row_dist
