@@ -458,9 +458,16 @@ class MotorBus:
         return told
 
     def missed_quick_stop(self) -> list[int]:
-        """The joints whose drive does not read back quick stop (or does not answer)."""
+        """The joints whose drive does not read back quick stop (or does not answer). On a
+        line that has just missed an answer (`_line_dirty`: the e-stop does not wait for the
+        drain) the late answer may still come, and RTU answers carry no id: a stale one-register
+        answer reading 5 would pass for a drive in quick stop. So from there on every drive
+        counts as missed and is told on its own."""
         missed = []
         for joint in range(3):
+            if self._line_dirty:
+                missed.append(joint)
+                continue
             try:
                 if self.read(self.slave(joint), "mode") != MODE_QUICK_STOP:
                     missed.append(joint)

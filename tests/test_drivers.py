@@ -22,7 +22,9 @@ from drivers.encoder_protocol import format_frame
 from drivers.simplex import (
     MODE_OFF,
     MODE_POSITION_RAMP,
+    MODE_QUICK_STOP,
     MODE_TORQUE,
+    REGISTERS,
     JointFrame,
     MotorBus,
     MotorError,
@@ -499,3 +501,73 @@ def test_a_failing_control_cycle_quick_stops_every_drive_and_faults(sim):
             node.close()
         bus.close()
         session.close()
+
+
+class StaleFiveSlave(LateSlave):
+    """Drives whose mode reads 21 (position with ramp) and whose status reads 5: the first
+    request is answered `late_s` after it came, the others `delay_s` after; writes are answered and
+    recorded (slave id, first value); broadcasts get no answer."""
+
+    def __init__(self, late_s: float, delay_s: float) -> None:
+        self.writes: list[tuple[int, int]] = []
+        super().__init__(late_s, delay_s)
+
+    def _answer(self, request: bytes) -> bytes | None:
+        from pymodbus.framer import FramerRTU
+
+        if request[1] in (6, 16):
+            if request[0] == 0:
+                return None
+            if request[1] == 6:
+                self.writes.append((request[0], int.from_bytes(request[4:6], "big")))
+                return request  # a single write's answer echoes it
+            self.writes.append((request[0], int.from_bytes(request[7:9], "big")))
+            body = request[:6]  # a multiple write's: id, function, address, count
+            return body + FramerRTU.compute_CRC(body).to_bytes(2, "big")
+        address, count = int.from_bytes(request[2:4], "big"), int.from_bytes(request[4:6], "big")
+        value = 21 if address == REGISTERS["mode"].address else 5
+        body = bytes([request[0], 3, 2 * count]) + b"".join(value.to_bytes(2, "big") for _ in range(count))
+        return body + FramerRTU.compute_CRC(body).to_bytes(2, "big")
+
+    def _serve(self) -> None:
+        import select
+
+        pending = b""
+        while not self._stop.is_set():
+            if not select.select([self.master], [], [], 0.05)[0]:
+                continue
+            try:
+                pending += os.read(self.master, 256)
+            except OSError:
+                return
+            while len(pending) >= 8:  # functions 3 and 6: 8 bytes; 16: 9 + its byte count
+                size = 9 + pending[6] if pending[1] == 16 else 8
+                if len(pending) < size:
+                    break
+                request, pending = pending[:size], pending[size:]
+                self.requests += 1
+                answer = self._answer(request)
+                if answer is None:
+                    continue
+                delay = self.late_s if self.requests == 1 else self.delay_s
+                threading.Timer(delay, os.write, (self.master, answer)).start()
+
+
+def test_an_estop_read_back_never_takes_a_late_answer_for_a_stopped_drive():
+    """A status read times out and its answer (5) comes late, just as an e-stop's read-back
+    asks drive 1 for its mode (21): the late 5 must not pass for 'in quick stop'. Every
+    drive is told quick stop on its own (on the old code drive 1 was not)."""
+    from dataclasses import replace
+
+    cfg = replace(DEVICE.motors, timeout_s=0.1, retries=0, broadcast_quick_stop=True)
+    line = StaleFiveSlave(late_s=0.105, delay_s=0.02)  # the late 5 comes before the read-back's own 21
+    bus = MotorBus(line.path, cfg, JointFrame.of((0, 0, 0), (-1, -1, -1), (1, 1, 1)))
+    try:
+        with bus:
+            with pytest.raises(MotorFault):
+                bus.read(bus.slave(0), "status")  # its answer is on its way
+            assert bus.quick_stop_all() == []
+            told = {slave for slave, value in line.writes if value == MODE_QUICK_STOP}
+            assert told == set(cfg.slave_ids), line.writes
+    finally:
+        line.close()
