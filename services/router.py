@@ -120,7 +120,7 @@ def reset_rate_rule(hz: float) -> dict:
     return {"id": "reset-rate", "flows": ["ingress"], "messages": ["put"], "rules": [{"key_expr": RESET_KEYS, "freq": hz}]}
 
 
-class DenialLog:
+class ZenohTrace:
     """Zenoh's access-control and downsampling trace, read from this process's stdout (where
     zenoh writes its log), as `denied` and `rate_limited` events: principal, action, key; a
     count per second after the first of each kind."""
@@ -128,7 +128,7 @@ class DenialLog:
     def __init__(self, log: EventLog, period_s: float = 1.0, reset_rate_hz: float = 0.0) -> None:
         self.log, self.period_s, self.reset_rate_hz = log, period_s, reset_rate_hz
         self.principal_of: dict[str, str] = {}  # zid -> principal (the cached reports name only the zid)
-        self.session_of: dict[str, str] = {}  # the zid's first 8 digits (what a drop report names) -> principal
+        self.session_of: dict[str, str] = {}  # short_zid (what a drop report names) -> principal
         self.pending: dict[tuple[str, str, str, str], int] = {}  # (event, principal, action, key) -> count
         self.seen: set[tuple[str, str, str, str]] = set()
         self.caching: dict[str, tuple[str, set[str]]] = {}  # thread -> (key being cached, actions evaluated)
@@ -257,7 +257,7 @@ def main(argv: list[str] | None = None) -> int:
     limits = json.loads(cfg.get_json("downsampling") or "null") or []
     rate = next((r["freq"] for d in limits for r in d.get("rules", []) if r.get("key_expr") == RESET_KEYS), 0.0)
     if certs is not None or limits:
-        DenialLog(log, reset_rate_hz=rate).start()
+        ZenohTrace(log, reset_rate_hz=rate).start()
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
