@@ -147,7 +147,7 @@ class ZenohTrace:
     def feed(self, line: str) -> None:
         """One line of zenoh's log."""
         if "downsampl" in line:
-            self._downsampling(ANSI.sub("", line))
+            self._downsampling(line)  # (its message text carries no colour codes: no ANSI pass, one per drop)
             return
         if "caching permissions" in line:
             c = CACHING.search(ANSI.sub("", line))
@@ -181,6 +181,7 @@ class ZenohTrace:
             zid = m["zid"]
             self._count("rate_limited", self.session_of.get(zid, f"zid {zid}"), "put", m["key"], zid=zid)
             return
+        line = ANSI.sub("", line)  # a session's set-up: once per client
         d = DOWNSAMPLER.search(line)
         if d is not None:
             cn = PRINCIPAL_TLS.search(line)
