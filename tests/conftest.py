@@ -73,12 +73,25 @@ def run_cli(*args: str, stdin: str | None = None, timeout: float = 120) -> subpr
     )
 
 
+# Modules that run stacks or pseudo-terminals on deadlines (watchdogs, answer timeouts): they
+# run after the others, once the container image's background build is over.
+DEADLINE_MODULES = ("tests/test_drivers.py", "tests/test_config.py", "tests/test_security.py", "tests/test_services.py")
+
+
+def _module_of(item) -> str:
+    return item.nodeid.split("::", 1)[0]
+
+
 def pytest_collection_modifyitems(session, config, items):
-    """The container tests run last, and their image starts building now, in the background."""
-    docker = [it for it in items if it.nodeid.startswith("tests/test_docker.py")]
+    """The container tests run last, and their image starts building now, in the background;
+    the deadline-bound modules run just before them, after the build (wait_for_the_image)."""
+    docker = [it for it in items if _module_of(it) == "tests/test_docker.py"]
     if not docker:
         return
-    items[:] = [it for it in items if not it.nodeid.startswith("tests/test_docker.py")] + docker
+    timed = sorted((it for it in items if _module_of(it) in DEADLINE_MODULES),
+                   key=lambda it: DEADLINE_MODULES.index(_module_of(it)))  # fmt: skip
+    rest = [it for it in items if _module_of(it) not in DEADLINE_MODULES and _module_of(it) != "tests/test_docker.py"]
+    items[:] = rest + timed + docker
     from tests.test_docker import REASON
 
     if REASON is None and not config.option.collectonly:
@@ -92,3 +105,11 @@ def pytest_sessionfinish(session, exitstatus):
 
     if "tests.docker_image" in sys.modules:
         sys.modules["tests.docker_image"].stop()
+
+
+@pytest.fixture(scope="module", autouse=True)
+def wait_for_the_image(request):
+    """A deadline-bound module starts once the container image's background build is over."""
+    if request.node.nodeid.split("::", 1)[0] in DEADLINE_MODULES and "tests.docker_image" in sys.modules:
+        sys.modules["tests.docker_image"].wait_built()
+    yield

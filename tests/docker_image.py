@@ -33,6 +33,18 @@ def image(timeout: float = 1500) -> str:
     return out.strip().splitlines()[-1]
 
 
+def wait_built(timeout: float = 1500) -> None:
+    """Block until a background build has ended (whatever its outcome: image() reports it).
+    The modules whose stacks and ptys run on deadlines wait here: under the build's load
+    (compilation, layer export) the 200 Hz encoder feed went quiet for 120-160 ms, long enough
+    for the motors' watchdog to stop a test's reset (seen twice in three full runs)."""
+    if _build is not None and _build.poll() is None:
+        try:
+            _build.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            pass  # image() will say so
+
+
 def stop() -> None:
     """At the session's end: a build nobody waited for (the container tests did not run) is stopped."""
     if _build is not None and _build.poll() is None:
