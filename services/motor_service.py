@@ -9,6 +9,7 @@ to the controller as a `BusFailure`, which faults it (quick stop on every drive)
 from __future__ import annotations
 
 import contextlib
+import math
 import queue
 import threading
 import time
@@ -55,6 +56,7 @@ BUS_WAIT_S = 60.0  # at start, how long the drives' bus may take to appear
 REFUSALS_LOGGED = 100  # the first refusals are logged one by one, then every 100th
 BUS_RETRY_S = 0.5
 WATCHDOG_POLL_S = 0.02  # the watchdog's sleep while the drives are not enabled
+ENCODER_GAP_LOG_S = 0.06  # a reading that comes this long after the previous one is logged (the feed is 200 Hz)
 
 
 def execute(bus: MotorBus, writes: list[Write]) -> list:
@@ -103,6 +105,7 @@ class MotorNode:
         self.pub_state = session.declare_publisher(self.keys.operating_state, encoding=MSGPACK)
         self.pub_js = session.declare_publisher(self.keys.motors_js, encoding=MSGPACK)
         k = self.keys
+        self._encoder_at = math.inf  # when the last reading came (inf: none yet, so no gap is logged)
         self.subs = [
             session.declare_subscriber(k.encoders_js, self.on_encoders),
             session.declare_subscriber(k.state_command, self.command_handler(StateCommand)),
@@ -132,7 +135,15 @@ class MotorNode:
             msg = decode(sample.payload.to_bytes(), EncodersMeasuredJs, mime_of(sample.encoding))
         except SchemaError:
             return
-        self.ctl.on_encoders(np.asarray(msg.q), time.monotonic())
+        now = time.monotonic()
+        self.ctl.on_encoders(np.asarray(msg.q), now)
+        gap, self._encoder_at = now - self._encoder_at, now
+        if gap > ENCODER_GAP_LOG_S:
+            # Where a late reading was held up: by the encoder service (its stamp was late too)
+            # or on the way here (stamp -> this callback; the stamp is the same host's
+            # monotonic clock). Rare by definition: a log line from the callback is fine.
+            self.log("encoder_gap", gap_ms=round(gap * 1e3, 1), transit_ms=round((now - msg.stamp) * 1e3, 1), seq=msg.seq,
+                     state=self.ctl.state.value)  # fmt: skip
 
     def command_handler(self, kind):
         """A Zenoh callback that never blocks (a blocked callback thread stops the session's
