@@ -74,15 +74,14 @@ class CollisionModel:
                     seg_a.append(offsets[a] + i)
                     seg_b.append(offsets[b] + j)
                     pair_of.append(k)
-        self._seg_a = np.array(seg_a, dtype=int)
-        self._seg_b = np.array(seg_b, dtype=int)
+        self._seg_a = np.array(seg_a, dtype=np.int64)
+        self._seg_b = np.array(seg_b, dtype=np.int64)
         self._pair_of = np.array(pair_of, dtype=int)
         self._seg_radius = np.concatenate([[s.capsule_radius] * s.n_segments for s in solids])
         self._radius_sum = self._seg_radius[self._seg_a] + self._seg_radius[self._seg_b]
         self._pair_start = np.searchsorted(self._pair_of, np.arange(len(self.pairs)))
-        self.row_seg_a = self._seg_a.astype(np.int64)  # per capsule pair row: its two capsules, and their radii
-        self.row_seg_b = self._seg_b.astype(np.int64)
-        self.row_radii = self._radius_sum.astype(float)
+        self.row_seg_a, self.row_seg_b = self._seg_a, self._seg_b  # per capsule pair row: its two capsules,
+        self.row_radii = self._radius_sum  # and their two radii (the kernels' row arrays, not copies)
         self._seg_a_list = self._seg_a.tolist()
         self._seg_b_list = self._seg_b.tolist()
         self._rows_of_pair = [np.flatnonzero(self._pair_of == k).tolist() for k in range(len(self.pairs))]

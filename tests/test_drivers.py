@@ -272,7 +272,9 @@ def test_silent_drive_is_a_fault(line):
 class LateSlave:
     """A Modbus RTU slave on a pseudo-terminal that answers read-holding-registers requests
     (every register reads 7) `delay_s` after they came, the first one `late_s` after: the
-    late answer a loaded host's drive or bridge gives after the master has timed out."""
+    late answer a loaded host's drive or bridge gives after the master has timed out.
+    Requests are cut by their length (functions 3 and 6: 8 bytes, 16: 9 + its byte count);
+    `_answer` returning None answers nothing."""
 
     def __init__(self, late_s: float, delay_s: float) -> None:
         self.master, self.slave_fd, self.path = _pty()
@@ -282,12 +284,17 @@ class LateSlave:
         self._thread = threading.Thread(target=self._serve, daemon=True)
         self._thread.start()
 
-    def _answer(self, request: bytes) -> bytes:
+    @staticmethod
+    def _read_answer(request: bytes, value: int) -> bytes:
+        """The answer to a read-holding-registers request: every register reads `value`."""
         from pymodbus.framer import FramerRTU
 
         count = int.from_bytes(request[4:6], "big")
-        body = bytes([request[0], 3, 2 * count]) + b"".join((7).to_bytes(2, "big") for _ in range(count))
+        body = bytes([request[0], 3, 2 * count]) + b"".join(value.to_bytes(2, "big") for _ in range(count))
         return body + FramerRTU.compute_CRC(body).to_bytes(2, "big")
+
+    def _answer(self, request: bytes) -> bytes | None:
+        return self._read_answer(request, 7)
 
     def _serve(self) -> None:
         import select
@@ -300,11 +307,16 @@ class LateSlave:
                 pending += os.read(self.master, 256)
             except OSError:
                 return
-            while len(pending) >= 8:  # function 3 requests are 8 bytes
-                request, pending = pending[:8], pending[8:]
+            while len(pending) >= 8:
+                size = 9 + pending[6] if pending[1] == 16 else 8
+                if len(pending) < size:
+                    break
+                request, pending = pending[:size], pending[size:]
                 self.requests += 1
-                delay = self.late_s if self.requests == 1 else self.delay_s
-                threading.Timer(delay, os.write, (self.master, self._answer(request))).start()
+                answer = self._answer(request)
+                if answer is not None:
+                    delay = self.late_s if self.requests == 1 else self.delay_s
+                    threading.Timer(delay, os.write, (self.master, answer)).start()
 
     def close(self) -> None:
         self._stop.set()
@@ -524,33 +536,8 @@ class StaleFiveSlave(LateSlave):
             self.writes.append((request[0], int.from_bytes(request[7:9], "big")))
             body = request[:6]  # a multiple write's: id, function, address, count
             return body + FramerRTU.compute_CRC(body).to_bytes(2, "big")
-        address, count = int.from_bytes(request[2:4], "big"), int.from_bytes(request[4:6], "big")
-        value = 21 if address == REGISTERS["mode"].address else 5
-        body = bytes([request[0], 3, 2 * count]) + b"".join(value.to_bytes(2, "big") for _ in range(count))
-        return body + FramerRTU.compute_CRC(body).to_bytes(2, "big")
-
-    def _serve(self) -> None:
-        import select
-
-        pending = b""
-        while not self._stop.is_set():
-            if not select.select([self.master], [], [], 0.05)[0]:
-                continue
-            try:
-                pending += os.read(self.master, 256)
-            except OSError:
-                return
-            while len(pending) >= 8:  # functions 3 and 6: 8 bytes; 16: 9 + its byte count
-                size = 9 + pending[6] if pending[1] == 16 else 8
-                if len(pending) < size:
-                    break
-                request, pending = pending[:size], pending[size:]
-                self.requests += 1
-                answer = self._answer(request)
-                if answer is None:
-                    continue
-                delay = self.late_s if self.requests == 1 else self.delay_s
-                threading.Timer(delay, os.write, (self.master, answer)).start()
+        address = int.from_bytes(request[2:4], "big")
+        return self._read_answer(request, 21 if address == REGISTERS["mode"].address else 5)
 
 
 def test_an_estop_read_back_never_takes_a_late_answer_for_a_stopped_drive():
