@@ -88,8 +88,7 @@ def router_config(path: str | None, listen: list[str], connect: list[str], certs
         c.insert_json5("listen/endpoints", json.dumps(listen))
     if connect:
         c.insert_json5("connect/endpoints", json.dumps(connect))
-    if not math.isfinite(reset_rate_hz) or reset_rate_hz < 0:
-        raise ValueError(f"--reset-rate must be a rate >= 0 per second, got {reset_rate_hz}")
+    check_reset_rate(reset_rate_hz)
     if reset_rate_hz > 0 and json.loads(c.get_json("downsampling") or "null") in (None, []):
         c.insert_json5("downsampling", json.dumps([reset_rate_rule(reset_rate_hz)]))
     if certs is not None:
@@ -111,6 +110,12 @@ def short_zid(zid: str) -> str:
     v = int(zid, 16)
     size = max(1, (v.bit_length() + 7) // 8)
     return format(v >> (8 * max(0, size - 4)), "x")
+
+
+def check_reset_rate(hz: float) -> None:
+    """ValueError unless `hz` is a rate a router can keep (0: no limit)."""
+    if not math.isfinite(hz) or hz < 0:
+        raise ValueError(f"--reset-rate must be a rate >= 0 per second (0: no limit), got {hz}")
 
 
 def reset_rate_rule(hz: float) -> dict:

@@ -47,8 +47,13 @@ def cmd_up(ctx: Context, args: argparse.Namespace) -> int:
     from services.stack import up
 
     start = list(finite_triple(args.start, "--start")) if args.start else None
-    if args.reset_rate is not None and not (math.isfinite(args.reset_rate) and args.reset_rate >= 0):
-        raise CliError("INVALID_REQUEST", f"--reset-rate must be a rate >= 0 per second (0: no limit), got {args.reset_rate}")
+    if args.reset_rate is not None:
+        from services.router import check_reset_rate  # the router's own check, before anything starts
+
+        try:
+            check_reset_rate(args.reset_rate)
+        except ValueError as exc:
+            raise CliError("INVALID_REQUEST", str(exc)) from None
     geometry = ctx.geometry_path  # `qspm --geometry X up`: every process loads X
     try:
         return up(start, port=args.port, config=args.config, record=Path(args.record) if args.record else None,
