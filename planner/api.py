@@ -9,10 +9,10 @@ and may run in several threads at once.
 
 from __future__ import annotations
 
-import hashlib
 import math
 import threading
 import time
+import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -96,9 +96,10 @@ def path_lengths(wp: np.ndarray) -> tuple[float, float]:
 
 
 def request_seed(q0: np.ndarray, qf: np.ndarray) -> int:
-    """A seed derived from the query itself (stable across processes, unlike hash())."""
-    digest = hashlib.sha256(np.ascontiguousarray([q0, qf], dtype=float).tobytes()).digest()
-    return int.from_bytes(digest[:4], "little") & 0x7FFFFFFF
+    """A seed derived from the query itself (stable across processes, unlike hash(); CRC-32:
+    a sha256 of the same bytes cost a direct plan 4 % of its time)."""
+    both = np.ascontiguousarray(q0, dtype=float).tobytes() + np.ascontiguousarray(qf, dtype=float).tobytes()
+    return zlib.crc32(both) & 0x7FFFFFFF
 
 
 def _fail(code: str, message: str, **detail) -> PlanResult:
@@ -210,31 +211,45 @@ class Planner:
             return _fail("INVALID_REQUEST", f"timeout must be in (0, {MAX_TIMEOUT_S:g}] seconds")
         if req.seed is not None and (isinstance(req.seed, bool) or not isinstance(req.seed, int) or req.seed < 0):
             return _fail("INVALID_REQUEST", "seed must be a non-negative integer")
-        ends = np.empty((2, 3))
-        for row, (name, q) in enumerate((("start", req.q0), ("goal", self.home if req.qf is None else req.qf))):
-            try:
-                arr = np.asarray(q, dtype=float).reshape(-1)
-            except (TypeError, ValueError):
-                return _fail("INVALID_REQUEST", f"{name} must be three numbers")
-            if arr.shape != (3,) or not all(math.isfinite(x) for x in arr.tolist()):
-                return _fail("INVALID_REQUEST", f"{name} must be three finite numbers, got {np.asarray(q).tolist()}")
-            ends[row] = arr
+        ends = self._ends(req)
+        if isinstance(ends, PlanResult):
+            return ends
         # The goal is usually one of a few (Q_C for every reset): its verdict is kept, since
         # a state's validity depends on nothing else (the checker's geometry is fixed).
         goal_key = ends[1].tobytes()
         verdict = self._goal_verdicts.get(goal_key)
-        n = 1 if verdict is not None else 2
-        seeds, found = self.certifier.seeds(ends[:n])  # compiled Aspect.seeds: found = Aspect.touches
-        _, reasons, *_ = self.certifier.kernels.evaluate(ends[:n], seeds, np.inf)
+        found, reasons = self.certifier.check(ends[:1] if verdict is not None else ends)
         if verdict is None:
             verdict = (int(reasons[1]), bool(found[1]))
             if len(self._goal_verdicts) < GOAL_VERDICTS:
                 self._goal_verdicts[goal_key] = verdict
-        for q, bits, touches, which in ((ends[0], int(reasons[0]), bool(found[0]), "start"), (ends[1], *verdict, "goal")):
-            bad = self._endpoint_error(q, bits, touches, which)
-            if bad is not None:
-                return bad
+        if reasons[0] or not found[0] or verdict[0] or not verdict[1]:
+            for q, bits, touches, which in ((ends[0], int(reasons[0]), bool(found[0]), "start"), (ends[1], *verdict, "goal")):
+                bad = self._endpoint_error(q, bits, touches, which)
+                if bad is not None:
+                    return bad
         return ends[0].copy(), ends[1].copy()
+
+    def _ends(self, req: PlanRequest) -> np.ndarray | PlanResult:
+        """Start and goal as one (2, 3) array of finite floats, or the error that says which
+        is not."""
+        ends = np.empty((2, 3))
+        for row, (name, q) in enumerate((("start", req.q0), ("goal", self.home if req.qf is None else req.qf))):
+            if isinstance(q, np.ndarray) and q.shape == (3,) and q.dtype == np.float64:
+                ends[row] = q  # the common case, without a conversion
+                continue
+            try:
+                arr = np.asarray(q, dtype=float).reshape(-1)
+            except (TypeError, ValueError):
+                return _fail("INVALID_REQUEST", f"{name} must be three numbers")
+            if arr.shape != (3,):
+                return _fail("INVALID_REQUEST", f"{name} must be three finite numbers, got {np.asarray(q).tolist()}")
+            ends[row] = arr
+        flat = ends.ravel().tolist()
+        if not all(math.isfinite(x) for x in flat):
+            name, q = ("start", req.q0) if not all(math.isfinite(x) for x in flat[:3]) else ("goal", req.qf)
+            return _fail("INVALID_REQUEST", f"{name} must be three finite numbers, got {np.asarray(q).tolist()}")
+        return ends
 
     # ----- planning ------------------------------------------------------------------
     def plan(self, req: PlanRequest) -> PlanResult:
@@ -254,6 +269,8 @@ class Planner:
         deadline = timer.t0 + req.timeout
         steps = self.auto[req.metric] if req.planner == "auto" else (AutoStep(req.planner),)
         for step in steps:
+            if step.precomputed_only and not self.planners[step.planner].precomputed_for(query):
+                continue
             now = time.perf_counter()
             if now > deadline:
                 return _fail("TIMEOUT", f"no path within {req.timeout} s")
@@ -268,7 +285,7 @@ class Planner:
                      else p.failure_message)  # fmt: skip
 
     def _grid_end(self, q: np.ndarray) -> np.ndarray:
-        if self.screen.point_inside(*q):
+        if self.screen.point_inside(*q.tolist()):
             return q
         entry = self.aspect.entry(q)
         return q if entry is None else entry

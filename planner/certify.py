@@ -37,7 +37,7 @@ import numpy as np
 
 from planner.aspect import NEIGHBOUR_OFFSETS, Aspect
 from planner.bounds import SIGMA_SAFETY, pair_rate_coefficients
-from planner.kernels import Kernels, certify_parts, grid_seeds, row_starts, uncovered
+from planner.kernels import Kernels, certify_parts, grid_check, grid_seeds, row_starts, uncovered
 from planner.validity import COLLISION, ValidityChecker, reason_names
 
 MAX_STEP = math.radians(2.0)
@@ -125,6 +125,11 @@ class Certifier:
         """Platform-rotation seeds of states from the aspect grid (Aspect.seeds, compiled)."""
         return grid_seeds(np.ascontiguousarray(q, dtype=float), *self._seed_args)
 
+    def check(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The exact check of states (N, 3), seeded from the aspect grid, in one compiled call:
+        (found: Aspect.touches, reason bits as validity.py's)."""
+        return grid_check(q, *self._seed_args, *self.kernels.pack, 8)
+
     def _fail(self, n: int, why: str, q: np.ndarray | None, cover: tuple = (0, 0, 0.0)) -> Certificate:
         at = None if q is None else np.round(np.degrees(q), 4).tolist()
         nan = math.nan
@@ -141,8 +146,8 @@ class Certifier:
         # FCL's capsule frames, needed only where a pair comes within the FCL window (the
         # warm-up path above may come nowhere near one).
         seeds, _ = self.seeds(wp[:1])
-        r, *_ = self.kernels.evaluate(wp[:1], seeds, np.inf)
-        self.kernels.capsule_frames(np.ascontiguousarray(wp[0]), np.ascontiguousarray(r[0]))
+        r, *_, pair_c = self.kernels.evaluate(wp[:1], seeds, np.inf)
+        self.kernels.window_rows(np.ascontiguousarray(wp[0]), np.ascontiguousarray(r[0]), pair_c[0], np.inf)
 
     def certify(self, waypoints: np.ndarray) -> Certificate:
         """Certified cells where the path runs through them, the exact certifier elsewhere."""
@@ -175,17 +180,12 @@ class Certifier:
         if not cert.ok or closest is None:
             return cert
         q_min, r_min, pairs_min = closest
-        sel = np.flatnonzero(pairs_min < self.margin + FCL_WINDOW_MM)
-        if not len(sel):
+        # The capsule pairs (rows) of those pairs that the kernel also puts in the window, and
+        # their placements, in one compiled call (a pair's clearance is its closest row's).
+        rows, *frames = self.kernels.window_rows(q_min, r_min, pairs_min, self.margin + FCL_WINDOW_MM)
+        if not len(rows):
             return cert
-        # Within those pairs, the capsule pairs (rows) the kernel also puts in the window: a
-        # pair's clearance is its closest row's, so that one is always among them.
-        cm = self.checker.collision
-        rows = cm.rows_of_pairs(sel)
-        *frames, row_dist = self.kernels.capsule_frames(q_min, r_min, rows)
-        near = rows[row_dist < self.margin + FCL_WINDOW_MM]
-        near = near if len(near) else rows  # (the same arithmetic as the pair's: never empty)
-        fcl_min = min(cm.fcl_rows(q_min, r_min, near.tolist(), frames))
+        fcl_min = min(self.checker.collision.fcl_rows(q_min, r_min, rows.tolist(), frames))
         c = cert
         if fcl_min < self.margin:
             return self._fail(c.samples, reason_names(COLLISION)[0] + "_fcl", q_min, (c.cells, c.exact_parts, c.by_cells))

@@ -82,6 +82,8 @@ class CollisionModel:
         self._pair_start = np.searchsorted(self._pair_of, np.arange(len(self.pairs)))
         self.row_seg_a, self.row_seg_b = self._seg_a, self._seg_b  # per capsule pair row: its two capsules,
         self.row_radii = self._radius_sum  # and their two radii (the kernels' row arrays, not copies)
+        self.row_pair = self._pair_of.astype(np.int64)  # and the checked pair it belongs to
+        self.seg_solid = np.repeat(np.arange(len(solids), dtype=np.int64), [s.n_segments for s in solids])
         self._seg_a_list = self._seg_a.tolist()
         self._seg_b_list = self._seg_b.tolist()
         self._rows_of_pair = [np.flatnonzero(self._pair_of == k).tolist() for k in range(len(self.pairs))]

@@ -91,6 +91,8 @@ def test_a_proximal_link_turns_rigidly_about_its_base_axis(checker, aspect):
             checked += 1
         offset = end
     assert checked == 3
+
+
 def test_path_through_a_collision_is_refused(planner):
     # A straight line from Q_C through a known colliding configuration and back out.
     hit = np.radians(KNOWN_COLLIDING_DEG)

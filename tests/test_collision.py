@@ -76,3 +76,32 @@ def test_the_kernels_capsule_rows_agree_with_fcl_row_by_row(checker, kin, geomet
         assert np.allclose(row_dist, fcl_rows, atol=1e-6), k
         by_pair = [row_dist[np.isin(rows, cm.rows_of_pairs([p]))].min() for p in range(len(cm.pairs))]
         assert np.allclose(by_pair, cm.fcl_pair_distances(q[k], r[k]), atol=1e-6), k
+
+
+def test_the_window_rows_are_the_rows_within_the_window_with_their_fcl_placements(checker, kin, geometry):
+    """What the certifier hands FCL at its closest sample (Kernels.window_rows): exactly the
+    rows of the pairs within the window that are themselves within it, placed as
+    capsule_frames places them, and FCL's distance of each equals the kernel's."""
+    from planner.kernels import Kernels
+
+    q, r = _states(kin, geometry, 150, seed=9)
+    cm = checker.collision
+    kern = Kernels(checker)
+    all_rows = cm.rows_of_pairs(range(len(cm.pairs)))
+    asked = 0
+    for k in range(len(q)):
+        qk, rk = np.ascontiguousarray(q[k]), np.ascontiguousarray(r[k])
+        rots_all, mids_all, row_dist = kern.capsule_frames(qk, rk, all_rows)
+        pair_c = np.array([row_dist[cm.row_pair == p].min() for p in range(len(cm.pairs))])
+        limit = float(np.sort(pair_c)[1]) + 1e-3  # the two closest pairs in the window
+        rows, rots, mids = kern.window_rows(qk, rk, pair_c, limit)
+        in_pairs = all_rows[pair_c[cm.row_pair] < limit]
+        expected = in_pairs[row_dist[in_pairs] < limit]
+        assert rows.tolist() == expected.tolist(), k
+        segs = np.unique(np.concatenate([cm.row_seg_a[rows], cm.row_seg_b[rows]]))
+        assert np.allclose(rots[segs], rots_all[segs]) and np.allclose(mids[segs], mids_all[segs]), k
+        assert np.allclose(cm.fcl_rows(qk, rk, rows.tolist(), (rots, mids)), row_dist[rows], atol=1e-6), k
+        asked += len(rows)
+        none, _, _ = kern.window_rows(qk, rk, pair_c, float(pair_c.min()) - 1.0)
+        assert len(none) == 0
+    assert asked >= len(q)

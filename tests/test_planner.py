@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -170,6 +171,31 @@ def test_geodesic_safety_net_reaches_a_thin_region(planner):
     assert res.ok and res.morphology == "geodesic" and res.certificate.ok
     auto = planner.plan(PlanRequest(q0, timeout=2.0, seed=0))
     assert auto.ok
+
+
+def test_resets_no_cis_trans_path_fits_come_from_the_precomputed_geodesic(planner, checker, aspect, geometry):
+    """The length chain's precomputed-only geodesic step: with Q_C's field built (warm_up),
+    a reset where no cis/trans path fits the grid is the geodesic's, sooner than
+    RRT-Connect's 0.2 s budget; a planner without that field (a one-shot command's) and a
+    goal other than Q_C skip the step and go to RRT-Connect, as before."""
+    from planner.api import Planner
+    from planner.planners import Query
+    from planner.planners.heuristic import search
+
+    rng = np.random.default_rng(3)
+    home, direct = geometry.q_home, planner.planners["direct"]
+    starts = [p for p in aspect.sample_boundary(60, rng, checker=checker)
+              if direct.solve(Query(planner._grid_end(p), home), math.inf) is None
+              and search(planner.screen, planner._grid_end(p), home) is None]  # fmt: skip
+    assert len(starts) >= 3
+    for q0 in starts[:3]:
+        res = planner.plan(PlanRequest(q0, seed=1))
+        assert res.ok and res.morphology == "geodesic" and res.certificate.ok, res
+    cold = Planner(checker, aspect)  # no warm_up: no field at hand
+    assert not cold.planners["geodesic"].precomputed_for(Query(starts[0], geometry.q_home))
+    assert cold.plan(PlanRequest(starts[0], seed=1)).morphology == "rrtconnect"
+    other_goal = np.radians(TABLE1_DEG[0])
+    assert not planner.planners["geodesic"].precomputed_for(Query(starts[0], other_goal))
 
 
 def test_grid_field_covers_all_of_a3(aspect, geometry):

@@ -19,7 +19,7 @@ import numpy as np
 
 from planner.kernels.cache import drop_stale_cache
 from planner.kernels.cells import cell_bounds, uncovered
-from planner.kernels.certify import certify_parts
+from planner.kernels.certify import certify_parts, grid_check
 from planner.kernels.flood import next_wave
 from planner.kernels.grid import (
     all_inside,
@@ -34,7 +34,7 @@ from planner.kernels.grid import (
     template_feasible,
     template_search,
 )
-from planner.kernels.state import KIND_EE, KIND_U, KIND_V, KIND_W, _evaluate, capsule_frames, relative_poses
+from planner.kernels.state import KIND_EE, KIND_U, KIND_V, KIND_W, _evaluate, capsule_frames, relative_poses, window_rows
 from planner.validity import COLLISION, JOINT_BOX, NO_ASSEMBLY, OUTSIDE_WORKSPACE, SINGULAR, WRONG_MODE, ValidityChecker
 
 __all__ = [
@@ -42,12 +42,14 @@ __all__ = [
     "Kernels",
     "all_inside",
     "capsule_frames",
+    "window_rows",
     "cell_bounds",
     "cell_position",
     "certify_parts",
     "first_inside",
     "next_wave",
     "first_template",
+    "grid_check",
     "grid_seeds",
     "point_inside",
     "relative_poses",
@@ -140,3 +142,10 @@ class Kernels:
         rows = self._no_rows if rows is None else rows
         cm = self.collision
         return capsule_frames(q, r, *self.pack, self.seg_offset, cm.row_seg_a[rows], cm.row_seg_b[rows], cm.row_radii[rows])
+
+    def window_rows(self, q: np.ndarray, r: np.ndarray, pair_clearance: np.ndarray, limit: float) -> tuple[np.ndarray, ...]:
+        """The capsule pair rows within limit at one assembled state and their FCL placements
+        (state.window_rows): what the certifier hands FCL at its closest sample."""
+        cm = self.collision
+        return window_rows(q, r, *self.pack, self.seg_offset, cm.seg_solid, cm.row_pair, cm.row_seg_a, cm.row_seg_b,
+                           cm.row_radii, pair_clearance, float(limit))  # fmt: skip

@@ -266,3 +266,21 @@ def certify_parts(
             r_min[:, :] = rm
             pairs_min[:] = pm
     return 0, 0, fail_q, n_total, max_h, min_eta, min_clear, cont, max_sigma, q_min, r_min, pairs_min
+
+
+@njit(cache=True)
+def grid_check(q, lower, inv_res, shape, cells, row_start, quats, neighbours, u, w0, uxw0, uw0, v0, cos_a2, offsets,
+               ee_off, mode_signs, ws, jbox, eta_thr, margin, sol_i, sol_f, pairs, pair_slack, iters):  # fmt: skip
+    """The exact check of a few states seeded from the aspect grid, in one call (grid_seeds,
+    then the state check): (found: the state's cell or a neighbour is an A3 cell, reason
+    bits). Clearances are computed only as far as the margin decides (cutoff = margin), so
+    the bits are the exact check's."""
+    seeds, found = grid_seeds(q, lower, inv_res, shape, cells, row_start, quats, neighbours)
+    geo = (u, w0, uxw0, uw0, v0, cos_a2, offsets, ee_off, mode_signs, ws, jbox, eta_thr, margin, sol_i, sol_f, pairs, pair_slack)
+    work = _work(sol_i)
+    reasons = np.zeros(q.shape[0], dtype=np.int64)
+    row = np.empty(pairs.shape[0])
+    for s in range(q.shape[0]):
+        bits, _, _, _ = _eval_one(q[s], seeds[s], geo, work, margin, iters, row)
+        reasons[s] = bits
+    return found, reasons

@@ -50,3 +50,22 @@ def next_wave(frontier, seen, shape, lower, res):
         i, rem = lin // s1, lin % s1
         q[x, 0], q[x, 1], q[x, 2] = lower[0] + i * res, lower[1] + (rem // s2) * res, lower[2] + (rem % s2) * res
     return cand[:m], parent[:m], q
+
+
+@njit(cache=True)
+def descend(dist, offsets, start):
+    """A shortest cell path down a BFS distance field (linear indices, start first, the goal
+    last): from each cell, the first neighbour through `offsets` one level lower. The field
+    is a BFS's, so such a neighbour always exists until level 0."""
+    d = dist[start]
+    path = np.empty(d + 1, dtype=np.int64)
+    path[0] = start
+    lin = start
+    for level in range(d - 1, -1, -1):
+        for o in range(offsets.shape[0]):
+            nb = lin + offsets[o]
+            if dist[nb] == level:
+                lin = nb
+                break
+        path[d - level] = lin
+    return path

@@ -326,6 +326,52 @@ def _evaluate(
 
 
 @njit(cache=True)
+def _frames(q, r, u, w0, uxw0, uw0, v0, offsets, ee_off, sol_i, sol_f, seg_offset, needed):
+    """Capsule placements of one assembled state for the solids with needed[k]: the rotation
+    taking e_z onto each capsule axis (as collision._rotations_z_to), the axis midpoint and
+    the axis ends. Rows of other solids are left unset."""
+    n_sol = sol_i.shape[0]
+    w = np.empty((3, 3))
+    v = np.empty((3, 3))
+    _w_axes(q, u, w0, uxw0, uw0, offsets, w)
+    _v_axes(r, v0, v)
+    re = r @ ee_off
+    ee_z = np.array([re[0, 2], re[1, 2], re[2, 2]])
+    total = seg_offset[n_sol]
+    rots = np.empty((total, 3, 3))
+    mids = np.empty((total, 3))
+    ends = np.empty((total, 2, 3))
+    a = np.empty(3)
+    b = np.empty(3)
+    x = np.empty(3)
+    y = np.empty(3)
+    pts = np.empty((max(1, np.max(sol_i[:, 4])) + 1, 3))
+    for k in range(n_sol):
+        if not needed[k]:
+            continue
+        _solid_dirs(k, sol_i, u, w, v, ee_z, a, b)
+        n_seg = _solid_segments(k, sol_i, sol_f, a, b, pts)
+        for j in range(n_seg):
+            i = seg_offset[k] + j
+            ends[i, 0] = pts[j]
+            ends[i, 1] = pts[j + 1]
+            z = pts[j + 1] - pts[j]
+            z /= math.sqrt(_dot(z, z))
+            hx, hy, hz = (1.0, 0.0, 0.0) if abs(z[0]) < 0.9 else (0.0, 1.0, 0.0)
+            x[0] = hy * z[2] - hz * z[1]
+            x[1] = hz * z[0] - hx * z[2]
+            x[2] = hx * z[1] - hy * z[0]
+            x /= math.sqrt(_dot(x, x))
+            _cross(z, x, y)
+            for c in range(3):
+                rots[i, c, 0] = x[c]
+                rots[i, c, 1] = y[c]
+                rots[i, c, 2] = z[c]
+                mids[i, c] = 0.5 * (pts[j, c] + pts[j + 1, c])
+    return rots, mids, ends
+
+
+@njit(cache=True)
 def capsule_frames(
     q,
     r,
@@ -355,44 +401,72 @@ def capsule_frames(
     capsule axis (as collision._rotations_z_to) and the axis midpoints; and, for the capsule
     pairs (row_a[i], row_b[i]), this kernel's distance between them (axes less row_radii[i],
     the two capsule radii), so FCL is asked only about the ones that could matter."""
-    n_sol = sol_i.shape[0]
-    w = np.empty((3, 3))
-    v = np.empty((3, 3))
-    _w_axes(q, u, w0, uxw0, uw0, offsets, w)
-    _v_axes(r, v0, v)
-    re = r @ ee_off
-    ee_z = np.array([re[0, 2], re[1, 2], re[2, 2]])
-    total = seg_offset[n_sol]
-    rots = np.empty((total, 3, 3))
-    mids = np.empty((total, 3))
-    a = np.empty(3)
-    b = np.empty(3)
-    x = np.empty(3)
-    y = np.empty(3)
-    pts = np.empty((max(1, np.max(sol_i[:, 4])) + 1, 3))
-    ends = np.empty((total, 2, 3))
-    for k in range(n_sol):
-        _solid_dirs(k, sol_i, u, w, v, ee_z, a, b)
-        n_seg = _solid_segments(k, sol_i, sol_f, a, b, pts)
-        for j in range(n_seg):
-            i = seg_offset[k] + j
-            ends[i, 0] = pts[j]
-            ends[i, 1] = pts[j + 1]
-            z = pts[j + 1] - pts[j]
-            z /= math.sqrt(_dot(z, z))
-            hx, hy, hz = (1.0, 0.0, 0.0) if abs(z[0]) < 0.9 else (0.0, 1.0, 0.0)
-            x[0] = hy * z[2] - hz * z[1]
-            x[1] = hz * z[0] - hx * z[2]
-            x[2] = hx * z[1] - hy * z[0]
-            x /= math.sqrt(_dot(x, x))
-            _cross(z, x, y)
-            for c in range(3):
-                rots[i, c, 0] = x[c]
-                rots[i, c, 1] = y[c]
-                rots[i, c, 2] = z[c]
-                mids[i, c] = 0.5 * (pts[j, c] + pts[j + 1, c])
+    needed = np.ones(sol_i.shape[0], dtype=np.bool_)
+    rots, mids, ends = _frames(q, r, u, w0, uxw0, uw0, v0, offsets, ee_off, sol_i, sol_f, seg_offset, needed)
     row_dist = np.empty(row_a.shape[0])
     for n in range(row_a.shape[0]):
         ia, ib = row_a[n], row_b[n]
         row_dist[n] = _seg_dist(ends[ia, 0], ends[ia, 1], ends[ib, 0], ends[ib, 1]) - row_radii[n]
     return rots, mids, row_dist
+
+
+@njit(cache=True)
+def window_rows(
+    q,
+    r,
+    u,
+    w0,
+    uxw0,
+    uw0,
+    v0,
+    cos_a2,
+    offsets,
+    ee_off,
+    mode_signs,
+    ws,
+    jbox,
+    eta_thr,
+    margin,
+    sol_i,
+    sol_f,
+    pairs,
+    pair_slack,
+    seg_offset,
+    seg_solid,
+    row_pair,
+    row_a,
+    row_b,
+    row_radii,
+    pair_clearance,
+    limit,
+):
+    """The capsule pair rows FCL must see at one state, with their FCL placements, in one
+    call: of the checked pairs whose clearance (pair_clearance, this kernel's) is below
+    limit, the rows (capsule pairs) this kernel also puts below limit; all of those pairs'
+    rows if none is (a pair's clearance is its closest row's, so that cannot happen but
+    by rounding). Only the solids of those pairs are placed. Returns (rows, rots, mids):
+    rots/mids indexed by capsule, set for the rows' capsules."""
+    n_rows = row_pair.shape[0]
+    cand = np.empty(n_rows, dtype=np.int64)
+    n_cand = 0
+    needed = np.zeros(sol_i.shape[0], dtype=np.bool_)
+    for n in range(n_rows):
+        if pair_clearance[row_pair[n]] < limit:
+            cand[n_cand] = n
+            n_cand += 1
+            needed[seg_solid[row_a[n]]] = True
+            needed[seg_solid[row_b[n]]] = True
+    if n_cand == 0:
+        return cand[:0], np.empty((0, 3, 3)), np.empty((0, 3))
+    rots, mids, ends = _frames(q, r, u, w0, uxw0, uw0, v0, offsets, ee_off, sol_i, sol_f, seg_offset, needed)
+    near = np.empty(n_cand, dtype=np.int64)
+    n_near = 0
+    for c in range(n_cand):
+        n = cand[c]
+        ia, ib = row_a[n], row_b[n]
+        if _seg_dist(ends[ia, 0], ends[ia, 1], ends[ib, 0], ends[ib, 1]) - row_radii[n] < limit:
+            near[n_near] = n
+            n_near += 1
+    if n_near == 0:
+        return cand[:n_cand], rots, mids
+    return near[:n_near], rots, mids

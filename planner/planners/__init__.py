@@ -28,6 +28,7 @@ class AutoStep:
 
     planner: str
     budget_s: float | None = None  # None: until the request's deadline
+    precomputed_only: bool = False  # run only where the planner answers from precomputed data
 
     def __post_init__(self) -> None:
         if self.planner not in REGISTRY:
@@ -36,9 +37,14 @@ class AutoStep:
             raise ValueError(f"auto step {self.planner}: budget_s must be > 0")
 
 
-# RRT-Connect solves the queries it can in tens of ms; one it has not solved in 0.2 s is in a
-# thin part of A3, where the complete grid geodesic behind it answers sooner.
-DEFAULT_AUTO = (AutoStep("direct"), AutoStep("heuristic"), AutoStep("rrtconnect", 0.2), AutoStep("geodesic"))
+# Where no cis/trans path fits (a fifth of the resets from dA3), the grid geodesic answers
+# from its precomputed field to Q_C in well under a millisecond, with a shorter path than
+# RRT-Connect's (measured on Ex1: 0.94x its length, 5-10x sooner); for other goals it would
+# first build a field (about a second), so there RRT-Connect comes first. RRT-Connect solves
+# the queries it can in tens of ms; one it has not solved in 0.2 s is in a thin part of A3,
+# where the complete grid geodesic behind it answers sooner.
+DEFAULT_AUTO = (AutoStep("direct"), AutoStep("heuristic"), AutoStep("geodesic", precomputed_only=True),
+                AutoStep("rrtconnect", 0.2), AutoStep("geodesic"))  # fmt: skip
 # With the time metric: the straight segment is the fastest path there is when it is free
 # (its time is the L-inf distance itself); else the time field's descent for resets; the
 # sampling planner and the geodesic stay behind it for other goals.

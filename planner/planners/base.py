@@ -81,3 +81,8 @@ class PathPlanner(ABC):
     def warm_up(self) -> None:
         """Pay one-time costs (compilation, precomputed fields) before any deadline runs."""
         return None
+
+    def precomputed_for(self, query: Query) -> bool:
+        """Whether this query is answered from data already at hand (no field to build first):
+        what an auto step with precomputed_only asks before running this planner."""
+        return True

@@ -13,6 +13,7 @@ from collections.abc import Iterator
 import numpy as np
 
 from planner.aspect import Aspect, GridScreen
+from planner.kernels.flood import descend
 from planner.planners.base import Path, PathPlanner, PlanningSpace, Query
 from planner.planners.fields import PaddedBox
 
@@ -28,6 +29,10 @@ class GeodesicPlanner(PathPlanner):
 
     def warm_up(self) -> None:
         self._field(self.space.home)
+
+    def precomputed_for(self, query: Query) -> bool:
+        """Only Q_C's field is kept, once built (warm_up builds it)."""
+        return self._home_field is not None and query.qf.tolist() == self.space.home.tolist()
 
     def _field(self, goal: np.ndarray) -> GridField:
         if not np.allclose(goal, self.space.home):
@@ -81,14 +86,7 @@ class GridField(PaddedBox):
         lin = self.lin(start_q)
         if lin is None or self.dist[lin] < 0:
             return None
-        d = int(self.dist[lin])
-        path = [lin]
-        while d > 0:
-            nb = lin + self.offsets
-            lin = int(nb[np.flatnonzero(self.dist[nb] == d - 1)[0]])
-            d -= 1
-            path.append(lin)
-        return self.centres(np.array(path))
+        return self.centres(descend(self.dist, self.offsets, lin))  # compiled: a Python loop took ~1 ms
 
 
 def collinear_pruned(pts: np.ndarray) -> np.ndarray:
