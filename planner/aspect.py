@@ -361,38 +361,57 @@ def nonconvexity_share(aspect: Aspect, points: np.ndarray, target: np.ndarray) -
     return float(np.mean(leave))
 
 
+SCREEN_BLOCK = 4  # cells per block edge of the grid screen: a block's 64 cells are one word
+
+
+def _bit_of(idx: np.ndarray) -> np.ndarray:
+    """A cell's bit in its block's word (box coordinates, (..., 3)), as kernels.grid._inside."""
+    return ((idx[..., 0] % 4) << 4) | ((idx[..., 1] % 4) << 2) | (idx[..., 2] % 4)
+
+
 class GridScreen:
     """Vectorised segment checks against the aspect grid (the fast, approximate check)."""
 
-    def __init__(self, aspect: Aspect, mask: np.ndarray | None = None) -> None:
-        """`mask` (the aspect's shape) screens against a subset of A3 instead, e.g. A3 less
-        its boundary layer."""
+    def __init__(self, aspect: Aspect, mask: np.ndarray | None = None, cells: np.ndarray | None = None) -> None:
+        """`mask` (the aspect's shape) or `cells` (linear indices of the aspect's grid) screen
+        against a subset of A3 instead, e.g. A3 less its boundary layer."""
         from planner import kernels
 
         self.kernels = kernels
         self.aspect = aspect
-        # One empty cell of padding on every face: out-of-grid points are clamped onto the
-        # padding (never in A3) instead of being bounds-checked, which halves a lookup's cost.
-        padded = np.zeros(tuple(s + 2 for s in aspect.shape), dtype=bool)
-        padded[1:-1, 1:-1, 1:-1] = aspect.mask if mask is None else mask
-        self.flat = padded.reshape(-1)
-        self.hi = np.array(padded.shape) - 1
-        self.strides = np.array([padded.shape[1] * padded.shape[2], padded.shape[2], 1])
+        # The screen is A3's bounding box plus one empty cell on every face (points outside are
+        # clamped onto that padding, never in A3, instead of being bounds-checked), stored as
+        # bits in blocks of 4 x 4 x 4 cells, one int64 word a block: 2 MB for A3 at 1 deg
+        # instead of 47 MB of bytes over the whole grid, so a search finds its cells in the
+        # CPU caches (measured: a cis search from cold caches took 2.3x its warm time).
+        lins = cells if cells is not None else aspect.cells if mask is None else np.flatnonzero(mask)
+        ijk = np.stack(np.unravel_index(lins, aspect.shape), axis=1).astype(np.int64)
+        lo = ijk.min(axis=0) - 1 if len(ijk) else np.zeros(3, dtype=np.int64)
+        n_box = ijk.max(axis=0) + 2 - lo if len(ijk) else np.ones(3, dtype=np.int64)  # cells a side, padding in
+        n_blocks = -(-n_box // SCREEN_BLOCK)
+        self.strides = np.array([n_blocks[1] * n_blocks[2], n_blocks[2], 1], dtype=np.int64)  # per block
+        words = np.zeros(int(np.prod(n_blocks)), dtype=np.uint64)
+        self.lo = lo  # the box's cell 0 in the aspect's grid coordinates
+        rel = ijk - lo
+        np.bitwise_or.at(words, (rel // SCREEN_BLOCK) @ self.strides, np.left_shift(np.uint64(1), _bit_of(rel).astype(np.uint64)))
+        self.n_blocks = len(words)
+        self.flat = words.view(np.int64)  # (int64 words: numba mixes uint64 and int64 into floats)
+        self.hi = (n_box - 1).astype(np.int64)  # the far padding cell, per axis
         self.inv_res = 1.0 / aspect.resolution
-        self.origin = aspect.lower - aspect.resolution  # centre of padded cell 0
-        self._args = (
-            self.flat,
-            np.ascontiguousarray(self.origin),
-            float(self.inv_res),
-            self.hi.astype(np.int64),
-            self.strides.astype(np.int64),
-        )
+        self.origin = aspect.lower + lo * aspect.resolution  # centre of box cell 0
+        self._args = (self.flat, np.ascontiguousarray(self.origin), float(self.inv_res), self.hi, self.strides)
         self._spacing = CHECK_SPACING_CELLS * aspect.resolution
 
+    def blocks_of(self, lins: np.ndarray) -> np.ndarray:
+        """The block (word) index of cells of the aspect's grid that are in the screen."""
+        ijk = np.stack(np.unravel_index(lins, self.aspect.shape), axis=1) - self.lo
+        return (ijk // SCREEN_BLOCK) @ self.strides
+
     def inside(self, pts: np.ndarray) -> np.ndarray:
-        idx = np.rint((pts - self.origin) * self.inv_res).astype(np.int64)
+        idx = np.rint((np.asarray(pts, dtype=float) - self.origin) * self.inv_res).astype(np.int64)
         np.clip(idx, 0, self.hi, out=idx)
-        return self.flat[idx @ self.strides]
+        words = self.flat[(idx // SCREEN_BLOCK) @ self.strides]
+        return ((words >> _bit_of(idx)) & 1).astype(bool)
 
     def point_inside(self, x: float, y: float, z: float) -> bool:
         """One state, compiled: the sampling planner's validity callback."""

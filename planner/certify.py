@@ -35,7 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planner.aspect import NEIGHBOUR_OFFSETS, Aspect
+from planner.aspect import NEIGHBOUR_OFFSETS, Aspect, GridScreen
 from planner.bounds import SIGMA_SAFETY, pair_rate_coefficients
 from planner.kernels import Kernels, certify_parts, grid_check, grid_seeds, row_starts, uncovered
 from planner.validity import COLLISION, ValidityChecker, reason_names
@@ -107,7 +107,7 @@ class Certifier:
         self.eta_near = ETA_NEAR_FACTOR * checker.geometry.eta_threshold
         self.kernels = Kernels(checker)
         a = aspect
-        row_start = row_starts(a.cells, a.shape)  # kernels.cell_position's index, shared by both
+        row_start = row_starts(a.cells, a.shape)  # kernels.cell_position's index (the grid seeds)
         self._seed_args = (
             np.ascontiguousarray(a.lower),
             1.0 / a.resolution,
@@ -117,8 +117,18 @@ class Certifier:
             np.ascontiguousarray(a.quats),
             NEIGHBOUR_OFFSETS.astype(np.int64),
         )
-        self._cell_args = (np.ascontiguousarray(a.lower), 1.0 / a.resolution, np.array(a.shape, dtype=np.int64),
-                           a.certified_flat, a.cells, row_start, a.clear_lb, a.eta_lb)  # fmt: skip
+        # The certified cells as a blocked bit screen (aspect.GridScreen: a couple of MB the
+        # traversal finds in the CPU caches), with each block's smallest clearance and eta
+        # bounds over its certified cells: lower bounds of every certified cell in it.
+        cert = a.cells[a.certified]
+        screen = GridScreen(a, cells=cert)
+        blocks = screen.blocks_of(cert)
+        block_clear = np.full(screen.n_blocks, np.inf, dtype=np.float32)
+        block_eta = np.full(screen.n_blocks, np.inf, dtype=np.float32)
+        np.minimum.at(block_clear, blocks, a.clear_lb[a.certified])
+        np.minimum.at(block_eta, blocks, a.eta_lb[a.certified])
+        self._cell_args = (np.ascontiguousarray(a.lower), 1.0 / a.resolution, screen.lo, screen.hi, screen.strides,
+                           screen.flat, block_clear, block_eta)  # fmt: skip
         self.use_cells = True  # False: everything goes to the exact certifier (for comparisons)
 
     def seeds(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

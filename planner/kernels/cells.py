@@ -8,8 +8,6 @@ import math
 import numpy as np
 from numba import njit
 
-from planner.kernels.grid import cell_position
-
 
 @njit(cache=True, inline="always")
 def _angle_diff(a, b):
@@ -91,19 +89,21 @@ def _push(out, m, row):
 
 
 @njit(cache=True)
-def uncovered(wp, lower, inv_res, shape, certified, cells, row_start, clear_lb, eta_lb):
+def uncovered(wp, lower, inv_res, lo, hi, strides, words, block_clear, block_eta):
     """Exact voxel traversal (Amanatides-Woo) of the polyline over the grid's cells (cell
-    (i, j, k) is the closed box of half-width res/2 around its centre). Returns the parts
-    of the polyline in cells that are not certified, as rows (segment_from, t_from,
-    segment_to, t_to), a run of such cells merged across consecutive cells and segments;
-    and, over the certified cells passed, how many, the smallest clearance and eta bounds,
-    and the L2 length inside them; and the polyline's L2 length."""
+    (i, j, k) is the closed box of half-width res/2 around its centre). The certified cells
+    are a blocked bit screen (aspect.GridScreen: box cell 0 at grid cell lo, far cell hi,
+    one word per 4 x 4 x 4 block at `strides`), with per block the smallest clearance and
+    eta bounds of its certified cells. Returns the parts of the polyline in cells that are
+    not certified, as rows (segment_from, t_from, segment_to, t_to), a run of such cells
+    merged across consecutive cells and segments; and, over the certified cells passed,
+    how many, lower bounds of their clearance and eta (their blocks' smallest), and the L2
+    length inside them; and the polyline's L2 length."""
     out = np.empty((16, 4))
     row = np.empty(4)
     m = 0
     open_seg, open_t = -1, 0.0  # the uncovered run in progress
     n_cells, min_clear, min_eta, covered, total = 0, np.inf, np.inf, 0.0, 0.0
-    s1, s2 = shape[1] * shape[2], shape[2]
     p = np.empty(3)
     cell = np.empty(3, dtype=np.int64)
     step = np.empty(3, dtype=np.int64)
@@ -126,9 +126,12 @@ def uncovered(wp, lower, inv_res, shape, certified, cells, row_start, clear_lb, 
         total += length
         t = 0.0
         for _ in range(1 << 24):  # bounded: a segment crosses at most the grid's extent in cells
-            inside = 0 <= cell[0] < shape[0] and 0 <= cell[1] < shape[1] and 0 <= cell[2] < shape[2]
-            lin = cell[0] * s1 + cell[1] * s2 + cell[2]
-            ok = inside and certified[lin]
+            b0, b1, b2 = cell[0] - lo[0], cell[1] - lo[1], cell[2] - lo[2]  # box coordinates
+            ok = False
+            block = 0
+            if 0 <= b0 <= hi[0] and 0 <= b1 <= hi[1] and 0 <= b2 <= hi[2]:
+                block = (b0 >> 2) * strides[0] + (b1 >> 2) * strides[1] + (b2 >> 2) * strides[2]
+                ok = (words[block] >> (((b0 & 3) << 4) | ((b1 & 3) << 2) | (b2 & 3))) & 1 != 0
             a = 0
             if t_max[1] < t_max[a]:
                 a = 1
@@ -136,10 +139,9 @@ def uncovered(wp, lower, inv_res, shape, certified, cells, row_start, clear_lb, 
                 a = 2
             t_out = min(t_max[a], 1.0)
             if ok:
-                pos = cell_position(cells, row_start, lin, shape[2])
                 n_cells += 1
-                min_clear = min(min_clear, clear_lb[pos])
-                min_eta = min(min_eta, eta_lb[pos])
+                min_clear = min(min_clear, block_clear[block])
+                min_eta = min(min_eta, block_eta[block])
                 covered += (t_out - t) * length
                 if open_seg >= 0:
                     row[0], row[1], row[2], row[3] = open_seg, open_t, s, t

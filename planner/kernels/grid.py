@@ -13,13 +13,16 @@ from planner.kernels.linalg import _dot
 
 @njit(cache=True)
 def _inside(flat, origin, inv_res, hi, strides, x, y, z):
+    """Whether the point's cell is in the screen (nearest cell centre; outside the box: no)."""
     i0 = int(round((x - origin[0]) * inv_res))
     i1 = int(round((y - origin[1]) * inv_res))
     i2 = int(round((z - origin[2]) * inv_res))
     i0 = min(max(i0, 0), hi[0])
     i1 = min(max(i1, 0), hi[1])
     i2 = min(max(i2, 0), hi[2])
-    return flat[i0 * strides[0] + i1 * strides[1] + i2 * strides[2]]
+    # flat: one int64 word per block of 4 x 4 x 4 cells (aspect.GridScreen), strides per block
+    word = flat[(i0 >> 2) * strides[0] + (i1 >> 2) * strides[1] + (i2 >> 2) * strides[2]]
+    return (word >> (((i0 & 3) << 4) | ((i1 & 3) << 2) | (i2 & 3))) & 1 != 0
 
 
 point_inside = _inside
