@@ -32,6 +32,7 @@ services:
     image: ${QSPM_IMAGE:-qspm:latest}
     restart: unless-stopped
     command: ["qspm-router", "-c", "/etc/qspm/zenohd.json5", "--certs", "/certs"]
+    cap_add: [SYS_NICE]            # it carries e-stops: real-time scheduling (drivers/realtime.py)
     volumes:
       - {type: bind, source: ./zenohd.json5, target: /etc/qspm/zenohd.json5, read_only: true}
       - {type: bind, source: "${QSPM_CERTS_DIR:-./certs}/access_control.json5", target: /certs/access_control.json5, read_only: true}
@@ -46,14 +47,14 @@ services:
     depends_on: []
     networks: [devicebus]
     # The device starts at the paper's Table 1 trial 1 (a reset has somewhere to go).
-    cap_add: [SYS_NICE]            # the simulated device stands for hardware: it runs ahead of the services
+    cap_add: [SYS_NICE]            # the simulated device stands for hardware: real-time, ahead of the services
     command: qspm --quiet sim --tcp-host 0.0.0.0 --encoder-tcp 5001 --modbus-tcp 5002 --ports /tmp/ports.json --start ${QSPM_SIM_START:--71.4 16.1 -74.4}
 
   encoder:
     <<: *service
     networks: [fabric, devicebus]
     command: ["qspm-encoder-service"]
-    cap_add: [SYS_NICE]            # runs ahead of the rest (services/runtime.py NICE_OF)
+    cap_add: [SYS_NICE]            # real-time, ahead of the rest (drivers/realtime.py)
     volumes:
       - {type: bind, source: "${QSPM_CERTS_DIR:-./certs}/ca.pem", target: /certs/ca.pem, read_only: true}
       - {type: bind, source: "${QSPM_CERTS_DIR:-./certs}/qspm-encoder.pem", target: /certs/qspm-encoder.pem, read_only: true}
@@ -63,7 +64,7 @@ services:
     <<: *service
     networks: [fabric, devicebus]
     command: ["qspm-motor-service"]
-    cap_add: [SYS_NICE]            # runs ahead of the rest (services/runtime.py NICE_OF)
+    cap_add: [SYS_NICE]            # real-time, ahead of the rest (drivers/realtime.py)
     volumes:
       - {type: bind, source: "${QSPM_CERTS_DIR:-./certs}/ca.pem", target: /certs/ca.pem, read_only: true}
       - {type: bind, source: "${QSPM_CERTS_DIR:-./certs}/qspm-motor.pem", target: /certs/qspm-motor.pem, read_only: true}

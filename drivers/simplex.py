@@ -178,6 +178,7 @@ class MotorBus:
         self.stops = 0
         self._stops_cleared = 0
         self._confirmed_at = -math.inf  # when every drive last took a quick stop
+        self._line_taken: float | None = None  # when the last broadcast quick stop had the line
 
     # ----- lifecycle -----------------------------------------------------------------
     def connect(self) -> None:
@@ -409,11 +410,14 @@ class MotorBus:
             self.last_quick_stop = {"broadcast_ts": None, "retold": 0, "already_stopped": True}
             return []
         self.stops += 1  # latched before the first frame: nothing written after it may undo it
+        called = time.time()
         with self._urgent():
             if self.cfg.broadcast_quick_stop:
                 told = self.broadcast_quick_stop()
                 missed = self.missed_quick_stop()
-                self.last_quick_stop = {"broadcast_ts": None if missed else told, "retold": len(missed)}
+                # (where an e-stop's time went: the call, the line free of the exchange in flight)
+                self.last_quick_stop = {"broadcast_ts": None if missed else told, "retold": len(missed),
+                                        "called_ts": called, "line_ts": self._line_taken}  # fmt: skip
                 failures = self._each_quick_stop(missed)
             else:
                 self.last_quick_stop = {"broadcast_ts": None, "retold": 3}
@@ -442,6 +446,7 @@ class MotorBus:
         # Written as raw bytes: pymodbus's client waits out its timeout for the answer a
         # broadcast never gets (no_response_expected notwithstanding, 3.16).
         with self._line:
+            self._line_taken = time.time()
             try:
                 line = self.client.socket
                 if hasattr(line, "sendall"):  # RTU over TCP

@@ -132,24 +132,31 @@ def run_service(name: str, cfg: StackConfig, serve: Serve, log: EventLog) -> int
 
 # The processes on the motion's path (the encoder feed, the motor loop and its e-stop thread)
 # run ahead of the rest: a flood of requests on the planner or orchestrator must not delay
-# a quick stop. Lower nice values need CAP_SYS_NICE (root, or compose `cap_add`). Under
-# autogroup scheduling these order only each process's own threads (README: the groups'
-# nice was tried and made the latencies worse).
+# a quick stop. Real-time scheduling first (drivers/realtime.py); these nice values only
+# where that is not allowed (lower values need CAP_SYS_NICE too). Under autogroup
+# scheduling nice orders only each process's own threads (README).
 NICE_OF = {"motor": -10, "encoder": -5}
 
 
 def raise_priority(name: str, log: EventLog) -> None:
-    """The service's CPU priority from NICE_OF, best effort, and what it got in the log."""
-    want = NICE_OF.get(name)
-    if want is None:
-        return
+    """The service's CPU priority, best effort, and what it got in the log: real-time
+    scheduling where drivers.realtime lists the service (before its session starts the
+    Zenoh threads, which inherit it), else the nice value of NICE_OF."""
     import os
 
+    from drivers.realtime import make_realtime
+
+    rt = make_realtime(name)
+    want = NICE_OF.get(name)
+    if want is None or rt["policy"] == "fifo":
+        if rt["policy"] == "fifo" or "wanted" in rt:
+            log("priority", **rt)
+        return
     try:
         got = os.nice(want - os.nice(0))
-        log("priority", nice=got)
+        log("priority", nice=got, **rt)
     except OSError as exc:
-        log("priority", nice=os.nice(0), wanted=want, error=exc.strerror)
+        log("priority", nice=os.nice(0), wanted_nice=want, error=exc.strerror, **rt)
 
 
 def service_main(

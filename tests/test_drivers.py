@@ -558,3 +558,38 @@ def test_an_estop_read_back_never_takes_a_late_answer_for_a_stopped_drive():
             assert told == set(cfg.slave_ids), line.writes
     finally:
         line.close()
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize(
+    ("env", "drop_root", "expected"),
+    [({}, False, "fifo"), ({"QSPM_REALTIME": "0"}, False, "other"), ({}, True, "other")],
+)
+def test_real_time_scheduling_is_best_effort(env, drop_root, expected):
+    """drivers.realtime in a process of its own: SCHED_FIFO at the listed priority where
+    allowed (root here), the ordinary policy when turned off or without the privilege (then
+    it says why), and nothing for a process it does not list."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    if os.geteuid() != 0:
+        pytest.skip("needs root to show both outcomes")
+    code = (
+        "import json, os\n"
+        + ("os.setuid(65534)\n" if drop_root else "")
+        + "from drivers.realtime import make_realtime\n"
+        "got = make_realtime('motor'); other = make_realtime('planner')\n"
+        "print(json.dumps([got, other, os.sched_getscheduler(0) == os.SCHED_FIFO]))\n"
+    )
+    run_env = {k: v for k, v in os.environ.items() if k != "QSPM_REALTIME"} | env
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30, env=run_env,
+                         cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # fmt: skip
+    got, other, is_fifo = json.loads(out.stdout)
+    assert got["policy"] == expected and is_fifo == (expected == "fifo"), out
+    assert other == {"policy": "other"}
+    if expected == "fifo":
+        assert got["priority"] == 50
+    else:
+        assert got["wanted"] == 50 and got["why"]

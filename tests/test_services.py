@@ -489,3 +489,30 @@ def test_a_service_is_ready_only_once_it_serves(stack):
     assert planner.index("ready") > planner.index("replica"), planner
     motor = order("motor")
     assert "ready" in motor and "start" in motor and motor.index("ready") > motor.index("start")
+
+
+def test_the_motion_path_runs_real_time_when_it_may(stack):
+    """The simulated device, the motor and encoder services and the router run SCHED_FIFO at
+    drivers.realtime's priorities (their Zenoh threads included) where the host allows it,
+    and each says in its log what it got; the planner, orchestrator and recorder keep the
+    ordinary policy. (Without CAP_SYS_NICE each must say so and keep running.)"""
+    import os
+
+    from drivers.realtime import PRIORITY
+
+    logs = Path(stack.info["logs"])
+    pids = stack.info["pids"]
+    allowed = os.geteuid() == 0
+    for name in ("sim", "motor", "encoder", "router"):
+        pid = pids[name]
+        threads = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+        if allowed:  # the main thread, and (services) the Zenoh threads it started after
+            assert os.sched_getscheduler(pid) == os.SCHED_FIFO, name
+            assert os.sched_getparam(pid).sched_priority == PRIORITY[name], name
+            fifo = [t for t in threads if os.sched_getscheduler(t) == os.SCHED_FIFO]
+            assert len(fifo) >= (1 if name == "sim" else 3), (name, len(fifo), len(threads))
+        if name != "sim":
+            said = read_events(logs / f"{name}.log", "priority")
+            assert said and said[-1]["policy"] == ("fifo" if allowed else "other"), (name, said)
+    for name in ("planner", "orchestrator", "recorder"):
+        assert os.sched_getscheduler(pids[name]) == os.SCHED_OTHER, name

@@ -333,11 +333,14 @@ def rtu_request_length(buf: bytes) -> int | None:
 def run_sim(geometry: Geometry, device: DeviceConfig, start_q: np.ndarray, ports_file: Path | None, backlash_deg: float = 0.0,
             announce=print, tcp: TcpFaces | None = None) -> None:  # fmt: skip
     """Blocking entry for `qspm sim`: runs until SIGINT/SIGTERM. The simulated device stands
-    for hardware, which no load on the host slows: it runs ahead of every service (nice -15,
-    best effort; lower values need CAP_SYS_NICE)."""
+    for hardware, which no load on the host slows: it runs ahead of every service
+    (drivers.realtime: SCHED_FIFO, else nice -15; best effort, both need CAP_SYS_NICE)."""
+    from drivers.realtime import make_realtime
+
     logging.getLogger("pymodbus").setLevel(logging.ERROR)
-    with contextlib.suppress(OSError):
-        os.nice(-15 - os.nice(0))
+    if make_realtime("sim")["policy"] != "fifo":
+        with contextlib.suppress(OSError):
+            os.nice(-15 - os.nice(0))
 
     async def main() -> None:
         sim = SimulatedDevice(geometry, device, start_q, backlash_deg, tcp)

@@ -1,0 +1,36 @@
+"""Real-time scheduling for the processes on the motion's path, best effort.
+
+A SCHED_FIFO thread runs ahead of every ordinary (CFS) thread on the host, whatever their
+nice values or autogroups: a flood of requests, a test suite or an image build beside the
+stack cannot delay a quick stop or the encoder feed by a time slice. The priority is set on
+the calling thread before it starts any other (the Zenoh runtime's included), which inherit
+it. The kernel's RT throttling (sched_rt_runtime_us, 95 % of each CPU by default) bounds
+what a runaway real-time thread could take. It needs CAP_SYS_NICE (root, or compose
+`cap_add: [SYS_NICE]`); without it the process keeps its ordinary priority and says so.
+`QSPM_REALTIME=0` turns it off (for comparisons).
+"""
+
+from __future__ import annotations
+
+import os
+
+# Higher runs first: the simulated device (it stands for hardware, which no host load slows),
+# the motor service (quick stops, the control loop), the encoder feed its watchdog reads,
+# the router that carries e-stops.
+PRIORITY = {"sim": 60, "motor": 50, "encoder": 45, "router": 40}
+
+
+def make_realtime(name: str) -> dict:
+    """SCHED_FIFO at PRIORITY[name] for this thread and those it starts later. Returns what
+    happened, for the process's log: {"policy": "fifo", "priority": p}, or the policy kept
+    and why."""
+    want = PRIORITY.get(name)
+    if want is None:
+        return {"policy": "other"}
+    if os.environ.get("QSPM_REALTIME", "1") == "0":
+        return {"policy": "other", "wanted": want, "why": "QSPM_REALTIME=0"}
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(want))
+    except (OSError, AttributeError) as exc:  # no CAP_SYS_NICE (EPERM), or not Linux
+        return {"policy": "other", "wanted": want, "why": getattr(exc, "strerror", None) or str(exc)}
+    return {"policy": "fifo", "priority": want}
