@@ -74,7 +74,10 @@ def run_cli(*args: str, stdin: str | None = None, timeout: float = 120) -> subpr
 
 
 # Modules that run stacks or pseudo-terminals on deadlines (watchdogs, answer timeouts): they
-# run after the others, once the container image's background build is over.
+# run after the others; where the motion path cannot run real-time (drivers/realtime.py),
+# only once the container image's background build is over (under the build's load the
+# ordinary-priority encoder feed went quiet for 120-160 ms, seen twice in three full runs;
+# real-time, a run of test_services.py and test_drivers.py beside a build passed whole).
 DEADLINE_MODULES = ("tests/test_drivers.py", "tests/test_config.py", "tests/test_security.py", "tests/test_services.py")
 
 
@@ -84,7 +87,7 @@ def _module_of(item) -> str:
 
 def pytest_collection_modifyitems(session, config, items):
     """The container tests run last, and their image starts building now, in the background;
-    the deadline-bound modules run just before them, after the build (wait_for_the_image)."""
+    the deadline-bound modules run just before them (after the build where needed: wait_for_the_image)."""
     docker = [it for it in items if _module_of(it) == "tests/test_docker.py"]
     if not docker:
         return
@@ -107,9 +110,17 @@ def pytest_sessionfinish(session, exitstatus):
         sys.modules["tests.docker_image"].stop()
 
 
+def _motion_path_real_time() -> bool:
+    """Whether the stacks the tests start run their motion path real-time: root (so
+    CAP_SYS_NICE) and not turned off."""
+    return os.geteuid() == 0 and os.environ.get("QSPM_REALTIME", "1") != "0"
+
+
 @pytest.fixture(scope="module", autouse=True)
 def wait_for_the_image(request):
-    """A deadline-bound module starts once the container image's background build is over."""
-    if request.node.nodeid.split("::", 1)[0] in DEADLINE_MODULES and "tests.docker_image" in sys.modules:
+    """A deadline-bound module starts once the container image's background build is over,
+    unless the motion path runs real-time (then the build cannot starve it)."""
+    if (request.node.nodeid.split("::", 1)[0] in DEADLINE_MODULES and "tests.docker_image" in sys.modules
+            and not _motion_path_real_time()):  # fmt: skip
         sys.modules["tests.docker_image"].wait_built()
     yield

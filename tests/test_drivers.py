@@ -332,8 +332,11 @@ def test_a_late_answer_is_never_read_as_the_next_requests():
     the second one (it was, and the motor service crashed on the short answer)."""
     from dataclasses import replace
 
-    cfg = replace(DEVICE.motors, timeout_s=0.1, retries=0)
-    line = LateSlave(late_s=0.12, delay_s=0.08)  # the late answer comes before the next one's
+    # The late answer comes 20 ms after the timeout, before the next request's own (100 ms
+    # after it, 100 ms inside the timeout: margin for a loaded host; 80 ms of 100 failed once
+    # in a full run beside an image build).
+    cfg = replace(DEVICE.motors, timeout_s=0.2, retries=0)
+    line = LateSlave(late_s=0.22, delay_s=0.1)
     bus = MotorBus(line.path, cfg, JointFrame.of((0, 0, 0), (-1, -1, -1), (1, 1, 1)))
     try:
         with bus:
