@@ -66,12 +66,23 @@ def _why(log_dir: Path, name: str, proc: subprocess.Popen) -> str:
 
 
 def ensure_certs(certs: Path, announce) -> None:
-    """The lab's certificates, made on first use (an operator and an observer named `local`)."""
+    """The lab's certificates, made on first use (an operator and an observer named `local`).
+    A directory that holds part of a lab (a CA without its access control, or the other way
+    round) is never overwritten: a new CA would silently invalidate every certificate the
+    old one signed, on this host and on the lab's others. That is a CertificateError."""
     from services import certs as lab_certs
     from services.access import ACL_FILE
+    from services.runtime import CertificateError
 
-    if (certs / "ca.pem").exists() and (certs / ACL_FILE).exists():
+    lab = [certs / "ca.pem", certs / "ca-key.pem", certs / ACL_FILE]
+    if lab[0].exists() and lab[2].exists():
         return
+    present = [f.name for f in lab if f.exists()]
+    if present:
+        missing = [f.name for f in lab if not f.exists()]
+        raise CertificateError(str(certs), f"holds {', '.join(present)} but not {', '.join(missing)}: an incomplete lab,"
+                               f" not replaced (qspm certs init {certs} --force makes a new CA, and every certificate"
+                               " the old one signed must then be made again; or QSPM_CERTS=DIR elsewhere)")  # fmt: skip
     announce(f"qspm up: no certificates in {certs}; making a lab CA and one certificate per service there "
              "(qspm certs init)")  # fmt: skip
     lab_certs.init(certs, ["local"], ["local"], ["localhost", "127.0.0.1", "router"], force=True)

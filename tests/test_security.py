@@ -278,3 +278,27 @@ def test_a_short_zid_is_what_zenoh_prints_for_a_face():
     assert short_zid("a1b2c3d4e5f6") == "a1b2c3d4" and short_zid("a1b2") == "a1b2"
     assert short_zid("0ae7ab2e65f4509345161c1b6e90ee79") == "ae7ab2e"
     assert short_zid("134d093f85647859bd496a403fc3c5ed") == "134d093f"
+
+
+@pytest.mark.timeout(120)
+def test_qspm_up_never_replaces_part_of_a_lab(tmp_path):
+    """A certificates directory with a lab CA but no access control (or the reverse) is an
+    incomplete lab: `qspm up` refuses it with a structured error and leaves the CA as it was
+    (a new CA would invalidate every certificate the old one signed), starting nothing."""
+    import os
+    import subprocess
+    import sys
+
+    from services.access import ACL_FILE
+
+    for keep in ("ca.pem", ACL_FILE):
+        certs = tmp_path / keep.split(".")[0]
+        certs.mkdir()
+        (certs / keep).write_text("the lab's own\n")
+        env = dict(os.environ, QSPM_CERTS=str(certs))
+        out = subprocess.run([sys.executable, "-m", "qspm", "--quiet", "up", "--port", "17499"], env=env,
+                             capture_output=True, text=True, timeout=90)  # fmt: skip
+        assert out.returncode == 2, out
+        assert "CONFIG_ERROR" in out.stdout + out.stderr and "incomplete lab" in out.stdout + out.stderr, out
+        assert (certs / keep).read_text() == "the lab's own\n"
+        assert sorted(p.name for p in certs.iterdir()) == [keep]
