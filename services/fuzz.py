@@ -297,14 +297,19 @@ def _burst(cfg, n: int, ready, go, done) -> None:
         session.close()
 
 
+COMMAND_PROBES = 5  # motor commands sent (and refused) while a flood lasts, 5 ms apart
+
+
 def flood(cfg, probe: zenoh.Session, keys: Keys, log_dir: Path, n: int = 10_000,
           pids: dict[str, int] | None = None, estop: bool = True) -> dict:  # fmt: skip
     """A burst of n valid reset requests from one client (a process of its own, from `cfg`)
     while a reset runs, and, from another client (`probe`, as a surgeon's console would be),
     the motor service's 20 Hz state watched and an e-stop sent while the burst is being
     delivered: how many requests got BUSY, how many the orchestrator dropped or did not
-    publish (its counters), the motor state's largest delay beyond its period, the e-stop's
-    latency (put -> quick stop on every drive), and every service's memory before and after."""
+    publish (its counters), the motor state's largest delay beyond its period, the delivery
+    of motor commands sent during the burst (move_jp the motor refuses, so nothing moves),
+    the e-stop's latency (put -> quick stop on every drive), and every service's memory
+    before and after."""
     import multiprocessing
 
     from schemas.messages import OperatingState, ResetStatus, encode, mime_of
@@ -349,6 +354,14 @@ def flood(cfg, probe: zenoh.Session, keys: Keys, log_dir: Path, n: int = 10_000,
         burst_t0 = time.monotonic()
         go.set()
         time.sleep(0.02)  # the burst is on its way: the e-stop goes in the middle of it
+        # Motor commands while it lasts: a few move_jp the motor service refuses on arrival
+        # (0xc1 is never MessagePack, so nothing can move) and logs with the time it had them.
+        refused_before = len(read_events(motor_log, "refused"))
+        command_puts = []
+        for _ in range(COMMAND_PROBES):
+            command_puts.append(time.time())
+            probe.put(keys.move_jp, b"\xc1", encoding=MSGPACK)
+            time.sleep(0.005)
         t_put, t_put_mono = time.time(), time.monotonic()
         estop_during_burst = not sent.is_set()
         if estop:  # (without: the motor state's gaps are the flood's alone, not the e-stop's read-back too)
@@ -367,6 +380,10 @@ def flood(cfg, probe: zenoh.Session, keys: Keys, log_dir: Path, n: int = 10_000,
         holdoff = max([e.get("holdoff_total", 0) for e in busy_log], default=0)
         unpublished = max([e.get("unpublished_total", 0) for e in busy_log], default=0)
         voided = sum(e.get("reset_requests", 0) for e in read_events(orch, "superseded"))
+        heard = [e for e in read_events(motor_log, "refused")[refused_before:] if str(e.get("key", "")).endswith("/move_jp")]
+        # In order (one publisher, one subscriber); only when every one was logged (the motor
+        # logs its first 100 refusals one by one, then every 100th: after a fuzz campaign not).
+        command_ms = [(e["ts"] - t) * 1e3 for e, t in zip(heard, command_puts)] if len(heard) == len(command_puts) else []
         limited = read_events(log_dir / "router.log", "rate_limited")  # the first of a kind alone, then counts
         rate_limited = sum(e.get("count", 1) for e in limited if str(e.get("key", "")).endswith("/reset"))
         with lock:
@@ -406,6 +423,10 @@ def flood(cfg, probe: zenoh.Session, keys: Keys, log_dir: Path, n: int = 10_000,
         # where the largest gap ended, from the e-stop's put (negative: before it)
         "motor_state_gap_end_after_estop_ms": round((window[int(np.argmax(gaps)) + 1] - t_put_mono) * 1e3, 1)
         if len(window) > 1 else None,
+        # put -> the motor service's callback, for motor commands sent during the burst
+        "command_delivery_ms": {"sent": len(command_puts), "heard": len(command_ms),
+                                "p50": round(float(np.median(command_ms)), 2) if command_ms else None,
+                                "max": round(max(command_ms), 2) if command_ms else None},  # fmt: skip
         "estop_sent_during_burst": estop_during_burst,
         "estop_to_quick_stop_ms": None if estop_ms is None else round(estop_ms, 2),
         # of which the fabric: the put until the motor service's e-stop callback had it
