@@ -516,3 +516,23 @@ def test_the_motion_path_runs_real_time_when_it_may(stack):
             assert said and said[-1]["policy"] == ("fifo" if allowed else "other"), (name, said)
     for name in ("planner", "orchestrator", "recorder"):
         assert os.sched_getscheduler(pids[name]) == os.SCHED_OTHER, name
+
+
+def test_a_short_flood_is_accounted_for_and_the_estop_stops(session, stack):
+    """The CI run of `qspm fuzz --flood` (the full one is 10 000 requests): 300 reset puts in a
+    burst from a client of its own while a reset runs, an e-stop and five refused motor
+    commands from this one meanwhile. The reset ends by the e-stop, the quick stop and the
+    e-stop's delivery are timed, no other reset runs, and every command sent is counted
+    (timed only when the motor logged each; after this module's junk it logs every 100th).
+    (The accounting of every request is the CLI's, on a stack of its own: the counters it
+    reads from the logs include this module's earlier bursts.)"""
+    from services import fuzz
+
+    out = fuzz.flood(stack.cfg, session, KEYS, Path(stack.info["logs"]), n=300, pids=stack.info["pids"])
+    assert out["main_reset"] and out["main_reset"][-1] == "aborted:ESTOP", out
+    assert out["estop_to_quick_stop_ms"] is not None and out["estop_delivery_ms"] is not None, out
+    assert out["others_ran"] == 0, out
+    cmd = out["command_delivery_ms"]
+    assert cmd["sent"] == fuzz.COMMAND_PROBES and cmd["heard"] <= cmd["sent"], out
+    assert (cmd["p50"] is None) == (cmd["heard"] < cmd["sent"]), out
+    assert all(v is not None for v in out["rss_kib_after"].values()), out
