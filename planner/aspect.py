@@ -365,8 +365,9 @@ SCREEN_BLOCK = 4  # cells per block edge of the grid screen: a block's 64 cells 
 
 
 def _bit_of(idx: np.ndarray) -> np.ndarray:
-    """A cell's bit in its block's word (box coordinates, (..., 3)), as kernels.grid._inside."""
-    return ((idx[..., 0] % 4) << 4) | ((idx[..., 1] % 4) << 2) | (idx[..., 2] % 4)
+    """A cell's bit in its block's word (box coordinates, (..., 3)), as kernels.grid.bit_set."""
+    b = SCREEN_BLOCK
+    return ((idx[..., 0] % b) << 4) | ((idx[..., 1] % b) << 2) | (idx[..., 2] % b)
 
 
 class GridScreen:

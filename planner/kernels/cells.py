@@ -8,6 +8,8 @@ import math
 import numpy as np
 from numba import njit
 
+from planner.kernels.grid import bit_set, block_of
+
 
 @njit(cache=True, inline="always")
 def _angle_diff(a, b):
@@ -130,8 +132,8 @@ def uncovered(wp, lower, inv_res, lo, hi, strides, words, block_clear, block_eta
             ok = False
             block = 0
             if 0 <= b0 <= hi[0] and 0 <= b1 <= hi[1] and 0 <= b2 <= hi[2]:
-                block = (b0 >> 2) * strides[0] + (b1 >> 2) * strides[1] + (b2 >> 2) * strides[2]
-                ok = (words[block] >> (((b0 & 3) << 4) | ((b1 & 3) << 2) | (b2 & 3))) & 1 != 0
+                block = block_of(strides, b0, b1, b2)
+                ok = bit_set(words[block], b0, b1, b2)
             a = 0
             if t_max[1] < t_max[a]:
                 a = 1

@@ -11,6 +11,19 @@ from numba import njit
 from planner.kernels.linalg import _dot
 
 
+@njit(cache=True, inline="always")
+def block_of(strides, i0, i1, i2):
+    """The word of box cell (i0, i1, i2) in a blocked bit screen (aspect.GridScreen: one
+    int64 word per block of 4 x 4 x 4 cells, `strides` per block)."""
+    return (i0 >> 2) * strides[0] + (i1 >> 2) * strides[1] + (i2 >> 2) * strides[2]
+
+
+@njit(cache=True, inline="always")
+def bit_set(word, i0, i1, i2):
+    """Whether box cell (i0, i1, i2)'s bit is set in its block's word (as aspect._bit_of)."""
+    return (word >> (((i0 & 3) << 4) | ((i1 & 3) << 2) | (i2 & 3))) & 1 != 0
+
+
 @njit(cache=True)
 def _inside(flat, origin, inv_res, hi, strides, x, y, z):
     """Whether the point's cell is in the screen (nearest cell centre; outside the box: no)."""
@@ -20,9 +33,7 @@ def _inside(flat, origin, inv_res, hi, strides, x, y, z):
     i0 = min(max(i0, 0), hi[0])
     i1 = min(max(i1, 0), hi[1])
     i2 = min(max(i2, 0), hi[2])
-    # flat: one int64 word per block of 4 x 4 x 4 cells (aspect.GridScreen), strides per block
-    word = flat[(i0 >> 2) * strides[0] + (i1 >> 2) * strides[1] + (i2 >> 2) * strides[2]]
-    return (word >> (((i0 & 3) << 4) | ((i1 & 3) << 2) | (i2 & 3))) & 1 != 0
+    return bit_set(flat[block_of(strides, i0, i1, i2)], i0, i1, i2)
 
 
 point_inside = _inside
