@@ -8,7 +8,7 @@ import numpy as np
 from numba import njit
 
 from planner.kernels.grid import grid_seeds, sample_polyline
-from planner.kernels.state import _eval_one, _work
+from planner.kernels.state import _eval_one, _evaluate, _work
 
 
 @njit(cache=True)
@@ -276,11 +276,6 @@ def grid_check(q, lower, inv_res, shape, cells, row_start, quats, neighbours, u,
     bits). Clearances are computed only as far as the margin decides (cutoff = margin), so
     the bits are the exact check's."""
     seeds, found = grid_seeds(q, lower, inv_res, shape, cells, row_start, quats, neighbours)
-    geo = (u, w0, uxw0, uw0, v0, cos_a2, offsets, ee_off, mode_signs, ws, jbox, eta_thr, margin, sol_i, sol_f, pairs, pair_slack)
-    work = _work(sol_i)
-    reasons = np.zeros(q.shape[0], dtype=np.int64)
-    row = np.empty(pairs.shape[0])
-    for s in range(q.shape[0]):
-        bits, _, _, _ = _eval_one(q[s], seeds[s], geo, work, margin, iters, row)
-        reasons[s] = bits
+    _, reasons, _, _, _, _ = _evaluate(q, seeds, u, w0, uxw0, uw0, v0, cos_a2, offsets, ee_off, mode_signs, ws, jbox,
+                                       eta_thr, margin, sol_i, sol_f, pairs, pair_slack, margin, iters)  # fmt: skip
     return found, reasons
