@@ -7,7 +7,8 @@ the calling thread before it starts any other (the Zenoh runtime's included), wh
 it. The kernel's RT throttling (sched_rt_runtime_us, 95 % of each CPU by default) bounds
 what a runaway real-time thread could take. It needs CAP_SYS_NICE (root, or compose
 `cap_add: [SYS_NICE]`); without it the process keeps its ordinary priority and says so.
-`QSPM_REALTIME=0` turns it off (for comparisons).
+`QSPM_REALTIME=0` turns it off (for comparisons). Where real-time is not had, the
+processes that have a nice value below take it instead (also needing CAP_SYS_NICE).
 """
 
 from __future__ import annotations
@@ -18,6 +19,12 @@ import os
 # the motor service (quick stops, the control loop), the encoder feed its watchdog reads,
 # the router that carries e-stops.
 PRIORITY = {"sim": 60, "motor": 50, "encoder": 45, "router": 40}
+NICE = {"sim": -15, "motor": -10, "encoder": -5}  # the fallback, in the same order
+
+
+def enabled() -> bool:
+    """Real-time scheduling is asked for (not turned off with QSPM_REALTIME=0)."""
+    return os.environ.get("QSPM_REALTIME", "1") != "0"
 
 
 def make_realtime(name: str) -> dict:
@@ -27,10 +34,23 @@ def make_realtime(name: str) -> dict:
     want = PRIORITY.get(name)
     if want is None:
         return {"policy": "other"}
-    if os.environ.get("QSPM_REALTIME", "1") == "0":
+    if not enabled():
         return {"policy": "other", "wanted": want, "why": "QSPM_REALTIME=0"}
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(want))
     except (OSError, AttributeError) as exc:  # no CAP_SYS_NICE (EPERM), or not Linux
         return {"policy": "other", "wanted": want, "why": getattr(exc, "strerror", None) or str(exc)}
     return {"policy": "fifo", "priority": want}
+
+
+def raise_priority(name: str) -> dict:
+    """Real-time for a process PRIORITY lists, else its NICE value, best effort. Returns what
+    it got, for the process's log ({} for a process on neither list)."""
+    rt = make_realtime(name)
+    want = NICE.get(name)
+    if rt["policy"] == "fifo" or want is None:
+        return rt if name in PRIORITY else {}
+    try:
+        return {"nice": os.nice(want - os.nice(0)), **rt}
+    except OSError as exc:
+        return {"nice": os.nice(0), "wanted_nice": want, "error": exc.strerror, **rt}

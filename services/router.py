@@ -37,7 +37,7 @@ from pathlib import Path
 
 import zenoh
 
-from drivers.realtime import make_realtime
+from drivers.realtime import raise_priority
 from schemas.fields import FieldError
 from services.access import ACL_FILE
 from services.log import EventLog
@@ -270,7 +270,7 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(sig, lambda *_: stop.set())
     # The router carries e-stops: real-time, for the Zenoh threads the session starts (the
     # trace reader above keeps the ordinary priority).
-    log("priority", **make_realtime("router"))
+    log("priority", **raise_priority("router"))
     try:
         session = zenoh.open(cfg)
     except zenoh.ZError as exc:  # e.g. the listen port is in use

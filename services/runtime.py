@@ -130,33 +130,15 @@ def run_service(name: str, cfg: StackConfig, serve: Serve, log: EventLog) -> int
     return 0
 
 
-# The processes on the motion's path (the encoder feed, the motor loop and its e-stop thread)
-# run ahead of the rest: a flood of requests on the planner or orchestrator must not delay
-# a quick stop. Real-time scheduling first (drivers/realtime.py); these nice values only
-# where that is not allowed (lower values need CAP_SYS_NICE too). Under autogroup
-# scheduling nice orders only each process's own threads (README).
-NICE_OF = {"motor": -10, "encoder": -5}
-
-
 def raise_priority(name: str, log: EventLog) -> None:
-    """The service's CPU priority, best effort, and what it got in the log: real-time
-    scheduling where drivers.realtime lists the service (before its session starts the
-    Zenoh threads, which inherit it), else the nice value of NICE_OF."""
-    import os
+    """The service's CPU priority (drivers.realtime: real-time for the processes on the
+    motion's path, else their nice value), best effort, and what it got in the log. Called
+    before the session starts the Zenoh threads, which inherit it."""
+    from drivers.realtime import raise_priority as raise_it
 
-    from drivers.realtime import make_realtime
-
-    rt = make_realtime(name)
-    want = NICE_OF.get(name)
-    if want is None or rt["policy"] == "fifo":
-        if rt["policy"] == "fifo" or "wanted" in rt:
-            log("priority", **rt)
-        return
-    try:
-        got = os.nice(want - os.nice(0))
-        log("priority", nice=got, **rt)
-    except OSError as exc:
-        log("priority", nice=os.nice(0), wanted_nice=want, error=exc.strerror, **rt)
+    got = raise_it(name)
+    if got:
+        log("priority", **got)
 
 
 def service_main(

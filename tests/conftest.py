@@ -113,7 +113,9 @@ def pytest_sessionfinish(session, exitstatus):
 def _motion_path_real_time() -> bool:
     """Whether the stacks the tests start run their motion path real-time: root (so
     CAP_SYS_NICE) and not turned off."""
-    return os.geteuid() == 0 and os.environ.get("QSPM_REALTIME", "1") != "0"
+    from drivers.realtime import enabled
+
+    return os.geteuid() == 0 and enabled()
 
 
 @pytest.fixture(scope="module", autouse=True)

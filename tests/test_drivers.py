@@ -582,17 +582,22 @@ def test_real_time_scheduling_is_best_effort(env, drop_root, expected):
     code = (
         "import json, os\n"
         + ("os.setuid(65534)\n" if drop_root else "")
-        + "from drivers.realtime import make_realtime\n"
+        + "from drivers.realtime import make_realtime, raise_priority\n"
         "got = make_realtime('motor'); other = make_realtime('planner')\n"
-        "print(json.dumps([got, other, os.sched_getscheduler(0) == os.SCHED_FIFO]))\n"
+        "fifo = os.sched_getscheduler(0) == os.SCHED_FIFO\n"
+        "print(json.dumps([got, other, fifo, raise_priority('motor'), raise_priority('planner')]))\n"
     )
     run_env = {k: v for k, v in os.environ.items() if k != "QSPM_REALTIME"} | env
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30, env=run_env,
                          cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # fmt: skip
-    got, other, is_fifo = json.loads(out.stdout)
+    got, other, is_fifo, raised, unlisted = json.loads(out.stdout)
     assert got["policy"] == expected and is_fifo == (expected == "fifo"), out
     assert other == {"policy": "other"}
+    assert unlisted == {}  # a process on neither list: nothing to say
     if expected == "fifo":
         assert got["priority"] == 50
+        assert raised == got
     else:
         assert got["wanted"] == 50 and got["why"]
+        # the nice fallback: had as root, refused (and said) without the privilege
+        assert raised["nice"] == (0 if drop_root else -10) and ("error" in raised) == drop_root, raised

@@ -335,12 +335,10 @@ def run_sim(geometry: Geometry, device: DeviceConfig, start_q: np.ndarray, ports
     """Blocking entry for `qspm sim`: runs until SIGINT/SIGTERM. The simulated device stands
     for hardware, which no load on the host slows: it runs ahead of every service
     (drivers.realtime: SCHED_FIFO, else nice -15; best effort, both need CAP_SYS_NICE)."""
-    from drivers.realtime import make_realtime
+    from drivers.realtime import raise_priority
 
     logging.getLogger("pymodbus").setLevel(logging.ERROR)
-    if make_realtime("sim")["policy"] != "fifo":
-        with contextlib.suppress(OSError):
-            os.nice(-15 - os.nice(0))
+    raise_priority("sim")
 
     async def main() -> None:
         sim = SimulatedDevice(geometry, device, start_q, backlash_deg, tcp)
