@@ -258,7 +258,7 @@ class Planner:
         if isinstance(checked, PlanResult):
             return checked
         q0, qf = checked
-        if np.linalg.norm(qf - q0) < 1e-9:
+        if math.dist(q0.tolist(), qf.tolist()) < 1e-9:  # (np.linalg.norm: 3 % of a direct plan)
             path = Path(np.vstack([q0, qf]), "direct")
             return timer.result(path, timer.certify(path))
         seed = request_seed(q0, qf) if req.seed is None else int(req.seed)

@@ -11,10 +11,20 @@ between samples), and two solids approach each other by at most
     rate = 2 * r_max * K   (mm per rad of |dq|_2).
 The path certifier uses the same argument per checked pair (pair_rate_coefficients): the
 sum of the pair's own two reaches, each in its own kind (a proximal link's r_max with no
-sigma factor, a platform solid's r_max and a distal arc's 2 r_max times
-M = max(1, SIGMA_SAFETY*s_J)), so a pair with a static base solid, a proximal link or a short
-link needs fewer samples. tests/test_certify.py holds every pair's clearance change to its
-rate on random steps.
+sigma factor, a platform solid's r_max and a distal arc's 2 r_max times M = max(1, w)), so
+a pair with a static base solid, a proximal link or a short link needs fewer samples.
+
+w bounds how fast the platform turns along one interval of a path (turn_rate). The motion
+there has one direction d (a unit vector: every interval lies on one segment), so the
+platform turns at |J(q) d|, not at sigma_max(J(q)), which is the worst direction's rate.
+Where J changes by less than (SIGMA_SAFETY - 1) * s_J inside the interval (the premise of
+the sigma_max bound too: SIGMA_SAFETY * s_J = s_J + that change), |J(q) d| is at most
+    w = max(|J(a) d|, |J(b) d|) + (SIGMA_SAFETY - 1) * s_J   <=   SIGMA_SAFETY * s_J
+(|J d| and sigma_max(J) are both 1-Lipschitz in J), with s_J the larger sigma_max of its
+ends. On the Ex1 paths' samples |J d| is 0.6 sigma_max at the median, so w is 0.7 of the
+sigma_max bound there, and the certifier takes a quarter fewer samples on cis and geodesic
+paths, a ninth on direct ones. tests/test_certify.py holds every pair's clearance change to
+its rate, and the platform's turn to w, on random steps.
 
 Certified cells (planner/aspect.py builds them, planner/certify.py uses them): every point q
 of a cell (the closed box of half-width res/2 around its centre c) is within the half
@@ -38,6 +48,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 SIGMA_SAFETY = 1.25
 SIGMA_RATIO = 1.1  # the certifier splits intervals whose ends' sigma_max(J) differ by more
 
@@ -45,6 +57,15 @@ SIGMA_RATIO = 1.1  # the certifier splits intervals whose ends' sigma_max(J) dif
 def clearance_rate(r_max: float, sigma_max: float) -> float:
     """How fast (mm per rad of |dq|_2) two solids can approach where sigma_max(J) <= sigma_max."""
     return 2.0 * r_max * 2.0 * max(1.0, SIGMA_SAFETY * sigma_max)
+
+
+def turn_rate(j_a: np.ndarray, j_b: np.ndarray, direction: np.ndarray, sigma_max: np.ndarray) -> np.ndarray:
+    """w above for intervals (N,): the Jacobians at their ends (N, 3, 3), their unit
+    directions (N, 3) and the larger sigma_max(J) of their ends (N,). The reference of the
+    certifier's compiled _turn_rate."""
+    along = np.maximum(np.linalg.norm(np.einsum("nij,nj->ni", j_a, direction), axis=1),
+                       np.linalg.norm(np.einsum("nij,nj->ni", j_b, direction), axis=1))  # fmt: skip
+    return along + (SIGMA_SAFETY - 1.0) * sigma_max
 
 
 def half_diagonal(resolution: float) -> float:

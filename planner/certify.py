@@ -11,11 +11,12 @@ The exact certifier's bound (why its samples are enough): every point of every m
 moves at most r_max*K*|dq|_2, so two solids approach at most rate = 2*r_max*K mm per rad
 (planner/bounds.py). Per checked pair the certifier uses that pair's own rate, the sum of
 its two solids' reaches (a proximal link's r_max, which turns about a fixed axis; a platform
-solid's r_max times M; a distal arc's 2 r_max times M; M = max(1, 1.25 s_J)), never more
-than the one-for-all rate
-(s_J is the larger sigma_max(J) of an interval's two ends; intervals start at 2 deg and are
-split wherever sigma_max differs by more than 10 % between the ends, so J changes little
-inside one; the 1.25 covers that). Between samples k and k+1, a distance h apart, with
+solid's r_max times M; a distal arc's 2 r_max times M; M = max(1, w)), never more
+than the one-for-all rate. w bounds the platform's turn rate along the interval's own
+direction d: max |J d| at its two ends plus 0.25 s_J, at most 1.25 s_J (s_J is the larger
+sigma_max(J) of an interval's two ends; intervals start at 2 deg and are split wherever
+sigma_max differs by more than 10 % between the ends, so J changes little inside one; the
+0.25 s_J covers that; bounds.turn_rate). Between samples k and k+1, a distance h apart, with
 exact clearances c_k and c_k+1 of a pair, that pair's clearance over the continuous motion
 is at least (c_k + c_k+1 - rate*h) / 2. Intervals are bisected until rate*h <= c_k + c_k+1 -
 margin for every pair, so the whole motion keeps at least margin/2 of clearance while every

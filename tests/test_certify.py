@@ -44,9 +44,11 @@ def test_every_pair_approaches_no_faster_than_its_rate(planner, aspect, checker,
     """The per-pair bound the certifier bisects on (bounds.pair_rate_coefficients): over
     20 000 random steps from A3 states (0.5 degrees, and the certifier's largest, 2), no
     checked pair's exact clearance changes by more than its rate times the step (the
-    sigma_max(J) part taken at the larger sigma_max of the two ends, as the certifier takes
-    it). The one-for-all rate is never below a pair's."""
-    from planner.bounds import SIGMA_SAFETY, clearance_rate, moving_r_max, pair_rate_coefficients
+    platform's part taken at the turn rate along the step, bounds.turn_rate, from the two
+    ends' Jacobians, as the certifier takes it), and the platform turns by no more than that
+    rate times the step. The one-for-all rate is never below a pair's."""
+    from planner.bounds import SIGMA_SAFETY, clearance_rate, moving_r_max, pair_rate_coefficients, turn_rate
+    from planner.kernels.certify import _rot_angle
 
     rng = np.random.default_rng(11)
     coef = np.array(pair_rate_coefficients(checker.collision))
@@ -59,12 +61,16 @@ def test_every_pair_approaches_no_faster_than_its_rate(planner, aspect, checker,
     ends = []
     for x in (q, q + d):
         seeds, found = aspect.seeds(x)
-        _, reasons, _, sigma, _, pairs = kern.evaluate(x, seeds, np.inf)
-        ends.append((reasons, sigma, pairs, found))
-    (ra, sa, pa, fa), (rb, sb, pb, fb) = ends
+        r, reasons, _, sigma, _, pairs = kern.evaluate(x, seeds, np.inf)
+        ends.append((reasons, sigma, pairs, found, r, checker.kin.jacobian(x, r)))
+    (ra, sa, pa, fa, rot_a, ja), (rb, sb, pb, fb, rot_b, jb) = ends
     ok = (ra == 0) & (rb == 0) & fa & fb  # both ends assembled and valid: the pair rows are exact
     assert ok.sum() > 10_000
-    m = np.maximum(1.0, SIGMA_SAFETY * np.maximum(sa, sb))[ok]
+    w = turn_rate(ja[ok], jb[ok], d[ok] / h, np.maximum(sa, sb)[ok])
+    assert np.all(w <= SIGMA_SAFETY * np.maximum(sa, sb)[ok] + 1e-9)  # never above the sigma_max bound
+    turned = np.array([_rot_angle(x, y) for x, y in zip(rot_a[ok], rot_b[ok])])
+    assert np.all(turned <= w * h + 1e-9), (turned / (w * h)).max()
+    m = np.maximum(1.0, w)
     rate = coef[None, :, 0] + coef[None, :, 1] * m[:, None]
     change = np.abs(pb[ok] - pa[ok])
     assert np.all(change <= rate * h + 1e-9), (change / (rate * h)).max(axis=0)

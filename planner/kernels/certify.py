@@ -31,14 +31,34 @@ def _grow(a, n):
     return out
 
 
+@njit(cache=True, inline="always")
+def _turn_rate(ja, jb, qa, qb, h, sigma_max, sigma_safety):
+    """How fast (rad per rad of |dq|_2) the platform can turn along the interval qa -> qb:
+    the larger of |J d| at its two ends (d = the interval's unit direction, the one the
+    motion takes) plus (sigma_safety - 1) * sigma_max, the change of J inside the interval
+    that the sigma_max-only bound sigma_safety * sigma_max allows too (planner/bounds.py)."""
+    g = 0.0
+    if h > 0.0:
+        d0, d1, d2 = (qb[0] - qa[0]) / h, (qb[1] - qa[1]) / h, (qb[2] - qa[2]) / h
+        for jm in (ja, jb):
+            s = 0.0
+            for i in range(3):
+                x = jm[i, 0] * d0 + jm[i, 1] * d1 + jm[i, 2] * d2
+                s += x * x
+            g = max(g, math.sqrt(s))
+    return g + (sigma_safety - 1.0) * sigma_max
+
+
 @njit(cache=True)
-def _record(m, pq, pr, pe, ps, pc, geo, work, cutoff, iters, row, best_row, q_min, r_min, min_clear):
-    """Check pool sample m (seed in pr[m]) and store its numbers (pc[m]: the per-pair
-    clearances); track the closest sample. Returns (reason bits, the minimum clearance so far)."""
+def _record(m, pq, pr, pe, ps, pj, pc, geo, work, cutoff, iters, row, best_row, q_min, r_min, min_clear):
+    """Check pool sample m (seed in pr[m]) and store its numbers (pj[m]: the Jacobian J,
+    pc[m]: the per-pair clearances); track the closest sample. Returns (reason bits, the
+    minimum clearance so far)."""
     bits, e, sg, c = _eval_one(pq[m], pr[m], geo, work, cutoff, iters, row)
     if bits != 0:
         return bits, min_clear
     pe[m], ps[m] = e, sg
+    pj[m] = work[0][4]  # J, which _eval_one computed for eta (every valid sample has it)
     pc[m, :] = row
     if c < min_clear:
         min_clear = c
@@ -82,6 +102,7 @@ def certify_path(
     pr = np.empty((cap, 3, 3))
     pe = np.empty(cap)
     ps = np.empty(cap)
+    pj = np.empty((cap, 3, 3))
     pc = np.empty((cap, n_pairs))
     row = np.empty(n_pairs)
     best_row = np.full(n_pairs, np.inf)
@@ -94,7 +115,7 @@ def certify_path(
     for k in range(q0.shape[0]):
         pq[n] = q0[k]
         pr[n] = r0[k]
-        bits, min_clear = _record(n, pq, pr, pe, ps, pc, geo, work, cutoff, iters, row, best_row, q_min, r_min, min_clear)
+        bits, min_clear = _record(n, pq, pr, pe, ps, pj, pc, geo, work, cutoff, iters, row, best_row, q_min, r_min, min_clear)
         if bits != 0:
             fail_q[:] = q0[k]
             return 1, bits, fail_q, n + 1, 0.0, 0.0, 0.0, 0.0, 0.0, q_min, r_min, best_row
@@ -111,7 +132,7 @@ def certify_path(
         top -= 1
         a, b = stack[top, 0], stack[top, 1]
         h = math.sqrt((pq[b, 0] - pq[a, 0]) ** 2 + (pq[b, 1] - pq[a, 1]) ** 2 + (pq[b, 2] - pq[a, 2]) ** 2)
-        s_j = sigma_safety * max(ps[a], ps[b])
+        s_j = _turn_rate(pj[a], pj[b], pq[a], pq[b], h, max(ps[a], ps[b]), sigma_safety)
         m_sig = max(1.0, s_j)
         slack = np.inf  # the tightest pair: its two ends' clearances less its approach over h
         for p in range(n_pairs):
@@ -136,7 +157,7 @@ def certify_path(
         if n >= max_samples:
             return 4, 0, fail_q, n, max_h, 0.0, 0.0, 0.0, 0.0, q_min, r_min, best_row
         if n == pq.shape[0]:  # grow the pool
-            pq, pr, pe, ps, pc = _grow(pq, n), _grow(pr, n), _grow(pe, n), _grow(ps, n), _grow(pc, n)
+            pq, pr, pe, ps, pj, pc = _grow(pq, n), _grow(pr, n), _grow(pe, n), _grow(ps, n), _grow(pj, n), _grow(pc, n)
         if top + 2 > stack.shape[0]:
             st2 = np.empty((2 * stack.shape[0], 2), dtype=np.int64)
             st2[:top] = stack[:top]
@@ -145,7 +166,7 @@ def certify_path(
         for c in range(3):
             pq[m, c] = 0.5 * (pq[a, c] + pq[b, c])
         pr[m] = pr[a]  # continuation: seeded by the left neighbour's exact rotation
-        bits, min_clear = _record(m, pq, pr, pe, ps, pc, geo, work, cutoff, iters, row, best_row, q_min, r_min, min_clear)
+        bits, min_clear = _record(m, pq, pr, pe, ps, pj, pc, geo, work, cutoff, iters, row, best_row, q_min, r_min, min_clear)
         if bits != 0:
             fail_q[:] = pq[m]
             return 1, bits, fail_q, n + 1, max_h, 0.0, 0.0, 0.0, 0.0, q_min, r_min, best_row

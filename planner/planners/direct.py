@@ -12,5 +12,6 @@ class DirectPlanner(PathPlanner):
     failure_message = "the straight segment leaves A3"
 
     def solve(self, query: Query, deadline: float) -> Path | None:
-        wp = np.vstack([query.q0, query.qf])
-        return Path(wp, "direct") if bool(self.space.screen.paths_inside(wp[None])[0]) else None
+        wps = np.empty((1, 2, 3))  # (filled in place: np.vstack cost a third of this call)
+        wps[0, 0], wps[0, 1] = query.q0, query.qf
+        return Path(wps[0], "direct") if bool(self.space.screen.paths_inside(wps)[0]) else None
