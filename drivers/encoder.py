@@ -7,6 +7,7 @@ The port is a device path or a pyserial URL (`socket://host:port`).
 
 from __future__ import annotations
 
+import select
 import time
 from dataclasses import dataclass
 
@@ -84,21 +85,19 @@ class EncoderDriver:
         if self._ser is None and not self._open():
             time.sleep(min(timeout, max(0.0, self._next_try - time.monotonic())))
             return []
-        deadline = time.monotonic() + timeout
         chunks = []
         try:
-            while True:
-                n = self._ser.in_waiting
-                if n:
-                    # Everything there is (the port never blocks: timeout 0). A socket:// bridge
-                    # says 1 for "readable" whatever it holds: reading only n bytes took the
-                    # stream a byte per poll, most of a core in the container deployment.
-                    chunks.append(self._ser.read(max(n, READ_CHUNK)))
-                    break
-                if time.monotonic() >= deadline:
-                    break
-                time.sleep(0.001)
-        except (serial.SerialException, OSError):
+            # Wait in the kernel for the first byte (a pty, a tty or a socket:// bridge all
+            # have a descriptor): the bytes are read the moment they arrive, and an idle line
+            # costs no wake-ups (polling in_waiting every millisecond cost the service a
+            # thousand wake-ups a second and up to a millisecond per frame).
+            ready, _, _ = select.select([self._ser.fileno()], [], [], timeout)
+            if ready:
+                # Everything there is (the port never blocks: timeout 0). A socket:// bridge
+                # says 1 for "readable" whatever it holds: reading only n bytes took the
+                # stream a byte per poll, most of a core in the container deployment.
+                chunks.append(self._ser.read(max(self._ser.in_waiting, READ_CHUNK)))
+        except (serial.SerialException, OSError, ValueError):
             self._drop()
             return []
         if not chunks:

@@ -36,19 +36,18 @@ class Candidate:
     length: float
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
-
-
-_UNIT = np.eye(3)
-
-
 def _basis(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two unit vectors completing `axis` to an orthonormal frame (the bundle's plane normals)."""
-    helper = _UNIT[int(np.argmin(np.abs(axis)))]
-    e1 = _cross(axis, helper)
-    e1 /= np.linalg.norm(e1)
-    return e1, _cross(axis, e1)
+    """Two unit vectors completing `axis` to an orthonormal frame (the bundle's plane normals).
+    In plain floats: six numpy calls on 3-vectors cost a cis request 8 us, this 1.5."""
+    a0, a1, a2 = axis.tolist()
+    m = (abs(a0), abs(a1), abs(a2))
+    k = m.index(min(m))  # the helper axis: the unit vector least aligned with `axis`
+    h = [0.0, 0.0, 0.0]
+    h[k] = 1.0
+    x, y, z = a1 * h[2] - a2 * h[1], a2 * h[0] - a0 * h[2], a0 * h[1] - a1 * h[0]
+    n = math.sqrt(x * x + y * y + z * z)
+    x, y, z = x / n, y / n, z / n
+    return np.array((x, y, z)), np.array((a1 * z - a2 * y, a2 * x - a0 * z, a0 * y - a1 * x))
 
 
 def candidate_waypoints(q0: np.ndarray, qf: np.ndarray, zeta: np.ndarray, delta: np.ndarray, trans: np.ndarray) -> np.ndarray:
@@ -111,7 +110,7 @@ LENGTH_COEF, LENGTH_PARAMS = _length_template()
 def search(screen: GridScreen, q0: np.ndarray, qf: np.ndarray, metric: str = "length") -> Candidate | None:
     """The cheapest feasible cis/trans path on the grid, or None."""
     d = qf - q0
-    length = float(np.linalg.norm(d))
+    length = math.dist(q0.tolist(), qf.tolist())
     if length < 1e-9:
         return None
     step = math.radians(DELTA_DEG[1] - DELTA_DEG[0])
