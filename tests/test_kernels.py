@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from planner.aspect import GridScreen
 from planner.kernels import Kernels, grid_seeds
@@ -138,3 +140,26 @@ def test_compile_kernels_loads_every_kernel_a_request_runs():
     proc = subprocess.run([sys.executable, "-c", COLD_START_PROBE], capture_output=True, text=True, timeout=300, cwd=REPO)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert json.loads(proc.stdout.strip().splitlines()[-1]) == {}
+
+
+@settings(max_examples=300, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), scale_deg=st.floats(0.01, 3.0))
+def test_the_simulated_devices_passive_reading_matches_numpy(kin, geometry, seed, scale_deg):
+    """kernels.state.passive_reading (the simulated encoder face's theta_2C) is
+    Kinematics.fk_newton continued from the last rotation, then Kinematics.theta2c."""
+    from drivers.sim.twin import passive_args
+    from planner.kernels.state import passive_reading
+
+    q, r = _states(kin, geometry, 8, seed=seed % 10_000)
+    step = np.random.default_rng(seed).normal(scale=np.radians(scale_deg), size=q.shape)
+    args = passive_args(kin)
+    assert args[-1] == 10
+    r_ref, ok_ref = kin.fk_newton(q + step, r, iters=10)
+    t_ref = kin.theta2c(q + step, r_ref)
+    for k in range(len(q)):
+        ok, r_k, t_k = passive_reading(q[k] + step[k], r[k], *args)
+        assert ok == bool(ok_ref[k])
+        if ok:
+            assert np.allclose(r_k, r_ref[k], atol=1e-10) and abs(t_k - t_ref[k]) < 1e-10  # rad; rounding only
+        else:
+            assert np.array_equal(r_k, r[k]) and np.isnan(t_k)

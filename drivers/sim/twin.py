@@ -35,8 +35,10 @@ from drivers.simplex import (
     to_words,
 )
 from planner.geometry import Geometry
+from planner.kernels.state import passive_reading
 from planner.kinematics import Kinematics
 
+PASSIVE_NEWTON_ITERS = 10  # continuation from the last sample's rotation, a few mrad away
 JOINT_INERTIA = 0.004  # kg m^2 at the joint (links + reflected rotor), a desktop device
 VISCOUS = 0.02  # N m s/rad
 COULOMB = 0.01  # N m
@@ -56,6 +58,19 @@ class DriveState:
     options: int = 0
     error: int = 0
     torque_mnm: float = 0.0
+
+
+def passive_args(kin: Kinematics) -> tuple:
+    """The geometry arguments of kernels.state.passive_reading for one mechanism."""
+    arrays = (kin.u, kin.w0, kin.uxw0, kin.uw0, kin.v0, kin.cos_a2, kin.offsets)
+    offset = float(kin.geometry.theta2c_offset)
+    return tuple(np.ascontiguousarray(a, dtype=float) for a in arrays) + (offset, PASSIVE_NEWTON_ITERS)
+
+
+def compile_passive(geometry: Geometry) -> None:
+    """Load (or compile) the encoder face's kernel now, not in the device's first frame."""
+    kin = Kinematics(geometry)
+    passive_reading(geometry.q_home, np.eye(3), *passive_args(kin))
 
 
 @dataclass
@@ -85,6 +100,7 @@ class MechanismTwin:
         sol = self.kin.fk_mode(self.q, self.geometry.operating_mode)
         self.r = sol.rotation if sol is not None else np.eye(3)
         self.theta2c = float(self.kin.theta2c(self.q[None], self.r[None])[0])
+        self._passive_args = passive_args(self.kin)
 
     # ----- conversions -------------------------------------------------------------------
     def _joint_to_counts(self, k: int, angle: float) -> int:
@@ -135,11 +151,13 @@ class MechanismTwin:
         self.t += dt
 
     def update_passive(self) -> None:
-        """theta_2C follows from the joints by continuation of the platform rotation."""
-        r, ok = self.kin.fk_newton(self.q[None], self.r[None], iters=10)
-        if ok[0]:
-            self.r = r[0]
-            self.theta2c = float(self.kin.theta2c(self.q[None], r)[0])
+        """theta_2C follows from the joints by continuation of the platform rotation (the
+        compiled one-state kernel: at the encoder rate, numpy's fk_newton + theta2c cost the
+        simulated device a quarter of a core, at the highest real-time priority)."""
+        ok, r, theta2c = passive_reading(self.q, self.r, *self._passive_args)
+        if ok:
+            self.r = r
+            self.theta2c = float(theta2c)
 
     def encoder_angles(self) -> np.ndarray:
         """What the joint encoders see (theta1A, theta1B, theta1C, theta2C): the motor-side

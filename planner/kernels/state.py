@@ -470,3 +470,30 @@ def window_rows(
     if n_near == 0:
         return cand[:n_cand], rots, mids
     return near[:n_near], rots, mids
+
+
+@njit(cache=True)
+def passive_reading(q, r, u, w0, uxw0, uw0, v0, cos_a2, offsets, theta2c_offset, iters):
+    """One state's platform rotation continued to the joints q from r, and the passive angle
+    theta_2C it gives (Kinematics.fk_newton then Kinematics.theta2c, compiled for one state:
+    the simulated device's encoder face needs it at the sensor rate, where numpy's per-call
+    overhead cost a quarter of a core). Returns (converged, rotation (a new array), theta_2C);
+    the rotation is r itself and theta_2C NaN when Newton did not converge."""
+    out = r.copy()
+    w, v, jac, inv = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
+    f, delta, row = np.empty(3), np.empty(3), np.empty(3)
+    if not _newton(q, out, u, w0, uxw0, uw0, v0, cos_a2, offsets, iters, w, v, jac, inv, f, delta, row):
+        return False, r.copy(), np.nan
+    c = 2  # leg C (kinematics.LEG_C): its second joint is the one the encoder board reads
+    th = q[c] - offsets[c]
+    ct, st = math.cos(th), math.sin(th)
+    ax = u[c]
+    vb = np.empty(3)  # v_C at theta_2C's model zero: Rot(u_C, theta_1C) v0_C (Rodrigues)
+    d = ax[0] * v0[c, 0] + ax[1] * v0[c, 1] + ax[2] * v0[c, 2]
+    _cross(ax, v0[c], row)
+    for k in range(3):
+        vb[k] = v0[c, k] * ct + row[k] * st + ax[k] * d * (1.0 - ct)
+    vc = v[c]  # R v0_C, from _newton's last evaluation at the converged rotation
+    _cross(vb, vc, row)
+    ang = math.atan2(_dot(row, w[c]), _dot(vb, vc))
+    return True, out, theta2c_offset + _wrap(ang)

@@ -76,10 +76,12 @@ def _warm(ctx: Context, aspect) -> float:
     compiled into numba's on-disk cache), done now: container images run this at build."""
     import time
 
+    from drivers.sim.twin import compile_passive
     from planner.api import Planner
 
     t0 = time.perf_counter()
     Planner(ctx.checker, aspect).warm_up()
+    compile_passive(ctx.checker.geometry)  # the simulated device's encoder face
     return round(time.perf_counter() - t0, 3)
 
 
