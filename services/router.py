@@ -29,7 +29,6 @@ import json
 import math
 import os
 import re
-import signal
 import sys
 import threading
 import time
@@ -42,6 +41,7 @@ from schemas.fields import FieldError
 from services.access import ACL_FILE
 from services.log import EventLog
 from services.runtime import tls_settings
+from services.signals import stop_on_signals
 
 ACL_TARGET = "zenoh::net::routing::interceptor::access_control"
 DOWNSAMPLING_TARGET = "zenoh::net::routing::interceptor::downsampling"
@@ -266,8 +266,7 @@ def main(argv: list[str] | None = None) -> int:
     if certs is not None or limits:
         ZenohTrace(log, reset_rate_hz=rate).start()
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop_on_signals(stop)
     # The router carries e-stops: real-time, for the Zenoh threads the session starts (the
     # trace reader above keeps the ordinary priority).
     log("priority", **raise_priority("router"))

@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import json
 import queue
-import signal
 import threading
 import time
 from collections.abc import Callable
@@ -25,6 +24,7 @@ from schemas.fields import FieldError
 from services.config import StackConfig, add_config_flags, config_from_args
 from services.keys import Keys
 from services.log import EventLog
+from services.signals import stop_on_signals
 
 # A service's loop: (session, stop, announce); it calls announce() once it serves (its
 # subscribers and queryables declared), which declares its liveliness token: ready.
@@ -103,8 +103,7 @@ def run_service(name: str, cfg: StackConfig, serve: Serve, log: EventLog) -> int
     subscribers and queryables exist: declared before them, a client that saw the token
     could put a request nobody received yet (a reset lost after an orchestrator restart)."""
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop_on_signals(stop)
     try:
         session = zenoh.open(zenoh_config(cfg, principal=f"qspm-{name}"))
     except zenoh.ZError as exc:  # no router there, or it refused our certificate

@@ -31,6 +31,7 @@ from services.client import open_session, wait_ready
 from services.config import StackConfig, env_for_children, load_config
 from services.keys import Keys
 from services.log import read_events
+from services.signals import stop_on_signals
 
 INSECURE_WARNING = ("qspm up: INSECURE: plain TCP, no authentication, no access control: any process that reaches "
                     "{endpoint} can move the device (development only; drop --insecure for TLS)")  # fmt: skip
@@ -121,8 +122,7 @@ def up(
     every way out stops every process: kept in one function on purpose."""
     stop = stop or threading.Event()
     if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop.set())
+        stop_on_signals(stop)
     run_dir = Path(tempfile.mkdtemp(prefix="qspm-up-"))
     endpoint = f"{'tcp' if insecure else 'tls'}/127.0.0.1:{port}"
     flags = {"zenoh.connect": [endpoint], "device.ports_file": str(run_dir / "ports.json"),
