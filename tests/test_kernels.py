@@ -154,12 +154,14 @@ def test_the_simulated_devices_passive_reading_matches_numpy(kin, geometry, seed
     step = np.random.default_rng(seed).normal(scale=np.radians(scale_deg), size=q.shape)
     args = passive_args(kin)
     assert args[-1] == 10
-    r_ref, ok_ref = kin.fk_newton(q + step, r, iters=10)
-    t_ref = kin.theta2c(q + step, r_ref)
     for k in range(len(q)):
+        # One state at a time, as the device called it (a batch iterates until every row converged).
+        r_ref, ok_ref = kin.fk_newton(q[k : k + 1] + step[k], r[k : k + 1], iters=10)
         ok, r_k, t_k = passive_reading(q[k] + step[k], r[k], *args)
-        assert ok == bool(ok_ref[k])
+        assert ok == bool(ok_ref[0])
         if ok:
-            assert np.allclose(r_k, r_ref[k], atol=1e-10) and abs(t_k - t_ref[k]) < 1e-10  # rad; rounding only
+            # Both stop at the same 1e-11 loop-closure residual; what is left is rounding (the
+            # encoder's quantum is 1.5e-3 rad).
+            assert np.allclose(r_k, r_ref[0], atol=1e-10) and abs(t_k - kin.theta2c(q[k : k + 1] + step[k], r_ref)[0]) < 1e-9
         else:
             assert np.array_equal(r_k, r[k]) and np.isnan(t_k)
