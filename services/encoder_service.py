@@ -14,8 +14,9 @@ import numpy as np
 import zenoh
 
 from drivers.encoder import EncoderDriver
+from planner.geometry import Geometry
+from planner.kernels.pose import measured_poses
 from planner.kinematics import Kinematics
-from planner.rotations import matrix_to_quat
 from schemas.messages import MSGPACK, ArmMeasuredCp, EncodersMeasuredJs, encode
 from services.config import StackConfig, load_device_and_geometry
 from services.keys import Keys
@@ -25,27 +26,38 @@ from services.runtime import device_port, service_main
 CP_BATCH_S = 0.02  # arm/measured_cp: every reading's pose, published in batches this far apart
 
 
-def measured_cps(kin: Kinematics, q: np.ndarray, theta2c: np.ndarray, stamps: list[float]) -> list[ArmMeasuredCp | None]:
-    """The poses of a batch of readings, one vectorised forward kinematics: FK costs ~6 ms
-    per call whatever the batch, so one call per reading at 200 Hz took more than a core."""
-    r, resid = kin.fk_theta2c(q, theta2c)
-    good = np.isfinite(resid) & (resid <= 1e-2)
+def pose_args(kin: Kinematics) -> tuple:
+    """The geometry arguments of kernels.pose.measured_poses for one mechanism."""
+    g = kin.geometry
+    arrays = (kin.u, kin.w0, kin.uxw0, kin.uw0, kin.v0, kin.cos_a2, kin.offsets)
+    signs = np.ascontiguousarray(g.mode_signs, dtype=float)
+    return (*(np.ascontiguousarray(a, dtype=float) for a in arrays), float(g.theta2c_offset),
+            signs[g.operating_mode - 1].copy(), signs, np.ascontiguousarray(kin.ee_offset, dtype=float))  # fmt: skip
+
+
+def compile_poses(geometry: Geometry) -> tuple:
+    """Load (or compile) the pose kernel now, not on the first reading; its arguments."""
+    args = pose_args(Kinematics(geometry))
+    measured_poses(np.zeros((1, 3)), np.zeros(1), *args)
+    return args
+
+
+def measured_cps(args: tuple, q: np.ndarray, theta2c: np.ndarray, stamps: list[float]) -> list[ArmMeasuredCp | None]:
+    """The poses of a batch of readings (FK from (Q, theta_2C) in the operating mode), one
+    compiled call (kernels.pose.measured_poses: numpy took ~5 ms a batch at 200 Hz, a quarter
+    of a core at real-time priority); None where FK does not close the loop."""
+    resid, pose, quat, eta, mode = measured_poses(np.ascontiguousarray(q, dtype=float),
+                                                  np.ascontiguousarray(theta2c, dtype=float), *args)  # fmt: skip
     out: list[ArmMeasuredCp | None] = [None] * len(q)
-    if not good.any():
-        return out
-    idx = np.flatnonzero(good)
-    rg, qg = r[idx], q[idx]
-    pose, quat = kin.pose(rg), matrix_to_quat(kin.ee_rotation(rg))
-    eta, mode = kin.eta(qg, rg), kin.modes(qg, rg)
-    for k, i in enumerate(idx):
-        out[i] = ArmMeasuredCp(stamp=stamps[i], zxz=pose[k].tolist(), quaternion=quat[k].tolist(), eta=float(eta[k]),
-                               mode=int(mode[k]))  # fmt: skip
+    for i in np.flatnonzero(np.isfinite(resid) & (resid <= 1e-2)).tolist():
+        out[i] = ArmMeasuredCp(stamp=stamps[i], zxz=pose[i].tolist(), quaternion=quat[i].tolist(), eta=float(eta[i]),
+                               mode=int(mode[i]))  # fmt: skip
     return out
 
 
 def serve(cfg: StackConfig, log: EventLog):
     loaded = load_device_and_geometry(cfg)
-    device, kin = loaded.device, Kinematics(loaded.geometry)
+    device, cp_args = loaded.device, compile_poses(loaded.geometry)
     keys = Keys(cfg.dev)
 
     def loop(session: zenoh.Session, stop: threading.Event, announce: Callable[[], None]) -> None:
@@ -76,7 +88,7 @@ def serve(cfg: StackConfig, log: EventLog):
                     batch, pending = pending, []
                     last_cp = time.monotonic()
                     angles = np.array([s.angles for s in batch])
-                    for cp in measured_cps(kin, angles[:, :3], angles[:, 3], [s.stamp for s in batch]):
+                    for cp in measured_cps(cp_args, angles[:, :3], angles[:, 3], [s.stamp for s in batch]):
                         if cp is not None:
                             pub_cp.put(encode(cp))
                 if not drv.connected:

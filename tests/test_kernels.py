@@ -165,3 +165,29 @@ def test_the_simulated_devices_passive_reading_matches_numpy(kin, geometry, seed
             assert np.allclose(r_k, r_ref[0], atol=1e-10) and abs(t_k - kin.theta2c(q[k : k + 1] + step[k], r_ref)[0]) < 1e-9
         else:
             assert np.array_equal(r_k, r[k]) and np.isnan(t_k)
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), noise_deg=st.sampled_from([0.0, 0.05, 0.5, 20.0]))
+def test_the_encoder_services_poses_match_numpy(kin, geometry, seed, noise_deg):
+    """kernels.pose.measured_poses (the encoder service's arm/measured_cp) is
+    Kinematics.fk_theta2c in the operating mode, then pose, matrix_to_quat, eta and modes,
+    on readings near and far from a closed loop (noise on Q and theta_2C)."""
+    from planner.kernels.pose import measured_poses
+    from planner.rotations import matrix_to_quat
+    from services.encoder_service import pose_args
+
+    q, r = _states(kin, geometry, 40, seed=seed % 10_000)
+    rng = np.random.default_rng(seed)
+    t2 = kin.theta2c(q, r) + rng.normal(scale=np.radians(noise_deg), size=len(q))
+    q = q + rng.normal(scale=np.radians(noise_deg), size=q.shape)
+    resid, pose, quat, eta, mode = measured_poses(q, t2, *pose_args(kin))
+    r_ref, resid_ref = kin.fk_theta2c(q, t2)
+    fin = np.isfinite(resid_ref)
+    assert np.array_equal(fin, np.isfinite(resid))
+    assert np.allclose(resid[fin], resid_ref[fin], atol=1e-9)
+    good = fin & (resid_ref <= 1e-2)  # what the service publishes
+    assert np.allclose(pose[good], kin.pose(r_ref[good]), atol=1e-9)
+    assert np.allclose(quat[good], matrix_to_quat(kin.ee_rotation(r_ref[good])), atol=1e-9)
+    assert np.allclose(eta[good], kin.eta(q[good], r_ref[good]), atol=1e-9)
+    assert np.array_equal(mode[good], kin.modes(q[good], r_ref[good]))

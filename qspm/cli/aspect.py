@@ -78,10 +78,12 @@ def _warm(ctx: Context, aspect) -> float:
 
     from drivers.sim.twin import compile_passive
     from planner.api import Planner
+    from services.encoder_service import compile_poses
 
     t0 = time.perf_counter()
     Planner(ctx.checker, aspect).warm_up()
     compile_passive(ctx.checker.geometry)  # the simulated device's encoder face
+    compile_poses(ctx.checker.geometry)  # the encoder service's poses
     return round(time.perf_counter() - t0, 3)
 
 
