@@ -55,5 +55,6 @@ def test_every_sigterm_stops_the_loop():
 
 @pytest.mark.timeout(120)
 def test_the_harness_catches_the_naive_handler():
-    """The same trials with stop.set() in the handler hang (so the test above can fail)."""
-    assert _run(NAIVE, n=400, timeout=20) is None
+    """The same trials with stop.set() in the handler hang (so the test above can fail):
+    within its first ten trials in five runs, so 5 s is ample."""
+    assert _run(NAIVE, n=400, timeout=5) is None
