@@ -15,7 +15,7 @@ import zenoh
 
 from drivers.encoder import EncoderDriver
 from planner.geometry import Geometry
-from planner.kernels.pose import measured_poses
+from planner.kernels.pose import leg_arrays, measured_poses
 from planner.kinematics import Kinematics
 from schemas.messages import MSGPACK, ArmMeasuredCp, EncodersMeasuredJs, encode
 from services.config import StackConfig, load_device_and_geometry
@@ -29,10 +29,9 @@ CP_BATCH_S = 0.02  # arm/measured_cp: every reading's pose, published in batches
 def pose_args(kin: Kinematics) -> tuple:
     """The geometry arguments of kernels.pose.measured_poses for one mechanism."""
     g = kin.geometry
-    arrays = (kin.u, kin.w0, kin.uxw0, kin.uw0, kin.v0, kin.cos_a2, kin.offsets)
     signs = np.ascontiguousarray(g.mode_signs, dtype=float)
-    return (*(np.ascontiguousarray(a, dtype=float) for a in arrays), float(g.theta2c_offset),
-            signs[g.operating_mode - 1].copy(), signs, np.ascontiguousarray(kin.ee_offset, dtype=float))  # fmt: skip
+    return (*leg_arrays(kin), float(g.theta2c_offset), signs[g.operating_mode - 1].copy(), signs,
+            np.ascontiguousarray(kin.ee_offset, dtype=float))  # fmt: skip
 
 
 def compile_poses(geometry: Geometry) -> tuple:

@@ -145,10 +145,10 @@ def test_compile_kernels_loads_every_kernel_a_request_runs():
 @settings(max_examples=300, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), scale_deg=st.floats(0.01, 3.0))
 def test_the_simulated_devices_passive_reading_matches_numpy(kin, geometry, seed, scale_deg):
-    """kernels.state.passive_reading (the simulated encoder face's theta_2C) is
+    """kernels.pose.passive_reading (the simulated encoder face's theta_2C) is
     Kinematics.fk_newton continued from the last rotation, then Kinematics.theta2c."""
     from drivers.sim.twin import passive_args
-    from planner.kernels.state import passive_reading
+    from planner.kernels.pose import passive_reading
 
     q, r = _states(kin, geometry, 8, seed=seed % 10_000)
     step = np.random.default_rng(seed).normal(scale=np.radians(scale_deg), size=q.shape)

@@ -35,7 +35,7 @@ from drivers.simplex import (
     to_words,
 )
 from planner.geometry import Geometry
-from planner.kernels.state import passive_reading
+from planner.kernels.pose import leg_arrays, passive_reading
 from planner.kinematics import Kinematics
 
 PASSIVE_NEWTON_ITERS = 10  # continuation from the last sample's rotation, a few mrad away
@@ -61,10 +61,8 @@ class DriveState:
 
 
 def passive_args(kin: Kinematics) -> tuple:
-    """The geometry arguments of kernels.state.passive_reading for one mechanism."""
-    arrays = (kin.u, kin.w0, kin.uxw0, kin.uw0, kin.v0, kin.cos_a2, kin.offsets)
-    offset = float(kin.geometry.theta2c_offset)
-    return tuple(np.ascontiguousarray(a, dtype=float) for a in arrays) + (offset, PASSIVE_NEWTON_ITERS)
+    """The geometry arguments of kernels.pose.passive_reading for one mechanism."""
+    return (*leg_arrays(kin), float(kin.geometry.theta2c_offset), PASSIVE_NEWTON_ITERS)
 
 
 def compile_passive(geometry: Geometry) -> None:

@@ -42,6 +42,25 @@ def _inv3(m, out):
 
 
 @njit(cache=True, inline="always")
+def _dexterity(am, bdiag, ainv, j, jtj):
+    """(eta, sigma_max) of J = A^-1 diag(B) (Kinematics.dexterity: eta = sigma_min /
+    sigma_max, from the eigenvalues of J^T J), J written into j; (0, inf) where A is
+    singular or some B_ii is 0 (a serial singularity), j then untouched. ainv, jtj: work."""
+    if _inv3(am, ainv) == 0.0 or abs(bdiag[0]) <= 1e-9 or abs(bdiag[1]) <= 1e-9 or abs(bdiag[2]) <= 1e-9:
+        return 0.0, math.inf
+    for a in range(3):
+        for c in range(3):
+            j[a, c] = ainv[a, c] * bdiag[c]
+    for a in range(3):
+        for c in range(3):
+            jtj[a, c] = j[0, a] * j[0, c] + j[1, a] * j[1, c] + j[2, a] * j[2, c]
+    e_min, e_max = _sym3_eig_minmax(jtj)
+    smax = math.sqrt(max(e_max, 0.0))
+    smin = math.sqrt(max(e_min, 0.0))
+    return (smin / smax if smax > 0 else 0.0), smax
+
+
+@njit(cache=True, inline="always")
 def _expmap_left(delta, r):
     """r <- exp([delta]x) r (Rodrigues)."""
     th = math.sqrt(_dot(delta, delta))

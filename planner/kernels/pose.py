@@ -1,6 +1,8 @@
-"""Compiled pose of encoder readings: FK from (Q, theta_2C), then the end-effector pose,
-its quaternion, eta and the working mode (the numpy reference is Kinematics.fk_theta2c,
-pose, rotations.matrix_to_quat, eta and modes; tests/test_kernels.py holds them equal).
+"""Compiled kinematics of encoder readings. What the encoder service publishes: FK from
+(Q, theta_2C), then the end-effector pose, its quaternion, eta and the working mode (the
+numpy reference is Kinematics.fk_theta2c, pose, rotations.matrix_to_quat, eta and modes).
+What the simulated device's encoder face reads: theta_2C of a state continued to new joints
+(Kinematics.fk_newton, then theta2c). tests/test_kernels.py holds them equal.
 
 The encoder service computes every reading's pose at the sensor rate: in numpy, a batch of
 four readings cost about 5 ms, a quarter of a core at real-time priority, preempting the
@@ -13,10 +15,17 @@ import math
 import numpy as np
 from numba import njit
 
-from planner.kernels.linalg import _cross, _dot, _inv3, _sym3_eig_minmax, _wrap
-from planner.kernels.state import _w_axes
+from planner.kernels.linalg import _cross, _dexterity, _dot, _wrap
+from planner.kernels.state import _newton, _w_axes
 
 LEG_C = 2  # kinematics.LEG_C: the leg whose passive joint the encoder board reads
+
+
+def leg_arrays(kin) -> tuple:
+    """The kinematic chain's arrays the kernels below take (u, w0, u x w0, u . w0, v0,
+    cos alpha2, joint offsets), contiguous."""
+    arrays = (kin.u, kin.w0, kin.uxw0, kin.uw0, kin.v0, kin.cos_a2, kin.offsets)
+    return tuple(np.ascontiguousarray(a, dtype=float) for a in arrays)
 
 
 @njit(cache=True, inline="always")
@@ -193,19 +202,7 @@ def measured_poses(q, theta2c, u, w0, uxw0, uw0, v0, cos_a2, offsets, theta2c_of
             am[i, :] = t
             _cross(u[i], w[i], t)
             bd[i] = _dot(t, v)
-        e = 0.0
-        det = _inv3(am, ainv)
-        if abs(det) > 1e-12 and abs(bd[0]) > 1e-9 and abs(bd[1]) > 1e-9 and abs(bd[2]) > 1e-9:
-            for a_ in range(3):
-                for c in range(3):
-                    j[a_, c] = ainv[a_, c] * bd[c]
-            for a_ in range(3):
-                for c in range(3):
-                    jtj[a_, c] = j[0, a_] * j[0, c] + j[1, a_] * j[1, c] + j[2, a_] * j[2, c]
-            e_min, e_max = _sym3_eig_minmax(jtj)
-            smax = math.sqrt(max(e_max, 0.0))
-            e = math.sqrt(max(e_min, 0.0)) / smax if smax > 0 else 0.0
-        eta[s] = e
+        eta[s] = _dexterity(am, bd, ainv, j, jtj)[0]
         for m in range(mode_signs.shape[0]):
             same = True
             for i in range(3):
@@ -216,3 +213,23 @@ def measured_poses(q, theta2c, u, w0, uxw0, uw0, v0, cos_a2, offsets, theta2c_of
                 mode[s] = m + 1
                 break
     return resid, pose, quat, eta, mode
+
+
+@njit(cache=True)
+def passive_reading(q, r, u, w0, uxw0, uw0, v0, cos_a2, offsets, theta2c_offset, iters):
+    """One state's platform rotation continued to the joints q from r, and the passive angle
+    theta_2C it gives (Kinematics.fk_newton then Kinematics.theta2c, compiled for one state:
+    the simulated device's encoder face needs it at the sensor rate, where numpy's per-call
+    overhead cost a quarter of a core). Returns (converged, rotation (a new array), theta_2C);
+    the rotation is r itself and theta_2C NaN when Newton did not converge."""
+    out = r.copy()
+    w, v, jac, inv = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
+    f, delta, row = np.empty(3), np.empty(3), np.empty(3)
+    if not _newton(q, out, u, w0, uxw0, uw0, v0, cos_a2, offsets, iters, w, v, jac, inv, f, delta, row):
+        return False, r.copy(), np.nan
+    vb = np.empty(3)  # v_C at theta_2C's model zero: Rot(u_C, theta_1C) v0_C
+    _rodrigues(u[LEG_C], q[LEG_C] - offsets[LEG_C], v0[LEG_C], vb)
+    vc = v[LEG_C]  # R v0_C, from _newton's last evaluation at the converged rotation
+    _cross(vb, vc, row)
+    ang = math.atan2(_dot(row, w[LEG_C]), _dot(vb, vc))
+    return True, out, theta2c_offset + _wrap(ang)

@@ -9,7 +9,7 @@ import math
 import numpy as np
 from numba import njit
 
-from planner.kernels.linalg import _cross, _dot, _expmap_left, _inv3, _sym3_eig_minmax, _wrap
+from planner.kernels.linalg import _cross, _dexterity, _dot, _expmap_left, _inv3, _wrap
 
 KIND_U, KIND_W, KIND_V, KIND_EE = 0, 1, 2, 3
 
@@ -225,22 +225,7 @@ def _eval_one(qs, r, geo, work, cutoff, iters, pair_row):
         if tmp[i] < ws[1, i] - 1e-12 or tmp[i] > ws[2, i] + 1e-12:
             bits |= 8  # OUTSIDE_WORKSPACE
             break
-    eta = 0.0
-    sigma = np.inf
-    det = _inv3(am, ainv)
-    if det != 0.0 and abs(bdiag[0]) > 1e-9 and abs(bdiag[1]) > 1e-9 and abs(bdiag[2]) > 1e-9:
-        for a_ in range(3):
-            for c in range(3):
-                j[a_, c] = ainv[a_, c] * bdiag[c]
-        # Singular values of J from the eigenvalues of J^T J (ascending).
-        for a_ in range(3):
-            for c in range(3):
-                jtj[a_, c] = j[0, a_] * j[0, c] + j[1, a_] * j[1, c] + j[2, a_] * j[2, c]
-        e_min, e_max = _sym3_eig_minmax(jtj)
-        smax = math.sqrt(max(e_max, 0.0))
-        smin = math.sqrt(max(e_min, 0.0))
-        eta = smin / smax if smax > 0 else 0.0
-        sigma = smax
+    eta, sigma = _dexterity(am, bdiag, ainv, j, jtj)
     if eta < eta_thr:
         bits |= 16  # SINGULAR
     clearance = np.nan
@@ -471,29 +456,3 @@ def window_rows(
         return cand[:n_cand], rots, mids
     return near[:n_near], rots, mids
 
-
-@njit(cache=True)
-def passive_reading(q, r, u, w0, uxw0, uw0, v0, cos_a2, offsets, theta2c_offset, iters):
-    """One state's platform rotation continued to the joints q from r, and the passive angle
-    theta_2C it gives (Kinematics.fk_newton then Kinematics.theta2c, compiled for one state:
-    the simulated device's encoder face needs it at the sensor rate, where numpy's per-call
-    overhead cost a quarter of a core). Returns (converged, rotation (a new array), theta_2C);
-    the rotation is r itself and theta_2C NaN when Newton did not converge."""
-    out = r.copy()
-    w, v, jac, inv = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
-    f, delta, row = np.empty(3), np.empty(3), np.empty(3)
-    if not _newton(q, out, u, w0, uxw0, uw0, v0, cos_a2, offsets, iters, w, v, jac, inv, f, delta, row):
-        return False, r.copy(), np.nan
-    c = 2  # leg C (kinematics.LEG_C): its second joint is the one the encoder board reads
-    th = q[c] - offsets[c]
-    ct, st = math.cos(th), math.sin(th)
-    ax = u[c]
-    vb = np.empty(3)  # v_C at theta_2C's model zero: Rot(u_C, theta_1C) v0_C (Rodrigues)
-    d = ax[0] * v0[c, 0] + ax[1] * v0[c, 1] + ax[2] * v0[c, 2]
-    _cross(ax, v0[c], row)
-    for k in range(3):
-        vb[k] = v0[c, k] * ct + row[k] * st + ax[k] * d * (1.0 - ct)
-    vc = v[c]  # R v0_C, from _newton's last evaluation at the converged rotation
-    _cross(vb, vc, row)
-    ang = math.atan2(_dot(row, w[c]), _dot(vb, vc))
-    return True, out, theta2c_offset + _wrap(ang)
