@@ -42,10 +42,16 @@ def _inv3(m, out):
 
 
 @njit(cache=True, inline="always")
-def _dexterity(am, bdiag, ainv, j, jtj):
+def _dexterity(am, bdiag, ainv, j, jtj, precise):
     """(eta, sigma_max) of J = A^-1 diag(B) (Kinematics.dexterity: eta = sigma_min /
-    sigma_max, from the eigenvalues of J^T J), J written into j; (0, inf) where A is
-    singular or some B_ii is 0 (a serial singularity), j then untouched. ainv, jtj: work."""
+    sigma_max), J written into j; (0, inf) where A is singular or some B_ii is 0 (a serial
+    singularity), j then untouched. ainv, jtj: work.
+
+    sigma_max comes from the largest eigenvalue of J^T J. sigma_min from its smallest is
+    right only to about sqrt(eps) * sigma_max: ample at the checker's threshold (eta >= 0.02),
+    not for a published eta near a singularity (5.4e-6 where SVD gives 3.2e-6). `precise`
+    takes it from the largest eigenvalue of J^-T J^-1 instead (J^-1 = diag(B)^-1 A), exact
+    to rounding at every eta."""
     if _inv3(am, ainv) == 0.0 or abs(bdiag[0]) <= 1e-9 or abs(bdiag[1]) <= 1e-9 or abs(bdiag[2]) <= 1e-9:
         return 0.0, math.inf
     for a in range(3):
@@ -56,8 +62,16 @@ def _dexterity(am, bdiag, ainv, j, jtj):
             jtj[a, c] = j[0, a] * j[0, c] + j[1, a] * j[1, c] + j[2, a] * j[2, c]
     e_min, e_max = _sym3_eig_minmax(jtj)
     smax = math.sqrt(max(e_max, 0.0))
-    smin = math.sqrt(max(e_min, 0.0))
-    return (smin / smax if smax > 0 else 0.0), smax
+    if smax <= 0:
+        return 0.0, smax
+    if not precise:
+        return math.sqrt(max(e_min, 0.0)) / smax, smax
+    for a in range(3):  # J^-T J^-1, with (J^-1)[i, c] = A[i, c] / B_ii
+        for c in range(3):
+            jtj[a, c] = (am[0, a] * am[0, c] / bdiag[0] ** 2 + am[1, a] * am[1, c] / bdiag[1] ** 2
+                         + am[2, a] * am[2, c] / bdiag[2] ** 2)  # fmt: skip
+    inv_max = _sym3_eig_minmax(jtj)[1]
+    return (1.0 / math.sqrt(inv_max) / smax if inv_max > 0 else 0.0), smax
 
 
 @njit(cache=True, inline="always")

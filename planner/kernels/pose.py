@@ -202,7 +202,7 @@ def measured_poses(q, theta2c, u, w0, uxw0, uw0, v0, cos_a2, offsets, theta2c_of
             am[i, :] = t
             _cross(u[i], w[i], t)
             bd[i] = _dot(t, v)
-        eta[s] = _dexterity(am, bd, ainv, j, jtj)[0]
+        eta[s] = _dexterity(am, bd, ainv, j, jtj, True)[0]  # published: exact near a singularity too
         for m in range(mode_signs.shape[0]):
             same = True
             for i in range(3):

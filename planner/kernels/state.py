@@ -225,7 +225,7 @@ def _eval_one(qs, r, geo, work, cutoff, iters, pair_row):
         if tmp[i] < ws[1, i] - 1e-12 or tmp[i] > ws[2, i] + 1e-12:
             bits |= 8  # OUTSIDE_WORKSPACE
             break
-    eta, sigma = _dexterity(am, bdiag, ainv, j, jtj)
+    eta, sigma = _dexterity(am, bdiag, ainv, j, jtj, False)
     if eta < eta_thr:
         bits |= 16  # SINGULAR
     clearance = np.nan
