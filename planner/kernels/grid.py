@@ -53,31 +53,39 @@ def _segments_inside(flat, origin, inv_res, hi, strides, wp, spacing, coarse):
     """The polyline's points between its waypoints (the waypoints themselves are not
     checked), every `coarse`-th of each segment first: an infeasible polyline is usually
     dropped after a handful of lookups."""
+    return _first_miss(flat, origin, inv_res, hi, strides, wp, spacing, coarse)[0] < 0
+
+
+@njit(cache=True, inline="always")
+def _segment_points(wp, s, spacing):
+    """Segment s's check points t_i / m, i = 1 .. m - 1 (its ends are the waypoints)."""
+    a, b = wp[s], wp[s + 1]
+    return max(1, int(math.ceil(math.sqrt((b[0] - a[0]) ** 2 + (b[1] - a[1]) ** 2 + (b[2] - a[2]) ** 2) / spacing)))
+
+
+@njit(cache=True, inline="always")
+def _point_inside(flat, origin, inv_res, hi, strides, wp, s, t):
+    a, b = wp[s], wp[s + 1]
+    return _inside(flat, origin, inv_res, hi, strides, a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]),
+                   a[2] + t * (b[2] - a[2]))  # fmt: skip
+
+
+@njit(cache=True)
+def _first_miss(flat, origin, inv_res, hi, strides, wp, spacing, coarse):
+    """_segments_inside's check, telling where it failed: (segment, t) of the first point
+    found outside, segment -1 when every point is inside."""
     k = wp.shape[0]
     for phase in range(2):
         for s in range(k - 1):
-            a = wp[s]
-            b = wp[s + 1]
-            length = math.sqrt((b[0] - a[0]) ** 2 + (b[1] - a[1]) ** 2 + (b[2] - a[2]) ** 2)
-            m = max(1, int(math.ceil(length / spacing)))
+            m = _segment_points(wp, s, spacing)
             # phase 0: t_i = coarse, 2 coarse, ...; phase 1: the others
             first, stride = (coarse, coarse) if phase == 0 else (1, 1)
             for t_i in range(first, m, stride):
                 if phase == 1 and t_i % coarse == 0:
                     continue
-                t = t_i / m
-                if not _inside(
-                    flat,
-                    origin,
-                    inv_res,
-                    hi,
-                    strides,
-                    a[0] + t * (b[0] - a[0]),
-                    a[1] + t * (b[1] - a[1]),
-                    a[2] + t * (b[2] - a[2]),
-                ):
-                    return False
-    return True
+                if not _point_inside(flat, origin, inv_res, hi, strides, wp, s, t_i / m):
+                    return s, t_i / m
+    return -1, 0.0
 
 
 @njit(cache=True)
@@ -137,7 +145,13 @@ def first_template(flat, origin, inv_res, hi, strides, q0, qf, e1, e2, coef, spa
     """first_inside for the cis/trans family generated on the fly (no arrays per candidate).
 
     coef rows are (c1, c2, trans) sorted by path length: Q1 = Q0 + d/3 + L*(c1 e1 + c2 e2),
-    Q2 = Q0 + 2d/3 +/- L*(c1 e1 + c2 e2). Returns the first feasible row, or -1."""
+    Q2 = Q0 + 2d/3 +/- L*(c1 e1 + c2 e2). Returns the first feasible row, or -1.
+
+    Fail first: consecutive candidates are neighbours in the bundle and usually meet the
+    same obstacle, so each is first tried at its own check point nearest to where the last
+    one left A3 (the same segment, the same fraction t). That only reorders a candidate's
+    checks: the rows found are the same, after a lookup or two per infeasible candidate
+    instead of a coarse pass over its segments."""
     d = qf - q0
     length = math.sqrt(_dot(d, d))
     # The ends are every candidate's: checked once, then only Q1, Q2 and the segments.
@@ -147,13 +161,21 @@ def first_template(flat, origin, inv_res, hi, strides, q0, qf, e1, e2, coef, spa
     wp = np.empty((4, 3))
     wp[0, :] = q0
     wp[3, :] = qf
+    miss_s, miss_t = -1, 0.0  # where the last candidate was found outside A3
     for c in range(coef.shape[0]):
         _template_waypoints(q0, qf, e1, e2, coef[c, 0], coef[c, 1], -1.0 if coef[c, 2] > 0.5 else 1.0, length, wp)
         if not (_inside(flat, origin, inv_res, hi, strides, wp[1, 0], wp[1, 1], wp[1, 2])
                 and _inside(flat, origin, inv_res, hi, strides, wp[2, 0], wp[2, 1], wp[2, 2])):  # fmt: skip
             continue
-        if _segments_inside(flat, origin, inv_res, hi, strides, wp, spacing, coarse):
+        if miss_s >= 0:
+            m = _segment_points(wp, miss_s, spacing)
+            t_i = min(m - 1, max(1, int(round(miss_t * m))))
+            if m > 1 and not _point_inside(flat, origin, inv_res, hi, strides, wp, miss_s, t_i / m):
+                continue
+        s, t = _first_miss(flat, origin, inv_res, hi, strides, wp, spacing, coarse)
+        if s < 0:
             return c
+        miss_s, miss_t = s, t
     return -1
 
 
@@ -186,7 +208,7 @@ def template_search(flat, origin, inv_res, hi, strides, q0, qf, e1, e2, coef, pa
     """The heuristic's whole grid search in one call: the first feasible template row (as
     first_template), then its deviation refined between the previous step and the winner
     (`refine` + 1 values, the winner last: it passed already) for its zeta and morphology,
-    keeping the shortest feasible. `params` rows are (zeta, delta, trans) of `coef`'s rows.
+    keeping the shortest feasible (the first). `params` rows are (zeta, delta, trans) of `coef`'s rows.
     Writes the winner's 4 waypoints to `out`; returns (row, refined delta, path length), row
     -1 if none."""
     k = first_template(flat, origin, inv_res, hi, strides, q0, qf, e1, e2, coef, spacing, coarse)
@@ -200,18 +222,16 @@ def template_search(flat, origin, inv_res, hi, strides, q0, qf, e1, e2, coef, pa
     wp[3, :] = qf
     out[0, :] = q0
     out[3, :] = qf
-    best, best_len = top, math.inf
+    # A path's length grows with its deviation (both families), so the first feasible
+    # value, smallest deviation first, is the shortest: the rest are not checked.
     for i in range(refine + 1):
         delta = top if i == refine else lo + i * (top - lo) / refine  # numpy.linspace's values
         t = math.tan(delta) / 3.0
         _template_waypoints(q0, qf, e1, e2, math.cos(zeta) * t, math.sin(zeta) * t, sign, length, wp)
-        if i < refine and not _polyline_inside(flat, origin, inv_res, hi, strides, wp, spacing, coarse):
-            continue
-        cost = _polyline_length(wp)
-        if cost < best_len:
-            best, best_len = delta, cost
+        if i == refine or _polyline_inside(flat, origin, inv_res, hi, strides, wp, spacing, coarse):
             out[1:3, :] = wp[1:3, :]
-    return k, best, best_len
+            return k, delta, _polyline_length(wp)
+    return k, top, _polyline_length(out)  # (not reached: the winner itself is the last value)
 
 
 @njit(cache=True)
