@@ -210,10 +210,10 @@ class CollisionModel:
         """Exact FCL signed distances for one state (q (3,), r (3, 3)), per checked pair."""
         seg = self.segments(np.asarray(q, dtype=float).reshape(1, 3), np.asarray(r, dtype=float).reshape(1, 3, 3))[0]
         objs = self._fcl_objects()
-        rots = _rotations_z_to(seg[:, 1] - seg[:, 0])
+        quats = quats_z_to(seg[:, 1] - seg[:, 0])
         mids = (seg[:, 0] + seg[:, 1]) / 2
-        for obj, rot, mid in zip(objs, rots, mids):
-            obj.setTransform(fcl.Transform(rot, mid))
+        for obj, quat, mid in zip(objs, quats, mids):
+            _place(obj, quat, mid)
         req = fcl.DistanceRequest()
         out = np.full(len(self.pairs), np.inf)
         for i, j, k in zip(self._seg_a.tolist(), self._seg_b.tolist(), self._pair_of.tolist()):
@@ -225,7 +225,7 @@ class CollisionModel:
     def fcl_pairs(self, q: np.ndarray, r: np.ndarray, pairs: np.ndarray, frames: tuple | None = None) -> np.ndarray:
         """Exact FCL signed distance of one state for the given pair indices.
 
-        `frames` (rotations, midpoints of every capsule) may come precomputed, e.g. from
+        `frames` (quaternions, midpoints of every capsule) may come precomputed, e.g. from
         kernels.capsule_frames; otherwise they are computed here in numpy. Only the capsules
         of the asked pairs' segment rows are moved: the certifier asks one pair, often one
         row, at one state, so this call's cost is FCL's, not Python's."""
@@ -248,14 +248,14 @@ class CollisionModel:
         objs = self._fcl_objects()
         if frames is None:
             seg = self.segments(np.asarray(q, dtype=float).reshape(1, 3), np.asarray(r, dtype=float).reshape(1, 3, 3))[0]
-            frames = (_rotations_z_to(seg[:, 1] - seg[:, 0]), (seg[:, 0] + seg[:, 1]) / 2)
-        rots, mids = frames[0], frames[1]
+            frames = (quats_z_to(seg[:, 1] - seg[:, 0]), (seg[:, 0] + seg[:, 1]) / 2)
+        quats, mids = frames[0], frames[1]
         moved = set()
         for row in rows:
             for k in (self._seg_a_list[row], self._seg_b_list[row]):
                 if k not in moved:
                     moved.add(k)
-                    objs[k].setTransform(fcl.Transform(rots[k], mids[k]))
+                    _place(objs[k], quats[k], mids[k])
         req = fcl.DistanceRequest()
         return [fcl.distance(objs[self._seg_a_list[row]], objs[self._seg_b_list[row]], req, fcl.DistanceResult()) for row in rows]
 
@@ -311,14 +311,27 @@ def _checked_pairs(solids: tuple[SolidModel, ...], margin: float) -> tuple[tuple
     return tuple(pairs)
 
 
-def _rotations_z_to(d: np.ndarray) -> np.ndarray:
-    """Rotations taking e_z onto each direction d (M, 3): FCL capsules lie along local z."""
+def quats_z_to(d: np.ndarray) -> np.ndarray:
+    """Shortest-arc rotations taking e_z onto each direction d (M, 3), as quaternions (w, x,
+    y, z): FCL capsules lie along local z and are symmetric about it, so the turn about the
+    axis is free (the compiled kernels.state._quat_z_to is the same formula)."""
     z = d / np.linalg.norm(d, axis=-1, keepdims=True)
-    helper = np.where((np.abs(z[:, 0]) < 0.9)[:, None], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
-    x = cross(helper, z)
-    x /= np.linalg.norm(x, axis=-1, keepdims=True)
-    y = cross(z, x)
-    return np.stack([x, y, z], axis=-1)
+    xy = z[:, 0] ** 2 + z[:, 1] ** 2
+    # 1 + z_z, and near z = -e_z its equal (x^2 + y^2) / (1 - z_z), which does not cancel.
+    w = np.where(z[:, 2] >= 0.0, 1.0 + z[:, 2], xy / (1.0 - np.minimum(z[:, 2], 0.0)))
+    q = np.stack([w, -z[:, 1], z[:, 0], np.zeros(len(z))], axis=-1)
+    norm = np.sqrt(w * w + xy)
+    flip = norm == 0.0  # z = -e_z: half a turn about x
+    q[flip] = (0.0, 1.0, 0.0, 0.0)
+    norm[flip] = 1.0
+    return q / norm[:, None]
+
+
+def _place(obj: fcl.CollisionObject, quat: np.ndarray, mid: np.ndarray) -> None:
+    """Move one capsule. Rotation and translation set apart: python-fcl's Transform(R, t)
+    cost 5.4 us to build, these two calls 2.2 us together (measured)."""
+    obj.setQuatRotation(quat)
+    obj.setTranslation(mid)
 
 
 def _slerp_points(a: np.ndarray, b: np.ndarray, n: int) -> np.ndarray:

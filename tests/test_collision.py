@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from planner.collision import segment_distance
+from planner.collision import quats_z_to, segment_distance
+from planner.rotations import quat_to_matrix
 from tests.conftest import KNOWN_COLLIDING_DEG, Q_C_DEG, TABLE1_DEG
 
 
@@ -13,6 +16,22 @@ def _states(kin, geometry, n, seed):
     poses = geometry.workspace_centre + rng.uniform(geometry.workspace_lower, geometry.workspace_upper, (n, 3))
     r = kin.platform_from_pose(poses)
     return kin.ik_platform(r)[:, 2], r
+
+
+_UNIT = st.floats(-1.0, 1.0, allow_nan=False)
+
+
+@settings(max_examples=300, deadline=None)
+@given(_UNIT, _UNIT, st.floats(0.05, 1.0), st.sampled_from([1.0, 1e-7, 0.0]))
+def test_capsule_placement_turns_the_axis_onto_the_segment(x, y, z, squash):
+    """quats_z_to (and the kernels' copy, held equal through FCL's distances below) takes
+    e_z onto each direction, down to e_z's own opposite and directions next to it (the x
+    and y parts squashed towards 0)."""
+    d = np.array([x * squash, y * squash, z])
+    for z in (d, -d):
+        q = quats_z_to(z[None])[0]
+        assert abs(np.linalg.norm(q) - 1.0) < 1e-12
+        assert np.allclose(quat_to_matrix(q) @ [0.0, 0.0, 1.0], z / np.linalg.norm(z), atol=1e-12)
 
 
 def test_numpy_model_agrees_with_fcl(checker, kin, geometry):
@@ -91,16 +110,16 @@ def test_the_window_rows_are_the_rows_within_the_window_with_their_fcl_placement
     asked = 0
     for k in range(len(q)):
         qk, rk = np.ascontiguousarray(q[k]), np.ascontiguousarray(r[k])
-        rots_all, mids_all, row_dist = kern.capsule_frames(qk, rk, all_rows)
+        quats_all, mids_all, row_dist = kern.capsule_frames(qk, rk, all_rows)
         pair_c = np.array([row_dist[cm.row_pair == p].min() for p in range(len(cm.pairs))])
         limit = float(np.sort(pair_c)[1]) + 1e-3  # the two closest pairs in the window
-        rows, rots, mids = kern.window_rows(qk, rk, pair_c, limit)
+        rows, quats, mids = kern.window_rows(qk, rk, pair_c, limit)
         in_pairs = all_rows[pair_c[cm.row_pair] < limit]
         expected = in_pairs[row_dist[in_pairs] < limit]
         assert rows.tolist() == expected.tolist(), k
         segs = np.unique(np.concatenate([cm.row_seg_a[rows], cm.row_seg_b[rows]]))
-        assert np.allclose(rots[segs], rots_all[segs]) and np.allclose(mids[segs], mids_all[segs]), k
-        assert np.allclose(cm.fcl_rows(qk, rk, rows.tolist(), (rots, mids)), row_dist[rows], atol=1e-6), k
+        assert np.allclose(quats[segs], quats_all[segs]) and np.allclose(mids[segs], mids_all[segs]), k
+        assert np.allclose(cm.fcl_rows(qk, rk, rows.tolist(), (quats, mids)), row_dist[rows], atol=1e-6), k
         asked += len(rows)
         none, _, _ = kern.window_rows(qk, rk, pair_c, float(pair_c.min()) - 1.0)
         assert len(none) == 0

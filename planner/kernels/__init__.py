@@ -137,7 +137,7 @@ class Kernels:
         return _evaluate(q, r_seed, *self.pack, float(cutoff), int(newton_iters))
 
     def capsule_frames(self, q: np.ndarray, r: np.ndarray, rows: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
-        """FCL placement (rotations, midpoints) of every capsule of one assembled state, and
+        """FCL placement (quaternions, midpoints) of every capsule of one assembled state, and
         the kernel's distance of each capsule pair row given (CollisionModel's rows)."""
         rows = self._no_rows if rows is None else rows
         cm = self.collision

@@ -310,11 +310,24 @@ def _evaluate(
     return r_out, reasons, eta, sigma, clearance, pair_c
 
 
+@njit(cache=True, inline="always")
+def _quat_z_to(z, out):
+    """The shortest-arc rotation taking e_z onto the unit vector z, as (w, x, y, z) into out
+    (collision.quats_z_to): a capsule is symmetric about its axis, so that is its placement."""
+    xy = z[0] * z[0] + z[1] * z[1]
+    w = 1.0 + z[2] if z[2] >= 0.0 else xy / (1.0 - z[2])  # 1 + z_z, without its cancellation
+    n = math.sqrt(w * w + xy)
+    if n == 0.0:  # z = -e_z: half a turn about x
+        out[0], out[1], out[2], out[3] = 0.0, 1.0, 0.0, 0.0
+        return
+    out[0], out[1], out[2], out[3] = w / n, -z[1] / n, z[0] / n, 0.0
+
+
 @njit(cache=True)
 def _frames(q, r, u, w0, uxw0, uw0, v0, offsets, ee_off, sol_i, sol_f, seg_offset, needed):
-    """Capsule placements of one assembled state for the solids with needed[k]: the rotation
-    taking e_z onto each capsule axis (as collision._rotations_z_to), the axis midpoint and
-    the axis ends. Rows of other solids are left unset."""
+    """Capsule placements of one assembled state for the solids with needed[k]: the
+    quaternion taking e_z onto each capsule axis (_quat_z_to), the axis midpoint and the
+    axis ends. Rows of other solids are left unset."""
     n_sol = sol_i.shape[0]
     w = np.empty((3, 3))
     v = np.empty((3, 3))
@@ -323,13 +336,11 @@ def _frames(q, r, u, w0, uxw0, uw0, v0, offsets, ee_off, sol_i, sol_f, seg_offse
     re = r @ ee_off
     ee_z = np.array([re[0, 2], re[1, 2], re[2, 2]])
     total = seg_offset[n_sol]
-    rots = np.empty((total, 3, 3))
+    quats = np.empty((total, 4))
     mids = np.empty((total, 3))
     ends = np.empty((total, 2, 3))
     a = np.empty(3)
     b = np.empty(3)
-    x = np.empty(3)
-    y = np.empty(3)
     pts = np.empty((max(1, np.max(sol_i[:, 4])) + 1, 3))
     for k in range(n_sol):
         if not needed[k]:
@@ -342,18 +353,10 @@ def _frames(q, r, u, w0, uxw0, uw0, v0, offsets, ee_off, sol_i, sol_f, seg_offse
             ends[i, 1] = pts[j + 1]
             z = pts[j + 1] - pts[j]
             z /= math.sqrt(_dot(z, z))
-            hx, hy, hz = (1.0, 0.0, 0.0) if abs(z[0]) < 0.9 else (0.0, 1.0, 0.0)
-            x[0] = hy * z[2] - hz * z[1]
-            x[1] = hz * z[0] - hx * z[2]
-            x[2] = hx * z[1] - hy * z[0]
-            x /= math.sqrt(_dot(x, x))
-            _cross(z, x, y)
+            _quat_z_to(z, quats[i])
             for c in range(3):
-                rots[i, c, 0] = x[c]
-                rots[i, c, 1] = y[c]
-                rots[i, c, 2] = z[c]
                 mids[i, c] = 0.5 * (pts[j, c] + pts[j + 1, c])
-    return rots, mids, ends
+    return quats, mids, ends
 
 
 @njit(cache=True)
@@ -382,17 +385,17 @@ def capsule_frames(
     row_b,
     row_radii,
 ):
-    """FCL placement of every capsule for one assembled state: rotations taking e_z onto each
-    capsule axis (as collision._rotations_z_to) and the axis midpoints; and, for the capsule
+    """FCL placement of every capsule for one assembled state: quaternions taking e_z onto
+    each capsule axis (as collision.quats_z_to) and the axis midpoints; and, for the capsule
     pairs (row_a[i], row_b[i]), this kernel's distance between them (axes less row_radii[i],
     the two capsule radii), so FCL is asked only about the ones that could matter."""
     needed = np.ones(sol_i.shape[0], dtype=np.bool_)
-    rots, mids, ends = _frames(q, r, u, w0, uxw0, uw0, v0, offsets, ee_off, sol_i, sol_f, seg_offset, needed)
+    quats, mids, ends = _frames(q, r, u, w0, uxw0, uw0, v0, offsets, ee_off, sol_i, sol_f, seg_offset, needed)
     row_dist = np.empty(row_a.shape[0])
     for n in range(row_a.shape[0]):
         ia, ib = row_a[n], row_b[n]
         row_dist[n] = _seg_dist(ends[ia, 0], ends[ia, 1], ends[ib, 0], ends[ib, 1]) - row_radii[n]
-    return rots, mids, row_dist
+    return quats, mids, row_dist
 
 
 @njit(cache=True)
@@ -429,8 +432,8 @@ def window_rows(
     call: of the checked pairs whose clearance (pair_clearance, this kernel's) is below
     limit, the rows (capsule pairs) this kernel also puts below limit; all of those pairs'
     rows if none is (a pair's clearance is its closest row's, so that cannot happen but
-    by rounding). Only the solids of those pairs are placed. Returns (rows, rots, mids):
-    rots/mids indexed by capsule, set for the rows' capsules."""
+    by rounding). Only the solids of those pairs are placed. Returns (rows, quats, mids):
+    quats/mids indexed by capsule, set for the rows' capsules."""
     n_rows = row_pair.shape[0]
     cand = np.empty(n_rows, dtype=np.int64)
     n_cand = 0
@@ -442,8 +445,8 @@ def window_rows(
             needed[seg_solid[row_a[n]]] = True
             needed[seg_solid[row_b[n]]] = True
     if n_cand == 0:
-        return cand[:0], np.empty((0, 3, 3)), np.empty((0, 3))
-    rots, mids, ends = _frames(q, r, u, w0, uxw0, uw0, v0, offsets, ee_off, sol_i, sol_f, seg_offset, needed)
+        return cand[:0], np.empty((0, 4)), np.empty((0, 3))
+    quats, mids, ends = _frames(q, r, u, w0, uxw0, uw0, v0, offsets, ee_off, sol_i, sol_f, seg_offset, needed)
     near = np.empty(n_cand, dtype=np.int64)
     n_near = 0
     for c in range(n_cand):
@@ -453,6 +456,6 @@ def window_rows(
             near[n_near] = n
             n_near += 1
     if n_near == 0:
-        return cand[:n_cand], rots, mids
-    return near[:n_near], rots, mids
+        return cand[:n_cand], quats, mids
+    return near[:n_near], quats, mids
 
