@@ -52,6 +52,9 @@ MIN_STEP = 1e-5  # rad: an interval that still needs splitting below this is not
 CLEARANCE_CUTOFF_MM = 20.0
 FCL_WINDOW_MM = 5.0  # pairs within margin + this at the closest sample go to FCL (none: no FCL call)
 MAX_SAMPLES = 200_000
+# Exact parts closer than this along the path are certified as one (kernels.uncovered): two
+# parts 1 deg apart cost two sets of end samples, one part an interval across the gap.
+MERGE_GAP = MAX_STEP
 
 
 @dataclass(frozen=True)
@@ -131,6 +134,7 @@ class Certifier:
         self._cell_args = (np.ascontiguousarray(a.lower), 1.0 / a.resolution, screen.lo, screen.hi, screen.strides,
                            screen.flat, block_clear, block_eta)  # fmt: skip
         self.use_cells = True  # False: everything goes to the exact certifier (for comparisons)
+        self.merge_gap = MERGE_GAP
 
     def seeds(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Platform-rotation seeds of states from the aspect grid (Aspect.seeds, compiled)."""
@@ -167,7 +171,7 @@ class Certifier:
             wp = np.vstack([wp, wp])
         if not self.use_cells:
             return self.certify_exact(wp)
-        parts, n_cells, cell_clear, cell_eta, covered, length = uncovered(wp, *self._cell_args)
+        parts, n_cells, cell_clear, cell_eta, covered, length = uncovered(wp, *self._cell_args, self.merge_gap)
         by_cells = min(1.0, covered / length) if length > 0 else float(n_cells > 0)
         if not len(parts):  # the whole path in certified cells: no forward kinematics at all
             return Certificate(True, 0, 0.0, float(cell_eta), float(cell_clear), float(cell_clear), None, math.nan,

@@ -56,7 +56,7 @@ def test_every_state_of_a_certified_cell_passes_a_dense_exact_recheck(checker, a
             t = np.linspace(0.0, 1.0, n)
             q = a + t[:, None] * (b - a)
             lin_ok = _certified_at(aspect, q)
-            parts, *_ = uncovered(np.ascontiguousarray(segs[s]), *certifier._cell_args)
+            parts, *_ = uncovered(np.ascontiguousarray(segs[s]), *certifier._cell_args, certifier.merge_gap)
             part = np.zeros(n, dtype=bool)
             for row in parts:
                 part |= (t >= row[1] - 1e-12) & (t <= row[3] + 1e-12)
@@ -117,3 +117,34 @@ def test_cell_bounds_are_below_the_centre_values(checker, aspect):
     _, reasons, eta, _, clear, _ = Kernels(checker).evaluate(q, seeds, 1e9, 8)
     assert np.all(reasons == 0)
     assert np.all(aspect.eta_lb[cert][:2000] <= eta + 1e-6) and np.all(aspect.clear_lb[cert][:2000] <= clear + 1e-6)
+
+
+def _arc_position(wp: np.ndarray, seg: int, t: float) -> float:
+    lengths = np.linalg.norm(np.diff(wp, axis=0), axis=1)
+    return float(lengths[:seg].sum() + t * lengths[seg])
+
+
+def test_parts_closer_than_the_merge_gap_are_one(checker, aspect):
+    """kernels.uncovered with a merge gap: every part it finds without one lies inside one of
+    its parts, the parts it keeps apart are at least the gap apart along the path, and the
+    runs it merges no longer count as covered by cells."""
+    certifier = Certifier(checker, aspect)
+    rng = np.random.default_rng(11)
+    gap = certifier.merge_gap
+    merged_any = 0
+    all_segs = _random_segments(aspect, rng, 1200)
+    for k in range(300):
+        # Polylines of five waypoints through A3's cells near its boundary: many short parts.
+        segs = all_segs[4 * k : 4 * k + 4]
+        wp = np.ascontiguousarray(np.concatenate([segs[0], segs[1:, 1]]))
+        fine, _, _, _, covered_fine, length = uncovered(wp, *certifier._cell_args, 0.0)
+        coarse, _, _, _, covered, length2 = uncovered(wp, *certifier._cell_args, gap)
+        assert length2 == length and covered <= covered_fine + 1e-12
+        spans = [(_arc_position(wp, int(r[0]), r[1]), _arc_position(wp, int(r[2]), r[3])) for r in coarse]
+        for r in fine:
+            a, b = _arc_position(wp, int(r[0]), r[1]), _arc_position(wp, int(r[2]), r[3])
+            assert any(lo - 1e-12 <= a and b <= hi + 1e-12 for lo, hi in spans)
+        for (_, end), (start, _) in zip(spans, spans[1:]):
+            assert start - end >= gap - 1e-12
+        merged_any += len(coarse) < len(fine)
+    assert merged_any > 20

@@ -91,7 +91,7 @@ def _push(out, m, row):
 
 
 @njit(cache=True)
-def uncovered(wp, lower, inv_res, lo, hi, strides, words, block_clear, block_eta):
+def uncovered(wp, lower, inv_res, lo, hi, strides, words, block_clear, block_eta, min_gap):
     """Exact voxel traversal (Amanatides-Woo) of the polyline over the grid's cells (cell
     (i, j, k) is the closed box of half-width res/2 around its centre). The certified cells
     are a blocked bit screen (aspect.GridScreen: box cell 0 at grid cell lo, far cell hi,
@@ -100,11 +100,17 @@ def uncovered(wp, lower, inv_res, lo, hi, strides, words, block_clear, block_eta
     not certified, as rows (segment_from, t_from, segment_to, t_to), a run of such cells
     merged across consecutive cells and segments; and, over the certified cells passed,
     how many, lower bounds of their clearance and eta (their blocks' smallest), and the L2
-    length inside them; and the polyline's L2 length."""
+    length inside them; and the polyline's L2 length.
+
+    Two parts less than min_gap (L2) apart are one: the exact certifier crosses the short
+    run of certified cells between them in an interval or two, where two parts would each
+    have paid their own end samples and set-up (min_gap = 0: every run of certified cells
+    ends a part). Such a run counts as exact, not as covered."""
     out = np.empty((16, 4))
     row = np.empty(4)
     m = 0
     open_seg, open_t = -1, 0.0  # the uncovered run in progress
+    close_seg, close_t, gap = -1, 0.0, 0.0  # where it ends if the certified run after it is long enough
     n_cells, min_clear, min_eta, covered, total = 0, np.inf, np.inf, 0.0, 0.0
     p = np.empty(3)
     cell = np.empty(3, dtype=np.int64)
@@ -146,10 +152,17 @@ def uncovered(wp, lower, inv_res, lo, hi, strides, words, block_clear, block_eta
                 min_eta = min(min_eta, block_eta[block])
                 covered += (t_out - t) * length
                 if open_seg >= 0:
-                    row[0], row[1], row[2], row[3] = open_seg, open_t, s, t
-                    out = _push(out, m, row)
-                    m += 1
-                    open_seg = -1
+                    if close_seg < 0:
+                        close_seg, close_t, gap = s, t, 0.0
+                    gap += (t_out - t) * length
+                    if gap >= min_gap:
+                        row[0], row[1], row[2], row[3] = open_seg, open_t, close_seg, close_t
+                        out = _push(out, m, row)
+                        m += 1
+                        open_seg, close_seg = -1, -1
+            elif close_seg >= 0:  # a short certified run: the part goes on through it
+                covered -= gap
+                close_seg = -1
             elif open_seg < 0:
                 open_seg, open_t = s, t
             if t_max[a] >= 1.0:
@@ -158,7 +171,10 @@ def uncovered(wp, lower, inv_res, lo, hi, strides, words, block_clear, block_eta
             cell[a] += step[a]
             t_max[a] += t_delta[a]
     if open_seg >= 0:
-        row[0], row[1], row[2], row[3] = open_seg, open_t, wp.shape[0] - 2, 1.0
+        if close_seg >= 0:  # the path ends in a short certified run after the part
+            row[0], row[1], row[2], row[3] = open_seg, open_t, close_seg, close_t
+        else:
+            row[0], row[1], row[2], row[3] = open_seg, open_t, wp.shape[0] - 2, 1.0
         out = _push(out, m, row)
         m += 1
     return out[:m], n_cells, min_clear, min_eta, covered, total
