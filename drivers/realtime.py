@@ -14,6 +14,7 @@ processes that have a nice value below take it instead (also needing CAP_SYS_NIC
 from __future__ import annotations
 
 import os
+import time
 
 # Higher runs first: the simulated device (it stands for hardware, which no host load slows),
 # the motor service (quick stops, the control loop), the encoder feed its watchdog reads,
@@ -54,3 +55,38 @@ def raise_priority(name: str) -> dict:
         return {"nice": os.nice(want - os.nice(0)), **rt}
     except OSError as exc:
         return {"nice": os.nice(0), "wanted_nice": want, "error": exc.strerror, **rt}
+
+
+def freeze_heap() -> int:
+    """Put everything alive now (imports, loaded data, compiled kernels' wrappers) out of
+    the cyclic garbage collector's reach, once a process has started: a full collection
+    walks every tracked object, about 59 000 in the motor service, and took 40-47 ms on
+    this machine, holding the GIL, so an e-stop arriving then waited for it. After
+    gc.freeze() a collection walks only what was allocated since (0.01 ms measured). What
+    was garbage is collected first; objects frozen now and freed later are freed by their
+    reference counts as ever, only cycles among them would stay. Returns how many objects
+    were frozen."""
+    import gc
+
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
+
+
+def log_gc_pauses(log, threshold_ms: float = 5.0) -> None:
+    """Log every garbage collection of this process longer than threshold_ms (event
+    "gc_pause": its duration, generation and objects collected): a collection holds the GIL,
+    so in a real-time process it is a pause of every thread, an e-stop's included."""
+    import gc
+
+    started: list[float] = []
+
+    def on_gc(phase: str, info: dict) -> None:
+        if phase == "start":
+            started[:] = [time.perf_counter()]
+        elif started:
+            ms = (time.perf_counter() - started[0]) * 1e3
+            if ms > threshold_ms:
+                log("gc_pause", ms=round(ms, 2), generation=info["generation"], collected=info["collected"])
+
+    gc.callbacks.append(on_gc)

@@ -432,6 +432,10 @@ def flood(cfg, probe: zenoh.Session, keys: Keys, log_dir: Path, n: int = 10_000,
         # of which the fabric: the put until the motor service's e-stop callback had it
         "estop_delivery_ms": None if stop is None or stop.get("received_ts") is None
         else round((stop["received_ts"] - t_put) * 1e3, 2),
+        # and the wait for the Modbus line: the control loop's exchange in flight at the time
+        # (its answer late from the simulated drives' pseudo-terminal under the flood)
+        "estop_line_wait_ms": None if stop is None or stop.get("line_ts") is None or stop.get("called_ts") is None
+        else round((stop["line_ts"] - stop["called_ts"]) * 1e3, 2),
         "target_ms": 20,
         "rss_kib_before": before,
         "rss_kib_after": after,

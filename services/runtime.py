@@ -114,8 +114,13 @@ def run_service(name: str, cfg: StackConfig, serve: Serve, log: EventLog) -> int
 
     def announce() -> None:
         if not tokens:
+            from drivers.realtime import freeze_heap, log_gc_pauses
+
+            # Everything is loaded and declared: no full garbage collection walks that again.
+            frozen = freeze_heap()
+            log_gc_pauses(log)
             tokens.append(session.liveliness().declare_token(alive))
-            log("ready", token=alive)
+            log("ready", token=alive, heap_frozen=frozen)
 
     try:
         try:

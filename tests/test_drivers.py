@@ -601,3 +601,25 @@ def test_real_time_scheduling_is_best_effort(env, drop_root, expected):
         assert got["wanted"] == 50 and got["why"]
         # the nice fallback: had as root, refused (and said) without the privilege
         assert raised["nice"] == (0 if drop_root else -10) and ("error" in raised) == drop_root, raised
+
+
+def test_garbage_collections_are_frozen_out_and_long_ones_logged():
+    """drivers.realtime: after freeze_heap() a full collection no longer walks the frozen
+    objects, and log_gc_pauses reports each collection longer than its threshold (0 here:
+    every one) with its generation."""
+    import gc
+
+    from drivers.realtime import freeze_heap, log_gc_pauses
+
+    events: list[tuple[str, dict]] = []
+    before = list(gc.callbacks)
+    try:
+        frozen = freeze_heap()
+        assert frozen > 10_000 and gc.get_freeze_count() == frozen
+        log_gc_pauses(lambda event, **kw: events.append((event, kw)), threshold_ms=0.0)
+        gc.collect()
+        assert events and events[-1][0] == "gc_pause" and events[-1][1]["generation"] == 2
+        assert events[-1][1]["ms"] >= 0
+    finally:
+        gc.callbacks[:] = before
+        gc.unfreeze()

@@ -489,6 +489,11 @@ def test_a_service_is_ready_only_once_it_serves(stack):
     assert planner.index("ready") > planner.index("replica"), planner
     motor = order("motor")
     assert "ready" in motor and "start" in motor and motor.index("ready") > motor.index("start")
+    # Each froze its start-up heap on the way (drivers.realtime.freeze_heap): tens of
+    # thousands of objects that no full garbage collection walks again.
+    for name in ("motor", "encoder", "planner", "orchestrator"):
+        ready = read_events(logs / f"{name}.log", "ready")
+        assert ready and ready[-1]["heap_frozen"] > 10_000, (name, ready)
 
 
 def test_the_motion_path_runs_real_time_when_it_may(stack):
@@ -531,6 +536,7 @@ def test_a_short_flood_is_accounted_for_and_the_estop_stops(session, stack):
     out = fuzz.flood(stack.cfg, session, KEYS, Path(stack.info["logs"]), n=300, pids=stack.info["pids"])
     assert out["main_reset"] and out["main_reset"][-1] == "aborted:ESTOP", out
     assert out["estop_to_quick_stop_ms"] is not None and out["estop_delivery_ms"] is not None, out
+    assert out["estop_line_wait_ms"] is not None and 0 <= out["estop_line_wait_ms"] <= out["estop_to_quick_stop_ms"], out
     assert out["others_ran"] == 0, out
     cmd = out["command_delivery_ms"]
     assert cmd["sent"] == fuzz.COMMAND_PROBES and cmd["heard"] <= cmd["sent"], out

@@ -348,6 +348,9 @@ def run_sim(geometry: Geometry, device: DeviceConfig, start_q: np.ndarray, ports
         ready = asyncio.Event()
         runner = asyncio.create_task(sim.run(ports_file, ready))
         await ready.wait()
+        from drivers.realtime import freeze_heap
+
+        freeze_heap()  # a full collection over the start-up heap would hold the device up for tens of ms
         announce(sim.ports)
         await runner
 
