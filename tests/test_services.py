@@ -489,11 +489,12 @@ def test_a_service_is_ready_only_once_it_serves(stack):
     assert planner.index("ready") > planner.index("replica"), planner
     motor = order("motor")
     assert "ready" in motor and "start" in motor and motor.index("ready") > motor.index("start")
-    # Each froze its start-up heap on the way (drivers.realtime.freeze_heap): tens of
-    # thousands of objects that no full garbage collection walks again.
+    # The real-time services froze their start-up heap on the way (drivers.realtime.
+    # freeze_heap): tens of thousands of objects no full garbage collection walks again.
     for name in ("motor", "encoder", "planner", "orchestrator"):
         ready = read_events(logs / f"{name}.log", "ready")
-        assert ready and ready[-1]["heap_frozen"] > 10_000, (name, ready)
+        frozen = ready[-1]["heap_frozen"] if ready else None
+        assert frozen is not None and (frozen > 10_000) == (name in ("motor", "encoder")), (name, ready)
 
 
 def test_the_motion_path_runs_real_time_when_it_may(stack):
