@@ -93,6 +93,32 @@ def test_compiled_heuristic_search_matches_the_whole_candidate_set(planner, aspe
     assert compared >= 10
 
 
+def test_heuristic_proposals_are_the_winner_then_the_ranked_candidates(planner, aspect, checker):
+    """What the pipeline pulls from the heuristic (proposals, its alternatives found one at a
+    time) is the refined winner and then ranked_candidates' eight rows in order, each path
+    once (the winner's own row, unrefined, only where refinement changed it). To the last
+    bits: the search takes |qf - q0| from math.dist, ranked_candidates from numpy's norm."""
+    import math
+
+    from planner.planners.base import Query
+
+    h = planner.planners["heuristic"]
+    pts = aspect.sample_boundary(60, np.random.default_rng(4), checker=checker)
+    compared = 0
+    for q0 in pts:
+        qf = planner.home
+        pulled = [p.waypoints for p in h.proposals(Query(q0, qf), math.inf)]
+        best = heuristic.search(planner.screen, q0, qf)
+        if best is None:
+            assert not pulled
+            continue
+        ranked = [c.waypoints for c in heuristic.ranked_candidates(planner.screen, q0, qf, limit=heuristic.ALTERNATIVES)]
+        expected = [best.waypoints] + [w for k, w in enumerate(ranked) if k > 0 or not np.allclose(w, best.waypoints, atol=1e-12)]
+        assert len(pulled) == len(expected) and all(np.allclose(a, b, rtol=0, atol=1e-12) for a, b in zip(pulled, expected))
+        compared += 1
+    assert compared >= 20
+
+
 @pytest.mark.parametrize(("name", "code"), [("direct", "NO_PATH"), ("heuristic", "NO_PATH")])
 def test_planners_that_cannot_reach_trial_3_say_why(planner, name, code):
     """Trial 3's straight segment and every k = 2 path of the paper's family leave A3."""

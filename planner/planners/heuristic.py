@@ -25,6 +25,7 @@ from planner.planners.base import Path, PathPlanner, Query
 ZETA_STEPS = 24  # zeta in [0, 2 pi): with delta > 0 this covers delta in (-pi/2, pi/2), zeta in [0, pi)
 DELTA_DEG = np.arange(2.0, 80.1, 2.0)
 REFINE_STEPS = 8  # delta refinement: 2 deg / 8 = 0.25 deg
+ALTERNATIVES = 8  # candidates tried after the winner fails certification
 
 
 @dataclass(frozen=True)
@@ -107,21 +108,45 @@ def _length_template() -> tuple[np.ndarray, np.ndarray]:
 LENGTH_COEF, LENGTH_PARAMS = _length_template()
 
 
+@dataclass(frozen=True)
+class _LengthSearch:
+    """The length-metric search's winner and what its alternatives are found from."""
+
+    best: Candidate
+    row: int  # the winner's template row (before refinement)
+    e1: np.ndarray
+    e2: np.ndarray
+    length: float  # |qf - q0|
+
+
+def _length_search(screen: GridScreen, q0: np.ndarray, qf: np.ndarray) -> _LengthSearch | None:
+    """The whole length-metric search, compiled: the template's first feasible row, refined."""
+    length = math.dist(q0.tolist(), qf.tolist())
+    if length < 1e-9:
+        return None
+    e1, e2 = _basis((qf - q0) / length)
+    step = math.radians(DELTA_DEG[1] - DELTA_DEG[0])
+    found = screen.template_search(q0, qf, e1, e2, LENGTH_COEF, LENGTH_PARAMS, step, REFINE_STEPS)
+    if found is None:
+        return None
+    k, delta, path_length, wp = found
+    best = Candidate(wp, _morphology(k), float(LENGTH_PARAMS[k, 0]), delta, path_length)
+    return _LengthSearch(best, k, e1, e2, length)
+
+
+def _morphology(row: int) -> str:
+    return "trans" if LENGTH_PARAMS[row, 2] > 0.5 else "cis"
+
+
 def search(screen: GridScreen, q0: np.ndarray, qf: np.ndarray, metric: str = "length") -> Candidate | None:
     """The cheapest feasible cis/trans path on the grid, or None."""
-    d = qf - q0
+    if metric == "length":
+        found = _length_search(screen, q0, qf)
+        return None if found is None else found.best
     length = math.dist(q0.tolist(), qf.tolist())
     if length < 1e-9:
         return None
     step = math.radians(DELTA_DEG[1] - DELTA_DEG[0])
-    if metric == "length":  # the whole search compiled: the template's first feasible row, refined
-        e1, e2 = _basis(d / length)
-        found = screen.template_search(q0, qf, e1, e2, LENGTH_COEF, LENGTH_PARAMS, step, REFINE_STEPS)
-        if found is None:
-            return None
-        k, delta, path_length, wp = found
-        zeta, trans = LENGTH_PARAMS[k, 0], LENGTH_PARAMS[k, 2] > 0.5
-        return Candidate(wp, "trans" if trans else "cis", float(zeta), delta, path_length)
     zz, dd, tt, _, wps = _sorted_candidates(q0, qf, metric)
     best = screen.first_inside(wps)
     if best is None:
@@ -188,10 +213,39 @@ class PaperHeuristic(PathPlanner):
 
     def alternatives(self, query: Query, deadline: float) -> Iterator[Path]:
         """The next cheapest grid-feasible candidates (the grid winner failed the exact check)."""
-        for cand in ranked_candidates(self.space.screen, query.q0, query.qf, metric=query.metric):
+        for cand in ranked_candidates(self.space.screen, query.q0, query.qf, limit=ALTERNATIVES, metric=query.metric):
             if time.perf_counter() > deadline:
                 return
             yield Path(cand.waypoints, cand.morphology)
+
+    def proposals(self, query: Query, deadline: float) -> Iterator[Path]:
+        """For the length metric, the winner and then ranked_candidates' rows found one at a
+        time from the winner's own (which the search found first feasible already), each
+        only when the one before failed certification: what `alternatives` yields, without
+        scanning the template from its first row again for eight rows up front (a quarter
+        of a millisecond, in the requests whose winner failed). A row whose path is the
+        refined winner itself is not proposed twice."""
+        if query.metric != "length":
+            yield from super().proposals(query, deadline)
+            return
+        screen, q0, qf = self.space.screen, query.q0, query.qf
+        found = _length_search(screen, q0, qf)
+        if found is None:
+            return
+        yield Path(found.best.waypoints, found.best.morphology)
+        row = found.row
+        for n in range(ALTERNATIVES):
+            if n > 0:
+                nxt = screen.template_feasible(q0, qf, found.e1, found.e2, LENGTH_COEF[row + 1 :], 1)
+                if not len(nxt):
+                    return
+                row += 1 + int(nxt[0])
+            if time.perf_counter() > deadline:
+                return
+            wp = _template_waypoints(q0, qf, found.e1, found.e2, LENGTH_COEF[row : row + 1], found.length)[0]
+            if n == 0 and np.allclose(wp, found.best.waypoints, rtol=0.0, atol=1e-12):
+                continue
+            yield Path(wp, _morphology(row))
 
     def warm_up(self) -> None:
         q0 = self.space.home + np.radians([5.0, -5.0, 5.0])
