@@ -316,15 +316,16 @@ def quats_z_to(d: np.ndarray) -> np.ndarray:
     y, z): FCL capsules lie along local z and are symmetric about it, so the turn about the
     axis is free (the compiled kernels.state._quat_z_to is the same formula)."""
     z = d / np.linalg.norm(d, axis=-1, keepdims=True)
-    xy = z[:, 0] ** 2 + z[:, 1] ** 2
-    # 1 + z_z, and near z = -e_z its equal (x^2 + y^2) / (1 - z_z), which does not cancel.
-    w = np.where(z[:, 2] >= 0.0, 1.0 + z[:, 2], xy / (1.0 - np.minimum(z[:, 2], 0.0)))
+    r = np.hypot(z[:, 0], z[:, 1])  # (hypot: no underflow of squares, a hypothesis example had 1e-162)
+    # 1 + z_z, and near z = -e_z its equal r^2 / (1 - z_z), which does not cancel.
+    w = np.where(z[:, 2] >= 0.0, 1.0 + z[:, 2], r * (r / (1.0 - np.minimum(z[:, 2], 0.0))))
     q = np.stack([w, -z[:, 1], z[:, 0], np.zeros(len(z))], axis=-1)
-    norm = np.sqrt(w * w + xy)
-    flip = norm == 0.0  # z = -e_z: half a turn about x
+    big = np.abs(q).max(axis=1)  # scaled to its largest part first: denormal parts keep their ratio
+    flip = big == 0.0  # z = -e_z: half a turn about x
     q[flip] = (0.0, 1.0, 0.0, 0.0)
-    norm[flip] = 1.0
-    return q / norm[:, None]
+    big[flip] = 1.0
+    q /= big[:, None]
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
 
 
 def _place(obj: fcl.CollisionObject, quat: np.ndarray, mid: np.ndarray) -> None:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from planner.collision import quats_z_to, segment_distance
@@ -22,6 +22,8 @@ _UNIT = st.floats(-1.0, 1.0, allow_nan=False)
 
 
 @settings(max_examples=300, deadline=None)
+@example(0.0, 4.9145542478414426e-163, 0.25, 1.0)  # found by hypothesis: the squares underflowed
+@example(5e-324, 5e-324, 1.0, 1.0)  # and denormal parts
 @given(_UNIT, _UNIT, st.floats(0.05, 1.0), st.sampled_from([1.0, 1e-7, 0.0]))
 def test_capsule_placement_turns_the_axis_onto_the_segment(x, y, z, squash):
     """quats_z_to (and the kernels' copy, held equal through FCL's distances below) takes

@@ -317,13 +317,15 @@ def _evaluate(
 def _quat_z_to(z, out):
     """The shortest-arc rotation taking e_z onto the unit vector z, as (w, x, y, z) into out
     (collision.quats_z_to): a capsule is symmetric about its axis, so that is its placement."""
-    xy = z[0] * z[0] + z[1] * z[1]
-    w = 1.0 + z[2] if z[2] >= 0.0 else xy / (1.0 - z[2])  # 1 + z_z, without its cancellation
-    n = math.sqrt(w * w + xy)
-    if n == 0.0:  # z = -e_z: half a turn about x
+    r = math.hypot(z[0], z[1])  # (no underflow of the squares)
+    w = 1.0 + z[2] if z[2] >= 0.0 else r * (r / (1.0 - z[2]))  # 1 + z_z, without its cancellation
+    big = max(abs(w), abs(z[0]), abs(z[1]))  # scaled to its largest part first (denormals)
+    if big == 0.0:  # z = -e_z: half a turn about x
         out[0], out[1], out[2], out[3] = 0.0, 1.0, 0.0, 0.0
         return
-    out[0], out[1], out[2], out[3] = w / n, -z[1] / n, z[0] / n, 0.0
+    a, b, c = w / big, -z[1] / big, z[0] / big
+    n = math.sqrt(a * a + b * b + c * c)
+    out[0], out[1], out[2], out[3] = a / n, b / n, c / n, 0.0
 
 
 @njit(cache=True)
