@@ -115,6 +115,8 @@ def test_heuristic_proposals_are_the_winner_then_the_ranked_candidates(planner, 
         ranked = [c.waypoints for c in heuristic.ranked_candidates(planner.screen, q0, qf, limit=heuristic.ALTERNATIVES)]
         expected = [best.waypoints] + [w for k, w in enumerate(ranked) if k > 0 or not np.allclose(w, best.waypoints, atol=1e-12)]
         assert len(pulled) == len(expected) and all(np.allclose(a, b, rtol=0, atol=1e-12) for a, b in zip(pulled, expected))
+        alone = [p.waypoints for p in h.alternatives(Query(q0, qf), math.inf)]  # the interface's own entry
+        assert len(alone) == len(pulled) - 1 and all(np.array_equal(a, b) for a, b in zip(alone, pulled[1:]))
         compared += 1
     assert compared >= 20
 

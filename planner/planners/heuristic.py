@@ -190,9 +190,9 @@ def ranked_candidates(
     if metric == "length" and length >= 1e-9:
         e1, e2 = _basis(d / length)
         rows = screen.template_feasible(q0, qf, e1, e2, LENGTH_COEF, limit)
-        zz, dd, tt = LENGTH_PARAMS[rows, 0], LENGTH_PARAMS[rows, 1], LENGTH_PARAMS[rows, 2] > 0.5
         wps = _template_waypoints(q0, qf, e1, e2, LENGTH_COEF[rows], length)
-        return [Candidate(w, "trans" if t else "cis", float(z), float(dl), _length(w)) for w, z, dl, t in zip(wps, zz, dd, tt)]
+        return [Candidate(w, _morphology(k), float(LENGTH_PARAMS[k, 0]), float(LENGTH_PARAMS[k, 1]), _length(w))
+                for w, k in zip(wps, rows.tolist())]  # fmt: skip
     zz, dd, tt, _, wps = _sorted_candidates(q0, qf, metric)
     alive = np.flatnonzero(screen.paths_inside(wps))[:limit]
     lengths = np.linalg.norm(np.diff(wps[alive], axis=1), axis=-1).sum(axis=-1)
@@ -213,26 +213,35 @@ class PaperHeuristic(PathPlanner):
 
     def alternatives(self, query: Query, deadline: float) -> Iterator[Path]:
         """The next cheapest grid-feasible candidates (the grid winner failed the exact check)."""
+        if query.metric == "length":
+            found = _length_search(self.space.screen, query.q0, query.qf)
+            if found is not None:
+                yield from self._rows_after(query, found, deadline)
+            return
         for cand in ranked_candidates(self.space.screen, query.q0, query.qf, limit=ALTERNATIVES, metric=query.metric):
             if time.perf_counter() > deadline:
                 return
             yield Path(cand.waypoints, cand.morphology)
 
     def proposals(self, query: Query, deadline: float) -> Iterator[Path]:
-        """For the length metric, the winner and then ranked_candidates' rows found one at a
-        time from the winner's own (which the search found first feasible already), each
-        only when the one before failed certification: what `alternatives` yields, without
-        scanning the template from its first row again for eight rows up front (a quarter
-        of a millisecond, in the requests whose winner failed). A row whose path is the
-        refined winner itself is not proposed twice."""
+        """For the length metric, the winner and then its alternatives from the same search
+        (the work `solve` and `alternatives` would each do once more)."""
         if query.metric != "length":
             yield from super().proposals(query, deadline)
             return
-        screen, q0, qf = self.space.screen, query.q0, query.qf
-        found = _length_search(screen, q0, qf)
+        found = _length_search(self.space.screen, query.q0, query.qf)
         if found is None:
             return
         yield Path(found.best.waypoints, found.best.morphology)
+        yield from self._rows_after(query, found, deadline)
+
+    def _rows_after(self, query: Query, found: _LengthSearch, deadline: float) -> Iterator[Path]:
+        """ranked_candidates' ALTERNATIVES rows, found one at a time from the winner's own
+        (which the search found first feasible already), each only when the one before
+        failed certification: not the template scanned again from its first row for eight
+        rows up front (a quarter of a millisecond, in the requests whose winner failed). The
+        winner's row, unrefined, is left out where it is the refined winner itself."""
+        screen, q0, qf = self.space.screen, query.q0, query.qf
         row = found.row
         for n in range(ALTERNATIVES):
             if n > 0:
