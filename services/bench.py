@@ -402,47 +402,109 @@ def estop_latency(running: Running, session, keys: Keys, trials: int = 50, stale
             "targets_ms": {"estop": 20, "stale": 150}}  # fmt: skip
 
 
+def _echo(cfg, key: str, reply_bytes: int, ready, stop) -> None:
+    """The fabric's floor, a process of its own: a bare queryable on the stack's router, in
+    client mode as the planner is, answering every query in its callback with reply_bytes
+    bytes (a plan reply's size): no decoding, no hand-off to a worker, no planning."""
+    session = client.open_session(cfg)
+    try:
+        blob = bytes(reply_bytes)
+        qable = session.declare_queryable(key, lambda q: q.reply(q.key_expr, blob, encoding=MSGPACK), complete=True)
+        ready.set()
+        stop.wait(600)
+        qable.undeclare()
+    finally:
+        session.close()
+
+
+def _fabric_rtt(session, key: str, payload: bytes) -> float | None:
+    """One round trip to the echo queryable (ms), None when it did not answer."""
+    t0 = time.perf_counter()
+    for r in session.get(key, payload=payload, encoding=MSGPACK, timeout=5, consolidation=zenoh.ConsolidationMode.NONE):
+        if r.ok is not None:
+            return (time.perf_counter() - t0) * 1e3
+    return None
+
+
+def _percentiles(x: list[float]) -> dict:
+    if not x:
+        return {"n": 0}
+    return {"p50": round(float(np.percentile(x, 50)), 3), "p99": round(float(np.percentile(x, 99)), 3), "n": len(x)}
+
+
 def latency(port: int = 17471, n: int = 200, estop_trials: int = 50) -> dict:
-    """Plan-query round trip through the router, reset put -> first motor command, and the
-    e-stop and stale-encoder stop latencies."""
+    """Plan-query round trip through the router, side by side with the fabric's floor (a bare
+    queryable on the same router, queried in turn with the plan: same hops, same sizes),
+    reset put -> first motor command, and the e-stop and stale-encoder stop latencies."""
     with (running := Running(port, start_deg=list(TABLE1_DEG[0]))) as session:
-        keys = Keys(load_config().dev)
-        # Trial 1 has a direct reset path, so the round trip is mostly transport, not search.
-        req = PlanRequestMsg(q0=np.radians(TABLE1_DEG[0]).tolist())
-        rtts = []
-        for _ in range(n):
-            t0 = time.perf_counter()
-            if isinstance(client.plan(session, keys, req, timeout=5), PlanReply):
-                rtts.append((time.perf_counter() - t0) * 1e3)
-        first: dict[str, float] = {}
-        lock = threading.Lock()
+        return stack_latency(running, session, n, estop_trials)
 
-        def seen(name):
-            def cb(_sample) -> None:
-                with lock:
-                    first.setdefault(name, time.monotonic())
 
-            return cb
+def stack_latency(running: Running, session, n: int = 200, estop_trials: int = 50) -> dict:
+    """latency() on a stack that runs already (its Running and a client session to it)."""
+    import multiprocessing
 
-        subs = [session.declare_subscriber(keys.state_command, seen("state_command")),
-                session.declare_subscriber(keys.move_jp, seen("move_jp"))]  # fmt: skip
-        tr = Trace(session, keys)
-        try:
-            time.sleep(0.3)
-            st, t0, _ = reset(session, keys)
-        finally:
-            tr.close()
-            for s in subs:
-                s.undeclare()
-        stops = estop_latency(running, session, keys, estop_trials, max(1, estop_trials // 5)) if estop_trials else {}
+    keys = Keys(running.cfg.dev)
+    # Trial 1 has a direct reset path, so the round trip is mostly transport, not search.
+    req = PlanRequestMsg(q0=np.radians(TABLE1_DEG[0]).tolist())
+    first_reply = client.plan(session, keys, req, timeout=5)
+    reply_bytes = len(encode(first_reply)) if isinstance(first_reply, PlanReply) else 400
+    spawn = multiprocessing.get_context("spawn")
+    ready, stop = spawn.Event(), spawn.Event()
+    echo_key = f"{keys.base}/bench/echo"
+    echo = spawn.Process(target=_echo, args=(running.cfg, echo_key, reply_bytes, ready, stop), daemon=True)
+    echo.start()
+    rtts: list[float] = []
+    fabric: list[float] = []
+    try:
+        if not ready.wait(60):
+            raise RuntimeError("the echo queryable did not start")
+        payload = encode(req)
+        _fabric_rtt(session, echo_key, payload)  # its route is set up before the first timed query
+        for k in range(n):  # in turn, each going first every other time: the same machine state for both
+            for which in ("plan", "fabric") if k % 2 == 0 else ("fabric", "plan"):
+                if which == "fabric":
+                    if (ms := _fabric_rtt(session, echo_key, payload)) is not None:
+                        fabric.append(ms)
+                    continue
+                t0 = time.perf_counter()
+                if isinstance(client.plan(session, keys, req, timeout=5), PlanReply):
+                    rtts.append((time.perf_counter() - t0) * 1e3)
+    finally:
+        stop.set()
+        echo.join(10)
+        if echo.is_alive():
+            echo.kill()
+    first: dict[str, float] = {}
+    lock = threading.Lock()
+
+    def seen(name):
+        def cb(_sample) -> None:
+            with lock:
+                first.setdefault(name, time.monotonic())
+
+        return cb
+
+    subs = [session.declare_subscriber(keys.state_command, seen("state_command")),
+            session.declare_subscriber(keys.move_jp, seen("move_jp"))]  # fmt: skip
+    tr = Trace(session, keys)
+    try:
+        time.sleep(0.3)
+        st, t0, _ = reset(session, keys)
+    finally:
+        tr.close()
+        for s in subs:
+            s.undeclare()
+    stops = estop_latency(running, session, keys, estop_trials, max(1, estop_trials // 5)) if estop_trials else {}
     return {
         **stops,
         "ok": bool(rtts) and st.phase == "done",
-        "plan_rtt_ms": {
-            "p50": round(float(np.percentile(rtts, 50)), 3),
-            "p99": round(float(np.percentile(rtts, 99)), 3),
-            "n": len(rtts),
-        },
+        "plan_rtt_ms": _percentiles(rtts),
+        # The same router and hops with nothing behind them, in turn with the plan queries.
+        "fabric_rtt_ms": _percentiles(fabric),
+        "plan_over_fabric_p50_ms": (
+            round(float(np.percentile(rtts, 50) - np.percentile(fabric, 50)), 3) if rtts and fabric else None
+        ),
         "reset_to_motion_ms": None if "state_command" not in first else round((first["state_command"] - t0) * 1e3, 3),
         "reset_to_move_jp_ms": None if "move_jp" not in first else round((first["move_jp"] - t0) * 1e3, 3),
         "reset_phase": st.phase,

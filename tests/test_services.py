@@ -543,3 +543,18 @@ def test_a_short_flood_is_accounted_for_and_the_estop_stops(session, stack):
     assert cmd["sent"] == fuzz.COMMAND_PROBES and cmd["heard"] <= cmd["sent"], out
     assert (cmd["p50"] is None) == (cmd["heard"] < cmd["sent"]), out
     assert all(v is not None for v in out["rss_kib_after"].values()), out
+
+
+def test_the_latency_bench_runs_beside_its_fabric_floor(session, stack):
+    """`qspm bench latency` in short, on this module's stack (it runs last: its e-stops leave
+    the motors in FAULT): plan round trips and the bare queryable's, taken in turn, the
+    reset, and the e-stop and stale-encoder stops. Nothing timed is asserted."""
+    from services.bench import stack_latency
+
+    time.sleep(ESTOP_HOLDOFF_S)  # the flood test's e-stop holds resets off that long
+    out = stack_latency(stack, session, n=10, estop_trials=3)
+    assert out["ok"], out
+    assert out["plan_rtt_ms"]["n"] == 10 and out["fabric_rtt_ms"]["n"] == 10, out
+    assert 0 < out["fabric_rtt_ms"]["p50"] and 0 < out["plan_rtt_ms"]["p50"], out
+    assert abs(out["plan_over_fabric_p50_ms"] - (out["plan_rtt_ms"]["p50"] - out["fabric_rtt_ms"]["p50"])) <= 0.002, out
+    assert out["estop_to_quick_stop_ms"]["n"] >= 1 and out["stale_encoder_to_quick_stop_ms"]["n"] >= 1, out
