@@ -143,7 +143,7 @@ class Certifier:
     def check(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The exact check of states (N, 3), seeded from the aspect grid, in one compiled call:
         (found: Aspect.touches, reason bits as validity.py's)."""
-        return grid_check(q, *self._seed_args, *self.kernels.pack, 8)
+        return grid_check(q, *self._seed_args, *self.kernels.flat, 8)
 
     def _fail(self, n: int, why: str, q: np.ndarray | None, cover: tuple = (0, 0, 0.0)) -> Certificate:
         at = None if q is None else np.round(np.degrees(q), 4).tolist()
@@ -216,7 +216,7 @@ class Certifier:
         cells' bounds, folded into the certificate's minima; cover: the certificate's (cells,
         exact_parts, by_cells)."""
         status, bits, fail_q, n, max_h, min_eta, min_clear, cont, max_sigma, q_min, r_min, pairs_min = certify_parts(
-            wp, np.ascontiguousarray(parts, dtype=float), *self._seed_args, *self.kernels.pack, CLEARANCE_CUTOFF_MM, 8,
+            wp, np.ascontiguousarray(parts, dtype=float), *self._seed_args, *self.kernels.flat, CLEARANCE_CUTOFF_MM, 8,
             self.pair_coef, SIGMA_SAFETY, self.eta_near, ETA_FINE_STEP, MIN_STEP, MAX_SAMPLES, MAX_STEP,
         )  # fmt: skip
         if status != 0:

@@ -25,6 +25,18 @@ def _states(kin, geometry, n, seed, widen=1.2):
     return q[ok], r[ok]
 
 
+def test_flat_geometry_reads_back_every_field(kernels):
+    """The per-request kernels read the geometry from two flat buffers (flat_geometry);
+    state._geometry gives back every KernelGeometry field, bit for bit, in its order."""
+    from planner.kernels.state import _geometry
+
+    back = _geometry(*kernels.flat)
+    assert len(back) == len(kernels.pack)
+    for name, want, got in zip(kernels.pack._fields, kernels.pack, back):
+        assert np.shape(got) == np.shape(want) and np.asarray(got).dtype.kind == np.asarray(want).dtype.kind, name
+        assert np.array_equal(np.asarray(got), np.asarray(want), equal_nan=True), name
+
+
 @pytest.mark.parametrize("cutoff", [15.0, np.inf])
 def test_kernel_evaluate_matches_numpy(kernels, checker, kin, geometry, cutoff):
     q, r = _states(kin, geometry, 3000, seed=21)

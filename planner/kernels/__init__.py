@@ -34,7 +34,17 @@ from planner.kernels.grid import (
     template_feasible,
     template_search,
 )
-from planner.kernels.state import KIND_EE, KIND_U, KIND_V, KIND_W, _evaluate, capsule_frames, relative_poses, window_rows
+from planner.kernels.state import (
+    GEO_FLOAT_FIXED,
+    KIND_EE,
+    KIND_U,
+    KIND_V,
+    KIND_W,
+    _evaluate,
+    capsule_frames,
+    relative_poses,
+    window_rows,
+)
 from planner.validity import COLLISION, JOINT_BOX, NO_ASSEMBLY, OUTSIDE_WORKSPACE, SINGULAR, WRONG_MODE, ValidityChecker
 
 __all__ = [
@@ -59,6 +69,7 @@ __all__ = [
     "template_feasible",
     "template_search",
     "uncovered",
+    "flat_geometry",
 ]
 
 drop_stale_cache()  # before any kernel runs (numba loads its cache at the first call)
@@ -120,12 +131,27 @@ def pack_geometry(checker: ValidityChecker) -> KernelGeometry:
     )  # fmt: skip
 
 
+def flat_geometry(pack: KernelGeometry) -> tuple[np.ndarray, np.ndarray]:
+    """The geometry as two flat buffers (float64, int64), what the per-request kernels
+    (grid_check, certify_parts, window_rows) take instead of the 17 fields: state._geometry
+    reads them back as views, in KernelGeometry's order."""
+    fixed = [pack.u, pack.w0, pack.uxw0, pack.uw0, pack.v0, pack.cos_a2, pack.offsets, pack.ee_off, pack.mode_signs,
+             pack.ws, pack.jbox, [pack.eta_thr, pack.margin]]  # fmt: skip
+    head = np.concatenate([np.asarray(x, dtype=float).ravel() for x in fixed])
+    if len(head) != GEO_FLOAT_FIXED or pack.sol_i.shape[1] != 5 or pack.sol_f.shape[1] != 3:
+        raise ValueError("KernelGeometry does not match the flat layout of kernels/state.py")
+    gf = np.concatenate([head, pack.sol_f.ravel(), pack.pair_slack]).astype(float)
+    gi = np.concatenate([[len(pack.sol_i), len(pack.pairs)], pack.sol_i.ravel(), pack.pairs.ravel()]).astype(np.int64)
+    return gf, gi
+
+
 class Kernels:
     """One geometry packed for the kernels, plus the batched state check the planner calls."""
 
     def __init__(self, checker: ValidityChecker) -> None:
         self.checker = checker
         self.pack = pack_geometry(checker)
+        self.flat = flat_geometry(self.pack)  # (gf, gi): the per-request kernels' geometry arguments
         self.seg_offset = np.asarray(checker.collision.seg_offset, dtype=np.int64)
         self.collision = checker.collision
         self._no_rows = np.zeros(0, dtype=np.int64)
@@ -147,5 +173,5 @@ class Kernels:
         """The capsule pair rows within limit at one assembled state and their FCL placements
         (state.window_rows): what the certifier hands FCL at its closest sample."""
         cm = self.collision
-        return window_rows(q, r, *self.pack, self.seg_offset, cm.seg_solid, cm.row_pair, cm.row_seg_a, cm.row_seg_b,
+        return window_rows(q, r, *self.flat, self.seg_offset, cm.seg_solid, cm.row_pair, cm.row_seg_a, cm.row_seg_b,
                            cm.row_radii, pair_clearance, float(limit))  # fmt: skip

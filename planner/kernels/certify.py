@@ -8,7 +8,7 @@ import numpy as np
 from numba import njit
 
 from planner.kernels.grid import grid_seeds, sample_polyline
-from planner.kernels.state import _eval_one, _evaluate, _work
+from planner.kernels.state import _eval_one, _evaluate, _geometry, _work
 
 
 @njit(cache=True)
@@ -220,23 +220,8 @@ def certify_parts(
     row_start,
     quats,
     neighbours,
-    u,
-    w0,
-    uxw0,
-    uw0,
-    v0,
-    cos_a2,
-    offsets,
-    ee_off,
-    mode_signs,
-    ws,
-    jbox,
-    eta_thr,
-    margin,
-    sol_i,
-    sol_f,
-    pairs,
-    pair_slack,
+    gf,
+    gi,
     cutoff,
     iters,
     pair_coef,
@@ -251,8 +236,9 @@ def certify_parts(
     adaptive exact certifier, in one call: each part sampled at max_step, seeded from the
     aspect grid (grid_seeds), certified by certify_path; the figures are combined over the
     parts. Returns certify_path's tuple over all parts (status 5: a sample outside the
-    aspect grid)."""
-    geo = (u, w0, uxw0, uw0, v0, cos_a2, offsets, ee_off, mode_signs, ws, jbox, eta_thr, margin, sol_i, sol_f, pairs, pair_slack)
+    aspect grid). gf, gi: the geometry (kernels.flat_geometry)."""
+    geo = _geometry(gf, gi)
+    pairs = geo[15]
     n_total = 0
     max_h = 0.0
     min_eta = np.inf
@@ -290,12 +276,14 @@ def certify_parts(
 
 
 @njit(cache=True)
-def grid_check(q, lower, inv_res, shape, cells, row_start, quats, neighbours, u, w0, uxw0, uw0, v0, cos_a2, offsets,
-               ee_off, mode_signs, ws, jbox, eta_thr, margin, sol_i, sol_f, pairs, pair_slack, iters):  # fmt: skip
+def grid_check(q, lower, inv_res, shape, cells, row_start, quats, neighbours, gf, gi, iters):
     """The exact check of a few states seeded from the aspect grid, in one call (grid_seeds,
     then the state check): (found: the state's cell or a neighbour is an A3 cell, reason
     bits). Clearances are computed only as far as the margin decides (cutoff = margin), so
-    the bits are the exact check's."""
+    the bits are the exact check's. gf, gi: the geometry (kernels.flat_geometry)."""
+    u, w0, uxw0, uw0, v0, cos_a2, offsets, ee_off, mode_signs, ws, jbox, eta_thr, margin, sol_i, sol_f, pairs, pair_slack = (
+        _geometry(gf, gi)
+    )  # fmt: skip
     seeds, found = grid_seeds(q, lower, inv_res, shape, cells, row_start, quats, neighbours)
     _, reasons, _, _, _, _ = _evaluate(q, seeds, u, w0, uxw0, uw0, v0, cos_a2, offsets, ee_off, mode_signs, ws, jbox,
                                        eta_thr, margin, sol_i, sol_f, pairs, pair_slack, margin, iters)  # fmt: skip

@@ -192,6 +192,29 @@ def _work(sol_i):
     return m33, v3, np.empty((n_sol, 3)), np.empty((n_sol, 3)), np.empty((n_pts, 3)), np.empty((n_pts, 3))
 
 
+# The geometry as two flat buffers (kernels.flat_geometry), for the kernels a request calls
+# from Python: numba unboxes every argument of such a call (measured here: 0.13 us each with
+# warm caches, about 0.8 us with cold ones), and KernelGeometry has 17 fields.
+GEO_FLOAT_FIXED = 74  # u, w0, uxw0 (9 each), uw0 (3), v0 (9), cos_a2, offsets (3 each), ee_off (9),
+# mode_signs (3), ws (9), jbox (6), eta_thr, margin; then sol_f (3 per solid), pair_slack (1 per pair)
+
+
+@njit(cache=True, inline="always")
+def _geometry(gf, gi):
+    """KernelGeometry's fields, in its order, as views of the flat buffers gf (float64) and gi
+    (int64: n_solids, n_pairs, sol_i, pairs), flat_geometry's layout."""
+    n_sol, n_pairs = gi[0], gi[1]
+    s = GEO_FLOAT_FIXED
+    sol_i = gi[2 : 2 + 5 * n_sol].reshape((n_sol, 5))
+    pairs = gi[2 + 5 * n_sol : 2 + 5 * n_sol + 2 * n_pairs].reshape((n_pairs, 2))
+    sol_f = gf[s : s + 3 * n_sol].reshape((n_sol, 3))
+    pair_slack = gf[s + 3 * n_sol : s + 3 * n_sol + n_pairs]
+    return (gf[0:9].reshape((3, 3)), gf[9:18].reshape((3, 3)), gf[18:27].reshape((3, 3)), gf[27:30],
+            gf[30:39].reshape((3, 3)), gf[39:42], gf[42:45], gf[45:54].reshape((3, 3)), gf[54:57],
+            gf[57:66].reshape((3, 3)), gf[66:72].reshape((2, 3)), gf[72], gf[73], sol_i, sol_f, pairs,
+            pair_slack)  # fmt: skip
+
+
 @njit(cache=True)
 def _eval_one(qs, r, geo, work, cutoff, iters, pair_row):
     """Assemble one state from the seed in r (in place) and check it.
@@ -407,23 +430,8 @@ def capsule_frames(
 def window_rows(
     q,
     r,
-    u,
-    w0,
-    uxw0,
-    uw0,
-    v0,
-    cos_a2,
-    offsets,
-    ee_off,
-    mode_signs,
-    ws,
-    jbox,
-    eta_thr,
-    margin,
-    sol_i,
-    sol_f,
-    pairs,
-    pair_slack,
+    gf,
+    gi,
     seg_offset,
     seg_solid,
     row_pair,
@@ -438,7 +446,9 @@ def window_rows(
     limit, the rows (capsule pairs) this kernel also puts below limit; all of those pairs'
     rows if none is (a pair's clearance is its closest row's, so that cannot happen but
     by rounding). Only the solids of those pairs are placed. Returns (rows, quats, mids):
-    quats/mids indexed by capsule, set for the rows' capsules."""
+    quats/mids indexed by capsule, set for the rows' capsules. gf, gi: the geometry
+    (flat_geometry)."""
+    u, w0, uxw0, uw0, v0, _, offsets, ee_off, _, _, _, _, _, sol_i, sol_f, _, _ = _geometry(gf, gi)
     n_rows = row_pair.shape[0]
     cand = np.empty(n_rows, dtype=np.int64)
     n_cand = 0
@@ -463,4 +473,3 @@ def window_rows(
     if n_near == 0:
         return cand[:n_cand], quats, mids
     return near[:n_near], quats, mids
-
