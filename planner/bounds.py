@@ -12,7 +12,9 @@ between samples), and two solids approach each other by at most
 The path certifier uses the same argument per checked pair (pair_rate_coefficients): the
 sum of the pair's own two reaches, each in its own kind (a proximal link's r_max with no
 sigma factor, a platform solid's r_max and a distal arc's 2 r_max times M = max(1, w)), so
-a pair with a static base solid, a proximal link or a short link needs fewer samples.
+a pair with a static base solid, a proximal link or a short link needs fewer samples. Along
+one interval a proximal link moves with its own joint's step alone, r_max |dq_i|
+(pair_joint_rate_coefficients): the certifier takes that instead of r_max |dq|_2.
 
 w bounds how fast the platform turns along one interval of a path (turn_rate). The motion
 there has one direction d (a unit vector: every interval lies on one segment), so the
@@ -98,6 +100,25 @@ def pair_rate_coefficients(collision) -> list[tuple[float, float]]:
     for a, b in collision.pairs:
         (ja, sa), (jb, sb) = solid_reach(collision.solids[a]), solid_reach(collision.solids[b])
         out.append((ja + jb, sa + sb))
+    return out
+
+
+def pair_joint_rate_coefficients(collision) -> np.ndarray:
+    """Per checked pair, its rate split by what moves (n_pairs, 4): the reach of the pair's
+    proximal links per joint A, B, C, then the platform part (times M). Along an interval
+    the path certifier moves joint i by |dq_i| exactly (every interval lies on one segment),
+    and proximal link i turns rigidly about its fixed axis by that much, so its points move
+    at most r_max |dq_i|: the pair approaches by at most sum_i c_i |dq_i| + c_p M |dq|_2,
+    never more than pair_rate_coefficients' (joint + platform M) |dq|_2, since |dq_i| <=
+    |dq|_2. (A cell has no direction: the cells keep the sum.)"""
+    out = np.zeros((len(collision.pairs), 4))
+    for p, (a, b) in enumerate(collision.pairs):
+        for k in (a, b):
+            solid = collision.solids[k]
+            joint, platform = solid_reach(solid)
+            if joint:
+                out[p, "ABC".index(solid.body[-1])] += joint
+            out[p, 3] += platform
     return out
 
 

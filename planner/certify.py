@@ -10,7 +10,8 @@ the length each way certified, and how many cells and exact parts it took.
 The exact certifier's bound (why its samples are enough): every point of every moving solid
 moves at most r_max*K*|dq|_2, so two solids approach at most rate = 2*r_max*K mm per rad
 (planner/bounds.py). Per checked pair the certifier uses that pair's own rate, the sum of
-its two solids' reaches (a proximal link's r_max, which turns about a fixed axis; a platform
+its two solids' reaches (a proximal link's r_max times |d_i|, the share of the step its own
+joint i takes, since it turns about a fixed axis by that joint's step alone; a platform
 solid's r_max times M; a distal arc's 2 r_max times M; M = max(1, w)), never more
 than the one-for-all rate. w bounds the platform's turn rate along the interval's own
 direction d: max |J d| at its two ends plus 0.25 s_J, at most 1.25 s_J (s_J is the larger
@@ -37,7 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from planner.aspect import NEIGHBOUR_OFFSETS, Aspect, GridScreen
-from planner.bounds import SIGMA_SAFETY, pair_rate_coefficients
+from planner.bounds import SIGMA_SAFETY, pair_joint_rate_coefficients
 from planner.kernels import Kernels, certify_parts, grid_check, grid_seeds, row_starts, uncovered
 from planner.validity import COLLISION, ValidityChecker, reason_names
 
@@ -91,8 +92,9 @@ class Certificate:
             "cells": self.cells,
             "exact_parts": self.exact_parts,
             "by_cells": round(self.by_cells, 4),
-            "bound": "per pair (c_k + c_k+1 - rate h) / 2 >= margin / 2, rate = reach_a + reach_b (proximal links r_max,"
-            " platform solids r_max M, distal arcs 2 r_max M), M = max(1, 1.25 sigma_max(J));"
+            "bound": "per pair (c_k + c_k+1 - rate h) / 2 >= margin / 2, rate = reach_a + reach_b"
+            " (proximal link i r_max |dq_i| / |dq|, platform solids r_max M, distal arcs 2 r_max M),"
+            " M = max(1, w), w <= 1.25 sigma_max(J) the turn rate along the interval;"
             " cells: per pair, centre clearance - rate * half diagonal >= margin",
             "failure": self.failure,
             "failure_at_deg": self.failure_at_deg,
@@ -106,7 +108,7 @@ class Certifier:
         self.checker = checker
         self.aspect = aspect
         cm = checker.collision
-        self.pair_coef = np.array(pair_rate_coefficients(cm), dtype=float).reshape(-1, 2)
+        self.pair_coef = np.ascontiguousarray(pair_joint_rate_coefficients(cm), dtype=float).reshape(-1, 4)
         self.margin = checker.geometry.margin_mm
         self.eta_near = ETA_NEAR_FACTOR * checker.geometry.eta_threshold
         self.kernels = Kernels(checker)

@@ -47,7 +47,14 @@ def test_every_pair_approaches_no_faster_than_its_rate(planner, aspect, checker,
     platform's part taken at the turn rate along the step, bounds.turn_rate, from the two
     ends' Jacobians, as the certifier takes it), and the platform turns by no more than that
     rate times the step. The one-for-all rate is never below a pair's."""
-    from planner.bounds import SIGMA_SAFETY, clearance_rate, moving_r_max, pair_rate_coefficients, turn_rate
+    from planner.bounds import (
+        SIGMA_SAFETY,
+        clearance_rate,
+        moving_r_max,
+        pair_joint_rate_coefficients,
+        pair_rate_coefficients,
+        turn_rate,
+    )
     from planner.kernels.certify import _rot_angle
 
     rng = np.random.default_rng(11)
@@ -74,6 +81,13 @@ def test_every_pair_approaches_no_faster_than_its_rate(planner, aspect, checker,
     rate = coef[None, :, 0] + coef[None, :, 1] * m[:, None]
     change = np.abs(pb[ok] - pa[ok])
     assert np.all(change <= rate * h + 1e-9), (change / (rate * h)).max(axis=0)
+    # The certifier's own split (pair_joint_rate_coefficients): each proximal link by its own
+    # joint's step, the platform part as above; never more than the rate above, and it holds.
+    split = pair_joint_rate_coefficients(checker.collision)
+    assert np.allclose(split[:, :3].sum(axis=1), coef[:, 0]) and np.allclose(split[:, 3], coef[:, 1])
+    move = np.abs(d[ok]) @ split[:, :3].T + split[None, :, 3] * m[:, None] * h
+    assert np.all(move <= rate * h + 1e-9)
+    assert np.all(change <= move + 1e-9), (change / move).max(axis=0)
 
 
 def test_a_proximal_link_turns_rigidly_about_its_base_axis(checker, aspect):

@@ -87,7 +87,8 @@ def certify_path(
     q0, r0: initial samples (waypoints included) and their seeds; geo: the KernelGeometry
     fields as one tuple (called from certify_parts only: inside compiled code a tuple costs
     nothing, unlike at a call from Python); pair_coef: per checked pair,
-    bounds.pair_rate_coefficients (joint part, part times max(1, s_J)). Returns
+    bounds.pair_joint_rate_coefficients (the proximal reach per joint, times that joint's
+    step |dq_i|; the platform part, times max(1, w) |dq|_2). Returns
     (status, bits, fail_q, n_samples, max_h, min_eta, min_clear, continuous, max_sigma,
     q_min, r_min, pairs_min) with status 0 ok, 1 invalid sample, 2 not certifiable below
     min_step (3: rotation step), 4 sample budget exhausted.
@@ -134,9 +135,11 @@ def certify_path(
         h = math.sqrt((pq[b, 0] - pq[a, 0]) ** 2 + (pq[b, 1] - pq[a, 1]) ** 2 + (pq[b, 2] - pq[a, 2]) ** 2)
         s_j = _turn_rate(pj[a], pj[b], pq[a], pq[b], h, max(ps[a], ps[b]), sigma_safety)
         m_sig = max(1.0, s_j)
+        da, db, dc = abs(pq[b, 0] - pq[a, 0]), abs(pq[b, 1] - pq[a, 1]), abs(pq[b, 2] - pq[a, 2])
         slack = np.inf  # the tightest pair: its two ends' clearances less its approach over h
         for p in range(n_pairs):
-            sl = pc[a, p] + pc[b, p] - (pair_coef[p, 0] + pair_coef[p, 1] * m_sig) * h
+            move = pair_coef[p, 0] * da + pair_coef[p, 1] * db + pair_coef[p, 2] * dc + pair_coef[p, 3] * m_sig * h
+            sl = pc[a, p] + pc[b, p] - move
             if sl < slack:
                 slack = sl
         rot = _rot_angle(pr[a], pr[b])
