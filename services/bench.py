@@ -394,12 +394,19 @@ def estop_latency(running: Running, session, keys: Keys, trials: int = 50, stale
     finally:
         tr.close()
 
-    def stats(x):
-        return {"n": len(x), "p50": round(float(np.percentile(x, 50)), 2), "p99": round(float(np.percentile(x, 99)), 2),
-                "max": round(max(x), 2)} if x else {"n": 0}  # fmt: skip
-
-    return {"estop_to_quick_stop_ms": stats(estop_ms), "stale_encoder_to_quick_stop_ms": stats(stale_ms),
+    return {"estop_to_quick_stop_ms": _percentiles(estop_ms, 2, with_max=True),
+            "stale_encoder_to_quick_stop_ms": _percentiles(stale_ms, 2, with_max=True),
             "targets_ms": {"estop": 20, "stale": 150}}  # fmt: skip
+
+
+def _percentiles(x: list[float], digits: int = 3, with_max: bool = False) -> dict:
+    """n, p50 and p99 (and the largest) of a list of times, rounded; {"n": 0} when empty."""
+    if not x:
+        return {"n": 0}
+    out = {"n": len(x), "p50": round(float(np.percentile(x, 50)), digits), "p99": round(float(np.percentile(x, 99)), digits)}
+    if with_max:
+        out["max"] = round(max(x), digits)
+    return out
 
 
 def _echo(cfg, key: str, reply_bytes: int, ready, stop) -> None:
@@ -417,6 +424,14 @@ def _echo(cfg, key: str, reply_bytes: int, ready, stop) -> None:
         session.close()
 
 
+def _plan_rtt(session, keys: Keys, req: PlanRequestMsg) -> float | None:
+    """One plan query's round trip (ms), None when no plan came back."""
+    t0 = time.perf_counter()
+    if isinstance(client.plan(session, keys, req, timeout=5), PlanReply):
+        return (time.perf_counter() - t0) * 1e3
+    return None
+
+
 def _fabric_rtt(session, key: str, payload: bytes) -> float | None:
     """One round trip to the echo queryable (ms), None when it did not answer."""
     t0 = time.perf_counter()
@@ -424,12 +439,6 @@ def _fabric_rtt(session, key: str, payload: bytes) -> float | None:
         if r.ok is not None:
             return (time.perf_counter() - t0) * 1e3
     return None
-
-
-def _percentiles(x: list[float]) -> dict:
-    if not x:
-        return {"n": 0}
-    return {"p50": round(float(np.percentile(x, 50)), 3), "p99": round(float(np.percentile(x, 99)), 3), "n": len(x)}
 
 
 def latency(port: int = 17471, n: int = 200, estop_trials: int = 50) -> dict:
@@ -461,15 +470,11 @@ def stack_latency(running: Running, session, n: int = 200, estop_trials: int = 5
             raise RuntimeError("the echo queryable did not start")
         payload = encode(req)
         _fabric_rtt(session, echo_key, payload)  # its route is set up before the first timed query
+        probes = ((rtts, lambda: _plan_rtt(session, keys, req)), (fabric, lambda: _fabric_rtt(session, echo_key, payload)))
         for k in range(n):  # in turn, each going first every other time: the same machine state for both
-            for which in ("plan", "fabric") if k % 2 == 0 else ("fabric", "plan"):
-                if which == "fabric":
-                    if (ms := _fabric_rtt(session, echo_key, payload)) is not None:
-                        fabric.append(ms)
-                    continue
-                t0 = time.perf_counter()
-                if isinstance(client.plan(session, keys, req, timeout=5), PlanReply):
-                    rtts.append((time.perf_counter() - t0) * 1e3)
+            for times, probe in probes if k % 2 == 0 else probes[::-1]:
+                if (ms := probe()) is not None:
+                    times.append(ms)
     finally:
         stop.set()
         echo.join(10)
