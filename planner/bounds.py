@@ -95,12 +95,9 @@ def pair_rate_coefficients(collision) -> list[tuple[float, float]]:
     part times M): the rate is joint + platform * M mm per rad of |dq|_2. The distance between
     two solids shrinks at most by the sum of their points' motions, so this is the argument
     above applied to each pair; it never exceeds the one-for-all 2 * r_max * 2 * M
-    (clearance_rate)."""
-    out = []
-    for a, b in collision.pairs:
-        (ja, sa), (jb, sb) = solid_reach(collision.solids[a]), solid_reach(collision.solids[b])
-        out.append((ja + jb, sa + sb))
-    return out
+    (clearance_rate). The per-joint split summed (pair_joint_rate_coefficients): a cell,
+    unlike an interval, has no direction, so all of a pair's proximal reach counts."""
+    return [(float(row[:3].sum()), float(row[3])) for row in pair_joint_rate_coefficients(collision)]
 
 
 def pair_joint_rate_coefficients(collision) -> np.ndarray:

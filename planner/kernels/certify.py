@@ -132,13 +132,14 @@ def certify_path(
     while top > 0:
         top -= 1
         a, b = stack[top, 0], stack[top, 1]
-        h = math.sqrt((pq[b, 0] - pq[a, 0]) ** 2 + (pq[b, 1] - pq[a, 1]) ** 2 + (pq[b, 2] - pq[a, 2]) ** 2)
+        dx, dy, dz = pq[b, 0] - pq[a, 0], pq[b, 1] - pq[a, 1], pq[b, 2] - pq[a, 2]
+        h = math.sqrt(dx**2 + dy**2 + dz**2)
         s_j = _turn_rate(pj[a], pj[b], pq[a], pq[b], h, max(ps[a], ps[b]), sigma_safety)
         m_sig = max(1.0, s_j)
-        da, db, dc = abs(pq[b, 0] - pq[a, 0]), abs(pq[b, 1] - pq[a, 1]), abs(pq[b, 2] - pq[a, 2])
+        dx, dy, dz = abs(dx), abs(dy), abs(dz)  # each joint's own step
         slack = np.inf  # the tightest pair: its two ends' clearances less its approach over h
         for p in range(n_pairs):
-            move = pair_coef[p, 0] * da + pair_coef[p, 1] * db + pair_coef[p, 2] * dc + pair_coef[p, 3] * m_sig * h
+            move = pair_coef[p, 0] * dx + pair_coef[p, 1] * dy + pair_coef[p, 2] * dz + pair_coef[p, 3] * m_sig * h
             sl = pc[a, p] + pc[b, p] - move
             if sl < slack:
                 slack = sl
