@@ -39,7 +39,7 @@ import numpy as np
 
 from planner.aspect import NEIGHBOUR_OFFSETS, Aspect, GridScreen
 from planner.bounds import SIGMA_SAFETY, pair_joint_rate_coefficients
-from planner.kernels import Kernels, certify_parts, grid_check, grid_seeds, row_starts, uncovered
+from planner.kernels import CF_FIXED, CI_FIXED, Kernels, certify_request, grid_check, grid_seeds, row_starts
 from planner.validity import COLLISION, ValidityChecker, reason_names
 
 MAX_STEP = math.radians(2.0)
@@ -53,6 +53,7 @@ MIN_STEP = 1e-5  # rad: an interval that still needs splitting below this is not
 CLEARANCE_CUTOFF_MM = 20.0
 FCL_WINDOW_MM = 5.0  # pairs within margin + this at the closest sample go to FCL (none: no FCL call)
 MAX_SAMPLES = 200_000
+NEWTON_ITERS = 8  # per sample, from its neighbour's rotation (or its grid seed)
 # Exact parts closer than this along the path are certified as one (kernels.uncovered): two
 # parts 1 deg apart cost two sets of end samples, one part an interval across the gap.
 MERGE_GAP = MAX_STEP
@@ -101,6 +102,23 @@ class Certificate:
         }
 
 
+def certifier_flat(certifier: Certifier, screen: GridScreen) -> tuple[np.ndarray, np.ndarray]:
+    """The certifier's constants and small index arrays as kernels.certify_request reads them
+    (kernels/certify.py: CF_FIXED, CI_FIXED, _certifier_params): cf (float64) and ci (int64)."""
+    a, cm = certifier.aspect, certifier.checker.collision
+    head_f = [*np.asarray(a.lower, dtype=float), 1.0 / a.resolution, CLEARANCE_CUTOFF_MM, SIGMA_SAFETY,
+              certifier.eta_near, ETA_FINE_STEP, MIN_STEP, MAX_STEP, certifier.margin + FCL_WINDOW_MM]  # fmt: skip
+    seg_offset = np.asarray(cm.seg_offset, dtype=np.int64)
+    n_rows = len(cm.row_pair)
+    head_i = [NEWTON_ITERS, MAX_SAMPLES, n_rows, len(seg_offset), *a.shape, *screen.lo, *screen.hi, *screen.strides]
+    if len(head_f) != CF_FIXED or len(head_i) != CI_FIXED or certifier.pair_coef.shape != (len(cm.pairs), 4):
+        raise ValueError("the certifier does not match the flat layout of kernels/certify.py")
+    cf = np.concatenate([head_f, certifier.pair_coef.ravel(), cm.row_radii]).astype(float)
+    ci = np.concatenate([head_i, NEIGHBOUR_OFFSETS.astype(np.int64).ravel(), seg_offset, cm.seg_solid, cm.row_pair,
+                         cm.row_seg_a, cm.row_seg_b]).astype(np.int64)  # fmt: skip
+    return cf, ci
+
+
 class Certifier:
     """Dense exact re-check of piecewise-linear joint paths, refined where the bound needs it."""
 
@@ -137,6 +155,10 @@ class Certifier:
                            screen.flat, block_clear, block_eta)  # fmt: skip
         self.use_cells = True  # False: everything goes to the exact certifier (for comparisons)
         self.merge_gap = MERGE_GAP
+        # certify_request's arguments after (wp, use_cells, merge_gap), built once.
+        cf, ci = certifier_flat(self, screen)
+        self._request_args = (screen.flat, block_clear, block_eta, a.cells, row_start, np.ascontiguousarray(a.quats),
+                              *self.kernels.flat, cf, ci)  # fmt: skip
 
     def seeds(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Platform-rotation seeds of states from the aspect grid (Aspect.seeds, compiled)."""
@@ -145,7 +167,7 @@ class Certifier:
     def check(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The exact check of states (N, 3), seeded from the aspect grid, in one compiled call:
         (found: Aspect.touches, reason bits as validity.py's)."""
-        return grid_check(q, *self._seed_args, *self.kernels.flat, 8)
+        return grid_check(q, *self._seed_args, *self.kernels.flat, NEWTON_ITERS)
 
     def _fail(self, n: int, why: str, q: np.ndarray | None, cover: tuple = (0, 0, 0.0)) -> Certificate:
         at = None if q is None else np.round(np.degrees(q), 4).tolist()
@@ -153,74 +175,34 @@ class Certifier:
         return Certificate(False, n, nan, nan, nan, nan, nan, nan, why, at, *cover)
 
     def compile(self, q: np.ndarray, goal: np.ndarray) -> None:
-        """Load (or compile) both certification paths now, the cells' traversal and the
-        exact certifier: a short path may run through certified cells only and leave the
-        exact certifier to be compiled by the first request that needs it, inside its
-        deadline."""
-        wp = np.vstack([q, goal])
-        self.certify(wp)
-        self.certify_exact(wp)
-        # FCL's capsule frames, needed only where a pair comes within the FCL window (the
-        # warm-up path above may come nowhere near one).
-        seeds, _ = self.seeds(wp[:1])
-        r, *_, pair_c = self.kernels.evaluate(wp[:1], seeds, np.inf)
-        self.kernels.window_rows(np.ascontiguousarray(wp[0]), np.ascontiguousarray(r[0]), pair_c[0], np.inf)
+        """Load (or compile) the certification kernel now, all of it (the cells' traversal,
+        the exact certifier, the FCL rows: certify_request is one compiled function), so that
+        no request's deadline pays for it."""
+        self.certify(np.vstack([q, goal]))
 
     def certify(self, waypoints: np.ndarray) -> Certificate:
         """Certified cells where the path runs through them, the exact certifier elsewhere."""
-        wp = np.ascontiguousarray(waypoints, dtype=float).reshape(-1, 3)
-        if len(wp) < 2:
-            wp = np.vstack([wp, wp])
-        if not self.use_cells:
-            return self.certify_exact(wp)
-        parts, n_cells, cell_clear, cell_eta, covered, length = uncovered(wp, *self._cell_args, self.merge_gap)
-        by_cells = min(1.0, covered / length) if length > 0 else float(n_cells > 0)
-        if not len(parts):  # the whole path in certified cells: no forward kinematics at all
-            return Certificate(True, 0, 0.0, float(cell_eta), float(cell_clear), float(cell_clear), None, math.nan,
-                               cells=int(n_cells), by_cells=by_cells)  # fmt: skip
-        cert, closest = self._exact(wp, parts, float(cell_clear), float(cell_eta), (int(n_cells), len(parts), by_cells))
-        return self._fcl_check(cert, closest)
+        return self._certify(waypoints, self.use_cells)
 
     def certify_exact(self, waypoints: np.ndarray) -> Certificate:
         """The adaptive exact certifier on the whole polyline, FCL at its closest sample."""
+        return self._certify(waypoints, False)
+
+    def _certify(self, waypoints: np.ndarray, use_cells: bool) -> Certificate:
+        """One compiled call (kernels.certify_request: the cells' traversal, the exact
+        certifier on the parts it leaves, the rows FCL must see), then FCL on those rows."""
         wp = np.ascontiguousarray(waypoints, dtype=float).reshape(-1, 3)
         if len(wp) < 2:
             wp = np.vstack([wp, wp])
-        whole = np.array([[0.0, 0.0, len(wp) - 2, 1.0]])
-        return self._fcl_check(*self._exact(wp, whole, math.inf, math.inf))
-
-    def _fcl_check(self, cert: Certificate, closest: tuple | None) -> Certificate:
-        """FCL itself at the closest approach, on every capsule pair the kernel puts within
-        margin + FCL_WINDOW_MM there: the one place where the numbers could decide. Where no
-        pair comes that close, the kernel's distances (the same solids, held equal to FCL's
-        by the tests) are millimetres clear of the margin and FCL is not asked."""
-        if not cert.ok or closest is None:
-            return cert
-        q_min, r_min, pairs_min = closest
-        # The capsule pairs (rows) of those pairs that the kernel also puts in the window, and
-        # their placements, in one compiled call (a pair's clearance is its closest row's).
-        rows, *frames = self.kernels.window_rows(q_min, r_min, pairs_min, self.margin + FCL_WINDOW_MM)
-        if not len(rows):
-            return cert
-        fcl_min = min(self.checker.collision.fcl_rows(q_min, r_min, rows.tolist(), frames))
-        c = cert
-        if fcl_min < self.margin:
-            return self._fail(c.samples, reason_names(COLLISION)[0] + "_fcl", q_min, (c.cells, c.exact_parts, c.by_cells))
-        # (built whole: dataclasses.replace cost as much as FCL's own call here)
-        return Certificate(True, c.samples, c.spacing_deg, c.min_eta, c.min_clearance_mm, c.continuous_clearance_mm,
-                           fcl_min, c.max_sigma_j, None, None, c.cells, c.exact_parts, c.by_cells)  # fmt: skip
-
-    def _exact(self, wp: np.ndarray, parts: np.ndarray, cell_clear: float, cell_eta: float,
-               cover: tuple = (0, 0, 0.0)) -> tuple[Certificate, tuple | None]:  # fmt: skip
-        """The adaptive exact certifier on the given parts of wp, in one compiled call
-        (kernels.certify_parts), without FCL: (certificate, closest sample as (q, R,
-        per-pair clearances), for the FCL check). cell_clear / cell_eta: the certified
-        cells' bounds, folded into the certificate's minima; cover: the certificate's (cells,
-        exact_parts, by_cells)."""
-        status, bits, fail_q, n, max_h, min_eta, min_clear, cont, max_sigma, q_min, r_min, pairs_min = certify_parts(
-            wp, np.ascontiguousarray(parts, dtype=float), *self._seed_args, *self.kernels.flat, CLEARANCE_CUTOFF_MM, 8,
-            self.pair_coef, SIGMA_SAFETY, self.eta_near, ETA_FINE_STEP, MIN_STEP, MAX_SAMPLES, MAX_STEP,
-        )  # fmt: skip
+        out, rows, quats, mids = certify_request(wp, use_cells, self.merge_gap, *self._request_args)
+        (status, bits, n, max_h, min_eta, min_clear, cont, max_sigma, n_parts, n_cells, cell_clear, cell_eta, covered,
+         length, *fail_q) = out[:17].tolist()  # fmt: skip
+        n, n_parts, n_cells = int(n), int(n_parts), int(n_cells)
+        by_cells = (min(1.0, covered / length) if length > 0 else float(n_cells > 0)) if use_cells else 0.0
+        cover = (n_cells, n_parts, by_cells)
+        if not n_parts:  # the whole path in certified cells: no forward kinematics at all
+            return Certificate(True, 0, 0.0, cell_eta, cell_clear, cell_clear, None, math.nan, cells=n_cells,
+                               by_cells=by_cells)  # fmt: skip
         if status != 0:
             why = {
                 1: ",".join(reason_names(int(bits))),
@@ -229,7 +211,19 @@ class Certifier:
                 4: "sample_budget_exhausted",
                 5: "outside_aspect_grid",
             }[int(status)]
-            return self._fail(int(n), why, fail_q if status != 4 else None, cover), None
-        cert = Certificate(True, int(n), math.degrees(max_h), min(min_eta, cell_eta), min(min_clear, cell_clear),
-                           min(cont, cell_clear), None, max_sigma, None, None, *cover)  # fmt: skip
-        return cert, (q_min, r_min, pairs_min)
+            return self._fail(n, why, np.array(fail_q) if status != 4 else None, cover)
+        fcl_min = None
+        if len(rows):
+            fcl_min = self._fcl_min(rows, quats, mids)
+            if fcl_min < self.margin:
+                return self._fail(n, reason_names(COLLISION)[0] + "_fcl", out[17:20], cover)
+        return Certificate(True, n, math.degrees(max_h), min(min_eta, cell_eta), min(min_clear, cell_clear),
+                           min(cont, cell_clear), fcl_min, max_sigma, None, None, *cover)  # fmt: skip
+
+    def _fcl_min(self, rows: np.ndarray, quats: np.ndarray, mids: np.ndarray) -> float:
+        """FCL itself at the closest approach, on every capsule pair the kernel puts within
+        margin + FCL_WINDOW_MM there: the one place where the numbers could decide. Where no
+        pair comes that close, the kernel's distances (the same solids, held equal to FCL's
+        by the tests) are millimetres clear of the margin and FCL is not asked. The state
+        itself is not needed: the kernel placed the rows' capsules (quats, mids)."""
+        return min(self.checker.collision.fcl_rows(None, None, rows.tolist(), (quats, mids)))

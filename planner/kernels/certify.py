@@ -7,8 +7,9 @@ import math
 import numpy as np
 from numba import njit
 
+from planner.kernels.cells import uncovered
 from planner.kernels.grid import grid_seeds, sample_polyline
-from planner.kernels.state import _eval_one, _evaluate, _geometry, _work
+from planner.kernels.state import _eval_one, _evaluate, _geometry, _work, window_rows
 
 
 @njit(cache=True)
@@ -292,3 +293,83 @@ def grid_check(q, lower, inv_res, shape, cells, row_start, quats, neighbours, gf
     _, reasons, _, _, _, _ = _evaluate(q, seeds, u, w0, uxw0, uw0, v0, cos_a2, offsets, ee_off, mode_signs, ws, jbox,
                                        eta_thr, margin, sol_i, sol_f, pairs, pair_slack, margin, iters)  # fmt: skip
     return found, reasons
+
+
+# The certifier's constants and small index arrays, flat (certifier_flat in planner/certify.py
+# builds them), so that certify_request is one call of 13 arguments instead of three calls
+# (uncovered, certify_parts, window_rows) of 45: each call from Python costs a dispatch (about
+# 2 us with warm caches, 20 us with cold ones, measured here) and each argument an unboxing.
+CF_FIXED = 11  # lower (3), inv_res, cutoff, sigma_safety, eta_near, eta_fine, min_step, max_step, fcl_limit
+CI_FIXED = 16  # iters, max_samples, n_rows, n_solids + 1, shape (3), lo (3), hi (3), strides (3)
+
+
+@njit(cache=True, inline="always")
+def _certifier_params(cf, ci, n_pairs):
+    """certifier_flat's layout read back as views: (lower, inv_res, cutoff, sigma_safety,
+    eta_near, eta_fine, min_step, max_step, fcl_limit, pair_coef, row_radii, iters,
+    max_samples, shape, lo, hi, strides, neighbours, seg_offset, seg_solid, row_pair, row_a,
+    row_b)."""
+    n_rows, n_off = ci[2], ci[3]
+    pair_coef = cf[CF_FIXED : CF_FIXED + 4 * n_pairs].reshape((n_pairs, 4))
+    row_radii = cf[CF_FIXED + 4 * n_pairs : CF_FIXED + 4 * n_pairs + n_rows]
+    s = CI_FIXED
+    neighbours = ci[s : s + 78].reshape((26, 3))
+    s += 78
+    seg_offset = ci[s : s + n_off]
+    s += n_off
+    n_seg = seg_offset[n_off - 1]
+    seg_solid = ci[s : s + n_seg]
+    s += n_seg
+    row_pair = ci[s : s + n_rows]
+    row_a = ci[s + n_rows : s + 2 * n_rows]
+    row_b = ci[s + 2 * n_rows : s + 3 * n_rows]
+    return (cf[0:3], cf[3], cf[4], cf[5], cf[6], cf[7], cf[8], cf[9], cf[10], pair_coef, row_radii, ci[0], ci[1],
+            ci[4:7], ci[7:10], ci[10:13], ci[13:16], neighbours, seg_offset, seg_solid, row_pair, row_a, row_b)  # fmt: skip
+
+
+OUT_LEN = 29  # certify_request's figures: see its docstring
+
+
+@njit(cache=True)
+def certify_request(wp, use_cells, merge_gap, words, block_clear, block_eta, cells, row_start, quats, gf, gi, cf, ci):
+    """A polyline's whole certification but FCL's call, in one compiled call: the certified
+    cells' traversal (cells.uncovered; use_cells = False: the whole polyline is one exact
+    part), the adaptive exact certifier on the parts it leaves (certify_parts) and, at the
+    closest exact sample, the capsule pair rows FCL must see with their placements
+    (state.window_rows, limit fcl_limit). Returns (out, rows, quats, mids); out holds
+    status, reason bits, exact samples, max step, min eta, min clearance, continuous
+    clearance, max sigma_J (certify_parts' figures, [0:8]), then n_parts, n_cells, the
+    cells' clearance and eta bounds, covered and total L2 length ([8:14]), the failing
+    state ([14:17]), the closest sample's q ([17:20]) and R ([20:29]). gf, gi: the geometry
+    (flat_geometry); cf, ci: the certifier's (certifier_flat); words, block_clear,
+    block_eta: the certified cells' screen; cells, row_start, quats: the aspect's seeds."""
+    (lower, inv_res, cutoff, sigma_safety, eta_near, eta_fine, min_step, max_step, fcl_limit, pair_coef, row_radii, iters,
+     max_samples, shape, lo, hi, strides, neighbours, seg_offset, seg_solid, row_pair, row_a, row_b) = _certifier_params(
+        cf, ci, gi[1])  # fmt: skip
+    out = np.zeros(OUT_LEN)
+    if use_cells:
+        parts, n_cells, cell_clear, cell_eta, covered, total = uncovered(
+            wp, lower, inv_res, lo, hi, strides, words, block_clear, block_eta, merge_gap
+        )
+    else:
+        parts = np.array([[0.0, 0.0, wp.shape[0] - 2.0, 1.0]])
+        n_cells, cell_clear, cell_eta, covered, total = 0, np.inf, np.inf, 0.0, 0.0
+    out[8], out[9], out[10], out[11], out[12], out[13] = parts.shape[0], n_cells, cell_clear, cell_eta, covered, total
+    no_rows = np.empty(0, dtype=np.int64)
+    if parts.shape[0] == 0:
+        return out, no_rows, np.empty((0, 4)), np.empty((0, 3))
+    status, bits, fail_q, n, max_h, min_eta, min_clear, cont, max_sigma, q_min, r_min, pairs_min = certify_parts(
+        wp, parts, lower, inv_res, shape, cells, row_start, quats, neighbours, gf, gi, cutoff, iters, pair_coef,
+        sigma_safety, eta_near, eta_fine, min_step, max_samples, max_step,
+    )  # fmt: skip
+    out[0], out[1], out[2], out[3], out[4], out[5], out[6], out[7] = (
+        status, bits, n, max_h, min_eta, min_clear, cont, max_sigma
+    )  # fmt: skip
+    out[14:17] = fail_q
+    out[17:20] = q_min
+    out[20:29] = r_min.ravel()
+    if status != 0:
+        return out, no_rows, np.empty((0, 4)), np.empty((0, 3))
+    rows, quats_f, mids = window_rows(q_min, r_min, gf, gi, seg_offset, seg_solid, row_pair, row_a, row_b, row_radii,
+                                      pairs_min, fcl_limit)  # fmt: skip
+    return out, rows, quats_f, mids
