@@ -203,6 +203,13 @@ class Planner:
         return None
 
     def validate(self, req: PlanRequest) -> tuple[np.ndarray, np.ndarray] | PlanResult:
+        """The request's start and goal, each an exactly valid state of A3, or the error."""
+        checked = self._validated(req)
+        return checked if isinstance(checked, PlanResult) else checked[:2]
+
+    def _validated(self, req: PlanRequest) -> tuple[np.ndarray, np.ndarray, bool, bool] | PlanResult:
+        """validate()'s ends and, for each, whether the grid screen holds its cell (where the
+        planners can start from it as it is: _grid_end), from one compiled call."""
         if req.planner not in PLANNERS:
             return _fail("INVALID_REQUEST", f"unknown planner {req.planner!r}; use one of {', '.join(PLANNERS)}")
         if req.metric not in METRICS:
@@ -218,17 +225,17 @@ class Planner:
         # a state's validity depends on nothing else (the checker's geometry is fixed).
         goal_key = ends[1].tobytes()
         verdict = self._goal_verdicts.get(goal_key)
-        found, reasons = self.certifier.check(ends[:1] if verdict is not None else ends)
+        found, reasons, inside = self.certifier.check_ends(ends, 1 if verdict is not None else 2, self.screen)
         if verdict is None:
-            verdict = (int(reasons[1]), bool(found[1]))
+            verdict = (reasons[1], bool(found[1]))
             if len(self._goal_verdicts) < GOAL_VERDICTS:
                 self._goal_verdicts[goal_key] = verdict
         if reasons[0] or not found[0] or verdict[0] or not verdict[1]:
-            for q, bits, touches, which in ((ends[0], int(reasons[0]), bool(found[0]), "start"), (ends[1], *verdict, "goal")):
+            for q, bits, touches, which in ((ends[0], reasons[0], bool(found[0]), "start"), (ends[1], *verdict, "goal")):
                 bad = self._endpoint_error(q, bits, touches, which)
                 if bad is not None:
                     return bad
-        return ends[0].copy(), ends[1].copy()
+        return ends[0], ends[1], bool(inside[0]), bool(inside[1])
 
     def _ends(self, req: PlanRequest) -> np.ndarray | PlanResult:
         """Start and goal as one (2, 3) array of finite floats, or the error that says which
@@ -254,17 +261,17 @@ class Planner:
     # ----- planning ------------------------------------------------------------------
     def plan(self, req: PlanRequest) -> PlanResult:
         timer = _Timer(self.certifier)
-        checked = self.validate(req)
+        checked = self._validated(req)
         if isinstance(checked, PlanResult):
             return checked
-        q0, qf = checked
+        q0, qf, q0_inside, qf_inside = checked
         if math.dist(q0.tolist(), qf.tolist()) < 1e-9:  # (np.linalg.norm: 3 % of a direct plan)
             path = Path(np.vstack([q0, qf]), "direct")
             return timer.result(path, timer.certify(path))
         seed = request_seed(q0, qf) if req.seed is None else int(req.seed)
         # Planners search the grid: an end whose own cell the grid left out (next to an A3
         # cell, see Aspect.touches) is planned from that neighbour's centre and joined exactly.
-        query = Query(self._grid_end(q0), self._grid_end(qf), req.metric, seed)
+        query = Query(self._grid_end(q0, q0_inside), self._grid_end(qf, qf_inside), req.metric, seed)
         ends = (q0, qf)
         deadline = timer.t0 + req.timeout
         steps = self.auto[req.metric] if req.planner == "auto" else (AutoStep(req.planner),)
@@ -284,8 +291,11 @@ class Planner:
         return _fail(p.failure_code, f"{p.failure_message} (timeout {req.timeout} s)" if p.failure_code == "TIMEOUT"
                      else p.failure_message)  # fmt: skip
 
-    def _grid_end(self, q: np.ndarray) -> np.ndarray:
-        if self.screen.point_inside(*q.tolist()):
+    def _grid_end(self, q: np.ndarray, inside: bool | None = None) -> np.ndarray:
+        """Where the planners start from an end: the end itself if the grid screen holds its
+        cell (inside; None: look it up), else the nearest A3 cell's centre next to it
+        (Aspect.entry)."""
+        if inside or (inside is None and self.screen.point_inside(*q.tolist())):
             return q
         entry = self.aspect.entry(q)
         return q if entry is None else entry

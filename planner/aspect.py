@@ -400,7 +400,7 @@ class GridScreen:
         self.hi = (n_box - 1).astype(np.int64)  # the far padding cell, per axis
         self.inv_res = 1.0 / aspect.resolution
         self.origin = aspect.lower + lo * aspect.resolution  # centre of box cell 0
-        self._args = (self.flat, np.ascontiguousarray(self.origin), float(self.inv_res), self.hi, self.strides)
+        self.args = (self.flat, np.ascontiguousarray(self.origin), float(self.inv_res), self.hi, self.strides)  # the kernels'
         self._spacing = CHECK_SPACING_CELLS * aspect.resolution
 
     def blocks_of(self, lins: np.ndarray) -> np.ndarray:
@@ -416,31 +416,31 @@ class GridScreen:
 
     def point_inside(self, x: float, y: float, z: float) -> bool:
         """One state, compiled: the sampling planner's validity callback."""
-        return bool(self.kernels.point_inside(*self._args, x, y, z))
+        return bool(self.kernels.point_inside(*self.args, x, y, z))
 
     def paths_inside(self, wps: np.ndarray) -> np.ndarray:
         """For polylines (M, K, 3): whether every point at <= 0.7 cell spacing is inside A3."""
         wps = np.ascontiguousarray(wps, dtype=float)
-        return self.kernels.all_inside(*self._args, wps, self._spacing, COARSE_STRIDE)
+        return self.kernels.all_inside(*self.args, wps, self._spacing, COARSE_STRIDE)
 
     def first_inside(self, wps: np.ndarray) -> int | None:
         """Index of the first polyline (they come cheapest first) fully inside A3.
 
         Compiled: each candidate is dropped at its first point outside A3, points every
         COARSE_STRIDE-th first, so infeasible candidates cost a handful of lookups."""
-        k = self.kernels.first_inside(*self._args, np.ascontiguousarray(wps, dtype=float), self._spacing, COARSE_STRIDE)
+        k = self.kernels.first_inside(*self.args, np.ascontiguousarray(wps, dtype=float), self._spacing, COARSE_STRIDE)
         return None if k < 0 else int(k)
 
     def shortcut(self, pts: np.ndarray, reach: int) -> np.ndarray:
         """Indices of a greedy any-angle shortening of a point path inside the screen (from
         each kept point, the farthest of the next `reach` a straight segment reaches)."""
-        return self.kernels.shortcut_indices(*self._args, np.ascontiguousarray(pts, dtype=float), int(reach), self._spacing,
+        return self.kernels.shortcut_indices(*self.args, np.ascontiguousarray(pts, dtype=float), int(reach), self._spacing,
                                         COARSE_STRIDE)  # fmt: skip
 
     def template_feasible(self, q0: np.ndarray, qf: np.ndarray, e1: np.ndarray, e2: np.ndarray, coef: np.ndarray,
                           limit: int) -> np.ndarray:  # fmt: skip
         """The first `limit` feasible rows of the template (as template_search's rows), in order."""
-        return self.kernels.template_feasible(*self._args, q0, qf, e1, e2, coef, int(limit), self._spacing, COARSE_STRIDE)
+        return self.kernels.template_feasible(*self.args, q0, qf, e1, e2, coef, int(limit), self._spacing, COARSE_STRIDE)
 
     def template_search(self, q0: np.ndarray, qf: np.ndarray, e1: np.ndarray, e2: np.ndarray, coef: np.ndarray,
                         params: np.ndarray, step: float, refine: int) -> tuple[int, float, float, np.ndarray] | None:  # fmt: skip
@@ -450,6 +450,6 @@ class GridScreen:
         is then refined (kernels.template_search). (row, delta, length, waypoints (4, 3)), or
         None."""
         out = np.empty((4, 3))
-        k, delta, length = self.kernels.template_search(*self._args, q0, qf, e1, e2, coef, params, float(step), int(refine),
+        k, delta, length = self.kernels.template_search(*self.args, q0, qf, e1, e2, coef, params, float(step), int(refine),
                                                 self._spacing, COARSE_STRIDE, out)  # fmt: skip
         return None if k < 0 else (int(k), float(delta), float(length), out)

@@ -19,7 +19,7 @@ import numpy as np
 
 from planner.kernels.cache import drop_stale_cache
 from planner.kernels.cells import cell_bounds, uncovered
-from planner.kernels.certify import CF_FIXED, CI_FIXED, certify_parts, certify_request, grid_check
+from planner.kernels.certify import CF_FIXED, CI_FIXED, certify_parts, certify_request, check_ends, grid_check
 from planner.kernels.flood import next_wave
 from planner.kernels.grid import (
     all_inside,
@@ -57,6 +57,7 @@ __all__ = [
     "cell_position",
     "certify_parts",
     "certify_request",
+    "check_ends",
     "CF_FIXED",
     "CI_FIXED",
     "first_inside",

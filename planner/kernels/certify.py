@@ -8,7 +8,7 @@ import numpy as np
 from numba import njit
 
 from planner.kernels.cells import uncovered
-from planner.kernels.grid import grid_seeds, sample_polyline
+from planner.kernels.grid import _inside, grid_seeds, sample_polyline
 from planner.kernels.state import _eval_one, _evaluate, _geometry, _work, window_rows
 
 
@@ -373,3 +373,24 @@ def certify_request(wp, use_cells, merge_gap, words, block_clear, block_eta, cel
     rows, quats_f, mids = window_rows(q_min, r_min, gf, gi, seg_offset, seg_solid, row_pair, row_a, row_b, row_radii,
                                       pairs_min, fcl_limit)  # fmt: skip
     return out, rows, quats_f, mids
+
+
+@njit(cache=True)
+def check_ends(q, n_check, lower, inv_res, shape, cells, row_start, quats, neighbours, gf, gi, iters, flat, origin,
+               s_inv_res, hi, strides):  # fmt: skip
+    """A request's ends in one call: grid_check of the first n_check rows of q (the goal's
+    verdict may be known already) and, for every row, whether its cell is in the screen
+    (grid._inside; flat .. strides: GridScreen's arguments), where a planner can start
+    from it. Returns (3, N) int64: found (Aspect.touches), reason bits, inside; the rows
+    not checked have found = 1 and no reason bits."""
+    out = np.zeros((3, q.shape[0]), dtype=np.int64)
+    for k in range(n_check, q.shape[0]):
+        out[0, k] = 1
+    if n_check > 0:
+        found, reasons = grid_check(q[:n_check], lower, inv_res, shape, cells, row_start, quats, neighbours, gf, gi, iters)
+        for k in range(n_check):
+            out[0, k] = found[k]
+            out[1, k] = reasons[k]
+    for k in range(q.shape[0]):
+        out[2, k] = _inside(flat, origin, s_inv_res, hi, strides, q[k, 0], q[k, 1], q[k, 2])
+    return out
