@@ -214,10 +214,9 @@ class CollisionModel:
         mids = (seg[:, 0] + seg[:, 1]) / 2
         for obj, quat, mid in zip(objs, quats, mids):
             _place(obj, quat, mid)
-        req = fcl.DistanceRequest()
         out = np.full(len(self.pairs), np.inf)
         for i, j, k in zip(self._seg_a.tolist(), self._seg_b.tolist(), self._pair_of.tolist()):
-            dist = fcl.distance(objs[i], objs[j], req, fcl.DistanceResult())
+            dist = fcl.distance(objs[i], objs[j], _DISTANCE_REQUEST, _DISTANCE_ONLY)
             if dist < out[k]:
                 out[k] = dist
         return out
@@ -249,15 +248,15 @@ class CollisionModel:
         if frames is None:
             seg = self.segments(np.asarray(q, dtype=float).reshape(1, 3), np.asarray(r, dtype=float).reshape(1, 3, 3))[0]
             frames = (quats_z_to(seg[:, 1] - seg[:, 0]), (seg[:, 0] + seg[:, 1]) / 2)
-        quats, mids = frames[0], frames[1]
+        quats, mids = frames[0].tolist(), frames[1]  # (a list's floats: FCL reads a quaternion's four)
         moved = set()
         for row in rows:
             for k in (self._seg_a_list[row], self._seg_b_list[row]):
                 if k not in moved:
                     moved.add(k)
                     _place(objs[k], quats[k], mids[k])
-        req = fcl.DistanceRequest()
-        return [fcl.distance(objs[self._seg_a_list[row]], objs[self._seg_b_list[row]], req, fcl.DistanceResult()) for row in rows]
+        return [fcl.distance(objs[self._seg_a_list[row]], objs[self._seg_b_list[row]], _DISTANCE_REQUEST, _DISTANCE_ONLY)
+                for row in rows]  # fmt: skip
 
     def fcl_clearance(self, q: np.ndarray, r: np.ndarray) -> tuple[float, tuple[str, str] | None]:
         """Exact minimum clearance (mm) of one state and the closest pair."""
@@ -326,6 +325,14 @@ def quats_z_to(d: np.ndarray) -> np.ndarray:
     big[flip] = 1.0
     q /= big[:, None]
     return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+# fcl.distance returns the distance, and copies the nearest points and both geometries into
+# its result object when the distance is below the result's min_distance: a fresh
+# DistanceResult() cost 2.5 of its 3.1 us per call that way (measured). One result at -inf is
+# never written (so threads may share it), and one request with the defaults is only read.
+_DISTANCE_REQUEST = fcl.DistanceRequest()
+_DISTANCE_ONLY = fcl.DistanceResult(-math.inf)
 
 
 def _place(obj: fcl.CollisionObject, quat: np.ndarray, mid: np.ndarray) -> None:
