@@ -15,6 +15,7 @@ import time
 import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -95,15 +96,25 @@ def path_lengths(wp: np.ndarray) -> tuple[float, float]:
     return l2, linf
 
 
-def request_seed(q0: np.ndarray, qf: np.ndarray) -> int:
-    """A seed derived from the query itself (stable across processes, unlike hash(); CRC-32:
-    a sha256 of the same bytes cost a direct plan 4 % of its time)."""
-    both = np.ascontiguousarray(q0, dtype=float).tobytes() + np.ascontiguousarray(qf, dtype=float).tobytes()
-    return zlib.crc32(both) & 0x7FFFFFFF
+def request_seed(ends: bytes) -> int:
+    """A seed derived from the query itself, its start's and goal's float64 bytes (stable
+    across processes, unlike hash(); CRC-32: a sha256 of the same bytes cost a direct plan
+    4 % of its time)."""
+    return zlib.crc32(ends) & 0x7FFFFFFF
 
 
 def _fail(code: str, message: str, **detail) -> PlanResult:
     return PlanResult(False, error=PlanError(code, message, detail))
+
+
+class _Ends(NamedTuple):
+    """A request's validated ends, as plan() goes on with them."""
+
+    ends: np.ndarray  # (2, 3): start, goal
+    flat: list[float]  # the same six numbers
+    both: bytes  # their bytes (the goal's verdict key, the request's seed)
+    start_inside: int  # whether the grid screen holds the end's cell (_grid_end)
+    goal_inside: int
 
 
 GOAL_VERDICTS = 4096  # goals whose exact check is kept (a few hundred kB at most)
@@ -205,11 +216,10 @@ class Planner:
     def validate(self, req: PlanRequest) -> tuple[np.ndarray, np.ndarray] | PlanResult:
         """The request's start and goal, each an exactly valid state of A3, or the error."""
         checked = self._validated(req)
-        return checked if isinstance(checked, PlanResult) else checked[:2]
+        return checked if isinstance(checked, PlanResult) else (checked.ends[0], checked.ends[1])
 
-    def _validated(self, req: PlanRequest) -> tuple[np.ndarray, np.ndarray, bool, bool] | PlanResult:
-        """validate()'s ends and, for each, whether the grid screen holds its cell (where the
-        planners can start from it as it is: _grid_end), from one compiled call."""
+    def _validated(self, req: PlanRequest) -> _Ends | PlanResult:
+        """validate()'s ends, with what plan() needs of them next, from one compiled call."""
         if req.planner not in PLANNERS:
             return _fail("INVALID_REQUEST", f"unknown planner {req.planner!r}; use one of {', '.join(PLANNERS)}")
         if req.metric not in METRICS:
@@ -218,12 +228,14 @@ class Planner:
             return _fail("INVALID_REQUEST", f"timeout must be in (0, {MAX_TIMEOUT_S:g}] seconds")
         if req.seed is not None and (isinstance(req.seed, bool) or not isinstance(req.seed, int) or req.seed < 0):
             return _fail("INVALID_REQUEST", "seed must be a non-negative integer")
-        ends = self._ends(req)
-        if isinstance(ends, PlanResult):
-            return ends
+        checked = self._ends(req)
+        if isinstance(checked, PlanResult):
+            return checked
+        ends, flat = checked
+        both = ends.tobytes()  # start then goal, 24 bytes each
         # The goal is usually one of a few (Q_C for every reset): its verdict is kept, since
         # a state's validity depends on nothing else (the checker's geometry is fixed).
-        goal_key = ends[1].tobytes()
+        goal_key = both[24:]
         verdict = self._goal_verdicts.get(goal_key)
         found, reasons, inside = self.certifier.check_ends(ends, 1 if verdict is not None else 2, self.screen)
         if verdict is None:
@@ -235,16 +247,20 @@ class Planner:
                 bad = self._endpoint_error(q, bits, touches, which)
                 if bad is not None:
                     return bad
-        return ends[0], ends[1], bool(inside[0]), bool(inside[1])
+        return _Ends(ends, flat, both, inside[0], inside[1])
 
-    def _ends(self, req: PlanRequest) -> np.ndarray | PlanResult:
-        """Start and goal as one (2, 3) array of finite floats, or the error that says which
-        is not."""
+    def _ends(self, req: PlanRequest) -> tuple[np.ndarray, list[float]] | PlanResult:
+        """Start and goal as one (2, 3) array of finite floats (and as a list of the six), or
+        the error that says which is not."""
+        q0, qf = req.q0, self.home if req.qf is None else req.qf
+        if type(q0) is np.ndarray and type(qf) is np.ndarray and q0.shape == qf.shape == (3,) and q0.dtype == qf.dtype == float:
+            flat = q0.tolist() + qf.tolist()  # the common case, without a conversion
+            # A NaN or an infinity anywhere makes the sum non-finite (so does an overflow of
+            # finite numbers, which the long way below then lets through).
+            if math.isfinite(sum(flat)):
+                return np.array(flat).reshape(2, 3), flat
         ends = np.empty((2, 3))
-        for row, (name, q) in enumerate((("start", req.q0), ("goal", self.home if req.qf is None else req.qf))):
-            if isinstance(q, np.ndarray) and q.shape == (3,) and q.dtype == np.float64:
-                ends[row] = q  # the common case, without a conversion
-                continue
+        for row, (name, q) in enumerate((("start", q0), ("goal", qf))):
             try:
                 arr = np.asarray(q, dtype=float).reshape(-1)
             except (TypeError, ValueError):
@@ -254,9 +270,9 @@ class Planner:
             ends[row] = arr
         flat = ends.ravel().tolist()
         if not all(math.isfinite(x) for x in flat):
-            name, q = ("start", req.q0) if not all(math.isfinite(x) for x in flat[:3]) else ("goal", req.qf)
+            name, q = ("start", q0) if not all(math.isfinite(x) for x in flat[:3]) else ("goal", qf)
             return _fail("INVALID_REQUEST", f"{name} must be three finite numbers, got {np.asarray(q).tolist()}")
-        return ends
+        return ends, flat
 
     # ----- planning ------------------------------------------------------------------
     def plan(self, req: PlanRequest) -> PlanResult:
@@ -264,14 +280,14 @@ class Planner:
         checked = self._validated(req)
         if isinstance(checked, PlanResult):
             return checked
-        q0, qf, q0_inside, qf_inside = checked
-        if math.dist(q0.tolist(), qf.tolist()) < 1e-9:  # (np.linalg.norm: 3 % of a direct plan)
-            path = Path(np.vstack([q0, qf]), "direct")
+        q0, qf = checked.ends
+        if math.dist(checked.flat[:3], checked.flat[3:]) < 1e-9:  # (np.linalg.norm: 3 % of a direct plan)
+            path = Path(checked.ends, "direct")
             return timer.result(path, timer.certify(path))
-        seed = request_seed(q0, qf) if req.seed is None else int(req.seed)
+        seed = request_seed(checked.both) if req.seed is None else int(req.seed)
         # Planners search the grid: an end whose own cell the grid left out (next to an A3
         # cell, see Aspect.touches) is planned from that neighbour's centre and joined exactly.
-        query = Query(self._grid_end(q0, q0_inside), self._grid_end(qf, qf_inside), req.metric, seed)
+        query = Query(self._grid_end(q0, checked.start_inside), self._grid_end(qf, checked.goal_inside), req.metric, seed)
         ends = (q0, qf)
         deadline = timer.t0 + req.timeout
         steps = self.auto[req.metric] if req.planner == "auto" else (AutoStep(req.planner),)
