@@ -39,7 +39,7 @@ import numpy as np
 
 from planner.aspect import NEIGHBOUR_OFFSETS, Aspect, GridScreen
 from planner.bounds import SIGMA_SAFETY, pair_joint_rate_coefficients
-from planner.kernels import CF_FIXED, CI_FIXED, Kernels, certify_request, check_ends, grid_check, grid_seeds, row_starts
+from planner.kernels import CF_FIXED, CI_FIXED, Kernels, certify_request, check_ends, grid_seeds, row_starts
 from planner.validity import COLLISION, ValidityChecker, reason_names
 
 MAX_STEP = math.radians(2.0)
@@ -164,15 +164,11 @@ class Certifier:
         """Platform-rotation seeds of states from the aspect grid (Aspect.seeds, compiled)."""
         return grid_seeds(np.ascontiguousarray(q, dtype=float), *self._seed_args)
 
-    def check(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The exact check of states (N, 3), seeded from the aspect grid, in one compiled call:
-        (found: Aspect.touches, reason bits as validity.py's)."""
-        return grid_check(q, *self._seed_args, *self.kernels.flat, NEWTON_ITERS)
-
     def check_ends(self, ends: np.ndarray, n_check: int, screen: GridScreen) -> list[list[int]]:
-        """check() of the first n_check rows of ends and, for every row, whether screen
-        holds its cell, in one compiled call (kernels.check_ends): [found, reasons, inside],
-        one list per figure, one entry per row (rows not checked: found, no reasons)."""
+        """The exact check of the first n_check rows of ends, seeded from the aspect grid, and
+        for every row whether screen holds its cell, in one compiled call (kernels.check_ends):
+        [found (Aspect.touches), reason bits (validity.py's), inside], one list per figure, one
+        entry per row (rows not checked: found, no reasons)."""
         return check_ends(ends, n_check, *self._seed_args, *self.kernels.flat, NEWTON_ITERS, *screen.args).tolist()
 
     def _fail(self, n: int, why: str, q: np.ndarray | None, cover: tuple = (0, 0, 0.0)) -> Certificate:

@@ -136,9 +136,9 @@ def pack_geometry(checker: ValidityChecker) -> KernelGeometry:
 
 
 def flat_geometry(pack: KernelGeometry) -> tuple[np.ndarray, np.ndarray]:
-    """The geometry as two flat buffers (float64, int64), what the per-request kernels
-    (grid_check, certify_parts, window_rows) take instead of the 17 fields: state._geometry
-    reads them back as views, in KernelGeometry's order."""
+    """The geometry as two flat buffers (float64, int64), what the kernels a request calls
+    from Python (check_ends, certify_request; also window_rows) take instead of the 17
+    fields: state._geometry reads them back as views, in KernelGeometry's order."""
     fixed = [pack.u, pack.w0, pack.uxw0, pack.uw0, pack.v0, pack.cos_a2, pack.offsets, pack.ee_off, pack.mode_signs,
              pack.ws, pack.jbox, [pack.eta_thr, pack.margin]]  # fmt: skip
     head = np.concatenate([np.asarray(x, dtype=float).ravel() for x in fixed])
