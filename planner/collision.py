@@ -248,7 +248,7 @@ class CollisionModel:
         if frames is None:
             seg = self.segments(np.asarray(q, dtype=float).reshape(1, 3), np.asarray(r, dtype=float).reshape(1, 3, 3))[0]
             frames = (quats_z_to(seg[:, 1] - seg[:, 0]), (seg[:, 0] + seg[:, 1]) / 2)
-        quats, mids = frames[0].tolist(), frames[1]  # (a list's floats: FCL reads a quaternion's four)
+        quats, mids = frames[0], frames[1]
         moved = set()
         for row in rows:
             for k in (self._seg_a_list[row], self._seg_b_list[row]):
