@@ -199,6 +199,9 @@ class Planner:
                 self._boundary_tree = (cKDTree(centres), centres)
             tree, centres = self._boundary_tree
         _, k = tree.query(q)
+        if k == len(centres):  # no neighbour at a finite distance (|q| near the float range)
+            a = self.aspect
+            _, k = tree.query(np.clip(q, a.lower, a.lower + (np.array(a.shape) - 1) * a.resolution))
         return np.round(np.degrees(centres[int(k)]), 4).tolist()
 
     def _endpoint_error(self, q: np.ndarray, bits: int, touches: bool, which: str) -> PlanResult | None:

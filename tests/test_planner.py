@@ -7,6 +7,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import example, given, settings
+from hypothesis import strategies as st
 
 from planner.api import PlanRequest
 from planner.planners import heuristic
@@ -158,6 +160,34 @@ def test_bad_requests_get_structured_errors(planner, req, code):
     if code.endswith("OUTSIDE_ASPECT"):
         assert len(res.error.detail["nearest_valid_deg"]) == 3
     assert res.as_dict()["error"]["code"] == code
+
+
+_ANGLE = st.one_of(
+    st.floats(-4.0, 4.0),
+    st.sampled_from([math.nan, math.inf, -math.inf, 1e308, -1e308, 5e-324]),
+)
+_END = st.tuples(_ANGLE, _ANGLE, _ANGLE)
+
+
+@settings(max_examples=300, deadline=None)
+@given(start=_END, goal=_END, as_array=st.booleans())
+@example(start=(1e308, 1e308, 0.0), goal=tuple(Q_C_DEG), as_array=True)  # finite, but the sum overflows
+@example(start=tuple(np.radians(TABLE1_DEG[0])), goal=(0.0, math.nan, 0.0), as_array=True)
+def test_any_three_numbers_get_a_plan_or_a_structured_error(planner, start, goal, as_array):
+    """Whatever the ends' numbers (NaN, infinities, huge, tiny), given as float64 arrays or
+    as lists: the request is refused as INVALID_REQUEST exactly when a number is not finite,
+    naming the end that is not, and otherwise planned or refused with the end outside A3."""
+    def end(v):
+        return np.array(v, dtype=float) if as_array else list(v)
+
+    res = planner.plan(PlanRequest(end(start), end(goal), planner="direct", timeout=0.2))
+    finite = [all(math.isfinite(x) for x in v) for v in (start, goal)]
+    if not all(finite):
+        assert not res.ok and res.error.code == "INVALID_REQUEST"
+        assert res.error.message.startswith("start" if not finite[0] else "goal")
+    else:
+        assert res.ok or res.error.code in ("START_OUTSIDE_ASPECT", "GOAL_OUTSIDE_ASPECT", "NO_PATH"), res.error
+    assert res.as_dict()["ok"] == res.ok
 
 
 def test_cli_plan_json():
