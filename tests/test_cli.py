@@ -59,6 +59,19 @@ def test_check_reports_collision():
     assert "self_collision" in out["reasons"]
 
 
+def test_check_of_huge_angles_is_strict_json():
+    """Joint values near the float range are finite, so they are checked (and refused by the
+    joint box), and the answer stays strict JSON: no Infinity from rounding them."""
+    proc = run_cli("check", "--q", "1e308", "1e308", "0", "--json")
+    assert proc.returncode == 0, proc.stderr
+
+    def no_constants(name: str):
+        raise AssertionError(f"{name} in the output")
+
+    out = json.loads(proc.stdout, parse_constant=no_constants)
+    assert out["q"] == [1e308, 1e308, 0.0] and not out["valid"] and "outside_joint_box" in out["reasons"]
+
+
 def test_check_stdin_streams_one_result_per_line():
     lines = "\n".join([json.dumps(TABLE1_DEG[0].tolist()), "[1, 2]", "garbage", json.dumps(KNOWN_COLLIDING_DEG.tolist()), ""])
     proc = run_cli("check", "--stdin", stdin=lines)

@@ -34,7 +34,14 @@ class Parser(argparse.ArgumentParser):
 
 
 def deg(x: np.ndarray | float) -> Any:
-    return np.round(np.degrees(x), 6).tolist()
+    """Degrees rounded to 6 decimals, as plain floats. Numbers of 1e15 and more have no
+    fractional digits left to round, and rounding them can overflow to infinity (which JSON
+    cannot carry): they are left as they are."""
+    d = np.asarray(np.degrees(x), dtype=float)
+    out = d.copy()
+    small = np.abs(d) < 1e15
+    out[small] = np.round(d[small], 6)
+    return out.tolist()
 
 
 def finite_triple(values: Sequence[float], what: str) -> np.ndarray:
