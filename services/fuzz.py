@@ -189,6 +189,26 @@ def messages(n: int, seed: int, q: list[float]) -> list[tuple[str, bytes, str | 
     return out
 
 
+def _decoded(data: bytes) -> object:
+    """A planner reply, in the encoding it came in (a JSON object starts with '{', which no
+    MessagePack map does); None if it is neither."""
+    try:
+        return json.loads(data) if data[:1] == b"{" else msgpack.unpackb(data)
+    except (ValueError, msgpack.UnpackException):
+        return None
+
+
+def _error_code(data: bytes) -> str | None:
+    body = _decoded(data)
+    error = body.get("error") if isinstance(body, dict) else None
+    return error.get("code") if isinstance(error, dict) else None
+
+
+def _error_message(data: bytes) -> str:
+    body = _decoded(data)
+    return str(body["error"].get("message")) if isinstance(body, dict) else repr(data[:80])
+
+
 def rss_kib(pid: int) -> int | None:
     try:
         for line in Path(f"/proc/{pid}/status").read_text().splitlines():
@@ -209,6 +229,7 @@ def campaign(session: zenoh.Session, keys: Keys, n: int = 100_000, seed: int = 0
     q_seen: list[np.ndarray] = []
     lost: list[str] = []
     replies = {"ok": 0, "err": 0}
+    internal: list[str] = []  # INTERNAL answers: a bug the planner service caught, not a refusal
 
     def on_js(sample: zenoh.Sample) -> None:
         with lock:
@@ -220,8 +241,11 @@ def campaign(session: zenoh.Session, keys: Keys, n: int = 100_000, seed: int = 0
                 lost.append(str(sample.key_expr))
 
     def on_reply(reply: zenoh.Reply) -> None:
+        code = _error_code(reply.ok.payload.to_bytes()) if reply.ok is not None else None
         with lock:
             replies["ok" if reply.ok is not None else "err"] += 1
+            if code == "INTERNAL":
+                internal.append(_error_message(reply.ok.payload.to_bytes()))
 
     subs = [session.declare_subscriber(keys.encoders_js, on_js),
             session.liveliness().declare_subscriber(keys.alive("*"), on_token)]  # fmt: skip
@@ -251,6 +275,7 @@ def campaign(session: zenoh.Session, keys: Keys, n: int = 100_000, seed: int = 0
             qs = np.array(q_seen)
             lost_tokens = list(lost)
             got = dict(replies)
+            internal_errors = list(internal)
     finally:
         for s in subs:
             s.undeclare()
@@ -258,7 +283,8 @@ def campaign(session: zenoh.Session, keys: Keys, n: int = 100_000, seed: int = 0
     by_key: dict[str, int] = {}
     for name, _, _ in batch:
         by_key[name] = by_key.get(name, 0) + 1
-    ok = moved <= STILL_DEG and not lost_tokens and set(SERVICES) <= alive and isinstance(probe, PlanReply)
+    ok = (moved <= STILL_DEG and not lost_tokens and set(SERVICES) <= alive and isinstance(probe, PlanReply)
+          and not internal_errors)  # fmt: skip
     return {
         "ok": bool(ok),
         "messages": len(batch),
@@ -270,6 +296,8 @@ def campaign(session: zenoh.Session, keys: Keys, n: int = 100_000, seed: int = 0
         "liveliness_lost": lost_tokens,
         "alive_after": sorted(alive),
         "plan_replies": got,
+        "internal_errors": len(internal_errors),
+        "internal_examples": internal_errors[:3],
         "valid_query_after": isinstance(probe, PlanReply),
         "rss_kib_before": before,
         "rss_kib_after": after,

@@ -453,8 +453,8 @@ def test_a_second_orchestrator_stands_by_and_takes_over(session):
 
 def test_fuzz_campaign_moves_nothing_and_kills_nothing(session, stack):
     """The CI campaign (the full one is `qspm fuzz`, 100 000 messages): hostile messages on
-    every input key; no motion, every service alive throughout, a valid query answered after,
-    memory before and after reported."""
+    every input key; no motion, every service alive throughout, no plan answered INTERNAL (a
+    bug the service caught), a valid query answered after, memory before and after reported."""
     from services import fuzz
 
     out = fuzz.campaign(session, KEYS, n=5000, seed=7, pids=stack.info["pids"])
@@ -462,6 +462,7 @@ def test_fuzz_campaign_moves_nothing_and_kills_nothing(session, stack):
     assert out["max_joint_motion_deg"] <= fuzz.STILL_DEG, out
     assert not out["liveliness_lost"] and out["valid_query_after"], out
     assert out["plan_replies"]["ok"] >= 0.99 * out["by_key"]["plan"]  # answered (errors are answers; the last may be in flight)
+    assert out["internal_errors"] == 0, out["internal_examples"]  # refusals, never a caught bug
     for name, kib in out["rss_kib_after"].items():
         assert kib is not None and kib < 2 * out["rss_kib_before"][name] + 64_000, (name, out)
     # The device still obeys a valid command after it.
