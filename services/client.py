@@ -86,17 +86,22 @@ def plan(session: zenoh.Session, keys: Keys, request: PlanRequestMsg, timeout: f
     replies = session.get(key, payload=encode(request), encoding=MSGPACK, timeout=wait,
                           consolidation=zenoh.ConsolidationMode.NONE)  # fmt: skip
     for r in replies:
-        if r.ok is None:
-            continue
-        data, mime = r.ok.payload.to_bytes(), mime_of(r.ok.encoding)
-        try:
-            return decode(data, PlanReply, mime)
-        except SchemaError:
-            try:
-                return decode(data, ErrorReply, mime).error
-            except SchemaError as exc:
-                return ErrorInfo("INVALID_REPLY", exc.message)
+        if r.ok is not None:
+            return plan_answer(r.ok)
     return ErrorInfo("NO_PLANNER", f"no planner answered on {key} within {wait:.1f} s")
+
+
+def plan_answer(sample: zenoh.Sample) -> PlanReply | ErrorInfo:
+    """One planner answer, decoded by its encoding: the plan, or the planner's error
+    (INVALID_REPLY when it is neither)."""
+    data, mime = sample.payload.to_bytes(), mime_of(sample.encoding)
+    try:
+        return decode(data, PlanReply, mime)
+    except SchemaError:
+        try:
+            return decode(data, ErrorReply, mime).error
+        except SchemaError as exc:
+            return ErrorInfo("INVALID_REPLY", exc.message)
 
 
 def estop(session: zenoh.Session, keys: Keys, reason: str = "") -> None:

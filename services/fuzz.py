@@ -30,6 +30,7 @@ from planner.paper import TABLE1_DEG
 from schemas.messages import (
     JSON,
     MSGPACK,
+    ErrorInfo,
     Estop,
     MoveJp,
     PlanReply,
@@ -189,26 +190,6 @@ def messages(n: int, seed: int, q: list[float]) -> list[tuple[str, bytes, str | 
     return out
 
 
-def _decoded(data: bytes) -> object:
-    """A planner reply, in the encoding it came in (a JSON object starts with '{', which no
-    MessagePack map does); None if it is neither."""
-    try:
-        return json.loads(data) if data[:1] == b"{" else msgpack.unpackb(data)
-    except (ValueError, msgpack.UnpackException):
-        return None
-
-
-def _error_code(data: bytes) -> str | None:
-    body = _decoded(data)
-    error = body.get("error") if isinstance(body, dict) else None
-    return error.get("code") if isinstance(error, dict) else None
-
-
-def _error_message(data: bytes) -> str:
-    body = _decoded(data)
-    return str(body["error"].get("message")) if isinstance(body, dict) else repr(data[:80])
-
-
 def rss_kib(pid: int) -> int | None:
     try:
         for line in Path(f"/proc/{pid}/status").read_text().splitlines():
@@ -241,11 +222,11 @@ def campaign(session: zenoh.Session, keys: Keys, n: int = 100_000, seed: int = 0
                 lost.append(str(sample.key_expr))
 
     def on_reply(reply: zenoh.Reply) -> None:
-        code = _error_code(reply.ok.payload.to_bytes()) if reply.ok is not None else None
+        answer = client.plan_answer(reply.ok) if reply.ok is not None else None
         with lock:
             replies["ok" if reply.ok is not None else "err"] += 1
-            if code == "INTERNAL":
-                internal.append(_error_message(reply.ok.payload.to_bytes()))
+            if isinstance(answer, ErrorInfo) and answer.code == "INTERNAL":
+                internal.append(answer.message)
 
     subs = [session.declare_subscriber(keys.encoders_js, on_js),
             session.liveliness().declare_subscriber(keys.alive("*"), on_token)]  # fmt: skip
