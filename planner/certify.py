@@ -108,7 +108,7 @@ def certifier_flat(certifier: Certifier, screen: GridScreen) -> tuple[np.ndarray
     a, cm = certifier.aspect, certifier.checker.collision
     head_f = [*np.asarray(a.lower, dtype=float), 1.0 / a.resolution, CLEARANCE_CUTOFF_MM, SIGMA_SAFETY,
               certifier.eta_near, ETA_FINE_STEP, MIN_STEP, MAX_STEP, certifier.margin + FCL_WINDOW_MM]  # fmt: skip
-    seg_offset = np.asarray(cm.seg_offset, dtype=np.int64)
+    seg_offset = certifier.kernels.seg_offset
     n_rows = len(cm.row_pair)
     head_i = [NEWTON_ITERS, MAX_SAMPLES, n_rows, len(seg_offset), *a.shape, *screen.lo, *screen.hi, *screen.strides]
     if len(head_f) != CF_FIXED or len(head_i) != CI_FIXED or certifier.pair_coef.shape != (len(cm.pairs), 4):

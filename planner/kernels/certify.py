@@ -327,7 +327,7 @@ def _certifier_params(cf, ci, n_pairs):
             ci[4:7], ci[7:10], ci[10:13], ci[13:16], neighbours, seg_offset, seg_solid, row_pair, row_a, row_b)  # fmt: skip
 
 
-OUT_LEN = 29  # certify_request's figures: see its docstring
+OUT_LEN = 20  # certify_request's figures: see its docstring
 
 
 @njit(cache=True)
@@ -340,7 +340,7 @@ def certify_request(wp, use_cells, merge_gap, words, block_clear, block_eta, cel
     status, reason bits, exact samples, max step, min eta, min clearance, continuous
     clearance, max sigma_J (certify_parts' figures, [0:8]), then n_parts, n_cells, the
     cells' clearance and eta bounds, covered and total L2 length ([8:14]), the failing
-    state ([14:17]), the closest sample's q ([17:20]) and R ([20:29]). gf, gi: the geometry
+    state ([14:17]) and the closest sample ([17:20], where FCL may refuse). gf, gi: the geometry
     (flat_geometry); cf, ci: the certifier's (certifier_flat); words, block_clear,
     block_eta: the certified cells' screen; cells, row_start, quats: the aspect's seeds."""
     (lower, inv_res, cutoff, sigma_safety, eta_near, eta_fine, min_step, max_step, fcl_limit, pair_coef, row_radii, iters,
@@ -367,7 +367,6 @@ def certify_request(wp, use_cells, merge_gap, words, block_clear, block_eta, cel
     )  # fmt: skip
     out[14:17] = fail_q
     out[17:20] = q_min
-    out[20:29] = r_min.ravel()
     if status != 0:
         return out, no_rows, np.empty((0, 4)), np.empty((0, 3))
     rows, quats_f, mids = window_rows(q_min, r_min, gf, gi, seg_offset, seg_solid, row_pair, row_a, row_b, row_radii,
