@@ -50,6 +50,7 @@ from services.motor_controller import (
     Write,
 )
 from services.runtime import device_port, drain, service_main
+from services.trajectory import compile_prediction
 
 COMMAND_WINDOW_S = 0.005  # per cycle, commands are taken for this long before the tick
 BUS_WAIT_S = 60.0  # at start, how long the drives' bus may take to appear
@@ -378,6 +379,7 @@ def serve(cfg: StackConfig, log: EventLog):
     # and the first move_jp must not wait seconds for its certification.
     home = geometry.q_home
     certifier.compile(home + np.radians([2.0, -2.0, 2.0]), home)
+    compile_prediction()  # and the curve prediction every move_jp runs on the control thread
     frame = JointFrame.of(geometry.q_home, geometry.joint_lower, geometry.joint_upper)
     # The bus before the token: a motor service that cannot reach its drives is not ready.
     bus = _connect(MotorBus(device_port(cfg, "modbus"), device.motors, frame), log)

@@ -30,10 +30,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
+import numba
 import numpy as np
 
+import drivers.simplex
 from drivers.simplex import Limits, ramp_limits, ramp_step
+from planner.kernels.cache import drop_stale_cache
 
 CHORD_TOL = math.radians(0.005)
 CONTROL_PERIOD_S = 0.005  # how often the controller checks the switching rule
@@ -94,28 +98,68 @@ def predict(q_start: np.ndarray, segments: tuple[Segment, ...], tolerance: float
             control_period: float = CONTROL_PERIOD_S) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """Simulate the controller's switching rule and the drives' trapezoids from rest at
     q_start: (times, joint states), one sample per control period, the last at rest on the
-    final goal."""
-    q = np.asarray(q_start, dtype=float).copy()
-    v = np.zeros(3)
+    final goal. Compiled (numba, without the GIL): the motor service predicts on its control
+    thread, and the interpreted loop took 10-50 ms a curve (a 12 s move: 6 000 drive steps)."""
+    if not segments:  # (the compiled loop does not check its indices)
+        raise ValueError("a curve needs at least one segment")
+    goals = np.array([seg.goal for seg in segments], dtype=float).reshape(-1, 3)
+    limits = np.array([_drive_limits(seg, gear_ratio) for seg in segments], dtype=float).reshape(-1, 3, 3)
     per_check = max(1, int(round(control_period / dt)))
+    return _simulate(np.asarray(q_start, dtype=float), goals, limits, float(tolerance), bool(rest_at_via_points),
+                     float(dt), per_check, int(MAX_DURATION_S / dt))  # fmt: skip
+
+
+def compile_prediction() -> None:
+    """Load predict()'s machine code now (compiling it once per install, about 5 s): the
+    motor service calls this before it says ready, so its first move does not wait."""
+    rest = np.zeros(3)
+    predict(rest, (Segment(rest, (1, 1, 1), (1, 1, 1)),), 1e-3, 1.0)
+
+
+# numba's on-disk cache would keep the compiled drive model after an edit of ramp_step in
+# drivers/simplex.py; it is dropped whenever that file or this one changed.
+drop_stale_cache(Path(__file__).parent, (Path(__file__), Path(drivers.simplex.__file__)))
+_ramp_step = numba.njit(nogil=True)(ramp_step)  # the drive model itself, compiled from its one source
+
+
+@numba.njit(nogil=True, cache=True)
+def _simulate(q_start, goals, limits, tolerance, rest_at_via_points, dt, per_check, max_steps):
+    """predict()'s loop: every dt each joint takes its drive's trapezoid step toward the
+    current goal; every per_check steps a sample, and the switch to the next segment once
+    every joint is within tolerance (and, resting at via points, stopped)."""
+    q = q_start.copy()
+    v = np.zeros(3)
+    cap = 1024
+    ts = np.empty(cap)
+    qs = np.empty((cap, 3))
+    ts[0] = 0.0
+    qs[0] = q
+    n = 1
     k = 0
-    lim = _drive_limits(segments[0], gear_ratio)
-    ts, qs = [0.0], [q.copy()]
-    for step in range(1, int(MAX_DURATION_S / dt) + 1):
-        goal = segments[k].goal
+    for step in range(1, max_steps + 1):
         for j in range(3):
-            q[j], v[j] = ramp_step(q[j], v[j], goal[j], *lim[j], dt)
+            q[j], v[j] = _ramp_step(q[j], v[j], goals[k, j], limits[k, j, 0], limits[k, j, 1], limits[k, j, 2], dt)
         if step % per_check:
             continue
-        ts.append(step * dt)
-        qs.append(q.copy())
-        if np.max(np.abs(q - goal)) <= tolerance and not (rest_at_via_points and v.any()):
-            if k + 1 < len(segments):
+        if n == cap:  # grow the sample buffers
+            cap *= 2
+            ts2, qs2 = np.empty(cap), np.empty((cap, 3))
+            ts2[:n], qs2[:n] = ts[:n], qs[:n]
+            ts, qs = ts2, qs2
+        ts[n] = step * dt
+        qs[n] = q
+        n += 1
+        within = True
+        moving = False
+        for j in range(3):
+            within = within and abs(q[j] - goals[k, j]) <= tolerance
+            moving = moving or v[j] != 0.0
+        if within and not (rest_at_via_points and moving):
+            if k + 1 < len(goals):
                 k += 1
-                lim = _drive_limits(segments[k], gear_ratio)
-            elif not v.any():
+            elif not moving:
                 break
-    return np.array(ts), np.array(qs)
+    return ts[:n].copy(), qs[:n].copy()
 
 
 def thin(q: np.ndarray, tol: float = CHORD_TOL) -> np.ndarray:

@@ -8,6 +8,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from drivers.config import load_device
 from drivers.simplex import ramp_limits, ramp_step, table_a3_limits
@@ -278,3 +280,34 @@ def test_measured_motion_stays_on_the_predicted_curve():
         mv = ctl.move
         run(ctl, bus, clock, 10.0)
         assert ctl.move is None and math.degrees(mv.tube) < 0.1, (strategy, math.degrees(mv.tube))
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    points=st.lists(st.tuples(*[st.floats(-60.0, 60.0)] * 3), min_size=2, max_size=5),
+    offset_deg=st.tuples(*[st.floats(-0.5, 0.5)] * 3),
+    strategy=st.sampled_from(["paper", "synchronized"]),
+    tolerance_deg=st.sampled_from([0.05, 0.5, 1.0]),
+)
+def test_the_compiled_prediction_is_the_drive_model_interpreted(points, offset_deg, strategy, tolerance_deg):
+    """services.trajectory compiles its simulation loop and the drive model (ramp_step) with
+    numba; the same loop run by Python over drivers.simplex.ramp_step itself (the model the
+    simulated device moves by) gives the same samples, bit for bit."""
+    import services.trajectory as trajectory
+
+    wp = np.radians(np.array(points))
+    q0 = wp[0] + np.radians(offset_deg)
+    segments = trajectory.segments_for(q0, wp, strategy, LIMITS)
+    t, q = trajectory.predict(q0, segments, math.radians(tolerance_deg), GEAR, strategy == "synchronized")
+    goals = np.array([s.goal for s in segments])
+    limits = np.array([[ramp_limits(v, a, a, GEAR) for v, a in zip(s.speed_raw, s.accel_raw)] for s in segments])
+    per_check = max(1, round(trajectory.CONTROL_PERIOD_S / trajectory.DT_S))
+    args = (q0, goals, limits, math.radians(tolerance_deg), strategy == "synchronized", trajectory.DT_S, per_check,
+            int(trajectory.MAX_DURATION_S / trajectory.DT_S))  # fmt: skip
+    compiled_model, trajectory._ramp_step = trajectory._ramp_step, ramp_step  # the loop's one global callee
+    try:
+        t_py, q_py = trajectory._simulate.py_func(*args)
+    finally:
+        trajectory._ramp_step = compiled_model
+    assert np.array_equal(t, t_py) and np.array_equal(q, q_py)
+    assert np.allclose(q[-1], wp[-1], atol=1e-12) and t[-1] < trajectory.MAX_DURATION_S

@@ -280,7 +280,7 @@ def test_malformed_payloads_get_errors_and_no_motion(session):
         session.put(
             KEYS.move_jp, encode(MoveJp(move_id="bad", waypoints=[q, np.radians(KNOWN_COLLIDING_DEG).tolist()])), encoding=MSGPACK
         )
-        deadline = time.monotonic() + 5  # the motor service predicts both strategies' curves first (~0.5 s)
+        deadline = time.monotonic() + 5  # the motor service predicts and certifies both strategies first
         while time.monotonic() < deadline:
             with w.lock:
                 if w.op.last_error is not None:

@@ -79,11 +79,13 @@ def _warm(ctx: Context, aspect) -> float:
     from drivers.sim.twin import compile_passive
     from planner.api import Planner
     from services.encoder_service import compile_poses
+    from services.trajectory import compile_prediction
 
     t0 = time.perf_counter()
     Planner(ctx.checker, aspect).warm_up()
     compile_passive(ctx.checker.geometry)  # the simulated device's encoder face
     compile_poses(ctx.checker.geometry)  # the encoder service's poses
+    compile_prediction()  # the motor service's curve prediction
     return round(time.perf_counter() - t0, 3)
 
 
