@@ -324,6 +324,7 @@ def flood(cfg, probe: zenoh.Session, keys: Keys, log_dir: Path, n: int = 10_000,
     from schemas.messages import OperatingState, ResetStatus, encode, mime_of
 
     lock = threading.Lock()
+    moving = threading.Event()
     statuses: dict[str, list[str]] = {}
     state_times: list[float] = []  # when the probe got each motor state
     state_stamps: list[float] = []  # when the motor service stamped it
@@ -338,6 +339,8 @@ def flood(cfg, probe: zenoh.Session, keys: Keys, log_dir: Path, n: int = 10_000,
         with lock:
             state_times.append(time.monotonic())
             state_stamps.append(msg.stamp)  # the motor service's monotonic clock: the same as ours
+            if msg.is_busy and msg.move_id == "flood-main":
+                moving.set()
 
     subs = [probe.declare_subscriber(keys.reset_status, on_status),
             probe.declare_subscriber(keys.operating_state, on_state)]  # fmt: skip
@@ -353,12 +356,10 @@ def flood(cfg, probe: zenoh.Session, keys: Keys, log_dir: Path, n: int = 10_000,
         before = {name: rss_kib(pid) for name, pid in (pids or {}).items()}
         target = np.radians(TABLE1_DEG[1]).tolist()  # a PTP move of several seconds from trial 1
         probe.put(keys.reset, encode(ResetRequest(request_id="flood-main", target=target)), encoding=MSGPACK)
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < 10:
-            with lock:
-                if "moving" in statuses.get("flood-main", []):
-                    break
-            time.sleep(0.01)
+        # The burst goes once the motor service's own state says the move runs: its start
+        # (the drives enabled, the first segment written: 40-90 ms of Modbus exchanges on the
+        # control thread, with or without a flood) is then behind, and reported apart.
+        moving.wait(10)
         stops_before = len(read_events(motor_log, "quick_stop"))
         burst_t0 = time.monotonic()
         go.set()
@@ -397,9 +398,13 @@ def flood(cfg, probe: zenoh.Session, keys: Keys, log_dir: Path, n: int = 10_000,
         rate_limited = sum(e.get("count", 1) for e in limited if str(e.get("key", "")).endswith("/reset"))
         with lock:
             st = dict(statuses)
-            keep = [k for k, t in enumerate(state_times) if burst_t0 - 0.5 <= t <= burst_t0 + burst_s + 1.0]
+            # While the burst lasts and a second after: from the last state before it, so a
+            # gap across its start counts; the half second before it, apart.
+            first = max([k for k, t in enumerate(state_times) if t < burst_t0], default=0)
+            keep = [k for k, t in enumerate(state_times) if k >= first and t <= burst_t0 + burst_s + 1.0]
             window = [state_times[k] for k in keep]
             stamps = np.array([state_stamps[k] for k in keep])
+            before_burst = [t for t in state_times[: first + 1] if t >= burst_t0 - 0.5]
     finally:
         for s in subs:
             s.undeclare()
@@ -409,6 +414,7 @@ def flood(cfg, probe: zenoh.Session, keys: Keys, log_dir: Path, n: int = 10_000,
             sender.kill()
     busy = sum(1 for k, v in st.items() if k.startswith("flood-") and k != "flood-main" and any("BUSY" in p for p in v))
     gaps = np.diff(window) * 1e3 if len(window) > 1 else np.array([math.nan])
+    gaps_before = np.diff(before_burst) * 1e3 if len(before_burst) > 1 else np.array([math.nan])
     period_ms = 1e3 / 20
     return {
         "requests": n,
@@ -425,6 +431,10 @@ def flood(cfg, probe: zenoh.Session, keys: Keys, log_dir: Path, n: int = 10_000,
         "unaccounted": n - max(busy, busy_counted) - holdoff - dropped - voided - rate_limited,  # up to 100 from the logging step
         "motor_state_gap_ms": {"p50": round(float(np.percentile(gaps, 50)), 1), "max": round(float(gaps.max()), 1)},
         "motor_state_delay_ms": round(max(0.0, float(gaps.max()) - period_ms), 1),
+        # the half second before the burst: the reset's start (the drives enabled, the move's
+        # first segment written), no flood yet
+        "motor_state_gap_before_burst_max_ms": round(float(gaps_before.max()), 1),
+        "main_move_seen_before_burst": moving.is_set(),
         # The same gap split: between the motor service's own stamps (how late it published)
         # and from stamp to arrival (how long the fabric and the probe took).
         "motor_state_stamp_gap_max_ms": round(float(np.diff(stamps).max()) * 1e3, 1) if len(stamps) > 1 else None,

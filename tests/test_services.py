@@ -540,6 +540,7 @@ def test_a_short_flood_is_accounted_for_and_the_estop_stops(session, stack):
     assert out["estop_to_quick_stop_ms"] is not None and out["estop_delivery_ms"] is not None, out
     assert out["estop_line_wait_ms"] is not None and 0 <= out["estop_line_wait_ms"] <= out["estop_to_quick_stop_ms"], out
     assert out["others_ran"] == 0, out
+    assert out["main_move_seen_before_burst"], out  # the burst came once the motor's state said the move runs
     cmd = out["command_delivery_ms"]
     assert cmd["sent"] == fuzz.COMMAND_PROBES and cmd["heard"] <= cmd["sent"], out
     assert (cmd["p50"] is None) == (cmd["heard"] < cmd["sent"]), out
