@@ -2,9 +2,12 @@
 
 - Arduino face: protocol lines at the configured rate on a pseudo-terminal, counts
   quantised to 4096 steps from the twin's joint angles and theta_2C.
-- Modbus face: a pymodbus RTU server (one SimDevice per motor, slave ids from the config)
-  on one pty, relayed to a second pty that clients open, since each end of a serial link
-  wants a device path. Reads see the twin's live registers; writes go to the twin.
+- Modbus face: a pty that clients open, relayed to a pymodbus RTU server (one SimDevice per
+  motor, slave ids from the config) that takes its RTU frames over loopback TCP inside this
+  process. (It used to be served on a second pty pair: the kernel moves pty data in worker
+  threads of ordinary priority, and under load the two extra hops of every exchange held
+  the motor service's bus, e-stops included, for tens of milliseconds.) Reads see the
+  twin's live registers; writes go to the twin.
 The services cannot tell it from hardware. Paths are printed and written to a JSON file.
 
 Pseudo-terminals do not cross containers, so both faces can also be served over TCP (what
@@ -88,11 +91,11 @@ class SimulatedDevice:
         self._encoder_clients: set[asyncio.StreamWriter] = set()
         self._modbus_clients: set[asyncio.StreamWriter] = set()
         self._modbus_reply_to: asyncio.StreamWriter | None = None  # None: the pty client
+        self._to_server: asyncio.StreamWriter | None = None  # the RTU server's loopback connection
         self._slave_ids = frozenset(device.motors.slave_ids)
         self.broadcasts = 0
         self._stop = asyncio.Event()
         self.enc_master, self.enc_slave, enc_path = open_pty()
-        self.bus_master_srv, self.bus_slave_srv, self.bus_srv_path = open_pty()
         self.bus_master_cli, self.bus_slave_cli, bus_cli_path = open_pty()
         self.ports = SimPorts(enc_path, bus_cli_path)
         self.frames_sent = 0
@@ -139,18 +142,9 @@ class SimulatedDevice:
             for _ in range(n):
                 self.twin.step(elapsed / n)
 
-    def _relay(self, loop: asyncio.AbstractEventLoop) -> None:
-        """Bytes between the server's pty and the clients' pty, both ways.
-
-        A request for a slave id that is not on the line is dropped, so nothing answers it,
-        as on a real RS-485 bus. (pymodbus 3.16 answers DEVICE_FAILURE for unknown ids when
-        serving SimDevices, ignore_missing_devices notwithstanding.)"""
-
-        def from_server() -> None:
-            try:
-                data = os.read(self.bus_master_srv, 4096)
-            except (BlockingIOError, OSError):
-                return
+    async def _from_server(self, reader: asyncio.StreamReader) -> None:
+        """The RTU server's replies, to the master that sent the last request."""
+        while data := await reader.read(4096):
             w = self._modbus_reply_to
             if w is None:
                 with contextlib.suppress(BlockingIOError, OSError):
@@ -158,6 +152,12 @@ class SimulatedDevice:
             elif not w.is_closing():
                 w.write(data)
 
+    def _relay(self, loop: asyncio.AbstractEventLoop) -> None:
+        """Requests from the clients' pty to the RTU server (replies: _from_server).
+
+        A request for a slave id that is not on the line is dropped, so nothing answers it,
+        as on a real RS-485 bus. (pymodbus 3.16 answers DEVICE_FAILURE for unknown ids when
+        serving SimDevices, ignore_missing_devices notwithstanding.)"""
         pending = bytearray()
 
         def from_pty_client() -> None:
@@ -174,7 +174,6 @@ class SimulatedDevice:
             if len(pending) > 512:  # garbage: resynchronise like a receiver after a gap
                 pending.clear()
 
-        loop.add_reader(self.bus_master_srv, from_server)
         loop.add_reader(self.bus_master_cli, from_pty_client)
 
     def _request(self, data: bytes, reply_to: asyncio.StreamWriter | None) -> None:
@@ -186,8 +185,8 @@ class SimulatedDevice:
             self.requests_dropped += 1
             return
         self._modbus_reply_to = reply_to
-        with contextlib.suppress(BlockingIOError, OSError):
-            os.write(self.bus_master_srv, data)
+        if self._to_server is not None and not self._to_server.is_closing():
+            self._to_server.write(data)
 
     def _broadcast(self, frame: bytes) -> None:
         """Modbus broadcast (id 0): a write (function 6 or 16) with a good CRC goes to every
@@ -264,21 +263,17 @@ class SimulatedDevice:
         return devices
 
     async def run(self, ports_file: Path | None = None, ready: asyncio.Event | None = None) -> None:
-        from pymodbus.server import ModbusSerialServer
+        from pymodbus import FramerType
+        from pymodbus.server import ModbusTcpServer
 
         loop = asyncio.get_running_loop()
+        server = ModbusTcpServer(self._devices(), framer=FramerType.RTU, address=("127.0.0.1", 0))
+        await server.serve_forever(background=True)
+        port = server.transport.sockets[0].getsockname()[1]
+        server_reader, self._to_server = await asyncio.open_connection("127.0.0.1", port)
         self._relay(loop)
-        mot = self.device.motors
-        server = ModbusSerialServer(
-            self._devices(),
-            port=self.bus_srv_path,
-            baudrate=mot.baudrate,
-            parity=mot.parity,
-            bytesize=mot.bytesize,
-            stopbits=mot.stopbits,
-        )
-        tasks = [asyncio.create_task(self._encoder_face()), asyncio.create_task(self._physics())]
-        serve = asyncio.create_task(server.serve_forever())
+        tasks = [asyncio.create_task(self._encoder_face()), asyncio.create_task(self._physics()),
+                 asyncio.create_task(self._from_server(server_reader))]  # fmt: skip
         tcp_servers = []
         if self.tcp.encoder_port is not None:
             srv = await asyncio.start_server(self._encoder_tcp_client, self.tcp.host, self.tcp.encoder_port)
@@ -299,20 +294,13 @@ class SimulatedDevice:
                 srv.close()
             for w in list(self._encoder_clients | self._modbus_clients):
                 w.close()
+            self._to_server.close()
             await server.shutdown()
-            for t in tasks + [serve]:
+            for t in tasks:
                 t.cancel()
-            await asyncio.gather(*tasks, serve, return_exceptions=True)
-            loop.remove_reader(self.bus_master_srv)
+            await asyncio.gather(*tasks, return_exceptions=True)
             loop.remove_reader(self.bus_master_cli)
-            for fd in (
-                self.enc_master,
-                self.enc_slave,
-                self.bus_master_srv,
-                self.bus_slave_srv,
-                self.bus_master_cli,
-                self.bus_slave_cli,
-            ):
+            for fd in (self.enc_master, self.enc_slave, self.bus_master_cli, self.bus_slave_cli):
                 with contextlib.suppress(OSError):
                     os.close(fd)
 
