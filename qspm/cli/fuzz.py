@@ -16,7 +16,8 @@ def cmd_fuzz(ctx: Context, args: argparse.Namespace) -> int:
         raise CliError("INVALID_REQUEST", "--messages must be in [1, 10 000 000] and --rate in (0, 1e6]")
     # The campaign runs its stack with no reset rate limit at the router, so every hostile
     # message reaches the decoders; the flood runs with the deployed one (services/router.py).
-    running = Running(args.port, start_deg=list(TABLE1_DEG[0]), up_args=[] if args.flood else ["--reset-rate", "0"])
+    running = Running(args.port, start_deg=list(TABLE1_DEG[0]), up_args=[] if args.flood else ["--reset-rate", "0"],
+                      cli_args=["--certs", args.certs] if args.tls and args.certs else [], insecure=not args.tls)  # fmt: skip
     if args.flood:
         from pathlib import Path
 
@@ -50,6 +51,9 @@ def register(sub) -> None:
     fz.add_argument("--flood", type=int, metavar="N", help="instead: N valid reset requests in one burst while a reset runs")
     fz.add_argument("--no-estop", action="store_true",
                     help="with --flood: no e-stop during the burst (the motor state's gaps are then the flood's alone)")
+    fz.add_argument("--tls", action="store_true", help="run that stack as deployed: mutual TLS and access control "
+                    "(certificates from --certs or QSPM_CERTS, made there if missing, as qspm up does)")  # fmt: skip
+    fz.add_argument("--certs", metavar="DIR", help="with --tls: the lab's certificates (qspm certs init)")
     fz.add_argument("--port", type=int, default=17472, help="router port of the stack it starts")
     add_json(fz)
     fz.set_defaults(func=cmd_fuzz)
