@@ -152,7 +152,12 @@ class MotorController:
         return self._latest[1] + self.watchdog_s - self.clock()
 
     def _error(self, code: str, message: str) -> list[Write]:
-        self.last_error = ErrorInfo(code, message)
+        """A refused command, said in last_error; except in FAULT, where last_error is the
+        fault's cause until an enable clears it (the motor service logs every refusal). A
+        junk move_jp handled just after an e-stop once made the state read FAULT with
+        INVALID_REQUEST, and the reset the e-stop aborted ended as failed: INVALID_REQUEST."""
+        if self.state != State.FAULT:
+            self.last_error = ErrorInfo(code, message)
         return []
 
     # ----- commands ----------------------------------------------------------------------

@@ -281,7 +281,11 @@ class ResetMachine:
             if op.move_id == run.request.request_id and op.strategy is not None:
                 run.executed, run.notice = op.strategy, op.notice
             if op.state in ("FAULT", "PAUSED", "DISABLED"):
-                return self._end("failed", op.last_error or ErrorInfo("MOTORS", f"motors went {op.state}"))
+                err = op.last_error or ErrorInfo("MOTORS", f"motors went {op.state}")
+                if err.code == "ESTOP":  # the motors' word of an e-stop, before the e-stop's own
+                    self.estop_at = self.clock()  # (its hold-off starts now, not when that comes)
+                    return self._end("aborted", err)
+                return self._end("failed", err)
             if op.move_id == run.request.request_id and not op.is_busy:
                 self._enter(Phase.SETTLING)
         return []

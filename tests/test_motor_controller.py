@@ -203,9 +203,14 @@ def test_estop_keeps_its_reason_and_counts_silent_drives():
     bus.silent = set()
     bus.apply(ctl.handle(Estop()))
     assert ctl.last_error.message == "emergency stop"
-    # Only an explicit enable leaves FAULT.
+    # Only an explicit enable leaves FAULT; what is refused meanwhile leaves the cause.
     assert ctl.handle(StateCommand(command="position_mode")) == [] and ctl.state == State.FAULT
+    ctl.handle(Refused("INVALID_REQUEST", "MoveJp: malformed payload"))
+    assert ctl.last_error.code == "ESTOP" and ctl.state == State.FAULT
     enable(ctl, bus)
+    assert ctl.last_error is None
+    ctl.handle(Refused("INVALID_REQUEST", "MoveJp: malformed payload"))
+    assert ctl.last_error.code == "INVALID_REQUEST" and ctl.state == State.ENABLED
 
 
 def test_a_drive_that_stops_answering_faults_the_controller():

@@ -162,6 +162,21 @@ def test_motors_that_never_start_or_fault_mid_move_fail_the_reset():
     st = only(out, Publish).status
     assert st.phase == "failed" and st.error.code == "STALE_STATE" and st.path == [START, HOME]
 
+    # An e-stop's fault can reach the orchestrator before the e-stop itself: an abort all the
+    # same, and its hold-off starts then.
+    m.on_encoders(np.array(START), clock())
+    m.handle(MotorsReported(op("ENABLED", "position")))
+    m.handle(ResetRequested(ResetRequest(request_id="g")))
+    m.handle(PlanAnswered("g", 1, reply([START, HOME]), None))
+    m.handle(PlanAnswered("g", 2, reply([START, HOME]), None))
+    m.handle(MotorsReported(op("ENABLED", "position", move_id="g", busy=True)))
+    out = m.handle(MotorsReported(op("FAULT", "position", move_id="g", error=ErrorInfo("ESTOP", "pedal"))))
+    st = only(out, Publish).status
+    assert st.phase == "aborted" and st.error.code == "ESTOP" and m.busy is None
+    m.handle(MotorsReported(op("ENABLED", "position")))
+    st = only(m.handle(ResetRequested(ResetRequest(request_id="h"))), Publish).status
+    assert st.phase == "failed" and st.error.code == "ESTOP_HOLDOFF"
+
 
 def test_estop_aborts_and_a_timeout_stops_the_motors():
     m, clock = machine()

@@ -16,8 +16,19 @@ def cmd_fuzz(ctx: Context, args: argparse.Namespace) -> int:
         raise CliError("INVALID_REQUEST", "--messages must be in [1, 10 000 000] and --rate in (0, 1e6]")
     # The campaign runs its stack with no reset rate limit at the router, so every hostile
     # message reaches the decoders; the flood runs with the deployed one (services/router.py).
+    if args.tls:  # the lab's certificates before the stack: this client presents them as it starts
+        import os
+        import sys
+        from pathlib import Path
+
+        from services.config import load_config
+        from services.stack import ensure_certs
+
+        if args.certs:
+            os.environ["QSPM_CERTS"] = args.certs  # for this client and the stack it starts
+        ensure_certs(Path(load_config().security.certs), lambda msg: print(msg, file=sys.stderr))
     running = Running(args.port, start_deg=list(TABLE1_DEG[0]), up_args=[] if args.flood else ["--reset-rate", "0"],
-                      cli_args=["--certs", args.certs] if args.tls and args.certs else [], insecure=not args.tls)  # fmt: skip
+                      insecure=not args.tls)  # fmt: skip
     if args.flood:
         from pathlib import Path
 
