@@ -190,6 +190,13 @@ def messages(n: int, seed: int, q: list[float]) -> list[tuple[str, bytes, str | 
     return out
 
 
+RSS_SAMPLES = 4  # the campaign reads every service's memory at each quarter of its messages
+# Growth tolerated while the messages are sent again: the services' high-water marks are
+# reached in steps that vary from run to run (up to 36 MB in the motor service's replay,
+# 2026-12-17), so this catches a leak of about 0.5 KB a message over 100 000 of them.
+LEAK_KIB = 48 * 1024
+
+
 def rss_kib(pid: int) -> int | None:
     try:
         for line in Path(f"/proc/{pid}/status").read_text().splitlines():
@@ -201,9 +208,11 @@ def rss_kib(pid: int) -> int | None:
 
 
 def campaign(session: zenoh.Session, keys: Keys, n: int = 100_000, seed: int = 0, pids: dict[str, int] | None = None,
-             rate: float = RATE_PER_S, progress: Callable[[int, int], None] | None = None) -> dict:  # fmt: skip
+             rate: float = RATE_PER_S, progress: Callable[[int, int], None] | None = None,
+             replay: bool = True) -> dict:  # fmt: skip
     """Send n hostile messages at `rate` per second and check what the device and the
-    services did."""
+    services did; with `replay`, send them again and check that no service's memory grew
+    the second time."""
     key_of = {"reset": keys.reset, "estop": keys.estop, "state_command": keys.state_command,
               "move_jp": keys.move_jp, "servo_jf": keys.servo_jf, "plan": keys.plan}  # fmt: skip
     lock = threading.Lock()
@@ -236,21 +245,35 @@ def campaign(session: zenoh.Session, keys: Keys, n: int = 100_000, seed: int = 0
             q0 = q_seen[-1].tolist() if q_seen else [-1.0, 0.3, -1.0]
         before = {name: rss_kib(pid) for name, pid in (pids or {}).items()}
         batch = messages(n, seed, q0)
+        checkpoints = {len(batch) * k // RSS_SAMPLES for k in range(1, RSS_SAMPLES)}
+        series = [(0, before)]  # (messages sent, RSS of every service)
+
+        def send(batch, t0: float, offset: int = 0) -> None:
+            for i, (name, data, header) in enumerate(batch):
+                if offset == 0 and i in checkpoints:
+                    series.append((i, {name: rss_kib(pid) for name, pid in (pids or {}).items()}))
+                if i % 100 == 0 and (ahead := t0 + i / rate - time.monotonic()) > 0:
+                    time.sleep(ahead)
+                kw = {} if header is None else {"encoding": header}
+                if name == "plan":
+                    session.get(key_of[name], on_reply, payload=data, timeout=5.0, **kw)
+                else:
+                    session.put(key_of[name], data, **kw)
+                if progress is not None and i % 1000 == 0:
+                    progress(offset + i, len(batch) * (2 if replay else 1))
+
         t0 = time.monotonic()
-        for i, (name, data, header) in enumerate(batch):
-            if i % 100 == 0 and (ahead := t0 + i / rate - time.monotonic()) > 0:
-                time.sleep(ahead)
-            kw = {} if header is None else {"encoding": header}
-            if name == "plan":
-                session.get(key_of[name], on_reply, payload=data, timeout=5.0, **kw)
-            else:
-                session.put(key_of[name], data, **kw)
-            if progress is not None and i % 1000 == 0:
-                progress(i, len(batch))
+        send(batch, t0)
         sent_s = time.monotonic() - t0
         time.sleep(2.0)  # what was queued is handled; motion would show by now
+        series.append((len(batch), {name: rss_kib(pid) for name, pid in (pids or {}).items()}))
+        if replay:  # the same messages again: a high-water mark is reached, a leak grows again
+            send(batch, time.monotonic(), offset=len(batch))
+            time.sleep(2.0)
         alive = client.alive(session, keys)
         after = {name: rss_kib(pid) for name, pid in (pids or {}).items()}
+        if replay:
+            series.append((2 * len(batch), after))
         probe = client.plan(session, keys, PlanRequestMsg(q0=q0), timeout=10)
         with lock:
             qs = np.array(q_seen)
@@ -264,11 +287,13 @@ def campaign(session: zenoh.Session, keys: Keys, n: int = 100_000, seed: int = 0
     by_key: dict[str, int] = {}
     for name, _, _ in batch:
         by_key[name] = by_key.get(name, 0) + 1
+    growing = memory_growing(series[-2][1], series[-1][1]) if replay else []
     ok = (moved <= STILL_DEG and not lost_tokens and set(SERVICES) <= alive and isinstance(probe, PlanReply)
-          and not internal_errors)  # fmt: skip
+          and not internal_errors and not growing)  # fmt: skip
     return {
         "ok": bool(ok),
         "messages": len(batch),
+        "replayed": replay,  # then every message was sent twice
         "by_key": by_key,
         "send_s": round(sent_s, 3),
         "rate_per_s": round(len(batch) / max(sent_s, 1e-9), 1),
@@ -282,7 +307,20 @@ def campaign(session: zenoh.Session, keys: Keys, n: int = 100_000, seed: int = 0
         "valid_query_after": isinstance(probe, PlanReply),
         "rss_kib_before": before,
         "rss_kib_after": after,
+        "rss_kib_series": [{"sent": k, **rss} for k, rss in series],  # every service, at each quarter of the campaign
+        "memory_growing": growing,
     }
+
+
+def memory_growing(before: dict[str, int | None], after: dict[str, int | None]) -> list[str]:
+    """The services whose memory grew by more than LEAK_KIB while the campaign's messages were
+    sent a second time. The first pass raises a service's memory to a high-water mark
+    (allocator arenas kept after the largest payloads, Zenoh's buffers: a 200 000-message
+    campaign, 2026-12-17, took the router from 42 to 150 MB by its 100 000th message and no
+    further); the same messages again raise it little if at all, while a leak grows again
+    by as much as it leaked the first time."""
+    return [name for name, kib in after.items()
+            if kib is not None and before.get(name) is not None and kib - before[name] > LEAK_KIB]  # fmt: skip
 
 
 def _burst(cfg, n: int, ready, go, done) -> None:

@@ -465,6 +465,7 @@ def test_fuzz_campaign_moves_nothing_and_kills_nothing(session, stack):
     assert out["internal_errors"] == 0, out["internal_examples"]  # refusals, never a caught bug
     for name, kib in out["rss_kib_after"].items():
         assert kib is not None and kib < 2 * out["rss_kib_before"][name] + 64_000, (name, out)
+    assert out["replayed"] and out["memory_growing"] == [], out["rss_kib_series"]  # sent twice, no growth the second time
     # The device still obeys a valid command after it.
     watch = Watch(session)
     try:

@@ -45,11 +45,12 @@ def cmd_fuzz(ctx: Context, args: argparse.Namespace) -> int:
         return EXIT_OK
     with running as session:
         out = fuzz.campaign(session, running.keys, n=args.messages, seed=args.seed, pids=running.info.get("pids"),
-                            rate=args.rate)  # fmt: skip
+                            rate=args.rate, replay=not args.no_replay)  # fmt: skip
     out["router_reset_rate_per_s"] = 0  # off: every message reached a decoder
     text = (f"{out['messages']} messages in {out['send_s']} s ({out['rate_per_s']}/s); joints moved "
             f"{out['max_joint_motion_deg']} deg; liveliness lost {out['liveliness_lost']}; valid query after: "
-            f"{out['valid_query_after']}; RSS before {out['rss_kib_before']} after {out['rss_kib_after']} KiB")  # fmt: skip
+            f"{out['valid_query_after']}; RSS before {out['rss_kib_before']} after {out['rss_kib_after']} KiB; "
+            f"grew when sent again: {out['memory_growing'] if out['replayed'] else 'not sent again'}")  # fmt: skip
     emit(args, out, ("ok: " if out["ok"] else "FAILED: ") + text)
     return EXIT_OK if out["ok"] else EXIT_FAILED
 
@@ -59,6 +60,8 @@ def register(sub) -> None:
     fz.add_argument("--messages", type=int, default=100_000, help="how many (default 100 000; CI runs 5 000)")
     fz.add_argument("--seed", type=int, default=0)
     fz.add_argument("--rate", type=float, default=2000.0, help="messages per second")
+    fz.add_argument("--no-replay", action="store_true",
+                    help="send the messages once (by default twice: no service's memory may grow the second time)")
     fz.add_argument("--flood", type=int, metavar="N", help="instead: N valid reset requests in one burst while a reset runs")
     fz.add_argument("--no-estop", action="store_true",
                     help="with --flood: no e-stop during the burst (the motor state's gaps are then the flood's alone)")
