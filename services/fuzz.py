@@ -207,6 +207,11 @@ def rss_kib(pid: int) -> int | None:
     return None
 
 
+def rss_all(pids: dict[str, int] | None) -> dict[str, int | None]:
+    """Every service's resident memory (KiB), by name."""
+    return {service: rss_kib(pid) for service, pid in (pids or {}).items()}
+
+
 def campaign(session: zenoh.Session, keys: Keys, n: int = 100_000, seed: int = 0, pids: dict[str, int] | None = None,
              rate: float = RATE_PER_S, progress: Callable[[int, int], None] | None = None,
              replay: bool = True) -> dict:  # fmt: skip
@@ -243,7 +248,7 @@ def campaign(session: zenoh.Session, keys: Keys, n: int = 100_000, seed: int = 0
         time.sleep(0.5)
         with lock:
             q0 = q_seen[-1].tolist() if q_seen else [-1.0, 0.3, -1.0]
-        before = {name: rss_kib(pid) for name, pid in (pids or {}).items()}
+        before = rss_all(pids)
         batch = messages(n, seed, q0)
         checkpoints = {len(batch) * k // RSS_SAMPLES for k in range(1, RSS_SAMPLES)}
         series = [(0, before)]  # (messages sent, RSS of every service)
@@ -251,7 +256,7 @@ def campaign(session: zenoh.Session, keys: Keys, n: int = 100_000, seed: int = 0
         def send(batch, t0: float, offset: int = 0) -> None:
             for i, (name, data, header) in enumerate(batch):
                 if offset == 0 and i in checkpoints:
-                    series.append((i, {name: rss_kib(pid) for name, pid in (pids or {}).items()}))
+                    series.append((i, rss_all(pids)))
                 if i % 100 == 0 and (ahead := t0 + i / rate - time.monotonic()) > 0:
                     time.sleep(ahead)
                 kw = {} if header is None else {"encoding": header}
@@ -266,12 +271,12 @@ def campaign(session: zenoh.Session, keys: Keys, n: int = 100_000, seed: int = 0
         send(batch, t0)
         sent_s = time.monotonic() - t0
         time.sleep(2.0)  # what was queued is handled; motion would show by now
-        series.append((len(batch), {name: rss_kib(pid) for name, pid in (pids or {}).items()}))
+        series.append((len(batch), rss_all(pids)))
         if replay:  # the same messages again: a high-water mark is reached, a leak grows again
             send(batch, time.monotonic(), offset=len(batch))
             time.sleep(2.0)
         alive = client.alive(session, keys)
-        after = {name: rss_kib(pid) for name, pid in (pids or {}).items()}
+        after = rss_all(pids)
         if replay:
             series.append((2 * len(batch), after))
         probe = client.plan(session, keys, PlanRequestMsg(q0=q0), timeout=10)
@@ -391,7 +396,7 @@ def flood(cfg, probe: zenoh.Session, keys: Keys, log_dir: Path, n: int = 10_000,
         if not ready.wait(60):
             raise RuntimeError("the flooding client did not start")
         time.sleep(0.5)
-        before = {name: rss_kib(pid) for name, pid in (pids or {}).items()}
+        before = rss_all(pids)
         target = np.radians(TABLE1_DEG[1]).tolist()  # a PTP move of several seconds from trial 1
         probe.put(keys.reset, encode(ResetRequest(request_id="flood-main", target=target)), encoding=MSGPACK)
         # The burst goes once the motor service's own state says the move runs: its start
@@ -419,7 +424,7 @@ def flood(cfg, probe: zenoh.Session, keys: Keys, log_dir: Path, n: int = 10_000,
         stop = wait_event(motor_log, "quick_stop", stops_before, timeout=3.0) if estop else None
         estop_ms = None if stop is None else ((stop.get("broadcast_ts") or stop["ts"]) - t_put) * 1e3
         time.sleep(3.0)  # the orchestrator works through what it queued
-        after = {name: rss_kib(pid) for name, pid in (pids or {}).items()}
+        after = rss_all(pids)
         orch = log_dir / "orchestrator.log"
         time.sleep(0.5)
         busy_log = read_events(orch, "reset_busy")

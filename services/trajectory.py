@@ -117,7 +117,8 @@ def compile_prediction() -> None:
 
 
 # numba's on-disk cache would keep the compiled drive model after an edit of ramp_step in
-# drivers/simplex.py; it is dropped whenever that file or this one changed.
+# drivers/simplex.py; it is dropped whenever that file or this one changed (this module's
+# is the only compiled code in services/, whose cache that is).
 drop_stale_cache(Path(__file__).parent, (Path(__file__), Path(drivers.simplex.__file__)))
 _ramp_step = numba.njit(nogil=True)(ramp_step)  # the drive model itself, compiled from its one source
 

@@ -142,15 +142,24 @@ class SimulatedDevice:
             for _ in range(n):
                 self.twin.step(elapsed / n)
 
-    async def _from_server(self, reader: asyncio.StreamReader) -> None:
-        """The RTU server's replies, to the master that sent the last request."""
-        while data := await reader.read(4096):
-            w = self._modbus_reply_to
-            if w is None:
-                with contextlib.suppress(BlockingIOError, OSError):
-                    os.write(self.bus_master_cli, data)
-            elif not w.is_closing():
-                w.write(data)
+    async def _from_server(self, reader: asyncio.StreamReader, port: int) -> None:
+        """The RTU server's replies, to the master that sent the last request. A connection
+        the server dropped is opened again (what was asked meanwhile goes unanswered, as on
+        a line with a glitch; the master's timeout and retry handle it)."""
+        while True:
+            with contextlib.suppress(ConnectionError, OSError):
+                while data := await reader.read(4096):
+                    w = self._modbus_reply_to
+                    if w is None:
+                        with contextlib.suppress(BlockingIOError, OSError):
+                            os.write(self.bus_master_cli, data)
+                    elif not w.is_closing():
+                        w.write(data)
+            if self._stop.is_set():
+                return
+            await asyncio.sleep(0.01)
+            with contextlib.suppress(ConnectionError, OSError):
+                reader, self._to_server = await asyncio.open_connection("127.0.0.1", port)
 
     def _relay(self, loop: asyncio.AbstractEventLoop) -> None:
         """Requests from the clients' pty to the RTU server (replies: _from_server).
@@ -273,7 +282,7 @@ class SimulatedDevice:
         server_reader, self._to_server = await asyncio.open_connection("127.0.0.1", port)
         self._relay(loop)
         tasks = [asyncio.create_task(self._encoder_face()), asyncio.create_task(self._physics()),
-                 asyncio.create_task(self._from_server(server_reader))]  # fmt: skip
+                 asyncio.create_task(self._from_server(server_reader, port))]  # fmt: skip
         tcp_servers = []
         if self.tcp.encoder_port is not None:
             srv = await asyncio.start_server(self._encoder_tcp_client, self.tcp.host, self.tcp.encoder_port)
