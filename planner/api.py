@@ -115,9 +115,13 @@ class _Ends(NamedTuple):
     both: bytes  # their bytes (the goal's verdict key, the request's seed)
     start_inside: int  # whether the grid screen holds the end's cell (_grid_end)
     goal_inside: int
+    start_checked: bool  # False: the start's exact check is deferred (Planner.plan)
 
 
 GOAL_VERDICTS = 4096  # goals whose exact check is kept (a few hundred kB at most)
+# Planners that only propose paths through the grid screen and are bounded in time: before
+# one of them a start inside the screen need not be checked exactly (see Planner.plan).
+SCREENED_PLANNERS = ("direct", "heuristic")
 
 
 class _Timer:
@@ -221,8 +225,10 @@ class Planner:
         checked = self._validated(req)
         return checked if isinstance(checked, PlanResult) else (checked.ends[0], checked.ends[1])
 
-    def _validated(self, req: PlanRequest) -> _Ends | PlanResult:
-        """validate()'s ends, with what plan() needs of them next, from one compiled call."""
+    def _validated(self, req: PlanRequest, defer_start: bool = False) -> _Ends | PlanResult:
+        """validate()'s ends, with what plan() needs of them next, from one compiled call.
+        With defer_start and the goal's verdict kept, a start whose cell the grid screen
+        holds is not checked exactly yet (start_checked False; _start_error checks it)."""
         if req.planner not in PLANNERS:
             return _fail("INVALID_REQUEST", f"unknown planner {req.planner!r}; use one of {', '.join(PLANNERS)}")
         if req.metric not in METRICS:
@@ -240,7 +246,13 @@ class Planner:
         # a state's validity depends on nothing else (the checker's geometry is fixed).
         goal_key = both[24:]
         verdict = self._goal_verdicts.get(goal_key)
-        found, reasons, inside = self.certifier.check_ends(ends, 1 if verdict is not None else 2, self.screen)
+        # (only behind a valid goal: when both are invalid, the start's error comes first)
+        deferred = defer_start and verdict is not None and not verdict[0] and verdict[1]
+        found, reasons, inside = self.certifier.check_ends(ends, 0 if deferred else 1 if verdict is not None else 2,
+                                                           self.screen)  # fmt: skip
+        if deferred and not inside[0]:  # the planners cannot start from it: checked now after all
+            (found[0],), (reasons[0],), _ = self.certifier.check_ends(ends[:1], 1, self.screen)
+            deferred = False
         if verdict is None:
             verdict = (reasons[1], bool(found[1]))
             if len(self._goal_verdicts) < GOAL_VERDICTS:
@@ -250,7 +262,15 @@ class Planner:
                 bad = self._endpoint_error(q, bits, touches, which)
                 if bad is not None:
                     return bad
-        return _Ends(ends, flat, both, inside[0], inside[1])
+        return _Ends(ends, flat, both, inside[0], inside[1], not deferred)
+
+    def _start_error(self, checked: _Ends) -> PlanResult | None:
+        """The deferred exact check of the start: its error, or None when it is valid (or
+        was checked already)."""
+        if checked.start_checked:
+            return None
+        (found,), (reasons,), _ = self.certifier.check_ends(checked.ends[:1], 1, self.screen)
+        return self._endpoint_error(checked.ends[0], reasons, bool(found), "start")
 
     def _ends(self, req: PlanRequest) -> tuple[np.ndarray, list[float]] | PlanResult:
         """Start and goal as one (2, 3) array of finite floats (and as a list of the six), or
@@ -279,14 +299,22 @@ class Planner:
 
     # ----- planning ------------------------------------------------------------------
     def plan(self, req: PlanRequest) -> PlanResult:
+        """The pipeline. The start's exact check (a compiled call of about 7 us with cold
+        caches, 5-10 % of a direct plan) is deferred while only SCREENED_PLANNERS run, for a
+        start inside the grid screen: a path they propose is certified, and a certified path
+        is valid at every state, its start included (the certifier checks what the exact
+        check does, with margins). Before any other planner, or when they find nothing, the
+        start is checked after all, and an invalid one gets the error validate() gives."""
         timer = _Timer(self.certifier)
-        checked = self._validated(req)
+        checked = self._validated(req, defer_start=req.planner == "auto" or req.planner in SCREENED_PLANNERS)
         if isinstance(checked, PlanResult):
             return checked
         q0, qf = checked.ends
         if math.dist(checked.flat[:3], checked.flat[3:]) < 1e-9:  # (np.linalg.norm: 3 % of a direct plan)
             path = Path(checked.ends, "direct")
-            return timer.result(path, timer.certify(path))
+            cert = timer.certify(path)
+            bad = None if cert.ok else self._start_error(checked)
+            return timer.result(path, cert) if bad is None else bad
         seed = request_seed(checked.both) if req.seed is None else int(req.seed)
         # Planners search the grid: an end whose own cell the grid left out (next to an A3
         # cell, see Aspect.touches) is planned from that neighbour's centre and joined exactly.
@@ -297,13 +325,19 @@ class Planner:
         for step in steps:
             if step.precomputed_only and not self.planners[step.planner].precomputed_for(query):
                 continue
+            if not checked.start_checked and step.planner not in SCREENED_PLANNERS:
+                if (bad := self._start_error(checked)) is not None:
+                    return bad
+                checked = checked._replace(start_checked=True)
             now = time.perf_counter()
             if now > deadline:
-                return _fail("TIMEOUT", f"no path within {req.timeout} s")
+                return self._start_error(checked) or _fail("TIMEOUT", f"no path within {req.timeout} s")
             step_deadline = deadline if step.budget_s is None else min(deadline, now + step.budget_s)
             found = self._run(self.planners[step.planner], query, step_deadline, timer, ends)
             if found is not None:
                 return found
+        if (bad := self._start_error(checked)) is not None:
+            return bad
         if req.planner == "auto":
             return _fail("NO_PATH", "no path passed certification")
         p = self.planners[req.planner]

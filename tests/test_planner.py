@@ -10,7 +10,7 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from planner.api import PlanRequest
+from planner.api import PlanRequest, PlanResult
 from planner.planners import heuristic
 from planner.planners.heuristic import candidate_lengths, candidate_waypoints
 from tests.conftest import KNOWN_COLLIDING_DEG, Q_C_DEG, TABLE1_DEG, run_cli
@@ -188,6 +188,33 @@ def test_any_three_numbers_get_a_plan_or_a_structured_error(planner, start, goal
     else:
         assert res.ok or res.error.code in ("START_OUTSIDE_ASPECT", "GOAL_OUTSIDE_ASPECT", "NO_PATH"), res.error
     assert res.as_dict()["ok"] == res.ok
+
+
+def test_a_deferred_start_check_gives_the_errors_validate_gives(planner, aspect, checker):
+    """Planner.plan checks a start inside the grid screen exactly only when the screened
+    planners (direct, cis/trans) found nothing certified, or before any other: on starts
+    next to dA3, half of them invalid states in A3 cells, to Q_C and to a random goal, every
+    plan either refuses the start as validate() does (same code, same message) or, when
+    planned, has a start validate() accepts."""
+    rng = np.random.default_rng(11)
+    base = aspect.sample_boundary(60, rng, checker=checker)
+    starts = np.vstack([base, base + np.radians(rng.uniform(-0.6, 0.6, base.shape))])
+    goals = [None, aspect.sample_boundary(1, np.random.default_rng(12), checker=checker)[0]]
+    deferred = refused = 0
+    for q0 in starts:
+        for qf in goals:
+            for name in ("auto", "direct"):
+                req = PlanRequest(q0, qf, planner=name)
+                before = planner.validate(req)
+                checked = planner._validated(req, defer_start=True)
+                deferred += not isinstance(checked, PlanResult) and not checked.start_checked
+                res = planner.plan(req)
+                if isinstance(before, PlanResult):
+                    refused += before.error.code == "START_OUTSIDE_ASPECT"
+                    assert not res.ok and (res.error.code, res.error.message) == (before.error.code, before.error.message)
+                elif res.ok:
+                    assert res.certificate.ok and np.array_equal(res.waypoints[0], q0)
+    assert deferred > 100 and refused > 20, (deferred, refused)  # both cases were met
 
 
 def test_cli_plan_json():
