@@ -251,7 +251,7 @@ class Planner:
         found, reasons, inside = self.certifier.check_ends(ends, 0 if deferred else 1 if verdict is not None else 2,
                                                            self.screen)  # fmt: skip
         if deferred and not inside[0]:  # the planners cannot start from it: checked now after all
-            (found[0],), (reasons[0],), _ = self.certifier.check_ends(ends[:1], 1, self.screen)
+            found[0], reasons[0] = self._check_start(ends)
             deferred = False
         if verdict is None:
             verdict = (reasons[1], bool(found[1]))
@@ -269,8 +269,13 @@ class Planner:
         was checked already)."""
         if checked.start_checked:
             return None
-        (found,), (reasons,), _ = self.certifier.check_ends(checked.ends[:1], 1, self.screen)
+        found, reasons = self._check_start(checked.ends)
         return self._endpoint_error(checked.ends[0], reasons, bool(found), "start")
+
+    def _check_start(self, ends: np.ndarray) -> tuple[int, int]:
+        """The start's exact check alone: (found, reason bits), as check_ends gives them."""
+        (found,), (reasons,), _ = self.certifier.check_ends(ends[:1], 1, self.screen)
+        return found, reasons
 
     def _ends(self, req: PlanRequest) -> tuple[np.ndarray, list[float]] | PlanResult:
         """Start and goal as one (2, 3) array of finite floats (and as a list of the six), or

@@ -170,8 +170,7 @@ class ResetMachine:
         if isinstance(event, PlanAnswered):
             return self._planned(event)
         if isinstance(event, EstopSeen):
-            self.estop_at = self.clock()
-            return self._end("aborted", ErrorInfo("ESTOP", "reset aborted")) if self.run is not None else []
+            return self._estopped(ErrorInfo("ESTOP", "reset aborted"))
         if isinstance(event, Shutdown):
             return self._end("aborted", ErrorInfo("SHUTDOWN", "the orchestrator stopped")) if self.run is not None else []
         raise TypeError(f"not a reset event: {event!r}")
@@ -282,13 +281,17 @@ class ResetMachine:
                 run.executed, run.notice = op.strategy, op.notice
             if op.state in ("FAULT", "PAUSED", "DISABLED"):
                 err = op.last_error or ErrorInfo("MOTORS", f"motors went {op.state}")
-                if err.code == "ESTOP":  # the motors' word of an e-stop, before the e-stop's own
-                    self.estop_at = self.clock()  # (its hold-off starts now, not when that comes)
-                    return self._end("aborted", err)
-                return self._end("failed", err)
+                # (the motors' word of an e-stop can come before the e-stop's own)
+                return self._estopped(err) if err.code == "ESTOP" else self._end("failed", err)
             if op.move_id == run.request.request_id and not op.is_busy:
                 self._enter(Phase.SETTLING)
         return []
+
+    def _estopped(self, err: ErrorInfo) -> list[Action]:
+        """An e-stop, heard from itself or from the motors' fault: the hold-off starts now,
+        and a reset under way is aborted."""
+        self.estop_at = self.clock()
+        return self._end("aborted", err) if self.run is not None else []
 
     def _done(self) -> list[Action]:
         run = self.run

@@ -54,6 +54,16 @@ def reply(path):
                      certify_ms=0.5, wall_ms=0.7, certificate=cert)  # fmt: skip
 
 
+def moving(m, clock, request_id):
+    """A reset planned and its move under way (fresh encoders, enabled position control)."""
+    m.on_encoders(np.array(START), clock())
+    m.handle(MotorsReported(op("ENABLED", "position")))  # the motor service publishes at 20 Hz
+    m.handle(ResetRequested(ResetRequest(request_id=request_id)))
+    m.handle(PlanAnswered(request_id, 1, reply([START, HOME]), None))
+    m.handle(PlanAnswered(request_id, 2, reply([START, HOME]), None))
+    m.handle(MotorsReported(op("ENABLED", "position", move_id=request_id, busy=True)))
+
+
 def phases(actions):
     return [a.status.phase for a in actions if isinstance(a, Publish)]
 
@@ -152,24 +162,14 @@ def test_motors_that_never_start_or_fault_mid_move_fail_the_reset():
     st = only(m.tick(), Publish).status
     assert st.phase == "failed" and st.error.code == "PATH_NOT_CERTIFIED"
 
-    m.on_encoders(np.array(START), clock())
-    m.handle(MotorsReported(op("ENABLED", "position")))  # the motor service publishes at 20 Hz
-    m.handle(ResetRequested(ResetRequest(request_id="f")))
-    m.handle(PlanAnswered("f", 1, reply([START, HOME]), None))
-    m.handle(PlanAnswered("f", 2, reply([START, HOME]), None))
-    m.handle(MotorsReported(op("ENABLED", "position", move_id="f", busy=True)))
+    moving(m, clock, "f")
     out = m.handle(MotorsReported(op("FAULT", "position", move_id="f", error=ErrorInfo("STALE_STATE", "stale"))))
     st = only(out, Publish).status
     assert st.phase == "failed" and st.error.code == "STALE_STATE" and st.path == [START, HOME]
 
     # An e-stop's fault can reach the orchestrator before the e-stop itself: an abort all the
     # same, and its hold-off starts then.
-    m.on_encoders(np.array(START), clock())
-    m.handle(MotorsReported(op("ENABLED", "position")))
-    m.handle(ResetRequested(ResetRequest(request_id="g")))
-    m.handle(PlanAnswered("g", 1, reply([START, HOME]), None))
-    m.handle(PlanAnswered("g", 2, reply([START, HOME]), None))
-    m.handle(MotorsReported(op("ENABLED", "position", move_id="g", busy=True)))
+    moving(m, clock, "g")
     out = m.handle(MotorsReported(op("FAULT", "position", move_id="g", error=ErrorInfo("ESTOP", "pedal"))))
     st = only(out, Publish).status
     assert st.phase == "aborted" and st.error.code == "ESTOP" and m.busy is None
@@ -187,12 +187,7 @@ def test_estop_aborts_and_a_timeout_stops_the_motors():
     assert m.handle(EstopSeen()) == []  # nothing running: nothing to report
 
     clock.t += 1.1  # past the e-stop hold-off
-    m.on_encoders(np.array(START), clock())
-    m.handle(MotorsReported(op("ENABLED", "position")))
-    m.handle(ResetRequested(ResetRequest(request_id="slow")))
-    m.handle(PlanAnswered("slow", 1, reply([START, HOME]), None))
-    m.handle(PlanAnswered("slow", 2, reply([START, HOME]), None))
-    m.handle(MotorsReported(op("ENABLED", "position", move_id="slow", busy=True)))
+    moving(m, clock, "slow")
     clock.t += 31.0
     out = m.tick()
     assert only(out, SendStateCommand).command.command == "stop" and only(out, Publish).status.error.code == "TIMEOUT"

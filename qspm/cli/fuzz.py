@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from qspm.cli.common import EXIT_FAILED, EXIT_OK, CliError, Context, add_json, emit
 
@@ -19,7 +20,6 @@ def cmd_fuzz(ctx: Context, args: argparse.Namespace) -> int:
     if args.tls:  # the lab's certificates before the stack: this client presents them as it starts
         import os
         import sys
-        from pathlib import Path
 
         from services.config import load_config
         from services.stack import ensure_certs
@@ -30,8 +30,6 @@ def cmd_fuzz(ctx: Context, args: argparse.Namespace) -> int:
     running = Running(args.port, start_deg=list(TABLE1_DEG[0]), up_args=[] if args.flood else ["--reset-rate", "0"],
                       insecure=not args.tls)  # fmt: skip
     if args.flood:
-        from pathlib import Path
-
         from services import client
 
         with running as session:
