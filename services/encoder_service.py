@@ -22,6 +22,7 @@ from services.config import StackConfig, load_device_and_geometry
 from services.keys import Keys
 from services.log import EventLog
 from services.runtime import device_port, service_main
+from services.warmup import compiling
 
 CP_BATCH_S = 0.02  # arm/measured_cp: every reading's pose, published in batches this far apart
 
@@ -56,7 +57,8 @@ def measured_cps(args: tuple, q: np.ndarray, theta2c: np.ndarray, stamps: list[f
 
 def serve(cfg: StackConfig, log: EventLog):
     loaded = load_device_and_geometry(cfg)
-    device, cp_args = loaded.device, compile_poses(loaded.geometry)
+    with compiling(log, "encoder"):
+        device, cp_args = loaded.device, compile_poses(loaded.geometry)
     keys = Keys(cfg.dev)
 
     def loop(session: zenoh.Session, stop: threading.Event, announce: Callable[[], None]) -> None:

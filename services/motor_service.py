@@ -51,6 +51,7 @@ from services.motor_controller import (
 )
 from services.runtime import device_port, drain, service_main
 from services.trajectory import compile_prediction
+from services.warmup import compiling
 
 COMMAND_WINDOW_S = 0.005  # per cycle, commands are taken for this long before the tick
 BUS_WAIT_S = 60.0  # at start, how long the drives' bus may take to appear
@@ -373,13 +374,17 @@ def serve(cfg: StackConfig, log: EventLog):
     loaded = load_device_and_geometry(cfg)
     device, geometry = loaded.device, loaded.geometry
     checker = ValidityChecker(geometry)
-    aspect, _ = load_or_build(checker)
-    certifier = Certifier(checker, aspect)
-    # Load the compiled kernels now: the liveliness token (declared after this) means ready,
-    # and the first move_jp must not wait seconds for its certification.
     home = geometry.q_home
-    certifier.compile(home + np.radians([2.0, -2.0, 2.0]), home)
-    compile_prediction()  # and the curve prediction every move_jp runs on the control thread
+    with compiling(log, "motor"):
+        log("loading", what="aspect A3 grid")
+        aspect, _ = load_or_build(checker)
+        certifier = Certifier(checker, aspect)
+        # Load the compiled kernels now: the liveliness token (declared after this) means ready,
+        # and the first move_jp must not wait for its certification.
+        log("loading", what="certifier and curve prediction kernels")
+        certifier.compile(home + np.radians([2.0, -2.0, 2.0]), home)
+        compile_prediction()  # and the curve prediction every move_jp runs on the control thread
+    log("waiting_for_bus", port=cfg.modbus_port or None, ports_file=None if cfg.modbus_port else cfg.ports_file)
     frame = JointFrame.of(geometry.q_home, geometry.joint_lower, geometry.joint_upper)
     # The bus before the token: a motor service that cannot reach its drives is not ready.
     bus = _connect(MotorBus(device_port(cfg, "modbus"), device.motors, frame), log)

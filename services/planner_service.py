@@ -46,6 +46,7 @@ from services.config import StackConfig, load_device_and_geometry
 from services.keys import Keys
 from services.log import EventLog
 from services.runtime import service_main
+from services.warmup import compiling
 
 STALE_S = 0.25  # a default q0 must be at most this old
 WORKERS = 2  # threads answering plan queries (Planner.plan is thread-safe; this machine kind has 2 cores)
@@ -97,9 +98,12 @@ def answer(planner: Planner, payload: bytes | None, mime: str, latest_q) -> tupl
 def serve(cfg: StackConfig, log: EventLog):
     loaded = load_device_and_geometry(cfg)
     checker = ValidityChecker(loaded.geometry)
-    aspect, _ = load_or_build(checker)
-    planner = Planner(checker, aspect)
-    planner.warm_up()  # compiled kernels and the field to Q_C, before the token says "ready"
+    with compiling(log, "planner"):
+        log("loading", what="aspect A3 grid")
+        aspect, _ = load_or_build(checker)
+        planner = Planner(checker, aspect)
+        log("loading", what="planner fields and kernels")
+        planner.warm_up()  # compiled kernels and the field to Q_C, before the token says "ready"
     keys = Keys(cfg.dev)
 
     def loop(session: zenoh.Session, stop: threading.Event, announce: Callable[[], None]) -> None:

@@ -8,9 +8,11 @@ certificates makes them (`qspm certs init`, into ~/.config/qspm/certs). `insecur
 
 Every child gets the same configuration through the environment (services/config.py), so
 the simulator and the services read the same device and geometry files. Readiness is the
-services' liveliness tokens. One host is one failure domain: when any process dies, the
-stack reports which one and its last log line, and stops (the motor service disables the
-drives as it goes); the container deployment restarts services instead.
+services' liveliness tokens; while it waits, `up` reports what each service is doing (its
+latest log event) and gives up only on a death or on a service that shows no progress for
+`stall_s`. Once running it supervises as compose does: a service that dies is restarted with
+backoff while the others keep running; the stack stops on a signal, or when the router or
+the simulated device (what every service stands on) dies.
 """
 
 from __future__ import annotations
@@ -22,12 +24,13 @@ import subprocess
 import sys
 import tempfile
 import threading
+import time
 from dataclasses import replace
 from pathlib import Path
 
 import zenoh
 
-from services.client import open_session, wait_ready
+from services.client import alive, open_session
 from services.config import StackConfig, env_for_children, load_config
 from services.keys import Keys
 from services.log import read_events
@@ -44,11 +47,6 @@ MODULES = {
     "orchestrator": "services.orchestrator_service",
     "recorder": "services.recorder",
 }
-
-
-def _spawn(name: str, argv: list[str], env: dict, log_dir: Path) -> subprocess.Popen:
-    log = open(log_dir / f"{name}.log", "wb")  # noqa: SIM115 - closed with the process
-    return subprocess.Popen(argv, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
 
 
 def last_log_line(log_dir: Path, name: str) -> str:
@@ -89,17 +87,49 @@ def ensure_certs(certs: Path, announce) -> None:
     lab_certs.init(certs, ["local"], ["local"], ["localhost", "127.0.0.1", "router"], force=True)
 
 
-def _spawn_all(procs: dict, cfg: StackConfig, env: dict, run_dir: Path, start_deg, record: Path | None) -> None:
-    """The simulated device, then every service, each its own process logging to run_dir."""
-    sim = [sys.executable, "-m", "qspm", "--quiet", "sim", "--ports", cfg.ports_file]
-    if start_deg is not None:
-        sim += ["--start", *(str(x) for x in start_deg)]
-    procs["sim"] = _spawn("sim", sim, env, run_dir)
-    for name in SERVICES:
-        argv = [sys.executable, "-m", MODULES[name]]
-        if name == "recorder":
-            argv += ["--out", str(record or run_dir / "session.mcap")]
-        procs[name] = _spawn(name, argv, env, run_dir)
+STALL_S = 120.0  # a service still starting whose log says nothing new this long is stuck
+BACKOFF_S = (0.5, 30.0)  # a dead service's restart delay: first, at most (doubling in between)
+STABLE_S = 30.0  # a service up this long has its backoff reset
+FOUNDATIONS = ("router", "sim")  # their death ends the stack: every service stands on them
+
+
+def doing(log_dir: Path, name: str) -> str:
+    """What a starting process is doing, from its latest log line: its event and the field
+    that says what (`loading aspect A3 grid`, `compiling [...]`, `waiting_for_bus ...`)."""
+    line = last_log_line(log_dir, name)
+    try:
+        ev = json.loads(line)
+    except ValueError:
+        return line[:160] or "starting"
+    if not isinstance(ev, dict):
+        return line[:160]
+    detail = next((ev[k] for k in ("what", "kernels", "error", "port", "ports_file") if ev.get(k)), "")
+    return f"{ev.get('event', '?')} {detail}".strip()[:200]
+
+
+class _Child:
+    """One supervised process: how to start it, the running one, its restart schedule."""
+
+    def __init__(self, name: str, argv: list[str], env: dict, log_dir: Path) -> None:
+        self.name, self.argv, self.env, self.log_dir = name, argv, env, log_dir
+        self.restarts = 0
+        self.backoff = BACKOFF_S[0]
+        self.restart_at: float | None = None
+        self.proc = self.spawn()
+
+    def spawn(self) -> subprocess.Popen:
+        log = open(self.log_dir / f"{self.name}.log", "ab")  # noqa: SIM115 - closed with the process; appended on restart
+        self.started = time.monotonic()
+        self.proc = subprocess.Popen(self.argv, env=self.env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        log.close()  # the child holds its own copy
+        return self.proc
+
+    def log_state(self) -> tuple[int, float]:
+        try:
+            st = (self.log_dir / f"{self.name}.log").stat()
+            return st.st_size, st.st_mtime
+        except OSError:
+            return 0, 0.0
 
 
 def up(
@@ -110,17 +140,22 @@ def up(
     announce=print,
     stop: threading.Event | None = None,
     ready: threading.Event | None = None,
-    timeout_s: float = 90.0,
+    stall_s: float = STALL_S,
     device: str | None = None,
     geometry: str | None = None,
     insecure: bool = False,
     reset_rate_hz: float | None = None,
+    progress=None,
+    ready_file: Path | None = None,
 ) -> int:
     """Run the whole stack until `stop` (or a signal). Returns an exit code.
 
-    One stack's whole life (start, wait for readiness, watch, stop) in one try/finally, so
-    every way out stops every process: kept in one function on purpose."""
+    `announce` gets the stack's outcome lines (the `running` JSON line among them),
+    `progress` (if given) what each starting service is doing and every restart; once all are
+    ready, the `running` line is also written to `ready_file`. One stack's whole life in one
+    try/finally, so every way out stops every process."""
     stop = stop or threading.Event()
+    progress = progress or (lambda _line: None)
     if threading.current_thread() is threading.main_thread():
         stop_on_signals(stop)
     run_dir = Path(tempfile.mkdtemp(prefix="qspm-up-"))
@@ -138,15 +173,16 @@ def up(
         ensure_certs(certs, announce)
         router_argv += ["--certs", str(certs)]
     env = dict(os.environ, **env_for_children(cfg))
-    procs: dict[str, subprocess.Popen] = {"router": _spawn("router", router_argv, env, run_dir)}
+    children: dict[str, _Child] = {"router": _Child("router", router_argv, env, run_dir)}
     session = None
     try:
         # The supervisor's own session (readiness by liveliness) presents the router's certificate.
         supervisor = replace(cfg, security=replace(cfg.security, principal="qspm-router"))
+        router = children["router"].proc
         # Our router, not one that already listens there: its `ready` line first, then a session.
-        while not read_events(run_dir / "router.log", "ready") and procs["router"].poll() is None and not stop.is_set():
+        while not read_events(run_dir / "router.log", "ready") and router.poll() is None and not stop.is_set():
             stop.wait(0.05)
-        while session is None and procs["router"].poll() is None and not stop.is_set():
+        while session is None and router.poll() is None and not stop.is_set():
             try:
                 session = open_session(supervisor, wait_s=0.5)
             except zenoh.ZError:
@@ -154,39 +190,119 @@ def up(
         if session is None:
             if stop.is_set():
                 return 0
-            announce(f"qspm up: {_why(run_dir, 'router', procs['router'])} (logs in {run_dir})")
+            announce(f"qspm up: {_why(run_dir, 'router', router)} (logs in {run_dir})")
             return 1
-        _spawn_all(procs, cfg, env, run_dir, start_deg, record)
-
-        def dead() -> list[str]:
-            return [n for n, p in procs.items() if p.poll() is not None]
-
-        up_now = wait_ready(session, Keys(cfg.dev), SERVICES, timeout_s, give_up=lambda: bool(dead()) or stop.is_set())
-        if dead():
-            announce("qspm up: " + "; ".join(_why(run_dir, n, procs[n]) for n in dead()) + f" (logs in {run_dir})")
+        for name, argv in _argvs(cfg, run_dir, start_deg, record).items():
+            children[name] = _Child(name, argv, env, run_dir)
+        progress(f"qspm up: router {endpoint} up; starting sim, {', '.join(SERVICES)} (logs in {run_dir})")
+        failure = _wait_ready(session, Keys(cfg.dev), children, run_dir, stop, stall_s, progress)
+        if failure:
+            announce(f"qspm up: {failure} (logs in {run_dir})")
             return 1
-        if not set(SERVICES) <= up_now:
-            announce(f"qspm up: services not all up after {timeout_s} s ({sorted(up_now)}); logs in {run_dir}")
-            return 1
-        announce(json.dumps({"event": "running", "router": endpoint, "device": cfg.dev, "logs": str(run_dir),
-                             "tls": not insecure, "certs": None if insecure else str(certs),
-                             "pids": {n: p.pid for n, p in procs.items()}}))  # fmt: skip
+        if stop.is_set():
+            return 0
+        running = json.dumps({"event": "running", "router": endpoint, "device": cfg.dev, "logs": str(run_dir),
+                              "tls": not insecure, "certs": None if insecure else str(certs),
+                              "pids": {n: c.proc.pid for n, c in children.items()}})  # fmt: skip
+        announce(running)
         how = "INSECURE (plain TCP)" if insecure else f"mutual TLS, access control, certificates in {certs}"
         announce(f"qspm up: router {endpoint} ({how}), device {cfg.dev}; sim + {', '.join(SERVICES)} running; "
                  f"logs in {run_dir}; Ctrl-C stops")  # fmt: skip
+        if ready_file is not None:
+            _write_atomic(ready_file, running + "\n")
         if ready is not None:
             ready.set()
-        while not stop.is_set():
-            if dead():
-                announce("qspm up: " + "; ".join(_why(run_dir, n, procs[n]) for n in dead()) + f"; stopping (logs in {run_dir})")
-                return 1
-            stop.wait(0.2)
-        return 0
+        return _supervise(children, run_dir, stop, announce, progress)
     finally:
-        _stop([p for n, p in procs.items() if n != "router"])  # the services and the device first
+        _stop([c.proc for n, c in children.items() if n != "router"])  # the services and the device first
         if session is not None:
-            session.close()  # clients before the router (SPEC 7)
-        _stop([procs["router"]])
+            session.close()  # clients before the router (see docs: Zenoh behaviours)
+        _stop([children["router"].proc])
+        if ready_file is not None:
+            Path(ready_file).unlink(missing_ok=True)
+
+
+def _argvs(cfg: StackConfig, run_dir: Path, start_deg, record: Path | None) -> dict[str, list[str]]:
+    """The simulated device's and every service's command line, each its own process."""
+    sim = [sys.executable, "-m", "qspm", "--quiet", "sim", "--ports", cfg.ports_file]
+    if start_deg is not None:
+        sim += ["--start", *(str(x) for x in start_deg)]
+    out = {"sim": sim}
+    for name in SERVICES:
+        argv = [sys.executable, "-m", MODULES[name]]
+        if name == "recorder":
+            argv += ["--out", str(record or run_dir / "session.mcap")]
+        out[name] = argv
+    return out
+
+
+def _wait_ready(session, keys: Keys, children: dict[str, _Child], run_dir: Path, stop: threading.Event, stall_s: float,
+                progress) -> str | None:  # fmt: skip
+    """Until every service's token is up: what each is doing, reported as it changes. The
+    reason it failed (a death, named with its last log line; a service stalled), or None."""
+    said: dict[str, str] = {}
+    last_change = {n: (c.log_state(), time.monotonic()) for n, c in children.items()}
+    while not stop.is_set():
+        dead = [n for n, c in children.items() if c.proc.poll() is not None]
+        if dead:
+            return "; ".join(_why(run_dir, n, children[n].proc) for n in dead)
+        up_now = alive(session, keys, timeout=0.5)
+        waiting = [n for n in SERVICES if n not in up_now]
+        for n in sorted(set(SERVICES) & up_now):
+            if said.get(n) != "ready":
+                said[n] = "ready"
+                progress(f"qspm up: {n}: ready")
+        if not waiting:
+            return None
+        now = time.monotonic()
+        for n in waiting:
+            state = children[n].log_state()
+            if state != last_change[n][0]:
+                last_change[n] = (state, now)
+            what = doing(run_dir, n)
+            if said.get(n) != what:
+                said[n] = what
+                progress(f"qspm up: {n}: {what}")
+            if now - last_change[n][1] > stall_s:
+                return f"{n} shows no progress for {stall_s:g} s (last: {last_log_line(run_dir, n) or 'no output'})"
+        stop.wait(0.2)
+    return None
+
+
+def _supervise(children: dict[str, _Child], run_dir: Path, stop: threading.Event, announce, progress) -> int:
+    """The running stack: a dead service restarted with doubling backoff (reset once it has
+    stayed up STABLE_S); the router's or the device's death stops everything."""
+    while not stop.is_set():
+        now = time.monotonic()
+        for n, c in children.items():
+            if c.restart_at is not None:
+                if now >= c.restart_at:
+                    c.restart_at = None
+                    c.restarts += 1
+                    c.spawn()
+                    progress(f"qspm up: {n}: restarted (restart {c.restarts}, pid {c.proc.pid})")
+                continue
+            if c.proc.poll() is None:
+                if now - c.started > STABLE_S:
+                    c.backoff = BACKOFF_S[0]
+                continue
+            why = _why(run_dir, n, c.proc)
+            if n in FOUNDATIONS:
+                announce(f"qspm up: {why}; stopping (logs in {run_dir})")
+                return 1
+            c.restart_at = now + c.backoff
+            announce(json.dumps({"event": "service_died", "service": n, "exit": c.proc.returncode, "why": why,
+                                 "restart_in_s": c.backoff, "restarts": c.restarts}))  # fmt: skip
+            c.backoff = min(BACKOFF_S[1], c.backoff * 2)
+        stop.wait(0.2)
+    return 0
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
 
 
 def _stop(group: list[subprocess.Popen]) -> None:

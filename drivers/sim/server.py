@@ -333,12 +333,14 @@ def run_sim(geometry: Geometry, device: DeviceConfig, start_q: np.ndarray, ports
     for hardware, which no load on the host slows: it runs ahead of every service
     (drivers.realtime: SCHED_FIFO, else nice -15; best effort, both need CAP_SYS_NICE)."""
     from drivers.realtime import raise_priority
+    from drivers.sim.twin import compile_passive
 
     logging.getLogger("pymodbus").setLevel(logging.ERROR)
-    raise_priority("sim")
+    sim = SimulatedDevice(geometry, device, start_q, backlash_deg, tcp)
+    compile_passive(geometry)  # loaded (or compiled) at ordinary priority, never in real time
+    raise_priority("sim")  # only now, right before the device's loop starts
 
     async def main() -> None:
-        sim = SimulatedDevice(geometry, device, start_q, backlash_deg, tcp)
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, sim.stop)

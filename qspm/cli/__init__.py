@@ -13,10 +13,10 @@ import os
 import sys
 from collections.abc import Sequence
 
-from qspm.cli import aspect, bench, certs, device, fuzz, kin, plan, stack
+from qspm.cli import aspect, bench, certs, device, fuzz, kin, plan, stack, warm
 from qspm.cli.common import CliError, Context, Parser
 
-GROUPS = (kin, aspect, plan, bench, device, stack, fuzz, certs)
+GROUPS = (kin, aspect, plan, bench, device, stack, fuzz, certs, warm)
 
 
 def build_parser() -> argparse.ArgumentParser:

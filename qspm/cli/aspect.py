@@ -62,7 +62,7 @@ def cmd_aspect(ctx: Context, args: argparse.Namespace) -> int:
     summary = _aspect_summary(ctx, aspect, args.samples, args.seed)
     summary["built_now"] = bool(getattr(ctx, "aspect_built", False))
     if args.action == "build" and args.warm:
-        summary["warm_seconds"] = _warm(ctx, aspect)
+        summary["warm_seconds"] = _warm(ctx)
     if args.out:
         with open(args.out, "w") as fh:
             json.dump(summary, fh, indent=2)
@@ -71,22 +71,11 @@ def cmd_aspect(ctx: Context, args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _warm(ctx: Context, aspect) -> float:
-    """What a planner or motor service does at start (time fields to cache, every kernel
-    compiled into numba's on-disk cache), done now: container images run this at build."""
-    import time
+def _warm(ctx: Context) -> float:
+    """`qspm warm`'s steps (services/warmup.py), for `aspect build --warm`."""
+    from services.warmup import warm
 
-    from drivers.sim.twin import compile_passive
-    from planner.api import Planner
-    from services.encoder_service import compile_poses
-    from services.trajectory import compile_prediction
-
-    t0 = time.perf_counter()
-    Planner(ctx.checker, aspect).warm_up()
-    compile_passive(ctx.checker.geometry)  # the simulated device's encoder face
-    compile_poses(ctx.checker.geometry)  # the encoder service's poses
-    compile_prediction()  # the motor service's curve prediction
-    return round(time.perf_counter() - t0, 3)
+    return warm(ctx.checker)["seconds"]
 
 
 def register(sub) -> None:
@@ -95,8 +84,8 @@ def register(sub) -> None:
     asp.add_argument("--out", metavar="FILE", help="plot: PNG path (HTML beside it); build/info: also write the JSON here")
     asp.add_argument("--resolution", type=float, metavar="DEG", help="grid cell size (default from the geometry file)")
     asp.add_argument("--rebuild", action="store_true", help="build: ignore the cache")
-    asp.add_argument("--warm", action="store_true", help="build: also build the time fields and compile the planner's "
-                     "kernels (what a service does at start; container images do it at build)")  # fmt: skip
+    asp.add_argument("--warm", action="store_true", help="build: then what qspm warm does (the fields and every "
+                     "kernel the services use)")  # fmt: skip
     asp.add_argument("--samples", type=int, default=2000, help="boundary samples for the non-convexity share")
     asp.add_argument("--seed", type=int, default=0)
     add_json(asp)

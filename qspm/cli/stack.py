@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import sys
 
 import numpy as np
 
@@ -54,11 +55,19 @@ def cmd_up(ctx: Context, args: argparse.Namespace) -> int:
             check_reset_rate(args.reset_rate)
         except ValueError as exc:
             raise CliError("INVALID_REQUEST", str(exc)) from None
+    if not (math.isfinite(args.stall) and args.stall > 0):
+        raise CliError("INVALID_REQUEST", "--stall must be a positive number of seconds")
     geometry = ctx.geometry_path  # `qspm --geometry X up`: every process loads X
+
+    def progress(line: str) -> None:
+        if not ctx.quiet:
+            print(line, file=sys.stderr, flush=True)
+
     try:
         return up(start, port=args.port, config=args.config, record=Path(args.record) if args.record else None,
                   device=args.device or os.environ.get("QSPM_DEVICE"), geometry=geometry, insecure=args.insecure,
-                  reset_rate_hz=args.reset_rate)  # fmt: skip
+                  reset_rate_hz=args.reset_rate, progress=progress, stall_s=args.stall,
+                  ready_file=Path(args.ready_file) if args.ready_file else None)  # fmt: skip
     except FieldError as exc:
         raise CliError("CONFIG_ERROR", str(exc)) from None
 
@@ -158,6 +167,10 @@ def register(sub) -> None:
     upp.add_argument("--reset-rate", type=float, metavar="HZ",
                      help="reset requests per second the router lets through from each client session "
                      "(default: services/router.py RESET_RATE_HZ, 200; 0: no limit)")
+    upp.add_argument("--ready-file", metavar="FILE",
+                     help="once every service is ready, write the `running` JSON line here (removed when the stack stops)")
+    upp.add_argument("--stall", type=float, default=120.0, metavar="S",
+                     help="give up when a starting service shows no progress in its log for S seconds (default 120)")
     upp.add_argument("--insecure", action="store_true",
                      help="plain TCP, no authentication, no access control (local development only)")  # fmt: skip
     upp.set_defaults(func=cmd_up, json=False)
