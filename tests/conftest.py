@@ -78,7 +78,8 @@ def run_cli(*args: str, stdin: str | None = None, timeout: float = 120) -> subpr
 # only once the container image's background build is over (under the build's load the
 # ordinary-priority encoder feed went quiet for 120-160 ms, seen twice in three full runs;
 # real-time, a run of test_services.py and test_drivers.py beside a build passed whole).
-DEADLINE_MODULES = ("tests/test_drivers.py", "tests/test_config.py", "tests/test_security.py", "tests/test_services.py")
+DEADLINE_MODULES = ("tests/test_drivers.py", "tests/test_config.py", "tests/test_security.py", "tests/test_services.py",
+                    "tests/test_supervision.py")
 
 
 def _module_of(item) -> str:
@@ -88,13 +89,19 @@ def _module_of(item) -> str:
 def pytest_collection_modifyitems(session, config, items):
     """The container tests run last, and their image starts building now, in the background;
     the deadline-bound modules run just before them (after the build where needed: wait_for_the_image)."""
+    fresh = [it for it in items if _module_of(it) == "tests/test_fresh_clone.py"]
+    if fresh and not config.option.collectonly:
+        from tests import fresh_clone
+
+        fresh_clone.start()  # in the background from now; its test runs last
+        items[:] = [it for it in items if it not in fresh] + fresh
     docker = [it for it in items if _module_of(it) == "tests/test_docker.py"]
     if not docker:
         return
     timed = sorted((it for it in items if _module_of(it) in DEADLINE_MODULES),
                    key=lambda it: DEADLINE_MODULES.index(_module_of(it)))  # fmt: skip
-    rest = [it for it in items if _module_of(it) not in DEADLINE_MODULES and _module_of(it) != "tests/test_docker.py"]
-    items[:] = rest + timed + docker
+    rest = [it for it in items if _module_of(it) not in (*DEADLINE_MODULES, "tests/test_docker.py", "tests/test_fresh_clone.py")]
+    items[:] = rest + timed + docker + fresh
     from tests.test_docker import REASON
 
     if REASON is None and not config.option.collectonly:
@@ -106,8 +113,9 @@ def pytest_collection_modifyitems(session, config, items):
 def pytest_sessionfinish(session, exitstatus):
     import sys
 
-    if "tests.docker_image" in sys.modules:
-        sys.modules["tests.docker_image"].stop()
+    for helper in ("tests.docker_image", "tests.fresh_clone"):
+        if helper in sys.modules:
+            sys.modules[helper].stop()
 
 
 def _motion_path_real_time() -> bool:

@@ -1,0 +1,126 @@
+"""`qspm up` supervises its services as compose does: a `kill -9` of any one of them, three
+of them in the middle of a reset, restarts that one while the others keep running; the
+device ends at rest at a valid state of A3 and the next reset completes."""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from schemas.messages import OperatingState, decode, mime_of
+from services import client
+from services.bench import Running
+from services.stack import MODULES, SERVICES
+from tests.conftest import TABLE1_DEG
+
+PORT = 17463
+pytestmark = pytest.mark.timeout(420)
+
+
+def children_of(pid: int) -> dict[str, int]:
+    """The services `qspm up` (pid) runs now, by name, read from /proc."""
+    out = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            argv = (d / "cmdline").read_bytes().split(b"\0")
+        except (OSError, IndexError, ValueError):
+            continue
+        if ppid != pid:
+            continue
+        for name, module in MODULES.items():
+            if module.encode() in argv:
+                out[name] = int(d.name)
+    return out
+
+
+class Device:
+    """The measured joints and the motors' state, as any observer sees them."""
+
+    def __init__(self, session: zenoh.Session, keys) -> None:
+        self.lock = threading.Lock()
+        self.q: np.ndarray | None = None
+        self.op: OperatingState | None = None
+        self.subs = [session.declare_subscriber(keys.encoders_js, self._q),
+                     session.declare_subscriber(keys.operating_state, self._op)]  # fmt: skip
+
+    def _q(self, s) -> None:
+        with self.lock:
+            self.q = np.asarray(msgpack.unpackb(s.payload.to_bytes())["q"])
+
+    def _op(self, s) -> None:
+        with self.lock:
+            self.op = decode(s.payload.to_bytes(), OperatingState, mime_of(s.encoding))
+
+    def at_rest(self, timeout: float = 30.0) -> np.ndarray:
+        """Wait until the joints hold still for half a second; where they are."""
+        end = time.monotonic() + timeout
+        last = None
+        while time.monotonic() < end:
+            time.sleep(0.5)
+            with self.lock:
+                q = None if self.q is None else self.q.copy()
+            if q is not None and last is not None and np.abs(q - last).max() < 1e-4:
+                return q
+            last = q
+        raise AssertionError("the device did not come to rest")
+
+    def close(self) -> None:
+        for s in self.subs:
+            s.undeclare()
+
+
+def wait_restarted(session, keys, up_pid: int, name: str, old_pid: int, timeout: float = 90.0) -> None:
+    """Until `name` runs as a new process and every service's token is up again."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        now = children_of(up_pid)
+        if now.get(name, old_pid) != old_pid and set(SERVICES) <= client.alive(session, keys, timeout=0.5):
+            return
+        time.sleep(0.2)
+    raise AssertionError(f"{name} was not restarted within {timeout} s")
+
+
+def test_every_service_killed_is_restarted_and_the_device_stays_safe(checker, aspect):
+    running = Running(PORT, start_deg=list(TABLE1_DEG[0]))
+    with running as session:
+        up_pid, keys = running.proc.pid, running.keys
+        dev = Device(session, keys)
+        targets = [np.radians(TABLE1_DEG[k % 4]).tolist() for k in range(1, 8)]
+        try:
+            # (service, killed while the reset moves?)
+            for k, (name, mid_reset) in enumerate([("recorder", False), ("encoder", False), ("planner", True),
+                                                   ("orchestrator", True), ("motor", True)]):  # fmt: skip
+                pid = children_of(up_pid)[name]
+                killed = threading.Event()
+
+                def kill_when_moving(st, pid=pid, killed=killed) -> None:
+                    if st.phase == "moving" and not killed.is_set():
+                        killed.set()
+                        time.sleep(0.5)  # well into the motion
+                        os.kill(pid, signal.SIGKILL)
+
+                if mid_reset:
+                    out = client.reset_and_wait(session, keys, targets[k], timeout=20, on_status=kill_when_moving)
+                    assert killed.is_set(), (name, out.phases)
+                else:
+                    os.kill(pid, signal.SIGKILL)
+                wait_restarted(session, keys, up_pid, name, pid)
+                q = dev.at_rest()
+                rep = checker.check(q, seed=aspect.seeds(q[None])[0][0])
+                assert rep.valid and aspect.touches(q[None])[0], (name, np.degrees(q).round(3), rep.reasons)
+                assert running.proc.poll() is None, f"qspm up stopped after {name} died"
+                nxt = client.reset_and_wait(session, keys, None if k % 2 else targets[k + 1], timeout=60)  # the next works
+                assert nxt.ok, (name, nxt.phases, nxt.final and nxt.final.error)
+        finally:
+            dev.close()
