@@ -153,7 +153,7 @@ class Planner:
     def __init__(self, checker: ValidityChecker, aspect: Aspect, auto: dict[str, Sequence[AutoStep]] = AUTO) -> None:
         self.checker = checker
         self.aspect = aspect
-        self.screen = GridScreen(aspect)
+        self.screen = GridScreen(aspect, name="a3")
         self.certifier = Certifier(checker, aspect)
         self.home = checker.geometry.q_home
         self.auto = {metric: tuple(steps) for metric, steps in auto.items()}  # one chain per metric

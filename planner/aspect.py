@@ -370,36 +370,52 @@ def _bit_of(idx: np.ndarray) -> np.ndarray:
     return ((idx[..., 0] % b) << 4) | ((idx[..., 1] % b) << 2) | (idx[..., 2] % b)
 
 
+def _screen_words(aspect: Aspect, lins: np.ndarray) -> dict[str, np.ndarray]:
+    """A screen's bits. The screen is the cells' bounding box plus one empty cell on every
+    face (points outside are clamped onto that padding, never in A3, instead of being
+    bounds-checked), stored as bits in blocks of 4 x 4 x 4 cells, one int64 word a block: a
+    couple of MB for A3 at 1 deg instead of 47 MB of bytes, so a search finds its cells in
+    the CPU caches."""
+    ijk = np.stack(np.unravel_index(lins, aspect.shape), axis=1).astype(np.int64)
+    lo = ijk.min(axis=0) - 1 if len(ijk) else np.zeros(3, dtype=np.int64)
+    n_box = ijk.max(axis=0) + 2 - lo if len(ijk) else np.ones(3, dtype=np.int64)  # cells a side, padding in
+    n_blocks = -(-n_box // SCREEN_BLOCK)
+    strides = np.array([n_blocks[1] * n_blocks[2], n_blocks[2], 1], dtype=np.int64)
+    words = np.zeros(int(np.prod(n_blocks)), dtype=np.uint64)
+    rel = ijk - lo
+    np.bitwise_or.at(words, (rel // SCREEN_BLOCK) @ strides, np.left_shift(np.uint64(1), _bit_of(rel).astype(np.uint64)))
+    return {"lo": lo, "strides": strides, "words": words.view(np.int64), "hi": (n_box - 1).astype(np.int64)}
+
+
 class GridScreen:
     """Vectorised segment checks against the aspect grid (the fast, approximate check)."""
 
-    def __init__(self, aspect: Aspect, mask: np.ndarray | None = None, cells: np.ndarray | None = None) -> None:
-        """`mask` (the aspect's shape) or `cells` (linear indices of the aspect's grid) screen
-        against a subset of A3 instead, e.g. A3 less its boundary layer."""
+    def __init__(self, aspect: Aspect, mask: np.ndarray | None = None, cells=None, name: str | None = None) -> None:
+        """`mask` (the aspect's shape) or `cells` (linear indices of the aspect's grid, or a
+        function giving them) screen against a subset of A3 instead, e.g. A3 less its boundary
+        layer. A `name`d screen is made once per grid and memory-mapped (planner/derived.py)."""
         from planner import kernels
+        from planner.derived import load_or_make
 
         self.kernels = kernels
         self.aspect = aspect
-        # The screen is A3's bounding box plus one empty cell on every face (points outside are
-        # clamped onto that padding, never in A3, instead of being bounds-checked), stored as
-        # bits in blocks of 4 x 4 x 4 cells, one int64 word a block: 2 MB for A3 at 1 deg
-        # instead of 47 MB of bytes over the whole grid, so a search finds its cells in the
-        # CPU caches (measured: a cis search from cold caches took 2.3x its warm time).
-        lins = cells if cells is not None else aspect.cells if mask is None else np.flatnonzero(mask)
-        ijk = np.stack(np.unravel_index(lins, aspect.shape), axis=1).astype(np.int64)
-        lo = ijk.min(axis=0) - 1 if len(ijk) else np.zeros(3, dtype=np.int64)
-        n_box = ijk.max(axis=0) + 2 - lo if len(ijk) else np.ones(3, dtype=np.int64)  # cells a side, padding in
-        n_blocks = -(-n_box // SCREEN_BLOCK)
-        self.strides = np.array([n_blocks[1] * n_blocks[2], n_blocks[2], 1], dtype=np.int64)  # per block
-        words = np.zeros(int(np.prod(n_blocks)), dtype=np.uint64)
-        self.lo = lo  # the box's cell 0 in the aspect's grid coordinates
-        rel = ijk - lo
-        np.bitwise_or.at(words, (rel // SCREEN_BLOCK) @ self.strides, np.left_shift(np.uint64(1), _bit_of(rel).astype(np.uint64)))
-        self.n_blocks = len(words)
-        self.flat = words.view(np.int64)  # (int64 words: numba mixes uint64 and int64 into floats)
-        self.hi = (n_box - 1).astype(np.int64)  # the far padding cell, per axis
+
+        def lins() -> np.ndarray:
+            if callable(cells):
+                return cells()
+            return cells if cells is not None else aspect.cells if mask is None else np.flatnonzero(mask)
+
+        if name is None:
+            arrays = _screen_words(aspect, lins())
+        else:
+            arrays = load_or_make(aspect, f"screen-{name}", lambda: _screen_words(aspect, lins()), SCREEN_BLOCK)
+        self.lo = np.array(arrays["lo"])  # the box's cell 0 in the aspect's grid coordinates
+        self.strides = np.array(arrays["strides"])  # per block
+        self.flat = arrays["words"]  # (int64 words: numba mixes uint64 and int64 into floats)
+        self.n_blocks = len(self.flat)
+        self.hi = np.array(arrays["hi"])  # the far padding cell, per axis
         self.inv_res = 1.0 / aspect.resolution
-        self.origin = aspect.lower + lo * aspect.resolution  # centre of box cell 0
+        self.origin = aspect.lower + self.lo * aspect.resolution  # centre of box cell 0
         self.args = (self.flat, np.ascontiguousarray(self.origin), float(self.inv_res), self.hi, self.strides)  # the kernels'
         self._spacing = CHECK_SPACING_CELLS * aspect.resolution
 

@@ -145,7 +145,7 @@ class Certifier:
         # traversal finds in the CPU caches), with each block's smallest clearance and eta
         # bounds over its certified cells: lower bounds of every certified cell in it.
         cert = a.cells[a.certified]
-        screen = GridScreen(a, cells=cert)
+        screen = GridScreen(a, cells=cert, name="certified")
         blocks = screen.blocks_of(cert)
         block_clear = np.full(screen.n_blocks, np.inf, dtype=np.float32)
         block_eta = np.full(screen.n_blocks, np.inf, dtype=np.float32)

@@ -88,6 +88,7 @@ def ensure_certs(certs: Path, announce) -> None:
 
 
 STALL_S = 120.0  # a service still starting whose log says nothing new this long is stuck
+COMPILING_STALL_S = 900.0  # ... unless it said it is compiling (cold caches: no `qspm warm`)
 BACKOFF_S = (0.5, 30.0)  # a dead service's restart delay: first, at most (doubling in between)
 STABLE_S = 30.0  # a service up this long has its backoff reset
 FOUNDATIONS = ("router", "sim")  # their death ends the stack: every service stands on them
@@ -147,12 +148,14 @@ def up(
     reset_rate_hz: float | None = None,
     progress=None,
     ready_file: Path | None = None,
+    planners: int = 1,
 ) -> int:
     """Run the whole stack until `stop` (or a signal). Returns an exit code.
 
     `announce` gets the stack's outcome lines (the `running` JSON line among them),
     `progress` (if given) what each starting service is doing and every restart; once all are
-    ready, the `running` line is also written to `ready_file`. One stack's whole life in one
+    ready, the `running` line is also written to `ready_file`. `planners` replicas of the
+    planner service (planner, planner-2, ...) share the host. One stack's whole life in one
     try/finally, so every way out stops every process."""
     stop = stop or threading.Event()
     progress = progress or (lambda _line: None)
@@ -192,7 +195,7 @@ def up(
                 return 0
             announce(f"qspm up: {_why(run_dir, 'router', router)} (logs in {run_dir})")
             return 1
-        for name, argv in _argvs(cfg, run_dir, start_deg, record).items():
+        for name, argv in _argvs(cfg, run_dir, start_deg, record, planners).items():
             children[name] = _Child(name, argv, env, run_dir)
         progress(f"qspm up: router {endpoint} up; starting sim, {', '.join(SERVICES)} (logs in {run_dir})")
         failure = _wait_ready(session, Keys(cfg.dev), children, run_dir, stop, stall_s, progress)
@@ -222,7 +225,7 @@ def up(
             Path(ready_file).unlink(missing_ok=True)
 
 
-def _argvs(cfg: StackConfig, run_dir: Path, start_deg, record: Path | None) -> dict[str, list[str]]:
+def _argvs(cfg: StackConfig, run_dir: Path, start_deg, record: Path | None, planners: int = 1) -> dict[str, list[str]]:
     """The simulated device's and every service's command line, each its own process."""
     sim = [sys.executable, "-m", "qspm", "--quiet", "sim", "--ports", cfg.ports_file]
     if start_deg is not None:
@@ -233,6 +236,8 @@ def _argvs(cfg: StackConfig, run_dir: Path, start_deg, record: Path | None) -> d
         if name == "recorder":
             argv += ["--out", str(record or run_dir / "session.mcap")]
         out[name] = argv
+    for k in range(2, planners + 1):
+        out[f"planner-{k}"] = out["planner"]
     return out
 
 
@@ -247,8 +252,10 @@ def _wait_ready(session, keys: Keys, children: dict[str, _Child], run_dir: Path,
         if dead:
             return "; ".join(_why(run_dir, n, children[n].proc) for n in dead)
         up_now = alive(session, keys, timeout=0.5)
-        waiting = [n for n in SERVICES if n not in up_now]
-        for n in sorted(set(SERVICES) & up_now):
+        replicas = [n for n in children if n.startswith("planner-")]  # one token key for all: their logs say ready
+        up_now |= {n for n in replicas if read_events(run_dir / f"{n}.log", "ready")}
+        waiting = [n for n in (*SERVICES, *replicas) if n not in up_now]
+        for n in sorted(set(SERVICES) & up_now | set(replicas) & up_now):
             if said.get(n) != "ready":
                 said[n] = "ready"
                 progress(f"qspm up: {n}: ready")
@@ -263,8 +270,10 @@ def _wait_ready(session, keys: Keys, children: dict[str, _Child], run_dir: Path,
             if said.get(n) != what:
                 said[n] = what
                 progress(f"qspm up: {n}: {what}")
-            if now - last_change[n][1] > stall_s:
-                return f"{n} shows no progress for {stall_s:g} s (last: {last_log_line(run_dir, n) or 'no output'})"
+            # A cold start's compilation logs nothing until it ends: it gets longer.
+            limit = max(stall_s, COMPILING_STALL_S) if what.startswith("compiling") else stall_s
+            if now - last_change[n][1] > limit:
+                return f"{n} shows no progress for {limit:g} s (last: {last_log_line(run_dir, n) or 'no output'})"
         stop.wait(0.2)
     return None
 

@@ -101,24 +101,28 @@ def _write_stamp(stamp: dict) -> Path | None:
 
 
 def _data_files(geometry) -> list[str]:
-    """The cache files of one geometry (its aspect grid and what the planner derives from it)."""
+    """The cache entries a warm stack needs: the geometry's aspect grids and the arrays
+    derived from them (planner/derived.py; those are named by grid content, so all are listed)."""
     from planner.aspect import cache_dir
 
-    return sorted(f.name for f in cache_dir().glob(f"aspect-{geometry.sha256[:16]}-*") if f.is_file())
+    root = cache_dir()
+    grids = [f.name for f in root.glob(f"aspect-{geometry.sha256[:16]}-*") if f.is_file()]
+    derived = [f"derived/{d.name}" for d in (root / "derived").glob("*-*") if d.is_dir() and not d.name.startswith(".")]
+    return sorted(grids + derived)
 
 
 def warm(checker, progress: Progress | None = None, force: bool = False) -> dict:
     """Make every step that is not made yet. Returns what was done: per step its seconds
     (or "cached"), whether anything compiled, and the stamp's path. With the stamp matching
     the sources and this geometry's cache files all present, nothing is loaded at all."""
-    from planner.aspect import cache_path, load_or_build
+    from planner.aspect import cache_dir, cache_path, load_or_build
 
     say = progress or (lambda *_: None)
     t0 = time.perf_counter()
     digest, stamp, sha = sources_digest(), read_stamp(), checker.geometry.sha256
     kernels_warm = not force and stamp.get("digest") == digest
     made = stamp.get("data", {}).get(sha) if kernels_warm else None
-    if made and set(made) <= set(_data_files(checker.geometry)):
+    if made and all((cache_dir() / name).exists() for name in made):
         say("done (nothing to make)", len(STEPS), len(STEPS))
         return {"steps": {s.name: "cached" for s in STEPS}, "compiled": False, "seconds": round(time.perf_counter() - t0, 3),
                 "stamp": str(stamp_path())}  # fmt: skip

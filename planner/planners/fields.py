@@ -8,8 +8,19 @@ from __future__ import annotations
 import numpy as np
 
 from planner.aspect import Aspect
+from planner.derived import load_or_make
 
 UNREACHED = -1
+
+
+def _padded_box(aspect: Aspect) -> dict[str, np.ndarray]:
+    cells = np.stack(np.unravel_index(aspect.cells, aspect.shape), axis=1)
+    lo = cells.min(axis=0) - 1
+    shape = cells.max(axis=0) + 2 - lo
+    strides = np.array([shape[1] * shape[2], shape[2], 1], dtype=np.int64)
+    inside = np.zeros(int(np.prod(shape)), dtype=bool)
+    inside[(cells - lo) @ strides] = True
+    return {"lo": lo.astype(np.int64), "shape": shape.astype(np.int64), "inside": inside}
 
 
 class PaddedBox:
@@ -17,12 +28,11 @@ class PaddedBox:
 
     def __init__(self, aspect: Aspect) -> None:
         self.aspect = aspect
-        cells = np.stack(np.unravel_index(aspect.cells, aspect.shape), axis=1)
-        self.lo = cells.min(axis=0) - 1
-        self.shape = tuple(int(x) for x in cells.max(axis=0) + 2 - self.lo)
+        box = load_or_make(aspect, "padded-box", lambda: _padded_box(aspect))  # mapped from the cache
+        self.lo = np.array(box["lo"])
+        self.shape = tuple(int(x) for x in box["shape"])
         self.strides = np.array([self.shape[1] * self.shape[2], self.shape[2], 1], dtype=np.int64)
-        self.inside = np.zeros(int(np.prod(self.shape)), dtype=bool)
-        self.inside[(cells - self.lo) @ self.strides] = True
+        self.inside = box["inside"]  # read-only
 
     def lin(self, q: np.ndarray) -> int | None:
         """Linear index of q's cell in the box, or None outside it."""

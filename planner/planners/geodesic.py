@@ -13,6 +13,7 @@ from collections.abc import Iterator
 import numpy as np
 
 from planner.aspect import Aspect, GridScreen
+from planner.derived import load_or_make
 from planner.kernels.flood import descend
 from planner.planners.base import Path, PathPlanner, PlanningSpace, Query
 from planner.planners.fields import PaddedBox
@@ -39,7 +40,7 @@ class GeodesicPlanner(PathPlanner):
             return GridField(self.space.aspect, goal)
         with self._lock:  # built once, by whichever thread needs it first
             if self._home_field is None:
-                self._home_field = GridField(self.space.aspect, self.space.home)
+                self._home_field = GridField(self.space.aspect, self.space.home, cached=True)
             return self._home_field
 
     def _raw(self, query: Query) -> np.ndarray | None:
@@ -72,13 +73,16 @@ class GridField(PaddedBox):
     behind the sampling planner, and for the reset goal Q_C it is computed once.
     """
 
-    def __init__(self, aspect: Aspect, goal_q: np.ndarray) -> None:
+    def __init__(self, aspect: Aspect, goal_q: np.ndarray, cached: bool = False) -> None:
         super().__init__(aspect)
         self.offsets = np.concatenate([self.strides, -self.strides])
         goal = self.lin(goal_q)
         if goal is None:
             raise ValueError("the goal is not in A3")
-        self.dist = self.bfs(goal, self.offsets)
+        if cached:  # a field kept for the process's life (Q_C's): mapped from the cache
+            self.dist = load_or_make(aspect, "geodesic-field", lambda: {"dist": self.bfs(goal, self.offsets)}, goal)["dist"]
+        else:
+            self.dist = self.bfs(goal, self.offsets)
         self.goal_q = goal_q
 
     def cell_path(self, start_q: np.ndarray) -> np.ndarray | None:

@@ -32,6 +32,7 @@ import numpy as np
 from numba import njit
 
 from planner.aspect import NEIGHBOUR_OFFSETS
+from planner.derived import load_or_make
 from planner.planners.fields import PaddedBox
 
 FACTOR = 4  # fine cells per coarse block edge
@@ -290,6 +291,13 @@ def _corridor(route_blocks, offsets, dilate, corridor, cstamp, bdist, queue):  #
                 tail += 1
 
 
+def _cell_numbers(inside: np.ndarray) -> dict[str, np.ndarray]:
+    cells = np.flatnonzero(inside)
+    index = np.full(inside.size, -1, dtype=np.int32)
+    index[cells] = np.arange(len(cells), dtype=np.int32)
+    return {"index": index}
+
+
 class _Buffers:
     """One thread's search state for n nodes, reused by stamp and never cleared. Written
     through once here, so a query finds its pages mapped (first-touch page faults of fresh
@@ -313,29 +321,34 @@ class PartGraph:
     """The blocks' connected parts of A3 and the steps between them, as a CSR graph."""
 
     def __init__(self, box: PaddedBox, fine_box: np.ndarray, factor: int) -> None:
-        shape = np.array(box.shape, dtype=np.int64)
-        blocks = -(-shape // factor)
+        """Made once per grid and memory-mapped (planner/derived.py): its search is seconds."""
+        blocks = -(-np.array(box.shape, dtype=np.int64) // factor)
         self.factor = factor
         self.cshape = tuple(int(x) + 2 for x in blocks)
         self.cstrides = np.array([self.cshape[1] * self.cshape[2], self.cshape[2], 1], dtype=np.int64)
+        # Per axis, fine index -> that axis's share of the block's linear index (no division in loops).
+        self.block_axes = tuple((np.arange(m) // factor + 1) * st for m, st in zip(box.shape, self.cstrides))
+        g = load_or_make(box.aspect, "part-graph", lambda: self._make(box, fine_box), factor, fine_box)
+        self.labels, self.base, self.indptr, self.indices = g["labels"], g["base"], g["indptr"], g["indices"]
+        self.node_block, self.node_ijk = g["node_block"], g["node_ijk"]
+        self.n_nodes = len(self.node_block)
+
+    def _make(self, box: PaddedBox, fine_box: np.ndarray) -> dict[str, np.ndarray]:
+        shape, factor = np.array(box.shape, dtype=np.int64), self.factor
         offsets = (NEIGHBOUR_OFFSETS @ box.strides).astype(np.int64)
         labels = np.full(box.inside.size, -1, dtype=np.int8)
         nparts = np.zeros(int(np.prod(self.cshape)), dtype=np.int64)
         _block_parts(box.inside, shape, box.strides, offsets, fine_box, factor, np.array(self.cshape), self.cstrides,
                      labels, nparts)  # fmt: skip
-        self.labels = labels
-        self.base = np.concatenate([[0], np.cumsum(nparts)[:-1]]).astype(np.int64)
+        base = np.concatenate([[0], np.cumsum(nparts)[:-1]]).astype(np.int64)
         n = int(nparts.sum())
-        # Per axis, fine index -> that axis's share of the block's linear index (no division in loops).
-        self.block_axes = tuple((np.arange(m) // factor + 1) * st for m, st in zip(box.shape, self.cstrides))
         edges = _part_edges(box.inside, shape, box.strides, offsets, NEIGHBOUR_OFFSETS.astype(np.int64), fine_box, factor,
-                            np.array(self.cshape), self.cstrides, *self.block_axes, labels, self.base, n)  # fmt: skip
+                            np.array(self.cshape), self.cstrides, *self.block_axes, labels, base, n)  # fmt: skip
         code = np.unique(edges[:, 0] * n + edges[:, 1])  # sorted by from-node, each edge once
-        self.indptr = np.searchsorted(code // n, np.arange(n + 1)).astype(np.int64)
-        self.indices = np.ascontiguousarray(code % n)
-        self.node_block = np.repeat(np.arange(len(nparts), dtype=np.int64), nparts)
-        self.node_ijk = np.stack(np.unravel_index(self.node_block, self.cshape), axis=1).astype(np.int64)
-        self.n_nodes = n
+        node_block = np.repeat(np.arange(len(nparts), dtype=np.int64), nparts)
+        return {"labels": labels, "base": base, "indptr": np.searchsorted(code // n, np.arange(n + 1)).astype(np.int64),
+                "indices": code % n, "node_block": node_block,
+                "node_ijk": np.stack(np.unravel_index(node_block, self.cshape), axis=1).astype(np.int64)}  # fmt: skip
 
     def node_of(self, lin: int, strides: np.ndarray) -> int:
         return int(self.base[_block_of(lin, strides, self.factor, self.cstrides)] + self.labels[lin])
@@ -365,10 +378,8 @@ class GridSearch:
         self.steps = NEIGHBOUR_OFFSETS.astype(np.int64)
         self.dilate = self.coarse_offsets[np.abs(NEIGHBOUR_OFFSETS).sum(axis=1) <= self.DILATE_L1]
         self.block_axes = self.graph.block_axes
-        cells = np.flatnonzero(box.inside)
-        self.index = np.full(box.inside.size, -1, dtype=np.int32)  # box cell -> A3 cell number
-        self.index[cells] = np.arange(len(cells), dtype=np.int32)
-        self.n_cells = len(cells)
+        self.index = load_or_make(box.aspect, "cell-numbers", lambda: _cell_numbers(box.inside))["index"]  # box cell -> A3 cell
+        self.n_cells = len(box.aspect.cells)
         self._local = threading.local()
         self.fallbacks = 0  # searches the corridor could not answer (run on the whole grid)
 

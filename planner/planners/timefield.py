@@ -27,12 +27,12 @@ import math
 import threading
 from collections.abc import Iterator
 from functools import cached_property
-from pathlib import Path as FilePath
 
 import numpy as np
 from numba import njit
 
-from planner.aspect import NEIGHBOUR_OFFSETS, Aspect, GridScreen, cache_path, save_npz_atomic
+from planner.aspect import NEIGHBOUR_OFFSETS, Aspect, GridScreen
+from planner.derived import load_or_make
 from planner.planners.base import Path, PathPlanner, PlanningSpace, Query, linf_length
 from planner.planners.fields import UNREACHED, PaddedBox
 from planner.planners.geodesic import collinear_pruned, shorten_path
@@ -70,12 +70,16 @@ class TimeField(PaddedBox):
     @cached_property
     def clear(self) -> np.ndarray:
         """Cells to the nearest cell outside A3 (chessboard), capped: the descent's tie-break
-        and the inner screen's mask. Only the planning field needs it, so it is computed on
-        first use (two threads computing it at once get the same array)."""
-        from scipy.ndimage import distance_transform_cdt
+        and the inner screen's mask. Only the planning field needs it, so it is made on first
+        use (two threads doing so at once get the same array), once per grid (cached)."""
 
-        clear = distance_transform_cdt(self.inside.reshape(self.shape), metric="chessboard")
-        return np.minimum(clear, CLEAR_CAP).astype(np.int8).reshape(-1)
+        def make() -> dict[str, np.ndarray]:
+            from scipy.ndimage import distance_transform_cdt
+
+            clear = distance_transform_cdt(self.inside.reshape(self.shape), metric="chessboard")
+            return {"clear": np.minimum(clear, CLEAR_CAP).astype(np.int8).reshape(-1)}
+
+        return load_or_make(self.aspect, "time-clearance", make, CLEAR_CAP)["clear"]
 
     def levels(self, q: np.ndarray) -> int | None:
         """Cells of L-inf travel from q's cell to the goal, or None outside the field."""
@@ -99,32 +103,16 @@ class TimeField(PaddedBox):
         return self.centres(path)
 
     # ----- cache ---------------------------------------------------------------------------
-    @staticmethod
-    def path_for(aspect: Aspect, geometry, corners: bool = True) -> FilePath:
-        p = cache_path(geometry, aspect.resolution)
-        return p.with_name(p.stem + ("-timefield.npz" if corners else "-timebound.npz"))
-
-    def save(self, path: FilePath) -> None:
-        save_npz_atomic(path, True, format=FIELD_FORMAT, goal=self.goal_q, dist=self.dist, cells=len(self.aspect.cells))
-
     @classmethod
     def load_or_build(cls, aspect: Aspect, geometry, goal_q: np.ndarray, corners: bool = True) -> TimeField:
-        """From the cache beside the aspect when it matches this aspect and goal, else built and saved."""
-        path = cls.path_for(aspect, geometry, corners)
-        try:
-            with np.load(path) as z:
-                ok = int(z["format"]) == FIELD_FORMAT and int(z["cells"]) == len(aspect.cells)
-                if ok and np.allclose(z["goal"], goal_q):
-                    return cls(aspect, goal_q, z["dist"], corners)
-        except (OSError, KeyError, ValueError):
-            pass  # absent, stale or corrupt: rebuild
-        field = cls(aspect, goal_q, corners=corners)
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            field.save(path)
-        except OSError:
-            pass  # a read-only cache still plans
-        return field
+        """Mapped from the cache of this grid and goal (planner/derived.py), else searched and saved."""
+        goal_q = np.asarray(goal_q, dtype=float)
+
+        def make() -> dict[str, np.ndarray]:
+            return {"dist": cls(aspect, goal_q, corners=corners).dist}
+
+        dist = load_or_make(aspect, "time-field", make, FIELD_FORMAT, goal_q.tolist(), corners)["dist"]
+        return cls(aspect, goal_q, dist, corners)
 
 
 def _box_offsets(strides: np.ndarray) -> np.ndarray:
@@ -214,11 +202,13 @@ class TimeFieldPlanner(PathPlanner):
         with self._lock:
             if self._inner is None:
                 f = self._field_unlocked()
-                mask = np.zeros(self.space.aspect.shape, dtype=bool)
-                keep = np.flatnonzero(f.clear >= 2)
-                ijk = np.stack(np.unravel_index(keep, f.shape), axis=1) + f.lo
-                mask[tuple(ijk.T)] = True
-                self._inner = GridScreen(self.space.aspect, mask)
+
+                def inner_cells() -> np.ndarray:
+                    keep = np.flatnonzero(f.clear >= 2)
+                    ijk = np.stack(np.unravel_index(keep, f.shape), axis=1) + f.lo
+                    return np.ravel_multi_index(tuple(ijk.T), self.space.aspect.shape)
+
+                self._inner = GridScreen(self.space.aspect, cells=inner_cells, name="inner")
             return self._inner
 
     def solve(self, query: Query, deadline: float) -> Path | None:

@@ -1,4 +1,5 @@
-"""`qspm bench ex1|ex2|ex3|latency|throughput`: the paper's experiments, the stack's latency and plan throughput."""
+"""`qspm bench ex1|ex2|ex3|latency|throughput|startup`: the paper's experiments, the stack's latency, plan
+throughput and start-up."""
 
 from __future__ import annotations
 
@@ -18,6 +19,8 @@ def cmd_bench(ctx: Context, args: argparse.Namespace) -> int:
 
     if args.experiment == "throughput":
         return _throughput(args)
+    if args.experiment == "startup":
+        return _startup(ctx, args)
     if args.experiment == "aspect":
         return _aspect(ctx, args, bench)
     if args.experiment in ("ex3", "latency"):
@@ -102,6 +105,29 @@ def _aspect(ctx: Context, args: argparse.Namespace, bench) -> int:
     return EXIT_OK
 
 
+def _startup(ctx: Context, args: argparse.Namespace) -> int:
+    from planner.bench import machine_info
+    from services.startup_bench import startup
+
+    replicas = tuple(int(r) for r in (args.replicas or (1, 3)))
+    repeat = args.n or 3
+    if not all(1 <= r <= 8 for r in replicas) or not 1 <= repeat <= 20:
+        raise CliError("INVALID_REQUEST", "--replicas must be in [1, 8] and --n (runs of each) in [1, 20]")
+    with BenchProgress(ctx.quiet) as prog:
+        out = startup(port=args.port, repeat=repeat, replicas=replicas, cold=not args.no_cold, progress=prog.update)
+    out["machine"] = machine_info()
+    lines = []
+    for key, row in out["rows"].items():
+        med = row["median"]
+        if not med:
+            lines.append(f"{key}: failed {row['errors']}")
+            continue
+        procs = ", ".join(f"{n} {p['start_to_ready_s']} s / {p['uss_mb']} MB uss" for n, p in med["processes"].items())
+        lines.append(f"{key} (median of {row['runs']}): stack {med['stack_ready_s']} s; {procs}")
+    emit(args, out, "\n".join(lines))
+    return EXIT_OK if out["ok"] else EXIT_FAILED
+
+
 def _throughput(args: argparse.Namespace) -> int:
     from qspm.cli.stack import client_config, open_client
     from services import bench as live
@@ -126,8 +152,8 @@ def _throughput(args: argparse.Namespace) -> int:
 
 def register(sub) -> None:
     bn = sub.add_parser("bench", help="benchmarks: ex1, ex2 (planner); aspect (its build); ex3, latency (a stack "
-                        "they start); throughput (a running stack)")  # fmt: skip
-    bn.add_argument("experiment", choices=("ex1", "ex2", "aspect", "ex3", "latency", "throughput"))
+                        "they start); throughput (a running stack); startup (qspm up, warm and cold)")  # fmt: skip
+    bn.add_argument("experiment", choices=("ex1", "ex2", "aspect", "ex3", "latency", "throughput", "startup"))
     bn.add_argument("--port", type=int, default=17470, help="ex3/latency: router port of the stack they start")
     bn.add_argument("--n", type=int, help=f"ex1/ex2: boundary points (ex2: n*(n-1) pairs; default {BOUNDARY_POINTS}); "
                     f"latency: plan queries (default {LATENCY_QUERIES})")  # fmt: skip
@@ -139,6 +165,9 @@ def register(sub) -> None:
     bn.add_argument("--no-reference", action="store_true", help="skip the near-optimal reference paths")
     bn.add_argument("--metric", choices=("length", "time"), default="length",
                     help="ex1/ex2: what our planner minimises; time also reports motion time against the grid bound")  # fmt: skip
+    bn.add_argument("--replicas", type=int, action="append", metavar="N",
+                    help="startup: planner replicas of a run (repeatable; default 1 and 3); --n runs of each")
+    bn.add_argument("--no-cold", action="store_true", help="startup: warm runs only (no run from empty caches)")
     bn.add_argument("--clients", type=int, default=8, help="throughput: concurrent closed-loop clients")
     bn.add_argument("--seconds", type=float, default=20.0, help="throughput: how long to load the stack")
     from services.config import add_zenoh_flags

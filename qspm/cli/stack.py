@@ -57,6 +57,8 @@ def cmd_up(ctx: Context, args: argparse.Namespace) -> int:
             raise CliError("INVALID_REQUEST", str(exc)) from None
     if not (math.isfinite(args.stall) and args.stall > 0):
         raise CliError("INVALID_REQUEST", "--stall must be a positive number of seconds")
+    if not 1 <= args.planners <= 8:
+        raise CliError("INVALID_REQUEST", "--planners must be in [1, 8]")
     geometry = ctx.geometry_path  # `qspm --geometry X up`: every process loads X
 
     def progress(line: str) -> None:
@@ -67,7 +69,7 @@ def cmd_up(ctx: Context, args: argparse.Namespace) -> int:
         return up(start, port=args.port, config=args.config, record=Path(args.record) if args.record else None,
                   device=args.device or os.environ.get("QSPM_DEVICE"), geometry=geometry, insecure=args.insecure,
                   reset_rate_hz=args.reset_rate, progress=progress, stall_s=args.stall,
-                  ready_file=Path(args.ready_file) if args.ready_file else None)  # fmt: skip
+                  ready_file=Path(args.ready_file) if args.ready_file else None, planners=args.planners)  # fmt: skip
     except FieldError as exc:
         raise CliError("CONFIG_ERROR", str(exc)) from None
 
@@ -169,6 +171,7 @@ def register(sub) -> None:
                      "(default: services/router.py RESET_RATE_HZ, 200; 0: no limit)")
     upp.add_argument("--ready-file", metavar="FILE",
                      help="once every service is ready, write the `running` JSON line here (removed when the stack stops)")
+    upp.add_argument("--planners", type=int, default=1, metavar="N", help="planner service replicas on this host (default 1)")
     upp.add_argument("--stall", type=float, default=120.0, metavar="S",
                      help="give up when a starting service shows no progress in its log for S seconds (default 120)")
     upp.add_argument("--insecure", action="store_true",
