@@ -14,7 +14,7 @@ ENV PATH=/opt/qspm/bin:$PATH \
 # kernel, at build time: a container is ready in seconds, not after a 20 s aspect build and
 # a minute of compilation.
 COPY cache/ /var/cache/qspm/
-RUN qspm --quiet aspect build --warm
+RUN qspm --quiet warm
 
 WORKDIR /var/lib/qspm
 ENTRYPOINT ["/usr/bin/tini", "--"]

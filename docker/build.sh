@@ -53,7 +53,7 @@ cp "$root/docker/Dockerfile" "$ctx/Dockerfile"
 # the image build then only checks them (they are keyed by the geometry's hash).
 mkdir -p "$ctx/cache"
 cache="${QSPM_CACHE_DIR:-$root/.cache/test}"
-QSPM_CACHE_DIR="$cache" "$root/.venv/bin/qspm" --quiet aspect build --warm >/dev/null
+QSPM_CACHE_DIR="$cache" "$root/.venv/bin/qspm" --quiet warm >/dev/null
 cp "$cache"/aspect-*.npz "$ctx/cache/"
 echo "docker/build.sh: building $tag (installs qspm, checks the A3 cache, compiles the kernels)" >&2
 t0=$(date +%s)

@@ -18,7 +18,9 @@ import zenoh
 from schemas.messages import OperatingState, decode, mime_of
 from services import client
 from services.bench import Running
+from services.log import read_events
 from services.stack import MODULES, SERVICES
+from services.warmup import is_warm
 from tests.conftest import TABLE1_DEG
 
 PORT = 17463
@@ -92,9 +94,13 @@ def wait_restarted(session, keys, up_pid: int, name: str, old_pid: int, timeout:
 
 
 def test_every_service_killed_is_restarted_and_the_device_stays_safe(checker, aspect):
+    warm = is_warm()  # after qspm warm (./test runs it), no service compiles anything at start
     running = Running(PORT, start_deg=list(TABLE1_DEG[0]))
     with running as session:
         up_pid, keys = running.proc.pid, running.keys
+        logs = Path(running.info["logs"])
+        compiled = [f.name for f in logs.glob("*.log") if read_events(f, "compiling")]
+        assert not (warm and compiled), f"services compiled at start after qspm warm: {compiled}"
         dev = Device(session, keys)
         targets = [np.radians(TABLE1_DEG[k % 4]).tolist() for k in range(1, 8)]
         try:
@@ -124,3 +130,16 @@ def test_every_service_killed_is_restarted_and_the_device_stays_safe(checker, as
                 assert nxt.ok, (name, nxt.phases, nxt.final and nxt.final.error)
         finally:
             dev.close()
+
+
+def test_the_startup_bench_reports_every_process():
+    """`qspm bench startup` in short (warm, one run, one replica): figures for every process."""
+    from services.startup_bench import startup
+
+    out = startup(port=PORT + 1, repeat=1, replicas=(1,), cold=False)
+    assert out["ok"], out
+    med = out["rows"]["warm_1_planner"]["median"]
+    assert set(med["processes"]) == {"router", "sim", *SERVICES}
+    for name, row in med["processes"].items():
+        assert row["start_to_ready_s"] is not None and row["start_to_ready_s"] > 0, (name, row)
+        assert 0 < row["uss_mb"] <= row["pss_mb"] <= row["rss_mb"], (name, row)
