@@ -26,17 +26,12 @@ from services.log import read_events
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 
-def _boot_time() -> float:
-    for line in Path("/proc/stat").read_text().splitlines():
-        if line.startswith("btime "):
-            return float(line.split()[1])
-    raise RuntimeError("no btime in /proc/stat")
-
-
 def started_at(pid: int) -> float:
-    """A process's start, wall-clock seconds (the kernel's record, 1/CLK_TCK resolution)."""
+    """A process's start, wall-clock seconds: its start in clock ticks since boot
+    (/proc/PID/stat) against the boot-time clock now (btime is whole seconds: too coarse)."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return _boot_time() + int(fields[19]) / CLK_TCK
+    since_start = time.clock_gettime(time.CLOCK_BOOTTIME) - int(fields[19]) / CLK_TCK
+    return time.time() - since_start
 
 
 def memory_mb(pid: int) -> dict[str, float]:

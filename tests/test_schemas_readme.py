@@ -1,4 +1,4 @@
-"""Every example payload in schemas/README.md decodes with the Struct its heading names (an
+"""Every example payload in docs/protocol.md decodes with the Struct its heading names (an
 outside client is written from that page alone), and encodes back to the same message."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from schemas import messages
 from schemas.messages import JSON, decode, encode
 from tests.conftest import REPO
 
-TEXT = (REPO / "schemas" / "README.md").read_text()
+TEXT = (REPO / "docs" / "protocol.md").read_text()
 EXAMPLES = re.findall(r"^### `[^`]+` \([^,]+, (\w+)[^)]*\)\n(?:.*?\n)*?```json\n(.*?)\n```", TEXT, flags=re.M)
 
 

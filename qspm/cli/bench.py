@@ -5,9 +5,11 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
 from qspm.cli.common import EXIT_FAILED, EXIT_OK, BenchProgress, CliError, Context, add_json, emit
 
+_ROOT = Path(__file__).resolve().parents[2]
 BOUNDARY_POINTS = 50
 LATENCY_QUERIES = 200
 
@@ -21,6 +23,10 @@ def cmd_bench(ctx: Context, args: argparse.Namespace) -> int:
         return _throughput(args)
     if args.experiment == "startup":
         return _startup(ctx, args)
+    if args.experiment == "report":
+        from qspm.cli.report import cmd_report
+
+        return cmd_report(ctx, args)
     if args.experiment == "aspect":
         return _aspect(ctx, args, bench)
     if args.experiment in ("ex3", "latency"):
@@ -152,8 +158,9 @@ def _throughput(args: argparse.Namespace) -> int:
 
 def register(sub) -> None:
     bn = sub.add_parser("bench", help="benchmarks: ex1, ex2 (planner); aspect (its build); ex3, latency (a stack "
-                        "they start); throughput (a running stack); startup (qspm up, warm and cold)")  # fmt: skip
-    bn.add_argument("experiment", choices=("ex1", "ex2", "aspect", "ex3", "latency", "throughput", "startup"))
+                        "they start); throughput (a running stack); startup (qspm up, warm and cold); "
+                        "report (run them and rewrite docs/benchmarks.md and the README's figures)")  # fmt: skip
+    bn.add_argument("experiment", choices=("ex1", "ex2", "aspect", "ex3", "latency", "throughput", "startup", "report"))
     bn.add_argument("--port", type=int, default=17470, help="ex3/latency: router port of the stack they start")
     bn.add_argument("--n", type=int, help=f"ex1/ex2: boundary points (ex2: n*(n-1) pairs; default {BOUNDARY_POINTS}); "
                     f"latency: plan queries (default {LATENCY_QUERIES})")  # fmt: skip
@@ -168,6 +175,11 @@ def register(sub) -> None:
     bn.add_argument("--replicas", type=int, action="append", metavar="N",
                     help="startup: planner replicas of a run (repeatable; default 1 and 3); --n runs of each")
     bn.add_argument("--no-cold", action="store_true", help="startup: warm runs only (no run from empty caches)")
+    bn.add_argument("--only", metavar="A,B", help="report: these benchmarks only (ex1, ex2, time, latency, ex3, startup, fresh)")
+    bn.add_argument("--quick", action="store_true", help="report: small sizes (a check that it works, not figures to keep)")
+    bn.add_argument("--page", default=str(_ROOT / "docs" / "benchmarks.md"), help="report: the page to rewrite")
+    bn.add_argument("--readme", default=str(_ROOT / "README.md"), help="report: the README whose figures table to rewrite "
+                    "('' for none)")  # fmt: skip
     bn.add_argument("--clients", type=int, default=8, help="throughput: concurrent closed-loop clients")
     bn.add_argument("--seconds", type=float, default=20.0, help="throughput: how long to load the stack")
     from services.config import add_zenoh_flags
