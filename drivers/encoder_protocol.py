@@ -1,4 +1,4 @@
-"""The encoder board's line protocol (SPEC 5), without any I/O.
+"""The encoder board's line protocol (docs/deployment.md), without any I/O.
 
 One ASCII line per sample, NMEA-style:  $QE,<seq>,<t_us>,<c1>,<c2>,<c3>,<c4>*<XX>\\r\\n
 with counts 0..4095 for theta1A, theta1B, theta1C, theta2C and XX the hex XOR of the bytes

@@ -28,7 +28,7 @@ class Register:
         return self.number - 1
 
 
-# The one register table (SPEC 5).
+# The one register table (docs/deployment.md prints it).
 REGISTERS: dict[str, Register] = {
     "position": Register(200, 2, True, "motor position, counts (int32, high word first)"),
     "speed": Register(202, 1, True, "raw * 16 * 360 / 4096 = deg/s, motor side"),

@@ -1,4 +1,4 @@
-"""The aspect A3 as a joint-space voxel grid (paper eq. 3; SPEC 3).
+"""The aspect A3 as a joint-space voxel grid (paper eq. 3; docs/planning.md).
 
 Built once per geometry by a breadth-first flood fill from Q_C over face-neighbouring
 valid cells, so the result is the path-connected component of Q_C by construction. Each

@@ -1,9 +1,9 @@
-"""Kinematics of the spherical 3-RRR equivalent of the qSPM (SPEC 2), vectorised over batches.
+"""Kinematics of the spherical 3-RRR equivalent of the qSPM (docs/planning.md), vectorised over batches.
 
 Conventions: joint readings Q in radians, shape (N, 3), legs (A, B, C); the model angle of
 a joint is Q - joint_offset. R is the platform rotation (N, 3, 3); the end effector is
 R_E = R @ ZXZ(ee_offset) and its pose P = ZXZ angles of R_E. The working mode of a
-configuration is the sign triple of B_ii = (u_i x w_i) . v_i (SPEC 2), looked up in the
+configuration is the sign triple of B_ii = (u_i x w_i) . v_i, looked up in the
 geometry's mode table.
 """
 
@@ -83,7 +83,7 @@ class Kinematics:
         return zxz_to_matrix(p) @ self.ee_offset.T
 
     def relative_pose(self, p: np.ndarray) -> np.ndarray:
-        """P_r = P - C with the angles wrapped to (-pi, pi] (SPEC 1)."""
+        """P_r = P - C with the angles wrapped to (-pi, pi] (the paper's relative pose)."""
         return wrap_pi(np.asarray(p) - self.geometry.workspace_centre)
 
     # ----- inverse kinematics ---------------------------------------------------------
@@ -202,7 +202,7 @@ class Kinematics:
         return rotate_about(self.u[LEG_C], th, self.v0[LEG_C])
 
     def theta2c(self, q: np.ndarray, r: np.ndarray) -> np.ndarray:
-        """Passive angle theta_2C (reading, rad) from a configuration (SPEC 2)."""
+        """Passive angle theta_2C (reading, rad) from a configuration."""
         w_c = self.intermediate_axes(q)[:, LEG_C]
         vb = self.base_platform_axis_c(q)
         vc = self.platform_axes(r)[:, LEG_C]

@@ -1,4 +1,4 @@
-"""The one validity checker (paper eq. 2-3, SPEC 2-3): joint box, W_app, mode m3, eta, clearance.
+"""The one validity checker (paper eq. 2-3; docs/planning.md): joint box, W_app, mode m3, eta, clearance.
 
 Everything that judges a state calls this object: the aspect builder in batches, the
 planners, the certifier and the CLI. So a path is never judged by two different rules.

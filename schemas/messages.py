@@ -1,4 +1,4 @@
-"""Every message on the qspm Zenoh keys (SPEC 4) as a typed, versioned msgspec Struct.
+"""Every message on the qspm Zenoh keys (docs/protocol.md) as a typed, versioned msgspec Struct.
 
 Wire units are SI (rad, s, N m). MessagePack by default; JSON when the sender says
 `application/json`. `decode` validates types, lengths and ranges and raises

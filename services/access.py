@@ -1,5 +1,5 @@
 """Who may do what on the Zenoh fabric: the roles, and the router's access-control config
-they become (`access_control` in zenohd's format, SPEC 7).
+they become (`access_control` in zenohd's format; docs/architecture.md, Zenoh behaviours).
 
 The router denies by default. A principal is a certificate's common name (mTLS,
 services/certs.py); each role is a list of grants, and each grant is what Zenoh needs for one

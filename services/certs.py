@@ -2,7 +2,7 @@
 per operator and per observer (`qspm certs init DIR`).
 
 The certificate's common name is the principal's name (`qspm-motor`, `operator-alice`,
-...), which is what the router's access control matches (`cert_common_names`, SPEC 7); the
+...), which is what the router's access control matches (`cert_common_names`; docs/safety.md); the
 router's certificate also names the hosts and addresses clients dial (subject alternative
 names). Keys are ECDSA P-256, written with mode 0600; nothing is overwritten unless asked.
 The directory also gets the router's access-control config for exactly these principals

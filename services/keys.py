@@ -1,4 +1,4 @@
-"""The SPEC 4 key names for one device (`qspm/{dev}/...`)."""
+"""The key names (docs/protocol.md) for one device (`qspm/{dev}/...`)."""
 
 from __future__ import annotations
 

@@ -10,7 +10,7 @@ Safety rules, each a transition below:
 - while ENABLED, no encoder sample for `watchdog_s` means quick stop and FAULT;
 - an e-stop means quick stop and FAULT; only an explicit `enable` leaves FAULT;
 - the bus range-checks every write before it is sent (drivers/simplex.py).
-Execution strategies (SPEC 6): `paper` ramps each drive independently to each waypoint and
+Execution strategies (docs/planning.md): `paper` ramps each drive independently to each waypoint and
 switches when all joints are within the tolerance; `synchronized` scales each drive's ramp
 speed and acceleration per segment so all joints arrive together, following the segments.
 What is certified is the curve the drives will trace (services/trajectory.py predicts it

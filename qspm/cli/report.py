@@ -35,7 +35,8 @@ def _md_table(header: list[str], rows: list[list[object]]) -> str:
     return "\n".join([line(header), line(["---"] * len(header)), *(line(r) for r in rows)])
 
 
-def _planner_bench(ctx: Context, experiment: str, n: int, metric: str) -> tuple[dict, str]:
+def _planner_bench(ctx: Context, experiment: str, n: int, metric: str, headline: bool = False) -> tuple[dict, str]:
+    """Ex1 or Ex2 as a table; with `headline`, its time ratio is the README's Ex1 figure."""
     from planner import bench
     from planner.api import Planner
 
@@ -55,8 +56,7 @@ def _planner_bench(ctx: Context, experiment: str, n: int, metric: str) -> tuple[
     if "time" in rep:
         r = rep["time"]["motion_over_bound"]
         extra += f" Motion time / the grid's L∞ bound: p50 {r.get('p50')}, p99 {r.get('p99')}, max {r.get('max')}."
-    return {"rrt_over_ours_p50": ratio, **({"time_over_bound_p99": rep["time"]["motion_over_bound"].get("p99")}
-                                           if "time" in rep else {})}, table + extra  # fmt: skip
+    return ({"rrt_over_ours_p50": ratio} if headline else {}), table + extra
 
 
 def _latency(port: int, n: int) -> tuple[dict, str]:
@@ -158,7 +158,7 @@ def cmd_report(ctx: Context, args: argparse.Namespace) -> int:
         raise CliError("INVALID_REQUEST", f"no page {page}")
     size = {k: v[1 if args.quick else 0] for k, v in SIZES.items()}
     runs: dict[str, Callable[[], tuple[dict, str]]] = {
-        "ex1": lambda: _planner_bench(ctx, "ex1", size["ex1"], "length"),
+        "ex1": lambda: _planner_bench(ctx, "ex1", size["ex1"], "length", headline=True),
         "ex2": lambda: _planner_bench(ctx, "ex2", size["ex2"], "length"),
         "time": lambda: _planner_bench(ctx, "ex1", size["time"], "time"),
         "latency": lambda: _latency(args.port, size["latency"]),

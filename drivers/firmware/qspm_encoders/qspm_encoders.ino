@@ -4,8 +4,8 @@
 //     $QE,<seq>,<t_us>,<c1>,<c2>,<c3>,<c4>*<XX>\r\n
 //
 // c1..c4 = theta1A, theta1B, theta1C, theta2C counts (0..4095); XX = hex XOR of the bytes
-// between '$' and '*' (SPEC 5). Signs and zero offsets are applied on the host, from the
-// device config, so this sketch never needs recalibrating.
+// between '$' and '*' (docs/deployment.md, The encoder board). Signs and zero offsets are
+// applied on the host, from the device config, so this sketch never needs recalibrating.
 //
 // Wiring: one shared SSI clock, one data line per encoder.
 
