@@ -94,8 +94,8 @@ class EncoderDriver:
             ready, _, _ = select.select([self._ser.fileno()], [], [], timeout)
             if ready:
                 # Everything there is (the port never blocks: timeout 0). A socket:// bridge
-                # says 1 for "readable" whatever it holds: reading only n bytes took the
-                # stream a byte per poll, most of a core in the container deployment.
+                # says 1 for "readable" whatever it holds: reading only n bytes would take
+                # the stream a byte per poll.
                 chunks.append(self._ser.read(max(self._ser.in_waiting, READ_CHUNK)))
         except (serial.SerialException, OSError, ValueError):
             self._drop()

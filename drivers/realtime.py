@@ -60,9 +60,9 @@ def raise_priority(name: str) -> dict:
 def freeze_heap() -> int:
     """Put everything alive now (imports, loaded data, compiled kernels' wrappers) out of
     the cyclic garbage collector's reach, once a process has started: a full collection
-    walks every tracked object, about 59 000 in the motor service, and took 40-47 ms on
-    this machine, holding the GIL, so an e-stop arriving then waited for it. After
-    gc.freeze() a collection walks only what was allocated since (0.01 ms measured). What
+    walks every tracked object (tens of thousands in the motor service) holding the GIL, so
+    an e-stop arriving then would wait for it. After gc.freeze() a collection walks only
+    what was allocated since. What
     was garbage is collected first; objects frozen now and freed later are freed by their
     reference counts as ever, only cycles among them would stay. Returns how many objects
     were frozen."""

@@ -98,8 +98,8 @@ def path_lengths(wp: np.ndarray) -> tuple[float, float]:
 
 def request_seed(ends: bytes) -> int:
     """A seed derived from the query itself, its start's and goal's float64 bytes (stable
-    across processes, unlike hash(); CRC-32: a sha256 of the same bytes cost a direct plan
-    4 % of its time)."""
+    across processes, unlike hash(); CRC-32, because a cryptographic hash would be a visible
+    share of a direct plan)."""
     return zlib.crc32(ends) & 0x7FFFFFFF
 
 
@@ -184,8 +184,8 @@ class Planner:
 
     def warm_up(self) -> None:
         """Pay the one-time costs now instead of on the first request that needs them: every
-        compiled kernel and the grid-geodesic field to Q_C (about a second). Services call this
-        at start."""
+        compiled kernel and the fields to Q_C (mapped from the cache once made). Services call
+        this at start."""
         for p in self.planners.values():
             p.warm_up()
         self.compile_kernels()
@@ -304,8 +304,8 @@ class Planner:
 
     # ----- planning ------------------------------------------------------------------
     def plan(self, req: PlanRequest) -> PlanResult:
-        """The pipeline. The start's exact check (a compiled call of about 7 us with cold
-        caches, 5-10 % of a direct plan) is deferred while only SCREENED_PLANNERS run, for a
+        """The pipeline. The start's exact check (a noticeable share of a direct plan) is
+        deferred while only SCREENED_PLANNERS run, for a
         start inside the grid screen: a path they propose is certified, and a certified path
         is valid at every state, its start included (the certifier checks what the exact
         check does, with margins). Before any other planner, or when they find nothing, the
@@ -315,7 +315,7 @@ class Planner:
         if isinstance(checked, PlanResult):
             return checked
         q0, qf = checked.ends
-        if math.dist(checked.flat[:3], checked.flat[3:]) < 1e-9:  # (np.linalg.norm: 3 % of a direct plan)
+        if math.dist(checked.flat[:3], checked.flat[3:]) < 1e-9:  # (not np.linalg.norm: per-call overhead)
             path = Path(checked.ends, "direct")
             cert = timer.certify(path)
             bad = None if cert.ok else self._start_error(checked)

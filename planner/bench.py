@@ -144,7 +144,7 @@ def run(
     t0 = time.perf_counter()
     for k, (a, b) in enumerate(qs):
         # The two variants take turns going first: the second run of a query finds its grid
-        # cells and code in the CPU caches (measured: up to 20 % faster, search included).
+        # cells and code in the CPU caches, so neither variant always gets the warm caches.
         for cells in (True, False) if k % 2 == 0 else (False, True):
             planner.certifier.use_cells = cells
             try:

@@ -48,8 +48,7 @@ ETA_NEAR_FACTOR = 1.5
 MIN_STEP = 1e-5  # rad: an interval that still needs splitting below this is not certifiable
 # Clearances above this are lower bounds (conservative). At the 2 deg maximum step the bound
 # needs c_k + c_k+1 >= rate*h + margin, about 32 mm for sigma_max(J) ~ 1, so a bound of 20 mm
-# per sample rarely forces more than one split; below it distances are exact. (Measured side
-# by side: 2 deg / 20 mm certifies the same paths 27 % faster than 1 deg / 15 mm.)
+# per sample rarely forces more than one split; below it distances are exact.
 CLEARANCE_CUTOFF_MM = 20.0
 FCL_WINDOW_MM = 5.0  # pairs within margin + this at the closest sample go to FCL (none: no FCL call)
 MAX_SAMPLES = 200_000
@@ -60,8 +59,8 @@ MERGE_GAP = MAX_STEP
 
 
 class Certificate(NamedTuple):
-    """What was checked and what was found, for the plan reply. (Immutable as a NamedTuple:
-    a frozen dataclass of these 13 fields took 3.8 us to build here, this 0.5 us.)"""
+    """What was checked and what was found, for the plan reply (a NamedTuple: immutable, and
+    built once per request on the hot path, where a frozen dataclass is several times slower)."""
 
     ok: bool
     samples: int  # exact samples (0 when certified cells covered the whole path)

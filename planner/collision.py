@@ -328,16 +328,16 @@ def quats_z_to(d: np.ndarray) -> np.ndarray:
 
 
 # fcl.distance returns the distance, and copies the nearest points and both geometries into
-# its result object when the distance is below the result's min_distance: a fresh
-# DistanceResult() cost 2.5 of its 3.1 us per call that way (measured). One result at -inf is
-# never written (so threads may share it), and one request with the defaults is only read.
+# its result object when the distance is below the result's min_distance, most of a call's
+# time. One result at -inf is never written (so threads may share it), and one request with
+# the defaults is only read.
 _DISTANCE_REQUEST = fcl.DistanceRequest()
 _DISTANCE_ONLY = fcl.DistanceResult(-math.inf)
 
 
 def _place(obj: fcl.CollisionObject, quat: np.ndarray, mid: np.ndarray) -> None:
-    """Move one capsule. Rotation and translation set apart: python-fcl's Transform(R, t)
-    cost 5.4 us to build, these two calls 2.2 us together (measured)."""
+    """Move one capsule. Rotation and translation set apart: building python-fcl's
+    Transform(R, t) costs more than both calls."""
     obj.setQuatRotation(quat)
     obj.setTranslation(mid)
 

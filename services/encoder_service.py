@@ -44,8 +44,8 @@ def compile_poses(geometry: Geometry) -> tuple:
 
 def measured_cps(args: tuple, q: np.ndarray, theta2c: np.ndarray, stamps: list[float]) -> list[ArmMeasuredCp | None]:
     """The poses of a batch of readings (FK from (Q, theta_2C) in the operating mode), one
-    compiled call (kernels.pose.measured_poses: numpy took ~5 ms a batch at 200 Hz, a quarter
-    of a core at real-time priority); None where FK does not close the loop."""
+    compiled call (kernels.pose.measured_poses: this runs at real-time priority, where numpy's
+    per-call overhead would take a large share of a core); None where FK does not close the loop."""
     resid, pose, quat, eta, mode = measured_poses(np.ascontiguousarray(q, dtype=float),
                                                   np.ascontiguousarray(theta2c, dtype=float), *args)  # fmt: skip
     out: list[ArmMeasuredCp | None] = [None] * len(q)

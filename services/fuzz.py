@@ -192,8 +192,8 @@ def messages(n: int, seed: int, q: list[float]) -> list[tuple[str, bytes, str | 
 
 RSS_SAMPLES = 4  # the campaign reads every service's memory at each quarter of its messages
 # Growth tolerated while the messages are sent again: the services' high-water marks are
-# reached in steps that vary from run to run (up to 36 MB in the motor service's replay,
-# 2026-12-17), so this catches a leak of about 0.5 KB a message over 100 000 of them.
+# reached in steps that vary from run to run (tens of MB), so this catches a leak of about
+# 0.5 KB a message over 100 000 of them.
 LEAK_KIB = 48 * 1024
 
 
@@ -320,10 +320,9 @@ def campaign(session: zenoh.Session, keys: Keys, n: int = 100_000, seed: int = 0
 def memory_growing(before: dict[str, int | None], after: dict[str, int | None]) -> list[str]:
     """The services whose memory grew by more than LEAK_KIB while the campaign's messages were
     sent a second time. The first pass raises a service's memory to a high-water mark
-    (allocator arenas kept after the largest payloads, Zenoh's buffers: a 200 000-message
-    campaign, 2026-12-17, took the router from 42 to 150 MB by its 100 000th message and no
-    further); the same messages again raise it little if at all, while a leak grows again
-    by as much as it leaked the first time."""
+    (allocator arenas kept after the largest payloads, Zenoh's buffers); the same messages
+    again raise it little if at all, while a leak grows again by as much as it leaked the
+    first time."""
     return [name for name, kib in after.items()
             if kib is not None and before.get(name) is not None and kib - before[name] > LEAK_KIB]  # fmt: skip
 
@@ -400,8 +399,8 @@ def flood(cfg, probe: zenoh.Session, keys: Keys, log_dir: Path, n: int = 10_000,
         target = np.radians(TABLE1_DEG[1]).tolist()  # a PTP move of several seconds from trial 1
         probe.put(keys.reset, encode(ResetRequest(request_id="flood-main", target=target)), encoding=MSGPACK)
         # The burst goes once the motor service's own state says the move runs: its start
-        # (the drives enabled, the first segment written: 40-90 ms of Modbus exchanges on the
-        # control thread, with or without a flood) is then behind, and reported apart.
+        # (the drives enabled, the first segment written: tens of ms of Modbus exchanges on
+        # the control thread, with or without a flood) is then behind, and reported apart.
         moving.wait(10)
         stops_before = len(read_events(motor_log, "quick_stop"))
         burst_t0 = time.monotonic()

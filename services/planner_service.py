@@ -7,8 +7,8 @@ full); `Planner.plan` is safe to run from several at once. Resets are not run he
 orchestrator asks a planner like any client.
 
 Replicas: Zenoh does not spread queries. Queryables that do not say `complete` all get
-every query (N replicas, N times the work); complete ones get them all at the first one
-(measured: 60 of 60). So each replica serves planner/plan as complete (a plain client is
+every query (N replicas, N times the work); complete ones get them all at the first one.
+So each replica serves planner/plan as complete (a plain client is
 answered by one replica, and by another when that one goes), and also its own key
 planner/replicas/{zid}, with a liveliness token there: qspm's clients (services/client.py,
 PlannerPool) list the replicas and take turns, and retry on the next when one is gone.

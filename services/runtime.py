@@ -117,9 +117,8 @@ def run_service(name: str, cfg: StackConfig, serve: Serve, log: EventLog) -> int
             from drivers.realtime import PRIORITY, freeze_heap, log_gc_pauses
 
             # On the motion's path (the processes that run real-time), everything is loaded
-            # and declared now: no full garbage collection walks that again. (The planner's
-            # round trip seemed slower with it in alternated runs, 1.4 against 1.1 ms p50:
-            # not proven, and a collection there delays no e-stop.)
+            # and declared now: no full garbage collection walks that again. (Not the
+            # planner: a collection there delays no e-stop.)
             frozen = 0
             if name in PRIORITY:
                 frozen = freeze_heap()

@@ -99,7 +99,7 @@ def predict(q_start: np.ndarray, segments: tuple[Segment, ...], tolerance: float
     """Simulate the controller's switching rule and the drives' trapezoids from rest at
     q_start: (times, joint states), one sample per control period, the last at rest on the
     final goal. Compiled (numba, without the GIL): the motor service predicts on its control
-    thread, and the interpreted loop took 10-50 ms a curve (a 12 s move: 6 000 drive steps)."""
+    thread, and a long move is thousands of drive steps."""
     if not segments:  # (the compiled loop does not check its indices)
         raise ValueError("a curve needs at least one segment")
     goals = np.array([seg.goal for seg in segments], dtype=float).reshape(-1, 3)
@@ -110,7 +110,7 @@ def predict(q_start: np.ndarray, segments: tuple[Segment, ...], tolerance: float
 
 
 def compile_prediction() -> None:
-    """Load predict()'s machine code now (compiling it once per install, about 5 s): the
+    """Load predict()'s machine code now (compiling it once per install: qspm warm): the
     motor service calls this before it says ready, so its first move does not wait."""
     rest = np.zeros(3)
     predict(rest, (Segment(rest, (1, 1, 1), (1, 1, 1)),), 1e-3, 1.0)

@@ -1,7 +1,7 @@
 """Shared fixtures: the default geometry, its checker and its 1-degree aspect.
 
 The aspect cache for tests lives in <repo>/.cache/test (git-ignored), so the 1-degree build
-(about 20 s) happens once per machine, and CLI subprocesses share it through QSPM_CACHE_DIR.
+happens once per machine, and CLI subprocesses share it through QSPM_CACHE_DIR.
 """
 
 from __future__ import annotations
@@ -75,9 +75,9 @@ def run_cli(*args: str, stdin: str | None = None, timeout: float = 120) -> subpr
 
 # Modules that run stacks or pseudo-terminals on deadlines (watchdogs, answer timeouts): they
 # run after the others; where the motion path cannot run real-time (drivers/realtime.py),
-# only once the container image's background build is over (under the build's load the
-# ordinary-priority encoder feed went quiet for 120-160 ms, seen twice in three full runs;
-# real-time, a run of test_services.py and test_drivers.py beside a build passed whole).
+# only once the container image's background build is over (under the build's load an
+# ordinary-priority encoder feed can go quiet for longer than the motors' watchdog allows;
+# a real-time one cannot be starved by it).
 DEADLINE_MODULES = ("tests/test_drivers.py", "tests/test_config.py", "tests/test_security.py", "tests/test_services.py",
                     "tests/test_supervision.py")
 

@@ -36,8 +36,8 @@ def image(timeout: float = 1500) -> str:
 def wait_built(timeout: float = 1500) -> None:
     """Block until a background build has ended (whatever its outcome: image() reports it).
     The modules whose stacks and ptys run on deadlines wait here: under the build's load
-    (compilation, layer export) the 200 Hz encoder feed went quiet for 120-160 ms, long enough
-    for the motors' watchdog to stop a test's reset (seen twice in three full runs)."""
+    (compilation, layer export) an ordinary-priority 200 Hz encoder feed can go quiet long
+    enough for the motors' watchdog to stop a test's reset."""
     if _build is not None and _build.poll() is None:
         try:
             _build.wait(timeout=timeout)

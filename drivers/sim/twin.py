@@ -150,8 +150,8 @@ class MechanismTwin:
 
     def update_passive(self) -> None:
         """theta_2C follows from the joints by continuation of the platform rotation (the
-        compiled one-state kernel: at the encoder rate, numpy's fk_newton + theta2c cost the
-        simulated device a quarter of a core, at the highest real-time priority)."""
+        compiled one-state kernel: this runs at the encoder rate at the highest real-time
+        priority, where numpy's per-call overhead would cost a large share of a core)."""
         ok, r, theta2c = passive_reading(self.q, self.r, *self._passive_args)
         if ok:
             self.r = r

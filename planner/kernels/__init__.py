@@ -7,8 +7,8 @@ avoid numpy's per-call overhead, which dominates at the few hundred states a pat
 
 A geometry reaches the kernels as one `KernelGeometry`: a typed, named pack of plain arrays
 built once from the public attributes of `Kinematics` and `CollisionModel`. The kernels take
-its fields splatted (`*pack`), because numba types a tuple of 17 arrays anew on every call
-(about 0.4 ms), while flat arguments dispatch in microseconds.
+its fields splatted (`*pack`), because numba types a tuple of 17 arrays anew on every call,
+while flat arguments dispatch in microseconds.
 """
 
 from __future__ import annotations

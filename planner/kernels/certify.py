@@ -297,8 +297,8 @@ def grid_check(q, lower, inv_res, shape, cells, row_start, quats, neighbours, gf
 
 # The certifier's constants and small index arrays, flat (certifier_flat in planner/certify.py
 # builds them), so that certify_request is one call of 13 arguments instead of three calls
-# (uncovered, certify_parts, window_rows) of 45: each call from Python costs a dispatch (about
-# 2 us with warm caches, 20 us with cold ones, measured here) and each argument an unboxing.
+# (uncovered, certify_parts, window_rows) of 45: each call from Python costs a dispatch and
+# each argument an unboxing.
 CF_FIXED = 11  # lower (3), inv_res, cutoff, sigma_safety, eta_near, eta_fine, min_step, max_step, fcl_limit
 CI_FIXED = 16  # iters, max_samples, n_rows, n_solids + 1, shape (3), lo (3), hi (3), strides (3)
 

@@ -193,8 +193,7 @@ def _work(sol_i):
 
 
 # The geometry as two flat buffers (kernels.flat_geometry), for the kernels a request calls
-# from Python: numba unboxes every argument of such a call (measured here: 0.13 us each with
-# warm caches, about 0.8 us with cold ones), and KernelGeometry has 17 fields.
+# from Python: numba unboxes every argument of such a call, and KernelGeometry has 17 fields.
 GEO_FLOAT_FIXED = 74  # u, w0, uxw0 (9 each), uw0 (3), v0 (9), cos_a2, offsets (3 each), ee_off (9),
 # mode_signs (3), ws (9), jbox (6), eta_thr, margin; then sol_f (3 per solid), pair_slack (1 per pair)
 

@@ -38,11 +38,10 @@ class AutoStep:
 
 
 # Where no cis/trans path fits (a fifth of the resets from dA3), the grid geodesic answers
-# from its precomputed field to Q_C in well under a millisecond, with a shorter path than
-# RRT-Connect's (measured on Ex1: 0.94x its length, 5-10x sooner); for other goals it would
-# first build a field (about a second), so there RRT-Connect comes first. RRT-Connect solves
-# the queries it can in tens of ms; one it has not solved in 0.2 s is in a thin part of A3,
-# where the complete grid geodesic behind it answers sooner.
+# from its precomputed field to Q_C sooner than RRT-Connect and with a shorter path (the
+# CHANGELOG has the figures); for other goals it would first build a field, so there
+# RRT-Connect comes first. A query RRT-Connect has not solved in 0.2 s is in a thin part of
+# A3, where the complete grid geodesic behind it answers sooner.
 DEFAULT_AUTO = (AutoStep("direct"), AutoStep("heuristic"), AutoStep("geodesic", precomputed_only=True),
                 AutoStep("rrtconnect", 0.2), AutoStep("geodesic"))  # fmt: skip
 # With the time metric: the straight segment is the fastest path there is when it is free

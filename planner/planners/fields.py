@@ -66,7 +66,7 @@ class PaddedBox:
                         ok &= self.inside[frontier + b]
                 steps.append(frontier[ok] + off)
             # Most candidates are seen or outside: filter first, then keep each new cell once, in
-            # order (np.unique over every candidate took 10 of a time field's 11 s; same result).
+            # order (np.unique over every candidate is most of a field's time; same result).
             nb = np.concatenate(steps)
             nb = nb[self.inside[nb] & (dist[nb] == UNREACHED)]
             nb.sort()

@@ -90,7 +90,7 @@ class GridField(PaddedBox):
         lin = self.lin(start_q)
         if lin is None or self.dist[lin] < 0:
             return None
-        return self.centres(descend(self.dist, self.offsets, lin))  # compiled: a Python loop took ~1 ms
+        return self.centres(descend(self.dist, self.offsets, lin))  # compiled: the descent is per step
 
 
 def collinear_pruned(pts: np.ndarray) -> np.ndarray:

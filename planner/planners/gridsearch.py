@@ -361,8 +361,8 @@ class GridSearch:
     WEIGHT = 1.05  # paths within 5 % of the grid's least time (the PTP target is 10 %)
     COARSE_WEIGHT = 1.3  # the route only places the corridor; the fine search inside it sets the time
     # The corridor: the route's blocks and their neighbours sharing a face or an edge (L1
-    # offset <= 2, 18 of them). Measured on 380 Ex2 pairs, side by side: all 26 neighbours,
-    # p99 20 ms / time ratio p99 1.061; 18, 16 ms / 1.079; faces only, 14 ms / 1.103.
+    # offset <= 2, 18 of them): between all 26 neighbours (slower, slightly better paths) and
+    # faces only (faster, noticeably worse paths); the CHANGELOG has the comparison.
     DILATE_L1 = 2
 
     def __init__(self, box: PaddedBox, fine_box: np.ndarray, factor: int = FACTOR) -> None:

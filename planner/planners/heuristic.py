@@ -39,7 +39,7 @@ class Candidate:
 
 def _basis(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Two unit vectors completing `axis` to an orthonormal frame (the bundle's plane normals).
-    In plain floats: six numpy calls on 3-vectors cost a cis request 8 us, this 1.5."""
+    In plain floats: numpy's per-call overhead on 3-vectors dominates at this size."""
     a0, a1, a2 = axis.tolist()
     m = (abs(a0), abs(a1), abs(a2))
     k = m.index(min(m))  # the helper axis: the unit vector least aligned with `axis`

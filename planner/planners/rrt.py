@@ -100,5 +100,5 @@ def rrt_connect(space, q0: np.ndarray, qf: np.ndarray, timeout: float, seed: int
         finally:
             # Release the OMPL objects now (nanobind warns about any alive at exit). No cycle
             # holds them (the validity callback does not refer back), so reference counting
-            # frees them at once; a gc.collect() here would cost ~65 ms on a large heap.
+            # frees them at once; a gc.collect() here would walk the whole heap.
             del ss, planner, state_space, bounds, start, goal, si
