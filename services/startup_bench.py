@@ -1,5 +1,6 @@
 """`qspm bench startup`: how long each process of `qspm up` takes from its start to ready, and
-what memory it holds once ready, warm (the caches `qspm warm` made) and cold (empty caches).
+what memory it holds once ready, warm (the caches `qspm warm` made) and cold (empty caches);
+and, warm, each service restarted alone while the others run (as one container restarts).
 
 Cold runs point numba and qspm at empty temporary cache folders (NUMBA_CACHE_DIR,
 QSPM_CACHE_DIR): nothing of the user's caches is removed or rewritten. A process's start is
@@ -56,8 +57,56 @@ def ready_at(log_dir: Path, name: str) -> float | None:
     return events[-1]["ts"] if events else None
 
 
-def one_stack(port: int, replicas: int, env: dict, timeout_s: float = 900.0) -> dict:
-    """Start `qspm up`, wait for its ready file, read every process, stop it."""
+def children_of(pid: int) -> dict[str, int]:
+    """The services a `qspm up` (pid) runs now, by name, read from /proc."""
+    from services.stack import MODULES
+
+    out = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            argv = (d / "cmdline").read_bytes().split(b"\0")
+        except (OSError, IndexError, ValueError):
+            continue
+        if ppid == pid:
+            for name, module in MODULES.items():
+                if module.encode() in argv:
+                    out[name] = int(d.name)
+    return out
+
+
+def restart_alone(up_pid: int, log_dir: Path, name: str, timeout_s: float = 120.0) -> float | None:
+    """Kill one service of a running stack and time its restart (its new process's start to
+    its next `ready`): the service starting alone, the others running, as a container that
+    restarts would."""
+    old = children_of(up_pid).get(name)
+    if old is None:
+        return None
+    seen = len(read_events(log_dir / f"{name}.log", "ready"))
+    os.kill(old, signal.SIGKILL)
+    end = time.monotonic() + timeout_s
+    new = None
+    while time.monotonic() < end:
+        new = children_of(up_pid).get(name)
+        if new not in (None, old):
+            break
+        time.sleep(0.02)
+    else:
+        return None
+    start = started_at(new)
+    while time.monotonic() < end:
+        events = read_events(log_dir / f"{name}.log", "ready")
+        if len(events) > seen:
+            return round(events[-1]["ts"] - start, 3)
+        time.sleep(0.05)
+    return None
+
+
+def one_stack(port: int, replicas: int, env: dict, timeout_s: float = 900.0, alone: bool = False) -> dict:
+    """Start `qspm up`, wait for its ready file, read every process; with `alone`, also
+    restart each service in turn and time it starting alone; stop it."""
     work = Path(tempfile.mkdtemp(prefix="qspm-startup-"))
     ready = work / "ready.json"
     argv = [sys.executable, "-m", "qspm", "--quiet", "up", "--port", str(port), "--ready-file", str(ready),
@@ -79,6 +128,11 @@ def one_stack(port: int, replicas: int, env: dict, timeout_s: float = 900.0) -> 
         for name, pid in info["pids"].items():
             start, done = started_at(pid), ready_at(log_dir, name)
             procs[name] = {"start_to_ready_s": None if done is None else round(done - start, 3), **memory_mb(pid)}
+        if alone:
+            from services.stack import SERVICES
+
+            for name in SERVICES:
+                procs[name]["alone_start_to_ready_s"] = restart_alone(proc.pid, log_dir, name)
         return {"ok": True, "stack_ready_s": round(stack_s, 3), "processes": procs}
     finally:
         if proc.poll() is None:
@@ -124,7 +178,8 @@ def startup(port: int = 17480, repeat: int = 3, replicas: tuple[int, ...] = (1, 
         if kind == "cold":
             env["NUMBA_CACHE_DIR"] = tempfile.mkdtemp(prefix="qspm-startup-numba-")
             env["QSPM_CACHE_DIR"] = tempfile.mkdtemp(prefix="qspm-startup-cache-")
-        runs.setdefault(f"{kind}_{n}_planner{'s' if n > 1 else ''}", []).append(one_stack(port, n, env))
+        runs.setdefault(f"{kind}_{n}_planner{'s' if n > 1 else ''}", []).append(
+            one_stack(port, n, env, alone=kind == "warm" and n == 1))
     say(len(plan), len(plan))
     rows = {key: {"runs": len(rs), "failed": sum(not r["ok"] for r in rs), "median": _median_rows(rs),
                   "errors": [r["error"] for r in rs if not r["ok"]][:2]} for key, rs in runs.items()}  # fmt: skip

@@ -19,31 +19,13 @@ from schemas.messages import OperatingState, decode, mime_of
 from services import client
 from services.bench import Running
 from services.log import read_events
-from services.stack import MODULES, SERVICES
+from services.stack import SERVICES
+from services.startup_bench import children_of
 from services.warmup import is_warm
 from tests.conftest import TABLE1_DEG
 
 PORT = 17463
 pytestmark = pytest.mark.timeout(420)
-
-
-def children_of(pid: int) -> dict[str, int]:
-    """The services `qspm up` (pid) runs now, by name, read from /proc."""
-    out = {}
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            argv = (d / "cmdline").read_bytes().split(b"\0")
-        except (OSError, IndexError, ValueError):
-            continue
-        if ppid != pid:
-            continue
-        for name, module in MODULES.items():
-            if module.encode() in argv:
-                out[name] = int(d.name)
-    return out
 
 
 class Device:
@@ -143,3 +125,5 @@ def test_the_startup_bench_reports_every_process():
     for name, row in med["processes"].items():
         assert row["start_to_ready_s"] is not None and row["start_to_ready_s"] > 0, (name, row)
         assert 0 < row["uss_mb"] <= row["pss_mb"] <= row["rss_mb"], (name, row)
+        if name in SERVICES:  # each also restarted alone, the others running
+            assert row["alone_start_to_ready_s"] is not None and row["alone_start_to_ready_s"] > 0, (name, row)

@@ -128,7 +128,9 @@ def _startup(ctx: Context, args: argparse.Namespace) -> int:
         if not med:
             lines.append(f"{key}: failed {row['errors']}")
             continue
-        procs = ", ".join(f"{n} {p['start_to_ready_s']} s / {p['uss_mb']} MB uss" for n, p in med["processes"].items())
+        procs = ", ".join(f"{n} {p['start_to_ready_s']} s" + (f" (alone {p['alone_start_to_ready_s']} s)"
+                                                               if p.get("alone_start_to_ready_s") else "")
+                          + f" / {p['uss_mb']} MB uss" for n, p in med["processes"].items())  # fmt: skip
         lines.append(f"{key} (median of {row['runs']}): stack {med['stack_ready_s']} s; {procs}")
     emit(args, out, "\n".join(lines))
     return EXIT_OK if out["ok"] else EXIT_FAILED

@@ -92,13 +92,15 @@ def _startup(port: int, repeat: int, quick: bool) -> tuple[dict, str]:
     for key, row in out["rows"].items():
         med = row["median"]
         for name, p in (med or {}).get("processes", {}).items():
-            rows.append([key, name, p["start_to_ready_s"], p["rss_mb"], p["pss_mb"], p["uss_mb"]])
+            rows.append([key, name, p["start_to_ready_s"], p.get("alone_start_to_ready_s", ""), p["rss_mb"], p["pss_mb"],
+                         p["uss_mb"]])  # fmt: skip
         if med:
-            rows.append([key, "**whole stack** (`qspm up` → ready file)", med["stack_ready_s"], "", "", ""])
-    table = _md_table(["run (median)", "process", "start → ready s", "RSS MB", "PSS MB", "USS MB"], rows)
+            rows.append([key, "**whole stack** (`qspm up` → ready file)", med["stack_ready_s"], "", "", "", ""])
+    table = _md_table(["run (median)", "process", "start → ready s (all at once)", "restarted alone s", "RSS MB", "PSS MB",
+                       "USS MB"], rows)  # fmt: skip
     warm = out["rows"].get("warm_1_planner", {}).get("median") or {}
-    return {"stack_ready_warm_s": warm.get("stack_ready_s"),
-            "planner_ready_warm_s": warm.get("processes", {}).get("planner", {}).get("start_to_ready_s")}, table  # fmt: skip
+    planner = warm.get("processes", {}).get("planner", {})
+    return {"stack_ready_warm_s": warm.get("stack_ready_s"), "planner_ready_warm_s": planner.get("alone_start_to_ready_s")}, table
 
 
 def fresh_clone_run(timeout_s: float = 1800) -> tuple[dict, str]:
@@ -134,7 +136,7 @@ def replace_section(text: str, name: str, body: str) -> str:
 
 FIGURES = (("fresh_clone_run_s", "`./run` on a fresh clone, first time", "s"),
            ("stack_ready_warm_s", "`qspm up` to every service ready, warm", "s"),
-           ("planner_ready_warm_s", "planner service start to ready, warm", "s"),
+           ("planner_ready_warm_s", "planner service restarted alone to ready, warm", "s"),
            ("rrt_over_ours_p50", "Ex1: RRT-Connect time / ours, per query, p50", "×"),
            ("plan_rtt_p50_ms", "plan round trip through the router, p50", "ms"),
            ("estop_p99_ms", "e-stop put → quick stop on every drive, p99", "ms"))  # fmt: skip
