@@ -131,16 +131,28 @@ def warm(checker, progress: Progress | None = None, force: bool = False) -> dict
     def aspect_progress(wave: int, evaluated: int, valid: int) -> None:
         say(f"building {STEPS[0].label}: wavefront {wave}, {evaluated:,} cells checked, {valid:,} in A3", 0, len(STEPS))
 
+    import planner.kernels  # noqa: F401 - its stale-cache check runs here, before the side process starts
+
+    # The steps that need no aspect compile in a second process meanwhile (two cores, two
+    # compilers); they write other kernels' cache files than this process does.
+    side = None if kernels_warm or not Path(checker.geometry.source).is_file() else _start_side(checker.geometry.source)
     say(f"{'loading' if cache_path(checker.geometry).exists() else 'building'} {STEPS[0].label}", 0, len(STEPS))
     t = time.perf_counter()
     aspect, built = load_or_build(checker, progress=aspect_progress)
     report["steps"]["aspect"] = round(time.perf_counter() - t, 3) if built else "cached"
     makers = _makers(checker, aspect)
     for i, step in enumerate(KERNEL_STEPS, start=1):
-        say(f"{'loading' if kernels_warm else 'compiling'} {step.label}", i, len(STEPS))
+        if side is not None and step.name in SIDE_STEPS:
+            continue
+        say(f"{'loading' if kernels_warm else 'compiling'} {step.label}"
+            + (f" (and {', '.join(s.label for s in KERNEL_STEPS if s.name in SIDE_STEPS)} beside it)" if side else ""),
+            i, len(STEPS))  # fmt: skip
         t = time.perf_counter()
         makers[step.name]()
         report["steps"][step.name] = round(time.perf_counter() - t, 3)
+    if side is not None:
+        say("waiting for the second process (motor, simulator, encoder kernels)", len(STEPS) - 1, len(STEPS))
+        report["steps"].update(_finish_side(side))
     say("done", len(STEPS), len(STEPS))
     report["seconds"] = round(time.perf_counter() - t0, 3)
     data = dict(stamp.get("data", {})) if kernels_warm else {}
@@ -149,6 +161,38 @@ def warm(checker, progress: Progress | None = None, force: bool = False) -> dict
     written = _write_stamp({"digest": digest, "made": time.time(), "seconds": seconds, "data": data})
     report["stamp"] = None if written is None else str(written)
     return report
+
+
+SIDE_STEPS = ("prediction", "simulator", "poses")  # no aspect needed: compiled beside the others
+
+
+def _start_side(geometry_source: str):
+    import subprocess
+
+    argv = [sys.executable, "-m", "services.warmup", "--side", geometry_source]
+    return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _finish_side(proc) -> dict[str, float]:
+    out, err = proc.communicate(timeout=1800)
+    if proc.returncode != 0:
+        raise RuntimeError(f"qspm warm's second process failed ({proc.returncode}): {err.strip()[-2000:]}")
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def _side_main(geometry_source: str) -> int:
+    """The second process: the steps that need no aspect, timed, as one JSON line."""
+    from planner.geometry import load_geometry
+    from planner.validity import ValidityChecker
+
+    makers = _makers(ValidityChecker(load_geometry(geometry_source)), None)
+    seconds = {}
+    for name in SIDE_STEPS:
+        t = time.perf_counter()
+        makers[name]()
+        seconds[name] = round(time.perf_counter() - t, 3)
+    print(json.dumps(seconds), flush=True)
+    return 0
 
 
 def _makers(checker, aspect) -> dict[str, Callable[[], None]]:
@@ -200,3 +244,9 @@ def compiling(log, service: str) -> Iterator[None]:
     t0 = time.perf_counter()
     yield
     log("compiled", kernels=steps, seconds=round(time.perf_counter() - t0, 3))
+
+
+if __name__ == "__main__":  # the second process of warm()
+    if len(sys.argv) != 3 or sys.argv[1] != "--side":
+        raise SystemExit("usage: python -m services.warmup --side GEOMETRY_FILE (qspm warm starts it)")
+    raise SystemExit(_side_main(sys.argv[2]))
