@@ -390,10 +390,12 @@ def _screen_words(aspect: Aspect, lins: np.ndarray) -> dict[str, np.ndarray]:
 class GridScreen:
     """Vectorised segment checks against the aspect grid (the fast, approximate check)."""
 
-    def __init__(self, aspect: Aspect, mask: np.ndarray | None = None, cells=None, name: str | None = None) -> None:
+    def __init__(self, aspect: Aspect, mask: np.ndarray | None = None, cells=None, name: str | None = None,
+                 depends: tuple = ()) -> None:  # fmt: skip
         """`mask` (the aspect's shape) or `cells` (linear indices of the aspect's grid, or a
         function giving them) screen against a subset of A3 instead, e.g. A3 less its boundary
-        layer. A `name`d screen is made once per grid and memory-mapped (planner/derived.py)."""
+        layer. A `name`d screen is made once per grid and memory-mapped (planner/derived.py);
+        `depends` names what else than the grid's cells its cells follow from."""
         from planner import kernels
         from planner.derived import load_or_make
 
@@ -408,7 +410,7 @@ class GridScreen:
         if name is None:
             arrays = _screen_words(aspect, lins())
         else:
-            arrays = load_or_make(aspect, f"screen-{name}", lambda: _screen_words(aspect, lins()), SCREEN_BLOCK)
+            arrays = load_or_make(aspect, f"screen-{name}", lambda: _screen_words(aspect, lins()), SCREEN_BLOCK, *depends)
         self.lo = np.array(arrays["lo"])  # the box's cell 0 in the aspect's grid coordinates
         self.strides = np.array(arrays["strides"])  # per block
         self.flat = arrays["words"]  # (int64 words: numba mixes uint64 and int64 into floats)

@@ -39,6 +39,7 @@ import numpy as np
 
 from planner.aspect import NEIGHBOUR_OFFSETS, Aspect, GridScreen
 from planner.bounds import SIGMA_SAFETY, pair_joint_rate_coefficients
+from planner.derived import load_or_make
 from planner.kernels import CF_FIXED, CI_FIXED, Kernels, certify_request, check_ends, grid_seeds, row_starts
 from planner.validity import COLLISION, ValidityChecker, reason_names
 
@@ -143,13 +144,19 @@ class Certifier:
         # The certified cells as a blocked bit screen (aspect.GridScreen: a couple of MB the
         # traversal finds in the CPU caches), with each block's smallest clearance and eta
         # bounds over its certified cells: lower bounds of every certified cell in it.
-        cert = a.cells[a.certified]
-        screen = GridScreen(a, cells=cert, name="certified")
-        blocks = screen.blocks_of(cert)
-        block_clear = np.full(screen.n_blocks, np.inf, dtype=np.float32)
-        block_eta = np.full(screen.n_blocks, np.inf, dtype=np.float32)
-        np.minimum.at(block_clear, blocks, a.clear_lb[a.certified])
-        np.minimum.at(block_eta, blocks, a.eta_lb[a.certified])
+        # Made once per grid and its bounds (planner/derived.py), keyed by the bounds too.
+        screen = GridScreen(a, cells=lambda: a.cells[a.certified], name="certified", depends=(a.certified,))
+
+        def block_bounds() -> dict[str, np.ndarray]:
+            cert = a.cells[a.certified]
+            blocks = screen.blocks_of(cert)
+            out = {k: np.full(screen.n_blocks, np.inf, dtype=np.float32) for k in ("clear", "eta")}
+            np.minimum.at(out["clear"], blocks, a.clear_lb[a.certified])
+            np.minimum.at(out["eta"], blocks, a.eta_lb[a.certified])
+            return out
+
+        bounds = load_or_make(a, "certified-block-bounds", block_bounds, a.certified, a.clear_lb, a.eta_lb)
+        block_clear, block_eta = bounds["clear"], bounds["eta"]
         self._cell_args = (np.ascontiguousarray(a.lower), 1.0 / a.resolution, screen.lo, screen.hi, screen.strides,
                            screen.flat, block_clear, block_eta)  # fmt: skip
         self.use_cells = True  # False: everything goes to the exact certifier (for comparisons)

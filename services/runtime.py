@@ -97,6 +97,28 @@ def read_ports(path: str, wait_s: float = 30.0) -> dict:
             time.sleep(0.1)
 
 
+OPEN_WAIT_S = 15.0  # a router that is still starting (qspm up and compose start it beside the services)
+
+
+def _open(cfg: StackConfig, name: str, log: EventLog, stop: threading.Event) -> zenoh.Session | None:
+    """The session, retried while no router answers yet (for OPEN_WAIT_S); None, logged, after
+    that, or at once when stopped."""
+    deadline = time.monotonic() + OPEN_WAIT_S
+    waited = False
+    while True:
+        try:
+            return zenoh.open(zenoh_config(cfg, principal=f"qspm-{name}"))
+        except zenoh.ZError as exc:  # no router there (yet), or it refused our certificate
+            error = " ".join(str(exc).split())[:300]
+            if time.monotonic() > deadline or stop.is_set():
+                log("open_error", error=error, connect=list(cfg.zenoh.connect), tls=cfg.zenoh.tls, waited_s=OPEN_WAIT_S)
+                return None
+            if not waited:
+                waited = True
+                log("waiting_for_router", connect=list(cfg.zenoh.connect), error=error)
+            stop.wait(0.1)
+
+
 def run_service(name: str, cfg: StackConfig, serve: Serve, log: EventLog) -> int:
     """Open a session, serve until signalled, close. The liveliness token (what clients
     and `qspm up` wait for) is declared when the service calls announce(), once its
@@ -104,10 +126,8 @@ def run_service(name: str, cfg: StackConfig, serve: Serve, log: EventLog) -> int
     could put a request nobody received yet (a reset lost after an orchestrator restart)."""
     stop = threading.Event()
     stop_on_signals(stop)
-    try:
-        session = zenoh.open(zenoh_config(cfg, principal=f"qspm-{name}"))
-    except zenoh.ZError as exc:  # no router there, or it refused our certificate
-        log("open_error", error=" ".join(str(exc).split())[:300], connect=list(cfg.zenoh.connect), tls=cfg.zenoh.tls)
+    session = _open(cfg, name, log, stop)
+    if session is None:
         return 1
     tokens: list = []
     alive = Keys(cfg.dev).alive(name)

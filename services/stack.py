@@ -182,6 +182,11 @@ def up(
         # The supervisor's own session (readiness by liveliness) presents the router's certificate.
         supervisor = replace(cfg, security=replace(cfg.security, principal="qspm-router"))
         router = children["router"].proc
+        # The device and the services load while the router starts (they wait for it to open
+        # their sessions: services/runtime.py OPEN_WAIT_S).
+        for name, argv in _argvs(cfg, run_dir, start_deg, record, planners).items():
+            children[name] = _Child(name, argv, env, run_dir)
+        progress(f"qspm up: starting the router on {endpoint}, sim, {', '.join(SERVICES)} (logs in {run_dir})")
         # Our router, not one that already listens there: its `ready` line first, then a session.
         while not read_events(run_dir / "router.log", "ready") and router.poll() is None and not stop.is_set():
             stop.wait(0.05)
@@ -195,9 +200,7 @@ def up(
                 return 0
             announce(f"qspm up: {_why(run_dir, 'router', router)} (logs in {run_dir})")
             return 1
-        for name, argv in _argvs(cfg, run_dir, start_deg, record, planners).items():
-            children[name] = _Child(name, argv, env, run_dir)
-        progress(f"qspm up: router {endpoint} up; starting sim, {', '.join(SERVICES)} (logs in {run_dir})")
+        progress(f"qspm up: router {endpoint} up")
         failure = _wait_ready(session, Keys(cfg.dev), children, run_dir, stop, stall_s, progress)
         if failure:
             announce(f"qspm up: {failure} (logs in {run_dir})")

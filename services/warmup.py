@@ -111,6 +111,20 @@ def _data_files(geometry) -> list[str]:
     return sorted(grids + derived)
 
 
+def compile_bytecode() -> None:
+    """The project's own modules byte-compiled, so that no process compiles them from source
+    at every start (pip compiles the installed packages, not an editable project; and
+    PYTHONDONTWRITEBYTECODE, where set, stops Python writing them itself). Up-to-date files
+    are skipped, so this is quick when nothing changed."""
+    import compileall
+
+    for package in ("planner", "drivers", "schemas", "services", "qspm"):
+        try:
+            compileall.compile_dir(ROOT / package, quiet=2, workers=1)
+        except OSError:  # a read-only install: Python reads the source, as before
+            pass
+
+
 def warm(checker, progress: Progress | None = None, force: bool = False) -> dict:
     """Make every step that is not made yet. Returns what was done: per step its seconds
     (or "cached"), whether anything compiled, and the stamp's path. With the stamp matching
@@ -119,6 +133,7 @@ def warm(checker, progress: Progress | None = None, force: bool = False) -> dict
 
     say = progress or (lambda *_: None)
     t0 = time.perf_counter()
+    compile_bytecode()
     digest, stamp, sha = sources_digest(), read_stamp(), checker.geometry.sha256
     kernels_warm = not force and stamp.get("digest") == digest
     made = stamp.get("data", {}).get(sha) if kernels_warm else None
@@ -144,8 +159,9 @@ def warm(checker, progress: Progress | None = None, force: bool = False) -> dict
     for i, step in enumerate(KERNEL_STEPS, start=1):
         if side is not None and step.name in SIDE_STEPS:
             continue
+        beside = side is not None and i == 1
         say(f"{'loading' if kernels_warm else 'compiling'} {step.label}"
-            + (f" (and {', '.join(s.label for s in KERNEL_STEPS if s.name in SIDE_STEPS)} beside it)" if side else ""),
+            + (f" (and {', '.join(s.label for s in KERNEL_STEPS if s.name in SIDE_STEPS)} beside it)" if beside else ""),
             i, len(STEPS))  # fmt: skip
         t = time.perf_counter()
         makers[step.name]()

@@ -50,7 +50,9 @@ def cmd_warm(ctx: Context, args: argparse.Namespace) -> int:
         report = warm(ctx.checker, progress.update, force=args.force)
     report["ok"] = True
     steps = ", ".join(f"{k} {v if v == 'cached' else f'{v} s'}" for k, v in report["steps"].items())
-    text = f"qspm warm: {'compiled' if report['compiled'] else 'up to date'} in {report['seconds']} s ({steps})"
+    made = any(v != "cached" for k, v in report["steps"].items() if k == "aspect") or report["compiled"]
+    word = "compiled" if report["compiled"] else "made the aspect grid" if made else "up to date"
+    text = f"qspm warm: {word} in {report['seconds']} s ({steps})"
     emit(args, report, text)
     return EXIT_OK
 
