@@ -66,14 +66,14 @@ def children_of(pid: int) -> dict[str, int]:
         if not d.name.isdigit():
             continue
         try:
-            ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            argv = (d / "cmdline").read_bytes().split(b"\0")
+            if int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) != pid:
+                continue
+            argv = (d / "cmdline").read_bytes().split(b"\0")  # only for the stack's own children
         except (OSError, IndexError, ValueError):
             continue
-        if ppid == pid:
-            for name, module in MODULES.items():
-                if module.encode() in argv:
-                    out[name] = int(d.name)
+        for name, module in MODULES.items():
+            if module.encode() in argv:
+                out[name] = int(d.name)
     return out
 
 
@@ -92,7 +92,7 @@ def restart_alone(up_pid: int, log_dir: Path, name: str, timeout_s: float = 120.
         new = children_of(up_pid).get(name)
         if new not in (None, old):
             break
-        time.sleep(0.02)
+        time.sleep(0.05)  # (a scan of /proc is not free: the figure is the service's, not ours)
     else:
         return None
     start = started_at(new)
@@ -100,7 +100,7 @@ def restart_alone(up_pid: int, log_dir: Path, name: str, timeout_s: float = 120.
         events = read_events(log_dir / f"{name}.log", "ready")
         if len(events) > seen:
             return round(events[-1]["ts"] - start, 3)
-        time.sleep(0.05)
+        time.sleep(0.1)
     return None
 
 

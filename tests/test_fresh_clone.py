@@ -20,6 +20,8 @@ def test_run_on_a_fresh_clone_works_the_first_time():
     print(f"fresh clone ./run: exit {code} in {seconds:.0f} s")
     assert code == 0, out[-4000:]
     assert "qspm warm: compiled" in out, out[-4000:]  # it really started cold
+    compiling = [line for line in out.splitlines() if line.startswith("qspm up: ") and ": compiling" in line]
+    assert not compiling, compiling  # after qspm warm, no service compiles at start
     reset = json.loads(next(line for line in out.splitlines()[::-1] if line.startswith('{"ok"')))
     assert reset["ok"] and reset["phases"][-1] == "done", reset
     assert max(abs(e) for e in reset["final_error_deg"]) < 0.5, reset
