@@ -15,6 +15,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from qspm.cli.report import fresh_environment
 from tests.conftest import REPO
 
 PORT = 17490
@@ -22,14 +23,6 @@ _run: subprocess.Popen | None = None
 _started = 0.0
 _dir: Path | None = None
 _out = None
-
-
-def environment(home: Path) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("QSPM_", "NUMBA_", "XDG_", "PYTEST", "VIRTUAL_ENV"))}
-    pip_cache = os.environ.get("PIP_CACHE_DIR") or str(Path.home() / ".cache" / "pip")
-    env.update(HOME=str(home), QSPM_PORT=str(PORT), PIP_CACHE_DIR=pip_cache)
-    env["PATH"] = os.pathsep.join(p for p in env.get("PATH", "").split(os.pathsep) if ".venv" not in p)
-    return env
 
 
 def start() -> None:
@@ -43,7 +36,8 @@ def start() -> None:
     subprocess.run(["git", "clone", "--quiet", str(REPO), str(clone)], check=True, timeout=120)
     _out = open(_dir / "run.log", "w+")  # noqa: SIM115 - closed in stop()
     _started = time.monotonic()
-    _run = subprocess.Popen(["./run"], cwd=clone, env=environment(home), stdout=_out, stderr=subprocess.STDOUT,
+    env = fresh_environment(home, QSPM_PORT=str(PORT))
+    _run = subprocess.Popen(["./run"], cwd=clone, env=env, stdout=_out, stderr=subprocess.STDOUT,
                             stdin=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
 
 

@@ -103,6 +103,15 @@ def _startup(port: int, repeat: int, quick: bool) -> tuple[dict, str]:
     return {"stack_ready_warm_s": warm.get("stack_ready_s"), "planner_ready_warm_s": planner.get("alone_start_to_ready_s")}, table
 
 
+def fresh_environment(home: Path, **extra: str) -> dict[str, str]:
+    """The environment of a new user: a HOME of its own, none of this shell's QSPM_*, NUMBA_*
+    or XDG_* settings nor its virtual environment; pip's download cache kept (not ours)."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("QSPM_", "NUMBA_", "XDG_", "PYTEST", "VIRTUAL_ENV"))}
+    env.update(HOME=str(home), PIP_CACHE_DIR=os.environ.get("PIP_CACHE_DIR") or str(Path.home() / ".cache" / "pip"), **extra)
+    env["PATH"] = os.pathsep.join(p for p in env.get("PATH", "").split(os.pathsep) if ".venv" not in p)
+    return env
+
+
 def fresh_clone_run(timeout_s: float = 1800) -> tuple[dict, str]:
     """`./run` on a fresh clone of the committed HEAD, from nothing: a HOME of its own, no
     numba or aspect cache, none of this shell's QSPM_* settings (pip's download cache kept)."""
@@ -111,10 +120,8 @@ def fresh_clone_run(timeout_s: float = 1800) -> tuple[dict, str]:
         clone, home = work / "qspm", work / "home"
         home.mkdir()
         subprocess.run(["git", "clone", "--quiet", str(ROOT), str(clone)], check=True, timeout=300)
-        env = {k: v for k, v in os.environ.items() if not k.startswith(("QSPM_", "NUMBA_", "XDG_", "VIRTUAL_ENV"))}
-        env.update(HOME=str(home), PIP_CACHE_DIR=os.environ.get("PIP_CACHE_DIR") or str(Path.home() / ".cache" / "pip"))
-        env["PATH"] = os.pathsep.join(p for p in env.get("PATH", "").split(os.pathsep) if ".venv" not in p)
         t0 = time.monotonic()
+        env = fresh_environment(home, QSPM_PORT="17491")  # not 7447: a user's own stack may be there
         done = subprocess.run(["./run"], cwd=clone, env=env, capture_output=True, text=True, timeout=timeout_s)
         seconds = round(time.monotonic() - t0, 1)
         out = done.stdout + done.stderr
