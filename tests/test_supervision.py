@@ -127,3 +127,23 @@ def test_the_startup_bench_reports_every_process():
         assert 0 < row["uss_mb"] <= row["pss_mb"] <= row["rss_mb"], (name, row)
         if name in SERVICES:  # each also restarted alone, the others running
             assert row["alone_start_to_ready_s"] is not None and row["alone_start_to_ready_s"] > 0, (name, row)
+
+
+def test_a_start_that_shows_no_progress_or_dies_fails_at_once_and_says_who(tmp_path):
+    """While the stack starts, `qspm up` gives up on a service whose log says nothing new for
+    --stall seconds (here shorter than any service's loading) and on a service that dies (a
+    device file it cannot read), naming it and its last log line, and stops everything."""
+    import subprocess
+    import sys
+
+    def up(*flags: str) -> subprocess.CompletedProcess:
+        argv = [sys.executable, "-m", "qspm", "up", "--insecure", "--port", str(PORT + 2), *flags]
+        return subprocess.run(argv, capture_output=True, text=True, timeout=120)
+
+    stalled = up("--stall", "0.05")
+    assert stalled.returncode == 1 and "shows no progress for 0.05 s (last: " in stalled.stdout, stalled.stdout + stalled.stderr
+    bad = tmp_path / "device.toml"
+    bad.write_text("[meta]\nschema_version = 1\nname = 'broken'\n")
+    died = up("--device", str(bad))
+    assert died.returncode == 1 and "exit code" in died.stdout, died.stdout + died.stderr
+    assert "config_error" in died.stdout and "'encoders': missing" in died.stdout, died.stdout  # its last log line
