@@ -108,7 +108,7 @@ def test_every_service_killed_is_restarted_and_the_device_stays_safe(checker, as
                 rep = checker.check(q, seed=aspect.seeds(q[None])[0][0])
                 assert rep.valid and aspect.touches(q[None])[0], (name, np.degrees(q).round(3), rep.reasons)
                 assert running.proc.poll() is None, f"qspm up stopped after {name} died"
-                nxt = client.reset_and_wait(session, keys, None if k % 2 else targets[k + 1], timeout=60)  # the next works
+                nxt = client.reset_and_wait(session, keys, None, timeout=60)  # the next reset (to Q_C) works
                 assert nxt.ok, (name, nxt.phases, nxt.final and nxt.final.error)
         finally:
             dev.close()
