@@ -10,12 +10,9 @@ import threading
 import time
 from pathlib import Path
 
-import msgpack
 import numpy as np
 import pytest
-import zenoh
 
-from schemas.messages import OperatingState, decode, mime_of
 from services import client
 from services.bench import Running
 from services.log import read_events
@@ -23,45 +20,24 @@ from services.stack import SERVICES
 from services.startup_bench import children_of
 from services.warmup import is_warm
 from tests.conftest import TABLE1_DEG
+from tests.test_services import Watch
 
 PORT = 17463
 pytestmark = pytest.mark.timeout(420)
 
 
-class Device:
-    """The measured joints and the motors' state, as any observer sees them."""
-
-    def __init__(self, session: zenoh.Session, keys) -> None:
-        self.lock = threading.Lock()
-        self.q: np.ndarray | None = None
-        self.op: OperatingState | None = None
-        self.subs = [session.declare_subscriber(keys.encoders_js, self._q),
-                     session.declare_subscriber(keys.operating_state, self._op)]  # fmt: skip
-
-    def _q(self, s) -> None:
-        with self.lock:
-            self.q = np.asarray(msgpack.unpackb(s.payload.to_bytes())["q"])
-
-    def _op(self, s) -> None:
-        with self.lock:
-            self.op = decode(s.payload.to_bytes(), OperatingState, mime_of(s.encoding))
-
-    def at_rest(self, timeout: float = 30.0) -> np.ndarray:
-        """Wait until the joints hold still for half a second; where they are."""
-        end = time.monotonic() + timeout
-        last = None
-        while time.monotonic() < end:
-            time.sleep(0.5)
-            with self.lock:
-                q = None if self.q is None else self.q.copy()
-            if q is not None and last is not None and np.abs(q - last).max() < 1e-4:
-                return q
-            last = q
-        raise AssertionError("the device did not come to rest")
-
-    def close(self) -> None:
-        for s in self.subs:
-            s.undeclare()
+def at_rest(watch: Watch, timeout: float = 30.0) -> np.ndarray:
+    """Wait until the measured joints hold still for half a second; where they are."""
+    end = time.monotonic() + timeout
+    last = None
+    while time.monotonic() < end:
+        time.sleep(0.5)
+        with watch.lock:
+            q = None if watch.q is None else watch.q.copy()
+        if q is not None and last is not None and np.abs(q - last).max() < 1e-4:
+            return q
+        last = q
+    raise AssertionError("the device did not come to rest")
 
 
 def wait_restarted(session, keys, up_pid: int, name: str, old_pid: int, timeout: float = 90.0) -> None:
@@ -83,7 +59,7 @@ def test_every_service_killed_is_restarted_and_the_device_stays_safe(checker, as
         logs = Path(running.info["logs"])
         compiled = [f.name for f in logs.glob("*.log") if read_events(f, "compiling")]
         assert not (warm and compiled), f"services compiled at start after qspm warm: {compiled}"
-        dev = Device(session, keys)
+        watch = Watch(session)  # the measured joints, as any observer sees them
         targets = [np.radians(TABLE1_DEG[k % 4]).tolist() for k in range(1, 8)]
         try:
             # (service, killed while the reset moves?)
@@ -104,14 +80,14 @@ def test_every_service_killed_is_restarted_and_the_device_stays_safe(checker, as
                 else:
                     os.kill(pid, signal.SIGKILL)
                 wait_restarted(session, keys, up_pid, name, pid)
-                q = dev.at_rest()
+                q = at_rest(watch)
                 rep = checker.check(q, seed=aspect.seeds(q[None])[0][0])
                 assert rep.valid and aspect.touches(q[None])[0], (name, np.degrees(q).round(3), rep.reasons)
                 assert running.proc.poll() is None, f"qspm up stopped after {name} died"
                 nxt = client.reset_and_wait(session, keys, None, timeout=60)  # the next reset (to Q_C) works
                 assert nxt.ok, (name, nxt.phases, nxt.final and nxt.final.error)
         finally:
-            dev.close()
+            watch.close()
 
 
 def test_the_startup_bench_reports_every_process():

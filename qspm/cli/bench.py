@@ -72,17 +72,22 @@ def cmd_bench(ctx: Context, args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def morphology_rows(rep: dict) -> list[tuple]:
+    """(morphology, n, p50, p99, mean wall ms, the paper's Table 2 mean or "") for every
+    morphology of an Ex1/Ex2 report that has queries: the table both the CLI and the
+    Benchmarks page print."""
+    paper = rep["paper_table2_ms"]
+    return [(name, t["n"], t["p50"], t["p99"], t["mean"], paper.get(name, ("",))[0])
+            for name, row in rep["ours"]["by_morphology"].items() if (t := row["wall_ms"])["n"]]  # fmt: skip
+
+
 def _bench_table(rep: dict) -> str:
     """Human summary: one row per morphology, ours next to the paper's Table 2 and RRT-Connect."""
     ours = rep["ours"]
     lines = [f"{rep['experiment']}: {ours['queries']} queries, success {ours['success_rate']:.1%}, share {ours['share']}"]
     lines.append(f"{'morphology':<14}{'n':>6}{'p50 ms':>10}{'p99 ms':>10}{'mean ms':>10}{'paper mean':>12}")
-    paper = rep["paper_table2_ms"]
-    for name, row in rep["ours"]["by_morphology"].items():
-        t = row["wall_ms"]
-        if t["n"]:
-            ref = paper.get(name, ("", ""))[0]
-            lines.append(f"{name:<14}{t['n']:>6}{t['p50']:>10.3f}{t['p99']:>10.3f}{t['mean']:>10.3f}{ref!s:>12}")
+    for name, n, p50, p99, mean, ref in morphology_rows(rep):
+        lines.append(f"{name:<14}{n:>6}{p50:>10.3f}{p99:>10.3f}{mean:>10.3f}{ref!s:>12}")
     rr = rep["rrtconnect"]["by_morphology"]["general"]["wall_ms"]
     lines.append(f"RRT-Connect alone: p50 {rr.get('p50')} ms, p99 {rr.get('p99')} ms")
     speed, length = rep["rrt_over_ours_time_ratio"].get("p50"), rep["ours_over_rrt_length_ratio"].get("p50")

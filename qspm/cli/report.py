@@ -39,14 +39,10 @@ def _planner_bench(ctx: Context, experiment: str, n: int, metric: str, headline:
     """Ex1 or Ex2 as a table; with `headline`, its time ratio is the README's Ex1 figure."""
     from planner import bench
     from planner.api import Planner
+    from qspm.cli.bench import morphology_rows
 
     rep = bench.run(Planner(ctx.checker, ctx.aspect()), experiment, n, with_reference=False, metric=metric)
-    paper = rep["paper_table2_ms"]
-    rows = []
-    for name, row in rep["ours"]["by_morphology"].items():
-        t = row["wall_ms"]
-        if t["n"]:
-            rows.append([name, t["n"], t["p50"], t["p99"], t["mean"], paper.get(name, ("",))[0]])
+    rows = [list(r) for r in morphology_rows(rep)]
     rr = rep["rrtconnect"]["by_morphology"]["general"]["wall_ms"]
     rows.append(["RRT-Connect alone", rr.get("n"), rr.get("p50"), rr.get("p99"), rr.get("mean"), ""])
     table = _md_table(["queries", "n", "p50 ms", "p99 ms", "mean ms", "paper mean ms"], rows)
