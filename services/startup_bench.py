@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import statistics
 import subprocess
@@ -142,6 +143,7 @@ def one_stack(port: int, replicas: int, env: dict, timeout_s: float = 900.0, alo
             except subprocess.TimeoutExpired:
                 os.killpg(proc.pid, signal.SIGKILL)
                 proc.communicate(timeout=10)
+        shutil.rmtree(work, ignore_errors=True)
 
 
 def _median_rows(runs: list[dict]) -> dict:
@@ -165,21 +167,25 @@ def startup(port: int = 17480, repeat: int = 3, replicas: tuple[int, ...] = (1, 
     """Warm runs (`repeat` of each replica count) and, with `cold`, one cold run of one replica.
     Certificates go to a temporary folder, so the stack runs as deployed (mutual TLS)."""
     say = progress or (lambda *_: None)
+    scratch = Path(tempfile.mkdtemp(prefix="qspm-startup-"))  # certificates and cold caches, removed at the end
     base = {k: v for k, v in os.environ.items() if not k.startswith(("QSPM_", "NUMBA_CACHE_DIR"))}
-    base["QSPM_CERTS"] = tempfile.mkdtemp(prefix="qspm-startup-certs-")
+    base["QSPM_CERTS"] = str(scratch / "certs")
     for k in ("QSPM_CACHE_DIR", "QSPM_GEOMETRY", "QSPM_DEVICE"):
         if k in os.environ:
             base[k] = os.environ[k]  # the caches and files the user's stack would use
     plan = [("warm", n) for n in replicas for _ in range(repeat)] + ([("cold", 1)] if cold else [])
     runs: dict[str, list[dict]] = {}
-    for i, (kind, n) in enumerate(plan):
-        say(i, len(plan))
-        env = dict(base)
-        if kind == "cold":
-            env["NUMBA_CACHE_DIR"] = tempfile.mkdtemp(prefix="qspm-startup-numba-")
-            env["QSPM_CACHE_DIR"] = tempfile.mkdtemp(prefix="qspm-startup-cache-")
-        runs.setdefault(f"{kind}_{n}_planner{'s' if n > 1 else ''}", []).append(
-            one_stack(port, n, env, alone=kind == "warm" and n == 1))
+    try:
+        for i, (kind, n) in enumerate(plan):
+            say(i, len(plan))
+            env = dict(base)
+            if kind == "cold":
+                env["NUMBA_CACHE_DIR"] = str(scratch / f"numba-{i}")
+                env["QSPM_CACHE_DIR"] = str(scratch / f"cache-{i}")
+            runs.setdefault(f"{kind}_{n}_planner{'s' if n > 1 else ''}", []).append(
+                one_stack(port, n, env, alone=kind == "warm" and n == 1))
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)  # a cold run's caches are hundreds of MB
     say(len(plan), len(plan))
     rows = {key: {"runs": len(rs), "failed": sum(not r["ok"] for r in rs), "median": _median_rows(rs),
                   "errors": [r["error"] for r in rs if not r["ok"]][:2]} for key, rs in runs.items()}  # fmt: skip

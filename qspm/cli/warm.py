@@ -50,8 +50,7 @@ def cmd_warm(ctx: Context, args: argparse.Namespace) -> int:
         report = warm(ctx.checker, progress.update, force=args.force)
     report["ok"] = True
     steps = ", ".join(f"{k} {v if v == 'cached' else f'{v} s'}" for k, v in report["steps"].items())
-    made = any(v != "cached" for k, v in report["steps"].items() if k == "aspect") or report["compiled"]
-    word = "compiled" if report["compiled"] else "made the aspect grid" if made else "up to date"
+    word = "compiled" if report["compiled"] else "made the aspect grid" if report["steps"]["aspect"] != "cached" else "up to date"
     text = f"qspm warm: {word} in {report['seconds']} s ({steps})"
     emit(args, report, text)
     return EXIT_OK
