@@ -122,4 +122,6 @@ def test_a_start_that_shows_no_progress_or_dies_fails_at_once_and_says_who(tmp_p
     bad.write_text("[meta]\nschema_version = 1\nname = 'broken'\n")
     died = up("--device", str(bad))
     assert died.returncode == 1 and "exit code" in died.stdout, died.stdout + died.stderr
-    assert "config_error" in died.stdout and "'encoders': missing" in died.stdout, died.stdout  # its last log line
+    # Whichever dies first (the device or a service), its last log line names the field.
+    assert "exit code 2" in died.stdout and "config_error" in died.stdout.lower(), died.stdout
+    assert "'encoders': missing" in died.stdout, died.stdout
