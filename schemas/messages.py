@@ -247,6 +247,23 @@ def decode(data: bytes, kind: type[T], mime: str = MSGPACK) -> T:
     return msg
 
 
+class _RequestIdOnly(msgspec.Struct):
+    """A payload's request id alone (other fields ignored, whatever they hold)."""
+
+    request_id: RequestId
+
+
+def request_id_of(data: bytes, mime: str = MSGPACK) -> str | None:
+    """The well-formed `request_id` of a payload that failed its schema, or None: so that a
+    refusal reaches the client that waits for its own id."""
+    try:
+        if effective_mime(data, mime) == JSON:
+            return msgspec.json.decode(data, type=_RequestIdOnly).request_id
+        return msgspec.msgpack.decode(data, type=_RequestIdOnly).request_id
+    except (msgspec.ValidationError, msgspec.DecodeError, SchemaError):
+        return None
+
+
 def _check_finite(msg: object) -> None:
     """NaN and inf pass range checks in some encoders; refuse them everywhere."""
 

@@ -32,6 +32,7 @@ from schemas.messages import (
     decode,
     encode,
     mime_of,
+    request_id_of,
 )
 from services import client
 from services.config import StackConfig
@@ -113,11 +114,13 @@ class OrchestratorNode:
         if not self.leader.leading():
             self.log("standby_ignored", key=self.keys.reset, leader=(self.leader.others() or ["?"])[0])
             return
+        payload, mime = sample.payload.to_bytes(), mime_of(sample.encoding)
         try:
-            req = decode(sample.payload.to_bytes(), ResetRequest, mime_of(sample.encoding))
+            req = decode(payload, ResetRequest, mime)
         except SchemaError as exc:
-            self.log("refused", key=self.keys.reset, code=exc.code, message=exc.message)
-            return self.offer(RequestRefused(exc.code, exc.message))
+            request_id = request_id_of(payload, mime) or "invalid"
+            self.log("refused", key=self.keys.reset, code=exc.code, message=exc.message, request_id=request_id)
+            return self.offer(RequestRefused(exc.code, exc.message, request_id))
         if self.requests_logged.allow():
             self.log("reset_requested", request_id=req.request_id, strategy=req.strategy, target=req.target)
         self.offer(ResetRequested(req))

@@ -52,10 +52,12 @@ class ResetRequested:
 
 @dataclass(frozen=True)
 class RequestRefused:
-    """A reset payload that failed its schema."""
+    """A reset payload that failed its schema; request_id is its own where it carried a
+    well-formed one, so that the refusal reaches the client waiting for it."""
 
     code: str
     message: str
+    request_id: str = "invalid"
 
 
 @dataclass(frozen=True)
@@ -163,7 +165,7 @@ class ResetMachine:
         if isinstance(event, ResetRequested):
             return self._requested(event.request)
         if isinstance(event, RequestRefused):
-            return [self._status("invalid", "failed", error=ErrorInfo(event.code, event.message))]
+            return [self._status(event.request_id, "failed", error=ErrorInfo(event.code, event.message))]
         if isinstance(event, MotorsReported):
             self.op, self.op_at = event.state, self.clock()
             return self._on_motors() if self.run is not None else []

@@ -129,6 +129,8 @@ def test_second_reset_is_busy_and_invalid_requests_fail_visibly():
     assert st.request_id == "b" and st.phase == "failed" and st.error.code == "BUSY" and m.busy == "a"
     st = only(m.handle(RequestRefused("INVALID_REQUEST", "bad")), Publish).status
     assert st.request_id == "invalid" and st.error.code == "INVALID_REQUEST" and m.busy == "a"
+    st = only(m.handle(RequestRefused("INVALID_REQUEST", "bad", "own-id")), Publish).status
+    assert st.request_id == "own-id" and m.busy == "a"
 
 
 def test_stale_state_planner_errors_and_silent_planners_fail_the_reset():

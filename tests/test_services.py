@@ -292,6 +292,10 @@ def test_malformed_payloads_get_errors_and_no_motion(session):
         session.put(KEYS.reset, b"\x93\x01", encoding=MSGPACK)
         st = w.wait_status("invalid", timeout=5)
         assert st.phase == "failed" and st.error.code == "INVALID_REQUEST"
+        # A refused payload that carries a well-formed request_id is answered under that id.
+        session.put(KEYS.reset, json.dumps({"request_id": "mine-1", "strategy": "bogus"}).encode(), encoding=JSON)
+        st = w.wait_status("mine-1", timeout=5)
+        assert st.phase == "failed" and st.error.code == "INVALID_REQUEST" and "strategy" in st.error.message
         [r] = [r for r in session.get(KEYS.plan, payload=b"\xff\xfe", encoding=MSGPACK, timeout=10) if r.ok]
         assert decode(r.ok.payload.to_bytes(), ErrorReply).error.code == "INVALID_REQUEST"
         assert _still(w)
