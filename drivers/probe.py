@@ -1,7 +1,8 @@
 """`qspm drivers probe`: is the device (simulated or real) there and does it move as it should?
 
-Reads the encoders for a while (rate, damage), times Modbus round trips, then moves one
-joint a few degrees with the drive's ramp and back: the time from the command to the drive's
+Reads the encoders for a while (rate by the board's own clock, lost frames, gaps, bursts,
+damage), times Modbus round trips, then moves one joint a few degrees with the drive's ramp
+and back: the time from the command to the drive's
 target-reached status against the trapezoid the Table A3 limits predict, and the final
 encoder reading against the target.
 """
@@ -15,10 +16,35 @@ import numpy as np
 
 from drivers.config import DeviceConfig
 from drivers.encoder import EncoderDriver
+from drivers.encoder_protocol import SEQ_MOD
 from drivers.simplex import MODE_POSITION_RAMP, STATUS_TARGET_REACHED, JointFrame, MotorBus, MotorError, trapezoid_time
 from planner.geometry import Geometry
 
 SETTLE_TOL_DEG = 0.1
+GAP_FACTOR = 1.5  # a board interval this many nominal periods or longer is a gap
+BURST_FACTOR = 0.5  # one this many periods or shorter is a burst (the board caught up)
+
+
+def board_rate(seqs: list[int], t_us: list[int], nominal_hz: float) -> dict:
+    """The encoder board's rate from its own sequence numbers and clock, not from when the
+    host read the frames (a late first read or a batch read would skew a host-side rate).
+    Lost frames (sequence gaps), gaps and bursts in the board's clock are counted apart."""
+    if len(seqs) < 2:
+        return {"hz": 0.0, "median_period_ms": None, "frames": len(seqs), "lost_frames": 0, "gaps": 0, "bursts": 0}
+    seq = np.unwrap(np.asarray(seqs, dtype=float), period=SEQ_MOD)
+    t = np.unwrap(np.asarray(t_us, dtype=float), period=SEQ_MOD) * 1e-6
+    dseq, dt = np.diff(seq), np.diff(t)
+    span = t[-1] - t[0]
+    period = 1.0 / nominal_hz
+    per_tick = dt / np.maximum(dseq, 1)  # the board's interval per sequence step
+    return {
+        "hz": round(float((seq[-1] - seq[0]) / span), 3) if span > 0 else 0.0,
+        "median_period_ms": round(float(np.median(per_tick)) * 1e3, 4),
+        "frames": len(seqs),
+        "lost_frames": int((dseq - 1).clip(min=0).sum()),
+        "gaps": int((dt >= GAP_FACTOR * period * np.maximum(dseq, 1)).sum()),
+        "bursts": int((per_tick <= BURST_FACTOR * period).sum()),
+    }
 
 
 def _wait_reached(bus: MotorBus, joint: int, t0: float, timeout: float) -> float | None:
@@ -49,17 +75,13 @@ def probe(ports: dict, device: DeviceConfig, geometry: Geometry, seconds: float 
     enc = EncoderDriver(ports["encoder"], device.encoders)
     try:
         t_end = time.monotonic() + seconds
-        first = None
-        n = 0
+        seqs: list[int] = []
+        stamps: list[int] = []
         while time.monotonic() < t_end:
-            got = enc.poll(0.02)
-            if got and first is None:
-                first = got[0].stamp
-                n = -1 + len(got)  # frames after the first
-            elif got:
-                n += len(got)
-        span = enc.latest.stamp - first if enc.latest is not None and first is not None else 0.0
-        encoder_hz = n / span if span > 0 else 0.0
+            for sample in enc.poll(0.02):
+                seqs.append(sample.seq)
+                stamps.append(sample.t_us)
+        rate = board_rate(seqs, stamps, device.encoders.rate_hz)
         if enc.latest is None:
             return {
                 "ok": False,
@@ -87,7 +109,8 @@ def probe(ports: dict, device: DeviceConfig, geometry: Geometry, seconds: float 
             _, back_err = _wait_until(enc, joint, start, math.radians(SETTLE_TOL_DEG), 2.0)
         return {
             "ok": measured is not None and back is not None,
-            "encoder_hz": round(encoder_hz, 2),
+            "encoder_hz": rate["hz"],
+            "encoder_rate": {**rate, "nominal_hz": device.encoders.rate_hz, "clock": "board (seq, t_us)"},
             "bad_frames": enc.parser.stats.bad_frames,
             "encoder_stats": enc.stats(),
             "modbus_rtt_ms": {"p50": round(float(np.percentile(rtts, 50)), 3), "p99": round(float(np.percentile(rtts, 99)), 3)},

@@ -15,10 +15,13 @@ import tty
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from drivers.config import load_device
 from drivers.encoder import EncoderDriver
-from drivers.encoder_protocol import format_frame
+from drivers.encoder_protocol import SEQ_MOD, format_frame
+from drivers.probe import board_rate
 from drivers.simplex import (
     MODE_OFF,
     MODE_POSITION_RAMP,
@@ -35,6 +38,7 @@ from planner.geometry import load_geometry
 from tests.conftest import REPO, TABLE1_DEG, run_cli
 
 DEVICE = load_device()
+SIM_PROCS: list[subprocess.Popen] = []  # the sim fixture's process (to stop it for a moment)
 
 
 def _pty():
@@ -133,6 +137,7 @@ def sim(tmp_path_factory):
         stderr=subprocess.PIPE,
         text=True,
     )
+    SIM_PROCS.append(proc)
     try:
         t0 = time.monotonic()
         while not ports_file.exists() and time.monotonic() - t0 < 60:
@@ -355,11 +360,57 @@ def test_drivers_probe_cli(sim):
     assert proc.returncode == 0, proc.stdout + proc.stderr
     out = json.loads(proc.stdout)
     assert set(out) >= {"ok", "encoder_hz", "bad_frames", "modbus_rtt_ms", "move"}
-    assert out["ok"] and out["bad_frames"] == 0 and out["encoder_hz"] > 0
+    assert out["ok"] and out["bad_frames"] == 0
+    rate = out["encoder_rate"]  # by the board's clock: the nominal rate, however the host read the frames
+    assert abs(out["encoder_hz"] - DEVICE.encoders.rate_hz) <= 0.02 * DEVICE.encoders.rate_hz, rate
+    assert rate["bursts"] == 0 and rate["lost_frames"] == 0, rate
     assert set(out["modbus_rtt_ms"]) == {"p50", "p99"}
     mv = out["move"]
     assert set(mv) >= {"deg", "predicted_s", "measured_s", "final_error_deg"}
     assert abs(mv["final_error_deg"]) <= 360 / 4096  # within one encoder count
+
+
+def test_the_simulated_board_keeps_its_period_after_a_stall(sim):
+    """A real board's timer keeps its period whatever the host does; the simulated one,
+    stopped for 0.3 s (SIGSTOP), resumes at its period instead of catching up in a burst."""
+    ports, _ = sim
+    pid = SIM_PROCS[-1].pid
+    drv = EncoderDriver(ports["encoder"], DEVICE.encoders)
+    try:
+        got = _poll_until(drv, 20)
+        os.kill(pid, signal.SIGSTOP)
+        time.sleep(0.3)
+        os.kill(pid, signal.SIGCONT)
+        t_end = time.monotonic() + 1.0
+        while time.monotonic() < t_end:
+            got += drv.poll(0.02)
+        rate = board_rate([s.seq for s in got], [s.t_us for s in got], DEVICE.encoders.rate_hz)
+        assert rate["bursts"] == 0 and rate["lost_frames"] == 0, rate
+        assert rate["gaps"] >= 1, rate  # the stall itself shows in the board's clock
+    finally:
+        drv.close()
+
+
+@given(
+    n=st.integers(40, 400),
+    hz=st.sampled_from([100.0, 200.0, 500.0]),
+    start=st.integers(0, SEQ_MOD - 1),
+    lost=st.lists(st.integers(1, 8), max_size=3),
+    burst=st.booleans(),
+)
+def test_board_rate_is_read_from_the_boards_clock(n, hz, start, lost, burst):
+    period_us = 1e6 / hz
+    seqs = list(range(start, start + n))
+    t = [round(k * period_us) for k in range(n)]
+    for k in lost:  # frames lost on the line: the sequence skips, the clock goes on
+        seqs, t = seqs[: len(seqs) // 2] + seqs[len(seqs) // 2 + k :], t[: len(t) // 2] + t[len(t) // 2 + k :]
+    if burst:  # a frame that came too soon after the one before it
+        t[1] = t[0] + 1
+    rate = board_rate([s % SEQ_MOD for s in seqs], [int(x) % SEQ_MOD for x in t], hz)
+    if len(seqs) > 2:
+        assert abs(rate["hz"] - hz) <= 0.01 * hz
+    assert rate["lost_frames"] == n - len(seqs)
+    assert rate["bursts"] == int(burst) and rate["gaps"] == int(burst)  # (the burst's next interval is long)
 
 
 def test_probe_with_bad_ports_file_is_a_structured_error(tmp_path):
