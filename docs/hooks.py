@@ -2,7 +2,7 @@
 
 `<!-- enum: module.Class -->` in a page becomes a table of that enum's members, their
 values and the comment beside each in the source; `<!-- registers -->` the drives'
-register map as the driver uses it (drivers/simplex.py REGISTERS)."""
+register map as the driver uses it (drivers/sc040b.py REGISTERS)."""
 
 from __future__ import annotations
 
@@ -33,7 +33,7 @@ def enum_table(dotted: str) -> str:
 
 
 def register_table() -> str:
-    from drivers.simplex import REGISTERS
+    from drivers.sc040b import REGISTERS
 
     def kind(r) -> str:
         return ("int" if r.signed else "uint") + ("32" if r.words == 2 else "16")

@@ -15,9 +15,12 @@ import time
 import numpy as np
 
 from drivers.config import DeviceConfig
+from drivers.drive_model import trapezoid_time
 from drivers.encoder import EncoderDriver
 from drivers.encoder_protocol import SEQ_MOD
-from drivers.simplex import MODE_POSITION_RAMP, STATUS_TARGET_REACHED, JointFrame, MotorBus, MotorError, trapezoid_time
+from drivers.modbus_link import MotorError
+from drivers.motors import JointFrame, MotorBus
+from drivers.sc040b import MODE_POSITION_RAMP, STATUS_TARGET_REACHED
 from planner.geometry import Geometry
 
 SETTLE_TOL_DEG = 0.1

@@ -3,8 +3,10 @@
 The pipeline (MoveIt-style): validate the request, run the requested planner, or for `auto`
 the configured chain of planners (planner/planners, default direct -> paper heuristic ->
 RRT-Connect -> grid geodesic), and certify every proposed path with the exact certifier.
-A path is returned only after the certifier passed it. `plan` keeps no state between calls
-and may run in several threads at once.
+A path is returned only after the certifier passed it. Everything is in SI units (rad, s);
+`PlanResult.reply()` is the one wire shape of an outcome (schemas.messages.PlanReply).
+`plan` keeps no state between calls but what its `GoalVerdicts` collaborator remembers, and
+may run in several threads at once.
 """
 
 from __future__ import annotations
@@ -14,18 +16,16 @@ import threading
 import time
 import zlib
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from typing import NamedTuple
+from dataclasses import dataclass
 
 import numpy as np
 
 from planner.aspect import Aspect, GridScreen
 from planner.certify import Certificate, Certifier
-from planner.names import METRICS, PLANNERS
 from planner.planners import AUTO, REGISTRY, AutoStep, Path, PathPlanner, PlanningSpace, Query
 from planner.validity import ValidityChecker, reason_names
-
-MAX_TIMEOUT_S = 60.0
+from schemas import messages as wire
+from schemas.names import MAX_PLAN_TIMEOUT_S, METRICS, PLANNERS
 
 
 @dataclass
@@ -42,14 +42,14 @@ class PlanRequest:
 class PlanError:
     code: str
     message: str
-    detail: dict = field(default_factory=dict)
+    nearest_valid: list[float] | None = None  # rad: for an end outside A3, the nearest A3 cell's centre
 
 
 @dataclass
 class PlanResult:
     ok: bool
     waypoints: np.ndarray | None = None  # (K, 3) rad
-    morphology: str | None = None  # planner.names.MORPHOLOGIES
+    morphology: str | None = None  # schemas.names.MORPHOLOGIES
     length_l2: float = math.nan  # rad
     length_linf_sum: float = math.nan  # rad; sum of per-segment max joint travel (motion time)
     search_ms: float = math.nan
@@ -59,25 +59,23 @@ class PlanResult:
     error: PlanError | None = None
     attempts: int = 0
 
-    def as_dict(self) -> dict:
-        out: dict = {"ok": self.ok}
-        if self.ok:
-            out.update(
-                waypoints=np.round(np.degrees(self.waypoints), 6).tolist(),
-                morphology=self.morphology,
-                length_deg=round(math.degrees(self.length_l2), 4),
-                length_linf_sum_deg=round(math.degrees(self.length_linf_sum), 4),
-                plan_ms={
-                    "search": round(self.search_ms, 4),
-                    "certify": round(self.certify_ms, 4),
-                    "total": round(self.wall_ms, 4),
-                },
-                certificate=self.certificate.as_dict() if self.certificate else None,
-            )
-        else:
+    def reply(self) -> wire.PlanReply | wire.ErrorReply:
+        """The outcome as the planner service sends it and `qspm plan` prints it (SI units)."""
+        if not self.ok:
             assert self.error is not None
-            out["error"] = {"code": self.error.code, "message": self.error.message, **self.error.detail}
-        return out
+            e = self.error
+            return wire.ErrorReply(error=wire.ErrorInfo(e.code, e.message, e.nearest_valid))
+        c = self.certificate
+        certificate = wire.Certificate(
+            samples=c.samples, spacing=c.spacing, min_eta=c.min_eta, min_clearance_mm=c.min_clearance_mm,
+            continuous_clearance_mm=c.continuous_clearance_mm, fcl_min_clearance_mm=c.fcl_min_clearance_mm,
+            cells=c.cells, exact_parts=c.exact_parts, by_cells=min(1.0, c.by_cells),
+        )  # fmt: skip
+        return wire.PlanReply(
+            waypoints=self.waypoints.tolist(), morphology=self.morphology, length=self.length_l2,
+            length_linf_sum=self.length_linf_sum, search_ms=self.search_ms, certify_ms=self.certify_ms,
+            wall_ms=self.wall_ms, certificate=certificate,
+        )  # fmt: skip
 
 
 def path_lengths(wp: np.ndarray) -> tuple[float, float]:
@@ -103,25 +101,60 @@ def request_seed(ends: bytes) -> int:
     return zlib.crc32(ends) & 0x7FFFFFFF
 
 
-def _fail(code: str, message: str, **detail) -> PlanResult:
-    return PlanResult(False, error=PlanError(code, message, detail))
+def _fail(code: str, message: str, nearest_valid: list[float] | None = None) -> PlanResult:
+    return PlanResult(False, error=PlanError(code, message, nearest_valid))
 
 
-class _Ends(NamedTuple):
-    """A request's validated ends, as plan() goes on with them."""
-
-    ends: np.ndarray  # (2, 3): start, goal
-    flat: list[float]  # the same six numbers
-    both: bytes  # their bytes (the goal's verdict key, the request's seed)
-    start_inside: int  # whether the grid screen holds the end's cell (_grid_end)
-    goal_inside: int
-    start_checked: bool  # False: the start's exact check is deferred (Planner.plan)
-
-
-GOAL_VERDICTS = 4096  # goals whose exact check is kept (a few hundred kB at most)
 # Planners that only propose paths through the grid screen and are bounded in time: before
 # one of them a start inside the screen need not be checked exactly (see Planner.plan).
 SCREENED_PLANNERS = ("direct", "heuristic")
+
+
+class GoalVerdicts:
+    """The exact check's verdict on goals already seen: (reason bits, touches A3) by the
+    goal's float64 bytes. A state's validity depends on nothing else (one checker, one fixed
+    geometry), and the goal is usually one of a few (Q_C for every reset). A collaborator the
+    Planner is given, bounded and safe to share between threads."""
+
+    def __init__(self, capacity: int = 4096) -> None:
+        self.capacity = capacity  # a few hundred kB at most
+        self._verdicts: dict[bytes, tuple[int, bool]] = {}
+        self._lock = threading.Lock()
+
+    def get(self, goal: bytes) -> tuple[int, bool] | None:
+        return self._verdicts.get(goal)  # one dict read: atomic
+
+    def put(self, goal: bytes, verdict: tuple[int, bool]) -> None:
+        with self._lock:
+            if len(self._verdicts) < self.capacity:
+                self._verdicts[goal] = verdict
+
+    def __len__(self) -> int:
+        return len(self._verdicts)
+
+
+class Ends:
+    """A request's validated ends (rad). The goal has been checked exactly; the start's exact
+    check may be deferred (Planner.plan): `start_error()` runs it on first use and remembers
+    its answer, None for a valid start."""
+
+    __slots__ = ("start", "goal", "both", "start_inside", "goal_inside", "_planner", "_pending", "_error")
+
+    def __init__(self, planner: Planner, ends: np.ndarray, both: bytes, inside: list[int], start_checked: bool) -> None:
+        self.start, self.goal = ends
+        self.both = both  # the six float64s' bytes: the goal's verdict key, the request's seed
+        self.start_inside, self.goal_inside = inside  # whether the grid screen holds each end's cell
+        self._planner, self._pending, self._error = planner, not start_checked, None
+
+    @property
+    def start_checked(self) -> bool:
+        return not self._pending
+
+    def start_error(self) -> PlanResult | None:
+        if self._pending:
+            self._pending = False
+            self._error = self._planner._check_start(self.start)
+        return self._error
 
 
 class _Timer:
@@ -150,7 +183,8 @@ class _Timer:
 class Planner:
     """The pipeline over one checker and aspect: validation, planners, certification."""
 
-    def __init__(self, checker: ValidityChecker, aspect: Aspect, auto: dict[str, Sequence[AutoStep]] = AUTO) -> None:
+    def __init__(self, checker: ValidityChecker, aspect: Aspect, auto: dict[str, Sequence[AutoStep]] = AUTO,
+                 verdicts: GoalVerdicts | None = None) -> None:  # fmt: skip
         self.checker = checker
         self.aspect = aspect
         self.screen = GridScreen(aspect, name="a3")
@@ -159,9 +193,9 @@ class Planner:
         self.auto = {metric: tuple(steps) for metric, steps in auto.items()}  # one chain per metric
         space = PlanningSpace(aspect, self.screen, self.home, checker.geometry)
         self.planners: dict[str, PathPlanner] = {name: cls(space) for name, cls in REGISTRY.items()}
+        self.verdicts = GoalVerdicts() if verdicts is None else verdicts
         self._boundary_tree = None
         self._lock = threading.Lock()
-        self._goal_verdicts: dict[bytes, tuple[int, bool]] = {}  # goal -> (reason bits, touches A3)
 
     def compile_kernels(self) -> None:
         """Every compiled kernel a request may need (the certifier's, the validity checks',
@@ -214,79 +248,70 @@ class Planner:
         `touches`: its cell or a neighbour is an A3 cell (Aspect.touches)."""
         code = "START_OUTSIDE_ASPECT" if which == "start" else "GOAL_OUTSIDE_ASPECT"
         if not touches:
-            return _fail(code, f"the {which} is not in the aspect A3", nearest_valid_deg=self._nearest_valid(q))
+            return _fail(code, f"the {which} is not in the aspect A3", self._nearest_valid(q))
         if bits:
-            why = ", ".join(reason_names(bits))
-            return _fail(code, f"the {which} is not valid: {why}", nearest_valid_deg=self._nearest_valid(q))
+            return _fail(code, f"the {which} is not valid: {', '.join(reason_names(bits))}", self._nearest_valid(q))
         return None
 
-    def validate(self, req: PlanRequest) -> tuple[np.ndarray, np.ndarray] | PlanResult:
-        """The request's start and goal, each an exactly valid state of A3, or the error."""
-        checked = self._validated(req)
-        return checked if isinstance(checked, PlanResult) else (checked.ends[0], checked.ends[1])
+    def validate(self, req: PlanRequest, defer_start: bool = False) -> Ends | PlanResult:
+        """The request's ends, each an exactly valid state of A3, or the error, from one
+        compiled call. With defer_start, a start whose cell the grid screen holds is not
+        checked yet when the goal's verdict is known and valid (Ends.start_error checks it)."""
+        if (bad := self._request_error(req)) is not None:
+            return bad
+        ends = self._parse_ends(req)
+        if isinstance(ends, PlanResult):
+            return ends
+        both = ends.tobytes()  # start then goal, 24 bytes each
+        verdict = self.verdicts.get(both[24:])
+        # (only behind a valid goal: when both are invalid, the start's error comes first)
+        defer = defer_start and verdict is not None and not verdict[0] and verdict[1]
+        found, reasons, inside = self.certifier.check_ends(ends, self.screen, start=not defer, goal=verdict is None)
+        if defer and not inside[0]:  # the planners cannot start from it: checked now after all
+            found[0], reasons[0] = self._start_verdict(ends[0])
+            defer = False
+        if verdict is None:
+            verdict = (reasons[1], bool(found[1]))
+            self.verdicts.put(both[24:], verdict)
+        if reasons[0] or not found[0] or verdict[0] or not verdict[1]:
+            for q, bits, touches, which in ((ends[0], reasons[0], bool(found[0]), "start"), (ends[1], *verdict, "goal")):
+                if (bad := self._endpoint_error(q, bits, touches, which)) is not None:
+                    return bad
+        return Ends(self, ends, both, inside, start_checked=not defer)
 
-    def _validated(self, req: PlanRequest, defer_start: bool = False) -> _Ends | PlanResult:
-        """validate()'s ends, with what plan() needs of them next, from one compiled call.
-        With defer_start and the goal's verdict kept, a start whose cell the grid screen
-        holds is not checked exactly yet (start_checked False; _start_error checks it)."""
+    def _request_error(self, req: PlanRequest) -> PlanResult | None:
+        """The request's own fields (not its ends): the error, or None."""
         if req.planner not in PLANNERS:
             return _fail("INVALID_REQUEST", f"unknown planner {req.planner!r}; use one of {', '.join(PLANNERS)}")
         if req.metric not in METRICS:
             return _fail("INVALID_REQUEST", f"unknown metric {req.metric!r}; use one of {', '.join(METRICS)}")
-        if not (isinstance(req.timeout, (int, float)) and math.isfinite(req.timeout) and 0 < req.timeout <= MAX_TIMEOUT_S):
-            return _fail("INVALID_REQUEST", f"timeout must be in (0, {MAX_TIMEOUT_S:g}] seconds")
+        timeout = req.timeout
+        if not (isinstance(timeout, (int, float)) and math.isfinite(timeout) and 0 < timeout <= MAX_PLAN_TIMEOUT_S):
+            return _fail("INVALID_REQUEST", f"timeout must be in (0, {MAX_PLAN_TIMEOUT_S:g}] seconds")
         if req.seed is not None and (isinstance(req.seed, bool) or not isinstance(req.seed, int) or req.seed < 0):
             return _fail("INVALID_REQUEST", "seed must be a non-negative integer")
-        checked = self._ends(req)
-        if isinstance(checked, PlanResult):
-            return checked
-        ends, flat = checked
-        both = ends.tobytes()  # start then goal, 24 bytes each
-        # The goal is usually one of a few (Q_C for every reset): its verdict is kept, since
-        # a state's validity depends on nothing else (the checker's geometry is fixed).
-        goal_key = both[24:]
-        verdict = self._goal_verdicts.get(goal_key)
-        # (only behind a valid goal: when both are invalid, the start's error comes first)
-        deferred = defer_start and verdict is not None and not verdict[0] and verdict[1]
-        found, reasons, inside = self.certifier.check_ends(ends, 0 if deferred else 1 if verdict is not None else 2,
-                                                           self.screen)  # fmt: skip
-        if deferred and not inside[0]:  # the planners cannot start from it: checked now after all
-            found[0], reasons[0] = self._check_start(ends)
-            deferred = False
-        if verdict is None:
-            verdict = (reasons[1], bool(found[1]))
-            if len(self._goal_verdicts) < GOAL_VERDICTS:
-                self._goal_verdicts[goal_key] = verdict
-        if reasons[0] or not found[0] or verdict[0] or not verdict[1]:
-            for q, bits, touches, which in ((ends[0], reasons[0], bool(found[0]), "start"), (ends[1], *verdict, "goal")):
-                bad = self._endpoint_error(q, bits, touches, which)
-                if bad is not None:
-                    return bad
-        return _Ends(ends, flat, both, inside[0], inside[1], not deferred)
+        return None
 
-    def _start_error(self, checked: _Ends) -> PlanResult | None:
-        """The deferred exact check of the start: its error, or None when it is valid (or
-        was checked already)."""
-        if checked.start_checked:
-            return None
-        found, reasons = self._check_start(checked.ends)
-        return self._endpoint_error(checked.ends[0], reasons, bool(found), "start")
-
-    def _check_start(self, ends: np.ndarray) -> tuple[int, int]:
-        """The start's exact check alone: (found, reason bits), as check_ends gives them."""
-        (found,), (reasons,), _ = self.certifier.check_ends(ends[:1], 1, self.screen)
+    def _start_verdict(self, start: np.ndarray) -> tuple[int, int]:
+        """The start's exact check alone: (found, reason bits)."""
+        (found,), (reasons,), _ = self.certifier.check_ends(start[None], self.screen, start=True, goal=False)
         return found, reasons
 
-    def _ends(self, req: PlanRequest) -> tuple[np.ndarray, list[float]] | PlanResult:
-        """Start and goal as one (2, 3) array of finite floats (and as a list of the six), or
-        the error that says which is not."""
+    def _check_start(self, start: np.ndarray) -> PlanResult | None:
+        """The deferred exact check of the start (Ends.start_error): its error, or None."""
+        found, reasons = self._start_verdict(start)
+        return self._endpoint_error(start, reasons, bool(found), "start")
+
+    def _parse_ends(self, req: PlanRequest) -> np.ndarray | PlanResult:
+        """Start and goal as one (2, 3) array of finite floats, or the error that says which
+        is not."""
         q0, qf = req.q0, self.home if req.qf is None else req.qf
         if type(q0) is np.ndarray and type(qf) is np.ndarray and q0.shape == qf.shape == (3,) and q0.dtype == qf.dtype == float:
             flat = q0.tolist() + qf.tolist()  # the common case, without a conversion
             # A NaN or an infinity anywhere makes the sum non-finite (so does an overflow of
             # finite numbers, which the long way below then lets through).
             if math.isfinite(sum(flat)):
-                return np.array(flat).reshape(2, 3), flat
+                return np.array(flat).reshape(2, 3)
         ends = np.empty((2, 3))
         for row, (name, q) in enumerate((("start", q0), ("goal", qf))):
             try:
@@ -300,54 +325,59 @@ class Planner:
         if not all(math.isfinite(x) for x in flat):
             name, q = ("start", q0) if not all(math.isfinite(x) for x in flat[:3]) else ("goal", qf)
             return _fail("INVALID_REQUEST", f"{name} must be three finite numbers, got {np.asarray(q).tolist()}")
-        return ends, flat
+        return ends
 
     # ----- planning ------------------------------------------------------------------
     def plan(self, req: PlanRequest) -> PlanResult:
-        """The pipeline. The start's exact check (a noticeable share of a direct plan) is
-        deferred while only SCREENED_PLANNERS run, for a
-        start inside the grid screen: a path they propose is certified, and a certified path
-        is valid at every state, its start included (the certifier checks what the exact
-        check does, with margins). Before any other planner, or when they find nothing, the
-        start is checked after all, and an invalid one gets the error validate() gives."""
+        """validate -> chain of planners -> certify. The start's exact check (a noticeable
+        share of a direct plan) is deferred while only SCREENED_PLANNERS run, for a start
+        inside the grid screen: a path they propose is certified, and a certified path is
+        valid at every state, its start included (the certifier checks what the exact check
+        does, with margins). Before any other planner, or when they find nothing, the start
+        is checked after all, and an invalid one gets the error validate() gives."""
         timer = _Timer(self.certifier)
-        checked = self._validated(req, defer_start=req.planner == "auto" or req.planner in SCREENED_PLANNERS)
-        if isinstance(checked, PlanResult):
-            return checked
-        q0, qf = checked.ends
-        if math.dist(checked.flat[:3], checked.flat[3:]) < 1e-9:  # (not np.linalg.norm: per-call overhead)
-            path = Path(checked.ends, "direct")
-            cert = timer.certify(path)
-            bad = None if cert.ok else self._start_error(checked)
-            return timer.result(path, cert) if bad is None else bad
-        seed = request_seed(checked.both) if req.seed is None else int(req.seed)
-        # Planners search the grid: an end whose own cell the grid left out (next to an A3
-        # cell, see Aspect.touches) is planned from that neighbour's centre and joined exactly.
-        query = Query(self._grid_end(q0, checked.start_inside), self._grid_end(qf, checked.goal_inside), req.metric, seed)
-        ends = (q0, qf)
+        ends = self.validate(req, defer_start=req.planner == "auto" or req.planner in SCREENED_PLANNERS)
+        if isinstance(ends, PlanResult):
+            return ends  # a bad request, start or goal
+        if math.dist(ends.start.tolist(), ends.goal.tolist()) < 1e-9:
+            return self._stay(ends, timer)
         deadline = timer.t0 + req.timeout
-        steps = self.auto[req.metric] if req.planner == "auto" else (AutoStep(req.planner),)
-        for step in steps:
-            if step.precomputed_only and not self.planners[step.planner].precomputed_for(query):
-                continue
-            if not checked.start_checked and step.planner not in SCREENED_PLANNERS:
-                if (bad := self._start_error(checked)) is not None:
-                    return bad
-                checked = checked._replace(start_checked=True)
+        for step, query in self._chain(req, ends):
+            if step.planner not in SCREENED_PLANNERS and (bad := ends.start_error()) is not None:
+                return bad  # the other planners search from the start: it must be valid
             now = time.perf_counter()
             if now > deadline:
-                return self._start_error(checked) or _fail("TIMEOUT", f"no path within {req.timeout} s")
+                return ends.start_error() or _fail("TIMEOUT", f"no path within {req.timeout} s")
             step_deadline = deadline if step.budget_s is None else min(deadline, now + step.budget_s)
-            found = self._run(self.planners[step.planner], query, step_deadline, timer, ends)
-            if found is not None:
-                return found
-        if (bad := self._start_error(checked)) is not None:
-            return bad
+            if (found := self._run(self.planners[step.planner], query, step_deadline, timer, ends)) is not None:
+                return found  # certified
+        return ends.start_error() or self._nothing_found(req)
+
+    def _chain(self, req: PlanRequest, ends: Ends):
+        """The planners to run, in order, each with the query it gets. Planners search the
+        grid: an end whose own cell the grid left out (next to an A3 cell, Aspect.touches) is
+        planned from that neighbour's centre and joined exactly (_joined)."""
+        seed = request_seed(ends.both) if req.seed is None else int(req.seed)
+        start, goal = self._grid_end(ends.start, ends.start_inside), self._grid_end(ends.goal, ends.goal_inside)
+        query = Query(start, goal, req.metric, seed)
+        for step in self.auto[req.metric] if req.planner == "auto" else (AutoStep(req.planner),):
+            if not step.precomputed_only or self.planners[step.planner].precomputed_for(query):
+                yield step, query
+
+    def _stay(self, ends: Ends, timer: _Timer) -> PlanResult:
+        """Start equal to goal: the one-point path, certified."""
+        path = Path(np.vstack([ends.start, ends.goal]), "direct")
+        cert = timer.certify(path)
+        if cert.ok:
+            return timer.result(path, cert)
+        return ends.start_error() or _fail("NO_PATH", "no path passed certification")
+
+    def _nothing_found(self, req: PlanRequest) -> PlanResult:
         if req.planner == "auto":
             return _fail("NO_PATH", "no path passed certification")
         p = self.planners[req.planner]
-        return _fail(p.failure_code, f"{p.failure_message} (timeout {req.timeout} s)" if p.failure_code == "TIMEOUT"
-                     else p.failure_message)  # fmt: skip
+        timeout = f" (timeout {req.timeout} s)" if p.failure_code == "TIMEOUT" else ""
+        return _fail(p.failure_code, p.failure_message + timeout)
 
     def _grid_end(self, q: np.ndarray, inside: bool | None = None) -> np.ndarray:
         """Where the planners start from an end: the end itself if the grid screen holds its
@@ -358,12 +388,11 @@ class Planner:
         entry = self.aspect.entry(q)
         return q if entry is None else entry
 
-    def _run(self, planner: PathPlanner, query: Query, deadline: float, timer: _Timer,
-             ends: tuple[np.ndarray, np.ndarray]) -> PlanResult | None:  # fmt: skip
+    def _run(self, planner: PathPlanner, query: Query, deadline: float, timer: _Timer, ends: Ends) -> PlanResult | None:
         """One planner: its path, then (only if that fails certification) its alternatives,
         until one is certified. Search time is what the planner takes to propose."""
-
-        stream = (joined for path in planner.proposals(query, deadline) for joined in _joined(path, ends))
+        exact = (ends.start, ends.goal)
+        stream = (joined for path in planner.proposals(query, deadline) for joined in _joined(path, exact))
         while True:
             t = time.perf_counter()
             path = next(stream, None)

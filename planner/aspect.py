@@ -258,7 +258,7 @@ def build_aspect(checker: ValidityChecker, resolution: float | None = None, prog
     from planner import kernels  # numba, imported only by what builds or screens
 
     g = checker.geometry
-    pack = kernels.pack_geometry(checker)
+    fields = kernels.geometry_fields(*kernels.pack_geometry(checker))
     res = resolution if resolution is not None else g.aspect_resolution
     t0 = time.perf_counter()
     home = g.q_home
@@ -312,9 +312,9 @@ def build_aspect(checker: ValidityChecker, resolution: float | None = None, prog
     pos_map = np.full(int(np.prod(shape)), -1, dtype=np.int32)
     pos_map[cells] = np.arange(len(cells), dtype=np.int32)
     coords = np.stack(np.unravel_index(cells, shape), axis=1).astype(np.int64)
-    pose = kernels.relative_poses(rots, pack.ee_off, pack.ws)
+    pose = kernels.relative_poses(rots, fields["ee_off"], fields["ws"])
     clear_lb, eta_lb, _, certified = kernels.cell_bounds(
-        coords, np.array(shape, dtype=np.int64), pos_map, eta, sigma, pair_clear, pose, pack.ws, float(res), pair_coef,
+        coords, np.array(shape, dtype=np.int64), pos_map, eta, sigma, pair_clear, pose, fields["ws"], float(res), pair_coef,
         SIGMA_SAFETY, SIGMA_RATIO, float(g.margin_mm), float(g.eta_threshold),
     )  # fmt: skip
     return Aspect(

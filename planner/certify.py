@@ -60,46 +60,23 @@ MERGE_GAP = MAX_STEP
 
 
 class Certificate(NamedTuple):
-    """What was checked and what was found, for the plan reply (a NamedTuple: immutable, and
-    built once per request on the hot path, where a frozen dataclass is several times slower)."""
+    """What was checked and what was found, in SI units (the plan reply carries it: PlanResult.reply;
+    a NamedTuple: immutable, and built once per request on the hot path, where a frozen
+    dataclass is several times slower). The bound behind it: this module's docstring."""
 
     ok: bool
     samples: int  # exact samples (0 when certified cells covered the whole path)
-    spacing_deg: float  # largest joint-space (L2) spacing between consecutive exact samples
+    spacing: float  # rad, largest joint-space (L2) spacing between consecutive exact samples
     min_eta: float  # at the samples, and the lower bounds of the certified cells passed
     min_clearance_mm: float  # likewise
     continuous_clearance_mm: float  # lower bound over the whole continuous motion
     fcl_min_clearance_mm: float | None  # FCL at the closest exact sample; None: no FCL check needed
     max_sigma_j: float
     failure: str | None = None
-    failure_at_deg: list[float] | None = None
+    failure_at: list[float] | None = None  # rad, the state that failed
     cells: int = 0  # certified cells the path runs through
     exact_parts: int = 0  # parts sent to the exact certifier
     by_cells: float = 0.0  # share of the L2 length certified by cells
-
-    def as_dict(self) -> dict:
-        def r(x: float | None, nd: int) -> float | None:
-            return None if x is None else round(x, nd)
-
-        return {
-            "ok": self.ok,
-            "samples": self.samples,
-            "spacing_deg": round(self.spacing_deg, 6),
-            "min_eta": round(self.min_eta, 6),
-            "min_clearance_mm": round(self.min_clearance_mm, 4),
-            "continuous_clearance_mm": round(self.continuous_clearance_mm, 4),
-            "fcl_min_clearance_mm": r(self.fcl_min_clearance_mm, 4),
-            "max_sigma_j": round(self.max_sigma_j, 4),
-            "cells": self.cells,
-            "exact_parts": self.exact_parts,
-            "by_cells": round(self.by_cells, 4),
-            "bound": "per pair (c_k + c_k+1 - rate h) / 2 >= margin / 2, rate = reach_a + reach_b"
-            " (proximal link i r_max |dq_i| / |dq|, platform solids r_max M, distal arcs 2 r_max M),"
-            " M = max(1, w), w <= 1.25 sigma_max(J) the turn rate along the interval;"
-            " cells: per pair, centre clearance - rate * half diagonal >= margin",
-            "failure": self.failure,
-            "failure_at_deg": self.failure_at_deg,
-        }
 
 
 def certifier_flat(certifier: Certifier, screen: GridScreen) -> tuple[np.ndarray, np.ndarray]:
@@ -170,15 +147,20 @@ class Certifier:
         """Platform-rotation seeds of states from the aspect grid (Aspect.seeds, compiled)."""
         return grid_seeds(np.ascontiguousarray(q, dtype=float), *self._seed_args)
 
-    def check_ends(self, ends: np.ndarray, n_check: int, screen: GridScreen) -> list[list[int]]:
-        """The exact check of the first n_check rows of ends, seeded from the aspect grid, and
-        for every row whether screen holds its cell, in one compiled call (kernels.check_ends):
-        [found (Aspect.touches), reason bits (validity.py's), inside], one list per figure, one
-        entry per row (rows not checked: found, no reasons)."""
+    def check_ends(self, ends: np.ndarray, screen: GridScreen, start: bool = True, goal: bool = True) -> list[list[int]]:
+        """The exact check of the start (ends[0]) and goal (ends[1], if any) where asked,
+        seeded from the aspect grid, and for every row whether screen holds its cell, in one
+        compiled call (kernels.check_ends): [found (Aspect.touches), reason bits
+        (validity.py's), inside], one list per figure, one entry per row (a row not checked:
+        found, no reasons)."""
+        if goal and not start:  # the kernel checks a leading run of rows: the goal first, then swap back
+            out = self.check_ends(ends[::-1].copy(), screen, start=True, goal=False)
+            return [row[::-1] for row in out]
+        n_check = (1 + (goal and len(ends) > 1)) if start else 0
         return check_ends(ends, n_check, *self._seed_args, *self.kernels.flat, NEWTON_ITERS, *screen.args).tolist()
 
     def _fail(self, n: int, why: str, q: np.ndarray | None, cover: tuple = (0, 0, 0.0)) -> Certificate:
-        at = None if q is None else np.round(np.degrees(q), 4).tolist()
+        at = None if q is None else np.asarray(q, dtype=float).tolist()
         nan = math.nan
         return Certificate(False, n, nan, nan, nan, nan, nan, nan, why, at, *cover)
 
@@ -225,7 +207,7 @@ class Certifier:
             fcl_min = self._fcl_min(rows, quats, mids)
             if fcl_min < self.margin:
                 return self._fail(n, reason_names(COLLISION)[0] + "_fcl", out[17:20], cover)
-        return Certificate(True, n, math.degrees(max_h), min(min_eta, cell_eta), min(min_clear, cell_clear),
+        return Certificate(True, n, max_h, min(min_eta, cell_eta), min(min_clear, cell_clear),
                            min(cont, cell_clear), fcl_min, max_sigma, None, None, *cover)  # fmt: skip
 
     def _fcl_min(self, rows: np.ndarray, quats: np.ndarray, mids: np.ndarray) -> float:

@@ -13,7 +13,7 @@ from typing import Annotated, Literal, TypeVar
 
 import msgspec
 
-from planner.names import METRICS, PLANNERS
+from schemas.names import MAX_PLAN_TIMEOUT_S, METRICS, PLANNERS
 
 VERSION = 1
 MSGPACK = "application/msgpack"
@@ -35,6 +35,7 @@ class Base(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
 class ErrorInfo(msgspec.Struct, forbid_unknown_fields=True):
     code: str
     message: str
+    nearest_valid: Joint3 | None = None  # rad: for an end outside A3, the nearest A3 cell's centre
 
 
 class ErrorReply(Base, kw_only=True):
@@ -126,7 +127,7 @@ class PlanRequestMsg(Base, kw_only=True):
     qf: Joint3 | None = None  # None: Q_C
     planner: Literal[PLANNERS] = "auto"
     metric: Literal[METRICS] = "length"
-    timeout: Annotated[float, msgspec.Meta(gt=0, le=60)] = 1.0
+    timeout: Annotated[float, msgspec.Meta(gt=0, le=MAX_PLAN_TIMEOUT_S)] = 1.0
     seed: Annotated[int, msgspec.Meta(ge=0, le=2**31 - 1)] | None = None  # None: derived from q0, qf
 
 

@@ -21,7 +21,7 @@ from schemas.messages import MSGPACK, ArmMeasuredCp, EncodersMeasuredJs, encode
 from services.config import StackConfig, load_device_and_geometry
 from services.keys import Keys
 from services.log import EventLog
-from services.runtime import device_port, service_main
+from services.runtime import device_port, serve_node, service_main
 from services.warmup import compiling
 
 CP_BATCH_S = 0.02  # arm/measured_cp: every reading's pose, published in batches this far apart
@@ -55,51 +55,56 @@ def measured_cps(args: tuple, q: np.ndarray, theta2c: np.ndarray, stamps: list[f
     return out
 
 
+class EncoderNode:
+    """The encoder board's readings onto encoders/measured_js at once, and their poses onto
+    arm/measured_cp in batches."""
+
+    def __init__(self, cfg: StackConfig, session: zenoh.Session, device, cp_args: tuple, log: EventLog) -> None:
+        keys = Keys(cfg.dev)
+        self.log, self.cp_args = log, cp_args
+        self.port = device_port(cfg, "encoder")
+        self.pub_js = session.declare_publisher(keys.encoders_js, encoding=MSGPACK)
+        self.pub_cp = session.declare_publisher(keys.arm_cp, encoding=MSGPACK)
+        self.drv = EncoderDriver(self.port, device.encoders)
+        self.pending: list = []  # readings whose pose is not published yet
+        self.last_cp = 0.0
+
+    def run(self, stop: threading.Event, announce: Callable[[], None]) -> None:
+        announce()
+        connected = False
+        while not stop.is_set():
+            if self.drv.connected != connected:
+                connected = self.drv.connected
+                self.log("encoder_connected" if connected else "encoder_lost", port=self.port, stats=self.drv.stats())
+            self.cycle()
+            if not self.drv.connected:
+                time.sleep(0.01)
+
+    def cycle(self) -> None:
+        for s in self.drv.poll(0.02):  # the joint readings at once: the motor watchdog reads them
+            js = EncodersMeasuredJs(seq=s.seq, stamp=s.stamp, q=s.angles[:3].tolist(), theta2c=float(s.angles[3]),
+                                    counts=list(s.counts))  # fmt: skip
+            self.pub_js.put(encode(js))
+            self.pending.append(s)
+        if self.pending and time.monotonic() - self.last_cp >= CP_BATCH_S:  # every pose, in batches
+            batch, self.pending = self.pending, []
+            self.last_cp = time.monotonic()
+            angles = np.array([s.angles for s in batch])
+            for cp in measured_cps(self.cp_args, angles[:, :3], angles[:, 3], [s.stamp for s in batch]):
+                if cp is not None:
+                    self.pub_cp.put(encode(cp))
+
+    def close(self) -> None:
+        self.drv.close()
+        self.pub_js.undeclare()
+        self.pub_cp.undeclare()
+
+
 def serve(cfg: StackConfig, log: EventLog):
     loaded = load_device_and_geometry(cfg)
     with compiling(log, "encoder"):
         device, cp_args = loaded.device, compile_poses(loaded.geometry)
-    keys = Keys(cfg.dev)
-
-    def loop(session: zenoh.Session, stop: threading.Event, announce: Callable[[], None]) -> None:
-        port = device_port(cfg, "encoder")
-        pub_js = session.declare_publisher(keys.encoders_js, encoding=MSGPACK)
-        pub_cp = session.declare_publisher(keys.arm_cp, encoding=MSGPACK)
-        drv = EncoderDriver(port, device.encoders)
-        announce()
-        connected = False
-        pending: list = []  # readings whose pose is not published yet
-        last_cp = 0.0
-        try:
-            while not stop.is_set():
-                if drv.connected != connected:
-                    connected = drv.connected
-                    log("encoder_connected" if connected else "encoder_lost", port=port, stats=drv.stats())
-                for s in drv.poll(0.02):  # the joint readings at once: the motor watchdog reads them
-                    q = s.angles[:3]
-                    pub_js.put(
-                        encode(
-                            EncodersMeasuredJs(
-                                seq=s.seq, stamp=s.stamp, q=q.tolist(), theta2c=float(s.angles[3]), counts=list(s.counts)
-                            )
-                        )  # fmt: skip
-                    )
-                    pending.append(s)
-                if pending and time.monotonic() - last_cp >= CP_BATCH_S:  # every pose, in batches
-                    batch, pending = pending, []
-                    last_cp = time.monotonic()
-                    angles = np.array([s.angles for s in batch])
-                    for cp in measured_cps(cp_args, angles[:, :3], angles[:, 3], [s.stamp for s in batch]):
-                        if cp is not None:
-                            pub_cp.put(encode(cp))
-                if not drv.connected:
-                    time.sleep(0.01)
-        finally:
-            drv.close()
-            pub_js.undeclare()
-            pub_cp.undeclare()
-
-    return loop
+    return serve_node(lambda session: EncoderNode(cfg, session, device, cp_args, log))
 
 
 def main(argv: list[str] | None = None) -> int:

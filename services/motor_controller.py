@@ -9,7 +9,7 @@ Safety rules, each a transition below:
 - a move_jp path is certified again here and must start within 1 degree of the measured state;
 - while ENABLED, no encoder sample for `watchdog_s` means quick stop and FAULT;
 - an e-stop means quick stop and FAULT; only an explicit `enable` leaves FAULT;
-- the bus range-checks every write before it is sent (drivers/simplex.py).
+- the bus range-checks every write before it is sent (drivers/motors.py).
 Execution strategies (docs/planning.md): `paper` ramps each drive independently to each waypoint and
 switches when all joints are within the tolerance; `synchronized` scales each drive's ramp
 speed and acceleration per segment so all joints arrive together, following the segments.
@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers.simplex import Limits
+from drivers.sc040b import Limits
 from schemas.messages import ErrorInfo, Estop, MoveJp, OperatingState, ServoJf, StateCommand
 from services.trajectory import Execution, plan_execution
 

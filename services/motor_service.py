@@ -18,7 +18,9 @@ from collections.abc import Callable
 import numpy as np
 import zenoh
 
-from drivers.simplex import STATUS_TARGET_REACHED, JointFrame, MotorBus, MotorError, MotorFault
+from drivers.modbus_link import MotorError, MotorFault
+from drivers.motors import JointFrame, MotorBus
+from drivers.sc040b import STATUS_TARGET_REACHED
 from planner.aspect import load_or_build
 from planner.certify import Certifier
 from planner.validity import ValidityChecker
@@ -49,7 +51,7 @@ from services.motor_controller import (
     WatchdogStop,
     Write,
 )
-from services.runtime import device_port, drain, service_main
+from services.runtime import device_port, drain, serve_node, service_main
 from services.trajectory import compile_prediction
 from services.warmup import compiling
 
@@ -315,6 +317,15 @@ class MotorNode:
             except MotorError as exc:
                 self.apply(ctl.handle(BusFailure(exc.code, str(exc))))
 
+    def run(self, stop: threading.Event, announce: Callable[[], None]) -> None:
+        self.apply([w for j in range(3) for w in (Write("configure", j), Write("disable", j))])
+        announce()  # subscribed, and the drives configured and disabled
+        while not stop.is_set():
+            try:
+                self.cycle()
+            except Exception as exc:  # a bug, or a bus failure the cycle did not handle:
+                self.internal_error(exc)  # never leave the drives on their last command
+
     def internal_error(self, exc: Exception) -> None:
         """A control cycle raised: said in the log, and the controller faults as on a bus
         failure (quick stop on every drive). Many in a row end the service (its supervisor
@@ -389,21 +400,11 @@ def serve(cfg: StackConfig, log: EventLog):
     # The bus before the token: a motor service that cannot reach its drives is not ready.
     bus = _connect(MotorBus(device_port(cfg, "modbus"), device.motors, frame), log)
 
-    def loop(session: zenoh.Session, stop: threading.Event, announce: Callable[[], None]) -> None:
+    def make(session: zenoh.Session) -> MotorNode:
         ctl = MotorController(bus.limits, certifier.certify, cfg.watchdog_s, time.monotonic, device.motors.gear_ratio)
-        node = MotorNode(cfg, session, bus, ctl, log, device.motors.gear_ratio, geometry.q_home)
-        try:
-            node.apply([w for j in range(3) for w in (Write("configure", j), Write("disable", j))])
-            announce()  # subscribed, and the drives configured and disabled
-            while not stop.is_set():
-                try:
-                    node.cycle()
-                except Exception as exc:  # a bug, or a bus failure the cycle did not handle:
-                    node.internal_error(exc)  # never leave the drives on their last command
-        finally:
-            node.close()
+        return MotorNode(cfg, session, bus, ctl, log, device.motors.gear_ratio, geometry.q_home)
 
-    return loop
+    return serve_node(make)
 
 
 def _measured_js(bus: MotorBus, gear_ratio: float, home: np.ndarray, now: float) -> MotorsMeasuredJs:

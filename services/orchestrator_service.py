@@ -52,7 +52,7 @@ from services.reset_machine import (
     SendStateCommand,
     Shutdown,
 )
-from services.runtime import drain, service_main
+from services.runtime import drain, serve_node, service_main
 
 TICK_S = 0.02
 QUEUE_MAX = 256  # events waiting for the machine; reset floods beyond it are dropped and counted
@@ -193,6 +193,11 @@ class OrchestratorNode:
         if void:
             self.log("superseded", by="estop", reset_requests=void)
 
+    def run(self, stop: threading.Event, announce: Callable[[], None]) -> None:
+        announce()  # subscribed to resets, and leader or standby known
+        while not stop.is_set():
+            self.cycle()
+
     def close(self) -> None:
         self.leader.close()
         self.planners.close()
@@ -203,16 +208,7 @@ class OrchestratorNode:
 
 
 def serve(cfg: StackConfig, log: EventLog):
-    def loop(session: zenoh.Session, stop: threading.Event, announce: Callable[[], None]) -> None:
-        node = OrchestratorNode(cfg, session, log)
-        announce()  # subscribed to resets, and leader or standby known
-        try:
-            while not stop.is_set():
-                node.cycle()
-        finally:
-            node.close()
-
-    return loop
+    return serve_node(lambda session: OrchestratorNode(cfg, session, log))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -25,15 +25,13 @@ from collections.abc import Callable
 import numpy as np
 import zenoh
 
-from planner.api import Planner, PlanRequest, PlanResult
+from planner.api import Planner, PlanRequest
 from planner.aspect import load_or_build
 from planner.validity import ValidityChecker
 from schemas.messages import (
     JSON,
     MSGPACK,
-    Certificate,
     EncodersMeasuredJs,
-    PlanReply,
     PlanRequestMsg,
     SchemaError,
     decode,
@@ -45,36 +43,12 @@ from schemas.messages import (
 from services.config import StackConfig, load_device_and_geometry
 from services.keys import Keys
 from services.log import EventLog
-from services.runtime import service_main
+from services.runtime import serve_node, service_main
 from services.warmup import compiling
 
 STALE_S = 0.25  # a default q0 must be at most this old
 WORKERS = 2  # threads answering plan queries (Planner.plan is thread-safe; this machine kind has 2 cores)
 BACKLOG = 64  # queries waiting for a worker; beyond it a query is answered BUSY at once
-
-
-def plan_reply(res: PlanResult) -> PlanReply:
-    c = res.certificate
-    return PlanReply(
-        waypoints=res.waypoints.tolist(),
-        morphology=res.morphology,
-        length=res.length_l2,
-        length_linf_sum=res.length_linf_sum,
-        search_ms=res.search_ms,
-        certify_ms=res.certify_ms,
-        wall_ms=res.wall_ms,
-        certificate=Certificate(
-            samples=c.samples,
-            spacing=math.radians(c.spacing_deg),
-            min_eta=c.min_eta,
-            min_clearance_mm=c.min_clearance_mm,
-            continuous_clearance_mm=c.continuous_clearance_mm,
-            fcl_min_clearance_mm=c.fcl_min_clearance_mm,
-            cells=c.cells,
-            exact_parts=c.exact_parts,
-            by_cells=min(1.0, c.by_cells),
-        ),
-    )
 
 
 def answer(planner: Planner, payload: bytes | None, mime: str, latest_q) -> tuple[bytes, str, str]:
@@ -90,9 +64,103 @@ def answer(planner: Planner, payload: bytes | None, mime: str, latest_q) -> tupl
     else:
         qf = None if req.qf is None else np.asarray(req.qf)
         res = planner.plan(PlanRequest(q0, qf, planner=req.planner, metric=req.metric, timeout=req.timeout, seed=req.seed))
-        out = plan_reply(res) if res.ok else error_reply(res.error.code, res.error.message)
+        out = res.reply()
         code = "OK" if res.ok else res.error.code
     return encode(out, reply_mime), reply_mime, code
+
+
+class PlannerNode:
+    """One replica: planner/plan and its own replica key answered by WORKERS threads through
+    a bounded backlog, the encoder feed kept for a default q0, a liveliness token per replica."""
+
+    def __init__(self, cfg: StackConfig, session: zenoh.Session, planner: Planner, log: EventLog) -> None:
+        self.planner, self.log = planner, log
+        self.keys = keys = Keys(cfg.dev)
+        self._latest: tuple = (None, -math.inf)  # q, monotonic stamp: one atomic swap per sample
+        self.backlog: queue.Queue = queue.Queue(maxsize=BACKLOG)
+        self.busy = self.refused = 0  # queries answered BUSY, refused as invalid
+        self._stop = threading.Event()
+        self.workers = [threading.Thread(target=self._work, daemon=True, name=f"plan-worker-{k}") for k in range(WORKERS)]
+        for w in self.workers:
+            w.start()
+        self.replica = keys.plan_replica(str(session.zid()))
+        self.sub = session.declare_subscriber(keys.encoders_js, self.on_encoders)
+        self.queryables = [session.declare_queryable(keys.plan, self.on_plan, complete=True),
+                           session.declare_queryable(self.replica, self.on_plan, complete=True)]  # fmt: skip
+        self.token = session.liveliness().declare_token(self.replica)
+        log("replica", key=self.replica)
+
+    # ----- callbacks (Zenoh threads) --------------------------------------------------------
+    def on_encoders(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = decode(sample.payload.to_bytes(), EncodersMeasuredJs, mime_of(sample.encoding))
+        except SchemaError:
+            return
+        self._latest = (np.asarray(msg.q), time.monotonic())
+
+    def on_plan(self, query: zenoh.Query) -> None:
+        """Only hand the query (kept alive) to a worker, or answer BUSY at once when the
+        backlog is full. A callback that planned here would hold the session's thread, and a
+        flood of queries would cost the replica its lease."""
+        try:
+            self.backlog.put_nowait(query)
+        except queue.Full:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            mime = JSON if effective_mime(payload, mime_of(query.encoding)) == JSON else MSGPACK
+            query.reply(query.key_expr, encode(error_reply("BUSY", f"{BACKLOG} plan queries waiting"), mime), encoding=mime)
+            query.drop()
+            self.busy += 1
+            if self.busy % 100 == 1:
+                self.log("plan_busy", busy_total=self.busy)
+
+    # ----- workers ---------------------------------------------------------------------------
+    def latest_q(self) -> np.ndarray | None:
+        q, stamp = self._latest
+        return None if q is None or time.monotonic() - stamp > STALE_S else q.copy()
+
+    def _work(self) -> None:
+        while not self._stop.is_set():
+            try:
+                query = self.backlog.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            self.handle(query)
+
+    def handle(self, query: zenoh.Query) -> None:
+        mime = mime_of(query.encoding) if query.payload is not None else MSGPACK
+        payload = query.payload.to_bytes() if query.payload is not None else None
+        try:
+            data, reply_mime, code = answer(self.planner, payload, mime, self.latest_q)
+        except Exception as exc:  # a bug must still answer, never leave the client waiting
+            data, reply_mime, code = encode(error_reply("INTERNAL", f"{type(exc).__name__}: {exc}")), MSGPACK, "INTERNAL"
+        try:
+            query.reply(query.key_expr, data, encoding=reply_mime)
+        finally:
+            # The final response goes when the query is dropped, not when Python lets go of
+            # it: a worker's loop variable kept the last query alive until the next one, and a
+            # client waiting for the end of its get (zenoh-cli, a list() of the replies)
+            # waited out its whole timeout.
+            query.drop()
+        if code == "INVALID_REQUEST":
+            self.refused += 1
+            if self.refused <= 100 or self.refused % 100 == 0:
+                self.log("plan_refused", code=code, refused_total=self.refused)
+        elif code != "OK":
+            self.log("plan_failed", code=code)
+
+    # ----- lifecycle ---------------------------------------------------------------------------
+    def run(self, stop: threading.Event, announce: Callable[[], None]) -> None:
+        announce()
+        stop.wait()
+
+    def close(self) -> None:
+        self.token.undeclare()
+        for q in self.queryables:
+            q.undeclare()
+        self.sub.undeclare()
+        self._stop.set()
+        for w in self.workers:
+            w.join(timeout=5)
 
 
 def serve(cfg: StackConfig, log: EventLog):
@@ -104,93 +172,7 @@ def serve(cfg: StackConfig, log: EventLog):
         planner = Planner(checker, aspect)
         log("loading", what="planner fields and kernels")
         planner.warm_up()  # compiled kernels and the field to Q_C, before the token says "ready"
-    keys = Keys(cfg.dev)
-
-    def loop(session: zenoh.Session, stop: threading.Event, announce: Callable[[], None]) -> None:
-        latest: list = [None, -math.inf]  # q, monotonic stamp: one atomic swap per sample
-
-        def latest_q():
-            q, stamp = latest
-            return None if q is None or time.monotonic() - stamp > STALE_S else q.copy()
-
-        def on_encoders(sample: zenoh.Sample) -> None:
-            try:
-                msg = decode(sample.payload.to_bytes(), EncodersMeasuredJs, mime_of(sample.encoding))
-            except SchemaError:
-                return
-            latest[:] = [np.asarray(msg.q), time.monotonic()]
-
-        backlog: queue.Queue = queue.Queue(maxsize=BACKLOG)
-        counts = {"busy": 0, "refused": 0}
-
-        def on_plan(query: zenoh.Query) -> None:
-            """On the Zenoh thread: only hand the query (kept alive) to a worker, or answer BUSY
-            at once when the backlog is full. A callback that planned here would hold the
-            session's thread, and a flood of queries would cost the replica its lease."""
-            try:
-                backlog.put_nowait(query)
-            except queue.Full:
-                payload = query.payload.to_bytes() if query.payload is not None else b""
-                mime = JSON if effective_mime(payload, mime_of(query.encoding)) == JSON else MSGPACK
-                query.reply(query.key_expr, encode(error_reply("BUSY", f"{BACKLOG} plan queries waiting"), mime),
-                            encoding=mime)  # fmt: skip
-                query.drop()
-                counts["busy"] += 1
-                if counts["busy"] % 100 == 1:
-                    log("plan_busy", busy_total=counts["busy"])
-
-        def work() -> None:
-            while not stop.is_set():
-                try:
-                    query = backlog.get(timeout=0.2)
-                except queue.Empty:
-                    continue
-                handle(query)
-
-        def handle(query: zenoh.Query) -> None:
-            mime = mime_of(query.encoding) if query.payload is not None else MSGPACK
-            payload = query.payload.to_bytes() if query.payload is not None else None
-            try:
-                data, reply_mime, code = answer(planner, payload, mime, latest_q)
-            except Exception as exc:  # a bug must still answer, never leave the client waiting
-                data, reply_mime, code = encode(error_reply("INTERNAL", f"{type(exc).__name__}: {exc}")), MSGPACK, "INTERNAL"
-            try:
-                query.reply(query.key_expr, data, encoding=reply_mime)
-            finally:
-                # The final response goes when the query is dropped, not when Python lets go
-                # of it: work()'s loop variable kept the last query alive until the next one,
-                # and a client waiting for the end of its get (zenoh-cli, a list() of the
-                # replies) waited out its whole timeout.
-                query.drop()
-            if code == "INVALID_REQUEST":
-                counts["refused"] += 1
-                if counts["refused"] <= 100 or counts["refused"] % 100 == 0:
-                    log("plan_refused", code=code, refused_total=counts["refused"])
-            elif code != "OK":
-                log("plan_failed", code=code)
-
-        workers = [threading.Thread(target=work, daemon=True, name=f"plan-worker-{k}") for k in range(WORKERS)]
-        for w in workers:
-            w.start()
-
-        replica = keys.plan_replica(str(session.zid()))
-        sub = session.declare_subscriber(keys.encoders_js, on_encoders)
-        qables = [session.declare_queryable(keys.plan, on_plan, complete=True),
-                  session.declare_queryable(replica, on_plan, complete=True)]  # fmt: skip
-        token = session.liveliness().declare_token(replica)
-        log("replica", key=replica)
-        announce()
-        try:
-            stop.wait()
-        finally:
-            token.undeclare()
-            for q in qables:
-                q.undeclare()
-            sub.undeclare()
-            for w in workers:
-                w.join(timeout=5)
-
-    return loop
+    return serve_node(lambda session: PlannerNode(cfg, session, planner, log))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,13 +1,12 @@
 """Recorder service: every qspm/** sample into an MCAP file (the paper's logging node).
 
 Messages are stored as JSON (decoded from MessagePack when that is how they came), one
-channel per key, so the file opens in Foxglove as it is; `to_csv` turns it into one CSV per
-key for figures and spreadsheets.
+channel per key, so the file opens in Foxglove as it is; `qspm record csv` (qspm/recordings.py)
+turns it into one CSV per key for figures and spreadsheets.
 """
 
 from __future__ import annotations
 
-import csv
 import json
 import queue
 import threading
@@ -22,7 +21,7 @@ from schemas.messages import JSON, mime_of
 from services.config import StackConfig
 from services.keys import Keys
 from services.log import EventLog
-from services.runtime import service_main
+from services.runtime import serve_node, service_main
 
 SCHEMA = json.dumps({"type": "object"}).encode()
 
@@ -36,126 +35,54 @@ def to_json_bytes(payload: bytes, mime: str) -> bytes:
         return msgspec.json.encode({"raw_hex": payload.hex(), "encoding": mime})
 
 
-def serve(cfg: StackConfig, out: Path, log: EventLog):
-    keys = Keys(cfg.dev)
+class RecorderNode:
+    """Every qspm/** sample, queued by the Zenoh callback and written to the MCAP file by
+    run(); what is still queued at stop is written before the file is closed."""
 
-    def loop(session: zenoh.Session, stop: threading.Event, announce: Callable[[], None]) -> None:
+    def __init__(self, cfg: StackConfig, session: zenoh.Session, out: Path, log: EventLog) -> None:
         from mcap.writer import Writer
 
-        inbox: queue.Queue = queue.Queue(maxsize=100_000)
-        dropped = 0
-
-        def on_sample(sample: zenoh.Sample) -> None:
-            nonlocal dropped
-            try:
-                inbox.put_nowait((str(sample.key_expr), sample.payload.to_bytes(), mime_of(sample.encoding), time.time_ns()))
-            except queue.Full:
-                dropped += 1
-
+        self.out, self.log = out, log
+        self.inbox: queue.Queue = queue.Queue(maxsize=100_000)
+        self.dropped = 0
         out.parent.mkdir(parents=True, exist_ok=True)
-        with open(out, "wb") as fh:
-            writer = Writer(fh)
-            writer.start(profile="", library="qspm-recorder")
-            schema_id = writer.register_schema(name="qspm", encoding="jsonschema", data=SCHEMA)
-            channels: dict[str, int] = {}
-            sub = session.declare_subscriber(keys.all, on_sample)
-            announce()
+        self.fh = open(out, "wb")  # noqa: SIM115 - closed in close()
+        self.writer = Writer(self.fh)
+        self.writer.start(profile="", library="qspm-recorder")
+        self.schema_id = self.writer.register_schema(name="qspm", encoding="jsonschema", data=SCHEMA)
+        self.channels: dict[str, int] = {}
+        self.sub = session.declare_subscriber(Keys(cfg.dev).all, self.on_sample)
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            self.inbox.put_nowait((str(sample.key_expr), sample.payload.to_bytes(), mime_of(sample.encoding), time.time_ns()))
+        except queue.Full:
+            self.dropped += 1
+
+    def run(self, stop: threading.Event, announce: Callable[[], None]) -> None:
+        announce()
+        while not stop.is_set() or not self.inbox.empty():
             try:
-                while not stop.is_set() or not inbox.empty():
-                    try:
-                        key, payload, mime, t = inbox.get(timeout=0.1)
-                    except queue.Empty:
-                        continue
-                    if key not in channels:
-                        channels[key] = writer.register_channel(topic=key, message_encoding="json", schema_id=schema_id)
-                    writer.add_message(channels[key], log_time=t, data=to_json_bytes(payload, mime), publish_time=t)
-            finally:
-                sub.undeclare()
-                writer.finish()
-                log("recorded", file=str(out), channels=len(channels), dropped=dropped)
+                self._write(*self.inbox.get(timeout=0.1))
+            except queue.Empty:
+                continue
 
-    return loop
+    def _write(self, key: str, payload: bytes, mime: str, t: int) -> None:
+        if key not in self.channels:
+            self.channels[key] = self.writer.register_channel(topic=key, message_encoding="json", schema_id=self.schema_id)
+        self.writer.add_message(self.channels[key], log_time=t, data=to_json_bytes(payload, mime), publish_time=t)
 
-
-def _flatten(prefix: str, value, out: dict) -> None:
-    if isinstance(value, dict):
-        for k, v in value.items():
-            _flatten(f"{prefix}.{k}" if prefix else k, v, out)
-    elif isinstance(value, list):
-        for i, v in enumerate(value):
-            _flatten(f"{prefix}_{i}", v, out)
-    else:
-        out[prefix] = value
+    def close(self) -> None:
+        self.sub.undeclare()
+        while not self.inbox.empty():  # what came before the subscriber went: kept
+            self._write(*self.inbox.get_nowait())
+        self.writer.finish()
+        self.fh.close()
+        self.log("recorded", file=str(self.out), channels=len(self.channels), dropped=self.dropped)
 
 
-def to_csv(mcap_file: Path, out_dir: Path) -> list[Path]:
-    """One CSV per key: log_time_s plus the message's fields, lists flattened (q_0, q_1, ...)."""
-    from mcap.reader import make_reader
-
-    rows: dict[str, list[dict]] = {}
-    with open(mcap_file, "rb") as fh:
-        for _schema, channel, message in make_reader(fh).iter_messages():
-            flat: dict = {"log_time_s": message.log_time / 1e9}
-            _flatten("", json.loads(message.data), flat)
-            rows.setdefault(channel.topic, []).append(flat)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    files = []
-    for topic, items in rows.items():
-        path = out_dir / (topic.replace("/", "__") + ".csv")
-        fields: list[str] = []
-        for it in items:
-            fields += [k for k in it if k not in fields]
-        with open(path, "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=fields)
-            w.writeheader()
-            w.writerows(items)
-        files.append(path)
-    return files
-
-
-def plot(mcap_file: Path, out_png: Path, dev: str = "qspm1") -> Path:
-    """Joint readings Q~ and the relative pose P_r over time, from a recording (Fig. 10 style)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-    from mcap.reader import make_reader
-
-    from planner.geometry import load_geometry
-    from planner.rotations import wrap_pi
-
-    keys = Keys(dev)
-    js, cp = [], []
-    with open(mcap_file, "rb") as fh:
-        for _schema, channel, message in make_reader(fh).iter_messages(topics=[keys.encoders_js, keys.arm_cp]):
-            m = json.loads(message.data)
-            t = message.log_time / 1e9
-            if channel.topic == keys.encoders_js:
-                js.append([t, *m["q"], m["theta2c"]])
-            else:
-                cp.append([t, *m["zxz"]])
-    if not js:
-        raise ValueError(f"no {keys.encoders_js} samples in {mcap_file}")
-    a = np.array(js)
-    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(10, 7), sharex=True)
-    for j, name in enumerate(["θ1A", "θ1B", "θ1C", "θ2C"]):
-        ax1.plot(a[:, 0] - a[0, 0], np.degrees(a[:, 1 + j]), label=name)
-    ax1.set_ylabel("Q̃ [°]")
-    ax1.legend()
-    if cp:
-        b = np.array(cp)
-        pr = np.degrees(wrap_pi(b[:, 1:] - load_geometry().workspace_centre))
-        for j, name in enumerate(["ψr", "θr", "φr"]):
-            ax2.plot(b[:, 0] - a[0, 0], pr[:, j], label=name)
-        ax2.legend()
-    ax2.set_ylabel("P_r [°]")
-    ax2.set_xlabel("t [s]")
-    fig.tight_layout()
-    out_png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_png, dpi=100)
-    plt.close(fig)
-    return out_png
+def serve(cfg: StackConfig, out: Path, log: EventLog):
+    return serve_node(lambda session: RecorderNode(cfg, session, out, log))
 
 
 def main(argv: list[str] | None = None) -> int:

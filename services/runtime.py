@@ -17,6 +17,7 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Protocol
 
 import zenoh
 
@@ -29,6 +30,30 @@ from services.signals import stop_on_signals
 # A service's loop: (session, stop, announce); it calls announce() once it serves (its
 # subscribers and queryables declared), which declares its liveliness token: ready.
 Serve = Callable[[zenoh.Session, threading.Event, Callable[[], None]], None]
+
+
+class Node(Protocol):
+    """Every service's one shape: made on an open session (its publishers, subscribers and
+    queryables declared), `run` until stop (calling announce once it is ready to be used),
+    then `close` (undeclare, stop its threads). What it needs loaded comes to its constructor
+    from the service's serve(), before the session opens."""
+
+    def run(self, stop: threading.Event, announce: Callable[[], None]) -> None: ...
+
+    def close(self) -> None: ...
+
+
+def serve_node(make: Callable[[zenoh.Session], Node]) -> Serve:
+    """The Serve of a service made of one Node (closed whatever happens once it is made)."""
+
+    def loop(session: zenoh.Session, stop: threading.Event, announce: Callable[[], None]) -> None:
+        node = make(session)
+        try:
+            node.run(stop, announce)
+        finally:
+            node.close()
+
+    return loop
 
 
 class CertificateError(FieldError):

@@ -3,7 +3,7 @@
 The motor controller executes a path segment by segment: it writes each segment's ramp
 registers and targets, and switches to the next segment when every joint is within the
 tolerance of the current goal. Each drive then runs its own online trapezoid
-(drivers.simplex.ramp_step, the same model the simulated device moves by). So the joint
+(drivers.drive_model.ramp_step, the same model the simulated device moves by). So the joint
 curve is determined by the start state, the segments and the drive model, and this module
 predicts it by simulating exactly that: the controller's switching rule every control period,
 each drive's trapezoid every `dt`.
@@ -35,8 +35,9 @@ from pathlib import Path
 import numba
 import numpy as np
 
-import drivers.simplex
-from drivers.simplex import Limits, ramp_limits, ramp_step
+import drivers.drive_model
+from drivers.drive_model import ramp_limits, ramp_step
+from drivers.sc040b import Limits
 from planner.kernels.cache import drop_stale_cache
 
 CHORD_TOL = math.radians(0.005)
@@ -117,9 +118,9 @@ def compile_prediction() -> None:
 
 
 # numba's on-disk cache would keep the compiled drive model after an edit of ramp_step in
-# drivers/simplex.py; it is dropped whenever that file or this one changed (this module's
+# drivers/drive_model.py; it is dropped whenever that file or this one changed (this module's
 # is the only compiled code in services/, whose cache that is).
-drop_stale_cache(Path(__file__).parent, (Path(__file__), Path(drivers.simplex.__file__)))
+drop_stale_cache(Path(__file__).parent, (Path(__file__), Path(drivers.drive_model.__file__)))
 _ramp_step = numba.njit(nogil=True)(ramp_step)  # the drive model itself, compiled from its one source
 
 

@@ -3,6 +3,8 @@ path never finds a state closer than margin/2, and paths through obstacles are r
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -119,18 +121,18 @@ def test_path_through_a_collision_is_refused(planner):
     home = np.radians(Q_C_DEG)
     cert = planner.certifier.certify(np.vstack([home, hit]))
     assert not cert.ok
-    assert cert.failure is not None and cert.failure_at_deg is not None
+    assert cert.failure is not None and cert.failure_at is not None
 
 
 def test_certificate_reports_what_was_checked(planner):
     res = planner.plan(PlanRequest(np.radians(TABLE1_DEG[0])))
-    fast = res.certificate.as_dict()
-    exact = planner.certifier.certify_exact(res.waypoints).as_dict()  # the same path, every part sampled
-    assert exact["samples"] >= 2 and 0 < exact["spacing_deg"] <= 2.0 + 1e-9 and exact["by_cells"] == 0
+    fast = res.certificate._asdict()
+    exact = planner.certifier.certify_exact(res.waypoints)._asdict()  # the same path, every part sampled
+    assert exact["samples"] >= 2 and 0 < exact["spacing"] <= math.radians(2.0) + 1e-9 and exact["by_cells"] == 0
     for d in (fast, exact):
         assert d["ok"] and d["min_clearance_mm"] >= 2.0 and d["min_eta"] >= 0.02
         assert d["fcl_min_clearance_mm"] is None or d["fcl_min_clearance_mm"] >= 2.0
-        assert d["continuous_clearance_mm"] >= 1.0 and "bound" in d
+        assert d["continuous_clearance_mm"] >= 1.0
     if fast["samples"] == 0:  # certified cells carried the whole path
         assert fast["by_cells"] == 1.0 and fast["cells"] > 0 and fast["exact_parts"] == 0
 

@@ -10,6 +10,7 @@ import json
 import sys
 import threading
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -46,8 +47,9 @@ def _race(worker, threads: int = 4, timeout: float = 120) -> None:
 
 
 def _fingerprint(res) -> str:
-    d = res.as_dict()
-    d.pop("plan_ms", None)  # timings differ, everything else must not
+    d = msgspec.to_builtins(res.reply())
+    for timing in ("search_ms", "certify_ms", "wall_ms"):
+        d.pop(timing, None)  # timings differ, everything else must not
     return json.dumps(d, sort_keys=True)
 
 

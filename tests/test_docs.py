@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from services.bench import Running
+from qspm.bench.stack import Running
 from tests.conftest import REPO, TABLE1_DEG, TEST_CACHE
 
 DOCS = REPO / "docs"

@@ -19,21 +19,13 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from drivers.config import load_device
+from drivers.drive_model import trapezoid_time
 from drivers.encoder import EncoderDriver
 from drivers.encoder_protocol import SEQ_MOD, format_frame
+from drivers.modbus_link import MotorError, MotorFault
+from drivers.motors import JointFrame, MotorBus
 from drivers.probe import board_rate
-from drivers.simplex import (
-    MODE_OFF,
-    MODE_POSITION_RAMP,
-    MODE_QUICK_STOP,
-    MODE_TORQUE,
-    REGISTERS,
-    JointFrame,
-    MotorBus,
-    MotorError,
-    MotorFault,
-    trapezoid_time,
-)
+from drivers.sc040b import MODE_OFF, MODE_POSITION_RAMP, MODE_QUICK_STOP, MODE_TORQUE, REGISTERS
 from planner.geometry import load_geometry
 from tests.conftest import REPO, TABLE1_DEG, run_cli
 
@@ -424,8 +416,8 @@ def test_probe_with_bad_ports_file_is_a_structured_error(tmp_path):
 
 def test_twin_torque_mode_and_quick_stop():
     """Physics of the twin without ports: torque accelerates the joint, quick stop brakes it."""
+    from drivers.sc040b import MODE_QUICK_STOP, REGISTERS, to_words
     from drivers.sim.twin import MechanismTwin
-    from drivers.simplex import MODE_QUICK_STOP, REGISTERS, to_words
     from planner.geometry import load_geometry
 
     g = load_geometry()
@@ -447,7 +439,7 @@ def test_twin_torque_mode_and_quick_stop():
 
 
 def test_bus_enable_disable_quick_stop(sim):
-    from drivers.simplex import MODE_QUICK_STOP
+    from drivers.sc040b import MODE_QUICK_STOP
 
     ports, _ = sim
     bus, _ = _bus(ports)
@@ -471,7 +463,7 @@ def test_quick_stop_all_by_broadcast_or_drive_by_drive(line, broadcast):
     reaches every drive (read back, nobody told twice); without it, three exchanges."""
     from dataclasses import replace
 
-    from drivers.simplex import MODE_QUICK_STOP
+    from drivers.sc040b import MODE_QUICK_STOP
 
     g = load_geometry()
     cfg = replace(DEVICE.motors, broadcast_quick_stop=broadcast)
@@ -489,7 +481,7 @@ def test_quick_stop_all_by_broadcast_or_drive_by_drive(line, broadcast):
 def test_a_broadcast_with_a_bad_crc_is_ignored(sim):
     """A corrupted broadcast moves no drive into quick stop, so the read-back catches it and
     tells each drive on its own."""
-    from drivers.simplex import MODE_OFF, MODE_QUICK_STOP
+    from drivers.sc040b import MODE_OFF, MODE_QUICK_STOP
 
     ports, _ = sim
     bus, _ = _bus(ports)
@@ -505,8 +497,8 @@ def test_a_broadcast_with_a_bad_crc_is_ignored(sim):
 
 
 def test_twin_backlash_makes_the_encoder_lag_on_reversal():
+    from drivers.sc040b import MODE_POSITION_RAMP, REGISTERS, to_words
     from drivers.sim.twin import MechanismTwin
-    from drivers.simplex import MODE_POSITION_RAMP, REGISTERS, to_words
     from planner.geometry import load_geometry
 
     g = load_geometry()
@@ -535,7 +527,7 @@ def test_a_failing_control_cycle_quick_stops_every_drive_and_faults(sim):
 
     import zenoh
 
-    from drivers.simplex import MODE_QUICK_STOP
+    from drivers.sc040b import MODE_QUICK_STOP
     from services.config import load_config
     from services.log import EventLog
     from services.motor_controller import MotorController, State

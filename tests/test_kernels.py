@@ -25,16 +25,25 @@ def _states(kin, geometry, n, seed, widen=1.2):
     return q[ok], r[ok]
 
 
-def test_flat_geometry_reads_back_every_field(kernels):
-    """The per-request kernels read the geometry from two flat buffers (flat_geometry);
-    state._geometry gives back every KernelGeometry field, bit for bit, in its order."""
-    from planner.kernels.state import _geometry
+def test_the_geometry_layout_reads_back_every_field(kernels, checker):
+    """Every kernel reads the geometry from two flat buffers in one layout (state.py); its
+    accessor gives back every field, bit for bit, and a field of the wrong shape is refused."""
+    from planner.kernels import GEO_FIELDS, geometry_fields
+    from planner.kernels.state import flatten_geometry
 
-    back = _geometry(*kernels.flat)
-    assert len(back) == len(kernels.pack)
-    for name, want, got in zip(kernels.pack._fields, kernels.pack, back):
-        assert np.shape(got) == np.shape(want) and np.asarray(got).dtype.kind == np.asarray(want).dtype.kind, name
-        assert np.array_equal(np.asarray(got), np.asarray(want), equal_nan=True), name
+    fields = geometry_fields(*kernels.flat)
+    assert tuple(fields) == GEO_FIELDS
+    g, kin = checker.geometry, checker.kin
+    assert np.array_equal(fields["u"], kin.u) and np.array_equal(fields["ee_off"], kin.ee_offset)
+    assert np.array_equal(fields["jbox"], np.vstack([g.joint_lower, g.joint_upper]))
+    assert fields["margin"] == g.margin_mm and fields["eta_thr"] == g.eta_threshold
+    assert len(fields["sol_i"]) == len(checker.collision.solids) and len(fields["pairs"]) == len(checker.collision.pairs)
+    again = flatten_geometry({k: np.asarray(v) for k, v in fields.items()})
+    assert all(np.array_equal(a, b, equal_nan=True) for a, b in zip(again, kernels.flat, strict=True))
+    with pytest.raises(ValueError, match="u has shape"):
+        flatten_geometry({**fields, "u": np.zeros(9)})
+    with pytest.raises(ValueError, match="do not match"):
+        flatten_geometry({k: v for k, v in fields.items() if k != "margin"})
 
 
 @pytest.mark.parametrize("cutoff", [15.0, np.inf])

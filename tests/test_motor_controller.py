@@ -12,7 +12,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from drivers.config import load_device
-from drivers.simplex import ramp_limits, ramp_step, table_a3_limits
+from drivers.drive_model import ramp_limits, ramp_step
+from drivers.sc040b import table_a3_limits
 from schemas.messages import Estop, MoveJp, ServoJf, StateCommand
 from services.motor_controller import (
     BusFailure,
@@ -45,7 +46,7 @@ class Cert:
 
 
 class FakeBus:
-    """Drives that run the drive model (drivers.simplex.ramp_step) at their ramp registers
+    """Drives that run the drive model (drivers.drive_model.ramp_step) at their ramp registers
     toward their targets; quick stop freezes them. Records every write; drives listed in
     `silent` do not answer."""
 
@@ -296,7 +297,7 @@ def test_measured_motion_stays_on_the_predicted_curve():
 )
 def test_the_compiled_prediction_is_the_drive_model_interpreted(points, offset_deg, strategy, tolerance_deg):
     """services.trajectory compiles its simulation loop and the drive model (ramp_step) with
-    numba; the same loop run by Python over drivers.simplex.ramp_step itself (the model the
+    numba; the same loop run by Python over drivers.drive_model.ramp_step itself (the model the
     simulated device moves by) gives the same samples, bit for bit."""
     import services.trajectory as trajectory
 

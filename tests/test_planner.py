@@ -26,7 +26,7 @@ def test_reset_from_table1_is_certified(planner, q):
     # Certified cells where the path runs through them, exact samples (FCL-checked) elsewhere.
     assert cert.cells > 0 or cert.exact_parts > 0
     if cert.exact_parts:
-        assert cert.spacing_deg > 0 and cert.samples >= 2
+        assert cert.spacing > 0 and cert.samples >= 2
         assert cert.fcl_min_clearance_mm is None or cert.fcl_min_clearance_mm >= 2.0
     else:
         assert cert.samples == 0 and cert.by_cells == pytest.approx(1.0)
@@ -158,8 +158,9 @@ def test_bad_requests_get_structured_errors(planner, req, code):
     res = planner.plan(req)
     assert not res.ok and res.error.code == code
     if code.endswith("OUTSIDE_ASPECT"):
-        assert len(res.error.detail["nearest_valid_deg"]) == 3
-    assert res.as_dict()["error"]["code"] == code
+        assert len(res.error.nearest_valid) == 3
+        assert planner.validate(PlanRequest(np.asarray(res.error.nearest_valid))).__class__.__name__ == "Ends"
+    assert res.reply().error.code == code
 
 
 _ANGLE = st.one_of(
@@ -187,7 +188,7 @@ def test_any_three_numbers_get_a_plan_or_a_structured_error(planner, start, goal
         assert res.error.message.startswith("start" if not finite[0] else "goal")
     else:
         assert res.ok or res.error.code in ("START_OUTSIDE_ASPECT", "GOAL_OUTSIDE_ASPECT", "NO_PATH"), res.error
-    assert res.as_dict()["ok"] == res.ok
+    assert res.reply().ok == res.ok
 
 
 def test_a_deferred_start_check_gives_the_errors_validate_gives(planner, aspect, checker):
@@ -206,7 +207,7 @@ def test_a_deferred_start_check_gives_the_errors_validate_gives(planner, aspect,
             for name in ("auto", "direct"):
                 req = PlanRequest(q0, qf, planner=name)
                 before = planner.validate(req)
-                checked = planner._validated(req, defer_start=True)
+                checked = planner.validate(req, defer_start=True)
                 deferred += not isinstance(checked, PlanResult) and not checked.start_checked
                 res = planner.plan(req)
                 if isinstance(before, PlanResult):
@@ -295,7 +296,7 @@ def test_grid_field_covers_all_of_a3(aspect, geometry):
 
 
 def test_reference_is_not_longer_than_grid_path_and_certifies(planner, aspect, geometry):
-    from planner.bench import reference_lengths
+    from qspm.bench.paper import reference_lengths
 
     pts = aspect.sample_boundary(5, np.random.default_rng(9), checker=planner.checker)
     lengths, certified = reference_lengths(planner, [(p, geometry.q_home) for p in pts])

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from qspm.bench.stack import Running
 from schemas.messages import (
     MSGPACK,
     Estop,
@@ -32,7 +33,6 @@ from schemas.messages import (
 )
 from services import certs, client
 from services.access import ACL_FILE, GRANTS, acl_config
-from services.bench import Running
 from services.config import load_config, with_endpoint
 from services.keys import Keys
 from services.log import read_events

@@ -18,7 +18,7 @@ import pytest
 import zenoh
 
 from drivers.config import load_device
-from planner.names import MORPHOLOGIES
+from qspm.bench.stack import Running
 from schemas.messages import (
     JSON,
     MSGPACK,
@@ -34,8 +34,8 @@ from schemas.messages import (
     encode,
     mime_of,
 )
+from schemas.names import MORPHOLOGIES
 from services import client
-from services.bench import Running
 from services.config import load_config, with_endpoint
 from services.keys import Keys
 from services.log import read_events
@@ -391,7 +391,7 @@ def test_recorder_writes_every_key_to_mcap(session, tmp_path):
     one): across a reset, its MCAP gets every key, opens, and converts to CSV per key."""
     import sys
 
-    from services.recorder import plot, to_csv
+    from qspm.recordings import plot, to_csv
 
     mcap_file = tmp_path / "session.mcap"
     env = dict(os.environ, QSPM_CONNECT=ENDPOINT)
@@ -459,7 +459,7 @@ def test_fuzz_campaign_moves_nothing_and_kills_nothing(session, stack):
     """The CI campaign (the full one is `qspm fuzz`, 100 000 messages): hostile messages on
     every input key; no motion, every service alive throughout, no plan answered INTERNAL (a
     bug the service caught), a valid query answered after, memory before and after reported."""
-    from services import fuzz
+    from qspm.fuzz import campaign as fuzz
 
     out = fuzz.campaign(session, KEYS, n=5000, seed=7, pids=stack.info["pids"])
     assert out["messages"] == 5000 and set(out["by_key"]) == {"reset", "estop", "state_command", "move_jp", "servo_jf", "plan"}
@@ -538,7 +538,7 @@ def test_a_short_flood_is_accounted_for_and_the_estop_stops(session, stack):
     (timed only when the motor logged each; after this module's junk it logs every 100th).
     (The accounting of every request is the CLI's, on a stack of its own: the counters it
     reads from the logs include this module's earlier bursts.)"""
-    from services import fuzz
+    from qspm.fuzz import campaign as fuzz
 
     out = fuzz.flood(stack.cfg, session, KEYS, Path(stack.info["logs"]), n=300, pids=stack.info["pids"])
     assert out["main_reset"] and out["main_reset"][-1] == "aborted:ESTOP", out
@@ -556,7 +556,7 @@ def test_the_latency_bench_runs_beside_its_fabric_floor(session, stack):
     """`qspm bench latency` in short, on this module's stack (it runs last: its e-stops leave
     the motors in FAULT): plan round trips and the bare queryable's, taken in turn, the
     reset, and the e-stop and stale-encoder stops. Nothing timed is asserted."""
-    from services.bench import stack_latency
+    from qspm.bench.stack import stack_latency
 
     time.sleep(ESTOP_HOLDOFF_S)  # the flood test's e-stop holds resets off that long
     out = stack_latency(stack, session, n=10, estop_trials=3)

@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from qspm.bench.stack import Running
+from qspm.bench.startup import children_of
 from services import client
-from services.bench import Running
 from services.log import read_events
 from services.stack import SERVICES
-from services.startup_bench import children_of
 from services.warmup import is_warm
 from tests.conftest import TABLE1_DEG
 from tests.test_services import Watch
@@ -92,7 +92,7 @@ def test_every_service_killed_is_restarted_and_the_device_stays_safe(checker, as
 
 def test_the_startup_bench_reports_every_process():
     """`qspm bench startup` in short (warm, one run, one replica): figures for every process."""
-    from services.startup_bench import startup
+    from qspm.bench.startup import startup
 
     out = startup(port=PORT + 1, repeat=1, replicas=(1,), cold=False)
     assert out["ok"], out

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from drivers.config import load_device
-from drivers.simplex import table_a3_limits
+from drivers.sc040b import table_a3_limits
 from planner.api import PlanRequest
 from planner.aspect import NEIGHBOUR_OFFSETS
 from planner.planners.base import linf_length

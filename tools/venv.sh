@@ -14,6 +14,6 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "installing qspm and its dependencies into $venv (first run takes a minute)" >&2
   "$venv/bin/python" -m pip install --quiet --upgrade pip >&2
   # The build backend warns that an editable install sees same-named folders first: that is the point.
-  PYTHONWARNINGS=ignore "$venv/bin/python" -m pip install --quiet -e "$root[test]" >&2
+  PYTHONWARNINGS=ignore "$venv/bin/python" -m pip install --quiet -e "$root[bench,test]" >&2
   echo "$want" > "$stamp"
 fi

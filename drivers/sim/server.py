@@ -35,8 +35,8 @@ import numpy as np
 
 from drivers.config import DeviceConfig
 from drivers.encoder_protocol import format_frame
+from drivers.sc040b import REGISTERS
 from drivers.sim.twin import MechanismTwin
-from drivers.simplex import REGISTERS
 from planner.geometry import Geometry
 
 PHYSICS_HZ = 1000.0

@@ -16,7 +16,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from drivers.config import DeviceConfig
-from drivers.simplex import (
+from drivers.drive_model import ramp_limits, ramp_step
+from drivers.sc040b import (
     MODE_OFF,
     MODE_POSITION,
     MODE_POSITION_RAMP,
@@ -29,8 +30,6 @@ from drivers.simplex import (
     STATUS_MOVING,
     STATUS_TARGET_REACHED,
     from_words,
-    ramp_limits,
-    ramp_step,
     table_a3_limits,
     to_words,
 )

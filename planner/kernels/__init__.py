@@ -5,15 +5,12 @@ They compute exactly what the numpy code in kinematics.py, validity.py and colli
 computes (that code stays the reference, and the tests hold the two equal); they only
 avoid numpy's per-call overhead, which dominates at the few hundred states a path has.
 
-A geometry reaches the kernels as one `KernelGeometry`: a typed, named pack of plain arrays
-built once from the public attributes of `Kinematics` and `CollisionModel`. The kernels take
-its fields splatted (`*pack`), because numba types a tuple of 17 arrays anew on every call,
-while flat arguments dispatch in microseconds.
+A geometry reaches the kernels as two flat buffers (gf, gi) in the one layout that
+kernels/state.py defines (GEO_FIXED, GEO_VARIABLE) and reads back (state._geometry), built
+once from the public attributes of `Kinematics` and `CollisionModel` by `pack_geometry`.
 """
 
 from __future__ import annotations
-
-from typing import NamedTuple
 
 import numpy as np
 
@@ -35,20 +32,22 @@ from planner.kernels.grid import (
     template_search,
 )
 from planner.kernels.state import (
-    GEO_FLOAT_FIXED,
+    GEO_FIELDS,
     KIND_EE,
     KIND_U,
     KIND_V,
     KIND_W,
     _evaluate,
     capsule_frames,
+    flatten_geometry,
+    geometry_fields,
     relative_poses,
     window_rows,
 )
 from planner.validity import COLLISION, JOINT_BOX, NO_ASSEMBLY, OUTSIDE_WORKSPACE, SINGULAR, WRONG_MODE, ValidityChecker
 
 __all__ = [
-    "KernelGeometry",
+    "GEO_FIELDS",
     "Kernels",
     "all_inside",
     "capsule_frames",
@@ -73,7 +72,8 @@ __all__ = [
     "template_feasible",
     "template_search",
     "uncovered",
-    "flat_geometry",
+    "geometry_fields",
+    "pack_geometry",
 ]
 
 drop_stale_cache()  # before any kernel runs (numba loads its cache at the first call)
@@ -82,32 +82,9 @@ drop_stale_cache()  # before any kernel runs (numba loads its cache at the first
 assert (JOINT_BOX, NO_ASSEMBLY, WRONG_MODE, OUTSIDE_WORKSPACE, SINGULAR, COLLISION) == (1, 2, 4, 8, 16, 32)
 
 
-class KernelGeometry(NamedTuple):
-    """One geometry as the kernels read it (radians, mm; rows per leg A, B, C)."""
-
-    u: np.ndarray  # (3, 3) base axes
-    w0: np.ndarray  # (3, 3) intermediate axes at model angle 0
-    uxw0: np.ndarray  # (3, 3) u x w0 (Rodrigues term)
-    uw0: np.ndarray  # (3,) u . w0
-    v0: np.ndarray  # (3, 3) platform axes in the platform frame
-    cos_a2: np.ndarray  # (3,) cos of the distal link angles
-    offsets: np.ndarray  # (3,) joint zero offsets
-    ee_off: np.ndarray  # (3, 3) platform -> end-effector rotation
-    mode_signs: np.ndarray  # (3,) sign triple of the operating mode
-    ws: np.ndarray  # (3, 3) W_app: centre, lower, upper (relative pose)
-    jbox: np.ndarray  # (2, 3) joint box: lower, upper
-    eta_thr: float
-    margin: float  # clearance margin, mm
-    sol_i: np.ndarray  # (n_solids, 5) [kind_a, leg_a, kind_b, leg_b, n_segments] (-1: radial)
-    sol_f: np.ndarray  # (n_solids, 3) [arc radius or from, to, capsule radius]
-    pairs: np.ndarray  # (n_pairs, 2) checked solid pairs
-    pair_slack: np.ndarray  # (n_pairs,) arc-radial bound slack, NaN where not bounded
-
-
-def pack_geometry(checker: ValidityChecker) -> KernelGeometry:
-    """The checker's geometry, kinematics and solids as contiguous arrays."""
+def pack_geometry(checker: ValidityChecker) -> tuple[np.ndarray, np.ndarray]:
+    """The checker's geometry, kinematics and solids in the kernels' layout: (gf, gi)."""
     g, kin, cm = checker.geometry, checker.kin, checker.collision
-    c = np.ascontiguousarray
     kinds = {"u": KIND_U, "w": KIND_W, "v": KIND_V}
     n_arcs = len(cm.arc_ends)
     sol_i = np.zeros((len(cm.solids), 5), dtype=np.int64)
@@ -126,27 +103,13 @@ def pack_geometry(checker: ValidityChecker) -> KernelGeometry:
     slack = np.full(len(pairs), np.nan)
     for col, k in enumerate(cm.bounded_pairs):
         slack[k] = cm.bound_slack[col]
-    return KernelGeometry(
-        u=c(kin.u), w0=c(kin.w0), uxw0=c(kin.uxw0), uw0=c(kin.uw0), v0=c(kin.v0), cos_a2=c(kin.cos_a2),
-        offsets=c(g.joint_offsets), ee_off=c(kin.ee_offset), mode_signs=c(g.mode_signs[g.operating_mode - 1]),
-        ws=c(np.vstack([g.workspace_centre, g.workspace_lower, g.workspace_upper])),
-        jbox=c(np.vstack([g.joint_lower, g.joint_upper])), eta_thr=float(g.eta_threshold), margin=float(g.margin_mm),
-        sol_i=sol_i, sol_f=sol_f, pairs=pairs, pair_slack=slack,
-    )  # fmt: skip
-
-
-def flat_geometry(pack: KernelGeometry) -> tuple[np.ndarray, np.ndarray]:
-    """The geometry as two flat buffers (float64, int64), what the kernels a request calls
-    from Python (check_ends, certify_request; also window_rows) take instead of the 17
-    fields: state._geometry reads them back as views, in KernelGeometry's order."""
-    fixed = [pack.u, pack.w0, pack.uxw0, pack.uw0, pack.v0, pack.cos_a2, pack.offsets, pack.ee_off, pack.mode_signs,
-             pack.ws, pack.jbox, [pack.eta_thr, pack.margin]]  # fmt: skip
-    head = np.concatenate([np.asarray(x, dtype=float).ravel() for x in fixed])
-    if len(head) != GEO_FLOAT_FIXED or pack.sol_i.shape[1] != 5 or pack.sol_f.shape[1] != 3:
-        raise ValueError("KernelGeometry does not match the flat layout of kernels/state.py")
-    gf = np.concatenate([head, pack.sol_f.ravel(), pack.pair_slack]).astype(float)
-    gi = np.concatenate([[len(pack.sol_i), len(pack.pairs)], pack.sol_i.ravel(), pack.pairs.ravel()]).astype(np.int64)
-    return gf, gi
+    return flatten_geometry({
+        "u": kin.u, "w0": kin.w0, "uxw0": kin.uxw0, "uw0": kin.uw0, "v0": kin.v0, "cos_a2": kin.cos_a2,
+        "offsets": g.joint_offsets, "ee_off": kin.ee_offset, "mode_signs": g.mode_signs[g.operating_mode - 1],
+        "ws": np.vstack([g.workspace_centre, g.workspace_lower, g.workspace_upper]),
+        "jbox": np.vstack([g.joint_lower, g.joint_upper]), "eta_thr": float(g.eta_threshold), "margin": float(g.margin_mm),
+        "sol_i": sol_i, "sol_f": sol_f, "pairs": pairs, "pair_slack": slack,
+    })  # fmt: skip
 
 
 class Kernels:
@@ -154,8 +117,7 @@ class Kernels:
 
     def __init__(self, checker: ValidityChecker) -> None:
         self.checker = checker
-        self.pack = pack_geometry(checker)
-        self.flat = flat_geometry(self.pack)  # (gf, gi): the per-request kernels' geometry arguments
+        self.flat = pack_geometry(checker)  # (gf, gi): every kernel's geometry arguments
         self.seg_offset = np.asarray(checker.collision.seg_offset, dtype=np.int64)
         self.collision = checker.collision
         self._no_rows = np.zeros(0, dtype=np.int64)
@@ -164,14 +126,14 @@ class Kernels:
         """Assemble (Newton from seeds) and check states: (R, reasons, eta, sigma_max, clearance, pair_clearance)."""
         q = np.ascontiguousarray(np.atleast_2d(q), dtype=float)
         r_seed = np.ascontiguousarray(np.asarray(r_seed, dtype=float).reshape(-1, 3, 3))
-        return _evaluate(q, r_seed, *self.pack, float(cutoff), int(newton_iters))
+        return _evaluate(q, r_seed, *self.flat, float(cutoff), int(newton_iters))
 
     def capsule_frames(self, q: np.ndarray, r: np.ndarray, rows: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
         """FCL placement (quaternions, midpoints) of every capsule of one assembled state, and
         the kernel's distance of each capsule pair row given (CollisionModel's rows)."""
         rows = self._no_rows if rows is None else rows
         cm = self.collision
-        return capsule_frames(q, r, *self.pack, self.seg_offset, cm.row_seg_a[rows], cm.row_seg_b[rows], cm.row_radii[rows])
+        return capsule_frames(q, r, *self.flat, self.seg_offset, cm.row_seg_a[rows], cm.row_seg_b[rows], cm.row_radii[rows])
 
     def window_rows(self, q: np.ndarray, r: np.ndarray, pair_clearance: np.ndarray, limit: float) -> tuple[np.ndarray, ...]:
         """The capsule pair rows within limit at one assembled state and their FCL placements

@@ -85,8 +85,8 @@ def certify_path(
 ):
     """Adaptive exact certification of a sampled path (see certify.py for the bound).
 
-    q0, r0: initial samples (waypoints included) and their seeds; geo: the KernelGeometry
-    fields as one tuple (called from certify_parts only: inside compiled code a tuple costs
+    q0, r0: initial samples (waypoints included) and their seeds; geo: the geometry's
+    fields as one tuple (state._geometry) (called from certify_parts only: inside compiled code a tuple costs
     nothing, unlike at a call from Python); pair_coef: per checked pair,
     bounds.pair_joint_rate_coefficients (the proximal reach per joint, times that joint's
     step |dq_i|; the platform part, times max(1, w) |dq|_2). Returns
@@ -241,7 +241,7 @@ def certify_parts(
     adaptive exact certifier, in one call: each part sampled at max_step, seeded from the
     aspect grid (grid_seeds), certified by certify_path; the figures are combined over the
     parts. Returns certify_path's tuple over all parts (status 5: a sample outside the
-    aspect grid). gf, gi: the geometry (kernels.flat_geometry)."""
+    aspect grid). gf, gi: the geometry (state.py's layout)."""
     geo = _geometry(gf, gi)
     pairs = geo[15]
     n_total = 0
@@ -285,13 +285,10 @@ def grid_check(q, lower, inv_res, shape, cells, row_start, quats, neighbours, gf
     """The exact check of a few states seeded from the aspect grid, in one call (grid_seeds,
     then the state check): (found: the state's cell or a neighbour is an A3 cell, reason
     bits). Clearances are computed only as far as the margin decides (cutoff = margin), so
-    the bits are the exact check's. gf, gi: the geometry (kernels.flat_geometry)."""
-    u, w0, uxw0, uw0, v0, cos_a2, offsets, ee_off, mode_signs, ws, jbox, eta_thr, margin, sol_i, sol_f, pairs, pair_slack = (
-        _geometry(gf, gi)
-    )  # fmt: skip
+    the bits are the exact check's. gf, gi: the geometry (state.py's layout)."""
+    margin = _geometry(gf, gi)[12]
     seeds, found = grid_seeds(q, lower, inv_res, shape, cells, row_start, quats, neighbours)
-    _, reasons, _, _, _, _ = _evaluate(q, seeds, u, w0, uxw0, uw0, v0, cos_a2, offsets, ee_off, mode_signs, ws, jbox,
-                                       eta_thr, margin, sol_i, sol_f, pairs, pair_slack, margin, iters)  # fmt: skip
+    _, reasons, _, _, _, _ = _evaluate(q, seeds, gf, gi, margin, iters)
     return found, reasons
 
 
@@ -341,7 +338,7 @@ def certify_request(wp, use_cells, merge_gap, words, block_clear, block_eta, cel
     clearance, max sigma_J (certify_parts' figures, [0:8]), then n_parts, n_cells, the
     cells' clearance and eta bounds, covered and total L2 length ([8:14]), the failing
     state ([14:17]) and the closest sample ([17:20], where FCL may refuse). gf, gi: the geometry
-    (flat_geometry); cf, ci: the certifier's (certifier_flat); words, block_clear,
+    (state.py's layout); cf, ci: the certifier's (certifier_flat); words, block_clear,
     block_eta: the certified cells' screen; cells, row_start, quats: the aspect's seeds."""
     (lower, inv_res, cutoff, sigma_safety, eta_near, eta_fine, min_step, max_step, fcl_limit, pair_coef, row_radii, iters,
      max_samples, shape, lo, hi, strides, neighbours, seg_offset, seg_solid, row_pair, row_a, row_b) = _certifier_params(

@@ -1,6 +1,6 @@
 """Planners behind one interface (`PathPlanner.solve(query, deadline) -> Path | None`).
 
-The registry maps every name of planner.names.PATH_PLANNERS to its class; `auto` is a
+The registry maps every name of schemas.names.PATH_PLANNERS to its class; `auto` is a
 configured list of `AutoStep`s over these names, run in order by the pipeline (planner/api.py).
 """
 
@@ -8,18 +8,18 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from planner.names import PATH_PLANNERS
 from planner.planners.base import Path, PathPlanner, PlanningSpace, Query
 from planner.planners.direct import DirectPlanner
 from planner.planners.geodesic import GeodesicPlanner
 from planner.planners.heuristic import PaperHeuristic
 from planner.planners.rrt import RRTConnectPlanner
 from planner.planners.timefield import TimeFieldPlanner
+from schemas.names import PATH_PLANNERS
 
 REGISTRY: dict[str, type[PathPlanner]] = {
     cls.name: cls for cls in (DirectPlanner, PaperHeuristic, RRTConnectPlanner, GeodesicPlanner, TimeFieldPlanner)
 }
-assert tuple(REGISTRY) == PATH_PLANNERS, "planner.names.PATH_PLANNERS and the registry must agree"
+assert tuple(REGISTRY) == PATH_PLANNERS, "schemas.names.PATH_PLANNERS and the registry must agree"
 
 
 @dataclass(frozen=True)

@@ -32,14 +32,14 @@ def linf_length(wp: np.ndarray) -> float:
 class Query:
     q0: np.ndarray  # (3,) rad, a valid state of A3
     qf: np.ndarray  # (3,) rad, a valid state of A3
-    metric: str = "length"  # length | time (planner.names.METRICS)
+    metric: str = "length"  # length | time (schemas.names.METRICS)
     seed: int = 0  # for randomised planners: the same query and seed give the same path
 
 
 @dataclass(frozen=True)
 class Path:
     waypoints: np.ndarray  # (K, 3) rad, q0 first and qf last
-    morphology: str  # planner.names.MORPHOLOGIES
+    morphology: str  # schemas.names.MORPHOLOGIES
 
 
 @dataclass(frozen=True)

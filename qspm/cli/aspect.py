@@ -53,7 +53,10 @@ def cmd_aspect(ctx: Context, args: argparse.Namespace) -> int:
         if not args.out:
             raise CliError("INVALID_REQUEST", "aspect plot needs --out FILE (.png; an interactive .html is written beside it)")
         aspect = ctx.aspect(resolution=res)
-        from planner.plots import plot_aspect
+        from qspm.bench.plots import plot_aspect
+        from qspm.cli.common import need_bench_extra
+
+        need_bench_extra("qspm aspect plot")
 
         files = plot_aspect(aspect, ctx.geometry, args.out)
         emit(args, {"ok": True, "files": [str(f) for f in files]}, "wrote " + ", ".join(str(f) for f in files))

@@ -15,9 +15,12 @@ LATENCY_QUERIES = 200
 
 
 def cmd_bench(ctx: Context, args: argparse.Namespace) -> int:
+    from qspm.cli.common import need_bench_extra
+
+    need_bench_extra("qspm bench")
     from pathlib import Path
 
-    from planner import bench
+    from qspm.bench import paper as bench
 
     if args.experiment == "throughput":
         return _throughput(args)
@@ -30,7 +33,7 @@ def cmd_bench(ctx: Context, args: argparse.Namespace) -> int:
     if args.experiment == "aspect":
         return _aspect(ctx, args, bench)
     if args.experiment in ("ex3", "latency"):
-        from services import bench as live
+        from qspm.bench import stack as live
 
         if args.experiment == "ex3":
             out = live.ex3(port=args.port, out=Path(args.out) if args.out else None)
@@ -117,8 +120,8 @@ def _aspect(ctx: Context, args: argparse.Namespace, bench) -> int:
 
 
 def _startup(ctx: Context, args: argparse.Namespace) -> int:
-    from planner.bench import machine_info
-    from services.startup_bench import startup
+    from qspm.bench.paper import machine_info
+    from qspm.bench.startup import startup
 
     replicas = tuple(int(r) for r in (args.replicas or (1, 3)))
     repeat = args.n or 3
@@ -142,8 +145,8 @@ def _startup(ctx: Context, args: argparse.Namespace) -> int:
 
 
 def _throughput(args: argparse.Namespace) -> int:
+    from qspm.bench import stack as live
     from qspm.cli.stack import client_config, open_client
-    from services import bench as live
     from services.keys import Keys
 
     if not (1 <= args.clients <= 256) or not (0 < args.seconds <= 3600):
@@ -154,7 +157,7 @@ def _throughput(args: argparse.Namespace) -> int:
         out = live.throughput(session, Keys(cfg.dev), clients=args.clients, seconds=args.seconds, seed=args.seed)
     finally:
         session.close()
-    from planner.bench import machine_info
+    from qspm.bench.paper import machine_info
 
     out["machine"] = machine_info()
     text = (f"{out['queries_per_s']} plans/s with {out['clients']} clients over {out['replicas']} replicas; "

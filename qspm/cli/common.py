@@ -26,6 +26,15 @@ class CliError(Exception):
         self.exit_code = exit_code
 
 
+def need_bench_extra(what: str) -> None:
+    """Figures need the `bench` extra (matplotlib, plotly), which the services never load."""
+    import importlib.util
+
+    missing = [m for m in ("matplotlib", "plotly") if importlib.util.find_spec(m) is None]
+    if missing:
+        raise CliError("MISSING_EXTRA", f"{what} needs {', '.join(missing)}: pip install 'qspm[bench]'", EXIT_FAILED)
+
+
 class Parser(argparse.ArgumentParser):
     """argparse that raises a CliError instead of printing usage and exiting."""
 

@@ -7,74 +7,84 @@ import math
 
 import numpy as np
 
-from planner.names import METRICS, PATH_PLANNERS, PLANNERS
 from qspm.cli.common import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK, CliError, Context, add_json, emit, finite_triple
 from qspm.cli.stack import add_client_flags
-
-
-def _planner(ctx: Context):
-    from planner.api import Planner
-
-    return Planner(ctx.checker, ctx.aspect())
+from schemas.names import MAX_PLAN_TIMEOUT_S, METRICS, PATH_PLANNERS, PLANNERS
 
 
 def cmd_plan(ctx: Context, args: argparse.Namespace) -> int:
-    from planner.api import PlanRequest
-
-    if args.remote:
-        return cmd_plan_remote(ctx, args)
-    q0 = np.radians(finite_triple(args.from_q, "--from"))
-    qf = None if args.to is None else np.radians(finite_triple(args.to, "--to"))
-    planner = _planner(ctx)
-    from qspm.cli.common import StderrProgress
-
-    with StderrProgress(ctx.quiet, "compiling the planner's kernels (the first run after an install takes a while)", bar=False):
-        planner.compile_kernels()  # before the request's deadline starts: compilation never times it out
-    res = planner.plan(PlanRequest(q0, qf, planner=args.planner, metric=args.metric, timeout=args.timeout, seed=args.seed))
-    out = res.as_dict()
-    if res.ok:
-        text = (
-            f"{res.morphology} path, {out['length_deg']} deg long, {len(res.waypoints)} waypoints "
-            f"(search {out['plan_ms']['search']} ms, certify {out['plan_ms']['certify']} ms):\n"
-            + "\n".join(f"  {w}" for w in out["waypoints"])
-        )
-    else:
-        text = f"qspm: error [{out['error']['code']}]: {out['error']['message']}"
-    emit(args, out, text)
-    if not res.ok:
-        return (
-            EXIT_BAD_INPUT
-            if res.error.code in ("INVALID_REQUEST", "START_OUTSIDE_ASPECT", "GOAL_OUTSIDE_ASPECT")
-            else EXIT_FAILED
-        )
-    return EXIT_OK
-
-
-def cmd_plan_remote(ctx: Context, args: argparse.Namespace) -> int:
-    import time
-
-    from qspm.cli.stack import client_config, open_client
-    from schemas.messages import PlanReply, PlanRequestMsg
-    from services import client
-    from services.keys import Keys
+    """One plan, in-process or from the planner service: the same reply either way."""
+    from schemas.messages import PlanRequestMsg
 
     q0 = np.radians(finite_triple(args.from_q, "--from")).tolist()
     qf = None if args.to is None else np.radians(finite_triple(args.to, "--to")).tolist()
-    if not 0 < args.timeout <= 60:
-        raise CliError("INVALID_REQUEST", "--timeout must be in (0, 60] seconds")
+    if not 0 < args.timeout <= MAX_PLAN_TIMEOUT_S:
+        raise CliError("INVALID_REQUEST", f"--timeout must be in (0, {MAX_PLAN_TIMEOUT_S:g}] seconds")
     req = PlanRequestMsg(q0=q0, qf=qf, planner=args.planner, metric=args.metric, timeout=args.timeout, seed=args.seed)
+    reply, extra = _plan_remote(args, req) if args.remote else _plan_here(ctx, req)
+    out = {**shown(reply), **extra}
+    if reply.ok:
+        c = out["certificate"]
+        text = (
+            f"{reply.morphology} path, {out['length_deg']:.4f} deg long, {len(reply.waypoints)} waypoints "
+            f"(search {reply.search_ms:.3f} ms, certify {reply.certify_ms:.3f} ms; {c['samples']} exact samples, "
+            f"clearance >= {c['continuous_clearance_mm']:.3f} mm)"
+            + (f", round trip {extra['rtt_ms']} ms" if "rtt_ms" in extra else "")
+            + ":\n" + "\n".join(f"  {w}" for w in out["waypoints_deg"])
+        )
+    else:
+        text = f"qspm: error [{reply.error.code}]: {reply.error.message}"
+    emit(args, out, text)
+    if reply.ok:
+        return EXIT_OK
+    bad_input = ("INVALID_REQUEST", "START_OUTSIDE_ASPECT", "GOAL_OUTSIDE_ASPECT")
+    return EXIT_BAD_INPUT if reply.error.code in bad_input else EXIT_FAILED
+
+
+def shown(reply) -> dict:
+    """The reply as printed: every field of the wire message, with the angles also in degrees
+    (the one place that converts; the reply itself is in radians)."""
+    import msgspec
+
+    out = msgspec.to_builtins(reply)
+    out.pop("v", None)
+    if reply.ok:
+        out["waypoints_deg"] = np.round(np.degrees(reply.waypoints), 6).tolist()
+        out["length_deg"] = round(math.degrees(reply.length), 6)
+        out["length_linf_sum_deg"] = round(math.degrees(reply.length_linf_sum), 6)
+        out["certificate"]["spacing_deg"] = round(math.degrees(reply.certificate.spacing), 6)
+    elif reply.error.nearest_valid is not None:
+        out["error"]["nearest_valid_deg"] = np.round(np.degrees(reply.error.nearest_valid), 4).tolist()
+    return out
+
+
+def _plan_here(ctx: Context, req) -> tuple[object, dict]:
+    from planner.api import Planner, PlanRequest
+    from qspm.cli.common import StderrProgress
+
+    planner = Planner(ctx.checker, ctx.aspect())
+    with StderrProgress(ctx.quiet, "compiling the planner's kernels (the first run after an install takes a while)", bar=False):
+        planner.compile_kernels()  # before the request's deadline starts: compilation never times it out
+    qf = None if req.qf is None else np.asarray(req.qf)
+    res = planner.plan(PlanRequest(np.asarray(req.q0), qf, req.planner, req.metric, req.timeout, req.seed))
+    return res.reply(), {"remote": False}
+
+
+def _plan_remote(args: argparse.Namespace, req) -> tuple[object, dict]:
+    import time
+
+    from qspm.cli.stack import client_config, open_client
+    from schemas.messages import ErrorReply, PlanReply
+    from services import client
+    from services.keys import Keys
+
     cfg = client_config(args)
     with open_client(cfg) as session:
         t0 = time.perf_counter()
         rep = client.plan(session, Keys(cfg.dev), req)
         rtt = (time.perf_counter() - t0) * 1e3
-    if not isinstance(rep, PlanReply):
-        raise CliError(rep.code, rep.message, EXIT_FAILED)
-    out = {"ok": True, "waypoints": np.round(np.degrees(rep.waypoints), 6).tolist(), "morphology": rep.morphology,
-           "length_deg": round(math.degrees(rep.length), 4), "plan_ms": {"search": rep.search_ms, "certify": rep.certify_ms,
-           "total": rep.wall_ms}, "rtt_ms": round(rtt, 3), "remote": True}  # fmt: skip
-    emit(args, out, f"{rep.morphology} path, {out['length_deg']} deg, rtt {out['rtt_ms']} ms: {out['waypoints']}")
-    return EXIT_OK
+    reply = rep if isinstance(rep, PlanReply) else ErrorReply(error=rep)
+    return reply, {"remote": True, "rtt_ms": round(rtt, 3)}
 
 
 def register(sub) -> None:

@@ -37,8 +37,8 @@ def _md_table(header: list[str], rows: list[list[object]]) -> str:
 
 def _planner_bench(ctx: Context, experiment: str, n: int, metric: str, headline: bool = False) -> tuple[dict, str]:
     """Ex1 or Ex2 as a table; with `headline`, its time ratio is the README's Ex1 figure."""
-    from planner import bench
     from planner.api import Planner
+    from qspm.bench import paper as bench
     from qspm.cli.bench import morphology_rows
 
     rep = bench.run(Planner(ctx.checker, ctx.aspect()), experiment, n, with_reference=False, metric=metric)
@@ -56,7 +56,7 @@ def _planner_bench(ctx: Context, experiment: str, n: int, metric: str, headline:
 
 
 def _latency(port: int, n: int) -> tuple[dict, str]:
-    from services import bench as live
+    from qspm.bench import stack as live
 
     out = live.latency(port=port, n=n, estop_trials=max(5, n // 4))
     keys = [("plan round trip", "plan_rtt_ms"), ("bare queryable, same router", "fabric_rtt_ms"),
@@ -70,7 +70,7 @@ def _latency(port: int, n: int) -> tuple[dict, str]:
 
 
 def _ex3(port: int) -> tuple[dict, str]:
-    from services import bench as live
+    from qspm.bench import stack as live
 
     out = live.ex3(port=port)
     rows = [[r["trial"], r["strategy"], r.get("motion_s"), r.get("bound_s"), r.get("ratio_to_bound_plus_ramps"),
@@ -81,7 +81,7 @@ def _ex3(port: int) -> tuple[dict, str]:
 
 
 def _startup(port: int, repeat: int, quick: bool) -> tuple[dict, str]:
-    from services.startup_bench import startup
+    from qspm.bench.startup import startup
 
     out = startup(port=port, repeat=repeat, replicas=(1,) if quick else (1, 3), cold=not quick)
     rows = []
@@ -152,7 +152,7 @@ def figures_table(figures: dict, when: str) -> str:
 
 
 def cmd_report(ctx: Context, args: argparse.Namespace) -> int:
-    from planner.bench import machine_info
+    from qspm.bench.paper import machine_info
 
     only = ALL if not args.only else tuple(x.strip() for x in args.only.split(","))
     unknown = sorted(set(only) - set(ALL))

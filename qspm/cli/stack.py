@@ -146,10 +146,13 @@ def cmd_status(ctx: Context, args: argparse.Namespace) -> int:
 def cmd_record(ctx: Context, args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from services.recorder import plot, to_csv
+    from qspm.recordings import plot, to_csv
 
     try:
         if args.action == "plot":
+            from qspm.cli.common import need_bench_extra
+
+            need_bench_extra("qspm record plot")
             files = [plot(Path(args.file), Path(args.out) if args.out.endswith(".png") else Path(args.out) / "recording.png")]
         else:
             files = to_csv(Path(args.file), Path(args.out))

@@ -1,111 +1,37 @@
-"""Simplex Motion SC-series drives over Modbus RTU (pymodbus): the register map and the bus.
+"""The three drives at the joints: a joint-level interface over one Modbus line.
 
-Register numbers are the vendor manual's (1-based); pymodbus addresses are one less. Every
-write is range-checked here, before it leaves the process; reads and (idempotent,
-absolute-value) writes are retried; a drive that stops answering is a fault.
+Every write is judged here, in one place (`MotorBus._check`), before it leaves the process:
+a writable register of the map (sc040b.py), an integer within the device's Table A3 limits
+and the joint range, and no motion while the stop latch is set. Quick stops (broadcast, then
+read back and told again drive by drive) are the e-stop's path. The line itself is
+modbus_link.py's; what the drive does with a target is drive_model.py's.
 """
 
 from __future__ import annotations
 
-import contextlib
 import math
-import threading
 import time
 from dataclasses import dataclass
 
 from drivers.config import MotorConfig
+from drivers.modbus_link import ModbusLink, MotorError, MotorFault
+from drivers.sc040b import (
+    MODE_OFF,
+    MODE_POSITION_RAMP,
+    MODE_QUICK_STOP,
+    MODE_TORQUE,
+    MODES,
+    MOTION_MODES,
+    REGISTERS,
+    SPEED_SCALE,
+    from_words,
+    table_a3_limits,
+    to_words,
+)
 
+__all__ = ["CONFIRMED_STOP_S", "JointFrame", "MotorBus", "MotorError", "MotorFault"]
 
-@dataclass(frozen=True)
-class Register:
-    number: int  # 1-based, as in the manual
-    words: int  # 1 or 2 (int32, high word first)
-    signed: bool
-    note: str
-
-    @property
-    def address(self) -> int:
-        return self.number - 1
-
-
-# The one register table (docs/deployment.md prints it).
-REGISTERS: dict[str, Register] = {
-    "position": Register(200, 2, True, "motor position, counts (int32, high word first)"),
-    "speed": Register(202, 1, True, "raw * 16 * 360 / 4096 = deg/s, motor side"),
-    "torque": Register(203, 1, True, "mNm"),
-    "torque_max": Register(204, 1, False, "mNm"),
-    "options": Register(212, 1, False, "bits 12-15 select 4096 / 8192 / 16384 counts per rev"),
-    "ramp_speed_max": Register(351, 1, False, "same scale as speed"),
-    "ramp_accel_max": Register(353, 1, False, "raw * 256 * 360 / 4096 = deg/s^2, motor side"),
-    "ramp_decel_max": Register(354, 1, False, "same scale as ramp_accel_max"),
-    "mode": Register(400, 1, False, "0 off, 1 reset, 5 quick stop, 20 position, 21 position with ramp, 40 torque"),
-    "status": Register(410, 1, False, "drive status bits"),
-    "error": Register(415, 1, False, "drive error code"),
-    "target": Register(450, 2, True, "int32 target; torque: +-32767 = +-full torque"),
-    "target_select": Register(452, 1, False, "0 = target from the register"),
-}
-
-MODE_OFF, MODE_RESET, MODE_QUICK_STOP, MODE_POSITION, MODE_POSITION_RAMP, MODE_TORQUE = 0, 1, 5, 20, 21, 40
-MODES = {MODE_OFF, MODE_RESET, MODE_QUICK_STOP, MODE_POSITION, MODE_POSITION_RAMP, MODE_TORQUE}
-MOTION_MODES = {MODE_POSITION, MODE_POSITION_RAMP, MODE_TORQUE}
 CONFIRMED_STOP_S = 0.2  # a quick stop asked again this soon after a confirmed one, still latched, is not rewritten
-STATUS_TARGET_REACHED = 1 << 0
-STATUS_MOVING = 1 << 1
-SPEED_SCALE = 16 * 360 / 4096  # deg/s per raw unit
-ACCEL_SCALE = 256 * 360 / 4096  # deg/s^2 per raw unit
-
-
-def to_words(value: int, reg: Register) -> list[int]:
-    """A value as the register's 16-bit words (two's complement, high word first)."""
-    bits = 16 * reg.words
-    lo, hi = (-(1 << (bits - 1)), (1 << (bits - 1)) - 1) if reg.signed else (0, (1 << bits) - 1)
-    if not lo <= value <= hi:
-        raise ValueError(f"{value} does not fit register {reg.number}")
-    v = value & ((1 << bits) - 1)
-    return [(v >> 16) & 0xFFFF, v & 0xFFFF] if reg.words == 2 else [v]
-
-
-def from_words(words: list[int], reg: Register) -> int:
-    v = (words[0] << 16) | words[1] if reg.words == 2 else words[0]
-    bits = 16 * reg.words
-    if reg.signed and v >= 1 << (bits - 1):
-        v -= 1 << bits
-    return v
-
-
-class MotorError(RuntimeError):
-    """A refused command (never sent) or a failed exchange."""
-
-    def __init__(self, code: str, message: str, slave: int | None = None) -> None:
-        super().__init__(message)
-        self.code = code
-        self.slave = slave
-
-
-class MotorFault(MotorError):
-    """A drive that stopped answering: the bus must not be trusted for motion."""
-
-
-@dataclass(frozen=True)
-class Limits:
-    """Raw register values for the Table A3 limits, and what they mean at the joint."""
-
-    ramp_speed_raw: int
-    ramp_accel_raw: int
-    torque_max_mNm: int
-
-    def joint_speed(self, gear_ratio: float) -> float:
-        return math.radians(self.ramp_speed_raw * SPEED_SCALE) / gear_ratio
-
-    def joint_accel(self, gear_ratio: float) -> float:
-        return math.radians(self.ramp_accel_raw * ACCEL_SCALE) / gear_ratio
-
-
-def table_a3_limits(cfg: MotorConfig) -> Limits:
-    """Table A3 driver limits as raw values, rounded down so they are never exceeded."""
-    speed = int(math.floor(cfg.speed_max_rpm * 6.0 / SPEED_SCALE))  # rpm -> deg/s is * 6
-    accel = int(math.floor(cfg.accel_max_rpm_s * 6.0 / ACCEL_SCALE))
-    return Limits(speed, accel, int(cfg.torque_max_mNm))
 
 
 @dataclass(frozen=True)
@@ -123,32 +49,8 @@ class JointFrame:
         return cls(t(home), t(lower), t(upper))
 
 
-def _rtu_client(port: str, cfg: MotorConfig):
-    """Modbus RTU on a serial device, or RTU frames over TCP for `socket://host:port` (a
-    serial-to-Ethernet bridge, or the simulated device in another container)."""
-    if port.startswith("socket://"):
-        from pymodbus import FramerType
-        from pymodbus.client import ModbusTcpClient
-
-        host, _, tcp_port = port.removeprefix("socket://").rpartition(":")
-        if not host or not tcp_port.isdigit():
-            raise MotorFault("NO_BUS", f"bad Modbus URL {port!r}: use socket://HOST:PORT")
-        return ModbusTcpClient(host, port=int(tcp_port), framer=FramerType.RTU, timeout=cfg.timeout_s, retries=0)
-    from pymodbus.client import ModbusSerialClient
-
-    return ModbusSerialClient(
-        port,
-        baudrate=cfg.baudrate,
-        parity=cfg.parity,
-        bytesize=cfg.bytesize,
-        stopbits=cfg.stopbits,
-        timeout=cfg.timeout_s,
-        retries=0,  # retried here, where we know what is safe
-    )
-
-
 class MotorBus:
-    """Three SC040B drives on one Modbus RTU line, in joint units (rad, rad/s, N m).
+    """Three SC040B drives on one Modbus line (a ModbusLink), in joint units (rad, rad/s, N m).
 
     The bus owns its limits (Table A3 ramps and torque from the device file, the joint range
     from `frame`) and checks every write against them in one place, `_check`, before it is
@@ -162,13 +64,7 @@ class MotorBus:
         self.home = frame.home
         self._mode: dict[int, int] = {}  # slave -> the mode this bus last set
         self.port = port
-        self.client = _rtu_client(port, cfg)
-        self._line = threading.Lock()
-        # An e-stop's exchanges go first: Python's locks are not fair, and a control loop that
-        # releases and re-takes the line between exchanges could keep an e-stop waiting for many.
-        self._gate = threading.Condition()
-        self._urgent_owner: int | None = None  # the thread whose exchanges go first
-        self._line_dirty = False  # an answer was missed: a late one may still be on its way
+        self.link = ModbusLink(port, cfg)
         self._counts_per_rad = cfg.counts_per_rev * cfg.gear_ratio / (2 * math.pi)
         self._torque_raw_max = int(self.limits.torque_max_mNm / cfg.full_torque_mNm * 32767)
         self._joint_of = {sid: j for j, sid in enumerate(cfg.slave_ids)}
@@ -178,15 +74,13 @@ class MotorBus:
         self.stops = 0
         self._stops_cleared = 0
         self._confirmed_at = -math.inf  # when every drive last took a quick stop
-        self._line_taken: float | None = None  # when the last broadcast quick stop had the line
 
     # ----- lifecycle -----------------------------------------------------------------
     def connect(self) -> None:
-        if not self.client.connect():
-            raise MotorFault("NO_BUS", f"cannot open the Modbus port {self.port}")
+        self.link.connect()
 
     def close(self) -> None:
-        self.client.close()
+        self.link.close()
 
     def __enter__(self) -> MotorBus:
         self.connect()
@@ -195,115 +89,20 @@ class MotorBus:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    # ----- raw exchange ----------------------------------------------------------------
-    def _exchange(self, slave: int, what: str, fn, words: int | None = None):
-        """One request and its answer, retried; one at a time on the line (the lock lets an
-        e-stop from another thread in between two exchanges of the control loop).
-
-        RTU answers carry no transaction id: an answer that comes after its request's
-        timeout would be read as the next request's (seen under load: a one-register answer
-        taken for a four-register read, which crashed the motor service). So after a missed
-        or malformed answer the line is drained for one timeout before the next request
-        (`_drain`), and a read's answer must hold the `words` registers asked for."""
-        last = None
-        for _ in range(self.cfg.retries + 1):
-            self._wait_for_urgent()
-            if self._line_dirty and self._urgent_owner != threading.get_ident():
-                self._drain()  # (an e-stop's exchanges do not wait: their writes are re-checked)
-            try:
-                with self._line:
-                    rr = fn()
-            except Exception as exc:  # pymodbus raises ModbusIOException & co. on timeouts
-                last = f"{type(exc).__name__}: {exc}"
-                self._line_dirty = True
-                continue
-            if rr.isError():
-                raise MotorError("MODBUS_EXCEPTION", f"slave {slave} refused {what}: {rr}", slave)
-            got = len(getattr(rr, "registers", ()))
-            if words is not None and got != words:
-                last = f"answer with {got} registers, {words} asked"
-                self._line_dirty = True
-                continue
-            return rr
-        raise MotorFault("NO_ANSWER", f"slave {slave} did not answer {what} ({last})", slave)
-
-    def _drain(self) -> None:
-        """Wait one answer timeout, then discard whatever the line delivered meanwhile: a
-        late answer to a request already given up on. The line lock is not held while
-        waiting (an e-stop may use the line)."""
-        time.sleep(self.cfg.timeout_s)
-        with self._line:
-            self._line_dirty = False
-            sock = getattr(self.client, "socket", None)
-            if sock is None:
-                return
-            if hasattr(sock, "reset_input_buffer"):  # pyserial
-                with contextlib.suppress(Exception):
-                    sock.reset_input_buffer()
-                return
-            previous = sock.gettimeout()  # a TCP bridge: read until nothing is waiting
-            try:
-                sock.settimeout(0.0)
-                for _ in range(1024):  # bounded: at most 4 MB of stale bytes
-                    if not sock.recv(4096):
-                        break
-            except OSError:
-                pass
-            finally:
-                with contextlib.suppress(OSError):
-                    sock.settimeout(previous)
-
-    def _await_turn(self, me: int) -> None:
-        """With the gate held: wait while another thread's e-stop exchanges are in progress."""
-        while self._urgent_owner is not None and self._urgent_owner != me:
-            self._gate.wait(0.05)
-
-    def _wait_for_urgent(self) -> None:
-        with self._gate:
-            self._await_turn(threading.get_ident())
-
-    @contextlib.contextmanager
-    def _urgent(self):
-        """This thread's exchanges go first until the block ends (re-entrant in one thread)."""
-        me = threading.get_ident()
-        with self._gate:
-            nested = self._urgent_owner == me
-            self._await_turn(me)
-            self._urgent_owner = me
-        try:
-            yield
-        finally:
-            if not nested:
-                with self._gate:
-                    self._urgent_owner = None
-                    self._gate.notify_all()
-
+    # ----- registers, by name ------------------------------------------------------------
     def read(self, slave: int, name: str) -> int:
         reg = REGISTERS[name]
-        rr = self._exchange(
-            slave,
-            f"read {name}",
-            lambda: self.client.read_holding_registers(reg.address, count=reg.words, device_id=slave),
-            words=reg.words,
-        )
-        return from_words(list(rr.registers), reg)
+        return from_words(self.link.read(slave, reg.address, reg.words, f"read {name}"), reg)
 
     def read_block(self, slave: int, first: str, count: int) -> list[int]:
-        reg = REGISTERS[first]
-        rr = self._exchange(
-            slave,
-            f"read {count} from {first}",
-            lambda: self.client.read_holding_registers(reg.address, count=count, device_id=slave),
-            words=count,
-        )
-        return list(rr.registers)
+        return self.link.read(slave, REGISTERS[first].address, count, f"read {count} from {first}")
 
     def write(self, slave: int, name: str, value: int) -> None:
         """Write one register after the checks (absolute values: safe to retry)."""
         self._check(slave, name, value)
         reg = REGISTERS[name]
         words = to_words(int(value), reg)
-        self._exchange(slave, f"write {name}={value}", lambda: self.client.write_registers(reg.address, words, device_id=slave))
+        self.link.write(slave, reg.address, words, f"write {name}={value}")
         if name == "mode":
             self._mode[slave] = int(value)
 
@@ -319,7 +118,7 @@ class MotorBus:
         words = [w for reg, _, value in regs for w in to_words(int(value), reg)]
         first = regs[0][0]
         what = ", ".join(f"{n}={v}" for _, n, v in regs)
-        self._exchange(slave, f"write {what}", lambda: self.client.write_registers(first.address, words, device_id=slave))
+        self.link.write(slave, first.address, words, f"write {what}")
 
     def _check(self, slave: int, name: str, value: int) -> None:
         """The one place every write is judged: writable register, integer, within the limits,
@@ -411,13 +210,13 @@ class MotorBus:
             return []
         self.stops += 1  # latched before the first frame: nothing written after it may undo it
         called = time.time()
-        with self._urgent():
+        with self.link.urgent():
             if self.cfg.broadcast_quick_stop:
                 told = self.broadcast_quick_stop()
                 missed = self.missed_quick_stop()
                 # (where an e-stop's time went: the call, the line free of the exchange in flight)
                 self.last_quick_stop = {"broadcast_ts": None if missed else told, "retold": len(missed),
-                                        "called_ts": called, "line_ts": self._line_taken}  # fmt: skip
+                                        "called_ts": called, "line_ts": self.link.line_taken}  # fmt: skip
                 failures = self._each_quick_stop(missed)
             else:
                 self.last_quick_stop = {"broadcast_ts": None, "retold": 3}
@@ -442,35 +241,22 @@ class MotorBus:
 
         reg = REGISTERS["mode"]
         pdu = bytes([0, 6]) + reg.address.to_bytes(2, "big") + MODE_QUICK_STOP.to_bytes(2, "big")
-        frame = pdu + FramerRTU.compute_CRC(pdu).to_bytes(2, "big")
-        # Written as raw bytes: pymodbus's client waits out its timeout for the answer a
-        # broadcast never gets (no_response_expected notwithstanding, 3.16).
-        with self._line:
-            self._line_taken = time.time()
-            try:
-                line = self.client.socket
-                if hasattr(line, "sendall"):  # RTU over TCP
-                    line.sendall(frame)
-                else:
-                    line.write(frame)
-                    line.flush()
-            except Exception:  # noqa: BLE001 - the per-drive read-back is the guarantee
-                return None
-            told = time.time()
-            time.sleep(3.5 * 11 / self.cfg.baudrate)  # the RTU silent interval before the next frame
+        told = self.link.broadcast(pdu + FramerRTU.compute_CRC(pdu).to_bytes(2, "big"))
+        if told is None:
+            return None
         for slave in self.cfg.slave_ids:
             self._mode[slave] = MODE_QUICK_STOP
         return told
 
     def missed_quick_stop(self) -> list[int]:
         """The joints whose drive does not read back quick stop (or does not answer). On a
-        line that has just missed an answer (`_line_dirty`: the e-stop does not wait for the
+        line that has just missed an answer (`link.line_dirty`: the e-stop does not wait for the
         drain) the late answer may still come, and RTU answers carry no id: a stale one-register
         answer reading 5 would pass for a drive in quick stop. So from there on every drive
         counts as missed and is told on its own."""
         missed = []
         for joint in range(3):
-            if self._line_dirty:
+            if self.link.line_dirty:
                 missed.append(joint)
                 continue
             try:
@@ -536,32 +322,3 @@ class MotorBus:
         return time.perf_counter() - t
 
 
-def ramp_limits(speed_raw: int, accel_raw: int, decel_raw: int, gear_ratio: float) -> tuple[float, float, float]:
-    """Joint-side (speed rad/s, accel rad/s^2, decel rad/s^2) of raw ramp register values."""
-    v = math.radians(speed_raw * SPEED_SCALE) / gear_ratio
-    return v, math.radians(accel_raw * ACCEL_SCALE) / gear_ratio, math.radians(decel_raw * ACCEL_SCALE) / gear_ratio
-
-
-def ramp_step(q: float, v: float, goal: float, v_max: float, a_max: float, dec: float, dt: float) -> tuple[float, float]:
-    """One time step of the drive's online trapezoid (position-with-ramp mode): never faster
-    than what still stops at the goal, speed and acceleration limited. The one model of the
-    drive: the simulated device moves by it, the motor service predicts its curves by it."""
-    dist = goal - q
-    v_des = math.copysign(min(v_max, math.sqrt(2 * dec * abs(dist))), dist)
-    speeding_up = abs(v_des) > abs(v) and v_des * v >= 0
-    limit = (a_max if speeding_up else dec) * dt
-    v += max(-limit, min(limit, v_des - v))
-    nxt = q + v * dt
-    if abs(dist) < 1e-9 or (goal - nxt) * dist <= 0:  # arrived, or would cross
-        return goal, 0.0
-    return nxt, v
-
-
-def trapezoid_time(distance: float, v_max: float, a_max: float) -> float:
-    """Time of a rest-to-rest move with a trapezoidal (or triangular) speed profile."""
-    d = abs(distance)
-    if d == 0:
-        return 0.0
-    if d >= v_max * v_max / a_max:
-        return d / v_max + v_max / a_max
-    return 2 * math.sqrt(d / a_max)

@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 
 from planner.api import Planner, PlanRequest, PlanResult, path_lengths
-from planner.names import MORPHOLOGIES
 from planner.paper import TABLE2_MS
-from planner.reference import GeodesicReference
+from qspm.bench.reference import GeodesicReference
+from schemas.names import MORPHOLOGIES
 
 
 def _stats(x: list[float]) -> dict:

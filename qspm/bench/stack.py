@@ -250,7 +250,7 @@ def _bound_field():
     """(the plain 26-connected time field to Q_C, joint speed limit, joint accel limit),
     loaded once per benchmark process."""
     from drivers.config import load_device
-    from drivers.simplex import table_a3_limits
+    from drivers.sc040b import table_a3_limits
     from planner.aspect import load_or_build
     from planner.geometry import load_geometry
     from planner.planners.timefield import TimeField

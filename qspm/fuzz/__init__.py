@@ -1,0 +1,1 @@
+"""The fuzz campaign (`qspm fuzz`): tooling against a running stack. No service imports it."""
