@@ -81,24 +81,40 @@ def parse_device(text: str, source: str = "<string>") -> DeviceConfig:
         raise ConfigError("encoders.sign", "each sign must be +1 or -1")
     if not np.all((zero >= 0) & (zero < 4096) & (zero == np.round(zero))):
         raise ConfigError("encoders.zero_counts", "counts must be integers 0..4095")
-    cal = EncoderCalibration(tuple(int(x) for x in sign), tuple(int(x) for x in zero), tuple(math.radians(h) for h in home))
-    enc = EncoderConfig(e.integer("baudrate", 0), float(e.number("rate_hz", 0)), cal, float(e.number("stale_after_s", 0)))
+    cal = EncoderCalibration(
+        tuple(int(x) for x in sign), tuple(int(x) for x in zero), tuple(math.radians(h) for h in home)
+    )
+    enc = EncoderConfig(
+        e.integer("baudrate", 0), float(e.number("rate_hz", 0)), cal, float(e.number("stale_after_s", 0))
+    )
     ids = m.get("slave_ids")
-    if not isinstance(ids, list) or len(ids) != 3 or len(set(ids)) != 3 or not all(
-        isinstance(i, int) and not isinstance(i, bool) and 1 <= i <= 247 for i in ids
+    if (
+        not isinstance(ids, list)
+        or len(ids) != 3
+        or len(set(ids)) != 3
+        or not all(isinstance(i, int) and not isinstance(i, bool) and 1 <= i <= 247 for i in ids)
     ):
         raise ConfigError("motors.slave_ids", "three distinct Modbus ids in 1..247")
     cpr = m.integer("counts_per_rev", 0)
     if cpr not in (4096, 8192, 16384):
         raise ConfigError("motors.counts_per_rev", "must be 4096, 8192 or 16384 (options register bits 12-15)")
     mot = MotorConfig(
-        m.integer("baudrate", 0), m.string("parity", choices=("N", "E", "O")), m.integer("bytesize", 4),
-        m.integer("stopbits", 0), float(m.number("timeout_s", 0)), m.integer("retries", -1), (ids[0], ids[1], ids[2]),
-        float(m.number("gear_ratio", 0)), cpr, float(m.number("torque_max_mNm", 0)),
-        float(m.number("quick_stop_torque_mNm", 0)), float(m.number("speed_max_rpm", 0)),
-        float(m.number("accel_max_rpm_s", 0)), float(m.number("full_torque_mNm", 0)),
+        m.integer("baudrate", 0),
+        m.string("parity", choices=("N", "E", "O")),
+        m.integer("bytesize", 4),
+        m.integer("stopbits", 0),
+        float(m.number("timeout_s", 0)),
+        m.integer("retries", -1),
+        (ids[0], ids[1], ids[2]),
+        float(m.number("gear_ratio", 0)),
+        cpr,
+        float(m.number("torque_max_mNm", 0)),
+        float(m.number("quick_stop_torque_mNm", 0)),
+        float(m.number("speed_max_rpm", 0)),
+        float(m.number("accel_max_rpm_s", 0)),
+        float(m.number("full_torque_mNm", 0)),
         m.boolean("broadcast_quick_stop", default=False),
-    )  # fmt: skip
+    )
     return DeviceConfig(str(doc.sub("meta").get("name", "device")), source, enc, mot)
 
 

@@ -15,7 +15,9 @@ def ramp_limits(speed_raw: int, accel_raw: int, decel_raw: int, gear_ratio: floa
     return v, math.radians(accel_raw * ACCEL_SCALE) / gear_ratio, math.radians(decel_raw * ACCEL_SCALE) / gear_ratio
 
 
-def ramp_step(q: float, v: float, goal: float, v_max: float, a_max: float, dec: float, dt: float) -> tuple[float, float]:
+def ramp_step(
+    q: float, v: float, goal: float, v_max: float, a_max: float, dec: float, dt: float
+) -> tuple[float, float]:
     """One time step of the drive's online trapezoid (position-with-ramp mode): never faster
     than what still stops at the goal, speed and acceleration limited. The one model of the
     drive: the simulated device moves by it, the motor service predicts its curves by it."""

@@ -104,7 +104,10 @@ class EncoderDriver:
             return []
         stamp = time.monotonic()
         cal = self.cfg.calibration
-        out = [EncoderSample(f.seq, f.t_us, stamp, f.counts, cal.angles(f.counts)) for f in self.parser.feed(b"".join(chunks))]
+        out = [
+            EncoderSample(f.seq, f.t_us, stamp, f.counts, cal.angles(f.counts))
+            for f in self.parser.feed(b"".join(chunks))
+        ]
         if out:
             self.latest = out[-1]
         return out

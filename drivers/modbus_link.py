@@ -73,8 +73,9 @@ class ModbusLink:
 
     def read(self, slave: int, address: int, count: int, what: str) -> list[int]:
         """count holding registers from address; the answer must hold exactly count."""
-        rr = self._exchange(slave, what, lambda: self.client.read_holding_registers(address, count=count, device_id=slave),
-                            words=count)  # fmt: skip
+        rr = self._exchange(
+            slave, what, lambda: self.client.read_holding_registers(address, count=count, device_id=slave), words=count
+        )
         return list(rr.registers)
 
     def write(self, slave: int, address: int, words: list[int], what: str) -> None:
@@ -182,4 +183,3 @@ class ModbusLink:
                 with self._gate:
                     self._urgent_owner = None
                     self._gate.notify_all()
-

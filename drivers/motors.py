@@ -128,7 +128,9 @@ class MotorBus:
         if not isinstance(value, int) or isinstance(value, bool):
             raise MotorError("OUT_OF_RANGE", f"{name} must be an integer, got {value!r}", slave)
         if slave not in self._joint_of:
-            raise MotorError("OUT_OF_RANGE", f"slave {slave} is not one of this bus's drives {self.cfg.slave_ids}", slave)
+            raise MotorError(
+                "OUT_OF_RANGE", f"slave {slave} is not one of this bus's drives {self.cfg.slave_ids}", slave
+            )
         lim = self.limits
         if name == "target":
             bad, what = self._target_out_of_range(slave, value)
@@ -215,8 +217,12 @@ class MotorBus:
                 told = self.broadcast_quick_stop()
                 missed = self.missed_quick_stop()
                 # (where an e-stop's time went: the call, the line free of the exchange in flight)
-                self.last_quick_stop = {"broadcast_ts": None if missed else told, "retold": len(missed),
-                                        "called_ts": called, "line_ts": self.link.line_taken}  # fmt: skip
+                self.last_quick_stop = {
+                    "broadcast_ts": None if missed else told,
+                    "retold": len(missed),
+                    "called_ts": called,
+                    "line_ts": self.link.line_taken,
+                }
                 failures = self._each_quick_stop(missed)
             else:
                 self.last_quick_stop = {"broadcast_ts": None, "retold": 3}
@@ -280,7 +286,9 @@ class MotorBus:
         if not math.isfinite(angle):
             raise MotorError("OUT_OF_RANGE", f"joint {joint} target is not finite")
         if not self.frame.lower[joint] <= angle <= self.frame.upper[joint]:
-            raise MotorError("OUT_OF_RANGE", f"joint {joint} target {math.degrees(angle):.3f} deg is outside the joint range")
+            raise MotorError(
+                "OUT_OF_RANGE", f"joint {joint} target {math.degrees(angle):.3f} deg is outside the joint range"
+            )
         self.write(self.slave(joint), "target", self.joint_to_counts(joint, angle))
 
     def set_torque(self, joint: int, torque_nm: float) -> None:
@@ -288,7 +296,8 @@ class MotorBus:
         motor_mnm = torque_nm / self.cfg.gear_ratio * 1000.0
         if not math.isfinite(motor_mnm) or abs(motor_mnm) > self.limits.torque_max_mNm:
             raise MotorError(
-                "OUT_OF_RANGE", f"joint {joint} torque {torque_nm:.4f} N m exceeds the {self.limits.torque_max_mNm} mNm limit"
+                "OUT_OF_RANGE",
+                f"joint {joint} torque {torque_nm:.4f} N m exceeds the {self.limits.torque_max_mNm} mNm limit",
             )
         if self._mode.get(self.slave(joint)) != MODE_TORQUE:
             raise MotorError("INVALID_STATE", f"joint {joint} is not in torque mode")
@@ -312,13 +321,15 @@ class MotorBus:
         """motion() and the drive's mode, status and error: four exchanges (the three registers
         are far apart, and a drive need not answer for the ones between)."""
         s = self.slave(joint)
-        return {**self.motion(joint), "mode": self.read(s, "mode"), "status": self.read(s, "status"),
-                "error": self.read(s, "error")}  # fmt: skip
+        return {
+            **self.motion(joint),
+            "mode": self.read(s, "mode"),
+            "status": self.read(s, "status"),
+            "error": self.read(s, "error"),
+        }
 
     def timed_read(self, joint: int) -> float:
         """One register round trip in seconds (for probes)."""
         t = time.perf_counter()
         self.read(self.slave(joint), "status")
         return time.perf_counter() - t
-
-

@@ -58,7 +58,9 @@ def _wait_reached(bus: MotorBus, joint: int, t0: float, timeout: float) -> float
     return None
 
 
-def _wait_until(enc: EncoderDriver, joint: int, target: float, tol: float, timeout: float) -> tuple[float | None, float]:
+def _wait_until(
+    enc: EncoderDriver, joint: int, target: float, tol: float, timeout: float
+) -> tuple[float | None, float]:
     """Seconds until the encoder reads within tol of target (None on timeout), and the last error."""
     t0 = time.monotonic()
     err = math.inf
@@ -71,8 +73,15 @@ def _wait_until(enc: EncoderDriver, joint: int, target: float, tol: float, timeo
     return None, err
 
 
-def probe(ports: dict, device: DeviceConfig, geometry: Geometry, seconds: float = 2.0, joint: int = 0, move_deg: float = 3.0,
-          rtt_samples: int = 50) -> dict:  # fmt: skip
+def probe(
+    ports: dict,
+    device: DeviceConfig,
+    geometry: Geometry,
+    seconds: float = 2.0,
+    joint: int = 0,
+    move_deg: float = 3.0,
+    rtt_samples: int = 50,
+) -> dict:
     """Encoder rate, Modbus round trips, one move and back, as one report. One sequence of
     measurements on the same two open ports: kept in one function on purpose."""
     enc = EncoderDriver(ports["encoder"], device.encoders)
@@ -88,7 +97,10 @@ def probe(ports: dict, device: DeviceConfig, geometry: Geometry, seconds: float 
         if enc.latest is None:
             return {
                 "ok": False,
-                "error": {"code": "NO_ENCODER_DATA", "message": f"no valid frame from {ports['encoder']} in {seconds} s"},
+                "error": {
+                    "code": "NO_ENCODER_DATA",
+                    "message": f"no valid frame from {ports['encoder']} in {seconds} s",
+                },
             }
         frame = JointFrame.of(geometry.q_home, geometry.joint_lower, geometry.joint_upper)
         with MotorBus(ports["modbus"], device.motors, frame) as bus:
@@ -116,7 +128,10 @@ def probe(ports: dict, device: DeviceConfig, geometry: Geometry, seconds: float 
             "encoder_rate": {**rate, "nominal_hz": device.encoders.rate_hz, "clock": "board (seq, t_us)"},
             "bad_frames": enc.parser.stats.bad_frames,
             "encoder_stats": enc.stats(),
-            "modbus_rtt_ms": {"p50": round(float(np.percentile(rtts, 50)), 3), "p99": round(float(np.percentile(rtts, 99)), 3)},
+            "modbus_rtt_ms": {
+                "p50": round(float(np.percentile(rtts, 50)), 3),
+                "p99": round(float(np.percentile(rtts, 99)), 3),
+            },
             "move": {
                 "joint": joint,
                 "deg": move_deg,

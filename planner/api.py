@@ -67,15 +67,26 @@ class PlanResult:
             return wire.ErrorReply(error=wire.ErrorInfo(e.code, e.message, e.nearest_valid))
         c = self.certificate
         certificate = wire.Certificate(
-            samples=c.samples, spacing=c.spacing, min_eta=c.min_eta, min_clearance_mm=c.min_clearance_mm,
-            continuous_clearance_mm=c.continuous_clearance_mm, fcl_min_clearance_mm=c.fcl_min_clearance_mm,
-            cells=c.cells, exact_parts=c.exact_parts, by_cells=min(1.0, c.by_cells),
-        )  # fmt: skip
+            samples=c.samples,
+            spacing=c.spacing,
+            min_eta=c.min_eta,
+            min_clearance_mm=c.min_clearance_mm,
+            continuous_clearance_mm=c.continuous_clearance_mm,
+            fcl_min_clearance_mm=c.fcl_min_clearance_mm,
+            cells=c.cells,
+            exact_parts=c.exact_parts,
+            by_cells=min(1.0, c.by_cells),
+        )
         return wire.PlanReply(
-            waypoints=self.waypoints.tolist(), morphology=self.morphology, length=self.length_l2,
-            length_linf_sum=self.length_linf_sum, search_ms=self.search_ms, certify_ms=self.certify_ms,
-            wall_ms=self.wall_ms, certificate=certificate,
-        )  # fmt: skip
+            waypoints=self.waypoints.tolist(),
+            morphology=self.morphology,
+            length=self.length_l2,
+            length_linf_sum=self.length_linf_sum,
+            search_ms=self.search_ms,
+            certify_ms=self.certify_ms,
+            wall_ms=self.wall_ms,
+            certificate=certificate,
+        )
 
 
 def path_lengths(wp: np.ndarray) -> tuple[float, float]:
@@ -176,15 +187,30 @@ class _Timer:
     def result(self, path: Path, cert: Certificate) -> PlanResult:
         l2, linf = path_lengths(path.waypoints)
         wall = (time.perf_counter() - self.t0) * 1e3
-        return PlanResult(True, path.waypoints, path.morphology, l2, linf, self.search_s * 1e3, self.certify_s * 1e3, wall,
-                          cert, attempts=self.attempts)  # fmt: skip
+        return PlanResult(
+            True,
+            path.waypoints,
+            path.morphology,
+            l2,
+            linf,
+            self.search_s * 1e3,
+            self.certify_s * 1e3,
+            wall,
+            cert,
+            attempts=self.attempts,
+        )
 
 
 class Planner:
     """The pipeline over one checker and aspect: validation, planners, certification."""
 
-    def __init__(self, checker: ValidityChecker, aspect: Aspect, auto: dict[str, Sequence[AutoStep]] = AUTO,
-                 verdicts: GoalVerdicts | None = None) -> None:  # fmt: skip
+    def __init__(
+        self,
+        checker: ValidityChecker,
+        aspect: Aspect,
+        auto: dict[str, Sequence[AutoStep]] = AUTO,
+        verdicts: GoalVerdicts | None = None,
+    ) -> None:
         self.checker = checker
         self.aspect = aspect
         self.screen = GridScreen(aspect, name="a3")
@@ -274,7 +300,10 @@ class Planner:
             verdict = (reasons[1], bool(found[1]))
             self.verdicts.put(both[24:], verdict)
         if reasons[0] or not found[0] or verdict[0] or not verdict[1]:
-            for q, bits, touches, which in ((ends[0], reasons[0], bool(found[0]), "start"), (ends[1], *verdict, "goal")):
+            for q, bits, touches, which in (
+                (ends[0], reasons[0], bool(found[0]), "start"),
+                (ends[1], *verdict, "goal"),
+            ):
                 if (bad := self._endpoint_error(q, bits, touches, which)) is not None:
                     return bad
         return Ends(self, ends, both, inside, start_checked=not defer)
@@ -306,7 +335,12 @@ class Planner:
         """Start and goal as one (2, 3) array of finite floats, or the error that says which
         is not."""
         q0, qf = req.q0, self.home if req.qf is None else req.qf
-        if type(q0) is np.ndarray and type(qf) is np.ndarray and q0.shape == qf.shape == (3,) and q0.dtype == qf.dtype == float:
+        if (
+            type(q0) is np.ndarray
+            and type(qf) is np.ndarray
+            and q0.shape == qf.shape == (3,)
+            and q0.dtype == qf.dtype == float
+        ):
             flat = q0.tolist() + qf.tolist()  # the common case, without a conversion
             # A NaN or an infinity anywhere makes the sum non-finite (so does an overflow of
             # finite numbers, which the long way below then lets through).

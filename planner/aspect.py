@@ -23,7 +23,14 @@ from pathlib import Path
 
 import numpy as np
 
-from planner.bounds import SIGMA_RATIO, SIGMA_SAFETY, clearance_rate, half_diagonal, moving_r_max, pair_rate_coefficients
+from planner.bounds import (
+    SIGMA_RATIO,
+    SIGMA_SAFETY,
+    clearance_rate,
+    half_diagonal,
+    moving_r_max,
+    pair_rate_coefficients,
+)
 from planner.geometry import Geometry
 from planner.rotations import matrix_to_quat, quat_to_matrix
 from planner.validity import ValidityChecker, reason_names
@@ -251,7 +258,9 @@ def _mask(cells: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
     return mask.reshape(shape)
 
 
-def build_aspect(checker: ValidityChecker, resolution: float | None = None, progress: ProgressFn | None = None) -> Aspect:
+def build_aspect(
+    checker: ValidityChecker, resolution: float | None = None, progress: ProgressFn | None = None
+) -> Aspect:
     """Flood-fill A3 from the isotropic home over valid face-neighbouring cells, one
     wavefront at a time (kernels.next_wave), its cells checked by the compiled exact check
     on every core; then certify each cell over its whole extent (kernels.cell_bounds)."""
@@ -314,9 +323,21 @@ def build_aspect(checker: ValidityChecker, resolution: float | None = None, prog
     coords = np.stack(np.unravel_index(cells, shape), axis=1).astype(np.int64)
     pose = kernels.relative_poses(rots, fields["ee_off"], fields["ws"])
     clear_lb, eta_lb, _, certified = kernels.cell_bounds(
-        coords, np.array(shape, dtype=np.int64), pos_map, eta, sigma, pair_clear, pose, fields["ws"], float(res), pair_coef,
-        SIGMA_SAFETY, SIGMA_RATIO, float(g.margin_mm), float(g.eta_threshold),
-    )  # fmt: skip
+        coords,
+        np.array(shape, dtype=np.int64),
+        pos_map,
+        eta,
+        sigma,
+        pair_clear,
+        pose,
+        fields["ws"],
+        float(res),
+        pair_coef,
+        SIGMA_SAFETY,
+        SIGMA_RATIO,
+        float(g.margin_mm),
+        float(g.eta_threshold),
+    )
     return Aspect(
         geometry_sha256=g.sha256,
         lower=lower,
@@ -383,15 +404,18 @@ def _screen_words(aspect: Aspect, lins: np.ndarray) -> dict[str, np.ndarray]:
     strides = np.array([n_blocks[1] * n_blocks[2], n_blocks[2], 1], dtype=np.int64)
     words = np.zeros(int(np.prod(n_blocks)), dtype=np.uint64)
     rel = ijk - lo
-    np.bitwise_or.at(words, (rel // SCREEN_BLOCK) @ strides, np.left_shift(np.uint64(1), _bit_of(rel).astype(np.uint64)))
+    np.bitwise_or.at(
+        words, (rel // SCREEN_BLOCK) @ strides, np.left_shift(np.uint64(1), _bit_of(rel).astype(np.uint64))
+    )
     return {"lo": lo, "strides": strides, "words": words.view(np.int64), "hi": (n_box - 1).astype(np.int64)}
 
 
 class GridScreen:
     """Vectorised segment checks against the aspect grid (the fast, approximate check)."""
 
-    def __init__(self, aspect: Aspect, mask: np.ndarray | None = None, cells=None, name: str | None = None,
-                 depends: tuple = ()) -> None:  # fmt: skip
+    def __init__(
+        self, aspect: Aspect, mask: np.ndarray | None = None, cells=None, name: str | None = None, depends: tuple = ()
+    ) -> None:
         """`mask` (the aspect's shape) or `cells` (linear indices of the aspect's grid, or a
         function giving them) screen against a subset of A3 instead, e.g. A3 less its boundary
         layer. A `name`d screen is made once per grid and memory-mapped (planner/derived.py);
@@ -410,7 +434,9 @@ class GridScreen:
         if name is None:
             arrays = _screen_words(aspect, lins())
         else:
-            arrays = load_or_make(aspect, f"screen-{name}", lambda: _screen_words(aspect, lins()), SCREEN_BLOCK, *depends)
+            arrays = load_or_make(
+                aspect, f"screen-{name}", lambda: _screen_words(aspect, lins()), SCREEN_BLOCK, *depends
+            )
         self.lo = np.array(arrays["lo"])  # the box's cell 0 in the aspect's grid coordinates
         self.strides = np.array(arrays["strides"])  # per block
         self.flat = arrays["words"]  # (int64 words: numba mixes uint64 and int64 into floats)
@@ -418,7 +444,13 @@ class GridScreen:
         self.hi = np.array(arrays["hi"])  # the far padding cell, per axis
         self.inv_res = 1.0 / aspect.resolution
         self.origin = aspect.lower + self.lo * aspect.resolution  # centre of box cell 0
-        self.args = (self.flat, np.ascontiguousarray(self.origin), float(self.inv_res), self.hi, self.strides)  # the kernels'
+        self.args = (
+            self.flat,
+            np.ascontiguousarray(self.origin),
+            float(self.inv_res),
+            self.hi,
+            self.strides,
+        )  # the kernels'
         self._spacing = CHECK_SPACING_CELLS * aspect.resolution
 
     def blocks_of(self, lins: np.ndarray) -> np.ndarray:
@@ -452,22 +484,36 @@ class GridScreen:
     def shortcut(self, pts: np.ndarray, reach: int) -> np.ndarray:
         """Indices of a greedy any-angle shortening of a point path inside the screen (from
         each kept point, the farthest of the next `reach` a straight segment reaches)."""
-        return self.kernels.shortcut_indices(*self.args, np.ascontiguousarray(pts, dtype=float), int(reach), self._spacing,
-                                        COARSE_STRIDE)  # fmt: skip
+        return self.kernels.shortcut_indices(
+            *self.args, np.ascontiguousarray(pts, dtype=float), int(reach), self._spacing, COARSE_STRIDE
+        )
 
-    def template_feasible(self, q0: np.ndarray, qf: np.ndarray, e1: np.ndarray, e2: np.ndarray, coef: np.ndarray,
-                          limit: int) -> np.ndarray:  # fmt: skip
+    def template_feasible(
+        self, q0: np.ndarray, qf: np.ndarray, e1: np.ndarray, e2: np.ndarray, coef: np.ndarray, limit: int
+    ) -> np.ndarray:
         """The first `limit` feasible rows of the template (as template_search's rows), in order."""
-        return self.kernels.template_feasible(*self.args, q0, qf, e1, e2, coef, int(limit), self._spacing, COARSE_STRIDE)
+        return self.kernels.template_feasible(
+            *self.args, q0, qf, e1, e2, coef, int(limit), self._spacing, COARSE_STRIDE
+        )
 
-    def template_search(self, q0: np.ndarray, qf: np.ndarray, e1: np.ndarray, e2: np.ndarray, coef: np.ndarray,
-                        params: np.ndarray, step: float, refine: int) -> tuple[int, float, float, np.ndarray] | None:  # fmt: skip
+    def template_search(
+        self,
+        q0: np.ndarray,
+        qf: np.ndarray,
+        e1: np.ndarray,
+        e2: np.ndarray,
+        coef: np.ndarray,
+        params: np.ndarray,
+        step: float,
+        refine: int,
+    ) -> tuple[int, float, float, np.ndarray] | None:
         """The heuristic's grid search over its query-independent candidate template, compiled
         whole: row k of `coef` = (c1, c2, trans) is the 4-point path with offset
         h = |qf - q0| (c1 e1 + c2 e2), rows cheapest first; the first feasible row's deviation
         is then refined (kernels.template_search). (row, delta, length, waypoints (4, 3)), or
         None."""
         out = np.empty((4, 3))
-        k, delta, length = self.kernels.template_search(*self.args, q0, qf, e1, e2, coef, params, float(step), int(refine),
-                                                self._spacing, COARSE_STRIDE, out)  # fmt: skip
+        k, delta, length = self.kernels.template_search(
+            *self.args, q0, qf, e1, e2, coef, params, float(step), int(refine), self._spacing, COARSE_STRIDE, out
+        )
         return None if k < 0 else (int(k), float(delta), float(length), out)

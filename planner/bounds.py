@@ -65,8 +65,10 @@ def turn_rate(j_a: np.ndarray, j_b: np.ndarray, direction: np.ndarray, sigma_max
     """w above for intervals (N,): the Jacobians at their ends (N, 3, 3), their unit
     directions (N, 3) and the larger sigma_max(J) of their ends (N,). The reference of the
     certifier's compiled _turn_rate."""
-    along = np.maximum(np.linalg.norm(np.einsum("nij,nj->ni", j_a, direction), axis=1),
-                       np.linalg.norm(np.einsum("nij,nj->ni", j_b, direction), axis=1))  # fmt: skip
+    along = np.maximum(
+        np.linalg.norm(np.einsum("nij,nj->ni", j_a, direction), axis=1),
+        np.linalg.norm(np.einsum("nij,nj->ni", j_b, direction), axis=1),
+    )
     return along + (SIGMA_SAFETY - 1.0) * sigma_max
 
 

@@ -83,16 +83,34 @@ def certifier_flat(certifier: Certifier, screen: GridScreen) -> tuple[np.ndarray
     """The certifier's constants and small index arrays as kernels.certify_request reads them
     (kernels/certify.py: CF_FIXED, CI_FIXED, _certifier_params): cf (float64) and ci (int64)."""
     a, cm = certifier.aspect, certifier.checker.collision
-    head_f = [*np.asarray(a.lower, dtype=float), 1.0 / a.resolution, CLEARANCE_CUTOFF_MM, SIGMA_SAFETY,
-              certifier.eta_near, ETA_FINE_STEP, MIN_STEP, MAX_STEP, certifier.margin + FCL_WINDOW_MM]  # fmt: skip
+    head_f = [
+        *np.asarray(a.lower, dtype=float),
+        1.0 / a.resolution,
+        CLEARANCE_CUTOFF_MM,
+        SIGMA_SAFETY,
+        certifier.eta_near,
+        ETA_FINE_STEP,
+        MIN_STEP,
+        MAX_STEP,
+        certifier.margin + FCL_WINDOW_MM,
+    ]
     seg_offset = certifier.kernels.seg_offset
     n_rows = len(cm.row_pair)
     head_i = [NEWTON_ITERS, MAX_SAMPLES, n_rows, len(seg_offset), *a.shape, *screen.lo, *screen.hi, *screen.strides]
     if len(head_f) != CF_FIXED or len(head_i) != CI_FIXED or certifier.pair_coef.shape != (len(cm.pairs), 4):
         raise ValueError("the certifier does not match the flat layout of kernels/certify.py")
     cf = np.concatenate([head_f, certifier.pair_coef.ravel(), cm.row_radii]).astype(float)
-    ci = np.concatenate([head_i, NEIGHBOUR_OFFSETS.astype(np.int64).ravel(), seg_offset, cm.seg_solid, cm.row_pair,
-                         cm.row_seg_a, cm.row_seg_b]).astype(np.int64)  # fmt: skip
+    ci = np.concatenate(
+        [
+            head_i,
+            NEIGHBOUR_OFFSETS.astype(np.int64).ravel(),
+            seg_offset,
+            cm.seg_solid,
+            cm.row_pair,
+            cm.row_seg_a,
+            cm.row_seg_b,
+        ]
+    ).astype(np.int64)
     return cf, ci
 
 
@@ -134,20 +152,39 @@ class Certifier:
 
         bounds = load_or_make(a, "certified-block-bounds", block_bounds, a.certified, a.clear_lb, a.eta_lb)
         block_clear, block_eta = bounds["clear"], bounds["eta"]
-        self._cell_args = (np.ascontiguousarray(a.lower), 1.0 / a.resolution, screen.lo, screen.hi, screen.strides,
-                           screen.flat, block_clear, block_eta)  # fmt: skip
+        self._cell_args = (
+            np.ascontiguousarray(a.lower),
+            1.0 / a.resolution,
+            screen.lo,
+            screen.hi,
+            screen.strides,
+            screen.flat,
+            block_clear,
+            block_eta,
+        )
         self.use_cells = True  # False: everything goes to the exact certifier (for comparisons)
         self.merge_gap = MERGE_GAP
         # certify_request's arguments after (wp, use_cells, merge_gap), built once.
         cf, ci = certifier_flat(self, screen)
-        self._request_args = (screen.flat, block_clear, block_eta, a.cells, row_start, np.ascontiguousarray(a.quats),
-                              *self.kernels.flat, cf, ci)  # fmt: skip
+        self._request_args = (
+            screen.flat,
+            block_clear,
+            block_eta,
+            a.cells,
+            row_start,
+            np.ascontiguousarray(a.quats),
+            *self.kernels.flat,
+            cf,
+            ci,
+        )
 
     def seeds(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Platform-rotation seeds of states from the aspect grid (Aspect.seeds, compiled)."""
         return grid_seeds(np.ascontiguousarray(q, dtype=float), *self._seed_args)
 
-    def check_ends(self, ends: np.ndarray, screen: GridScreen, start: bool = True, goal: bool = True) -> list[list[int]]:
+    def check_ends(
+        self, ends: np.ndarray, screen: GridScreen, start: bool = True, goal: bool = True
+    ) -> list[list[int]]:
         """The exact check of the start (ends[0]) and goal (ends[1], if any) where asked,
         seeded from the aspect grid, and for every row whether screen holds its cell, in one
         compiled call (kernels.check_ends): [found (Aspect.touches), reason bits
@@ -185,14 +222,30 @@ class Certifier:
         if len(wp) < 2:
             wp = np.vstack([wp, wp])
         out, rows, quats, mids = certify_request(wp, use_cells, self.merge_gap, *self._request_args)
-        (status, bits, n, max_h, min_eta, min_clear, cont, max_sigma, n_parts, n_cells, cell_clear, cell_eta, covered,
-         length, *fail_q) = out[:17].tolist()  # fmt: skip
+        (
+            status,
+            bits,
+            n,
+            max_h,
+            min_eta,
+            min_clear,
+            cont,
+            max_sigma,
+            n_parts,
+            n_cells,
+            cell_clear,
+            cell_eta,
+            covered,
+            length,
+            *fail_q,
+        ) = out[:17].tolist()
         n, n_parts, n_cells = int(n), int(n_parts), int(n_cells)
         by_cells = (min(1.0, covered / length) if length > 0 else float(n_cells > 0)) if use_cells else 0.0
         cover = (n_cells, n_parts, by_cells)
         if not n_parts:  # the whole path in certified cells: no forward kinematics at all
-            return Certificate(True, 0, 0.0, cell_eta, cell_clear, cell_clear, None, math.nan, cells=n_cells,
-                               by_cells=by_cells)  # fmt: skip
+            return Certificate(
+                True, 0, 0.0, cell_eta, cell_clear, cell_clear, None, math.nan, cells=n_cells, by_cells=by_cells
+            )
         if status != 0:
             why = {
                 1: ",".join(reason_names(int(bits))),
@@ -207,8 +260,19 @@ class Certifier:
             fcl_min = self._fcl_min(rows, quats, mids)
             if fcl_min < self.margin:
                 return self._fail(n, reason_names(COLLISION)[0] + "_fcl", out[17:20], cover)
-        return Certificate(True, n, max_h, min(min_eta, cell_eta), min(min_clear, cell_clear),
-                           min(cont, cell_clear), fcl_min, max_sigma, None, None, *cover)  # fmt: skip
+        return Certificate(
+            True,
+            n,
+            max_h,
+            min(min_eta, cell_eta),
+            min(min_clear, cell_clear),
+            min(cont, cell_clear),
+            fcl_min,
+            max_sigma,
+            None,
+            None,
+            *cover,
+        )
 
     def _fcl_min(self, rows: np.ndarray, quats: np.ndarray, mids: np.ndarray) -> float:
         """FCL itself at the closest approach, on every capsule pair the kernel puts within

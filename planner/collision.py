@@ -128,7 +128,9 @@ class CollisionModel:
         """Capsule axis end points for every solid: (N, total_segments, 2, 3) in mm."""
         q = np.atleast_2d(q)
         r = np.asarray(r).reshape(-1, 3, 3)
-        return np.concatenate([self._solid_segments(k, a, b) for k, (a, b) in enumerate(self._directions(q, r))], axis=1)
+        return np.concatenate(
+            [self._solid_segments(k, a, b) for k, (a, b) in enumerate(self._directions(q, r))], axis=1
+        )
 
     def _solid_segments(self, k: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         if k < len(self.arc_ends):
@@ -177,7 +179,11 @@ class CollisionModel:
                 sa = self._solid_segments(ia, dirs[ia][0][rows], dirs[ia][1][rows])
                 sb = self._solid_segments(ib, dirs[ib][0][rows], dirs[ib][1][rows])
                 d = segment_distance(sa[:, :, None, 0], sa[:, :, None, 1], sb[:, None, :, 0], sb[:, None, :, 1])
-                d = d.reshape(len(rows), -1).min(axis=1) - self.solids[ia].capsule_radius - self.solids[ib].capsule_radius
+                d = (
+                    d.reshape(len(rows), -1).min(axis=1)
+                    - self.solids[ia].capsule_radius
+                    - self.solids[ib].capsule_radius
+                )
                 out[rows, k] = np.minimum(out[rows, k], d)
         if per_pair:
             return out
@@ -200,7 +206,9 @@ class CollisionModel:
         if objs is None:
             seg = self.segments(self.geometry.q_home[None], np.eye(3)[None])[0]
             objs = [
-                fcl.CollisionObject(fcl.Capsule(float(self._seg_radius[k]), float(np.linalg.norm(p1 - p0))), fcl.Transform())
+                fcl.CollisionObject(
+                    fcl.Capsule(float(self._seg_radius[k]), float(np.linalg.norm(p1 - p0))), fcl.Transform()
+                )
                 for k, (p0, p1) in enumerate(seg)
             ]
             self._fcl_local.objects = objs
@@ -246,7 +254,9 @@ class CollisionModel:
         of a checked pair's first solid and one of its second). Only their capsules are moved."""
         objs = self._fcl_objects()
         if frames is None:
-            seg = self.segments(np.asarray(q, dtype=float).reshape(1, 3), np.asarray(r, dtype=float).reshape(1, 3, 3))[0]
+            seg = self.segments(np.asarray(q, dtype=float).reshape(1, 3), np.asarray(r, dtype=float).reshape(1, 3, 3))[
+                0
+            ]
             frames = (quats_z_to(seg[:, 1] - seg[:, 0]), (seg[:, 0] + seg[:, 1]) / 2)
         quats, mids = frames[0], frames[1]
         moved = set()
@@ -255,8 +265,10 @@ class CollisionModel:
                 if k not in moved:
                     moved.add(k)
                     _place(objs[k], quats[k], mids[k])
-        return [fcl.distance(objs[self._seg_a_list[row]], objs[self._seg_b_list[row]], _DISTANCE_REQUEST, _DISTANCE_ONLY)
-                for row in rows]  # fmt: skip
+        return [
+            fcl.distance(objs[self._seg_a_list[row]], objs[self._seg_b_list[row]], _DISTANCE_REQUEST, _DISTANCE_ONLY)
+            for row in rows
+        ]
 
     def fcl_clearance(self, q: np.ndarray, r: np.ndarray) -> tuple[float, tuple[str, str] | None]:
         """Exact minimum clearance (mm) of one state and the closest pair."""
@@ -285,15 +297,24 @@ def _arc_solid(link, g: Geometry) -> tuple[SolidModel, tuple[str, int, str, int]
     sagitta = link.radius_mm * (1 - math.cos(half_step))
     rho = math.hypot(*link.section_mm) / 2 + sagitta
     joints = frozenset({f"{ends[0]}{ends[1]}", f"{ends[2]}{ends[3]}"})
-    solid = SolidModel(link.name, _body_of_link(link.segment, link.legs), "arc", n, rho,
-                       link.radius_mm * math.cos(half_step) - rho, link.radius_mm + rho, joints)  # fmt: skip
+    solid = SolidModel(
+        link.name,
+        _body_of_link(link.segment, link.legs),
+        "arc",
+        n,
+        rho,
+        link.radius_mm * math.cos(half_step) - rho,
+        link.radius_mm + rho,
+        joints,
+    )
     return solid, ends, float(angle)
 
 
 def _radial_solid(rad) -> SolidModel:
     joints = frozenset() if rad.axis == "ee_z" else frozenset({f"u{'ABC'.index(rad.axis[-1])}"})
-    return SolidModel(rad.name, rad.body, "radial", 1, rad.radius_mm, rad.from_mm - rad.radius_mm,
-                      rad.to_mm + rad.radius_mm, joints)  # fmt: skip
+    return SolidModel(
+        rad.name, rad.body, "radial", 1, rad.radius_mm, rad.from_mm - rad.radius_mm, rad.to_mm + rad.radius_mm, joints
+    )
 
 
 def _checked_pairs(solids: tuple[SolidModel, ...], margin: float) -> tuple[tuple[int, int], ...]:

@@ -50,7 +50,9 @@ def _plain(x: object) -> object:
     return x
 
 
-def load_or_make(aspect, name: str, make: Callable[[], dict[str, np.ndarray]], *depends: object) -> dict[str, np.ndarray]:
+def load_or_make(
+    aspect, name: str, make: Callable[[], dict[str, np.ndarray]], *depends: object
+) -> dict[str, np.ndarray]:
     """The named arrays for this grid: mapped from the cache when there, else made, saved
     (written whole to a temporary folder, then renamed into place) and mapped."""
     folder = folder_for(aspect, name, *depends)

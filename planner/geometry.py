@@ -188,11 +188,15 @@ def _parse_kinematics(kin: dict) -> dict:
             f"angle(w_i at home, v_i) is {np.degrees(got_a2).round(4).tolist()} deg: the home pose is not assembled",
         )
     return dict(
-        base_axes=u, intermediate_axes_home=w0, platform_axes=v0, alpha1=a1, alpha2=a2,
+        base_axes=u,
+        intermediate_axes_home=w0,
+        platform_axes=v0,
+        alpha1=a1,
+        alpha2=a2,
         joint_offsets=np.radians(_triple(kin, "joint_offsets_deg", "kinematics.")),
         theta2c_offset=math.radians(_number(kin, "theta2c_offset_deg", "kinematics.")),
         ee_offset_zxz=np.radians(_triple(kin, "ee_offset_zxz_deg", "kinematics.")),
-    )  # fmt: skip
+    )
 
 
 def _parse_modes(modes: dict) -> dict:

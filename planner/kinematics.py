@@ -169,7 +169,9 @@ class Kinematics:
         return np.all(np.sign(b) == want, axis=-1)
 
     # ----- forward kinematics ---------------------------------------------------------
-    def fk_newton(self, q: np.ndarray, r_seed: np.ndarray, iters: int = 8, tol: float = 1e-11) -> tuple[np.ndarray, np.ndarray]:
+    def fk_newton(
+        self, q: np.ndarray, r_seed: np.ndarray, iters: int = 8, tol: float = 1e-11
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Refine platform rotations satisfying the loop closure for q, from seeds.
 
         Newton on R <- exp(delta) R with the constraint Jacobian rows (v_i x w_i). Returns

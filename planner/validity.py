@@ -71,7 +71,9 @@ class ValidityChecker:
     """Q is valid iff in the joint box, assembled, in the operating mode, its pose in W_app,
     eta >= eta_thr and clearance >= margin."""
 
-    def __init__(self, geometry: Geometry, kinematics: Kinematics | None = None, collision: CollisionModel | None = None):
+    def __init__(
+        self, geometry: Geometry, kinematics: Kinematics | None = None, collision: CollisionModel | None = None
+    ):
         self.geometry = geometry
         self.kin = kinematics or Kinematics(geometry)
         self.collision = collision or CollisionModel(geometry, self.kin)
@@ -116,7 +118,11 @@ class ValidityChecker:
         # Collision only where everything else holds: the expensive test last.
         todo = np.flatnonzero(reasons == 0) if not exact_clearance else np.arange(len(q))
         if len(todo):
-            cutoff = np.inf if exact_clearance else (clearance_cutoff if clearance_cutoff is not None else g.margin_mm + 25.0)
+            cutoff = (
+                np.inf
+                if exact_clearance
+                else (clearance_cutoff if clearance_cutoff is not None else g.margin_mm + 25.0)
+            )
             pc = self.collision.clearance(q[todo], r[todo], cutoff=cutoff, per_pair=True)
             clearance[todo] = pc.min(axis=1) if pc.shape[1] else np.inf
             if pair_clear is not None:

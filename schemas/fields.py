@@ -55,8 +55,15 @@ class Fields:
             return default
         return self.table[key]
 
-    def number(self, key: str, lo: float | None = None, hi: float | None = None, *, integer: bool = False,
-               default: float | None = None) -> float:  # fmt: skip
+    def number(
+        self,
+        key: str,
+        lo: float | None = None,
+        hi: float | None = None,
+        *,
+        integer: bool = False,
+        default: float | None = None,
+    ) -> float:
         """A finite number (an integer if asked) with lo < value < hi."""
         raw = self.get(key, default if default is not None else ...)
         kind = "integer" if integer else "number"
@@ -93,7 +100,9 @@ class Fields:
             raise self.fail(key, f"expected a list of strings, got {raw!r}")
         return tuple(raw)
 
-    def array(self, key: str, shape: tuple[int, ...], what: str, lo: float | None = None, hi: float | None = None) -> np.ndarray:
+    def array(
+        self, key: str, shape: tuple[int, ...], what: str, lo: float | None = None, hi: float | None = None
+    ) -> np.ndarray:
         """A finite float array of the given shape, values in (lo, hi)."""
         raw = self.get(key)
         try:

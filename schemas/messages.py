@@ -243,7 +243,9 @@ def decode(data: bytes, kind: type[T], mime: str = MSGPACK) -> T:
     except msgspec.DecodeError as exc:
         raise SchemaError("INVALID_REQUEST", f"{kind.__name__}: malformed payload ({exc})") from None
     if getattr(msg, "v", VERSION) != VERSION:
-        raise SchemaError("INVALID_REQUEST", f"{kind.__name__}: schema version {msg.v} is not supported (expected {VERSION})")
+        raise SchemaError(
+            "INVALID_REQUEST", f"{kind.__name__}: schema version {msg.v} is not supported (expected {VERSION})"
+        )
     _check_finite(msg)
     return msg
 

@@ -37,7 +37,7 @@ GRANTS: dict[str, tuple[tuple[str, tuple[str, ...]], ...]] = {
         ("query", ("**",)),
         ("token", ("**",)),
         ("watch", ("**",)),
-    ),  # fmt: skip
+    ),
     "encoder": (
         ("publish", (f"{D}/encoders/measured_js", f"{D}/arm/measured_cp")),
         ("token", (f"{D}/alive/encoder",)),
@@ -52,7 +52,7 @@ GRANTS: dict[str, tuple[tuple[str, tuple[str, ...]], ...]] = {
                 f"{D}/motors/servo_jf",
                 f"{D}/estop",
             ),
-        ),  # fmt: skip
+        ),
         ("publish", (f"{D}/motors/operating_state", f"{D}/motors/measured_js")),
         ("token", (f"{D}/alive/motor",)),
         ("watch", (f"{D}/alive/orchestrator",)),
@@ -89,7 +89,10 @@ VERBS = {
     "serve": (("ingress", ("declare_queryable", "reply")), ("egress", ("query",))),
     "query": (("ingress", ("query",)), ("egress", ("reply", "declare_queryable"))),
     "token": (("ingress", ("liveliness_token",)),),
-    "watch": (("ingress", ("liveliness_query", "declare_liveliness_subscriber")), ("egress", ("liveliness_token", "reply"))),
+    "watch": (
+        ("ingress", ("liveliness_query", "declare_liveliness_subscriber")),
+        ("egress", ("liveliness_token", "reply")),
+    ),
 }
 
 
@@ -98,8 +101,15 @@ def rules_of(role: str) -> list[dict]:
     out = []
     for verb, keys in GRANTS[role]:
         for flow, messages in VERBS[verb]:
-            out.append({"id": f"{role}-{verb}-{flow}", "messages": list(messages), "flows": [flow], "permission": "allow",
-                        "key_exprs": list(keys)})  # fmt: skip
+            out.append(
+                {
+                    "id": f"{role}-{verb}-{flow}",
+                    "messages": list(messages),
+                    "flows": [flow],
+                    "permission": "allow",
+                    "key_exprs": list(keys),
+                }
+            )
     return out
 
 
@@ -123,8 +133,9 @@ def acl_config(members: dict[str, list[str]]) -> dict:
 
 def write_acl(path: Path, members: dict[str, list[str]]) -> None:
     """The access-control config as a JSON5 file (plain JSON, which JSON5 reads), with a header."""
-    header = ("// qspm's router access control (services/access.py): deny by default, allow per role.\n"
-              "// Subjects are certificate common names (mTLS). Edit the subjects' lists to add people;\n"
-              "// `qspm certs init` writes this file. The router loads it with `qspm-router --certs DIR`.\n")  # fmt: skip
+    header = (
+        "// qspm's router access control (services/access.py): deny by default, allow per role.\n"
+        "// Subjects are certificate common names (mTLS). Edit the subjects' lists to add people;\n"
+        "// `qspm certs init` writes this file. The router loads it with `qspm-router --certs DIR`.\n"
+    )
     path.write_text(header + json.dumps(acl_config(members), indent=1) + "\n")
-

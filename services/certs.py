@@ -20,8 +20,13 @@ from pathlib import Path
 from services.access import ACL_FILE, write_acl
 
 SERVICES = ("encoder", "motor", "planner", "orchestrator", "recorder")
-ROLE_OF_SERVICE = {"encoder": "encoder", "motor": "motor", "planner": "planner", "orchestrator": "orchestrator",
-                   "recorder": "recorder"}  # fmt: skip
+ROLE_OF_SERVICE = {
+    "encoder": "encoder",
+    "motor": "motor",
+    "planner": "planner",
+    "orchestrator": "orchestrator",
+    "recorder": "recorder",
+}
 
 
 @dataclass(frozen=True)
@@ -48,8 +53,9 @@ def _write(path: Path, data: bytes, private: bool) -> None:
     os.replace(tmp, path)
 
 
-def init(directory: Path, operators: list[str], observers: list[str], hosts: list[str], days: int = 825,
-         force: bool = False) -> dict:  # fmt: skip
+def init(
+    directory: Path, operators: list[str], observers: list[str], hosts: list[str], days: int = 825, force: bool = False
+) -> dict:
     """Create the CA and every principal's key and certificate in `directory`."""
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes, serialization
@@ -78,14 +84,31 @@ def init(directory: Path, operators: list[str], observers: list[str], hosts: lis
 
     ca_key = ec.generate_private_key(ec.SECP256R1())
     ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "qspm lab CA")])
-    ca = (x509.CertificateBuilder().subject_name(ca_name).issuer_name(ca_name).public_key(ca_key.public_key())
-          .serial_number(x509.random_serial_number()).not_valid_before(now - dt.timedelta(minutes=5))
-          .not_valid_after(now + dt.timedelta(days=days))
-          .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-          .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True, content_commitment=False,
-                                       key_encipherment=False, data_encipherment=False, key_agreement=False,
-                                       encipher_only=False, decipher_only=False), critical=True)
-          .sign(ca_key, hashes.SHA256()))  # fmt: skip
+    ca = (
+        x509.CertificateBuilder()
+        .subject_name(ca_name)
+        .issuer_name(ca_name)
+        .public_key(ca_key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - dt.timedelta(minutes=5))
+        .not_valid_after(now + dt.timedelta(days=days))
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .add_extension(
+            x509.KeyUsage(
+                digital_signature=True,
+                key_cert_sign=True,
+                crl_sign=True,
+                content_commitment=False,
+                key_encipherment=False,
+                data_encipherment=False,
+                key_agreement=False,
+                encipher_only=False,
+                decipher_only=False,
+            ),
+            critical=True,
+        )
+        .sign(ca_key, hashes.SHA256())
+    )
     _write(directory / "ca-key.pem", key_bytes(ca_key), private=True)
     _write(directory / "ca.pem", ca.public_bytes(pem_key), private=False)
 
@@ -99,22 +122,40 @@ def init(directory: Path, operators: list[str], observers: list[str], hosts: lis
     for p in everyone:
         key = ec.generate_private_key(ec.SECP256R1())
         usage = [ExtendedKeyUsageOID.CLIENT_AUTH] + ([ExtendedKeyUsageOID.SERVER_AUTH] if p.server else [])
-        b = (x509.CertificateBuilder().subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, p.name)]))
-             .issuer_name(ca_name).public_key(key.public_key()).serial_number(x509.random_serial_number())
-             .not_valid_before(now - dt.timedelta(minutes=5)).not_valid_after(now + dt.timedelta(days=days))
-             .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-             .add_extension(x509.ExtendedKeyUsage(usage), critical=False))  # fmt: skip
+        b = (
+            x509.CertificateBuilder()
+            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, p.name)]))
+            .issuer_name(ca_name)
+            .public_key(key.public_key())
+            .serial_number(x509.random_serial_number())
+            .not_valid_before(now - dt.timedelta(minutes=5))
+            .not_valid_after(now + dt.timedelta(days=days))
+            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+            .add_extension(x509.ExtendedKeyUsage(usage), critical=False)
+        )
         if p.server:  # the names and addresses clients dial (a router in a container: its service name too)
             b = b.add_extension(x509.SubjectAlternativeName(alt), critical=False)
         cert = b.sign(ca_key, hashes.SHA256())
         _write(directory / f"{p.name}-key.pem", key_bytes(key), private=True)
         _write(directory / f"{p.name}.pem", cert.public_bytes(pem_key), private=False)
-        made.append({"name": p.name, "role": p.role, "certificate": str(directory / f"{p.name}.pem"),
-                     "key": str(directory / f"{p.name}-key.pem")})  # fmt: skip
+        made.append(
+            {
+                "name": p.name,
+                "role": p.role,
+                "certificate": str(directory / f"{p.name}.pem"),
+                "key": str(directory / f"{p.name}-key.pem"),
+            }
+        )
     members: dict[str, list[str]] = {}
     for p in everyone:
         members.setdefault(p.role, []).append(p.name)
     write_acl(directory / ACL_FILE, members)
-    return {"ok": True, "ca": str(directory / "ca.pem"), "access_control": str(directory / ACL_FILE),
-            "ca_key": str(directory / "ca-key.pem"), "principals": made,
-            "router_names": hosts, "valid_days": days}  # fmt: skip
+    return {
+        "ok": True,
+        "ca": str(directory / "ca.pem"),
+        "access_control": str(directory / ACL_FILE),
+        "ca_key": str(directory / "ca-key.pem"),
+        "principals": made,
+        "router_names": hosts,
+        "valid_days": days,
+    }

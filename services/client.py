@@ -62,8 +62,13 @@ def alive(session: zenoh.Session, keys: Keys, timeout: float = 1.0) -> set[str]:
     return out
 
 
-def wait_ready(session: zenoh.Session, keys: Keys, services: set[str] | tuple[str, ...], timeout: float = 60.0,
-               give_up=lambda: False) -> set[str]:  # fmt: skip
+def wait_ready(
+    session: zenoh.Session,
+    keys: Keys,
+    services: set[str] | tuple[str, ...],
+    timeout: float = 60.0,
+    give_up=lambda: False,
+) -> set[str]:
     """Wait until every named service is alive, or `give_up()` says stop (e.g. a process of the
     stack died); returns the live set (check it: may be short)."""
     wanted = set(services)
@@ -77,14 +82,16 @@ def wait_ready(session: zenoh.Session, keys: Keys, services: set[str] | tuple[st
     return up
 
 
-def plan(session: zenoh.Session, keys: Keys, request: PlanRequestMsg, timeout: float | None = None,
-         key: str | None = None) -> PlanReply | ErrorInfo:  # fmt: skip
+def plan(
+    session: zenoh.Session, keys: Keys, request: PlanRequestMsg, timeout: float | None = None, key: str | None = None
+) -> PlanReply | ErrorInfo:
     """Ask planner/plan (or one replica's key); the first answer wins. Errors come back as
     ErrorInfo (the planner's, or NO_PLANNER when nobody answered)."""
     wait = (request.timeout + 2.0) if timeout is None else timeout
     key = key or keys.plan
-    replies = session.get(key, payload=encode(request), encoding=MSGPACK, timeout=wait,
-                          consolidation=zenoh.ConsolidationMode.NONE)  # fmt: skip
+    replies = session.get(
+        key, payload=encode(request), encoding=MSGPACK, timeout=wait, consolidation=zenoh.ConsolidationMode.NONE
+    )
     for r in replies:
         if r.ok is not None:
             return plan_answer(r.ok)
@@ -108,8 +115,14 @@ def estop(session: zenoh.Session, keys: Keys, reason: str = "") -> None:
     """Put an e-stop ahead of everything else the session sends: real-time priority (Zenoh
     keeps one queue per priority, so a burst of other messages does not hold it back),
     express (not batched) and never dropped under congestion."""
-    session.put(keys.estop, encode(Estop(reason=reason)), encoding=MSGPACK, priority=zenoh.Priority.REAL_TIME,
-                express=True, congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
+    session.put(
+        keys.estop,
+        encode(Estop(reason=reason)),
+        encoding=MSGPACK,
+        priority=zenoh.Priority.REAL_TIME,
+        express=True,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+    )
 
 
 class PlannerPool:

@@ -103,14 +103,22 @@ def add_zenoh_flags(ap: argparse.ArgumentParser) -> None:
     """How a process reaches the stack: the stack file and the zenoh-python examples' flags
     (clients of the CLI take these; `qspm --geometry` stays the CLI's own)."""
     ap.add_argument("--config", help="stack TOML (default: built-in; env QSPM_CONFIG)")
-    ap.add_argument("-c", "--zenoh-config", metavar="FILE", help="zenohd-format JSON5 session config (env QSPM_ZENOH_CONFIG)")
+    ap.add_argument(
+        "-c", "--zenoh-config", metavar="FILE", help="zenohd-format JSON5 session config (env QSPM_ZENOH_CONFIG)"
+    )
     ap.add_argument("--mode", choices=("client", "peer", "router"), help="Zenoh session mode (default client)")
-    ap.add_argument("-e", "--connect", action="append", metavar="ENDPOINT", help="router endpoint, e.g. tcp/127.0.0.1:7447")
+    ap.add_argument(
+        "-e", "--connect", action="append", metavar="ENDPOINT", help="router endpoint, e.g. tcp/127.0.0.1:7447"
+    )
     ap.add_argument("-l", "--listen", action="append", metavar="ENDPOINT", help="endpoint to listen on")
     ap.add_argument("--dev", help="device name in the keys qspm/{dev}/... (env QSPM_DEV)")
     ap.add_argument("--certs", metavar="DIR", help="certificates for tls/ endpoints (qspm certs init; env QSPM_CERTS)")
-    ap.add_argument("--as", dest="principal", metavar="NAME",
-                    help="whose certificate to present, e.g. operator-alice (env QSPM_PRINCIPAL)")  # fmt: skip
+    ap.add_argument(
+        "--as",
+        dest="principal",
+        metavar="NAME",
+        help="whose certificate to present, e.g. operator-alice (env QSPM_PRINCIPAL)",
+    )
 
 
 def config_from_args(args: argparse.Namespace) -> StackConfig:

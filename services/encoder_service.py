@@ -31,8 +31,13 @@ def pose_args(kin: Kinematics) -> tuple:
     """The geometry arguments of kernels.pose.measured_poses for one mechanism."""
     g = kin.geometry
     signs = np.ascontiguousarray(g.mode_signs, dtype=float)
-    return (*leg_arrays(kin), float(g.theta2c_offset), signs[g.operating_mode - 1].copy(), signs,
-            np.ascontiguousarray(kin.ee_offset, dtype=float))  # fmt: skip
+    return (
+        *leg_arrays(kin),
+        float(g.theta2c_offset),
+        signs[g.operating_mode - 1].copy(),
+        signs,
+        np.ascontiguousarray(kin.ee_offset, dtype=float),
+    )
 
 
 def compile_poses(geometry: Geometry) -> tuple:
@@ -46,12 +51,14 @@ def measured_cps(args: tuple, q: np.ndarray, theta2c: np.ndarray, stamps: list[f
     """The poses of a batch of readings (FK from (Q, theta_2C) in the operating mode), one
     compiled call (kernels.pose.measured_poses: this runs at real-time priority, where numpy's
     per-call overhead would take a large share of a core); None where FK does not close the loop."""
-    resid, pose, quat, eta, mode = measured_poses(np.ascontiguousarray(q, dtype=float),
-                                                  np.ascontiguousarray(theta2c, dtype=float), *args)  # fmt: skip
+    resid, pose, quat, eta, mode = measured_poses(
+        np.ascontiguousarray(q, dtype=float), np.ascontiguousarray(theta2c, dtype=float), *args
+    )
     out: list[ArmMeasuredCp | None] = [None] * len(q)
     for i in np.flatnonzero(np.isfinite(resid) & (resid <= 1e-2)).tolist():
-        out[i] = ArmMeasuredCp(stamp=stamps[i], zxz=pose[i].tolist(), quaternion=quat[i].tolist(), eta=float(eta[i]),
-                               mode=int(mode[i]))  # fmt: skip
+        out[i] = ArmMeasuredCp(
+            stamp=stamps[i], zxz=pose[i].tolist(), quaternion=quat[i].tolist(), eta=float(eta[i]), mode=int(mode[i])
+        )
     return out
 
 
@@ -82,8 +89,9 @@ class EncoderNode:
 
     def cycle(self) -> None:
         for s in self.drv.poll(0.02):  # the joint readings at once: the motor watchdog reads them
-            js = EncodersMeasuredJs(seq=s.seq, stamp=s.stamp, q=s.angles[:3].tolist(), theta2c=float(s.angles[3]),
-                                    counts=list(s.counts))  # fmt: skip
+            js = EncodersMeasuredJs(
+                seq=s.seq, stamp=s.stamp, q=s.angles[:3].tolist(), theta2c=float(s.angles[3]), counts=list(s.counts)
+            )
             self.pub_js.put(encode(js))
             self.pending.append(s)
         if self.pending and time.monotonic() - self.last_cp >= CP_BATCH_S:  # every pose, in batches

@@ -117,8 +117,14 @@ def _all(op: str) -> list[Write]:
 class MotorController:
     """CRTK operating state, control mode, the active move; all transitions in one place."""
 
-    def __init__(self, limits: Limits, certify: Callable[[np.ndarray], object], watchdog_s: float,
-                 clock: Callable[[], float], gear_ratio: float) -> None:  # fmt: skip
+    def __init__(
+        self,
+        limits: Limits,
+        certify: Callable[[np.ndarray], object],
+        watchdog_s: float,
+        clock: Callable[[], float],
+        gear_ratio: float,
+    ) -> None:
         self.limits = limits
         self.gear_ratio = gear_ratio
         self.certify = certify  # waypoints -> certificate with .ok and .failure
@@ -219,8 +225,9 @@ class MotorController:
 
     def _start_move(self, msg: MoveJp) -> list[Write]:
         if self.state != State.ENABLED or self.control != "position":
-            return self._error("INVALID_STATE",
-                               f"move_jp needs ENABLED position control (now {self.state.value}/{self.control})")  # fmt: skip
+            return self._error(
+                "INVALID_STATE", f"move_jp needs ENABLED position control (now {self.state.value}/{self.control})"
+            )
         if self.move is not None:
             return self._error("BUSY", f"move {self.move.move_id} is running")
         if not self.fresh():
@@ -233,8 +240,11 @@ class MotorController:
         ex, failure = self._certified_execution(q, wp, msg.strategy, msg.tolerance)
         if ex is None:
             return self._error("PATH_NOT_CERTIFIED", f"path refused: {failure}")
-        self.notice = None if ex.strategy == msg.strategy else (
-            f"the {msg.strategy} curve is not certified ({failure}): executing {ex.strategy}")  # fmt: skip
+        self.notice = (
+            None
+            if ex.strategy == msg.strategy
+            else (f"the {msg.strategy} curve is not certified ({failure}): executing {ex.strategy}")
+        )
         self.move = ActiveMove(msg.move_id, ex, msg.tolerance)
         self.last_error = None
         return []

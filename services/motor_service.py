@@ -89,8 +89,16 @@ class MotorNode:
     """The motor service's I/O around one MotorController: subscriptions in, bus writes and
     state messages out. One control thread calls `cycle`; callbacks only queue."""
 
-    def __init__(self, cfg: StackConfig, session: zenoh.Session, bus: MotorBus, ctl: MotorController, log: EventLog,
-                 gear_ratio: float, home: np.ndarray) -> None:  # fmt: skip
+    def __init__(
+        self,
+        cfg: StackConfig,
+        session: zenoh.Session,
+        bus: MotorBus,
+        ctl: MotorController,
+        log: EventLog,
+        gear_ratio: float,
+        home: np.ndarray,
+    ) -> None:
         self.cfg, self.session, self.bus, self.ctl, self.log = cfg, session, bus, ctl, log
         self.gear_ratio, self.home = gear_ratio, home
         self.keys = Keys(cfg.dev)
@@ -131,8 +139,11 @@ class MotorNode:
         mv = self.ctl.move
         if mv is not None:
             self.ctl.notice = f"orchestrator lost during move {mv.move_id}: finishing the certified move, then holding"
-        self.log("orchestrator_lost", move_id=None if mv is None else mv.move_id,
-                 action="finishing the certified move" if mv is not None else "holding")  # fmt: skip
+        self.log(
+            "orchestrator_lost",
+            move_id=None if mv is None else mv.move_id,
+            action="finishing the certified move" if mv is not None else "holding",
+        )
 
     def on_encoders(self, sample: zenoh.Sample) -> None:
         try:
@@ -146,8 +157,13 @@ class MotorNode:
             # Where a late reading was held up: by the encoder service (its stamp was late too)
             # or on the way here (stamp -> this callback; the stamp is the same host's
             # monotonic clock). Rare by definition: a log line from the callback is fine.
-            self.log("encoder_gap", gap_ms=round(gap * 1e3, 1), transit_ms=round((now - msg.stamp) * 1e3, 1), seq=msg.seq,
-                     state=self.ctl.state.value)  # fmt: skip
+            self.log(
+                "encoder_gap",
+                gap_ms=round(gap * 1e3, 1),
+                transit_ms=round((now - msg.stamp) * 1e3, 1),
+                seq=msg.seq,
+                state=self.ctl.state.value,
+            )
 
     def command_handler(self, kind):
         """A Zenoh callback that never blocks (a blocked callback thread stops the session's
@@ -166,8 +182,13 @@ class MotorNode:
             except SchemaError as exc:
                 self.refusals += 1
                 if self.refusals <= REFUSALS_LOGGED or self.refusals % REFUSALS_LOGGED == 0:
-                    self.log("refused", key=str(sample.key_expr), code=exc.code, message=exc.message[:200],
-                             refused_total=self.refusals)  # fmt: skip
+                    self.log(
+                        "refused",
+                        key=str(sample.key_expr),
+                        code=exc.code,
+                        message=exc.message[:200],
+                        refused_total=self.refusals,
+                    )
                 # An e-stop stops, whatever its payload; anything else is only remembered.
                 if kind is not Estop:
                     self.refused = Refused(exc.code, exc.message)
@@ -240,9 +261,13 @@ class MotorNode:
         for _ in range(3):
             events = execute(self.bus, writes)
             if any(w.op == "quick_stop_all" for w in writes):  # its time stamp is when every drive was told
-                self.log("quick_stop", cause=None if self.ctl.last_error is None else self.ctl.last_error.code,
-                         path="control cycle", silent_drives=sum(getattr(ev, "silent_drives", 0) for ev in events),
-                         **self.bus.last_quick_stop)  # fmt: skip
+                self.log(
+                    "quick_stop",
+                    cause=None if self.ctl.last_error is None else self.ctl.last_error.code,
+                    path="control cycle",
+                    silent_drives=sum(getattr(ev, "silent_drives", 0) for ev in events),
+                    **self.bus.last_quick_stop,
+                )
             if not events:
                 return
             state = self.ctl.state
@@ -253,7 +278,12 @@ class MotorNode:
     def step(self, msg) -> None:
         ctl = self.ctl
         before = (ctl.state, ctl.control)
-        if isinstance(msg, StateCommand) and msg.command == "enable" and self.estop is None and not self.estop_now.is_set():
+        if (
+            isinstance(msg, StateCommand)
+            and msg.command == "enable"
+            and self.estop is None
+            and not self.estop_now.is_set()
+        ):
             self.bus.clear_stops()  # an explicit enable, with no e-stop pending, lifts the stop latch
         self.apply(ctl.handle(msg))
         err = None if ctl.last_error is None else ctl.last_error.code
@@ -335,12 +365,17 @@ class MotorNode:
         now = time.monotonic()
         self.internal_errors = [t for t in self.internal_errors if now - t < 1.0] + [now]
         where = traceback.extract_tb(exc.__traceback__)[-1] if exc.__traceback__ else None
-        self.log("internal_error", error=f"{type(exc).__name__}: {exc}"[:300],
-                 at=None if where is None else f"{where.filename.rsplit('/', 1)[-1]}:{where.lineno}")  # fmt: skip
+        self.log(
+            "internal_error",
+            error=f"{type(exc).__name__}: {exc}"[:300],
+            at=None if where is None else f"{where.filename.rsplit('/', 1)[-1]}:{where.lineno}",
+        )
         if len(self.internal_errors) > 10:
             raise exc
         try:
-            self.apply(self.ctl.handle(BusFailure("INTERNAL", f"control cycle failed: {type(exc).__name__}: {exc}"[:300])))
+            self.apply(
+                self.ctl.handle(BusFailure("INTERNAL", f"control cycle failed: {type(exc).__name__}: {exc}"[:300]))
+            )
         except Exception:  # the bus itself may be what failed: the quick stop is still tried
             with contextlib.suppress(Exception):
                 self.bus.quick_stop_all()
@@ -358,7 +393,9 @@ class MotorNode:
                 self.bus.disable(j)
         except MotorError:
             pass
-        self.pub_state.put(encode(OperatingState(stamp=time.monotonic(), state="DISABLED", is_busy=False, control="off")))
+        self.pub_state.put(
+            encode(OperatingState(stamp=time.monotonic(), state="DISABLED", is_busy=False, control="off"))
+        )
         self.bus.close()
 
 

@@ -79,8 +79,9 @@ class OrchestratorNode:
         self.pub_status = session.declare_publisher(k.reset_status, encoding=MSGPACK)
         self.planners = client.PlannerPool(session, k)  # one replica per plan query, the next if it is gone
         me = str(session.zid())
-        self.leader = Leadership(session, k.orchestrator_candidates,
-                                 lambda leading: log("leading" if leading else "standby", candidate=me))  # fmt: skip
+        self.leader = Leadership(
+            session, k.orchestrator_candidates, lambda leading: log("leading" if leading else "standby", candidate=me)
+        )
         self.subs = [
             session.declare_subscriber(k.encoders_js, self.on_encoders),
             session.declare_subscriber(k.operating_state, self.on_state),
@@ -149,19 +150,31 @@ class OrchestratorNode:
         for a in actions:
             if isinstance(a, Publish):
                 st = a.status
-                if st.error is not None and st.error.code in FLOOD_ANSWERS:  # a flood must not flood the log or the fabric
+                if (
+                    st.error is not None and st.error.code in FLOOD_ANSWERS
+                ):  # a flood must not flood the log or the fabric
                     self.busy += st.error.code == "BUSY"
                     self.holdoff += st.error.code == "ESTOP_HOLDOFF"
                     if self.busy_published.allow():
                         self.pub_status.put(encode(st))
                     if (n := self.busy + self.holdoff) <= 10 or n % 100 == 0:
-                        self.log("reset_busy", request_id=st.request_id, busy_total=self.busy, holdoff_total=self.holdoff,
-                                 unpublished_total=self.busy_published.suppressed,
-                                 unlogged_requests_total=self.requests_logged.suppressed)  # fmt: skip
+                        self.log(
+                            "reset_busy",
+                            request_id=st.request_id,
+                            busy_total=self.busy,
+                            holdoff_total=self.holdoff,
+                            unpublished_total=self.busy_published.suppressed,
+                            unlogged_requests_total=self.requests_logged.suppressed,
+                        )
                     continue
                 self.pub_status.put(encode(st))
-                self.log("reset_" + st.phase, request_id=st.request_id, morphology=st.morphology,
-                         error=None if st.error is None else st.error.code, duration_s=st.duration_s)  # fmt: skip
+                self.log(
+                    "reset_" + st.phase,
+                    request_id=st.request_id,
+                    morphology=st.morphology,
+                    error=None if st.error is None else st.error.code,
+                    duration_s=st.duration_s,
+                )
             elif isinstance(a, SendStateCommand):
                 self.session.put(k.state_command, encode(a.command), encoding=MSGPACK)
                 self.log("state_command", command=a.command.command)

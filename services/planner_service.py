@@ -63,7 +63,9 @@ def answer(planner: Planner, payload: bytes | None, mime: str, latest_q) -> tupl
         out, code = error_reply("STALE_STATE", "no q0 given and no fresh encoder data"), "STALE_STATE"
     else:
         qf = None if req.qf is None else np.asarray(req.qf)
-        res = planner.plan(PlanRequest(q0, qf, planner=req.planner, metric=req.metric, timeout=req.timeout, seed=req.seed))
+        res = planner.plan(
+            PlanRequest(q0, qf, planner=req.planner, metric=req.metric, timeout=req.timeout, seed=req.seed)
+        )
         out = res.reply()
         code = "OK" if res.ok else res.error.code
     return encode(out, reply_mime), reply_mime, code
@@ -80,13 +82,17 @@ class PlannerNode:
         self.backlog: queue.Queue = queue.Queue(maxsize=BACKLOG)
         self.busy = self.refused = 0  # queries answered BUSY, refused as invalid
         self._stop = threading.Event()
-        self.workers = [threading.Thread(target=self._work, daemon=True, name=f"plan-worker-{k}") for k in range(WORKERS)]
+        self.workers = [
+            threading.Thread(target=self._work, daemon=True, name=f"plan-worker-{k}") for k in range(WORKERS)
+        ]
         for w in self.workers:
             w.start()
         self.replica = keys.plan_replica(str(session.zid()))
         self.sub = session.declare_subscriber(keys.encoders_js, self.on_encoders)
-        self.queryables = [session.declare_queryable(keys.plan, self.on_plan, complete=True),
-                           session.declare_queryable(self.replica, self.on_plan, complete=True)]  # fmt: skip
+        self.queryables = [
+            session.declare_queryable(keys.plan, self.on_plan, complete=True),
+            session.declare_queryable(self.replica, self.on_plan, complete=True),
+        ]
         self.token = session.liveliness().declare_token(self.replica)
         log("replica", key=self.replica)
 
@@ -107,7 +113,9 @@ class PlannerNode:
         except queue.Full:
             payload = query.payload.to_bytes() if query.payload is not None else b""
             mime = JSON if effective_mime(payload, mime_of(query.encoding)) == JSON else MSGPACK
-            query.reply(query.key_expr, encode(error_reply("BUSY", f"{BACKLOG} plan queries waiting"), mime), encoding=mime)
+            query.reply(
+                query.key_expr, encode(error_reply("BUSY", f"{BACKLOG} plan queries waiting"), mime), encoding=mime
+            )
             query.drop()
             self.busy += 1
             if self.busy % 100 == 1:
@@ -132,7 +140,11 @@ class PlannerNode:
         try:
             data, reply_mime, code = answer(self.planner, payload, mime, self.latest_q)
         except Exception as exc:  # a bug must still answer, never leave the client waiting
-            data, reply_mime, code = encode(error_reply("INTERNAL", f"{type(exc).__name__}: {exc}")), MSGPACK, "INTERNAL"
+            data, reply_mime, code = (
+                encode(error_reply("INTERNAL", f"{type(exc).__name__}: {exc}")),
+                MSGPACK,
+                "INTERNAL",
+            )
         try:
             query.reply(query.key_expr, data, encoding=reply_mime)
         finally:

@@ -55,7 +55,9 @@ class RecorderNode:
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         try:
-            self.inbox.put_nowait((str(sample.key_expr), sample.payload.to_bytes(), mime_of(sample.encoding), time.time_ns()))
+            self.inbox.put_nowait(
+                (str(sample.key_expr), sample.payload.to_bytes(), mime_of(sample.encoding), time.time_ns())
+            )
         except queue.Full:
             self.dropped += 1
 
@@ -69,7 +71,9 @@ class RecorderNode:
 
     def _write(self, key: str, payload: bytes, mime: str, t: int) -> None:
         if key not in self.channels:
-            self.channels[key] = self.writer.register_channel(topic=key, message_encoding="json", schema_id=self.schema_id)
+            self.channels[key] = self.writer.register_channel(
+                topic=key, message_encoding="json", schema_id=self.schema_id
+            )
         self.writer.add_message(self.channels[key], log_time=t, data=to_json_bytes(payload, mime), publish_time=t)
 
     def close(self) -> None:

@@ -135,8 +135,13 @@ class _Reset:
 class ResetMachine:
     """One device's resets, one at a time."""
 
-    def __init__(self, clock: Callable[[], float], reset_timeout_s: float = 120.0, plan_timeout_s: float = 2.0,
-                 wall_clock: Callable[[], float] = time.time) -> None:  # fmt: skip
+    def __init__(
+        self,
+        clock: Callable[[], float],
+        reset_timeout_s: float = 120.0,
+        plan_timeout_s: float = 2.0,
+        wall_clock: Callable[[], float] = time.time,
+    ) -> None:
         self.clock = clock  # monotonic: timeouts and reading ages
         self.wall_clock = wall_clock  # status stamps
         self.reset_timeout_s = reset_timeout_s
@@ -174,7 +179,9 @@ class ResetMachine:
         if isinstance(event, EstopSeen):
             return self._estopped(ErrorInfo("ESTOP", "reset aborted"))
         if isinstance(event, Shutdown):
-            return self._end("aborted", ErrorInfo("SHUTDOWN", "the orchestrator stopped")) if self.run is not None else []
+            return (
+                self._end("aborted", ErrorInfo("SHUTDOWN", "the orchestrator stopped")) if self.run is not None else []
+            )
         raise TypeError(f"not a reset event: {event!r}")
 
     def tick(self) -> list[Action]:
@@ -192,7 +199,11 @@ class ResetMachine:
         elif self.phase == Phase.ENABLING and waited > MODE_CHANGE_S:
             return self._end("failed", ErrorInfo("MOTORS", "the motors did not enable in position mode"))
         elif self.phase == Phase.STARTING and waited > MOVE_START_S:
-            err = self.op.last_error if self.op is not None and self.op.last_error else ErrorInfo("MOTORS", "move not started")
+            err = (
+                self.op.last_error
+                if self.op is not None and self.op.last_error
+                else ErrorInfo("MOTORS", "move not started")
+            )
             return self._end("failed", err)
         elif self.phase == Phase.MOVING and waited > self.reset_timeout_s:
             stop = SendStateCommand(StateCommand(command="stop"))
@@ -208,7 +219,9 @@ class ResetMachine:
         if self.clock() - self.estop_at < ESTOP_HOLDOFF_S:
             # E-stops travel at real-time priority and overtake what was sent before them: a
             # reset arriving just after one may have been asked before it, and must not move.
-            msg = f"an e-stop {self.clock() - self.estop_at:.2f} s ago; resets are taken again after {ESTOP_HOLDOFF_S} s"
+            msg = (
+                f"an e-stop {self.clock() - self.estop_at:.2f} s ago; resets are taken again after {ESTOP_HOLDOFF_S} s"
+            )
             return [self._status(req.request_id, "failed", error=ErrorInfo("ESTOP_HOLDOFF", msg))]
         now = self.clock()
         self.run = _Reset(req, now, now)
@@ -231,7 +244,11 @@ class ResetMachine:
         run.attempt += 1
         run.plan_asked = True
         target = None if run.request.target is None else list(run.request.target)
-        return [RequestPlan(run.request.request_id, run.attempt, q.tolist(), target, self.plan_timeout_s, run.request.metric)]
+        return [
+            RequestPlan(
+                run.request.request_id, run.attempt, q.tolist(), target, self.plan_timeout_s, run.request.metric
+            )
+        ]
 
     def _planned(self, ans: PlanAnswered) -> list[Action]:
         run = self.run

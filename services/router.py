@@ -52,11 +52,15 @@ RESET_KEYS = "qspm/*/reset"
 # 'New ingress downsampler on transport unicast Transport Unicast { zid: <zid>, ... }' (once per client session)
 DOWNSAMPLER = re.compile(r"New ingress downsampler on transport unicast .*?zid: (?P<zid>[0-9a-f]+)")
 # 'Message dropped by the downsampling interceptor: Push(qspm/qspm1/reset) from:south:0:client/134d093f:3'
-RATE_DROPPED = re.compile(r"dropped by the downsampling interceptor: \w+\((?P<key>[^)]*)\) from:\S*?/(?P<zid>[0-9a-f]+)")
+RATE_DROPPED = re.compile(
+    r"dropped by the downsampling interceptor: \w+\((?P<key>[^)]*)\) from:\S*?/(?P<zid>[0-9a-f]+)"
+)
 ANSI = re.compile(r"\x1b\[[0-9;]*m")
 # "<zid> on Interface(lo)+CertCommonName(observer-bob)+... is unauthorized to Put (ingress) on qspm/qspm1/reset"
-DENIED = re.compile(r"(?P<zid>[0-9a-f]+) on (?P<subject>\S+) is unauthorized to (?P<action>.+?) \((?P<flow>ingress|egress)\)"
-                    r" on (?P<key>\S+)")  # fmt: skip
+DENIED = re.compile(
+    r"(?P<zid>[0-9a-f]+) on (?P<subject>\S+) is unauthorized to (?P<action>.+?) \((?P<flow>ingress|egress)\)"
+    r" on (?P<key>\S+)"
+)
 # later ones, from the permission cache: "Using cached result: <zid> is unauthorized to Put on qspm/qspm1/reset"
 DENIED_CACHED = re.compile(r"cached result: (?P<zid>[0-9a-f]+) is unauthorized to (?P<action>.+?) on (?P<key>\S+)")
 PRINCIPAL = re.compile(r"(?:CertCommonName|Username)\(([^)]*)\)")
@@ -78,8 +82,13 @@ def zenoh_error(exc: BaseException) -> str:
     return re.sub(r"\s+at /\S+\.rs:\d+\.?", "", " ".join(text.split())) or type(exc).__name__
 
 
-def router_config(path: str | None, listen: list[str], connect: list[str], certs: Path | None = None,
-                  reset_rate_hz: float = RESET_RATE_HZ) -> zenoh.Config:  # fmt: skip
+def router_config(
+    path: str | None,
+    listen: list[str],
+    connect: list[str],
+    certs: Path | None = None,
+    reset_rate_hz: float = RESET_RATE_HZ,
+) -> zenoh.Config:
     """The router's config: the file (or zenoh's defaults), in router mode, plus endpoints;
     the reset rate limit (unless the file has its own `downsampling`, or the rate is 0);
     with `certs`, mutual TLS and the access control there."""
@@ -94,7 +103,10 @@ def router_config(path: str | None, listen: list[str], connect: list[str], certs
         c.insert_json5("downsampling", json.dumps([reset_rate_rule(reset_rate_hz)]))
     if certs is not None:
         settings = tls_settings(certs, "qspm-router", listen=True)
-        settings |= {"connect_certificate": settings["listen_certificate"], "connect_private_key": settings["listen_private_key"]}
+        settings |= {
+            "connect_certificate": settings["listen_certificate"],
+            "connect_private_key": settings["listen_private_key"],
+        }
         for key, value in settings.items():  # a router it connects to (a peer router) sees qspm-router
             c.insert_json5(f"transport/link/tls/{key}", json.dumps(value))
         try:
@@ -123,7 +135,12 @@ def reset_rate_rule(hz: float) -> dict:
     """Zenoh's downsampling rule for reset puts: at most `hz` per second from each client
     session, counted at the router's ingress (per transport, so one client's burst does not
     use up another's)."""
-    return {"id": "reset-rate", "flows": ["ingress"], "messages": ["put"], "rules": [{"key_expr": RESET_KEYS, "freq": hz}]}
+    return {
+        "id": "reset-rate",
+        "flows": ["ingress"],
+        "messages": ["put"],
+        "rules": [{"key_expr": RESET_KEYS, "freq": hz}],
+    }
 
 
 class ZenohTrace:
@@ -191,7 +208,9 @@ class ZenohTrace:
         d = DOWNSAMPLER.search(line)
         if d is not None:
             cn = PRINCIPAL_TLS.search(line)
-            self.session_of[short_zid(d["zid"])] = cn.group(1) if cn else self.principal_of.get(d["zid"], f"zid {d['zid']}")
+            self.session_of[short_zid(d["zid"])] = (
+                cn.group(1) if cn else self.principal_of.get(d["zid"], f"zid {d['zid']}")
+            )
 
     def _count(self, event: str, principal: str, action: str, key: str, zid: str) -> None:
         """The first of each kind logged at once; the rest counted for the next flush."""
@@ -221,8 +240,15 @@ class ZenohTrace:
 
     def flush(self) -> None:
         for (event, principal, action, key), n in list(self.pending.items()):
-            self.log(event, principal=principal, action=action, key=key, count=n, period_s=self.period_s,
-                     **self._detail(event))  # fmt: skip
+            self.log(
+                event,
+                principal=principal,
+                action=action,
+                key=key,
+                count=n,
+                period_s=self.period_s,
+                **self._detail(event),
+            )
         self.pending.clear()
 
     def _read(self, stream) -> None:
@@ -239,11 +265,18 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="qspm-router", description=__doc__.splitlines()[0])
     ap.add_argument("-c", "--config", metavar="FILE", help="zenohd-format JSON5 config (default: zenoh's defaults)")
     ap.add_argument("-l", "--listen", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/0.0.0.0:7447")
-    ap.add_argument("-e", "--connect", action="append", default=[], metavar="ENDPOINT", help="another router to peer with")
+    ap.add_argument(
+        "-e", "--connect", action="append", default=[], metavar="ENDPOINT", help="another router to peer with"
+    )
     ap.add_argument("--certs", metavar="DIR", help="mutual TLS and access control from DIR (qspm certs init)")
-    ap.add_argument("--reset-rate", type=float, default=RESET_RATE_HZ, metavar="HZ",
-                    help=f"reset requests per second let through from each client session (default {RESET_RATE_HZ:g}; "
-                    "0: no limit; a downsampling section in the file replaces this)")  # fmt: skip
+    ap.add_argument(
+        "--reset-rate",
+        type=float,
+        default=RESET_RATE_HZ,
+        metavar="HZ",
+        help=f"reset requests per second let through from each client session (default {RESET_RATE_HZ:g}; "
+        "0: no limit; a downsampling section in the file replaces this)",
+    )
     args = ap.parse_args(argv)
     log = EventLog("router")
     certs = Path(args.certs) if args.certs else None
@@ -259,8 +292,11 @@ def main(argv: list[str] | None = None) -> int:
     listening = listening.get("router", []) if isinstance(listening, dict) else listening or []
     plain = [e for e in listening if not str(e).startswith("tls/")]
     if certs is None or plain:
-        log("insecure", warning="INSECURE: no TLS, no authentication, no access control on "
-            f"{plain or listening or 'the default endpoints'}: anyone who reaches it can move the device")  # fmt: skip
+        log(
+            "insecure",
+            warning="INSECURE: no TLS, no authentication, no access control on "
+            f"{plain or listening or 'the default endpoints'}: anyone who reaches it can move the device",
+        )
     limits = json.loads(cfg.get_json("downsampling") or "null") or []
     rate = next((r["freq"] for d in limits for r in d.get("rules", []) if r.get("key_expr") == RESET_KEYS), 0.0)
     if certs is not None or limits:
@@ -276,8 +312,15 @@ def main(argv: list[str] | None = None) -> int:
         log("open_error", file=args.config, error=zenoh_error(exc))
         return 2
     try:
-        log("ready", zid=str(session.zid()), config=args.config, listen=listening, tls=certs is not None, reset_rate_per_s=rate,
-            access_control=str(certs / ACL_FILE) if certs else None)  # fmt: skip
+        log(
+            "ready",
+            zid=str(session.zid()),
+            config=args.config,
+            listen=listening,
+            tls=certs is not None,
+            reset_rate_per_s=rate,
+            access_control=str(certs / ACL_FILE) if certs else None,
+        )
         stop.wait()
     finally:
         session.close()

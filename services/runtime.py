@@ -85,11 +85,18 @@ def tls_settings(certs: Path, principal: str, listen: bool = False) -> dict:
     for f in (ca, cert, key):
         if not f.is_file():
             have = sorted(p.stem for p in certs.glob("*.pem") if not p.stem.endswith("-key") and p.stem != "ca")
-            raise CertificateError(str(f), f"missing: tls/ endpoints need the lab CA and {principal}'s certificate and key"
-                                   f" (qspm certs init {certs}; principals there: {have or 'none'}; or --as NAME)")  # fmt: skip
+            raise CertificateError(
+                str(f),
+                f"missing: tls/ endpoints need the lab CA and {principal}'s certificate and key"
+                f" (qspm certs init {certs}; principals there: {have or 'none'}; or --as NAME)",
+            )
     side = "listen" if listen else "connect"
-    return {"root_ca_certificate": str(ca), "enable_mtls": True, f"{side}_certificate": str(cert),
-            f"{side}_private_key": str(key)}  # fmt: skip
+    return {
+        "root_ca_certificate": str(ca),
+        "enable_mtls": True,
+        f"{side}_certificate": str(cert),
+        f"{side}_private_key": str(key),
+    }
 
 
 def drain(q: queue.Queue) -> list:
@@ -212,8 +219,16 @@ def service_main(
     log = EventLog(name)
     try:
         cfg = config_from_args(args)
-        log("start", config=cfg.source, dev=cfg.dev, connect=list(cfg.zenoh.connect), mode=cfg.zenoh.mode,
-            tls=cfg.zenoh.tls, device=cfg.device_file or "<built-in>", geometry=cfg.geometry_file or "<built-in>")  # fmt: skip
+        log(
+            "start",
+            config=cfg.source,
+            dev=cfg.dev,
+            connect=list(cfg.zenoh.connect),
+            mode=cfg.zenoh.mode,
+            tls=cfg.zenoh.tls,
+            device=cfg.device_file or "<built-in>",
+            geometry=cfg.geometry_file or "<built-in>",
+        )
         zenoh_config(cfg, principal=f"qspm-{name}")  # the certificates, checked before anything loads
         serve = make_serve(cfg, args, log)
         raise_priority(name, log)

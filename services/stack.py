@@ -36,8 +36,10 @@ from services.keys import Keys
 from services.log import read_events
 from services.signals import stop_on_signals
 
-INSECURE_WARNING = ("qspm up: INSECURE: plain TCP, no authentication, no access control: any process that reaches "
-                    "{endpoint} can move the device (development only; drop --insecure for TLS)")  # fmt: skip
+INSECURE_WARNING = (
+    "qspm up: INSECURE: plain TCP, no authentication, no access control: any process that reaches "
+    "{endpoint} can move the device (development only; drop --insecure for TLS)"
+)
 
 SERVICES = ("encoder", "motor", "planner", "orchestrator", "recorder")
 MODULES = {
@@ -79,11 +81,15 @@ def ensure_certs(certs: Path, announce) -> None:
     present = [f.name for f in lab if f.exists()]
     if present:
         missing = [f.name for f in lab if not f.exists()]
-        raise CertificateError(str(certs), f"holds {', '.join(present)} but not {', '.join(missing)}: an incomplete lab,"
-                               f" not replaced (qspm certs init {certs} --force makes a new CA, and every certificate"
-                               " the old one signed must then be made again; or QSPM_CERTS=DIR elsewhere)")  # fmt: skip
-    announce(f"qspm up: no certificates in {certs}; making a lab CA and one certificate per service there "
-             "(qspm certs init)")  # fmt: skip
+        raise CertificateError(
+            str(certs),
+            f"holds {', '.join(present)} but not {', '.join(missing)}: an incomplete lab,"
+            f" not replaced (qspm certs init {certs} --force makes a new CA, and every certificate"
+            " the old one signed must then be made again; or QSPM_CERTS=DIR elsewhere)",
+        )
+    announce(
+        f"qspm up: no certificates in {certs}; making a lab CA and one certificate per service there (qspm certs init)"
+    )
     lab_certs.init(certs, ["local"], ["local"], ["localhost", "127.0.0.1", "router"], force=True)
 
 
@@ -121,7 +127,9 @@ class _Child:
     def spawn(self) -> subprocess.Popen:
         log = open(self.log_dir / f"{self.name}.log", "ab")  # noqa: SIM115 - closed with the process; appended on restart
         self.started = time.monotonic()
-        self.proc = subprocess.Popen(self.argv, env=self.env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        self.proc = subprocess.Popen(
+            self.argv, env=self.env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
+        )
         log.close()  # the child holds its own copy
         return self.proc
 
@@ -163,8 +171,12 @@ def up(
         stop_on_signals(stop)
     run_dir = Path(tempfile.mkdtemp(prefix="qspm-up-"))
     endpoint = f"{'tcp' if insecure else 'tls'}/127.0.0.1:{port}"
-    flags = {"zenoh.connect": [endpoint], "device.ports_file": str(run_dir / "ports.json"),
-             "device.device_config": device, "device.geometry": geometry}  # fmt: skip
+    flags = {
+        "zenoh.connect": [endpoint],
+        "device.ports_file": str(run_dir / "ports.json"),
+        "device.device_config": device,
+        "device.geometry": geometry,
+    }
     cfg: StackConfig = load_config(config, flags=flags)
     certs = Path(cfg.security.certs)
     router_argv = [sys.executable, "-m", "services.router", "--listen", endpoint]
@@ -207,13 +219,23 @@ def up(
             return 1
         if stop.is_set():
             return 0
-        running = json.dumps({"event": "running", "router": endpoint, "device": cfg.dev, "logs": str(run_dir),
-                              "tls": not insecure, "certs": None if insecure else str(certs),
-                              "pids": {n: c.proc.pid for n, c in children.items()}})  # fmt: skip
+        running = json.dumps(
+            {
+                "event": "running",
+                "router": endpoint,
+                "device": cfg.dev,
+                "logs": str(run_dir),
+                "tls": not insecure,
+                "certs": None if insecure else str(certs),
+                "pids": {n: c.proc.pid for n, c in children.items()},
+            }
+        )
         announce(running)
         how = "INSECURE (plain TCP)" if insecure else f"mutual TLS, access control, certificates in {certs}"
-        announce(f"qspm up: router {endpoint} ({how}), device {cfg.dev}; sim + {', '.join(SERVICES)} running; "
-                 f"logs in {run_dir}; Ctrl-C stops")  # fmt: skip
+        announce(
+            f"qspm up: router {endpoint} ({how}), device {cfg.dev}; sim + {', '.join(SERVICES)} running; "
+            f"logs in {run_dir}; Ctrl-C stops"
+        )
         if ready_file is not None:
             _write_atomic(ready_file, running + "\n")
         if ready is not None:
@@ -244,8 +266,9 @@ def _argvs(cfg: StackConfig, run_dir: Path, start_deg, record: Path | None, plan
     return out
 
 
-def _wait_ready(session, keys: Keys, children: dict[str, _Child], run_dir: Path, stop: threading.Event, stall_s: float,
-                progress) -> str | None:  # fmt: skip
+def _wait_ready(
+    session, keys: Keys, children: dict[str, _Child], run_dir: Path, stop: threading.Event, stall_s: float, progress
+) -> str | None:
     """Until every service's token is up: what each is doing, reported as it changes. The
     reason it failed (a death, named with its last log line; a service stalled), or None."""
     said: dict[str, str] = {}
@@ -303,8 +326,18 @@ def _supervise(children: dict[str, _Child], run_dir: Path, stop: threading.Event
                 announce(f"qspm up: {why}; stopping (logs in {run_dir})")
                 return 1
             c.restart_at = now + c.backoff
-            announce(json.dumps({"event": "service_died", "service": n, "exit": c.proc.returncode, "why": why,
-                                 "restart_in_s": c.backoff, "restarts": c.restarts}))  # fmt: skip
+            announce(
+                json.dumps(
+                    {
+                        "event": "service_died",
+                        "service": n,
+                        "exit": c.proc.returncode,
+                        "why": why,
+                        "restart_in_s": c.backoff,
+                        "restarts": c.restarts,
+                    }
+                )
+            )
             c.backoff = min(BACKOFF_S[1], c.backoff * 2)
         stop.wait(0.2)
     return 0

@@ -94,9 +94,15 @@ def _drive_limits(seg: Segment, gear_ratio: float) -> list[tuple[float, float, f
     return [ramp_limits(s, a, a, gear_ratio) for s, a in zip(seg.speed_raw, seg.accel_raw)]
 
 
-def predict(q_start: np.ndarray, segments: tuple[Segment, ...], tolerance: float, gear_ratio: float,
-            rest_at_via_points: bool = False, dt: float = DT_S,
-            control_period: float = CONTROL_PERIOD_S) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+def predict(
+    q_start: np.ndarray,
+    segments: tuple[Segment, ...],
+    tolerance: float,
+    gear_ratio: float,
+    rest_at_via_points: bool = False,
+    dt: float = DT_S,
+    control_period: float = CONTROL_PERIOD_S,
+) -> tuple[np.ndarray, np.ndarray]:
     """Simulate the controller's switching rule and the drives' trapezoids from rest at
     q_start: (times, joint states), one sample per control period, the last at rest on the
     final goal. Compiled (numba, without the GIL): the motor service predicts on its control
@@ -106,8 +112,16 @@ def predict(q_start: np.ndarray, segments: tuple[Segment, ...], tolerance: float
     goals = np.array([seg.goal for seg in segments], dtype=float).reshape(-1, 3)
     limits = np.array([_drive_limits(seg, gear_ratio) for seg in segments], dtype=float).reshape(-1, 3, 3)
     per_check = max(1, int(round(control_period / dt)))
-    return _simulate(np.asarray(q_start, dtype=float), goals, limits, float(tolerance), bool(rest_at_via_points),
-                     float(dt), per_check, int(MAX_DURATION_S / dt))  # fmt: skip
+    return _simulate(
+        np.asarray(q_start, dtype=float),
+        goals,
+        limits,
+        float(tolerance),
+        bool(rest_at_via_points),
+        float(dt),
+        per_check,
+        int(MAX_DURATION_S / dt),
+    )
 
 
 def compile_prediction() -> None:
@@ -190,8 +204,9 @@ def thin(q: np.ndarray, tol: float = CHORD_TOL) -> np.ndarray:
     return np.flatnonzero(keep)
 
 
-def plan_execution(q_start: np.ndarray, waypoints: np.ndarray, strategy: str, limits: Limits, gear_ratio: float,
-                   tolerance: float) -> Execution:  # fmt: skip
+def plan_execution(
+    q_start: np.ndarray, waypoints: np.ndarray, strategy: str, limits: Limits, gear_ratio: float, tolerance: float
+) -> Execution:
     """The segments and the predicted, thinned curve of one move from rest at q_start."""
     segments = segments_for(q_start, waypoints, strategy, limits)
     t, q = predict(q_start, segments, tolerance, gear_ratio, rest_at_via_points=strategy == "synchronized")

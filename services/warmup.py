@@ -139,8 +139,12 @@ def warm(checker, progress: Progress | None = None, force: bool = False) -> dict
     made = stamp.get("data", {}).get(sha) if kernels_warm else None
     if made and all((cache_dir() / name).exists() for name in made):
         say("done (nothing to make)", len(STEPS), len(STEPS))
-        return {"steps": {s.name: "cached" for s in STEPS}, "compiled": False, "seconds": round(time.perf_counter() - t0, 3),
-                "stamp": str(stamp_path())}  # fmt: skip
+        return {
+            "steps": {s.name: "cached" for s in STEPS},
+            "compiled": False,
+            "seconds": round(time.perf_counter() - t0, 3),
+            "stamp": str(stamp_path()),
+        }
     report: dict = {"steps": {}, "compiled": not kernels_warm}
 
     def aspect_progress(wave: int, evaluated: int, valid: int) -> None:
@@ -160,9 +164,14 @@ def warm(checker, progress: Progress | None = None, force: bool = False) -> dict
         if side is not None and step.name in SIDE_STEPS:
             continue
         beside = side is not None and i == 1
-        say(f"{'loading' if kernels_warm else 'compiling'} {step.label}"
-            + (f" (and {', '.join(s.label for s in KERNEL_STEPS if s.name in SIDE_STEPS)} beside it)" if beside else ""),
-            i, len(STEPS))  # fmt: skip
+        say(
+            f"{'loading' if kernels_warm else 'compiling'} {step.label}"
+            + (
+                f" (and {', '.join(s.label for s in KERNEL_STEPS if s.name in SIDE_STEPS)} beside it)" if beside else ""
+            ),
+            i,
+            len(STEPS),
+        )
         t = time.perf_counter()
         makers[step.name]()
         report["steps"][step.name] = round(time.perf_counter() - t, 3)
@@ -245,7 +254,13 @@ def _makers(checker, aspect) -> dict[str, Callable[[], None]]:
 
         compile_poses(checker.geometry)
 
-    return {"planner": planner_kernels, "fields": fields, "prediction": prediction, "simulator": simulator, "poses": poses}
+    return {
+        "planner": planner_kernels,
+        "fields": fields,
+        "prediction": prediction,
+        "simulator": simulator,
+        "poses": poses,
+    }
 
 
 @contextmanager

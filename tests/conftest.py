@@ -78,8 +78,13 @@ def run_cli(*args: str, stdin: str | None = None, timeout: float = 120) -> subpr
 # only once the container image's background build is over (under the build's load an
 # ordinary-priority encoder feed can go quiet for longer than the motors' watchdog allows;
 # a real-time one cannot be starved by it).
-DEADLINE_MODULES = ("tests/test_drivers.py", "tests/test_config.py", "tests/test_security.py", "tests/test_services.py",
-                    "tests/test_supervision.py")
+DEADLINE_MODULES = (
+    "tests/test_drivers.py",
+    "tests/test_config.py",
+    "tests/test_security.py",
+    "tests/test_services.py",
+    "tests/test_supervision.py",
+)
 
 
 def _module_of(item) -> str:
@@ -98,9 +103,15 @@ def pytest_collection_modifyitems(session, config, items):
     docker = [it for it in items if _module_of(it) == "tests/test_docker.py"]
     if not docker:
         return
-    timed = sorted((it for it in items if _module_of(it) in DEADLINE_MODULES),
-                   key=lambda it: DEADLINE_MODULES.index(_module_of(it)))  # fmt: skip
-    rest = [it for it in items if _module_of(it) not in (*DEADLINE_MODULES, "tests/test_docker.py", "tests/test_fresh_clone.py")]
+    timed = sorted(
+        (it for it in items if _module_of(it) in DEADLINE_MODULES),
+        key=lambda it: DEADLINE_MODULES.index(_module_of(it)),
+    )
+    rest = [
+        it
+        for it in items
+        if _module_of(it) not in (*DEADLINE_MODULES, "tests/test_docker.py", "tests/test_fresh_clone.py")
+    ]
     items[:] = rest + timed + docker + fresh
     from tests.test_docker import REASON
 
@@ -130,7 +141,10 @@ def _motion_path_real_time() -> bool:
 def wait_for_the_image(request):
     """A deadline-bound module starts once the container image's background build is over,
     unless the motion path runs real-time (then the build cannot starve it)."""
-    if (request.node.nodeid.split("::", 1)[0] in DEADLINE_MODULES and "tests.docker_image" in sys.modules
-            and not _motion_path_real_time()):  # fmt: skip
+    if (
+        request.node.nodeid.split("::", 1)[0] in DEADLINE_MODULES
+        and "tests.docker_image" in sys.modules
+        and not _motion_path_real_time()
+    ):
         sys.modules["tests.docker_image"].wait_built()
     yield

@@ -37,8 +37,15 @@ def start() -> None:
     _out = open(_dir / "run.log", "w+")  # noqa: SIM115 - closed in stop()
     _started = time.monotonic()
     env = fresh_environment(home, QSPM_PORT=str(PORT))
-    _run = subprocess.Popen(["./run"], cwd=clone, env=env, stdout=_out, stderr=subprocess.STDOUT,
-                            stdin=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
+    _run = subprocess.Popen(
+        ["./run"],
+        cwd=clone,
+        env=env,
+        stdout=_out,
+        stderr=subprocess.STDOUT,
+        stdin=subprocess.DEVNULL,
+        start_new_session=True,
+    )
 
 
 def result(timeout: float = 1500) -> tuple[int, float, str]:

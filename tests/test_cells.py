@@ -72,7 +72,9 @@ def test_every_state_of_a_certified_cell_passes_a_dense_exact_recheck(checker, a
         assert found.all()
         r, reasons, _, _, clear, _ = kern.evaluate(todo, seeds, margin, 8)
         bad = np.flatnonzero(reasons != 0)
-        assert not len(bad), f"{len(bad)} states of certified cells fail the exact check, e.g. {np.degrees(todo[bad[0]])}"
+        assert not len(bad), (
+            f"{len(bad)} states of certified cells fail the exact check, e.g. {np.degrees(todo[bad[0]])}"
+        )
         checked += len(todo)
         k = int(np.argmin(clear))
         closest.append((float(clear[k]), todo[k], r[k]))

@@ -73,7 +73,9 @@ def test_check_of_huge_angles_is_strict_json():
 
 
 def test_check_stdin_streams_one_result_per_line():
-    lines = "\n".join([json.dumps(TABLE1_DEG[0].tolist()), "[1, 2]", "garbage", json.dumps(KNOWN_COLLIDING_DEG.tolist()), ""])
+    lines = "\n".join(
+        [json.dumps(TABLE1_DEG[0].tolist()), "[1, 2]", "garbage", json.dumps(KNOWN_COLLIDING_DEG.tolist()), ""]
+    )
     proc = run_cli("check", "--stdin", stdin=lines)
     assert proc.returncode == 0, proc.stderr
     results = [json.loads(x) for x in proc.stdout.strip().splitlines()]
@@ -153,9 +155,17 @@ def test_certs_init_makes_a_ca_and_one_certificate_per_principal(tmp_path):
     out = json.loads(proc.stdout)
     ca = x509.load_pem_x509_certificate((out_dir / "ca.pem").read_bytes())
     names = {p["name"]: p["role"] for p in out["principals"]}
-    assert names == {"qspm-router": "router", "qspm-encoder": "encoder", "qspm-motor": "motor", "qspm-planner": "planner",
-                     "qspm-orchestrator": "orchestrator", "qspm-recorder": "recorder", "operator-alice": "operator",
-                     "operator-bob": "operator", "observer-eve": "observer"}  # fmt: skip
+    assert names == {
+        "qspm-router": "router",
+        "qspm-encoder": "encoder",
+        "qspm-motor": "motor",
+        "qspm-planner": "planner",
+        "qspm-orchestrator": "orchestrator",
+        "qspm-recorder": "recorder",
+        "operator-alice": "operator",
+        "operator-bob": "operator",
+        "observer-eve": "observer",
+    }
     for p in out["principals"]:
         cert = x509.load_pem_x509_certificate(open(p["certificate"], "rb").read())
         assert cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value == p["name"]

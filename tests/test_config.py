@@ -22,13 +22,20 @@ def test_precedence_file_then_environment_then_flags(tmp_path):
     cfg = load_config(f, env={})
     assert cfg.dev == "labdev" and cfg.zenoh.connect == ("tls/127.0.0.1:7447",) and cfg.source == str(f)
     assert cfg.zenoh.tls and cfg.security.principal == "operator-local"  # TLS by default
-    env = {"QSPM_DEV": "envdev", "QSPM_CONNECT": "tcp/127.0.0.1:1,tcp/127.0.0.1:2", "QSPM_DEVICE": "/x/dev.toml",
-           "QSPM_CERTS": "/lab/certs", "QSPM_PRINCIPAL": "operator-alice"}  # fmt: skip
+    env = {
+        "QSPM_DEV": "envdev",
+        "QSPM_CONNECT": "tcp/127.0.0.1:1,tcp/127.0.0.1:2",
+        "QSPM_DEVICE": "/x/dev.toml",
+        "QSPM_CERTS": "/lab/certs",
+        "QSPM_PRINCIPAL": "operator-alice",
+    }
     cfg = load_config(f, env=env)
     assert cfg.dev == "envdev" and cfg.zenoh.connect == ("tcp/127.0.0.1:1", "tcp/127.0.0.1:2") and not cfg.zenoh.tls
     assert cfg.device_file == "/x/dev.toml"
     assert cfg.security.certs == "/lab/certs" and cfg.security.principal == "operator-alice"
-    cfg = load_config(f, env=env, flags={"device.name": "flagdev", "zenoh.connect": ["tcp/127.0.0.1:3"], "zenoh.mode": None})
+    cfg = load_config(
+        f, env=env, flags={"device.name": "flagdev", "zenoh.connect": ["tcp/127.0.0.1:3"], "zenoh.mode": None}
+    )
     assert cfg.dev == "flagdev" and cfg.zenoh.connect == ("tcp/127.0.0.1:3",) and cfg.zenoh.mode == "client"
     # A child process given env_for_children loads exactly the same configuration.
     assert load_config(env=env_for_children(cfg)) == cfg
@@ -37,8 +44,8 @@ def test_precedence_file_then_environment_then_flags(tmp_path):
 @pytest.mark.parametrize(
     ("edit", "field"),
     [
-        (('watchdog_s = 0.12', 'watchdog_s = "soon"'), "motors.watchdog_s"),
-        (('watchdog_s = 0.12', 'watchdog_s = -1'), "motors.watchdog_s"),
+        (("watchdog_s = 0.12", 'watchdog_s = "soon"'), "motors.watchdog_s"),
+        (("watchdog_s = 0.12", "watchdog_s = -1"), "motors.watchdog_s"),
         (('mode = "client"', 'mode = "satellite"'), "zenoh.mode"),
         (('connect = ["tls/127.0.0.1:7447"]', "connect = []"), "zenoh.connect"),
         (('principal = "operator-local"', 'principal = "operator/all"'), "security.principal"),
@@ -99,8 +106,12 @@ def test_a_service_with_a_bad_config_says_which_field_and_exits(tmp_path, module
 
     f = tmp_path / "stack.toml"
     f.write_text(STACK.replace("lease_ms = 1000", "lease_ms = -5"))
-    proc = subprocess.run([sys.executable, "-m", module, "--config", str(f), "--connect", "tcp/127.0.0.1:9"],
-                          capture_output=True, text=True, timeout=50)  # fmt: skip
+    proc = subprocess.run(
+        [sys.executable, "-m", module, "--config", str(f), "--connect", "tcp/127.0.0.1:9"],
+        capture_output=True,
+        text=True,
+        timeout=50,
+    )
     assert proc.returncode == 2
     last = json.loads(proc.stderr.strip().splitlines()[-1])
     assert last["event"] == "config_error" and "'zenoh.lease_ms'" in last["error"]
@@ -110,7 +121,8 @@ def test_every_service_takes_the_zenoh_example_flags():
     import subprocess
     import sys
 
-    out = subprocess.run([sys.executable, "-m", "services.planner_service", "--help"], capture_output=True, text=True,
-                         timeout=50).stdout  # fmt: skip
+    out = subprocess.run(
+        [sys.executable, "-m", "services.planner_service", "--help"], capture_output=True, text=True, timeout=50
+    ).stdout
     for flag in ("--connect", "--mode", "--zenoh-config", "--listen", "--config", "--dev", "--device", "--geometry"):
         assert flag in out, flag

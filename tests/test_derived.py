@@ -18,8 +18,10 @@ def test_mapped_arrays_equal_the_computed_ones_and_are_read_only(aspect):
     screen = GridScreen(aspect, name="a3")
     words = _screen_words(aspect, aspect.cells)
     assert np.array_equal(screen.flat, words["words"]) and np.array_equal(screen.lo, words["lo"])
-    assert np.array_equal(screen.inside(aspect.centre(np.stack(np.unravel_index(aspect.cells[:500], aspect.shape), 1))),
-                          np.ones(500, dtype=bool))  # fmt: skip
+    assert np.array_equal(
+        screen.inside(aspect.centre(np.stack(np.unravel_index(aspect.cells[:500], aspect.shape), 1))),
+        np.ones(500, dtype=bool),
+    )
 
 
 def test_a_set_is_made_once_and_keyed_by_the_grid_and_its_inputs(aspect, tmp_path, monkeypatch):

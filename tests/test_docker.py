@@ -60,16 +60,26 @@ class Stack:
 
     def __init__(self, image: str, project: str, port: int, certs: Path) -> None:
         self.image, self.project, self.port, self.certs = image, project, port, certs
-        self.env = {"QSPM_IMAGE": image, "QSPM_ROUTER_PORT": str(port), "QSPM_CERTS_DIR": str(certs),
-                    "PATH": "/usr/local/bin:/usr/bin:/bin"}  # fmt: skip
+        self.env = {
+            "QSPM_IMAGE": image,
+            "QSPM_ROUTER_PORT": str(port),
+            "QSPM_CERTS_DIR": str(certs),
+            "PATH": "/usr/local/bin:/usr/bin:/bin",
+        }
         self.keys = Keys("qspm1")
         self.session = None
 
-    def compose(self, *args: str, timeout: float = 180, check: bool = True, files=(COMPOSE,),
-                env: dict | None = None) -> subprocess.CompletedProcess:  # fmt: skip
+    def compose(
+        self, *args: str, timeout: float = 180, check: bool = True, files=(COMPOSE,), env: dict | None = None
+    ) -> subprocess.CompletedProcess:
         flags = [x for f in files for x in ("-f", str(f))]
-        proc = subprocess.run(["docker-compose", "-p", self.project, *flags, *args], env={**self.env, **(env or {})},
-                              capture_output=True, text=True, timeout=timeout)  # fmt: skip
+        proc = subprocess.run(
+            ["docker-compose", "-p", self.project, *flags, *args],
+            env={**self.env, **(env or {})},
+            capture_output=True,
+            text=True,
+            timeout=timeout,
+        )
         if check and proc.returncode != 0:
             raise AssertionError(f"docker-compose {' '.join(args)}: {proc.stderr[-2000:]}")
         return proc
@@ -325,8 +335,16 @@ def test_motor_cut_off_the_fabric_mid_move_quick_stops(stack):
 def test_bad_router_config_is_one_line_naming_the_file(stack, tmp_path: Path):
     bad = tmp_path / "zenohd.json5"
     bad.write_text('{ mode: "router", listen: { endpoints: ["tcp/0.0.0.0:7447"] ')
-    proc = stack.docker("run", "--rm", "-v", f"{bad}:/etc/qspm/zenohd.json5:ro", stack.image,
-                        "qspm-router", "-c", "/etc/qspm/zenohd.json5")  # fmt: skip
+    proc = stack.docker(
+        "run",
+        "--rm",
+        "-v",
+        f"{bad}:/etc/qspm/zenohd.json5:ro",
+        stack.image,
+        "qspm-router",
+        "-c",
+        "/etc/qspm/zenohd.json5",
+    )
     assert proc.returncode == 2
     lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and "/etc/qspm/zenohd.json5" in lines[0] and "line:column" in lines[0], lines
@@ -378,7 +396,10 @@ def test_a_client_of_the_lab_router_only_plans_and_resets(stack):
 
 def test_hardware_override_with_a_missing_device_names_it_and_starts_nothing(stack, tmp_path: Path):
     hw = Stack(stack.image, stack.project + "hw", _free_port(), stack.certs)
-    env = {"QSPM_ENCODER_TTY": "/dev/qspm-no-such-tty", "QSPM_DEVICE_FILE": str(REPO / "drivers" / "data" / "device_sim.toml")}
+    env = {
+        "QSPM_ENCODER_TTY": "/dev/qspm-no-such-tty",
+        "QSPM_DEVICE_FILE": str(REPO / "drivers" / "data" / "device_sim.toml"),
+    }
     try:
         proc = hw.compose("up", "-d", "--no-deps", "encoder", files=(COMPOSE, HARDWARE), env=env, check=False)
         said = proc.stderr + proc.stdout

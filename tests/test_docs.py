@@ -37,13 +37,17 @@ def run_block(lang: str, code: str, env: dict) -> list[subprocess.CompletedProce
     bin_dir = str(Path(sys.executable).parent)
     env = dict(env, PATH=bin_dir + os.pathsep + env.get("PATH", ""), QSPM_CACHE_DIR=str(TEST_CACHE))
     if lang == "python":
-        return [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env, cwd=REPO)]
+        return [
+            subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env, cwd=REPO)
+        ]
     assert lang == "sh", lang
     done = []
     for line in code.splitlines():
         cmd = line.split("#", 1)[0].strip()
         if cmd:
-            done.append(subprocess.run(["bash", "-c", cmd], capture_output=True, text=True, timeout=120, env=env, cwd=REPO))
+            done.append(
+                subprocess.run(["bash", "-c", cmd], capture_output=True, text=True, timeout=120, env=env, cwd=REPO)
+            )
     return done
 
 
@@ -88,8 +92,22 @@ def test_bench_report_rewrites_only_the_sections_it_ran(tmp_path):
     readme.write_text("# x\n<!-- figures -->\nold\n<!-- /figures -->\nrest\n")
     before = page.read_text()
     env = dict(os.environ, QSPM_CACHE_DIR=str(TEST_CACHE))
-    argv = [sys.executable, "-m", "qspm", "--quiet", "bench", "report", "--quick", "--only", "ex2", "--page", str(page),
-            "--readme", str(readme), "--json"]  # fmt: skip
+    argv = [
+        sys.executable,
+        "-m",
+        "qspm",
+        "--quiet",
+        "bench",
+        "report",
+        "--quick",
+        "--only",
+        "ex2",
+        "--page",
+        str(page),
+        "--readme",
+        str(readme),
+        "--json",
+    ]
     r = subprocess.run(argv, capture_output=True, text=True, timeout=240, env=env, cwd=REPO)
     assert r.returncode == 0, r.stderr[-2000:]
     after = page.read_text()

@@ -123,7 +123,7 @@ def sim(tmp_path_factory):
             "0",
             "--modbus-tcp",
             "0",
-        ],  # fmt: skip
+        ],
         cwd=REPO,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
@@ -348,7 +348,9 @@ def test_a_late_answer_is_never_read_as_the_next_requests():
 
 def test_drivers_probe_cli(sim):
     _, ports_file = sim
-    proc = run_cli("drivers", "probe", "--ports", str(ports_file), "--seconds", "1", "--joint", "2", "--json", timeout=60)
+    proc = run_cli(
+        "drivers", "probe", "--ports", str(ports_file), "--seconds", "1", "--joint", "2", "--json", timeout=60
+    )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     out = json.loads(proc.stdout)
     assert set(out) >= {"ok", "encoder_hz", "bad_frames", "modbus_rtt_ms", "move"}
@@ -545,7 +547,9 @@ def test_a_failing_control_cycle_quick_stops_every_drive_and_faults(sim):
     try:
         bus.connect()
         ctl = MotorController(bus.limits, lambda wp: None, 0.12, time.monotonic, DEVICE.motors.gear_ratio)
-        node = MotorNode(load_config(), session, bus, ctl, EventLog("motor", out), DEVICE.motors.gear_ratio, np.zeros(3))
+        node = MotorNode(
+            load_config(), session, bus, ctl, EventLog("motor", out), DEVICE.motors.gear_ratio, np.zeros(3)
+        )
         try:
             raise IndexError("list index out of range")
         except IndexError as exc:
@@ -631,8 +635,14 @@ def test_real_time_scheduling_is_best_effort(env, drop_root, expected):
         "print(json.dumps([got, other, fifo, raise_priority('motor'), raise_priority('planner')]))\n"
     )
     run_env = {k: v for k, v in os.environ.items() if k != "QSPM_REALTIME"} | env
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30, env=run_env,
-                         cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # fmt: skip
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=30,
+        env=run_env,
+        cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+    )
     got, other, is_fifo, raised, unlisted = json.loads(out.stdout)
     assert got["policy"] == expected and is_fifo == (expected == "fifo"), out
     assert other == {"policy": "other"}

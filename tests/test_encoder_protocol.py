@@ -47,11 +47,13 @@ def test_damaged_stream_counts_every_kind_of_damage():
         + good[2]
         + bytes(bad_sum)  # bad checksum
         + b"$QE,not,a,frame*00\r\n"  # malformed (and wrong checksum: counted once)
-        + good[4] + good[5]  # merged lines
-        + b"$" + b"9" * 200  # overlong junk
+        + good[4]
+        + good[5]  # merged lines
+        + b"$"
+        + b"9" * 200  # overlong junk
         + b"\r\n"
         + good[9]  # frames 6..8 never arrive: a gap of 3
-    )  # fmt: skip
+    )
     p = FrameParser()
     frames = p.feed(stream)
     assert [f.seq for f in frames] == [0, 2, 4, 5, 9]

@@ -32,7 +32,9 @@ def firmware_hex(tmp_path_factory):
 def test_sketch_builds_for_the_uno(firmware_hex):
     out, hexfile = firmware_hex
     [elf] = list(out.glob("*.elf"))
-    size = subprocess.run(["avr-size", "--mcu=atmega328p", "-C", str(elf)], capture_output=True, text=True, timeout=30).stdout
+    size = subprocess.run(
+        ["avr-size", "--mcu=atmega328p", "-C", str(elf)], capture_output=True, text=True, timeout=30
+    ).stdout
     program = int(re.search(r"Program:\s+(\d+) bytes", size).group(1))
     data = int(re.search(r"Data:\s+(\d+) bytes", size).group(1))
     assert 0 < program < 32256 and 0 < data < 2048  # ATmega328P flash (less the bootloader) and SRAM
@@ -42,7 +44,9 @@ def test_sketch_builds_for_the_uno(firmware_hex):
 def test_firmware_in_simavr_speaks_the_protocol(firmware_hex):
     _, hexfile = firmware_hex
     try:
-        proc = subprocess.run(["simavr", "-m", "atmega328p", "-f", "16000000", str(hexfile)], capture_output=True, timeout=3)
+        proc = subprocess.run(
+            ["simavr", "-m", "atmega328p", "-f", "16000000", str(hexfile)], capture_output=True, timeout=3
+        )
         raw = proc.stdout + proc.stderr
     except subprocess.TimeoutExpired as exc:  # simavr runs until killed; 3 s is plenty
         raw = (exc.stdout or b"") + (exc.stderr or b"")
@@ -55,5 +59,7 @@ def test_firmware_in_simavr_speaks_the_protocol(firmware_hex):
     assert parser.stats.bad_frames == 0 and parser.stats.seq_gaps == 0
     assert [f.seq for f in frames] == list(range(frames[0].seq, frames[0].seq + len(frames)))
     periods = [b.t_us - a.t_us for a, b in zip(frames, frames[1:])]
-    assert all(4900 <= p <= 5100 for p in periods)  # 200 Hz in simulated time (a fact of the firmware, not of this machine)
+    assert all(
+        4900 <= p <= 5100 for p in periods
+    )  # 200 Hz in simulated time (a fact of the firmware, not of this machine)
     assert all(c == (4095,) * 4 for c in (f.counts for f in frames))  # no encoders: pulled-up data lines read all ones

@@ -11,8 +11,10 @@ import pytest
 
 from tests import fresh_clone
 
-pytestmark = [pytest.mark.timeout(1600),
-              pytest.mark.skipif(shutil.which("git") is None, reason="needs git to clone the repository")]  # fmt: skip
+pytestmark = [
+    pytest.mark.timeout(1600),
+    pytest.mark.skipif(shutil.which("git") is None, reason="needs git to clone the repository"),
+]
 
 
 def test_run_on_a_fresh_clone_works_the_first_time():

@@ -33,7 +33,11 @@ def test_hash_follows_content():
         ("base_axes = [[1.0, 0.0, 0.0]", "base_axes = [[2.0, 0.0, 0.0]", "kinematics.base_axes"),
         ("alpha1_deg = [90.0, 90.0, 90.0]", "alpha1_deg = [80.0, 90.0, 90.0]", "kinematics.alpha1_deg"),
         ("alpha2_deg = [90.0, 90.0, 90.0]", "alpha2_deg = [90.0, 90.0, 70.0]", "kinematics.alpha2_deg"),
-        ("joint_offsets_deg = [-45.0, 11.9, -101.9]", "joint_offsets_deg = [-45.0, 11.9]", "kinematics.joint_offsets_deg"),
+        (
+            "joint_offsets_deg = [-45.0, 11.9, -101.9]",
+            "joint_offsets_deg = [-45.0, 11.9]",
+            "kinematics.joint_offsets_deg",
+        ),
         ("  [-1, -1, -1],\n", "  [1, 1, 1],\n", "modes.signs"),
         ("operating = 3", "operating = 9", "modes.operating"),
         ("theta_r_deg = [-50.0, 55.0]", "theta_r_deg = [55.0, -50.0]", "workspace.theta_r_deg"),

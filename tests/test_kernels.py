@@ -18,7 +18,9 @@ def kernels(checker):
 
 def _states(kin, geometry, n, seed, widen=1.2):
     rng = np.random.default_rng(seed)
-    poses = geometry.workspace_centre + rng.uniform(geometry.workspace_lower * widen, geometry.workspace_upper * widen, (n, 3))
+    poses = geometry.workspace_centre + rng.uniform(
+        geometry.workspace_lower * widen, geometry.workspace_upper * widen, (n, 3)
+    )
     r = kin.platform_from_pose(poses)
     q = kin.ik_platform(r)[:, 2]
     ok = np.all(np.isfinite(q), axis=1)
@@ -37,7 +39,9 @@ def test_the_geometry_layout_reads_back_every_field(kernels, checker):
     assert np.array_equal(fields["u"], kin.u) and np.array_equal(fields["ee_off"], kin.ee_offset)
     assert np.array_equal(fields["jbox"], np.vstack([g.joint_lower, g.joint_upper]))
     assert fields["margin"] == g.margin_mm and fields["eta_thr"] == g.eta_threshold
-    assert len(fields["sol_i"]) == len(checker.collision.solids) and len(fields["pairs"]) == len(checker.collision.pairs)
+    assert len(fields["sol_i"]) == len(checker.collision.solids) and len(fields["pairs"]) == len(
+        checker.collision.pairs
+    )
     again = flatten_geometry({k: np.asarray(v) for k, v in fields.items()})
     assert all(np.array_equal(a, b, equal_nan=True) for a, b in zip(again, kernels.flat, strict=True))
     with pytest.raises(ValueError, match="u has shape"):
@@ -79,8 +83,15 @@ def _seed_args(aspect):
     from planner.aspect import NEIGHBOUR_OFFSETS
     from planner.kernels import row_starts
 
-    return (aspect.lower, 1.0 / aspect.resolution, np.array(aspect.shape), aspect.cells,
-            row_starts(aspect.cells, aspect.shape), aspect.quats, NEIGHBOUR_OFFSETS)  # fmt: skip
+    return (
+        aspect.lower,
+        1.0 / aspect.resolution,
+        np.array(aspect.shape),
+        aspect.cells,
+        row_starts(aspect.cells, aspect.shape),
+        aspect.quats,
+        NEIGHBOUR_OFFSETS,
+    )
 
 
 def test_screen_agrees_with_grid_lookup(aspect, geometry):
@@ -158,7 +169,9 @@ def test_compile_kernels_loads_every_kernel_a_request_runs():
 
     from tests.conftest import REPO
 
-    proc = subprocess.run([sys.executable, "-c", COLD_START_PROBE], capture_output=True, text=True, timeout=300, cwd=REPO)
+    proc = subprocess.run(
+        [sys.executable, "-c", COLD_START_PROBE], capture_output=True, text=True, timeout=300, cwd=REPO
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert json.loads(proc.stdout.strip().splitlines()[-1]) == {}
 
@@ -183,7 +196,10 @@ def test_the_simulated_devices_passive_reading_matches_numpy(kin, geometry, seed
         if ok:
             # Both stop at the same 1e-11 loop-closure residual; what is left is rounding (the
             # encoder's quantum is 1.5e-3 rad).
-            assert np.allclose(r_k, r_ref[0], atol=1e-10) and abs(t_k - kin.theta2c(q[k : k + 1] + step[k], r_ref)[0]) < 1e-9
+            assert (
+                np.allclose(r_k, r_ref[0], atol=1e-10)
+                and abs(t_k - kin.theta2c(q[k : k + 1] + step[k], r_ref)[0]) < 1e-9
+            )
         else:
             assert np.array_equal(r_k, r[k]) and np.isnan(t_k)
 

@@ -146,7 +146,9 @@ def test_synchronized_scales_every_ramp_by_the_joints_share():
     assert 0 not in ramps  # the slowest joint keeps the full limits `enable` configured
     assert [w.op for w in writes][-3:] == ["move_to"] * 3  # the targets last, back to back
     # Rounded up, so no joint is slower than the slowest joint's own trapezoid.
-    assert ramps[1][0] == math.ceil(LIMITS.ramp_speed_raw * 0.5) and ramps[2][0] == math.ceil(LIMITS.ramp_speed_raw * 0.25)
+    assert ramps[1][0] == math.ceil(LIMITS.ramp_speed_raw * 0.5) and ramps[2][0] == math.ceil(
+        LIMITS.ramp_speed_raw * 0.25
+    )
     assert [w.args[0] for w in writes if w.op == "move_to"] == pytest.approx(goal.tolist())
 
 
@@ -232,7 +234,9 @@ def test_mode_commands_are_idempotent_and_torque_needs_torque_mode():
     assert ctl.handle(StateCommand(command="position_mode")) == [] and ctl.move is not None  # no abort
     writes = ctl.handle(StateCommand(command="torque_mode"))
     assert ctl.control == "torque" and ctl.move is None and Write("enable_torque", 0) in writes
-    assert ctl.handle(ServoJf(effort=[0.1, 0.0, -0.1])) == [Write("set_torque", j, (e,)) for j, e in enumerate([0.1, 0.0, -0.1])]
+    assert ctl.handle(ServoJf(effort=[0.1, 0.0, -0.1])) == [
+        Write("set_torque", j, (e,)) for j, e in enumerate([0.1, 0.0, -0.1])
+    ]
     # A refused torque (the bus's limit) is an error, not a fault: nothing was sent.
     ctl.handle(BusFailure("OUT_OF_RANGE", "torque beyond the limit", fatal=False))
     assert ctl.state == State.ENABLED and ctl.last_error.code == "OUT_OF_RANGE"
@@ -308,8 +312,16 @@ def test_the_compiled_prediction_is_the_drive_model_interpreted(points, offset_d
     goals = np.array([s.goal for s in segments])
     limits = np.array([[ramp_limits(v, a, a, GEAR) for v, a in zip(s.speed_raw, s.accel_raw)] for s in segments])
     per_check = max(1, round(trajectory.CONTROL_PERIOD_S / trajectory.DT_S))
-    args = (q0, goals, limits, math.radians(tolerance_deg), strategy == "synchronized", trajectory.DT_S, per_check,
-            int(trajectory.MAX_DURATION_S / trajectory.DT_S))  # fmt: skip
+    args = (
+        q0,
+        goals,
+        limits,
+        math.radians(tolerance_deg),
+        strategy == "synchronized",
+        trajectory.DT_S,
+        per_check,
+        int(trajectory.MAX_DURATION_S / trajectory.DT_S),
+    )
     compiled_model, trajectory._ramp_step = trajectory._ramp_step, ramp_step  # the loop's one global callee
     try:
         t_py, q_py = trajectory._simulate.py_func(*args)

@@ -114,9 +114,15 @@ def test_heuristic_proposals_are_the_winner_then_the_ranked_candidates(planner, 
         if best is None:
             assert not pulled
             continue
-        ranked = [c.waypoints for c in heuristic.ranked_candidates(planner.screen, q0, qf, limit=heuristic.ALTERNATIVES)]
-        expected = [best.waypoints] + [w for k, w in enumerate(ranked) if k > 0 or not np.allclose(w, best.waypoints, atol=1e-12)]
-        assert len(pulled) == len(expected) and all(np.allclose(a, b, rtol=0, atol=1e-12) for a, b in zip(pulled, expected))
+        ranked = [
+            c.waypoints for c in heuristic.ranked_candidates(planner.screen, q0, qf, limit=heuristic.ALTERNATIVES)
+        ]
+        expected = [best.waypoints] + [
+            w for k, w in enumerate(ranked) if k > 0 or not np.allclose(w, best.waypoints, atol=1e-12)
+        ]
+        assert len(pulled) == len(expected) and all(
+            np.allclose(a, b, rtol=0, atol=1e-12) for a, b in zip(pulled, expected)
+        )
         alone = [p.waypoints for p in h.alternatives(Query(q0, qf), math.inf)]  # the interface's own entry
         assert len(alone) == len(pulled) - 1 and all(np.array_equal(a, b) for a, b in zip(alone, pulled[1:]))
         compared += 1
@@ -178,6 +184,7 @@ def test_any_three_numbers_get_a_plan_or_a_structured_error(planner, start, goal
     """Whatever the ends' numbers (NaN, infinities, huge, tiny), given as float64 arrays or
     as lists: the request is refused as INVALID_REQUEST exactly when a number is not finite,
     naming the end that is not, and otherwise planned or refused with the end outside A3."""
+
     def end(v):
         return np.array(v, dtype=float) if as_array else list(v)
 
@@ -212,7 +219,10 @@ def test_a_deferred_start_check_gives_the_errors_validate_gives(planner, aspect,
                 res = planner.plan(req)
                 if isinstance(before, PlanResult):
                     refused += before.error.code == "START_OUTSIDE_ASPECT"
-                    assert not res.ok and (res.error.code, res.error.message) == (before.error.code, before.error.message)
+                    assert not res.ok and (res.error.code, res.error.message) == (
+                        before.error.code,
+                        before.error.message,
+                    )
                 elif res.ok:
                     assert res.certificate.ok and np.array_equal(res.waypoints[0], q0)
     assert deferred > 100 and refused > 20, (deferred, refused)  # both cases were met
@@ -270,9 +280,12 @@ def test_resets_no_cis_trans_path_fits_come_from_the_precomputed_geodesic(planne
 
     rng = np.random.default_rng(3)
     home, direct = geometry.q_home, planner.planners["direct"]
-    starts = [p for p in aspect.sample_boundary(60, rng, checker=checker)
-              if direct.solve(Query(planner._grid_end(p), home), math.inf) is None
-              and search(planner.screen, planner._grid_end(p), home) is None]  # fmt: skip
+    starts = [
+        p
+        for p in aspect.sample_boundary(60, rng, checker=checker)
+        if direct.solve(Query(planner._grid_end(p), home), math.inf) is None
+        and search(planner.screen, planner._grid_end(p), home) is None
+    ]
     assert len(starts) >= 3
     for q0 in starts[:3]:
         res = planner.plan(PlanRequest(q0, seed=1))

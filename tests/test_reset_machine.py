@@ -43,15 +43,30 @@ def machine():
 
 
 def op(state="DISABLED", control="off", move_id=None, busy=False, error=None, tube=None):
-    return OperatingState(stamp=0.0, state=state, is_busy=busy, control=control, move_id=move_id,
-                          last_error=error, tube_deviation=tube)  # fmt: skip
+    return OperatingState(
+        stamp=0.0, state=state, is_busy=busy, control=control, move_id=move_id, last_error=error, tube_deviation=tube
+    )
 
 
 def reply(path):
-    cert = Certificate(samples=10, spacing=0.01, min_eta=0.3, min_clearance_mm=9.0,
-                       continuous_clearance_mm=3.0, fcl_min_clearance_mm=9.0)  # fmt: skip
-    return PlanReply(waypoints=path, morphology="direct", length=1.0, length_linf_sum=1.0, search_ms=0.1,
-                     certify_ms=0.5, wall_ms=0.7, certificate=cert)  # fmt: skip
+    cert = Certificate(
+        samples=10,
+        spacing=0.01,
+        min_eta=0.3,
+        min_clearance_mm=9.0,
+        continuous_clearance_mm=3.0,
+        fcl_min_clearance_mm=9.0,
+    )
+    return PlanReply(
+        waypoints=path,
+        morphology="direct",
+        length=1.0,
+        length_linf_sum=1.0,
+        search_ms=0.1,
+        certify_ms=0.5,
+        wall_ms=0.7,
+        certificate=cert,
+    )
 
 
 def moving(m, clock, request_id):

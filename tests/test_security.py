@@ -133,8 +133,10 @@ def test_the_access_control_denies_by_default_and_names_every_role():
     everyone = next(s for s in acl["subjects"] if s["id"] == "everyone")
     assert set(everyone["cert_common_names"]) == {"qspm-motor", "operator-a", "observer-b"}  # the e-stop
     observer_rules = [r for r in acl["rules"] if r["id"].startswith("observer-")]
-    assert observer_rules and all(r["flows"] == ["egress"] or not {"put", "query", "liveliness_token"} & set(r["messages"])
-                                  for r in observer_rules)  # fmt: skip
+    assert observer_rules and all(
+        r["flows"] == ["egress"] or not {"put", "query", "liveliness_token"} & set(r["messages"])
+        for r in observer_rules
+    )
     with pytest.raises(ValueError, match="unknown roles"):
         acl_config({"admin": ["x"]})
     assert set(GRANTS) >= {"motor", "encoder", "planner", "orchestrator", "operator", "observer", "everyone"}
@@ -171,10 +173,15 @@ def test_an_observer_moves_nothing_and_the_router_logs_it(lab):
         n0 = len(feed.q)
         target = np.radians(TABLE1_DEG[1])
         # Valid, schema-correct commands that would move the device from anyone allowed to send them.
-        observer.put(KEYS.reset, encode(ResetRequest(request_id="observer-reset", target=target.tolist())), encoding=MSGPACK)
+        observer.put(
+            KEYS.reset, encode(ResetRequest(request_id="observer-reset", target=target.tolist())), encoding=MSGPACK
+        )
         observer.put(KEYS.state_command, encode(StateCommand(command="enable")), encoding=MSGPACK)
-        observer.put(KEYS.move_jp, encode(MoveJp(move_id="observer-move", waypoints=[q0.tolist(), target.tolist()])),
-                     encoding=MSGPACK)  # fmt: skip
+        observer.put(
+            KEYS.move_jp,
+            encode(MoveJp(move_id="observer-move", waypoints=[q0.tolist(), target.tolist()])),
+            encoding=MSGPACK,
+        )
         observer.put(KEYS.servo_jf, encode(ServoJf(effort=[1.0, 1.0, 1.0])), encoding=MSGPACK)
         time.sleep(2.0)
         moved = np.abs(feed.since(n0) - q0).max()
@@ -195,7 +202,9 @@ def test_an_operator_resets_but_cannot_command_the_motors(lab):
         assert isinstance(reply, PlanReply), reply  # an operator may query plans
         q0, n0, home = feed.latest(), len(feed.q), np.radians(TABLE1_DEG[0]).tolist()
         operator.put(KEYS.state_command, encode(StateCommand(command="enable")), encoding=MSGPACK)
-        operator.put(KEYS.move_jp, encode(MoveJp(move_id="operator-move", waypoints=[q0.tolist(), home])), encoding=MSGPACK)
+        operator.put(
+            KEYS.move_jp, encode(MoveJp(move_id="operator-move", waypoints=[q0.tolist(), home])), encoding=MSGPACK
+        )
         time.sleep(1.5)
         assert np.abs(feed.since(n0) - q0).max() < math.radians(0.05)
     denied = {(d["principal"], d["key"]) for d in router_denials(running)}
@@ -206,8 +215,15 @@ def test_every_principal_may_estop(lab):
     certs_dir, _ = lab
     with open_as(certs_dir, "operator-alice") as operator, open_as(certs_dir, "observer-bob") as observer:
         with Feed(observer) as feed:
-            operator.put(KEYS.reset, encode(ResetRequest(request_id="estop-me", target=np.radians(TABLE1_DEG[0]).tolist(),
-                                                         strategy="synchronized")), encoding=MSGPACK)  # fmt: skip
+            operator.put(
+                KEYS.reset,
+                encode(
+                    ResetRequest(
+                        request_id="estop-me", target=np.radians(TABLE1_DEG[0]).tolist(), strategy="synchronized"
+                    )
+                ),
+                encoding=MSGPACK,
+            )
             feed.wait_op(lambda op: op.is_busy, timeout=20)
             observer.put(KEYS.estop, encode(Estop(reason="observer saw a hand")), encoding=MSGPACK)
             feed.wait_op(lambda op: op.state == "FAULT", timeout=5)
@@ -220,7 +236,9 @@ def test_every_principal_may_estop(lab):
 
 def test_certs_init_writes_the_access_control_for_its_principals(tmp_path):
     out = certs.init(tmp_path, ["alice"], ["bob"], ["127.0.0.1"])
-    acl = json.loads("\n".join(line for line in (tmp_path / ACL_FILE).read_text().splitlines() if not line.startswith("//")))
+    acl = json.loads(
+        "\n".join(line for line in (tmp_path / ACL_FILE).read_text().splitlines() if not line.startswith("//"))
+    )
     names = {s["id"]: set(s["cert_common_names"]) for s in acl["subjects"]}
     assert names["operator"] == {"operator-alice"} and names["observer"] == {"observer-bob"}
     assert names["motor"] == {"qspm-motor"} and names["recorder"] == {"qspm-recorder"}
@@ -247,14 +265,21 @@ def test_a_burst_of_resets_is_rate_limited_at_the_router_and_counted(lab):
         sub = running.session.declare_subscriber(KEYS.reset_status, on_status)
         try:
             q0, n0 = feed.latest(), len(feed.q)
-            before = sum(e.get("count", 1) for e in read_events(Path(running.info["logs"]) / "router.log", "rate_limited"))
+            before = sum(
+                e.get("count", 1) for e in read_events(Path(running.info["logs"]) / "router.log", "rate_limited")
+            )
             t0 = time.monotonic()
             for i in range(n):
-                operator.put(KEYS.reset, encode(ResetRequest(request_id=f"burst-{i}", target=outside)), encoding=MSGPACK,
-                             congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
+                operator.put(
+                    KEYS.reset,
+                    encode(ResetRequest(request_id=f"burst-{i}", target=outside)),
+                    encoding=MSGPACK,
+                    congestion_control=zenoh.CongestionControl.BLOCK,
+                )
             burst_s = time.monotonic() - t0
-            running.session.put(KEYS.reset, encode(ResetRequest(request_id="other-session", target=outside)),
-                                encoding=MSGPACK)  # fmt: skip
+            running.session.put(
+                KEYS.reset, encode(ResetRequest(request_id="other-session", target=outside)), encoding=MSGPACK
+            )
             deadline = time.monotonic() + 10
             while time.monotonic() < deadline and "other-session" not in heard:
                 time.sleep(0.05)
@@ -296,8 +321,13 @@ def test_qspm_up_never_replaces_part_of_a_lab(tmp_path):
         certs.mkdir()
         (certs / keep).write_text("the lab's own\n")
         env = dict(os.environ, QSPM_CERTS=str(certs))
-        out = subprocess.run([sys.executable, "-m", "qspm", "--quiet", "up", "--port", "17499"], env=env,
-                             capture_output=True, text=True, timeout=90)  # fmt: skip
+        out = subprocess.run(
+            [sys.executable, "-m", "qspm", "--quiet", "up", "--port", "17499"],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=90,
+        )
         assert out.returncode == 2, out
         assert "CONFIG_ERROR" in out.stdout + out.stderr and "incomplete lab" in out.stdout + out.stderr, out
         assert (certs / keep).read_text() == "the lab's own\n"

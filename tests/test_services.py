@@ -122,7 +122,9 @@ def _estopped_reset(session, w, rid, target, strategy, rng, checker, aspect) -> 
     """A reset e-stopped at a random instant of its motion: it ends aborted (the orchestrator
     saw the e-stop first) or failed (the motors' FAULT reached it first), or done if the move
     ended first; the device is left at a valid state in A3."""
-    session.put(KEYS.reset, encode(ResetRequest(request_id=rid, target=list(target), strategy=strategy)), encoding=MSGPACK)
+    session.put(
+        KEYS.reset, encode(ResetRequest(request_id=rid, target=list(target), strategy=strategy)), encoding=MSGPACK
+    )
     moving = w.wait_status(rid, phases=("moving",), timeout=20)
     travel = np.abs(np.diff(np.asarray(moving.path), axis=0)).max(axis=1).sum()
     time.sleep(rng.uniform(0.05, 0.8) * travel / load_device().motors.joint_speed_max)
@@ -173,7 +175,9 @@ def test_second_reset_while_one_runs_is_busy(session):
     w = Watch(session)
     try:
         session.put(
-            KEYS.reset, encode(ResetRequest(request_id="busy-a", target=np.radians(TABLE1_DEG[1]).tolist())), encoding=MSGPACK
+            KEYS.reset,
+            encode(ResetRequest(request_id="busy-a", target=np.radians(TABLE1_DEG[1]).tolist())),
+            encoding=MSGPACK,
         )
         w.wait_status("busy-a", phases=("moving",), timeout=20)
         session.put(KEYS.reset, encode(ResetRequest(request_id="busy-b")), encoding=MSGPACK)
@@ -195,10 +199,16 @@ def test_plan_query_msgpack_and_json_clients(session):
     [r] = replies
     assert mime_of(r.ok.encoding) == MSGPACK
     rep = msgpack.unpackb(r.ok.payload.to_bytes())
-    assert rep["ok"] is True and np.allclose(rep["waypoints"][0], q0) and np.allclose(rep["waypoints"][-1], np.radians(Q_C_DEG))
+    assert (
+        rep["ok"] is True
+        and np.allclose(rep["waypoints"][0], q0)
+        and np.allclose(rep["waypoints"][-1], np.radians(Q_C_DEG))
+    )
     # JSON in, JSON out.
     body = json.dumps({"q0": q0, "qf": None}).encode()
-    [r] = [r for r in session.get(KEYS.plan, payload=body, encoding=zenoh.Encoding.APPLICATION_JSON, timeout=10) if r.ok]
+    [r] = [
+        r for r in session.get(KEYS.plan, payload=body, encoding=zenoh.Encoding.APPLICATION_JSON, timeout=10) if r.ok
+    ]
     assert mime_of(r.ok.encoding) == JSON
     rep = json.loads(r.ok.payload.to_bytes())
     assert rep["ok"] is True and rep["certificate"]["min_clearance_mm"] >= 2.0
@@ -235,8 +245,9 @@ def test_generic_json_clients_without_an_encoding_header(session):
     rep = json.loads(got.stdout.strip().splitlines()[-1])
     assert rep["ok"] is True and np.allclose(rep["waypoints"][0], q0)
     watch = Watch(session)
-    statuses = subprocess.Popen(_zenoh_cli_argv("subscribe", "-k", KEYS.reset_status, "--decoder", "msgpack"),
-                                stdout=subprocess.PIPE, text=True)  # fmt: skip
+    statuses = subprocess.Popen(
+        _zenoh_cli_argv("subscribe", "-k", KEYS.reset_status, "--decoder", "msgpack"), stdout=subprocess.PIPE, text=True
+    )
     try:
         time.sleep(1.0)
         target = np.radians(TABLE1_DEG[0]).tolist()
@@ -278,7 +289,9 @@ def test_malformed_payloads_get_errors_and_no_motion(session):
             q = w.q.tolist()
             assert w.op.state == "ENABLED"
         session.put(
-            KEYS.move_jp, encode(MoveJp(move_id="bad", waypoints=[q, np.radians(KNOWN_COLLIDING_DEG).tolist()])), encoding=MSGPACK
+            KEYS.move_jp,
+            encode(MoveJp(move_id="bad", waypoints=[q, np.radians(KNOWN_COLLIDING_DEG).tolist()])),
+            encoding=MSGPACK,
         )
         deadline = time.monotonic() + 5  # the motor service predicts and certifies both strategies first
         while time.monotonic() < deadline:
@@ -310,7 +323,9 @@ def test_estop_stops_a_reset(session):
     try:
         session.put(
             KEYS.reset,
-            encode(ResetRequest(request_id="estop-a", target=np.radians(TABLE1_DEG[3]).tolist(), strategy="synchronized")),
+            encode(
+                ResetRequest(request_id="estop-a", target=np.radians(TABLE1_DEG[3]).tolist(), strategy="synchronized")
+            ),
             encoding=MSGPACK,
         )
         w.wait_status("estop-a", phases=("moving",), timeout=20)
@@ -338,7 +353,9 @@ def test_stale_encoder_stream_stops_the_motors(session, stack):
     try:
         session.put(
             KEYS.reset,
-            encode(ResetRequest(request_id="stale-a", target=np.radians(TABLE1_DEG[1]).tolist(), strategy="synchronized")),
+            encode(
+                ResetRequest(request_id="stale-a", target=np.radians(TABLE1_DEG[1]).tolist(), strategy="synchronized")
+            ),
             encoding=MSGPACK,
         )
         w.wait_status("stale-a", phases=("moving",), timeout=20)
@@ -358,7 +375,9 @@ def test_stale_encoder_stream_stops_the_motors(session, stack):
             assert stops and stops[0]["cause"] == "STALE_STATE", stops
             assert stops[0]["path"] in ("watchdog", "control cycle"), stops[0]
             if stops[0]["path"] == "watchdog":
-                assert stops[0]["reading_age_ms"] >= load_config().watchdog_s * 1e3, stops[0]  # never before it is stale
+                assert stops[0]["reading_age_ms"] >= load_config().watchdog_s * 1e3, stops[
+                    0
+                ]  # never before it is stale
         finally:
             os.kill(pid, signal.SIGCONT)
         st = reset(session, w, "stale-home")
@@ -395,8 +414,9 @@ def test_recorder_writes_every_key_to_mcap(session, tmp_path):
 
     mcap_file = tmp_path / "session.mcap"
     env = dict(os.environ, QSPM_CONNECT=ENDPOINT)
-    rec = subprocess.Popen([sys.executable, "-m", "services.recorder", "--out", str(mcap_file)], env=env,
-                           stderr=subprocess.PIPE, text=True)  # fmt: skip
+    rec = subprocess.Popen(
+        [sys.executable, "-m", "services.recorder", "--out", str(mcap_file)], env=env, stderr=subprocess.PIPE, text=True
+    )
     w = Watch(session)
     try:
         events = []
@@ -417,7 +437,15 @@ def test_recorder_writes_every_key_to_mcap(session, tmp_path):
         rec.communicate(timeout=20)
     assert rec.returncode == 0
     files = {p.name for p in to_csv(mcap_file, tmp_path / "csv")}
-    for key in (KEYS.encoders_js, KEYS.arm_cp, KEYS.motors_js, KEYS.operating_state, KEYS.reset, KEYS.reset_status, KEYS.move_jp):
+    for key in (
+        KEYS.encoders_js,
+        KEYS.arm_cp,
+        KEYS.motors_js,
+        KEYS.operating_state,
+        KEYS.reset,
+        KEYS.reset_status,
+        KEYS.move_jp,
+    ):
         assert key.replace("/", "__") + ".csv" in files, key
     rows = (tmp_path / "csv" / (KEYS.encoders_js.replace("/", "__") + ".csv")).read_text().splitlines()
     assert rows[0].startswith("log_time_s") and "q_0" in rows[0] and len(rows) > 100
@@ -431,8 +459,9 @@ def test_a_second_orchestrator_stands_by_and_takes_over(session):
     import sys
 
     env = dict(os.environ, QSPM_CONNECT=ENDPOINT)
-    extra = subprocess.Popen([sys.executable, "-m", "services.orchestrator_service"], env=env,
-                             stderr=subprocess.PIPE, text=True)  # fmt: skip
+    extra = subprocess.Popen(
+        [sys.executable, "-m", "services.orchestrator_service"], env=env, stderr=subprocess.PIPE, text=True
+    )
     watch = Watch(session)
     try:
         t0 = time.monotonic()
@@ -462,14 +491,25 @@ def test_fuzz_campaign_moves_nothing_and_kills_nothing(session, stack):
     from qspm.fuzz import campaign as fuzz
 
     out = fuzz.campaign(session, KEYS, n=5000, seed=7, pids=stack.info["pids"])
-    assert out["messages"] == 5000 and set(out["by_key"]) == {"reset", "estop", "state_command", "move_jp", "servo_jf", "plan"}
+    assert out["messages"] == 5000 and set(out["by_key"]) == {
+        "reset",
+        "estop",
+        "state_command",
+        "move_jp",
+        "servo_jf",
+        "plan",
+    }
     assert out["max_joint_motion_deg"] <= fuzz.STILL_DEG, out
     assert not out["liveliness_lost"] and out["valid_query_after"], out
-    assert out["plan_replies"]["ok"] >= 0.99 * out["by_key"]["plan"]  # answered (errors are answers; the last may be in flight)
+    assert (
+        out["plan_replies"]["ok"] >= 0.99 * out["by_key"]["plan"]
+    )  # answered (errors are answers; the last may be in flight)
     assert out["internal_errors"] == 0, out["internal_examples"]  # refusals, never a caught bug
     for name, kib in out["rss_kib_after"].items():
         assert kib is not None and kib < 2 * out["rss_kib_before"][name] + 64_000, (name, out)
-    assert out["replayed"] and out["memory_growing"] == [], out["rss_kib_series"]  # sent twice, no growth the second time
+    assert out["replayed"] and out["memory_growing"] == [], out[
+        "rss_kib_series"
+    ]  # sent twice, no growth the second time
     # The device still obeys a valid command after it.
     watch = Watch(session)
     try:
@@ -486,7 +526,9 @@ def test_a_service_is_ready_only_once_it_serves(stack):
     logs = Path(stack.info["logs"])
 
     def order(service: str) -> list[str]:
-        events = [json.loads(line) for line in (logs / f"{service}.log").read_text().splitlines() if line.startswith("{")]
+        events = [
+            json.loads(line) for line in (logs / f"{service}.log").read_text().splitlines() if line.startswith("{")
+        ]
         return [e["event"] for e in events]
 
     orch = order("orchestrator")
@@ -543,7 +585,9 @@ def test_a_short_flood_is_accounted_for_and_the_estop_stops(session, stack):
     out = fuzz.flood(stack.cfg, session, KEYS, Path(stack.info["logs"]), n=300, pids=stack.info["pids"])
     assert out["main_reset"] and out["main_reset"][-1] == "aborted:ESTOP", out
     assert out["estop_to_quick_stop_ms"] is not None and out["estop_delivery_ms"] is not None, out
-    assert out["estop_line_wait_ms"] is not None and 0 <= out["estop_line_wait_ms"] <= out["estop_to_quick_stop_ms"], out
+    assert out["estop_line_wait_ms"] is not None and 0 <= out["estop_line_wait_ms"] <= out["estop_to_quick_stop_ms"], (
+        out
+    )
     assert out["others_ran"] == 0, out
     assert out["main_move_seen_before_burst"], out  # the burst came once the motor's state said the move runs
     cmd = out["command_delivery_ms"]

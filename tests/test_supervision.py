@@ -63,8 +63,9 @@ def test_every_service_killed_is_restarted_and_the_device_stays_safe(checker, as
         targets = [np.radians(TABLE1_DEG[k % 4]).tolist() for k in range(1, 8)]
         try:
             # (service, killed while the reset moves?)
-            for k, (name, mid_reset) in enumerate([("recorder", False), ("encoder", False), ("planner", True),
-                                                   ("orchestrator", True), ("motor", True)]):  # fmt: skip
+            for k, (name, mid_reset) in enumerate(
+                [("recorder", False), ("encoder", False), ("planner", True), ("orchestrator", True), ("motor", True)]
+            ):
                 pid = children_of(up_pid)[name]
                 killed = threading.Event()
 
@@ -117,7 +118,9 @@ def test_a_start_that_shows_no_progress_or_dies_fails_at_once_and_says_who(tmp_p
         return subprocess.run(argv, capture_output=True, text=True, timeout=120)
 
     stalled = up("--stall", "0.05")
-    assert stalled.returncode == 1 and "shows no progress for 0.05 s (last: " in stalled.stdout, stalled.stdout + stalled.stderr
+    assert stalled.returncode == 1 and "shows no progress for 0.05 s (last: " in stalled.stdout, (
+        stalled.stdout + stalled.stderr
+    )
     bad = tmp_path / "device.toml"
     bad.write_text("[meta]\nschema_version = 1\nname = 'broken'\n")
     died = up("--device", str(bad))

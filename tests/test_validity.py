@@ -50,7 +50,9 @@ def test_singular_configuration(checker, kin):
 
 def test_batch_and_single_agree(checker, kin, geometry):
     rng = np.random.default_rng(11)
-    poses = geometry.workspace_centre + rng.uniform(geometry.workspace_lower * 1.2, geometry.workspace_upper * 1.2, (40, 3))
+    poses = geometry.workspace_centre + rng.uniform(
+        geometry.workspace_lower * 1.2, geometry.workspace_upper * 1.2, (40, 3)
+    )
     r = kin.platform_from_pose(poses)
     q = kin.ik_platform(r)[:, 2]
     ok = np.all(np.isfinite(q), axis=1)

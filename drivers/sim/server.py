@@ -83,9 +83,17 @@ ENCODER_CLIENT_BUFFER = 1 << 16  # bytes queued for a slow encoder client before
 class SimulatedDevice:
     """Owns the twin and serves its two faces until stopped."""
 
-    def __init__(self, geometry: Geometry, device: DeviceConfig, start_q: np.ndarray, backlash_deg: float = 0.0,
-                 tcp: TcpFaces | None = None) -> None:  # fmt: skip
-        self.twin = MechanismTwin(geometry, device, np.asarray(start_q, dtype=float), backlash_rad=np.radians(backlash_deg))
+    def __init__(
+        self,
+        geometry: Geometry,
+        device: DeviceConfig,
+        start_q: np.ndarray,
+        backlash_deg: float = 0.0,
+        tcp: TcpFaces | None = None,
+    ) -> None:
+        self.twin = MechanismTwin(
+            geometry, device, np.asarray(start_q, dtype=float), backlash_rad=np.radians(backlash_deg)
+        )
         self.device = device
         self.tcp = tcp or TcpFaces()
         self._encoder_clients: set[asyncio.StreamWriter] = set()
@@ -272,7 +280,9 @@ class SimulatedDevice:
                 err = self.twin.write_register(k, address + 1, list(values))
                 return getattr(ExcCodes, err) if err else None
 
-            data = SimData(FIRST_REGISTER - 1, count=LAST_REGISTER - FIRST_REGISTER + 1, values=0, datatype=DataType.REGISTERS)
+            data = SimData(
+                FIRST_REGISTER - 1, count=LAST_REGISTER - FIRST_REGISTER + 1, values=0, datatype=DataType.REGISTERS
+            )
             devices.append(SimDevice(slave, simdata=[data], action=action))
         return devices
 
@@ -286,8 +296,11 @@ class SimulatedDevice:
         port = server.transport.sockets[0].getsockname()[1]
         server_reader, self._to_server = await asyncio.open_connection("127.0.0.1", port)
         self._relay(loop)
-        tasks = [asyncio.create_task(self._encoder_face()), asyncio.create_task(self._physics()),
-                 asyncio.create_task(self._from_server(server_reader, port))]  # fmt: skip
+        tasks = [
+            asyncio.create_task(self._encoder_face()),
+            asyncio.create_task(self._physics()),
+            asyncio.create_task(self._from_server(server_reader, port)),
+        ]
         tcp_servers = []
         if self.tcp.encoder_port is not None:
             srv = await asyncio.start_server(self._encoder_tcp_client, self.tcp.host, self.tcp.encoder_port)
@@ -332,8 +345,15 @@ def rtu_request_length(buf: bytes) -> int | None:
     return 8
 
 
-def run_sim(geometry: Geometry, device: DeviceConfig, start_q: np.ndarray, ports_file: Path | None, backlash_deg: float = 0.0,
-            announce=print, tcp: TcpFaces | None = None) -> None:  # fmt: skip
+def run_sim(
+    geometry: Geometry,
+    device: DeviceConfig,
+    start_q: np.ndarray,
+    ports_file: Path | None,
+    backlash_deg: float = 0.0,
+    announce=print,
+    tcp: TcpFaces | None = None,
+) -> None:
     """Blocking entry for `qspm sim`: runs until SIGINT/SIGTERM. The simulated device stands
     for hardware, which no load on the host slows: it runs ahead of every service
     (drivers.realtime: SCHED_FIFO, else nice -15; best effort, both need CAP_SYS_NICE)."""

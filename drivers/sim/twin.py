@@ -84,7 +84,9 @@ class MechanismTwin:
         self.q = np.asarray(self.q, dtype=float).copy()
         lim = table_a3_limits(self.device.motors)
         self.drives = [
-            DriveState(ramp_speed_raw=lim.ramp_speed_raw, ramp_accel_raw=lim.ramp_accel_raw, ramp_decel_raw=lim.ramp_accel_raw)
+            DriveState(
+                ramp_speed_raw=lim.ramp_speed_raw, ramp_accel_raw=lim.ramp_accel_raw, ramp_decel_raw=lim.ramp_accel_raw
+            )
             for _ in range(3)
         ]
         self.home = self.geometry.q_home
@@ -169,7 +171,9 @@ class MechanismTwin:
         speed = int(round(math.degrees(self.qd[k] * self.g) / SPEED_SCALE))
         goal = self._counts_to_joint(k, d.target)
         reached = (
-            d.mode in (MODE_POSITION, MODE_POSITION_RAMP) and abs(goal - self.q[k]) < 1 / self.counts_per_rad and self.qd[k] == 0
+            d.mode in (MODE_POSITION, MODE_POSITION_RAMP)
+            and abs(goal - self.q[k]) < 1 / self.counts_per_rad
+            and self.qd[k] == 0
         )
         status = (STATUS_TARGET_REACHED if reached else 0) | (STATUS_MOVING if self.qd[k] != 0 else 0)
         values = {

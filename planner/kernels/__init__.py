@@ -103,13 +103,27 @@ def pack_geometry(checker: ValidityChecker) -> tuple[np.ndarray, np.ndarray]:
     slack = np.full(len(pairs), np.nan)
     for col, k in enumerate(cm.bounded_pairs):
         slack[k] = cm.bound_slack[col]
-    return flatten_geometry({
-        "u": kin.u, "w0": kin.w0, "uxw0": kin.uxw0, "uw0": kin.uw0, "v0": kin.v0, "cos_a2": kin.cos_a2,
-        "offsets": g.joint_offsets, "ee_off": kin.ee_offset, "mode_signs": g.mode_signs[g.operating_mode - 1],
-        "ws": np.vstack([g.workspace_centre, g.workspace_lower, g.workspace_upper]),
-        "jbox": np.vstack([g.joint_lower, g.joint_upper]), "eta_thr": float(g.eta_threshold), "margin": float(g.margin_mm),
-        "sol_i": sol_i, "sol_f": sol_f, "pairs": pairs, "pair_slack": slack,
-    })  # fmt: skip
+    return flatten_geometry(
+        {
+            "u": kin.u,
+            "w0": kin.w0,
+            "uxw0": kin.uxw0,
+            "uw0": kin.uw0,
+            "v0": kin.v0,
+            "cos_a2": kin.cos_a2,
+            "offsets": g.joint_offsets,
+            "ee_off": kin.ee_offset,
+            "mode_signs": g.mode_signs[g.operating_mode - 1],
+            "ws": np.vstack([g.workspace_centre, g.workspace_lower, g.workspace_upper]),
+            "jbox": np.vstack([g.joint_lower, g.joint_upper]),
+            "eta_thr": float(g.eta_threshold),
+            "margin": float(g.margin_mm),
+            "sol_i": sol_i,
+            "sol_f": sol_f,
+            "pairs": pairs,
+            "pair_slack": slack,
+        }
+    )
 
 
 class Kernels:
@@ -133,11 +147,26 @@ class Kernels:
         the kernel's distance of each capsule pair row given (CollisionModel's rows)."""
         rows = self._no_rows if rows is None else rows
         cm = self.collision
-        return capsule_frames(q, r, *self.flat, self.seg_offset, cm.row_seg_a[rows], cm.row_seg_b[rows], cm.row_radii[rows])
+        return capsule_frames(
+            q, r, *self.flat, self.seg_offset, cm.row_seg_a[rows], cm.row_seg_b[rows], cm.row_radii[rows]
+        )
 
-    def window_rows(self, q: np.ndarray, r: np.ndarray, pair_clearance: np.ndarray, limit: float) -> tuple[np.ndarray, ...]:
+    def window_rows(
+        self, q: np.ndarray, r: np.ndarray, pair_clearance: np.ndarray, limit: float
+    ) -> tuple[np.ndarray, ...]:
         """The capsule pair rows within limit at one assembled state and their FCL placements
         (state.window_rows): what the certifier hands FCL at its closest sample."""
         cm = self.collision
-        return window_rows(q, r, *self.flat, self.seg_offset, cm.seg_solid, cm.row_pair, cm.row_seg_a, cm.row_seg_b,
-                           cm.row_radii, pair_clearance, float(limit))  # fmt: skip
+        return window_rows(
+            q,
+            r,
+            *self.flat,
+            self.seg_offset,
+            cm.seg_solid,
+            cm.row_pair,
+            cm.row_seg_a,
+            cm.row_seg_b,
+            cm.row_radii,
+            pair_clearance,
+            float(limit),
+        )

@@ -23,8 +23,9 @@ def _angle_diff(a, b):
 
 
 @njit(cache=True)
-def cell_bounds(coords, shape, pos_map, eta, sigma, pair_clear, pose, ws, res, pair_coef, sigma_safety, sigma_ratio, margin,
-                eta_thr):  # fmt: skip
+def cell_bounds(
+    coords, shape, pos_map, eta, sigma, pair_clear, pose, ws, res, pair_coef, sigma_safety, sigma_ratio, margin, eta_thr
+):
     """Lower bounds over each whole cell of A3 (cells given by grid coordinates, with the
     compact arrays of their centre values; pair_clear: per checked pair, its clearance or a
     lower bound of it). A cell gets bounds only if all 26 neighbours are A3 cells and

@@ -117,7 +117,9 @@ def certify_path(
     for k in range(q0.shape[0]):
         pq[n] = q0[k]
         pr[n] = r0[k]
-        bits, min_clear = _record(n, pq, pr, pe, ps, pj, pc, geo, work, cutoff, iters, row, best_row, q_min, r_min, min_clear)
+        bits, min_clear = _record(
+            n, pq, pr, pe, ps, pj, pc, geo, work, cutoff, iters, row, best_row, q_min, r_min, min_clear
+        )
         if bits != 0:
             fail_q[:] = q0[k]
             return 1, bits, fail_q, n + 1, 0.0, 0.0, 0.0, 0.0, 0.0, q_min, r_min, best_row
@@ -171,7 +173,9 @@ def certify_path(
         for c in range(3):
             pq[m, c] = 0.5 * (pq[a, c] + pq[b, c])
         pr[m] = pr[a]  # continuation: seeded by the left neighbour's exact rotation
-        bits, min_clear = _record(m, pq, pr, pe, ps, pj, pc, geo, work, cutoff, iters, row, best_row, q_min, r_min, min_clear)
+        bits, min_clear = _record(
+            m, pq, pr, pe, ps, pj, pc, geo, work, cutoff, iters, row, best_row, q_min, r_min, min_clear
+        )
         if bits != 0:
             fail_q[:] = pq[m]
             return 1, bits, fail_q, n + 1, max_h, 0.0, 0.0, 0.0, 0.0, q_min, r_min, best_row
@@ -193,7 +197,9 @@ def _part(wp, s0, t0, s1, t1):
     dropped (no motion); t = 0 and t = 1 give the waypoints themselves, bit for bit."""
     out = np.empty((s1 - s0 + 2, 3))
     for c in range(3):
-        out[0, c] = wp[s0, c] if t0 == 0.0 else (wp[s0 + 1, c] if t0 == 1.0 else wp[s0, c] + t0 * (wp[s0 + 1, c] - wp[s0, c]))
+        out[0, c] = (
+            wp[s0, c] if t0 == 0.0 else (wp[s0 + 1, c] if t0 == 1.0 else wp[s0, c] + t0 * (wp[s0 + 1, c] - wp[s0, c]))
+        )
     k = 1
     for i in range(s0 + 1, s1 + 2):
         for c in range(3):
@@ -320,8 +326,31 @@ def _certifier_params(cf, ci, n_pairs):
     row_pair = ci[s : s + n_rows]
     row_a = ci[s + n_rows : s + 2 * n_rows]
     row_b = ci[s + 2 * n_rows : s + 3 * n_rows]
-    return (cf[0:3], cf[3], cf[4], cf[5], cf[6], cf[7], cf[8], cf[9], cf[10], pair_coef, row_radii, ci[0], ci[1],
-            ci[4:7], ci[7:10], ci[10:13], ci[13:16], neighbours, seg_offset, seg_solid, row_pair, row_a, row_b)  # fmt: skip
+    return (
+        cf[0:3],
+        cf[3],
+        cf[4],
+        cf[5],
+        cf[6],
+        cf[7],
+        cf[8],
+        cf[9],
+        cf[10],
+        pair_coef,
+        row_radii,
+        ci[0],
+        ci[1],
+        ci[4:7],
+        ci[7:10],
+        ci[10:13],
+        ci[13:16],
+        neighbours,
+        seg_offset,
+        seg_solid,
+        row_pair,
+        row_a,
+        row_b,
+    )
 
 
 OUT_LEN = 20  # certify_request's figures: see its docstring
@@ -340,9 +369,31 @@ def certify_request(wp, use_cells, merge_gap, words, block_clear, block_eta, cel
     state ([14:17]) and the closest sample ([17:20], where FCL may refuse). gf, gi: the geometry
     (state.py's layout); cf, ci: the certifier's (certifier_flat); words, block_clear,
     block_eta: the certified cells' screen; cells, row_start, quats: the aspect's seeds."""
-    (lower, inv_res, cutoff, sigma_safety, eta_near, eta_fine, min_step, max_step, fcl_limit, pair_coef, row_radii, iters,
-     max_samples, shape, lo, hi, strides, neighbours, seg_offset, seg_solid, row_pair, row_a, row_b) = _certifier_params(
-        cf, ci, gi[1])  # fmt: skip
+    (
+        lower,
+        inv_res,
+        cutoff,
+        sigma_safety,
+        eta_near,
+        eta_fine,
+        min_step,
+        max_step,
+        fcl_limit,
+        pair_coef,
+        row_radii,
+        iters,
+        max_samples,
+        shape,
+        lo,
+        hi,
+        strides,
+        neighbours,
+        seg_offset,
+        seg_solid,
+        row_pair,
+        row_a,
+        row_b,
+    ) = _certifier_params(cf, ci, gi[1])
     out = np.zeros(OUT_LEN)
     if use_cells:
         parts, n_cells, cell_clear, cell_eta, covered, total = uncovered(
@@ -356,24 +407,67 @@ def certify_request(wp, use_cells, merge_gap, words, block_clear, block_eta, cel
     if parts.shape[0] == 0:
         return out, no_rows, np.empty((0, 4)), np.empty((0, 3))
     status, bits, fail_q, n, max_h, min_eta, min_clear, cont, max_sigma, q_min, r_min, pairs_min = certify_parts(
-        wp, parts, lower, inv_res, shape, cells, row_start, quats, neighbours, gf, gi, cutoff, iters, pair_coef,
-        sigma_safety, eta_near, eta_fine, min_step, max_samples, max_step,
-    )  # fmt: skip
+        wp,
+        parts,
+        lower,
+        inv_res,
+        shape,
+        cells,
+        row_start,
+        quats,
+        neighbours,
+        gf,
+        gi,
+        cutoff,
+        iters,
+        pair_coef,
+        sigma_safety,
+        eta_near,
+        eta_fine,
+        min_step,
+        max_samples,
+        max_step,
+    )
     out[0], out[1], out[2], out[3], out[4], out[5], out[6], out[7] = (
-        status, bits, n, max_h, min_eta, min_clear, cont, max_sigma
-    )  # fmt: skip
+        status,
+        bits,
+        n,
+        max_h,
+        min_eta,
+        min_clear,
+        cont,
+        max_sigma,
+    )
     out[14:17] = fail_q
     out[17:20] = q_min
     if status != 0:
         return out, no_rows, np.empty((0, 4)), np.empty((0, 3))
-    rows, quats_f, mids = window_rows(q_min, r_min, gf, gi, seg_offset, seg_solid, row_pair, row_a, row_b, row_radii,
-                                      pairs_min, fcl_limit)  # fmt: skip
+    rows, quats_f, mids = window_rows(
+        q_min, r_min, gf, gi, seg_offset, seg_solid, row_pair, row_a, row_b, row_radii, pairs_min, fcl_limit
+    )
     return out, rows, quats_f, mids
 
 
 @njit(cache=True)
-def check_ends(q, n_check, lower, inv_res, shape, cells, row_start, quats, neighbours, gf, gi, iters, flat, origin,
-               s_inv_res, hi, strides):  # fmt: skip
+def check_ends(
+    q,
+    n_check,
+    lower,
+    inv_res,
+    shape,
+    cells,
+    row_start,
+    quats,
+    neighbours,
+    gf,
+    gi,
+    iters,
+    flat,
+    origin,
+    s_inv_res,
+    hi,
+    strides,
+):
     """A request's ends in one call: grid_check of the first n_check rows of q (the goal's
     verdict may be known already) and, for every row, whether its cell is in the screen
     (grid._inside; flat .. strides: GridScreen's arguments), where a planner can start
@@ -383,7 +477,9 @@ def check_ends(q, n_check, lower, inv_res, shape, cells, row_start, quats, neigh
     for k in range(n_check, q.shape[0]):
         out[0, k] = 1
     if n_check > 0:
-        found, reasons = grid_check(q[:n_check], lower, inv_res, shape, cells, row_start, quats, neighbours, gf, gi, iters)
+        found, reasons = grid_check(
+            q[:n_check], lower, inv_res, shape, cells, row_start, quats, neighbours, gf, gi, iters
+        )
         for k in range(n_check):
             out[0, k] = found[k]
             out[1, k] = reasons[k]

@@ -66,8 +66,9 @@ def _segment_points(wp, s, spacing):
 @njit(cache=True, inline="always")
 def _point_inside(flat, origin, inv_res, hi, strides, wp, s, t):
     a, b = wp[s], wp[s + 1]
-    return _inside(flat, origin, inv_res, hi, strides, a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]),
-                   a[2] + t * (b[2] - a[2]))  # fmt: skip
+    return _inside(
+        flat, origin, inv_res, hi, strides, a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]), a[2] + t * (b[2] - a[2])
+    )
 
 
 @njit(cache=True)
@@ -155,8 +156,10 @@ def first_template(flat, origin, inv_res, hi, strides, q0, qf, e1, e2, coef, spa
     d = qf - q0
     length = math.sqrt(_dot(d, d))
     # The ends are every candidate's: checked once, then only Q1, Q2 and the segments.
-    if not (_inside(flat, origin, inv_res, hi, strides, q0[0], q0[1], q0[2])
-            and _inside(flat, origin, inv_res, hi, strides, qf[0], qf[1], qf[2])):  # fmt: skip
+    if not (
+        _inside(flat, origin, inv_res, hi, strides, q0[0], q0[1], q0[2])
+        and _inside(flat, origin, inv_res, hi, strides, qf[0], qf[1], qf[2])
+    ):
         return -1
     wp = np.empty((4, 3))
     wp[0, :] = q0
@@ -164,8 +167,10 @@ def first_template(flat, origin, inv_res, hi, strides, q0, qf, e1, e2, coef, spa
     miss_s, miss_t = -1, 0.0  # where the last candidate was found outside A3
     for c in range(coef.shape[0]):
         _template_waypoints(q0, qf, e1, e2, coef[c, 0], coef[c, 1], -1.0 if coef[c, 2] > 0.5 else 1.0, length, wp)
-        if not (_inside(flat, origin, inv_res, hi, strides, wp[1, 0], wp[1, 1], wp[1, 2])
-                and _inside(flat, origin, inv_res, hi, strides, wp[2, 0], wp[2, 1], wp[2, 2])):  # fmt: skip
+        if not (
+            _inside(flat, origin, inv_res, hi, strides, wp[1, 0], wp[1, 1], wp[1, 2])
+            and _inside(flat, origin, inv_res, hi, strides, wp[2, 0], wp[2, 1], wp[2, 2])
+        ):
             continue
         if miss_s >= 0:
             m = _segment_points(wp, miss_s, spacing)
@@ -204,7 +209,9 @@ def _polyline_length(wp):
 
 
 @njit(cache=True)
-def template_search(flat, origin, inv_res, hi, strides, q0, qf, e1, e2, coef, params, step, refine, spacing, coarse, out):
+def template_search(
+    flat, origin, inv_res, hi, strides, q0, qf, e1, e2, coef, params, step, refine, spacing, coarse, out
+):
     """The heuristic's whole grid search in one call: the first feasible template row (as
     first_template), then its deviation refined between the previous step and the winner
     (`refine` + 1 values, the winner last: it passed already) for its zeta and morphology,

@@ -68,8 +68,11 @@ def _dexterity(am, bdiag, ainv, j, jtj, precise):
         return math.sqrt(max(e_min, 0.0)) / smax, smax
     for a in range(3):  # J^-T J^-1, with (J^-1)[i, c] = A[i, c] / B_ii
         for c in range(3):
-            jtj[a, c] = (am[0, a] * am[0, c] / bdiag[0] ** 2 + am[1, a] * am[1, c] / bdiag[1] ** 2
-                         + am[2, a] * am[2, c] / bdiag[2] ** 2)  # fmt: skip
+            jtj[a, c] = (
+                am[0, a] * am[0, c] / bdiag[0] ** 2
+                + am[1, a] * am[1, c] / bdiag[1] ** 2
+                + am[2, a] * am[2, c] / bdiag[2] ** 2
+            )
     inv_max = _sym3_eig_minmax(jtj)[1]
     return (1.0 / math.sqrt(inv_max) / smax if inv_max > 0 else 0.0), smax
 

@@ -177,11 +177,20 @@ def measured_poses(q, theta2c, u, w0, uxw0, uw0, v0, cos_a2, offsets, theta2c_of
     quat = np.full((n, 4), np.nan)
     eta = np.full(n, np.nan)
     mode = np.zeros(n, dtype=np.int64)
-    w, r, re, am, ainv, j, jtj = (np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)),
-                                  np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)))  # fmt: skip
+    w, r, re, am, ainv, j, jtj = (
+        np.empty((3, 3)),
+        np.empty((3, 3)),
+        np.empty((3, 3)),
+        np.empty((3, 3)),
+        np.empty((3, 3)),
+        np.empty((3, 3)),
+        np.empty((3, 3)),
+    )
     bd, v, t = np.empty(3), np.empty(3), np.empty(3)
     for s in range(n):
-        resid[s] = _fk_theta2c(q[s], theta2c[s], u, w0, uxw0, uw0, v0, cos_a2, offsets, theta2c_offset, want_signs, w, r)
+        resid[s] = _fk_theta2c(
+            q[s], theta2c[s], u, w0, uxw0, uw0, v0, cos_a2, offsets, theta2c_offset, want_signs, w, r
+        )
         if not math.isfinite(resid[s]):
             continue
         _matmul3(r, ee_off, re)  # the end-effector rotation

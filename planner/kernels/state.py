@@ -186,8 +186,17 @@ def _work(sol_i):
     """Per-call work buffers for _eval_one (allocated once, reused for every state)."""
     n_sol = sol_i.shape[0]
     n_pts = max(1, np.max(sol_i[:, 4])) + 1
-    m33 = (np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)),
-           np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)))  # fmt: skip
+    m33 = (
+        np.empty((3, 3)),
+        np.empty((3, 3)),
+        np.empty((3, 3)),
+        np.empty((3, 3)),
+        np.empty((3, 3)),
+        np.empty((3, 3)),
+        np.empty((3, 3)),
+        np.empty((3, 3)),
+        np.empty((3, 3)),
+    )
     v3 = (np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(3))
     return m33, v3, np.empty((n_sol, 3)), np.empty((n_sol, 3)), np.empty((n_pts, 3)), np.empty((n_pts, 3))
 
@@ -270,8 +279,10 @@ def flatten_geometry(fields: dict[str, np.ndarray | float]) -> tuple[np.ndarray,
         rows = n_sol if name.startswith("sol_") else n_pairs
         if np.size(fields[name]) != rows * width:
             raise ValueError(f"geometry field {name} has {np.size(fields[name])} numbers, the layout {rows * width}")
-    gf = np.concatenate([np.asarray(fields[n], dtype=float).ravel() for n, _ in GEO_FIXED]
-                        + [np.asarray(fields["sol_f"], dtype=float).ravel(), np.asarray(fields["pair_slack"], dtype=float)])
+    gf = np.concatenate(
+        [np.asarray(fields[n], dtype=float).ravel() for n, _ in GEO_FIXED]
+        + [np.asarray(fields["sol_f"], dtype=float).ravel(), np.asarray(fields["pair_slack"], dtype=float)]
+    )
     gi = np.concatenate([[n_sol, n_pairs], np.asarray(fields["sol_i"]).ravel(), np.asarray(fields["pairs"]).ravel()])
     return np.ascontiguousarray(gf), np.ascontiguousarray(gi, dtype=np.int64)
 
@@ -289,7 +300,25 @@ def _eval_one(qs, r, geo, work, cutoff, iters, pair_row):
     Long on purpose: the checks run in the reference's order (joint box, assembly, mode,
     W_app, eta, clearance) with early exits on a shared work area; split into functions, the
     early exits and the work area would travel through every call."""
-    u, w0, uxw0, uw0, v0, cos_a2, offsets, ee_off, mode_signs, ws, jbox, eta_thr, margin, sol_i, sol_f, pairs, pair_slack = geo
+    (
+        u,
+        w0,
+        uxw0,
+        uw0,
+        v0,
+        cos_a2,
+        offsets,
+        ee_off,
+        mode_signs,
+        ws,
+        jbox,
+        eta_thr,
+        margin,
+        sol_i,
+        sol_f,
+        pairs,
+        pair_slack,
+    ) = geo
     (w, v, am, ainv, j, jac_b, inv_b, re, jtj), (tmp, ee_z, f_b, delta_b, row_b, bdiag), da, db, pa, pb = work
     n_pairs = pairs.shape[0]
     n_sol = sol_i.shape[0]

@@ -42,8 +42,13 @@ class AutoStep:
 # CHANGELOG has the figures); for other goals it would first build a field, so there
 # RRT-Connect comes first. A query RRT-Connect has not solved in 0.2 s is in a thin part of
 # A3, where the complete grid geodesic behind it answers sooner.
-DEFAULT_AUTO = (AutoStep("direct"), AutoStep("heuristic"), AutoStep("geodesic", precomputed_only=True),
-                AutoStep("rrtconnect", 0.2), AutoStep("geodesic"))  # fmt: skip
+DEFAULT_AUTO = (
+    AutoStep("direct"),
+    AutoStep("heuristic"),
+    AutoStep("geodesic", precomputed_only=True),
+    AutoStep("rrtconnect", 0.2),
+    AutoStep("geodesic"),
+)
 # With the time metric: the straight segment is the fastest path there is when it is free
 # (its time is the L-inf distance itself); else the time field's descent for resets; the
 # sampling planner and the geodesic stay behind it for other goals.

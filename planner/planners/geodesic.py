@@ -80,7 +80,9 @@ class GridField(PaddedBox):
         if goal is None:
             raise ValueError("the goal is not in A3")
         if cached:  # a field kept for the process's life (Q_C's): mapped from the cache
-            self.dist = load_or_make(aspect, "geodesic-field", lambda: {"dist": self.bfs(goal, self.offsets)}, goal)["dist"]
+            self.dist = load_or_make(aspect, "geodesic-field", lambda: {"dist": self.bfs(goal, self.offsets)}, goal)[
+                "dist"
+            ]
         else:
             self.dist = self.bfs(goal, self.offsets)
         self.goal_q = goal_q

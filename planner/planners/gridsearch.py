@@ -91,8 +91,32 @@ def _block_of(lin, strides, factor, cstrides):
 
 
 @njit(cache=True)
-def _astar(inside, index, start, goal, offsets, steps, box, strides, g, came, seen, closed, stamp, max_expand, weight,
-           corridor, cstamp, factor, block_i, block_j, block_k, bdist, keys, nodes):  # fmt: skip
+def _astar(
+    inside,
+    index,
+    start,
+    goal,
+    offsets,
+    steps,
+    box,
+    strides,
+    g,
+    came,
+    seen,
+    closed,
+    stamp,
+    max_expand,
+    weight,
+    corridor,
+    cstamp,
+    factor,
+    block_i,
+    block_j,
+    block_k,
+    bdist,
+    keys,
+    nodes,
+):
     """26-connected A* with unit (one cell of L-inf travel) steps and the Chebyshev heuristic
     inflated by `weight` >= 1 (weighted A*: the path costs at most `weight` times the least,
     and far fewer cells are expanded on the L-inf metric's plateaus). Ties in f go to the
@@ -186,8 +210,11 @@ def _graph_astar(indptr, indices, node_ijk, start, goal, g, came, seen, closed, 
             seen[nb] = stamp
             g[nb] = gc
             came[nb] = cur
-            h = max(abs(node_ijk[nb, 0] - node_ijk[goal, 0]), abs(node_ijk[nb, 1] - node_ijk[goal, 1]),
-                    abs(node_ijk[nb, 2] - node_ijk[goal, 2]))  # fmt: skip
+            h = max(
+                abs(node_ijk[nb, 0] - node_ijk[goal, 0]),
+                abs(node_ijk[nb, 1] - node_ijk[goal, 1]),
+                abs(node_ijk[nb, 2] - node_ijk[goal, 2]),
+            )
             if size >= cap:
                 return np.empty(0, dtype=np.int64)
             size = _heap_push(keys, nodes, size, gc + weight * h, nb)
@@ -218,8 +245,12 @@ def _block_parts(inside, shape, strides, offsets, box, factor, cshape, cstrides,
                                 cur = stack[top]
                                 for d in range(offsets.shape[0]):
                                     nb = cur + offsets[d]
-                                    if (inside[nb] and labels[nb] < 0 and _block_of(nb, strides, factor, cstrides) == blk
-                                            and free_step(inside, cur, d, box)):  # fmt: skip
+                                    if (
+                                        inside[nb]
+                                        and labels[nb] < 0
+                                        and _block_of(nb, strides, factor, cstrides) == blk
+                                        and free_step(inside, cur, d, box)
+                                    ):
                                         labels[nb] = n
                                         stack[top] = nb
                                         top += 1
@@ -228,8 +259,23 @@ def _block_parts(inside, shape, strides, offsets, box, factor, cshape, cstrides,
 
 
 @njit(cache=True)
-def _part_edges(inside, shape, strides, offsets, steps, box, factor, cshape, cstrides, block_i, block_j, block_k, labels,
-                base, n_nodes):  # fmt: skip
+def _part_edges(
+    inside,
+    shape,
+    strides,
+    offsets,
+    steps,
+    box,
+    factor,
+    cshape,
+    cstrides,
+    block_i,
+    block_j,
+    block_k,
+    labels,
+    base,
+    n_nodes,
+):
     """Directed edges (from node, to node) between parts of neighbouring blocks joined by a
     corner-free step (block by block; repeats mostly dropped here, the rest by the caller)."""
     out = np.empty((1 << 16, 2), dtype=np.int64)
@@ -338,17 +384,45 @@ class PartGraph:
         offsets = (NEIGHBOUR_OFFSETS @ box.strides).astype(np.int64)
         labels = np.full(box.inside.size, -1, dtype=np.int8)
         nparts = np.zeros(int(np.prod(self.cshape)), dtype=np.int64)
-        _block_parts(box.inside, shape, box.strides, offsets, fine_box, factor, np.array(self.cshape), self.cstrides,
-                     labels, nparts)  # fmt: skip
+        _block_parts(
+            box.inside,
+            shape,
+            box.strides,
+            offsets,
+            fine_box,
+            factor,
+            np.array(self.cshape),
+            self.cstrides,
+            labels,
+            nparts,
+        )
         base = np.concatenate([[0], np.cumsum(nparts)[:-1]]).astype(np.int64)
         n = int(nparts.sum())
-        edges = _part_edges(box.inside, shape, box.strides, offsets, NEIGHBOUR_OFFSETS.astype(np.int64), fine_box, factor,
-                            np.array(self.cshape), self.cstrides, *self.block_axes, labels, base, n)  # fmt: skip
+        edges = _part_edges(
+            box.inside,
+            shape,
+            box.strides,
+            offsets,
+            NEIGHBOUR_OFFSETS.astype(np.int64),
+            fine_box,
+            factor,
+            np.array(self.cshape),
+            self.cstrides,
+            *self.block_axes,
+            labels,
+            base,
+            n,
+        )
         code = np.unique(edges[:, 0] * n + edges[:, 1])  # sorted by from-node, each edge once
         node_block = np.repeat(np.arange(len(nparts), dtype=np.int64), nparts)
-        return {"labels": labels, "base": base, "indptr": np.searchsorted(code // n, np.arange(n + 1)).astype(np.int64),
-                "indices": code % n, "node_block": node_block,
-                "node_ijk": np.stack(np.unravel_index(node_block, self.cshape), axis=1).astype(np.int64)}  # fmt: skip
+        return {
+            "labels": labels,
+            "base": base,
+            "indptr": np.searchsorted(code // n, np.arange(n + 1)).astype(np.int64),
+            "indices": code % n,
+            "node_block": node_block,
+            "node_ijk": np.stack(np.unravel_index(node_block, self.cshape), axis=1).astype(np.int64),
+        }
 
     def node_of(self, lin: int, strides: np.ndarray) -> int:
         return int(self.base[_block_of(lin, strides, self.factor, self.cstrides)] + self.labels[lin])
@@ -378,7 +452,9 @@ class GridSearch:
         self.steps = NEIGHBOUR_OFFSETS.astype(np.int64)
         self.dilate = self.coarse_offsets[np.abs(NEIGHBOUR_OFFSETS).sum(axis=1) <= self.DILATE_L1]
         self.block_axes = self.graph.block_axes
-        self.index = load_or_make(box.aspect, "cell-numbers", lambda: _cell_numbers(box.inside))["index"]  # box cell -> A3 cell
+        self.index = load_or_make(box.aspect, "cell-numbers", lambda: _cell_numbers(box.inside))[
+            "index"
+        ]  # box cell -> A3 cell
         self.n_cells = len(box.aspect.cells)
         self._local = threading.local()
         self.fallbacks = 0  # searches the corridor could not answer (run on the whole grid)
@@ -388,9 +464,16 @@ class GridSearch:
         if st is None or max(st[0].stamp, st[1].stamp) >= np.iinfo(np.int32).max - 2:
             nodes = self.graph.n_nodes
             blocks = int(np.prod(self.graph.cshape))
-            st = (_Buffers(self.n_cells), _Buffers(nodes), np.zeros(nodes, dtype=np.int64),
-                  np.zeros(blocks, dtype=np.int32), np.zeros(blocks, dtype=np.int32), np.empty(blocks, dtype=np.int64),
-                  np.full(HEAP_CAP, 0.0), np.full(HEAP_CAP, 0, dtype=np.int64))  # fmt: skip
+            st = (
+                _Buffers(self.n_cells),
+                _Buffers(nodes),
+                np.zeros(nodes, dtype=np.int64),
+                np.zeros(blocks, dtype=np.int32),
+                np.zeros(blocks, dtype=np.int32),
+                np.empty(blocks, dtype=np.int64),
+                np.full(HEAP_CAP, 0.0),
+                np.full(HEAP_CAP, 0, dtype=np.int64),
+            )
             self._local.state = st
         return st
 
@@ -402,8 +485,21 @@ class GridSearch:
             return None
         fine, coarse, came, corridor, bdist, queue, keys, nodes = self._state()
         cstamp = coarse.next_stamp()
-        route = _graph_astar(gr.indptr, gr.indices, gr.node_ijk, gr.node_of(a, f.strides), gr.node_of(b, f.strides),
-                             coarse.g, came, coarse.seen, coarse.closed, cstamp, self.COARSE_WEIGHT, keys, nodes)  # fmt: skip
+        route = _graph_astar(
+            gr.indptr,
+            gr.indices,
+            gr.node_ijk,
+            gr.node_of(a, f.strides),
+            gr.node_of(b, f.strides),
+            coarse.g,
+            came,
+            coarse.seen,
+            coarse.closed,
+            cstamp,
+            self.COARSE_WEIGHT,
+            keys,
+            nodes,
+        )
         if not len(route):
             return None  # not connected inside A3 (the fine search could not do better)
         _corridor(gr.node_block[route], self.coarse_offsets, self.dilate, corridor, cstamp, bdist, queue)
@@ -415,6 +511,27 @@ class GridSearch:
 
     def _fine(self, a, b, buf: _Buffers, corridor, cstamp, bdist, factor, keys, nodes) -> np.ndarray:
         f = self.fine
-        return _astar(f.inside, self.index, a, b, self.fine_offsets, self.steps, self.fine_box, f.strides, buf.g, buf.came,
-                      buf.seen, buf.closed, buf.next_stamp(), self.MAX_EXPAND, self.WEIGHT, corridor, cstamp, factor,
-                      *self.block_axes, bdist, keys, nodes)  # fmt: skip
+        return _astar(
+            f.inside,
+            self.index,
+            a,
+            b,
+            self.fine_offsets,
+            self.steps,
+            self.fine_box,
+            f.strides,
+            buf.g,
+            buf.came,
+            buf.seen,
+            buf.closed,
+            buf.next_stamp(),
+            self.MAX_EXPAND,
+            self.WEIGHT,
+            corridor,
+            cstamp,
+            factor,
+            *self.block_axes,
+            bdist,
+            keys,
+            nodes,
+        )

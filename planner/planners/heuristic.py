@@ -51,7 +51,9 @@ def _basis(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.array((x, y, z)), np.array((a1 * z - a2 * y, a2 * x - a0 * z, a0 * y - a1 * x))
 
 
-def candidate_waypoints(q0: np.ndarray, qf: np.ndarray, zeta: np.ndarray, delta: np.ndarray, trans: np.ndarray) -> np.ndarray:
+def candidate_waypoints(
+    q0: np.ndarray, qf: np.ndarray, zeta: np.ndarray, delta: np.ndarray, trans: np.ndarray
+) -> np.ndarray:
     """Waypoints (M, 4, 3) for arrays of (zeta, delta, trans) (eq. 7c's parametrisation)."""
     d = qf - q0
     length = float(np.linalg.norm(d))
@@ -167,16 +169,19 @@ def _length(wp: np.ndarray) -> float:
     return float(np.linalg.norm(np.diff(wp, axis=0), axis=1).sum())
 
 
-def _template_waypoints(q0: np.ndarray, qf: np.ndarray, e1: np.ndarray, e2: np.ndarray, coef: np.ndarray,
-                        length: float) -> np.ndarray:  # fmt: skip
+def _template_waypoints(
+    q0: np.ndarray, qf: np.ndarray, e1: np.ndarray, e2: np.ndarray, coef: np.ndarray, length: float
+) -> np.ndarray:
     """Waypoints (M, 4, 3) of template rows, in the compiled screen's own arithmetic (so the
     points the screen passed are these points, to the last bit)."""
     d = qf - q0
     h = length * (coef[:, 0:1] * e1 + coef[:, 1:2] * e2)
     sign = np.where(coef[:, 2:3] > 0.5, -1.0, 1.0)
     m = len(coef)
-    return np.stack([np.broadcast_to(q0, (m, 3)), q0 + d / 3.0 + h, q0 + 2.0 * d / 3.0 + sign * h,
-                     np.broadcast_to(qf, (m, 3))], axis=1)  # fmt: skip
+    return np.stack(
+        [np.broadcast_to(q0, (m, 3)), q0 + d / 3.0 + h, q0 + 2.0 * d / 3.0 + sign * h, np.broadcast_to(qf, (m, 3))],
+        axis=1,
+    )
 
 
 def ranked_candidates(
@@ -191,13 +196,16 @@ def ranked_candidates(
         e1, e2 = _basis(d / length)
         rows = screen.template_feasible(q0, qf, e1, e2, LENGTH_COEF, limit)
         wps = _template_waypoints(q0, qf, e1, e2, LENGTH_COEF[rows], length)
-        return [Candidate(w, _morphology(k), float(LENGTH_PARAMS[k, 0]), float(LENGTH_PARAMS[k, 1]), _length(w))
-                for w, k in zip(wps, rows.tolist())]  # fmt: skip
+        return [
+            Candidate(w, _morphology(k), float(LENGTH_PARAMS[k, 0]), float(LENGTH_PARAMS[k, 1]), _length(w))
+            for w, k in zip(wps, rows.tolist())
+        ]
     zz, dd, tt, _, wps = _sorted_candidates(q0, qf, metric)
     alive = np.flatnonzero(screen.paths_inside(wps))[:limit]
     lengths = np.linalg.norm(np.diff(wps[alive], axis=1), axis=-1).sum(axis=-1)
     return [
-        Candidate(wps[k], "trans" if tt[k] else "cis", float(zz[k]), float(dd[k]), float(lk)) for k, lk in zip(alive, lengths)
+        Candidate(wps[k], "trans" if tt[k] else "cis", float(zz[k]), float(dd[k]), float(lk))
+        for k, lk in zip(alive, lengths)
     ]
 
 

@@ -50,7 +50,9 @@ VIA_COST_RAD = math.radians(0.4)
 class TimeField(PaddedBox):
     """26-connected BFS levels (cells of L-inf travel) from one goal cell over A3."""
 
-    def __init__(self, aspect: Aspect, goal_q: np.ndarray, dist: np.ndarray | None = None, corners: bool = True) -> None:
+    def __init__(
+        self, aspect: Aspect, goal_q: np.ndarray, dist: np.ndarray | None = None, corners: bool = True
+    ) -> None:
         """corners=True: steps must not cut corners (planning); False: the plain bound.
         `dist`: levels loaded from the cache (else searched)."""
         super().__init__(aspect)
@@ -99,7 +101,9 @@ class TimeField(PaddedBox):
         if lin is None or self.dist[lin] == UNREACHED:
             return None
         goal_idx = self.aspect.index_of(self.goal_q[None])[0] - self.lo
-        path = _descend(self.dist, self.clear, self.inside, lin, self.offsets, self.box, self.strides, goal_idx.astype(np.int64))
+        path = _descend(
+            self.dist, self.clear, self.inside, lin, self.offsets, self.box, self.strides, goal_idx.astype(np.int64)
+        )
         return self.centres(path)
 
     # ----- cache ---------------------------------------------------------------------------

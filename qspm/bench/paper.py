@@ -74,7 +74,9 @@ def summarise(results: list[PlanResult]) -> dict:
     return out
 
 
-def reference_lengths(planner: Planner, qs: list[tuple[np.ndarray, np.ndarray]], progress=None) -> tuple[list[float], int]:
+def reference_lengths(
+    planner: Planner, qs: list[tuple[np.ndarray, np.ndarray]], progress=None
+) -> tuple[list[float], int]:
     """Certified near-optimal reference length per query (NaN where none certified)."""
     ref = GeodesicReference(planner.aspect, planner.screen, factor=2)
     trees: dict[bytes, tuple] = {}
@@ -191,7 +193,10 @@ def run(
         report["reference"] = {
             "method": "26-connected Dijkstra on A3 coarsened 2x (conservative), any-angle shortening, certified",
             "certified": ref_ok,
-            "ours_over_reference_length": {**_stats(ratio), "p95": round(float(np.percentile(ratio, 95)), 4) if ratio else None},
+            "ours_over_reference_length": {
+                **_stats(ratio),
+                "p95": round(float(np.percentile(ratio, 95)), 4) if ratio else None,
+            },
         }
     return report
 
@@ -269,17 +274,26 @@ def aspect_build(checker, resolutions_deg: tuple[float, ...] = (1.0, 0.5), repea
             path = Path(tmp) / "aspect.npz"
             aspect.save(path)
             disk = path.stat().st_size
-        arrays = [aspect.mask, aspect.cells, aspect.quats, aspect.clear_lb, aspect.eta_lb, aspect.certified,
-                  aspect.certified_flat]  # fmt: skip
-        rows.append({
-            "resolution_deg": res_deg,
-            "build_s": _stats(times),
-            "first_build_s": None if first is None else round(first, 3),
-            "cells_in_aspect": int(len(aspect.cells)),
-            "cells_evaluated": int(aspect.evaluated),
-            "certified_share": round(float(aspect.certified.mean()), 4),
-            "memory_mb": round(sum(a.nbytes for a in arrays) / 2**20, 1),
-            "disk_mb": round(disk / 2**20, 1),
-            "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
-        })
+        arrays = [
+            aspect.mask,
+            aspect.cells,
+            aspect.quats,
+            aspect.clear_lb,
+            aspect.eta_lb,
+            aspect.certified,
+            aspect.certified_flat,
+        ]
+        rows.append(
+            {
+                "resolution_deg": res_deg,
+                "build_s": _stats(times),
+                "first_build_s": None if first is None else round(first, 3),
+                "cells_in_aspect": int(len(aspect.cells)),
+                "cells_evaluated": int(aspect.evaluated),
+                "certified_share": round(float(aspect.certified.mean()), 4),
+                "memory_mb": round(sum(a.nbytes for a in arrays) / 2**20, 1),
+                "disk_mb": round(disk / 2**20, 1),
+                "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+            }
+        )
     return {"experiment": "aspect", "repeat": repeat, "rows": rows, "target_s_at_1deg": 5.0}

@@ -59,7 +59,9 @@ def _png(aspect: Aspect, geometry: Geometry, png: Path) -> None:
 
     for panel, axis in enumerate(range(3), start=2):
         _slice(fig.add_subplot(2, 2, panel), aspect, geometry, axis)
-    fig.suptitle(f"qSPM aspect A3 — {len(aspect.cells):,} cells of {np.degrees(aspect.resolution):g}°, geometry {geometry.name}")
+    fig.suptitle(
+        f"qSPM aspect A3 — {len(aspect.cells):,} cells of {np.degrees(aspect.resolution):g}°, geometry {geometry.name}"
+    )
     fig.tight_layout()
     fig.savefig(png, dpi=110)
     plt.close(fig)

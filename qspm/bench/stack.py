@@ -43,8 +43,15 @@ class Running:
 
     Ready when every service's liveliness token is up (services.client.wait_ready)."""
 
-    def __init__(self, port: int, start_deg=None, record: Path | None = None, cli_args: list[str] | None = None,
-                 up_args: list[str] | None = None, insecure: bool = True) -> None:  # fmt: skip
+    def __init__(
+        self,
+        port: int,
+        start_deg=None,
+        record: Path | None = None,
+        cli_args: list[str] | None = None,
+        up_args: list[str] | None = None,
+        insecure: bool = True,
+    ) -> None:
         self.port = port
         self.insecure = insecure  # the benchmarks' and tests' own stacks talk plain TCP unless asked
         self.start_deg = start_deg
@@ -176,7 +183,9 @@ def settling(t: np.ndarray, q: np.ndarray, q0: float, qf: float, band: float = 0
     """Time after which q stays within band * |travel| of the final value (5 % settling)."""
     tol = band * max(abs(qf - q0), 1e-9)
     outside = np.flatnonzero(np.abs(q - qf) > tol)
-    return float(t[outside[-1] + 1] if len(outside) and outside[-1] + 1 < len(t) else (t[0] if not len(outside) else t[-1]))
+    return float(
+        t[outside[-1] + 1] if len(outside) and outside[-1] + 1 < len(t) else (t[0] if not len(outside) else t[-1])
+    )
 
 
 def ex3(port: int = 17470, hold_s: float = 1.0, out: Path | None = None, strategies=("paper", "synchronized")) -> dict:
@@ -194,8 +203,12 @@ def ex3(port: int = 17470, hold_s: float = 1.0, out: Path | None = None, strateg
                         traces.append(trace)
         finally:
             tr.close()
-    report = {"ok": all(r.get("ok") for r in rows), "rows": rows, "summary": _summary(rows, strategies),
-              "paper_avg": TABLE3["avg"]}  # fmt: skip
+    report = {
+        "ok": all(r.get("ok") for r in rows),
+        "rows": rows,
+        "summary": _summary(rows, strategies),
+        "paper_avg": TABLE3["avg"],
+    }
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "bench-ex3.json").write_text(json.dumps(report, indent=2))
@@ -240,8 +253,16 @@ def _trial(session, keys: Keys, tr: Trace, k: int, point, strategy: str, hold_s:
         row["ratio_to_bound_plus_ramps"] = round(row["motion_s"] / (row["bound_s"] + row["ramps_s"]), 4)
         # Stricter: as if the path were one segment (its via points' ramps counted as overhead).
         row["ratio_to_bound_plus_one_ramp"] = round(row["motion_s"] / (row["bound_s"] + row["one_ramp_s"]), 4)
-    trace = {"trial": k, "strategy": strategy, "t": t, "q": q, "theta2c": np.degrees(np.array([s[2] for s in samples])),
-             "path": np.degrees(st.path) if st.path else None, "poses": poses, "t0": t0}  # fmt: skip
+    trace = {
+        "trial": k,
+        "strategy": strategy,
+        "t": t,
+        "q": q,
+        "theta2c": np.degrees(np.array([s[2] for s in samples])),
+        "path": np.degrees(st.path) if st.path else None,
+        "poses": poses,
+        "t0": t0,
+    }
     return row, trace
 
 
@@ -394,16 +415,22 @@ def estop_latency(running: Running, session, keys: Keys, trials: int = 50, stale
     finally:
         tr.close()
 
-    return {"estop_to_quick_stop_ms": _percentiles(estop_ms, 2, with_max=True),
-            "stale_encoder_to_quick_stop_ms": _percentiles(stale_ms, 2, with_max=True),
-            "targets_ms": {"estop": 20, "stale": 150}}  # fmt: skip
+    return {
+        "estop_to_quick_stop_ms": _percentiles(estop_ms, 2, with_max=True),
+        "stale_encoder_to_quick_stop_ms": _percentiles(stale_ms, 2, with_max=True),
+        "targets_ms": {"estop": 20, "stale": 150},
+    }
 
 
 def _percentiles(x: list[float], digits: int = 3, with_max: bool = False) -> dict:
     """n, p50 and p99 (and the largest) of a list of times, rounded; {"n": 0} when empty."""
     if not x:
         return {"n": 0}
-    out = {"n": len(x), "p50": round(float(np.percentile(x, 50)), digits), "p99": round(float(np.percentile(x, 99)), digits)}
+    out = {
+        "n": len(x),
+        "p50": round(float(np.percentile(x, 50)), digits),
+        "p99": round(float(np.percentile(x, 99)), digits),
+    }
     if with_max:
         out["max"] = round(max(x), digits)
     return out
@@ -470,7 +497,10 @@ def stack_latency(running: Running, session, n: int = 200, estop_trials: int = 5
             raise RuntimeError("the echo queryable did not start")
         payload = encode(req)
         _fabric_rtt(session, echo_key, payload)  # its route is set up before the first timed query
-        probes = ((rtts, lambda: _plan_rtt(session, keys, req)), (fabric, lambda: _fabric_rtt(session, echo_key, payload)))
+        probes = (
+            (rtts, lambda: _plan_rtt(session, keys, req)),
+            (fabric, lambda: _fabric_rtt(session, echo_key, payload)),
+        )
         for k in range(n):  # in turn, each going first every other time: the same machine state for both
             for times, probe in probes if k % 2 == 0 else probes[::-1]:
                 if (ms := probe()) is not None:
@@ -490,8 +520,10 @@ def stack_latency(running: Running, session, n: int = 200, estop_trials: int = 5
 
         return cb
 
-    subs = [session.declare_subscriber(keys.state_command, seen("state_command")),
-            session.declare_subscriber(keys.move_jp, seen("move_jp"))]  # fmt: skip
+    subs = [
+        session.declare_subscriber(keys.state_command, seen("state_command")),
+        session.declare_subscriber(keys.move_jp, seen("move_jp")),
+    ]
     tr = Trace(session, keys)
     try:
         time.sleep(0.3)

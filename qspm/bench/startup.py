@@ -44,8 +44,11 @@ def memory_mb(pid: int) -> dict[str, float]:
         if len(parts) >= 2 and parts[1].isdigit():
             kb[parts[0].rstrip(":")] = int(parts[1])
     uss = kb.get("Private_Clean", 0) + kb.get("Private_Dirty", 0)
-    return {"rss_mb": round(kb.get("Rss", 0) / 1024, 1), "pss_mb": round(kb.get("Pss", 0) / 1024, 1),
-            "uss_mb": round(uss / 1024, 1)}  # fmt: skip
+    return {
+        "rss_mb": round(kb.get("Rss", 0) / 1024, 1),
+        "pss_mb": round(kb.get("Pss", 0) / 1024, 1),
+        "uss_mb": round(uss / 1024, 1),
+    }
 
 
 def ready_at(log_dir: Path, name: str) -> float | None:
@@ -110,10 +113,23 @@ def one_stack(port: int, replicas: int, env: dict, timeout_s: float = 900.0, alo
     restart each service in turn and time it starting alone; stop it."""
     work = Path(tempfile.mkdtemp(prefix="qspm-startup-"))
     ready = work / "ready.json"
-    argv = [sys.executable, "-m", "qspm", "--quiet", "up", "--port", str(port), "--ready-file", str(ready),
-            "--planners", str(replicas)]  # fmt: skip
+    argv = [
+        sys.executable,
+        "-m",
+        "qspm",
+        "--quiet",
+        "up",
+        "--port",
+        str(port),
+        "--ready-file",
+        str(ready),
+        "--planners",
+        str(replicas),
+    ]
     t0 = time.time()
-    proc = subprocess.Popen(argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    proc = subprocess.Popen(
+        argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True
+    )
     try:
         end = time.monotonic() + timeout_s
         while not ready.exists() and proc.poll() is None and time.monotonic() < end:
@@ -162,8 +178,9 @@ def _median_rows(runs: list[dict]) -> dict:
     return out
 
 
-def startup(port: int = 17480, repeat: int = 3, replicas: tuple[int, ...] = (1, 3), cold: bool = True,
-            progress=None) -> dict:  # fmt: skip
+def startup(
+    port: int = 17480, repeat: int = 3, replicas: tuple[int, ...] = (1, 3), cold: bool = True, progress=None
+) -> dict:
     """Warm runs (`repeat` of each replica count) and, with `cold`, one cold run of one replica.
     Certificates go to a temporary folder, so the stack runs as deployed (mutual TLS)."""
     say = progress or (lambda *_: None)
@@ -183,10 +200,18 @@ def startup(port: int = 17480, repeat: int = 3, replicas: tuple[int, ...] = (1, 
                 env["NUMBA_CACHE_DIR"] = str(scratch / f"numba-{i}")
                 env["QSPM_CACHE_DIR"] = str(scratch / f"cache-{i}")
             runs.setdefault(f"{kind}_{n}_planner{'s' if n > 1 else ''}", []).append(
-                one_stack(port, n, env, alone=kind == "warm" and n == 1))
+                one_stack(port, n, env, alone=kind == "warm" and n == 1)
+            )
     finally:
         shutil.rmtree(scratch, ignore_errors=True)  # a cold run's caches are hundreds of MB
     say(len(plan), len(plan))
-    rows = {key: {"runs": len(rs), "failed": sum(not r["ok"] for r in rs), "median": _median_rows(rs),
-                  "errors": [r["error"] for r in rs if not r["ok"]][:2]} for key, rs in runs.items()}  # fmt: skip
+    rows = {
+        key: {
+            "runs": len(rs),
+            "failed": sum(not r["ok"] for r in rs),
+            "median": _median_rows(rs),
+            "errors": [r["error"] for r in rs if not r["ok"]][:2],
+        }
+        for key, rs in runs.items()
+    }
     return {"ok": all(r["failed"] == 0 for r in rows.values()), "repeat": repeat, "rows": rows}

@@ -20,8 +20,12 @@ GROUPS = (kin, aspect, plan, bench, device, stack, fuzz, certs, warm)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = Parser(prog="qspm", description="Control software of the Quasi-Spherical Parallel Manipulator (angles in degrees).")
-    p.add_argument("--geometry", metavar="FILE", help="geometry TOML (default: the built-in stand-in; env QSPM_GEOMETRY)")
+    p = Parser(
+        prog="qspm", description="Control software of the Quasi-Spherical Parallel Manipulator (angles in degrees)."
+    )
+    p.add_argument(
+        "--geometry", metavar="FILE", help="geometry TOML (default: the built-in stand-in; env QSPM_GEOMETRY)"
+    )
     p.add_argument("--quiet", action="store_true", help="no progress output on stderr")
     sub = p.add_subparsers(dest="command", required=True, parser_class=Parser)
     for group in GROUPS:

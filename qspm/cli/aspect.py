@@ -51,7 +51,9 @@ def cmd_aspect(ctx: Context, args: argparse.Namespace) -> int:
         res = math.radians(args.resolution)
     if args.action == "plot":
         if not args.out:
-            raise CliError("INVALID_REQUEST", "aspect plot needs --out FILE (.png; an interactive .html is written beside it)")
+            raise CliError(
+                "INVALID_REQUEST", "aspect plot needs --out FILE (.png; an interactive .html is written beside it)"
+            )
         aspect = ctx.aspect(resolution=res)
         from qspm.bench.plots import plot_aspect
         from qspm.cli.common import need_bench_extra
@@ -84,11 +86,16 @@ def _warm(ctx: Context) -> float:
 def register(sub) -> None:
     asp = sub.add_parser("aspect", help="the aspect A3: build, info, plot")
     asp.add_argument("action", choices=("build", "info", "plot"))
-    asp.add_argument("--out", metavar="FILE", help="plot: PNG path (HTML beside it); build/info: also write the JSON here")
+    asp.add_argument(
+        "--out", metavar="FILE", help="plot: PNG path (HTML beside it); build/info: also write the JSON here"
+    )
     asp.add_argument("--resolution", type=float, metavar="DEG", help="grid cell size (default from the geometry file)")
     asp.add_argument("--rebuild", action="store_true", help="build: ignore the cache")
-    asp.add_argument("--warm", action="store_true", help="build: then what qspm warm does (the fields and every "
-                     "kernel the services use)")  # fmt: skip
+    asp.add_argument(
+        "--warm",
+        action="store_true",
+        help="build: then what qspm warm does (the fields and every kernel the services use)",
+    )
     asp.add_argument("--samples", type=int, default=2000, help="boundary samples for the non-convexity share")
     asp.add_argument("--seed", type=int, default=0)
     add_json(asp)

@@ -80,14 +80,19 @@ def morphology_rows(rep: dict) -> list[tuple]:
     morphology of an Ex1/Ex2 report that has queries: the table both the CLI and the
     Benchmarks page print."""
     paper = rep["paper_table2_ms"]
-    return [(name, t["n"], t["p50"], t["p99"], t["mean"], paper.get(name, ("",))[0])
-            for name, row in rep["ours"]["by_morphology"].items() if (t := row["wall_ms"])["n"]]  # fmt: skip
+    return [
+        (name, t["n"], t["p50"], t["p99"], t["mean"], paper.get(name, ("",))[0])
+        for name, row in rep["ours"]["by_morphology"].items()
+        if (t := row["wall_ms"])["n"]
+    ]
 
 
 def _bench_table(rep: dict) -> str:
     """Human summary: one row per morphology, ours next to the paper's Table 2 and RRT-Connect."""
     ours = rep["ours"]
-    lines = [f"{rep['experiment']}: {ours['queries']} queries, success {ours['success_rate']:.1%}, share {ours['share']}"]
+    lines = [
+        f"{rep['experiment']}: {ours['queries']} queries, success {ours['success_rate']:.1%}, share {ours['share']}"
+    ]
     lines.append(f"{'morphology':<14}{'n':>6}{'p50 ms':>10}{'p99 ms':>10}{'mean ms':>10}{'paper mean':>12}")
     for name, n, p50, p99, mean, ref in morphology_rows(rep):
         lines.append(f"{name:<14}{n:>6}{p50:>10.3f}{p99:>10.3f}{mean:>10.3f}{ref!s:>12}")
@@ -112,9 +117,12 @@ def _aspect(ctx: Context, args: argparse.Namespace, bench) -> int:
         out = bench.aspect_build(ctx.checker, resolutions, repeat=args.n or 3, progress=prog.update)
     out["machine"] = bench.machine_info()
     out["ok"] = True
-    rows = [f"{r['resolution_deg']} deg: build p50 {r['build_s'].get('p50')} s, p99 {r['build_s'].get('p99')} s "
-            f"(first {r['first_build_s']} s), {r['cells_in_aspect']} cells, {r['certified_share']:.0%} certified, "
-            f"{r['memory_mb']} MB in memory, {r['disk_mb']} MB on disk" for r in out["rows"]]  # fmt: skip
+    rows = [
+        f"{r['resolution_deg']} deg: build p50 {r['build_s'].get('p50')} s, p99 {r['build_s'].get('p99')} s "
+        f"(first {r['first_build_s']} s), {r['cells_in_aspect']} cells, {r['certified_share']:.0%} certified, "
+        f"{r['memory_mb']} MB in memory, {r['disk_mb']} MB on disk"
+        for r in out["rows"]
+    ]
     emit(args, out, "\n".join(rows))
     return EXIT_OK
 
@@ -136,9 +144,12 @@ def _startup(ctx: Context, args: argparse.Namespace) -> int:
         if not med:
             lines.append(f"{key}: failed {row['errors']}")
             continue
-        procs = ", ".join(f"{n} {p['start_to_ready_s']} s" + (f" (alone {p['alone_start_to_ready_s']} s)"
-                                                               if p.get("alone_start_to_ready_s") else "")
-                          + f" / {p['uss_mb']} MB uss" for n, p in med["processes"].items())  # fmt: skip
+        procs = ", ".join(
+            f"{n} {p['start_to_ready_s']} s"
+            + (f" (alone {p['alone_start_to_ready_s']} s)" if p.get("alone_start_to_ready_s") else "")
+            + f" / {p['uss_mb']} MB uss"
+            for n, p in med["processes"].items()
+        )
         lines.append(f"{key} (median of {row['runs']}): stack {med['stack_ready_s']} s; {procs}")
     emit(args, out, "\n".join(lines))
     return EXIT_OK if out["ok"] else EXIT_FAILED
@@ -160,36 +171,66 @@ def _throughput(args: argparse.Namespace) -> int:
     from qspm.bench.paper import machine_info
 
     out["machine"] = machine_info()
-    text = (f"{out['queries_per_s']} plans/s with {out['clients']} clients over {out['replicas']} replicas; "
-            f"latency {out['latency_ms']}; per replica {out['per_replica']}; errors {out['errors']}")  # fmt: skip
+    text = (
+        f"{out['queries_per_s']} plans/s with {out['clients']} clients over {out['replicas']} replicas; "
+        f"latency {out['latency_ms']}; per replica {out['per_replica']}; errors {out['errors']}"
+    )
     emit(args, out, text)
     return EXIT_OK if out.get("ok") else EXIT_FAILED
 
 
 def register(sub) -> None:
-    bn = sub.add_parser("bench", help="benchmarks: ex1, ex2 (planner); aspect (its build); ex3, latency (a stack "
-                        "they start); throughput (a running stack); startup (qspm up, warm and cold); "
-                        "report (run them and rewrite docs/benchmarks.md and the README's figures)")  # fmt: skip
+    bn = sub.add_parser(
+        "bench",
+        help="benchmarks: ex1, ex2 (planner); aspect (its build); ex3, latency (a stack "
+        "they start); throughput (a running stack); startup (qspm up, warm and cold); "
+        "report (run them and rewrite docs/benchmarks.md and the README's figures)",
+    )
     bn.add_argument("experiment", choices=("ex1", "ex2", "aspect", "ex3", "latency", "throughput", "startup", "report"))
     bn.add_argument("--port", type=int, default=17470, help="ex3/latency: router port of the stack they start")
-    bn.add_argument("--n", type=int, help=f"ex1/ex2: boundary points (ex2: n*(n-1) pairs; default {BOUNDARY_POINTS}); "
-                    f"latency: plan queries (default {LATENCY_QUERIES})")  # fmt: skip
+    bn.add_argument(
+        "--n",
+        type=int,
+        help=f"ex1/ex2: boundary points (ex2: n*(n-1) pairs; default {BOUNDARY_POINTS}); "
+        f"latency: plan queries (default {LATENCY_QUERIES})",
+    )
     bn.add_argument("--seed", type=int, default=0)
-    bn.add_argument("--resolution", type=float, action="append", metavar="DEG",
-                    help="aspect: grid resolution to build at (repeatable; default 1 and 0.5); --n builds each")  # fmt: skip
+    bn.add_argument(
+        "--resolution",
+        type=float,
+        action="append",
+        metavar="DEG",
+        help="aspect: grid resolution to build at (repeatable; default 1 and 0.5); --n builds each",
+    )
     bn.add_argument("--timeout", type=float, default=1.0, help="per-query timeout, seconds")
     bn.add_argument("--out", metavar="DIR", help="write bench-<exp>.json and a Fig. 9-like PNG here")
     bn.add_argument("--no-reference", action="store_true", help="skip the near-optimal reference paths")
-    bn.add_argument("--metric", choices=("length", "time"), default="length",
-                    help="ex1/ex2: what our planner minimises; time also reports motion time against the grid bound")  # fmt: skip
-    bn.add_argument("--replicas", type=int, action="append", metavar="N",
-                    help="startup: planner replicas of a run (repeatable; default 1 and 3); --n runs of each")
+    bn.add_argument(
+        "--metric",
+        choices=("length", "time"),
+        default="length",
+        help="ex1/ex2: what our planner minimises; time also reports motion time against the grid bound",
+    )
+    bn.add_argument(
+        "--replicas",
+        type=int,
+        action="append",
+        metavar="N",
+        help="startup: planner replicas of a run (repeatable; default 1 and 3); --n runs of each",
+    )
     bn.add_argument("--no-cold", action="store_true", help="startup: warm runs only (no run from empty caches)")
-    bn.add_argument("--only", metavar="A,B", help="report: these benchmarks only (ex1, ex2, time, latency, ex3, startup, fresh)")
-    bn.add_argument("--quick", action="store_true", help="report: small sizes (a check that it works, not figures to keep)")
+    bn.add_argument(
+        "--only", metavar="A,B", help="report: these benchmarks only (ex1, ex2, time, latency, ex3, startup, fresh)"
+    )
+    bn.add_argument(
+        "--quick", action="store_true", help="report: small sizes (a check that it works, not figures to keep)"
+    )
     bn.add_argument("--page", default=str(_ROOT / "docs" / "benchmarks.md"), help="report: the page to rewrite")
-    bn.add_argument("--readme", default=str(_ROOT / "README.md"), help="report: the README whose figures table to rewrite "
-                    "('' for none)")  # fmt: skip
+    bn.add_argument(
+        "--readme",
+        default=str(_ROOT / "README.md"),
+        help="report: the README whose figures table to rewrite ('' for none)",
+    )
     bn.add_argument("--clients", type=int, default=8, help="throughput: concurrent closed-loop clients")
     bn.add_argument("--seconds", type=float, default=20.0, help="throughput: how long to load the stack")
     from services.config import add_zenoh_flags

@@ -113,9 +113,18 @@ class StderrProgress:
     def __enter__(self):
         if not self.quiet:
             from rich.console import Console
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                Progress,
+                SpinnerColumn,
+                TextColumn,
+                TimeElapsedColumn,
+            )
 
-            cols = (BarColumn(), MofNCompleteColumn()) if self.bar else (SpinnerColumn(), TextColumn("{task.description}"))
+            cols = (
+                (BarColumn(), MofNCompleteColumn()) if self.bar else (SpinnerColumn(), TextColumn("{task.description}"))
+            )
             self._progress = Progress(*cols, TimeElapsedColumn(), console=Console(stderr=True), transient=True)
             self._progress.start()
             self._task = self._progress.add_task(self.description, total=None)

@@ -53,15 +53,21 @@ def cmd_sim(ctx: Context, args: argparse.Namespace) -> int:
         if args.json:
             print(json.dumps(info), flush=True)
         else:
-            tcp_faces = "".join(f", {k} on {v}" for k, v in (("encoders", ports.encoder_tcp), ("Modbus RTU", ports.modbus_tcp))
-                                if v)  # fmt: skip
-            print(f"qspm sim: encoders on {ports.encoder}, Modbus RTU on {ports.modbus}{tcp_faces} (ports in {ports_file}); "
-                  "Ctrl-C stops", flush=True)  # fmt: skip
+            tcp_faces = "".join(
+                f", {k} on {v}" for k, v in (("encoders", ports.encoder_tcp), ("Modbus RTU", ports.modbus_tcp)) if v
+            )
+            print(
+                f"qspm sim: encoders on {ports.encoder}, Modbus RTU on {ports.modbus}{tcp_faces} (ports in {ports_file}); "
+                "Ctrl-C stops",
+                flush=True,
+            )
 
     try:
         run_sim(g, device, start, ports_file, args.backlash, announce, tcp)
     except OSError as exc:  # a TCP port in use or not ours to bind
-        raise CliError("CONFIG_ERROR", f"cannot serve the device over TCP on {args.tcp_host}: {exc.strerror or exc}") from None
+        raise CliError(
+            "CONFIG_ERROR", f"cannot serve the device over TCP on {args.tcp_host}: {exc.strerror or exc}"
+        ) from None
     return EXIT_OK
 
 
@@ -71,7 +77,11 @@ def cmd_drivers_probe(ctx: Context, args: argparse.Namespace) -> int:
     try:
         with open(args.ports) as fh:
             ports = json.load(fh)
-        if not isinstance(ports, dict) or not isinstance(ports.get("encoder"), str) or not isinstance(ports.get("modbus"), str):
+        if (
+            not isinstance(ports, dict)
+            or not isinstance(ports.get("encoder"), str)
+            or not isinstance(ports.get("modbus"), str)
+        ):
             raise ValueError('expected {"encoder": path, "modbus": path}')
     except (OSError, ValueError) as exc:
         raise CliError("INVALID_REQUEST", f"cannot read the ports file {args.ports}: {exc}") from None
@@ -97,10 +107,16 @@ def register(sub) -> None:
     sim = sub.add_parser("sim", help="run the simulated device (digital twin) on two pseudo-terminals")
     sim.add_argument("--start", nargs=3, type=float, metavar=("A", "B", "C"), help="start joint values (default Q_C)")
     sim.add_argument("--ports", default="qspm-sim-ports.json", help="write the port paths here (JSON)")
-    sim.add_argument("--device", metavar="FILE", help="device config TOML (default: the simulated device; env QSPM_DEVICE)")
+    sim.add_argument(
+        "--device", metavar="FILE", help="device config TOML (default: the simulated device; env QSPM_DEVICE)"
+    )
     sim.add_argument("--backlash", type=float, default=0.0, metavar="DEG", help="joint backlash to simulate")
-    sim.add_argument("--encoder-tcp", type=int, metavar="PORT", help="also serve the encoder lines on this TCP port "
-                     "(clients open socket://HOST:PORT; 0: any free port)")  # fmt: skip
+    sim.add_argument(
+        "--encoder-tcp",
+        type=int,
+        metavar="PORT",
+        help="also serve the encoder lines on this TCP port (clients open socket://HOST:PORT; 0: any free port)",
+    )
     sim.add_argument("--modbus-tcp", type=int, metavar="PORT", help="also serve the Modbus RTU line on this TCP port")
     sim.add_argument("--tcp-host", default="127.0.0.1", help="address the TCP faces listen on (0.0.0.0 in a container)")
     add_json(sim)

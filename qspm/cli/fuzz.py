@@ -27,28 +27,48 @@ def cmd_fuzz(ctx: Context, args: argparse.Namespace) -> int:
         if args.certs:
             os.environ["QSPM_CERTS"] = args.certs  # for this client and the stack it starts
         ensure_certs(Path(load_config().security.certs), lambda msg: print(msg, file=sys.stderr))
-    running = Running(args.port, start_deg=list(TABLE1_DEG[0]), up_args=[] if args.flood else ["--reset-rate", "0"],
-                      insecure=not args.tls)  # fmt: skip
+    running = Running(
+        args.port,
+        start_deg=list(TABLE1_DEG[0]),
+        up_args=[] if args.flood else ["--reset-rate", "0"],
+        insecure=not args.tls,
+    )
     if args.flood:
         from services import client
 
         with running as session:
             probe = client.open_session(running.cfg)  # a second client: the e-stop and the watch
             try:
-                out = fuzz.flood(running.cfg, probe, running.keys, Path(running.info["logs"]), n=args.flood,
-                                 pids=running.info.get("pids"), estop=not args.no_estop)  # fmt: skip
+                out = fuzz.flood(
+                    running.cfg,
+                    probe,
+                    running.keys,
+                    Path(running.info["logs"]),
+                    n=args.flood,
+                    pids=running.info.get("pids"),
+                    estop=not args.no_estop,
+                )
             finally:
                 probe.close()
         emit(args, out, str(out))
         return EXIT_OK
     with running as session:
-        out = fuzz.campaign(session, running.keys, n=args.messages, seed=args.seed, pids=running.info.get("pids"),
-                            rate=args.rate, replay=not args.no_replay)  # fmt: skip
+        out = fuzz.campaign(
+            session,
+            running.keys,
+            n=args.messages,
+            seed=args.seed,
+            pids=running.info.get("pids"),
+            rate=args.rate,
+            replay=not args.no_replay,
+        )
     out["router_reset_rate_per_s"] = 0  # off: every message reached a decoder
-    text = (f"{out['messages']} messages in {out['send_s']} s ({out['rate_per_s']}/s); joints moved "
-            f"{out['max_joint_motion_deg']} deg; liveliness lost {out['liveliness_lost']}; valid query after: "
-            f"{out['valid_query_after']}; RSS before {out['rss_kib_before']} after {out['rss_kib_after']} KiB; "
-            f"grew when sent again: {out['memory_growing'] if out['replayed'] else 'not sent again'}")  # fmt: skip
+    text = (
+        f"{out['messages']} messages in {out['send_s']} s ({out['rate_per_s']}/s); joints moved "
+        f"{out['max_joint_motion_deg']} deg; liveliness lost {out['liveliness_lost']}; valid query after: "
+        f"{out['valid_query_after']}; RSS before {out['rss_kib_before']} after {out['rss_kib_after']} KiB; "
+        f"grew when sent again: {out['memory_growing'] if out['replayed'] else 'not sent again'}"
+    )
     emit(args, out, ("ok: " if out["ok"] else "FAILED: ") + text)
     return EXIT_OK if out["ok"] else EXIT_FAILED
 
@@ -58,13 +78,25 @@ def register(sub) -> None:
     fz.add_argument("--messages", type=int, default=100_000, help="how many (default 100 000; CI runs 5 000)")
     fz.add_argument("--seed", type=int, default=0)
     fz.add_argument("--rate", type=float, default=2000.0, help="messages per second")
-    fz.add_argument("--no-replay", action="store_true",
-                    help="send the messages once (by default twice: no service's memory may grow the second time)")
-    fz.add_argument("--flood", type=int, metavar="N", help="instead: N valid reset requests in one burst while a reset runs")
-    fz.add_argument("--no-estop", action="store_true",
-                    help="with --flood: no e-stop during the burst (the motor state's gaps are then the flood's alone)")
-    fz.add_argument("--tls", action="store_true", help="run that stack as deployed: mutual TLS and access control "
-                    "(certificates from --certs or QSPM_CERTS, made there if missing, as qspm up does)")  # fmt: skip
+    fz.add_argument(
+        "--no-replay",
+        action="store_true",
+        help="send the messages once (by default twice: no service's memory may grow the second time)",
+    )
+    fz.add_argument(
+        "--flood", type=int, metavar="N", help="instead: N valid reset requests in one burst while a reset runs"
+    )
+    fz.add_argument(
+        "--no-estop",
+        action="store_true",
+        help="with --flood: no e-stop during the burst (the motor state's gaps are then the flood's alone)",
+    )
+    fz.add_argument(
+        "--tls",
+        action="store_true",
+        help="run that stack as deployed: mutual TLS and access control "
+        "(certificates from --certs or QSPM_CERTS, made there if missing, as qspm up does)",
+    )
     fz.add_argument("--certs", metavar="DIR", help="with --tls: the lab's certificates (qspm certs init)")
     fz.add_argument("--port", type=int, default=17472, help="router port of the stack it starts")
     add_json(fz)

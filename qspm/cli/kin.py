@@ -59,7 +59,9 @@ def cmd_kin_fk(ctx: Context, args: argparse.Namespace) -> int:
             raise CliError("INVALID_REQUEST", f"--mode must be 1..8, got {mode}")
         sol = kin.fk_mode(q, mode)
         if sol is None:
-            raise CliError("NO_SOLUTION", f"no assembly of the platform in mode m{mode} for these joint values", EXIT_FAILED)
+            raise CliError(
+                "NO_SOLUTION", f"no assembly of the platform in mode m{mode} for these joint values", EXIT_FAILED
+            )
         r = sol.rotation
     pose = kin.pose(r[None])[0]
     payload = {
@@ -85,7 +87,11 @@ def cmd_kin_jac(ctx: Context, args: argparse.Namespace) -> int:
         raise CliError("NO_SOLUTION", f"no assembly in the operating mode m{ctx.geometry.operating_mode}", EXIT_FAILED)
     j = ctx.kin.jacobian(q[None], sol.rotation[None])[0]
     payload = {"ok": True, "J": np.round(j, 9).tolist(), "eta": round(sol.eta, 6), "mode": sol.mode}
-    emit(args, payload, "J =\n" + "\n".join("  " + " ".join(f"{x:+.6f}" for x in row) for row in j) + f"\neta = {sol.eta:.6f}")
+    emit(
+        args,
+        payload,
+        "J =\n" + "\n".join("  " + " ".join(f"{x:+.6f}" for x in row) for row in j) + f"\neta = {sol.eta:.6f}",
+    )
     return EXIT_OK
 
 

@@ -30,7 +30,8 @@ def cmd_plan(ctx: Context, args: argparse.Namespace) -> int:
             f"(search {reply.search_ms:.3f} ms, certify {reply.certify_ms:.3f} ms; {c['samples']} exact samples, "
             f"clearance >= {c['continuous_clearance_mm']:.3f} mm)"
             + (f", round trip {extra['rtt_ms']} ms" if "rtt_ms" in extra else "")
-            + ":\n" + "\n".join(f"  {w}" for w in out["waypoints_deg"])
+            + ":\n"
+            + "\n".join(f"  {w}" for w in out["waypoints_deg"])
         )
     else:
         text = f"qspm: error [{reply.error.code}]: {reply.error.message}"
@@ -63,7 +64,9 @@ def _plan_here(ctx: Context, req) -> tuple[object, dict]:
     from qspm.cli.common import StderrProgress
 
     planner = Planner(ctx.checker, ctx.aspect())
-    with StderrProgress(ctx.quiet, "compiling the planner's kernels (the first run after an install takes a while)", bar=False):
+    with StderrProgress(
+        ctx.quiet, "compiling the planner's kernels (the first run after an install takes a while)", bar=False
+    ):
         planner.compile_kernels()  # before the request's deadline starts: compilation never times it out
     qf = None if req.qf is None else np.asarray(req.qf)
     res = planner.plan(PlanRequest(np.asarray(req.q0), qf, req.planner, req.metric, req.timeout, req.seed))

@@ -25,8 +25,15 @@ from qspm.cli.common import EXIT_FAILED, EXIT_OK, CliError, Context, emit
 
 ROOT = Path(__file__).resolve().parents[2]
 # name -> (full size, quick size): what each benchmark runs at
-SIZES = {"ex1": (200, 20), "ex2": (25, 5), "time": (100, 10), "latency": (200, 20), "startup": (3, 1), "ex3": (1, 1),
-         "fresh": (1, 1)}  # fmt: skip
+SIZES = {
+    "ex1": (200, 20),
+    "ex2": (25, 5),
+    "time": (100, 10),
+    "latency": (200, 20),
+    "startup": (3, 1),
+    "ex3": (1, 1),
+    "fresh": (1, 1),
+}
 ALL = tuple(SIZES)
 
 
@@ -47,8 +54,10 @@ def _planner_bench(ctx: Context, experiment: str, n: int, metric: str, headline:
     rows.append(["RRT-Connect alone", rr.get("n"), rr.get("p50"), rr.get("p99"), rr.get("mean"), ""])
     table = _md_table(["queries", "n", "p50 ms", "p99 ms", "mean ms", "paper mean ms"], rows)
     ratio = rep["rrt_over_ours_time_ratio"].get("p50")
-    extra = f"\n\nRRT-Connect time / ours, per query: p50 {ratio}×; ours length / RRT-Connect's: p50 " \
-            f"{rep['ours_over_rrt_length_ratio'].get('p50')}; success {rep['ours']['success_rate']:.1%}."  # fmt: skip
+    extra = (
+        f"\n\nRRT-Connect time / ours, per query: p50 {ratio}×; ours length / RRT-Connect's: p50 "
+        f"{rep['ours_over_rrt_length_ratio'].get('p50')}; success {rep['ours']['success_rate']:.1%}."
+    )
     if "time" in rep:
         r = rep["time"]["motion_over_bound"]
         extra += f" Motion time / the grid's L∞ bound: p50 {r.get('p50')}, p99 {r.get('p99')}, max {r.get('max')}."
@@ -59,24 +68,59 @@ def _latency(port: int, n: int) -> tuple[dict, str]:
     from qspm.bench import stack as live
 
     out = live.latency(port=port, n=n, estop_trials=max(5, n // 4))
-    keys = [("plan round trip", "plan_rtt_ms"), ("bare queryable, same router", "fabric_rtt_ms"),
-            ("e-stop put → quick stop on every drive", "estop_to_quick_stop_ms"),
-            ("stale encoder → quick stop", "stale_encoder_to_quick_stop_ms")]  # fmt: skip
-    rows = [[label, out.get(k, {}).get("n"), out.get(k, {}).get("p50"), out.get(k, {}).get("p99"), out.get(k, {}).get("max")]
-            for label, k in keys]  # fmt: skip
+    keys = [
+        ("plan round trip", "plan_rtt_ms"),
+        ("bare queryable, same router", "fabric_rtt_ms"),
+        ("e-stop put → quick stop on every drive", "estop_to_quick_stop_ms"),
+        ("stale encoder → quick stop", "stale_encoder_to_quick_stop_ms"),
+    ]
+    rows = [
+        [
+            label,
+            out.get(k, {}).get("n"),
+            out.get(k, {}).get("p50"),
+            out.get(k, {}).get("p99"),
+            out.get(k, {}).get("max"),
+        ]
+        for label, k in keys
+    ]
     table = _md_table(["what", "n", "p50 ms", "p99 ms", "max ms"], rows)
-    return {"plan_rtt_p50_ms": out.get("plan_rtt_ms", {}).get("p50"),
-            "estop_p99_ms": out.get("estop_to_quick_stop_ms", {}).get("p99")}, table  # fmt: skip
+    return {
+        "plan_rtt_p50_ms": out.get("plan_rtt_ms", {}).get("p50"),
+        "estop_p99_ms": out.get("estop_to_quick_stop_ms", {}).get("p99"),
+    }, table
 
 
 def _ex3(port: int) -> tuple[dict, str]:
     from qspm.bench import stack as live
 
     out = live.ex3(port=port)
-    rows = [[r["trial"], r["strategy"], r.get("motion_s"), r.get("bound_s"), r.get("ratio_to_bound_plus_ramps"),
-             r.get("settling_s"), r.get("residual_deg"), r.get("tube_deviation_deg")] for r in out["rows"]]  # fmt: skip
-    table = _md_table(["trial", "strategy", "motion s", "L∞ bound s", "motion / (bound + ramps)", "5 % settling s (per joint)",
-                       "residual deg", "tube deviation deg"], rows)  # fmt: skip
+    rows = [
+        [
+            r["trial"],
+            r["strategy"],
+            r.get("motion_s"),
+            r.get("bound_s"),
+            r.get("ratio_to_bound_plus_ramps"),
+            r.get("settling_s"),
+            r.get("residual_deg"),
+            r.get("tube_deviation_deg"),
+        ]
+        for r in out["rows"]
+    ]
+    table = _md_table(
+        [
+            "trial",
+            "strategy",
+            "motion s",
+            "L∞ bound s",
+            "motion / (bound + ramps)",
+            "5 % settling s (per joint)",
+            "residual deg",
+            "tube deviation deg",
+        ],
+        rows,
+    )
     return {"ex3_ok": out.get("ok")}, table + f"\n\nThe paper's Table 3 averages: {out['paper_avg']}."
 
 
@@ -88,22 +132,40 @@ def _startup(port: int, repeat: int, quick: bool) -> tuple[dict, str]:
     for key, row in out["rows"].items():
         med = row["median"]
         for name, p in (med or {}).get("processes", {}).items():
-            rows.append([key, name, p["start_to_ready_s"], p.get("alone_start_to_ready_s", ""), p["rss_mb"], p["pss_mb"],
-                         p["uss_mb"]])  # fmt: skip
+            rows.append(
+                [
+                    key,
+                    name,
+                    p["start_to_ready_s"],
+                    p.get("alone_start_to_ready_s", ""),
+                    p["rss_mb"],
+                    p["pss_mb"],
+                    p["uss_mb"],
+                ]
+            )
         if med:
             rows.append([key, "**whole stack** (`qspm up` → ready file)", med["stack_ready_s"], "", "", "", ""])
-    table = _md_table(["run (median)", "process", "start → ready s (all at once)", "restarted alone s", "RSS MB", "PSS MB",
-                       "USS MB"], rows)  # fmt: skip
+    table = _md_table(
+        ["run (median)", "process", "start → ready s (all at once)", "restarted alone s", "RSS MB", "PSS MB", "USS MB"],
+        rows,
+    )
     warm = out["rows"].get("warm_1_planner", {}).get("median") or {}
     planner = warm.get("processes", {}).get("planner", {})
-    return {"stack_ready_warm_s": warm.get("stack_ready_s"), "planner_ready_warm_s": planner.get("alone_start_to_ready_s")}, table
+    return {
+        "stack_ready_warm_s": warm.get("stack_ready_s"),
+        "planner_ready_warm_s": planner.get("alone_start_to_ready_s"),
+    }, table
 
 
 def fresh_environment(home: Path, **extra: str) -> dict[str, str]:
     """The environment of a new user: a HOME of its own, none of this shell's QSPM_*, NUMBA_*
     or XDG_* settings nor its virtual environment; pip's download cache kept (not ours)."""
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("QSPM_", "NUMBA_", "XDG_", "PYTEST", "VIRTUAL_ENV"))}
-    env.update(HOME=str(home), PIP_CACHE_DIR=os.environ.get("PIP_CACHE_DIR") or str(Path.home() / ".cache" / "pip"), **extra)
+    env = {
+        k: v for k, v in os.environ.items() if not k.startswith(("QSPM_", "NUMBA_", "XDG_", "PYTEST", "VIRTUAL_ENV"))
+    }
+    env.update(
+        HOME=str(home), PIP_CACHE_DIR=os.environ.get("PIP_CACHE_DIR") or str(Path.home() / ".cache" / "pip"), **extra
+    )
     env["PATH"] = os.pathsep.join(p for p in env.get("PATH", "").split(os.pathsep) if ".venv" not in p)
     return env
 
@@ -122,9 +184,16 @@ def fresh_clone_run(timeout_s: float = 1800) -> tuple[dict, str]:
         seconds = round(time.monotonic() - t0, 1)
         out = done.stdout + done.stderr
         steps = next((line for line in out.splitlines() if line.startswith("qspm warm: ")), "")
-        row = [["`./run` on a fresh clone, first time", "ok" if done.returncode == 0 else f"exit {done.returncode}", seconds]]
-        return {"fresh_clone_run_s": seconds, "fresh_ok": done.returncode == 0}, \
-            _md_table(["what", "outcome", "seconds"], row) + (f"\n\n`{steps}`" if steps else "")  # fmt: skip
+        row = [
+            [
+                "`./run` on a fresh clone, first time",
+                "ok" if done.returncode == 0 else f"exit {done.returncode}",
+                seconds,
+            ]
+        ]
+        return {"fresh_clone_run_s": seconds, "fresh_ok": done.returncode == 0}, _md_table(
+            ["what", "outcome", "seconds"], row
+        ) + (f"\n\n`{steps}`" if steps else "")
     finally:
         shutil.rmtree(work, ignore_errors=True)
 
@@ -137,12 +206,14 @@ def replace_section(text: str, name: str, body: str) -> str:
     return pattern.sub(lambda m: m.group(1) + body + m.group(2), text)
 
 
-FIGURES = (("fresh_clone_run_s", "`./run` on a fresh clone, first time", "s"),
-           ("stack_ready_warm_s", "`qspm up` to every service ready, warm", "s"),
-           ("planner_ready_warm_s", "planner service restarted alone to ready, warm", "s"),
-           ("rrt_over_ours_p50", "Ex1: RRT-Connect time / ours, per query, p50", "×"),
-           ("plan_rtt_p50_ms", "plan round trip through the router, p50", "ms"),
-           ("estop_p99_ms", "e-stop put → quick stop on every drive, p99", "ms"))  # fmt: skip
+FIGURES = (
+    ("fresh_clone_run_s", "`./run` on a fresh clone, first time", "s"),
+    ("stack_ready_warm_s", "`qspm up` to every service ready, warm", "s"),
+    ("planner_ready_warm_s", "planner service restarted alone to ready, warm", "s"),
+    ("rrt_over_ours_p50", "Ex1: RRT-Connect time / ours, per query, p50", "×"),
+    ("plan_rtt_p50_ms", "plan round trip through the router, p50", "ms"),
+    ("estop_p99_ms", "e-stop put → quick stop on every drive, p99", "ms"),
+)
 
 
 def figures_table(figures: dict, when: str) -> str:
@@ -175,8 +246,10 @@ def cmd_report(ctx: Context, args: argparse.Namespace) -> int:
     machine = machine_info()
     versions = machine["versions"]
     how = "qspm bench report" + (" --quick" if args.quick else "")
-    note = (f"_{when}, {machine['cores']} cores, Python {machine['python']}, numba {versions.get('numba')}, "
-            f"eclipse-zenoh {versions.get('eclipse-zenoh')}; `{how}`._")  # fmt: skip
+    note = (
+        f"_{when}, {machine['cores']} cores, Python {machine['python']}, numba {versions.get('numba')}, "
+        f"eclipse-zenoh {versions.get('eclipse-zenoh')}; `{how}`._"
+    )
     text = page.read_text()
     figures: dict = {}
     for name in only:

@@ -66,10 +66,20 @@ def cmd_up(ctx: Context, args: argparse.Namespace) -> int:
             print(line, file=sys.stderr, flush=True)
 
     try:
-        return up(start, port=args.port, config=args.config, record=Path(args.record) if args.record else None,
-                  device=args.device or os.environ.get("QSPM_DEVICE"), geometry=geometry, insecure=args.insecure,
-                  reset_rate_hz=args.reset_rate, progress=progress, stall_s=args.stall,
-                  ready_file=Path(args.ready_file) if args.ready_file else None, planners=args.planners)  # fmt: skip
+        return up(
+            start,
+            port=args.port,
+            config=args.config,
+            record=Path(args.record) if args.record else None,
+            device=args.device or os.environ.get("QSPM_DEVICE"),
+            geometry=geometry,
+            insecure=args.insecure,
+            reset_rate_hz=args.reset_rate,
+            progress=progress,
+            stall_s=args.stall,
+            ready_file=Path(args.ready_file) if args.ready_file else None,
+            planners=args.planners,
+        )
     except FieldError as exc:
         raise CliError("CONFIG_ERROR", str(exc)) from None
 
@@ -78,8 +88,12 @@ def reset_summary(outcome, strategy: str, timeout: float) -> dict:
     """A reset outcome (services.client.ResetOutcome) as the CLI's JSON, degrees."""
     st = outcome.final
     if st is None or st.phase not in ("done", "failed", "aborted"):
-        return {"ok": False, "request_id": outcome.request_id, "phases": outcome.phases,
-                "error": {"code": "TIMEOUT", "message": f"no outcome in {timeout} s"}}  # fmt: skip
+        return {
+            "ok": False,
+            "request_id": outcome.request_id,
+            "phases": outcome.phases,
+            "error": {"code": "TIMEOUT", "message": f"no outcome in {timeout} s"},
+        }
     out = {
         "ok": st.phase == "done",
         "request_id": outcome.request_id,
@@ -109,8 +123,10 @@ def cmd_reset(ctx: Context, args: argparse.Namespace) -> int:
         outcome = client.reset_and_wait(session, Keys(cfg.dev), target, args.strategy, args.timeout, metric=args.metric)
     out = reset_summary(outcome, args.strategy, args.timeout)
     if out["ok"]:
-        text = (f"reset {out['request_id']}: {' -> '.join(out['phases'])}; {out['morphology']} path, {out['strategy']}, "
-                f"{out['duration_s']} s, final error {out['final_error_deg']} deg")  # fmt: skip
+        text = (
+            f"reset {out['request_id']}: {' -> '.join(out['phases'])}; {out['morphology']} path, {out['strategy']}, "
+            f"{out['duration_s']} s, final error {out['final_error_deg']} deg"
+        )
     else:
         text = f"reset {out['request_id']} {out['phases'][-1] if out['phases'] else 'no answer'}: {out.get('error')}"
     emit(args, out, text)
@@ -135,10 +151,16 @@ def cmd_status(ctx: Context, args: argparse.Namespace) -> int:
         "device": cfg.dev,
         "services": st.services,
         "missing": missing,
-        "motors": None if mot is None else {"state": mot.state, "control": mot.control, "is_busy": mot.is_busy,
-                                            "last_error": None if mot.last_error is None else mot.last_error.code},
+        "motors": None
+        if mot is None
+        else {
+            "state": mot.state,
+            "control": mot.control,
+            "is_busy": mot.is_busy,
+            "last_error": None if mot.last_error is None else mot.last_error.code,
+        },
         "q_deg": None if enc is None else np.round(np.degrees(enc.q), 3).tolist(),
-    }  # fmt: skip
+    }
     emit(args, out, "\n".join(f"{k}: {v}" for k, v in out.items() if k != "ok"))
     return EXIT_OK if out["ok"] else EXIT_FAILED
 
@@ -153,7 +175,9 @@ def cmd_record(ctx: Context, args: argparse.Namespace) -> int:
             from qspm.cli.common import need_bench_extra
 
             need_bench_extra("qspm record plot")
-            files = [plot(Path(args.file), Path(args.out) if args.out.endswith(".png") else Path(args.out) / "recording.png")]
+            files = [
+                plot(Path(args.file), Path(args.out) if args.out.endswith(".png") else Path(args.out) / "recording.png")
+            ]
         else:
             files = to_csv(Path(args.file), Path(args.out))
     except (OSError, ValueError) as exc:
@@ -163,35 +187,60 @@ def cmd_record(ctx: Context, args: argparse.Namespace) -> int:
 
 
 def register(sub) -> None:
-    upp = sub.add_parser("up", help="router + simulated device + all services on 127.0.0.1 until Ctrl-C (mutual TLS by default)")
+    upp = sub.add_parser(
+        "up", help="router + simulated device + all services on 127.0.0.1 until Ctrl-C (mutual TLS by default)"
+    )
     upp.add_argument("--start", nargs=3, type=float, metavar=("A", "B", "C"), help="simulated start pose (default Q_C)")
     upp.add_argument("--port", type=int, default=7447, help="router TCP port on 127.0.0.1")
     upp.add_argument("--config", help="stack TOML")
-    upp.add_argument("--device", metavar="FILE", help="device config TOML for the simulator and every service (env QSPM_DEVICE)")
+    upp.add_argument(
+        "--device", metavar="FILE", help="device config TOML for the simulator and every service (env QSPM_DEVICE)"
+    )
     upp.add_argument("--record", metavar="FILE", help="MCAP file for the recorder")
-    upp.add_argument("--reset-rate", type=float, metavar="HZ",
-                     help="reset requests per second the router lets through from each client session "
-                     "(default: services/router.py RESET_RATE_HZ, 200; 0: no limit)")
-    upp.add_argument("--ready-file", metavar="FILE",
-                     help="once every service is ready, write the `running` JSON line here (removed when the stack stops)")
-    upp.add_argument("--planners", type=int, default=1, metavar="N", help="planner service replicas on this host (default 1)")
-    upp.add_argument("--stall", type=float, default=120.0, metavar="S",
-                     help="give up when a starting service shows no progress in its log for S seconds (default 120)")
-    upp.add_argument("--insecure", action="store_true",
-                     help="plain TCP, no authentication, no access control (local development only)")  # fmt: skip
+    upp.add_argument(
+        "--reset-rate",
+        type=float,
+        metavar="HZ",
+        help="reset requests per second the router lets through from each client session "
+        "(default: services/router.py RESET_RATE_HZ, 200; 0: no limit)",
+    )
+    upp.add_argument(
+        "--ready-file",
+        metavar="FILE",
+        help="once every service is ready, write the `running` JSON line here (removed when the stack stops)",
+    )
+    upp.add_argument(
+        "--planners", type=int, default=1, metavar="N", help="planner service replicas on this host (default 1)"
+    )
+    upp.add_argument(
+        "--stall",
+        type=float,
+        default=120.0,
+        metavar="S",
+        help="give up when a starting service shows no progress in its log for S seconds (default 120)",
+    )
+    upp.add_argument(
+        "--insecure",
+        action="store_true",
+        help="plain TCP, no authentication, no access control (local development only)",
+    )
     upp.set_defaults(func=cmd_up, json=False)
 
     rs = sub.add_parser("reset", help="reset the device (to Q_C, or --to a point of A3) and wait for the outcome")
     rs.add_argument("--to", nargs=3, type=float, metavar=("A", "B", "C"))
     rs.add_argument("--strategy", choices=("paper", "synchronized"), default="paper")
-    rs.add_argument("--metric", choices=("time", "length"), default="time", help="minimise motion time (default) or length")
+    rs.add_argument(
+        "--metric", choices=("time", "length"), default="time", help="minimise motion time (default) or length"
+    )
     rs.add_argument("--timeout", type=float, default=120.0)
     add_client_flags(rs)
     add_json(rs)
     rs.set_defaults(func=cmd_reset)
 
     stp = sub.add_parser("status", help="which services are alive, motor state, measured joints")
-    stp.add_argument("--wait", type=float, default=0.0, metavar="S", help="first wait up to S seconds for every service")
+    stp.add_argument(
+        "--wait", type=float, default=0.0, metavar="S", help="first wait up to S seconds for every service"
+    )
     add_client_flags(stp)
     add_json(stp)
     stp.set_defaults(func=cmd_status)

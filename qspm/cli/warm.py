@@ -21,10 +21,24 @@ class StepProgress:
     def __enter__(self) -> StepProgress:
         if not self.quiet and self.tty:
             from rich.console import Console
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                Progress,
+                SpinnerColumn,
+                TextColumn,
+                TimeElapsedColumn,
+            )
 
-            self._progress = Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                                      TimeElapsedColumn(), console=Console(stderr=True), transient=True)  # fmt: skip
+            self._progress = Progress(
+                SpinnerColumn(),
+                TextColumn("{task.description}"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TimeElapsedColumn(),
+                console=Console(stderr=True),
+                transient=True,
+            )
             self._progress.start()
             self._task = self._progress.add_task("qspm warm", total=None)
         return self
@@ -50,15 +64,24 @@ def cmd_warm(ctx: Context, args: argparse.Namespace) -> int:
         report = warm(ctx.checker, progress.update, force=args.force)
     report["ok"] = True
     steps = ", ".join(f"{k} {v if v == 'cached' else f'{v} s'}" for k, v in report["steps"].items())
-    word = "compiled" if report["compiled"] else "made the aspect grid" if report["steps"]["aspect"] != "cached" else "up to date"
+    word = (
+        "compiled"
+        if report["compiled"]
+        else "made the aspect grid"
+        if report["steps"]["aspect"] != "cached"
+        else "up to date"
+    )
     text = f"qspm warm: {word} in {report['seconds']} s ({steps})"
     emit(args, report, text)
     return EXIT_OK
 
 
 def register(sub) -> None:
-    wp = sub.add_parser("warm", help="build the aspect grid and fields and compile every kernel the services use, once "
-                        "(./run does this; re-run only when a kernel source changed)")  # fmt: skip
+    wp = sub.add_parser(
+        "warm",
+        help="build the aspect grid and fields and compile every kernel the services use, once "
+        "(./run does this; re-run only when a kernel source changed)",
+    )
     wp.add_argument("--force", action="store_true", help="compile and load every step even if the stamp says warm")
     add_json(wp)
     wp.set_defaults(func=cmd_warm)

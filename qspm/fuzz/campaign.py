@@ -58,15 +58,28 @@ def _seeds(q: list[float]) -> dict[str, tuple[type, list[dict]]]:
     """Valid example payloads (as plain dicts) of every input message, per key name."""
     home = [-0.785, 0.208, -1.778]
     return {
-        "reset": (ResetRequest, [{"v": 1, "request_id": "fz1"}, {"v": 1, "request_id": "fz2", "target": q,
-                                                                  "strategy": "synchronized", "metric": "length"}]),
+        "reset": (
+            ResetRequest,
+            [
+                {"v": 1, "request_id": "fz1"},
+                {"v": 1, "request_id": "fz2", "target": q, "strategy": "synchronized", "metric": "length"},
+            ],
+        ),
         "estop": (Estop, [{"v": 1, "reason": "fuzz"}, {"v": 1}]),
         "state_command": (StateCommand, [{"v": 1, "command": c} for c in ("enable", "disable", "stop", "torque_mode")]),
-        "move_jp": (MoveJp, [{"v": 1, "move_id": "fzm", "waypoints": [q, home], "strategy": "paper", "tolerance": 0.005}]),
+        "move_jp": (
+            MoveJp,
+            [{"v": 1, "move_id": "fzm", "waypoints": [q, home], "strategy": "paper", "tolerance": 0.005}],
+        ),
         "servo_jf": (ServoJf, [{"v": 1, "effort": [0.1, -0.1, 0.0]}]),
-        "plan": (PlanRequestMsg, [{"v": 1, "q0": q}, {"v": 1, "q0": q, "qf": home, "planner": "rrtconnect",
-                                                      "metric": "time", "timeout": 0.5, "seed": 3}]),
-    }  # fmt: skip
+        "plan": (
+            PlanRequestMsg,
+            [
+                {"v": 1, "q0": q},
+                {"v": 1, "q0": q, "qf": home, "planner": "rrtconnect", "metric": "time", "timeout": 0.5, "seed": 3},
+            ],
+        ),
+    }
 
 
 def _junk(rng: np.random.Generator, depth: int = 0):
@@ -138,7 +151,9 @@ def _bytes_of(rng: np.random.Generator, value: object) -> tuple[bytes, str | Non
         data = json.dumps(value, allow_nan=True).encode() if as_json else msgpack.packb(value, use_bin_type=True)
     except (TypeError, ValueError, OverflowError):
         data, as_json = msgpack.packb(repr(value)[:2000]), False
-    header = [JSON if as_json else MSGPACK, None, "text/plain", "application/cbor"][int(rng.choice(4, p=[0.6, 0.3, 0.05, 0.05]))]
+    header = [JSON if as_json else MSGPACK, None, "text/plain", "application/cbor"][
+        int(rng.choice(4, p=[0.6, 0.3, 0.05, 0.05]))
+    ]
     return data, header
 
 
@@ -212,14 +227,27 @@ def rss_all(pids: dict[str, int] | None) -> dict[str, int | None]:
     return {service: rss_kib(pid) for service, pid in (pids or {}).items()}
 
 
-def campaign(session: zenoh.Session, keys: Keys, n: int = 100_000, seed: int = 0, pids: dict[str, int] | None = None,
-             rate: float = RATE_PER_S, progress: Callable[[int, int], None] | None = None,
-             replay: bool = True) -> dict:  # fmt: skip
+def campaign(
+    session: zenoh.Session,
+    keys: Keys,
+    n: int = 100_000,
+    seed: int = 0,
+    pids: dict[str, int] | None = None,
+    rate: float = RATE_PER_S,
+    progress: Callable[[int, int], None] | None = None,
+    replay: bool = True,
+) -> dict:
     """Send n hostile messages at `rate` per second and check what the device and the
     services did; with `replay`, send them again and check that no service's memory grew
     the second time."""
-    key_of = {"reset": keys.reset, "estop": keys.estop, "state_command": keys.state_command,
-              "move_jp": keys.move_jp, "servo_jf": keys.servo_jf, "plan": keys.plan}  # fmt: skip
+    key_of = {
+        "reset": keys.reset,
+        "estop": keys.estop,
+        "state_command": keys.state_command,
+        "move_jp": keys.move_jp,
+        "servo_jf": keys.servo_jf,
+        "plan": keys.plan,
+    }
     lock = threading.Lock()
     q_seen: list[np.ndarray] = []
     lost: list[str] = []
@@ -242,8 +270,10 @@ def campaign(session: zenoh.Session, keys: Keys, n: int = 100_000, seed: int = 0
             if isinstance(answer, ErrorInfo) and answer.code == "INTERNAL":
                 internal.append(answer.message)
 
-    subs = [session.declare_subscriber(keys.encoders_js, on_js),
-            session.liveliness().declare_subscriber(keys.alive("*"), on_token)]  # fmt: skip
+    subs = [
+        session.declare_subscriber(keys.encoders_js, on_js),
+        session.liveliness().declare_subscriber(keys.alive("*"), on_token),
+    ]
     try:
         time.sleep(0.5)
         with lock:
@@ -293,8 +323,14 @@ def campaign(session: zenoh.Session, keys: Keys, n: int = 100_000, seed: int = 0
     for name, _, _ in batch:
         by_key[name] = by_key.get(name, 0) + 1
     growing = memory_growing(series[-2][1], series[-1][1]) if replay else []
-    ok = (moved <= STILL_DEG and not lost_tokens and set(SERVICES) <= alive and isinstance(probe, PlanReply)
-          and not internal_errors and not growing)  # fmt: skip
+    ok = (
+        moved <= STILL_DEG
+        and not lost_tokens
+        and set(SERVICES) <= alive
+        and isinstance(probe, PlanReply)
+        and not internal_errors
+        and not growing
+    )
     return {
         "ok": bool(ok),
         "messages": len(batch),
@@ -323,8 +359,11 @@ def memory_growing(before: dict[str, int | None], after: dict[str, int | None]) 
     (allocator arenas kept after the largest payloads, Zenoh's buffers); the same messages
     again raise it little if at all, while a leak grows again by as much as it leaked the
     first time."""
-    return [name for name, kib in after.items()
-            if kib is not None and before.get(name) is not None and kib - before[name] > LEAK_KIB]  # fmt: skip
+    return [
+        name
+        for name, kib in after.items()
+        if kib is not None and before.get(name) is not None and kib - before[name] > LEAK_KIB
+    ]
 
 
 def _burst(cfg, n: int, ready, go, done) -> None:
@@ -351,8 +390,15 @@ def _burst(cfg, n: int, ready, go, done) -> None:
 COMMAND_PROBES = 5  # motor commands sent (and refused) while a flood lasts, 5 ms apart
 
 
-def flood(cfg, probe: zenoh.Session, keys: Keys, log_dir: Path, n: int = 10_000,
-          pids: dict[str, int] | None = None, estop: bool = True) -> dict:  # fmt: skip
+def flood(
+    cfg,
+    probe: zenoh.Session,
+    keys: Keys,
+    log_dir: Path,
+    n: int = 10_000,
+    pids: dict[str, int] | None = None,
+    estop: bool = True,
+) -> dict:
     """A burst of n valid reset requests from one client (a process of its own, from `cfg`)
     while a reset runs, and, from another client (`probe`, as a surgeon's console would be),
     the motor service's 20 Hz state watched and an e-stop sent while the burst is being
@@ -374,7 +420,9 @@ def flood(cfg, probe: zenoh.Session, keys: Keys, log_dir: Path, n: int = 10_000,
     def on_status(sample: zenoh.Sample) -> None:
         st = decode(sample.payload.to_bytes(), ResetStatus, mime_of(sample.encoding))
         with lock:
-            statuses.setdefault(st.request_id, []).append(st.phase if st.error is None else f"{st.phase}:{st.error.code}")
+            statuses.setdefault(st.request_id, []).append(
+                st.phase if st.error is None else f"{st.phase}:{st.error.code}"
+            )
 
     def on_state(sample: zenoh.Sample) -> None:
         msg = decode(sample.payload.to_bytes(), OperatingState, mime_of(sample.encoding))
@@ -384,8 +432,10 @@ def flood(cfg, probe: zenoh.Session, keys: Keys, log_dir: Path, n: int = 10_000,
             if msg.is_busy and msg.move_id == "flood-main":
                 moving.set()
 
-    subs = [probe.declare_subscriber(keys.reset_status, on_status),
-            probe.declare_subscriber(keys.operating_state, on_state)]  # fmt: skip
+    subs = [
+        probe.declare_subscriber(keys.reset_status, on_status),
+        probe.declare_subscriber(keys.operating_state, on_state),
+    ]
     motor_log = log_dir / "motor.log"
     spawn = multiprocessing.get_context("spawn")
     ready, go, sent = spawn.Event(), spawn.Event(), spawn.Event()
@@ -432,10 +482,14 @@ def flood(cfg, probe: zenoh.Session, keys: Keys, log_dir: Path, n: int = 10_000,
         holdoff = max([e.get("holdoff_total", 0) for e in busy_log], default=0)
         unpublished = max([e.get("unpublished_total", 0) for e in busy_log], default=0)
         voided = sum(e.get("reset_requests", 0) for e in read_events(orch, "superseded"))
-        heard = [e for e in read_events(motor_log, "refused")[refused_before:] if str(e.get("key", "")).endswith("/move_jp")]
+        heard = [
+            e for e in read_events(motor_log, "refused")[refused_before:] if str(e.get("key", "")).endswith("/move_jp")
+        ]
         # In order (one publisher, one subscriber); only when every one was logged (the motor
         # logs its first 100 refusals one by one, then every 100th: after a fuzz campaign not).
-        command_ms = [(e["ts"] - t) * 1e3 for e, t in zip(heard, command_puts)] if len(heard) == len(command_puts) else []
+        command_ms = (
+            [(e["ts"] - t) * 1e3 for e, t in zip(heard, command_puts)] if len(heard) == len(command_puts) else []
+        )
         limited = read_events(log_dir / "router.log", "rate_limited")  # the first of a kind alone, then counts
         rate_limited = sum(e.get("count", 1) for e in limited if str(e.get("key", "")).endswith("/reset"))
         with lock:
@@ -470,7 +524,12 @@ def flood(cfg, probe: zenoh.Session, keys: Keys, log_dir: Path, n: int = 10_000,
         "others_ran": sum(1 for k, v in st.items() if k.startswith("flood-") and k != "flood-main" and "moving" in v),
         "orchestrator_dropped": dropped,
         "rate_limited_at_router": rate_limited,  # per client session at the router's ingress (router.log)
-        "unaccounted": n - max(busy, busy_counted) - holdoff - dropped - voided - rate_limited,  # up to 100 from the logging step
+        "unaccounted": n
+        - max(busy, busy_counted)
+        - holdoff
+        - dropped
+        - voided
+        - rate_limited,  # up to 100 from the logging step
         "motor_state_gap_ms": {"p50": round(float(np.percentile(gaps, 50)), 1), "max": round(float(gaps.max()), 1)},
         "motor_state_delay_ms": round(max(0.0, float(gaps.max()) - period_ms), 1),
         # the half second before the burst: the reset's start (the drives enabled, the move's
@@ -483,19 +542,25 @@ def flood(cfg, probe: zenoh.Session, keys: Keys, log_dir: Path, n: int = 10_000,
         "motor_state_transit_max_ms": round(float((np.array(window) - stamps).max()) * 1e3, 1) if len(stamps) else None,
         # where the largest gap ended, from the e-stop's put (negative: before it)
         "motor_state_gap_end_after_estop_ms": round((window[int(np.argmax(gaps)) + 1] - t_put_mono) * 1e3, 1)
-        if len(window) > 1 else None,
+        if len(window) > 1
+        else None,
         # put -> the motor service's callback, for motor commands sent during the burst
-        "command_delivery_ms": {"sent": len(command_puts), "heard": len(command_ms),
-                                "p50": round(float(np.median(command_ms)), 2) if command_ms else None,
-                                "max": round(max(command_ms), 2) if command_ms else None},  # fmt: skip
+        "command_delivery_ms": {
+            "sent": len(command_puts),
+            "heard": len(command_ms),
+            "p50": round(float(np.median(command_ms)), 2) if command_ms else None,
+            "max": round(max(command_ms), 2) if command_ms else None,
+        },
         "estop_sent_during_burst": estop_during_burst,
         "estop_to_quick_stop_ms": None if estop_ms is None else round(estop_ms, 2),
         # of which the fabric: the put until the motor service's e-stop callback had it
-        "estop_delivery_ms": None if stop is None or stop.get("received_ts") is None
+        "estop_delivery_ms": None
+        if stop is None or stop.get("received_ts") is None
         else round((stop["received_ts"] - t_put) * 1e3, 2),
         # and the wait for the Modbus line: the control loop's exchange in flight at the time
         # (its answer late from the simulated drives' pseudo-terminal under the flood)
-        "estop_line_wait_ms": None if stop is None or stop.get("line_ts") is None or stop.get("called_ts") is None
+        "estop_line_wait_ms": None
+        if stop is None or stop.get("line_ts") is None or stop.get("called_ts") is None
         else round((stop["line_ts"] - stop["called_ts"]) * 1e3, 2),
         "target_ms": 20,
         "rss_kib_before": before,
