@@ -45,33 +45,6 @@ REGISTERS: dict[str, Register] = {
 MODE_OFF, MODE_RESET, MODE_QUICK_STOP, MODE_POSITION, MODE_POSITION_RAMP, MODE_TORQUE = 0, 1, 5, 20, 21, 40
 MODES = {MODE_OFF, MODE_RESET, MODE_QUICK_STOP, MODE_POSITION, MODE_POSITION_RAMP, MODE_TORQUE}
 MOTION_MODES = {MODE_POSITION, MODE_POSITION_RAMP, MODE_TORQUE}
-CONFIRMED_STOP_S = 0.2  # a quick stop asked again this soon after a confirmed one, still latched, is not rewritten
-STATUS_TARGET_REACHED = 1 << 0
-STATUS_MOVING = 1 << 1
-SPEED_SCALE = 16 * 360 / 4096  # deg/s per raw unit
-ACCEL_SCALE = 256 * 360 / 4096  # deg/s^2 per raw unit
-
-
-# The one register table (docs/deployment.md prints it).
-REGISTERS: dict[str, Register] = {
-    "position": Register(200, 2, True, "motor position, counts (int32, high word first)"),
-    "speed": Register(202, 1, True, "raw * 16 * 360 / 4096 = deg/s, motor side"),
-    "torque": Register(203, 1, True, "mNm"),
-    "torque_max": Register(204, 1, False, "mNm"),
-    "options": Register(212, 1, False, "bits 12-15 select 4096 / 8192 / 16384 counts per rev"),
-    "ramp_speed_max": Register(351, 1, False, "same scale as speed"),
-    "ramp_accel_max": Register(353, 1, False, "raw * 256 * 360 / 4096 = deg/s^2, motor side"),
-    "ramp_decel_max": Register(354, 1, False, "same scale as ramp_accel_max"),
-    "mode": Register(400, 1, False, "0 off, 1 reset, 5 quick stop, 20 position, 21 position with ramp, 40 torque"),
-    "status": Register(410, 1, False, "drive status bits"),
-    "error": Register(415, 1, False, "drive error code"),
-    "target": Register(450, 2, True, "int32 target; torque: +-32767 = +-full torque"),
-    "target_select": Register(452, 1, False, "0 = target from the register"),
-}
-
-MODE_OFF, MODE_RESET, MODE_QUICK_STOP, MODE_POSITION, MODE_POSITION_RAMP, MODE_TORQUE = 0, 1, 5, 20, 21, 40
-MODES = {MODE_OFF, MODE_RESET, MODE_QUICK_STOP, MODE_POSITION, MODE_POSITION_RAMP, MODE_TORQUE}
-MOTION_MODES = {MODE_POSITION, MODE_POSITION_RAMP, MODE_TORQUE}
 STATUS_TARGET_REACHED = 1 << 0
 STATUS_MOVING = 1 << 1
 SPEED_SCALE = 16 * 360 / 4096  # deg/s per raw unit
