@@ -25,7 +25,7 @@ the sigma_max bound too: SIGMA_SAFETY * s_J = s_J + that change), |J(q) d| is at
 (|J d| and sigma_max(J) are both 1-Lipschitz in J), with s_J the larger sigma_max of its
 ends. On the Ex1 paths' samples |J d| is 0.6 sigma_max at the median, so w is 0.7 of the
 sigma_max bound there, and the certifier takes a quarter fewer samples on cis and geodesic
-paths, a ninth on direct ones. tests/test_certify.py holds every pair's clearance change to
+paths, a ninth on direct ones. tests/planner/test_certify.py holds every pair's clearance change to
 its rate, and the platform's turn to w, on random steps.
 
 Certified cells (planner/aspect.py builds them, planner/certify.py uses them): every point q
@@ -42,7 +42,7 @@ angle between c and its 26 neighbours (1 to sqrt(3) cells away, finer than the c
 2-degree samples), with the same 1.25 margin the certifier puts on sigma_max(J) between its
 samples. Every state of a certified cell is then valid with the full clearance margin (the
 certifier's samples keep the full margin too, the continuous motion between them margin/2),
-and its assembly branch is the cell's, found by continuation from Q_C. tests/test_cells.py
+and its assembly branch is the cell's, found by continuation from Q_C. tests/planner/test_cells.py
 holds this to the exact checker on 10 000 random segments re-checked every 0.02 degrees.
 """
 

@@ -79,11 +79,11 @@ def run_cli(*args: str, stdin: str | None = None, timeout: float = 120) -> subpr
 # ordinary-priority encoder feed can go quiet for longer than the motors' watchdog allows;
 # a real-time one cannot be starved by it).
 DEADLINE_MODULES = (
-    "tests/test_drivers.py",
-    "tests/test_config.py",
-    "tests/test_security.py",
-    "tests/test_services.py",
-    "tests/test_supervision.py",
+    "tests/drivers/test_drivers.py",
+    "tests/services/test_config.py",
+    "tests/services/test_security.py",
+    "tests/services/test_services.py",
+    "tests/services/test_supervision.py",
 )
 
 
@@ -94,13 +94,13 @@ def _module_of(item) -> str:
 def pytest_collection_modifyitems(session, config, items):
     """The container tests run last, and their image starts building now, in the background;
     the deadline-bound modules run just before them (after the build where needed: wait_for_the_image)."""
-    fresh = [it for it in items if _module_of(it) == "tests/test_fresh_clone.py"]
+    fresh = [it for it in items if _module_of(it) == "tests/system/test_fresh_clone.py"]
     if fresh and not config.option.collectonly:
-        from tests import fresh_clone
+        from tests.system import fresh_clone
 
         fresh_clone.start()  # in the background from now; its test runs last
         items[:] = [it for it in items if it not in fresh] + fresh
-    docker = [it for it in items if _module_of(it) == "tests/test_docker.py"]
+    docker = [it for it in items if _module_of(it) == "tests/system/test_docker.py"]
     if not docker:
         return
     timed = sorted(
@@ -110,13 +110,13 @@ def pytest_collection_modifyitems(session, config, items):
     rest = [
         it
         for it in items
-        if _module_of(it) not in (*DEADLINE_MODULES, "tests/test_docker.py", "tests/test_fresh_clone.py")
+        if _module_of(it) not in (*DEADLINE_MODULES, "tests/system/test_docker.py", "tests/system/test_fresh_clone.py")
     ]
     items[:] = rest + timed + docker + fresh
-    from tests.test_docker import REASON
+    from tests.system.test_docker import REASON
 
     if REASON is None and not config.option.collectonly:
-        from tests import docker_image
+        from tests.system import docker_image
 
         docker_image.start_build()
 
@@ -124,7 +124,7 @@ def pytest_collection_modifyitems(session, config, items):
 def pytest_sessionfinish(session, exitstatus):
     import sys
 
-    for helper in ("tests.docker_image", "tests.fresh_clone"):
+    for helper in ("tests.system.docker_image", "tests.system.fresh_clone"):
         if helper in sys.modules:
             sys.modules[helper].stop()
 
@@ -143,8 +143,8 @@ def wait_for_the_image(request):
     unless the motion path runs real-time (then the build cannot starve it)."""
     if (
         request.node.nodeid.split("::", 1)[0] in DEADLINE_MODULES
-        and "tests.docker_image" in sys.modules
+        and "tests.system.docker_image" in sys.modules
         and not _motion_path_real_time()
     ):
-        sys.modules["tests.docker_image"].wait_built()
+        sys.modules["tests.system.docker_image"].wait_built()
     yield

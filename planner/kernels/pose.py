@@ -2,7 +2,7 @@
 (Q, theta_2C), then the end-effector pose, its quaternion, eta and the working mode (the
 numpy reference is Kinematics.fk_theta2c, pose, rotations.matrix_to_quat, eta and modes).
 What the simulated device's encoder face reads: theta_2C of a state continued to new joints
-(Kinematics.fk_newton, then theta2c). tests/test_kernels.py holds them equal.
+(Kinematics.fk_newton, then theta2c). tests/planner/test_kernels.py holds them equal.
 
 The encoder service computes every reading's pose at the sensor rate: in numpy, a batch of
 four readings cost about 5 ms, a quarter of a core at real-time priority, preempting the

@@ -12,7 +12,7 @@ import pytest
 
 from drivers.encoder_protocol import FrameParser
 
-SKETCH = Path(__file__).resolve().parents[1] / "drivers" / "firmware" / "qspm_encoders"
+SKETCH = Path(__file__).resolve().parents[2] / "drivers" / "firmware" / "qspm_encoders"
 TOOLS = ("avr-gcc", "simavr", "make")
 
 

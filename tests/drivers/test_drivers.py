@@ -641,7 +641,7 @@ def test_real_time_scheduling_is_best_effort(env, drop_root, expected):
         text=True,
         timeout=30,
         env=run_env,
-        cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+        cwd=str(REPO),
     )
     got, other, is_fifo, raised, unlisted = json.loads(out.stdout)
     assert got["policy"] == expected and is_fifo == (expected == "fifo"), out

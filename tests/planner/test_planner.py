@@ -232,10 +232,12 @@ def test_cli_plan_json():
     proc = run_cli("plan", "--from", *map(str, TABLE1_DEG[0]), "--json")
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
-    assert out["ok"] and out["waypoints"][0] == pytest.approx(TABLE1_DEG[0].tolist())
-    assert out["certificate"]["ok"] and set(out["plan_ms"]) == {"search", "certify", "total"}
+    assert out["ok"] and out["waypoints_deg"][0] == pytest.approx(TABLE1_DEG[0].tolist())
+    assert out["waypoints"][0] == pytest.approx(np.radians(TABLE1_DEG[0]).tolist())  # the reply's own radians
+    assert out["certificate"]["samples"] >= 0 and {"search_ms", "certify_ms", "wall_ms"} <= set(out)
     bad = run_cli("plan", "--from", *map(str, KNOWN_COLLIDING_DEG), "--json")
-    assert bad.returncode == 2 and json.loads(bad.stdout)["error"]["code"] == "START_OUTSIDE_ASPECT"
+    err = json.loads(bad.stdout)["error"]
+    assert bad.returncode == 2 and err["code"] == "START_OUTSIDE_ASPECT" and len(err["nearest_valid_deg"]) == 3
 
 
 def test_bench_short_run(tmp_path):

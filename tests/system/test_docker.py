@@ -174,7 +174,7 @@ def _wait_moving(stack: Stack, watch: Watch, timeout: float = 10) -> None:
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory):
     from services import certs
-    from tests import docker_image
+    from tests.system import docker_image
 
     lab = tmp_path_factory.mktemp("certs")
     certs.init(lab, ["local"], ["local"], ["localhost", "127.0.0.1", "router"])

@@ -1,5 +1,5 @@
 """The README's first command on a fresh clone, from nothing: `./run` installs, warms,
-starts the stack, resets the device and stops, the first time (tests/fresh_clone.py runs it
+starts the stack, resets the device and stops, the first time (tests/system/fresh_clone.py runs it
 in the background from the start of the suite)."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import shutil
 
 import pytest
 
-from tests import fresh_clone
+from tests.system import fresh_clone
 
 pytestmark = [
     pytest.mark.timeout(1600),

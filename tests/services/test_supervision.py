@@ -20,7 +20,7 @@ from services.log import read_events
 from services.stack import SERVICES
 from services.warmup import is_warm
 from tests.conftest import TABLE1_DEG
-from tests.test_services import Watch
+from tests.services.test_services import Watch
 
 PORT = 17463
 pytestmark = pytest.mark.timeout(420)

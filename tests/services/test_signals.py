@@ -34,7 +34,7 @@ NAIVE = "install = lambda stop: signal.signal(signal.SIGTERM, lambda *_: stop.se
 def _run(install: str, n: int, timeout: float) -> subprocess.CompletedProcess | None:
     from pathlib import Path
 
-    root = str(Path(__file__).resolve().parents[1])
+    root = str(Path(__file__).resolve().parents[2])
     code = TRIALS.format(root=root, install=install, n=n)
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:

@@ -8,6 +8,7 @@ import math
 import os
 import signal
 import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -41,7 +42,7 @@ from services.keys import Keys
 from services.log import read_events
 from services.reset_machine import ESTOP_HOLDOFF_S
 from services.runtime import zenoh_config
-from tests.conftest import KNOWN_COLLIDING_DEG, Q_C_DEG, TABLE1_DEG
+from tests.conftest import KNOWN_COLLIDING_DEG, Q_C_DEG, REPO, TABLE1_DEG, TEST_CACHE
 
 PORT = 17461
 ENDPOINT = f"tcp/127.0.0.1:{PORT}"
@@ -451,6 +452,27 @@ def test_recorder_writes_every_key_to_mcap(session, tmp_path):
     assert rows[0].startswith("log_time_s") and "q_0" in rows[0] and len(rows) > 100
     png = plot(mcap_file, tmp_path / "rec.png")
     assert png.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_qspm_plan_prints_one_reply_planned_here_or_remotely(session):
+    """`qspm plan --json` prints the planner's reply itself, planned in-process or by the
+    planner service (--remote): the same fields, the certificate included, the same path."""
+    here = np.asarray(Q_C_DEG) + np.array([-8.0, 4.0, 6.0])
+    outs = {}
+    for remote in (False, True):
+        args = ["plan", "--from", *map(str, here), "--json"] + (["--remote"] if remote else [])
+        env = dict(os.environ, QSPM_CONNECT=ENDPOINT, QSPM_CACHE_DIR=str(TEST_CACHE))
+        cmd = [sys.executable, "-m", "qspm", "--quiet", *args]
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=env, cwd=REPO)
+        assert proc.returncode == 0, proc.stdout + proc.stderr
+        outs[remote] = json.loads(proc.stdout)
+    local, there = outs[False], outs[True]
+    assert local["remote"] is False and there["remote"] is True and "rtt_ms" in there
+    assert set(local) - {"rtt_ms"} == set(there) - {"rtt_ms"}
+    assert set(local["certificate"]) == set(there["certificate"]) and "spacing_deg" in local["certificate"]
+    assert local["waypoints"] == pytest.approx(there["waypoints"]) and local["morphology"] == there["morphology"]
+    assert local["waypoints_deg"][0] == pytest.approx(list(here))
+    decode(json.dumps({k: v for k, v in there.items() if k in PlanReply.__struct_fields__}).encode(), PlanReply, JSON)
 
 
 def test_a_second_orchestrator_stands_by_and_takes_over(session):
