@@ -252,7 +252,7 @@ class Planner:
 
     # ----- input validation ----------------------------------------------------------
     def _nearest_valid(self, q: np.ndarray) -> list[float]:
-        """The centre of the nearest A3 cell, in degrees (a hint for the caller). For a state
+        """The centre of the nearest A3 cell, rad (a hint for the caller). For a state
         outside A3 that is a boundary cell: a KD-tree over those, built on first use."""
         with self._lock:
             if self._boundary_tree is None:
@@ -266,7 +266,7 @@ class Planner:
         if k == len(centres):  # no neighbour at a finite distance (|q| near the float range)
             a = self.aspect
             _, k = tree.query(np.clip(q, a.lower, a.lower + (np.array(a.shape) - 1) * a.resolution))
-        return np.round(np.degrees(centres[int(k)]), 4).tolist()
+        return centres[int(k)].tolist()
 
     def _endpoint_error(self, q: np.ndarray, bits: int, touches: bool, which: str) -> PlanResult | None:
         """The start or goal must be an exactly valid state inside A3 (the certifier checks

@@ -491,8 +491,8 @@ def test_a_broadcast_with_a_bad_crc_is_ignored(sim):
         for j in range(3):
             bus.disable(j)
         bad = bytes([0, 6, 0x01, 0x8F, 0, MODE_QUICK_STOP, 0xDE, 0xAD])  # register 400, mode 5, wrong CRC
-        bus.client.socket.write(bad)
-        bus.client.socket.flush()
+        bus.link.client.socket.write(bad)
+        bus.link.client.socket.flush()
         time.sleep(0.05)
         assert all(bus.read(bus.slave(j), "mode") == MODE_OFF for j in range(3))
         assert sorted(bus.missed_quick_stop()) == [0, 1, 2]

@@ -134,7 +134,7 @@ def test_certificate_reports_what_was_checked(planner):
         assert d["fcl_min_clearance_mm"] is None or d["fcl_min_clearance_mm"] >= 2.0
         assert d["continuous_clearance_mm"] >= 1.0
     if fast["samples"] == 0:  # certified cells carried the whole path
-        assert fast["by_cells"] == 1.0 and fast["cells"] > 0 and fast["exact_parts"] == 0
+        assert fast["by_cells"] == pytest.approx(1.0) and fast["cells"] > 0 and fast["exact_parts"] == 0
 
 
 def test_fcl_is_asked_exactly_where_the_closest_pair_is_within_its_window(planner, aspect):
