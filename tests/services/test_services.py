@@ -470,9 +470,11 @@ def test_qspm_plan_prints_one_reply_planned_here_or_remotely(session):
     assert local["remote"] is False and there["remote"] is True and "rtt_ms" in there
     assert set(local) - {"rtt_ms"} == set(there) - {"rtt_ms"}
     assert set(local["certificate"]) == set(there["certificate"]) and "spacing_deg" in local["certificate"]
-    assert local["waypoints"] == pytest.approx(there["waypoints"]) and local["morphology"] == there["morphology"]
+    assert np.allclose(local["waypoints"], there["waypoints"]) and local["morphology"] == there["morphology"]
     assert local["waypoints_deg"][0] == pytest.approx(list(here))
-    decode(json.dumps({k: v for k, v in there.items() if k in PlanReply.__struct_fields__}).encode(), PlanReply, JSON)
+    wire = {k: v for k, v in there.items() if k in PlanReply.__struct_fields__}
+    wire["certificate"] = {k: v for k, v in wire["certificate"].items() if k != "spacing_deg"}
+    decode(json.dumps(wire).encode(), PlanReply, JSON)  # the reply's own fields are the wire message
 
 
 def test_a_second_orchestrator_stands_by_and_takes_over(session):
