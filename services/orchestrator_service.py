@@ -56,8 +56,13 @@ from services.runtime import drain, serve_node, service_main
 
 TICK_S = 0.02
 QUEUE_MAX = 256  # events waiting for the machine; reset floods beyond it are dropped and counted
-FLOOD_ANSWERS = ("BUSY", "ESTOP_HOLDOFF")  # refusals a flood of requests gets: counted, published 50 a second
-BUSY_STATUS_PER_S = 50  # BUSY answers published per second; the rest of a flood is counted (reset_busy log)
+# The refusals a flood of requests gets: published up to BUSY_STATUS_PER_S, then counted.
+FLOOD_ANSWERS = ("BUSY", "ESTOP_HOLDOFF")
+# BUSY answers published per second; the rest of a flood is counted (reset_busy log). Above
+# what the router lets one client session put (services/router.py RESET_RATE_HZ, 200/s): one
+# session's flood cannot use up the budget and silence another client's answer (a status does
+# not say who sent its request, so the router's per-session limit is what keeps it fair).
+BUSY_STATUS_PER_S = 500
 REQUESTS_LOGGED_PER_S = 50  # reset requests logged one by one per second; the rest are counted
 
 
