@@ -217,7 +217,7 @@ def test_planner_replica_killed_mid_reset(stack):
         t.join(60)
         out = box["out"]
         assert out.final is not None and out.final.phase in ("done", "failed"), out.phases
-        assert out.final.phase == "done"  # the plan was made: the move does not need the planner
+        assert out.final.phase == "done", out.final  # the plan was made: the move does not need the planner
     finally:
         watch.close()
     # The restarted replica serves again and the next reset succeeds.
