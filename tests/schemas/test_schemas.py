@@ -11,7 +11,8 @@ from hypothesis import strategies as st
 from schemas.messages import JSON, MSGPACK, ResetRequest, SchemaError, decode, request_id_of
 
 IDS = st.from_regex(r"\A[A-Za-z0-9_.:-]{1,64}\Z")
-JUNK = st.one_of(st.integers(-(2**63), 2**63 - 1), st.text(max_size=8), st.lists(st.integers(), max_size=3), st.none())
+INT64 = st.integers(-(2**63), 2**63 - 1)  # what MessagePack can carry
+JUNK = st.one_of(INT64, st.text(max_size=8), st.lists(INT64, max_size=3), st.none())
 
 
 @given(request_id=IDS, strategy=st.text(max_size=12).filter(lambda s: s not in ("paper", "synchronized")), junk=JUNK)
