@@ -37,6 +37,13 @@ class PlanRequest:
     timeout: float = 1.0  # s, for the whole request
     seed: int | None = None  # None: derived from q0 and qf, so a request is reproducible
 
+    @classmethod
+    def of(cls, msg: wire.PlanRequestMsg, q0: np.ndarray) -> PlanRequest:
+        """The request a wire query asks for, from q0 (the query's own, or the caller's
+        default when it gives none)."""
+        qf = None if msg.qf is None else np.asarray(msg.qf)
+        return cls(np.asarray(q0), qf, msg.planner, msg.metric, msg.timeout, msg.seed)
+
 
 @dataclass
 class PlanError:
@@ -139,9 +146,6 @@ class GoalVerdicts:
         with self._lock:
             if len(self._verdicts) < self.capacity:
                 self._verdicts[goal] = verdict
-
-    def __len__(self) -> int:
-        return len(self._verdicts)
 
 
 class Ends:

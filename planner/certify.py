@@ -189,10 +189,10 @@ class Certifier:
         seeded from the aspect grid, and for every row whether screen holds its cell, in one
         compiled call (kernels.check_ends): [found (Aspect.touches), reason bits
         (validity.py's), inside], one list per figure, one entry per row (a row not checked:
-        found, no reasons)."""
-        if goal and not start:  # the kernel checks a leading run of rows: the goal first, then swap back
-            out = self.check_ends(ends[::-1].copy(), screen, start=True, goal=False)
-            return [row[::-1] for row in out]
+        found, no reasons). The kernel checks a leading run of rows: a goal without its start
+        is not asked for (Planner.validate defers the start only behind a known goal)."""
+        if goal and not start:
+            raise ValueError("check_ends checks the goal only together with the start")
         n_check = (1 + (goal and len(ends) > 1)) if start else 0
         return check_ends(ends, n_check, *self._seed_args, *self.kernels.flat, NEWTON_ITERS, *screen.args).tolist()
 

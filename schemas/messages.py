@@ -260,10 +260,8 @@ def request_id_of(data: bytes, mime: str = MSGPACK) -> str | None:
     """The well-formed `request_id` of a payload that failed its schema, or None: so that a
     refusal reaches the client that waits for its own id."""
     try:
-        if effective_mime(data, mime) == JSON:
-            return msgspec.json.decode(data, type=_RequestIdOnly).request_id
-        return msgspec.msgpack.decode(data, type=_RequestIdOnly).request_id
-    except (msgspec.ValidationError, msgspec.DecodeError, SchemaError):
+        return decode(data, _RequestIdOnly, mime).request_id
+    except SchemaError:
         return None
 
 

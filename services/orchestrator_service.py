@@ -155,9 +155,8 @@ class OrchestratorNode:
         for a in actions:
             if isinstance(a, Publish):
                 st = a.status
-                if (
-                    st.error is not None and st.error.code in FLOOD_ANSWERS
-                ):  # a flood must not flood the log or the fabric
+                # A flood must not flood the log or the fabric.
+                if st.error is not None and st.error.code in FLOOD_ANSWERS:
                     self.busy += st.error.code == "BUSY"
                     self.holdoff += st.error.code == "ESTOP_HOLDOFF"
                     if self.busy_published.allow():

@@ -62,10 +62,7 @@ def answer(planner: Planner, payload: bytes | None, mime: str, latest_q) -> tupl
     if q0 is None:
         out, code = error_reply("STALE_STATE", "no q0 given and no fresh encoder data"), "STALE_STATE"
     else:
-        qf = None if req.qf is None else np.asarray(req.qf)
-        res = planner.plan(
-            PlanRequest(q0, qf, planner=req.planner, metric=req.metric, timeout=req.timeout, seed=req.seed)
-        )
+        res = planner.plan(PlanRequest.of(req, q0))
         out = res.reply()
         code = "OK" if res.ok else res.error.code
     return encode(out, reply_mime), reply_mime, code

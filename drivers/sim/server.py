@@ -108,7 +108,6 @@ class SimulatedDevice:
         self.ports = SimPorts(enc_path, bus_cli_path)
         self.frames_sent = 0
         self.frames_dropped = 0
-        self.ticks_missed = 0  # encoder periods the simulator itself missed (its loop stalled)
         self.requests_dropped = 0
 
     def stop(self) -> None:
@@ -139,7 +138,6 @@ class SimulatedDevice:
             nxt += period
             now = time.monotonic()
             if nxt - now < period / 2:  # late (a stall): keep the period, as a board's timer does, no burst
-                self.ticks_missed += int((now - nxt) // period) + 1 if now >= nxt else 0
                 nxt = now + period
             await asyncio.sleep(max(0.0, nxt - now))
 

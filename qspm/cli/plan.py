@@ -68,8 +68,7 @@ def _plan_here(ctx: Context, req) -> tuple[object, dict]:
         ctx.quiet, "compiling the planner's kernels (the first run after an install takes a while)", bar=False
     ):
         planner.compile_kernels()  # before the request's deadline starts: compilation never times it out
-    qf = None if req.qf is None else np.asarray(req.qf)
-    res = planner.plan(PlanRequest(np.asarray(req.q0), qf, req.planner, req.metric, req.timeout, req.seed))
+    res = planner.plan(PlanRequest.of(req, req.q0))
     return res.reply(), {"remote": False}
 
 
