@@ -78,6 +78,7 @@ class TcpFaces:
 
 
 ENCODER_CLIENT_BUFFER = 1 << 16  # bytes queued for a slow encoder client before its frames are dropped
+ENCODER_MAX_BACKLOG_S = 0.5  # frames a starved simulated board still delivers late; beyond, they are lost
 
 
 class SimulatedDevice:
@@ -119,11 +120,12 @@ class SimulatedDevice:
         cal = self.device.encoders.calibration
         seq = 0
         t0 = time.monotonic()
-        nxt = t0
         while not self._stop.is_set():
             self.twin.update_passive()
             counts = cal.counts(self.twin.encoder_angles())
-            frame = format_frame(seq, int((time.monotonic() - t0) * 1e6), counts)
+            # A board's hardware timer stamps every frame on its own grid: a host that starves
+            # this process delays frames (delivered in a burst, as a USB CDC would), never the clock.
+            frame = format_frame(seq, round(seq * period * 1e6), counts)
             try:
                 os.write(self.enc_master, frame)
                 self.frames_sent += 1
@@ -135,11 +137,11 @@ class SimulatedDevice:
                 else:
                     w.write(frame)
             seq += 1
-            nxt += period
-            now = time.monotonic()
-            if nxt - now < period / 2:  # late (a stall): keep the period, as a board's timer does, no burst
-                nxt = now + period
-            await asyncio.sleep(max(0.0, nxt - now))
+            behind = time.monotonic() - (t0 + seq * period)
+            if behind > ENCODER_MAX_BACKLOG_S:  # a stall longer than the board's buffer: those frames are lost
+                seq += int(behind / period)
+                self.frames_dropped += int(behind / period)
+            await asyncio.sleep(max(0.0, t0 + seq * period - time.monotonic()))
 
     async def _physics(self) -> None:
         dt = 1.0 / PHYSICS_HZ
