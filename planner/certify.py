@@ -33,6 +33,7 @@ sample, every pair within FCL_WINDOW_MM of the margin is re-checked with FCL its
 from __future__ import annotations
 
 import math
+from functools import cached_property
 from typing import NamedTuple
 
 import numpy as np
@@ -59,6 +60,43 @@ NEWTON_ITERS = 8  # per sample, from its neighbour's rotation (or its grid seed)
 MERGE_GAP = MAX_STEP
 
 
+def _read_only(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)  # as the mapped cache arrays are: numba compiles one signature for both
+    return a
+
+
+_NO_QUOTIENTS = (_read_only(np.zeros((2, 1))), _read_only(np.zeros(2)))  # the line alone reads none
+
+
+def tube_quotients(checker: ValidityChecker, aspect: Aspect) -> dict[str, np.ndarray]:
+    """Certifier.tube_quotients, made: the exact check at every A3 cell's centre (compiled,
+    from the cell's stored rotation), then per cell the largest |difference| / distance of
+    eta and of each W_app pose angle to its 26 neighbours that are A3 cells."""
+    from planner.kernels import geometry_fields, pack_geometry, relative_poses
+    from planner.rotations import quat_to_matrix
+
+    idx = np.stack(np.unravel_index(aspect.cells, aspect.shape), axis=1)
+    q = aspect.lower + idx * aspect.resolution
+    kernels = Kernels(checker)
+    r, _, eta, _, _, _ = kernels.evaluate(q, quat_to_matrix(aspect.quats.astype(float)), checker.geometry.margin_mm, 6)
+    fields = geometry_fields(*pack_geometry(checker))
+    pose = relative_poses(r, fields["ee_off"], fields["ws"])
+    pos = np.full(int(np.prod(aspect.shape)), -1, dtype=np.int64)
+    pos[aspect.cells] = np.arange(len(aspect.cells))
+    out = np.zeros((2, len(aspect.cells)))
+    for d in NEIGHBOUR_OFFSETS:
+        nb = idx + d
+        inside = np.all((nb >= 0) & (nb < np.array(aspect.shape)), axis=1)
+        there = pos[np.ravel_multi_index(nb[inside].T, aspect.shape)]
+        src, dst = np.flatnonzero(inside)[there >= 0], there[there >= 0]
+        dist = aspect.resolution * float(np.linalg.norm(d))
+        d_eta = np.abs(eta[src] - eta[dst]) / dist
+        d_pose = np.abs(np.angle(np.exp(1j * (pose[src] - pose[dst])))).max(axis=1) / dist
+        np.maximum.at(out[0], src, d_eta)
+        np.maximum.at(out[1], src, d_pose)
+    return {"quotients": out, "largest": out.max(axis=1)}
+
+
 class Certificate(NamedTuple):
     """What was checked and what was found, in SI units (the plan reply carries it: PlanResult.reply;
     a NamedTuple: immutable, and built once per request on the hot path, where a frozen
@@ -77,6 +115,7 @@ class Certificate(NamedTuple):
     cells: int = 0  # certified cells the path runs through
     exact_parts: int = 0  # parts sent to the exact certifier
     by_cells: float = 0.0  # share of the L2 length certified by cells
+    tube: float = 0.0  # rad, the largest execution-tube radius certified around the path (0: the line alone)
 
 
 def certifier_flat(certifier: Certifier, screen: GridScreen) -> tuple[np.ndarray, np.ndarray]:
@@ -207,21 +246,39 @@ class Certifier:
         no request's deadline pays for it."""
         self.certify(np.vstack([q, goal]))
 
-    def certify(self, waypoints: np.ndarray) -> Certificate:
-        """Certified cells where the path runs through them, the exact certifier elsewhere."""
-        return self._certify(waypoints, self.use_cells)
+    def certify(self, waypoints: np.ndarray, tube: float | np.ndarray | None = None) -> Certificate:
+        """Certified cells where the path runs through them, the exact certifier elsewhere.
+        With `tube` (rad, one radius or one per waypoint), every state within that L2
+        distance of the path is certified instead of the path alone: exact samples only,
+        the full margin over the continuous motion (module docstring, the tube)."""
+        return self._certify(waypoints, self.use_cells, tube)
 
     def certify_exact(self, waypoints: np.ndarray) -> Certificate:
         """The adaptive exact certifier on the whole polyline, FCL at its closest sample."""
         return self._certify(waypoints, False)
 
-    def _certify(self, waypoints: np.ndarray, use_cells: bool) -> Certificate:
+    @cached_property
+    def tube_quotients(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per A3 cell, the largest difference quotients of eta and of the W_app pose angles
+        to its 26 neighbours (2, n), and their largest over the grid (2,): the tube's bounds
+        (kernels.certify._tube_bits). Made once per grid (planner/derived.py), in seconds."""
+        arrays = load_or_make(self.aspect, "tube-quotients", lambda: tube_quotients(self.checker, self.aspect))
+        return arrays["quotients"], arrays["largest"]
+
+    def _certify(self, waypoints: np.ndarray, use_cells: bool, tube: float | np.ndarray | None = None) -> Certificate:
         """One compiled call (kernels.certify_request: the cells' traversal, the exact
         certifier on the parts it leaves, the rows FCL must see), then FCL on those rows."""
         wp = np.ascontiguousarray(waypoints, dtype=float).reshape(-1, 3)
         if len(wp) < 2:
             wp = np.vstack([wp, wp])
-        out, rows, quats, mids = certify_request(wp, use_cells, self.merge_gap, *self._request_args)
+        if tube is None:
+            rad, (lip, lip_max) = np.zeros(len(wp)), _NO_QUOTIENTS
+        else:
+            rad = np.ascontiguousarray(np.broadcast_to(np.asarray(tube, dtype=float), (len(wp),)))
+            if not (np.all(np.isfinite(rad)) and np.all(rad >= 0)):
+                raise ValueError("a tube radius must be finite and >= 0")
+            lip, lip_max = self.tube_quotients
+        out, rows, quats, mids = certify_request(wp, use_cells, self.merge_gap, *self._request_args, rad, lip, lip_max)
         (
             status,
             bits,
@@ -240,6 +297,7 @@ class Certifier:
             *fail_q,
         ) = out[:17].tolist()
         n, n_parts, n_cells = int(n), int(n_parts), int(n_cells)
+        radius = float(rad.max()) if tube is not None else 0.0
         by_cells = (min(1.0, covered / length) if length > 0 else float(n_cells > 0)) if use_cells else 0.0
         cover = (n_cells, n_parts, by_cells)
         if not n_parts:  # the whole path in certified cells: no forward kinematics at all
@@ -254,12 +312,17 @@ class Certifier:
                 4: "sample_budget_exhausted",
                 5: "outside_aspect_grid",
             }[int(status)]
+            if radius > 0:
+                why += f" (tube {math.degrees(radius):.3f} deg)"
             return self._fail(n, why, np.array(fail_q) if status != 4 else None, cover)
         fcl_min = None
         if len(rows):
             fcl_min = self._fcl_min(rows, quats, mids)
-            if fcl_min < self.margin:
-                return self._fail(n, reason_names(COLLISION)[0] + "_fcl", out[17:20], cover)
+            # (with a tube, what the nearest pair may lose within it: the largest pair's pad)
+            need = self.margin + radius * float(self._pad_rate(max_sigma))
+            if fcl_min < need:
+                why = reason_names(COLLISION)[0] + "_fcl" + (f" (tube {math.degrees(radius):.3f} deg)" if radius else "")
+                return self._fail(n, why, out[17:20], cover)
         return Certificate(
             True,
             n,
@@ -272,7 +335,15 @@ class Certifier:
             None,
             None,
             *cover,
+            radius,
         )
+
+    def _pad_rate(self, max_sigma: float) -> float:
+        """mm per rad: the most any checked pair may approach for a state that far from the
+        path in any direction (the kernel's per-pair pad, largest over the pairs)."""
+        c = self.pair_coef
+        m_any = max(1.0, SIGMA_SAFETY * max_sigma)
+        return float(np.max(np.linalg.norm(c[:, :3], axis=1) + c[:, 3] * m_any))
 
     def _fcl_min(self, rows: np.ndarray, quats: np.ndarray, mids: np.ndarray) -> float:
         """FCL itself at the closest approach, on every capsule pair the kernel puts within

@@ -8,8 +8,8 @@ import numpy as np
 from numba import njit
 
 from planner.kernels.cells import uncovered
-from planner.kernels.grid import _inside, grid_seeds, sample_polyline
-from planner.kernels.state import _eval_one, _evaluate, _geometry, _work, window_rows
+from planner.kernels.grid import _inside, cell_position, grid_seeds, sample_polyline
+from planner.kernels.state import _eval_one, _evaluate, _geometry, _relative_pose, _work, window_rows
 
 
 @njit(cache=True)
@@ -70,6 +70,43 @@ def _record(m, pq, pr, pe, ps, pj, pc, geo, work, cutoff, iters, row, best_row, 
 
 
 @njit(cache=True)
+def _tube_bits(q, r, eta, rho, geo, tube, tmp, re):
+    """Reason bits for a sample whose rho-ball (L2, rad) is not all inside the joint box,
+    W_app and eta >= eta_thr (the clearance is the split rule's, per pair). Bounds: a joint
+    moves by at most rho; eta and each W_app pose angle change by at most SIGMA_SAFETY *
+    L * rho, L the largest difference quotient of the sample's grid cell with its 26
+    neighbours (the certified cells' own rule, planner/bounds.py), the whole grid's largest
+    where the sample's cell is not an A3 cell. tube: (sigma_safety, l_eta, l_pose,
+    l_eta_max, l_pose_max, lower, inv_res, shape, cells, row_start)."""
+    if rho <= 0.0:
+        return 0
+    sigma_safety, l_eta, l_pose, l_eta_max, l_pose_max, lower, inv_res, shape, cells, row_start = tube
+    ee_off, ws, jbox, eta_thr = geo[7], geo[9], geo[10], geo[11]
+    bits = 0
+    for i in range(3):
+        if q[i] - rho < jbox[0, i] or q[i] + rho > jbox[1, i]:
+            bits |= 1  # JOINT_BOX
+    le, lp = l_eta_max, l_pose_max
+    i0 = int(round((q[0] - lower[0]) * inv_res))
+    i1 = int(round((q[1] - lower[1]) * inv_res))
+    i2 = int(round((q[2] - lower[2]) * inv_res))
+    if 0 <= i0 < shape[0] and 0 <= i1 < shape[1] and 0 <= i2 < shape[2]:
+        lin = (i0 * shape[1] + i1) * shape[2] + i2
+        pos = cell_position(cells, row_start, lin, shape[2])
+        if pos < cells.shape[0] and cells[pos] == lin:
+            le, lp = l_eta[pos], l_pose[pos]
+    if eta - sigma_safety * le * rho < eta_thr:
+        bits |= 16  # SINGULAR
+    _relative_pose(r, ee_off, ws, re, tmp)
+    pad = sigma_safety * lp * rho
+    for i in range(3):
+        if tmp[i] - pad < ws[1, i] or tmp[i] + pad > ws[2, i]:
+            bits |= 8  # OUTSIDE_WORKSPACE
+            break
+    return bits
+
+
+@njit(cache=True)
 def certify_path(
     q0,
     r0,
@@ -82,10 +119,15 @@ def certify_path(
     eta_fine,
     min_step,
     max_samples,
+    rad0,
+    tube,
 ):
     """Adaptive exact certification of a sampled path (see certify.py for the bound).
 
-    q0, r0: initial samples (waypoints included) and their seeds; geo: the geometry's
+    q0, r0: initial samples (waypoints included) and their seeds; rad0: the execution tube's
+    radius at each (rad; all 0: the line alone, whose continuous motion keeps margin / 2;
+    else every state within the radius keeps the full margin, eta and W_app: _tube_bits and
+    the split rule's per-pair pads); tube: _tube_bits' bounds; geo: the geometry's
     fields as one tuple (state._geometry) (called from certify_parts only: inside compiled code a tuple costs
     nothing, unlike at a call from Python); pair_coef: per checked pair,
     bounds.pair_joint_rate_coefficients (the proximal reach per joint, times that joint's
@@ -106,6 +148,19 @@ def certify_path(
     ps = np.empty(cap)
     pj = np.empty((cap, 3, 3))
     pc = np.empty((cap, n_pairs))
+    prad = np.empty(cap)
+    tube_on = False
+    for k in range(rad0.shape[0]):
+        tube_on = tube_on or rad0[k] > 0.0
+    sigma_safety_t = tube[0]
+    # per pair, the L2 reach of its proximal links (|dq_i| <= |dq|_2 each: Cauchy-Schwarz)
+    prox = np.empty(n_pairs)
+    for p in range(n_pairs):
+        prox[p] = math.sqrt(pair_coef[p, 0] ** 2 + pair_coef[p, 1] ** 2 + pair_coef[p, 2] ** 2)
+    # the continuous motion keeps margin / 2 (the line) or the full margin (the tube)
+    need = 2.0 * margin if tube_on else margin
+    t_tmp = np.empty(3)
+    t_re = np.empty((3, 3))
     row = np.empty(n_pairs)
     best_row = np.full(n_pairs, np.inf)
     work = _work(geo[13])
@@ -117,9 +172,12 @@ def certify_path(
     for k in range(q0.shape[0]):
         pq[n] = q0[k]
         pr[n] = r0[k]
+        prad[n] = rad0[k]
         bits, min_clear = _record(
             n, pq, pr, pe, ps, pj, pc, geo, work, cutoff, iters, row, best_row, q_min, r_min, min_clear
         )
+        if bits == 0 and tube_on:
+            bits = _tube_bits(pq[n], pr[n], pe[n], prad[n], geo, tube, t_tmp, t_re)
         if bits != 0:
             fail_q[:] = q0[k]
             return 1, bits, fail_q, n + 1, 0.0, 0.0, 0.0, 0.0, 0.0, q_min, r_min, best_row
@@ -140,9 +198,13 @@ def certify_path(
         s_j = _turn_rate(pj[a], pj[b], pq[a], pq[b], h, max(ps[a], ps[b]), sigma_safety)
         m_sig = max(1.0, s_j)
         dx, dy, dz = abs(dx), abs(dy), abs(dz)  # each joint's own step
+        rho = max(prad[a], prad[b])
+        m_any = max(1.0, sigma_safety_t * max(ps[a], ps[b]))  # the platform's turn rate in any direction
         slack = np.inf  # the tightest pair: its two ends' clearances less its approach over h
         for p in range(n_pairs):
             move = pair_coef[p, 0] * dx + pair_coef[p, 1] * dy + pair_coef[p, 2] * dz + pair_coef[p, 3] * m_sig * h
+            # and twice what a state rho away from the interval may have come closer
+            move += 2.0 * rho * (prox[p] + pair_coef[p, 3] * m_any)
             sl = pc[a, p] + pc[b, p] - move
             if sl < slack:
                 slack = sl
@@ -150,7 +212,7 @@ def certify_path(
         # Split when the bound fails, when the rotation step exceeds what J allows, near a
         # singularity (fine steps), or when sigma_max differs by > 10 % between the ends
         # (then J may vary inside by more than the 1.25 safety factor covers).
-        split = slack < margin or rot > s_j * h + 1e-9 or (min(pe[a], pe[b]) < eta_near and h > eta_fine)
+        split = slack < need or rot > s_j * h + 1e-9 or (min(pe[a], pe[b]) < eta_near and h > eta_fine)
         split = split or (max(ps[a], ps[b]) > 1.1 * min(ps[a], ps[b]) and h > eta_fine)
         if not split:
             if h > max_h:
@@ -165,6 +227,7 @@ def certify_path(
             return 4, 0, fail_q, n, max_h, 0.0, 0.0, 0.0, 0.0, q_min, r_min, best_row
         if n == pq.shape[0]:  # grow the pool
             pq, pr, pe, ps, pj, pc = _grow(pq, n), _grow(pr, n), _grow(pe, n), _grow(ps, n), _grow(pj, n), _grow(pc, n)
+            prad = _grow(prad, n)
         if top + 2 > stack.shape[0]:
             st2 = np.empty((2 * stack.shape[0], 2), dtype=np.int64)
             st2[:top] = stack[:top]
@@ -173,9 +236,12 @@ def certify_path(
         for c in range(3):
             pq[m, c] = 0.5 * (pq[a, c] + pq[b, c])
         pr[m] = pr[a]  # continuation: seeded by the left neighbour's exact rotation
+        prad[m] = rho
         bits, min_clear = _record(
             m, pq, pr, pe, ps, pj, pc, geo, work, cutoff, iters, row, best_row, q_min, r_min, min_clear
         )
+        if bits == 0 and tube_on:
+            bits = _tube_bits(pq[m], pr[m], pe[m], rho, geo, tube, t_tmp, t_re)
         if bits != 0:
             fail_q[:] = pq[m]
             return 1, bits, fail_q, n + 1, max_h, 0.0, 0.0, 0.0, 0.0, q_min, r_min, best_row
@@ -221,6 +287,40 @@ def _part(wp, s0, t0, s1, t1):
 
 
 @njit(cache=True)
+def _tube_samples(wp, rad_wp, step):
+    """The tube's initial samples: sample_polyline's points of wp (repeated waypoints
+    dropped), each with the larger radius of its segment's two ends (a waypoint: of both
+    segments it joins)."""
+    keep = np.ones(wp.shape[0], dtype=np.bool_)
+    rad = rad_wp.copy()
+    last = 0
+    for k in range(1, wp.shape[0]):
+        if wp[k, 0] == wp[last, 0] and wp[k, 1] == wp[last, 1] and wp[k, 2] == wp[last, 2]:
+            keep[k] = False
+            rad[last] = max(rad[last], rad[k])
+        else:
+            last = k
+    pts = wp[keep]
+    r = rad[keep]
+    if pts.shape[0] == 1:
+        return np.vstack((pts, pts)), np.array([r[0], r[0]])
+    q = sample_polyline(pts, step)
+    out = np.empty(q.shape[0])
+    i = 0
+    out[0] = max(r[0], r[1])
+    for k in range(pts.shape[0] - 1):
+        d = pts[k + 1] - pts[k]
+        n = max(1, int(math.ceil(math.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2) / step)))
+        seg = max(r[k], r[k + 1])
+        for j in range(1, n + 1):
+            i += 1
+            out[i] = seg
+            if j == n and k + 2 < pts.shape[0]:
+                out[i] = max(seg, r[k + 2])
+    return q, out
+
+
+@njit(cache=True)
 def certify_parts(
     wp,
     parts,
@@ -242,12 +342,16 @@ def certify_parts(
     min_step,
     max_samples,
     max_step,
+    rad_wp,
+    tube,
 ):
     """Every part of a polyline (rows (s0, t0, s1, t1) of kernels.uncovered) through the
     adaptive exact certifier, in one call: each part sampled at max_step, seeded from the
     aspect grid (grid_seeds), certified by certify_path; the figures are combined over the
     parts. Returns certify_path's tuple over all parts (status 5: a sample outside the
-    aspect grid). gf, gi: the geometry (state.py's layout)."""
+    aspect grid). gf, gi: the geometry (state.py's layout). rad_wp: the execution tube's
+    radius at each waypoint (all 0: the line alone); with a tube, parts must be the whole
+    polyline, sampled with each sample's radius the larger of its segment's ends'."""
     geo = _geometry(gf, gi)
     pairs = geo[15]
     n_total = 0
@@ -260,16 +364,35 @@ def certify_parts(
     r_min = np.eye(3)
     pairs_min = np.full(pairs.shape[0], np.inf)
     fail_q = np.zeros(3)
+    tube_on = False
+    for k in range(rad_wp.shape[0]):
+        tube_on = tube_on or rad_wp[k] > 0.0
     for p in range(parts.shape[0]):
-        piece = _part(wp, int(parts[p, 0]), parts[p, 1], int(parts[p, 2]), parts[p, 3])
-        q = sample_polyline(piece, max_step)
+        if tube_on:
+            q, rad = _tube_samples(wp, rad_wp, max_step)
+        else:
+            piece = _part(wp, int(parts[p, 0]), parts[p, 1], int(parts[p, 2]), parts[p, 3])
+            q = sample_polyline(piece, max_step)
+            rad = np.zeros(q.shape[0])
         seeds, found = grid_seeds(q, lower, inv_res, shape, cells, row_start, quats, neighbours)
         for k in range(q.shape[0]):
             if not found[k]:
                 fail_q[:] = q[k]
                 return 5, 0, fail_q, n_total + q.shape[0], max_h, 0.0, 0.0, 0.0, 0.0, q_min, r_min, pairs_min
         status, bits, fq, n, h, e, c, cn, sg, qm, rm, pm = certify_path(
-            q, seeds, geo, cutoff, iters, pair_coef, sigma_safety, eta_near, eta_fine, min_step, max_samples - n_total
+            q,
+            seeds,
+            geo,
+            cutoff,
+            iters,
+            pair_coef,
+            sigma_safety,
+            eta_near,
+            eta_fine,
+            min_step,
+            max_samples - n_total,
+            rad,
+            tube,
         )
         n_total += n
         if status != 0:
@@ -357,7 +480,9 @@ OUT_LEN = 20  # certify_request's figures: see its docstring
 
 
 @njit(cache=True)
-def certify_request(wp, use_cells, merge_gap, words, block_clear, block_eta, cells, row_start, quats, gf, gi, cf, ci):
+def certify_request(
+    wp, use_cells, merge_gap, words, block_clear, block_eta, cells, row_start, quats, gf, gi, cf, ci, rad_wp, lip, lip_max
+):
     """A polyline's whole certification but FCL's call, in one compiled call: the certified
     cells' traversal (cells.uncovered; use_cells = False: the whole polyline is one exact
     part), the adaptive exact certifier on the parts it leaves (certify_parts) and, at the
@@ -368,7 +493,10 @@ def certify_request(wp, use_cells, merge_gap, words, block_clear, block_eta, cel
     cells' clearance and eta bounds, covered and total L2 length ([8:14]), the failing
     state ([14:17]) and the closest sample ([17:20], where FCL may refuse). gf, gi: the geometry
     (state.py's layout); cf, ci: the certifier's (certifier_flat); words, block_clear,
-    block_eta: the certified cells' screen; cells, row_start, quats: the aspect's seeds."""
+    block_eta: the certified cells' screen; cells, row_start, quats: the aspect's seeds;
+    rad_wp: the execution tube's radius per waypoint (all 0: the line; else no cells, the
+    whole polyline exact), lip: per A3 cell the eta and pose difference quotients (2, n),
+    and lip_max their largest (2,), the bound where a sample's cell is not an A3 cell."""
     (
         lower,
         inv_res,
@@ -395,7 +523,11 @@ def certify_request(wp, use_cells, merge_gap, words, block_clear, block_eta, cel
         row_b,
     ) = _certifier_params(cf, ci, gi[1])
     out = np.zeros(OUT_LEN)
-    if use_cells:
+    tube_on = False
+    for k in range(rad_wp.shape[0]):
+        tube_on = tube_on or rad_wp[k] > 0.0
+    tube = (sigma_safety, lip[0], lip[1], lip_max[0], lip_max[1], lower, inv_res, shape, cells, row_start)
+    if use_cells and not tube_on:
         parts, n_cells, cell_clear, cell_eta, covered, total = uncovered(
             wp, lower, inv_res, lo, hi, strides, words, block_clear, block_eta, merge_gap
         )
@@ -427,6 +559,8 @@ def certify_request(wp, use_cells, merge_gap, words, block_clear, block_eta, cel
         min_step,
         max_samples,
         max_step,
+        rad_wp,
+        tube,
     )
     out[0], out[1], out[2], out[3], out[4], out[5], out[6], out[7] = (
         status,
