@@ -58,11 +58,20 @@ class MotorConfig:
 
 
 @dataclass(frozen=True)
+class ExecutionConfig:
+    """How closely a move must follow its predicted curve (services/execution_tube.py)."""
+
+    tube_limit_deg: float = 0.2  # the monitor stops a move whose measured state is farther
+    tube_window_s: float = 0.05  # ... from the predicted curve within this either side of its instant
+
+
+@dataclass(frozen=True)
 class DeviceConfig:
     name: str
     source: str
     encoders: EncoderConfig
     motors: MotorConfig
+    execution: ExecutionConfig = ExecutionConfig()
 
 
 def default_device_path() -> Path:
@@ -115,7 +124,13 @@ def parse_device(text: str, source: str = "<string>") -> DeviceConfig:
         float(m.number("full_torque_mNm", 0)),
         m.boolean("broadcast_quick_stop", default=False),
     )
-    return DeviceConfig(str(doc.sub("meta").get("name", "device")), source, enc, mot)
+    x = doc.sub("execution", {})
+    default = ExecutionConfig()
+    execution = ExecutionConfig(
+        float(x.number("tube_limit_deg", 0, 5, default=default.tube_limit_deg)),
+        float(x.number("tube_window_s", 0, 1, default=default.tube_window_s)),
+    )
+    return DeviceConfig(str(doc.sub("meta").get("name", "device")), source, enc, mot, execution)
 
 
 def load_device(path: str | Path | None = None) -> DeviceConfig:

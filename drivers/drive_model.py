@@ -32,6 +32,14 @@ def ramp_step(
     return nxt, v
 
 
+QUICK_STOP_DECEL_FACTOR = 2.0  # a quick stop brakes at this many times the ramp's deceleration
+
+
+def quick_stop_decel(dec: float) -> float:
+    """The deceleration (rad/s^2) a drive brakes at on a quick stop, from its ramp's."""
+    return QUICK_STOP_DECEL_FACTOR * dec
+
+
 def trapezoid_time(distance: float, v_max: float, a_max: float) -> float:
     """Time of a rest-to-rest move with a trapezoidal (or triangular) speed profile."""
     d = abs(distance)

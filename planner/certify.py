@@ -68,6 +68,14 @@ def _read_only(a: np.ndarray) -> np.ndarray:
 _NO_QUOTIENTS = (_read_only(np.zeros((2, 1))), _read_only(np.zeros(2)))  # the line alone reads none
 
 
+def _radius_near(wp: np.ndarray, rad: np.ndarray, q: np.ndarray) -> float:
+    """The tube radius the certifier gave a sample at q: its segment's larger end radius."""
+    a, d = wp[:-1], np.diff(wp, axis=0)
+    t = np.clip(np.einsum("ij,ij->i", q - a, d) / np.maximum(np.einsum("ij,ij->i", d, d), 1e-300), 0.0, 1.0)
+    k = int(np.argmin(np.linalg.norm(a + t[:, None] * d - q, axis=1)))
+    return float(max(rad[k], rad[k + 1]))
+
+
 def tube_quotients(checker: ValidityChecker, aspect: Aspect) -> dict[str, np.ndarray]:
     """Certifier.tube_quotients, made: the exact check at every A3 cell's centre (compiled,
     from the cell's stored rotation), then per cell the largest |difference| / distance of
@@ -240,11 +248,13 @@ class Certifier:
         nan = math.nan
         return Certificate(False, n, nan, nan, nan, nan, nan, nan, why, at, *cover)
 
-    def compile(self, q: np.ndarray, goal: np.ndarray) -> None:
+    def compile(self, q: np.ndarray, goal: np.ndarray, tube: bool = False) -> None:
         """Load (or compile) the certification kernel now, all of it (the cells' traversal,
         the exact certifier, the FCL rows: certify_request is one compiled function), so that
-        no request's deadline pays for it."""
+        no request's deadline pays for it; with `tube`, the tube's bounds too."""
         self.certify(np.vstack([q, goal]))
+        if tube:
+            self.certify(np.vstack([q, goal]), np.array([0.0, math.radians(0.1)]))
 
     def certify(self, waypoints: np.ndarray, tube: float | np.ndarray | None = None) -> Certificate:
         """Certified cells where the path runs through them, the exact certifier elsewhere.
@@ -319,9 +329,12 @@ class Certifier:
         if len(rows):
             fcl_min = self._fcl_min(rows, quats, mids)
             # (with a tube, what the nearest pair may lose within it: the largest pair's pad)
-            need = self.margin + radius * float(self._pad_rate(max_sigma))
+            at = _radius_near(wp, rad, out[17:20]) if radius > 0 else 0.0
+            need = self.margin + at * float(self._pad_rate(max_sigma))
             if fcl_min < need:
-                why = reason_names(COLLISION)[0] + "_fcl" + (f" (tube {math.degrees(radius):.3f} deg)" if radius else "")
+                why = (
+                    reason_names(COLLISION)[0] + "_fcl" + (f" (tube {math.degrees(radius):.3f} deg)" if radius else "")
+                )
                 return self._fail(n, why, out[17:20], cover)
         return Certificate(
             True,

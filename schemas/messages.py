@@ -83,7 +83,8 @@ class OperatingState(Base, kw_only=True):
     last_error: ErrorInfo | None = None
     move_id: str | None = None
     move_progress: float = 0.0  # waypoints reached / waypoints
-    tube_deviation: float | None = None  # rad, max distance from the certified curve so far
+    tube_deviation: float | None = None  # rad, max distance from the predicted curve at the same instant so far
+    tube_radius: float | None = None  # rad, the execution tube certified around the running move (0: its curve only)
     strategy: Literal["paper", "synchronized"] | None = None  # what the running move executes
     notice: str | None = None  # e.g. why the move runs another strategy than asked
 

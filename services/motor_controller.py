@@ -30,6 +30,7 @@ import numpy as np
 
 from drivers.sc040b import Limits
 from schemas.messages import ErrorInfo, Estop, MoveJp, OperatingState, ServoJf, StateCommand
+from services.execution_tube import TubeBudget, deviation
 from services.trajectory import Execution, plan_execution
 
 START_TOLERANCE = math.radians(1.0)  # a path must start within this of the measured state
@@ -95,8 +96,10 @@ class ActiveMove:
     tolerance: float
     index: int = 0  # the segment being run
     sent: bool = False
-    tube: float = 0.0
+    tube: float = 0.0  # the largest deviation measured so far (rad)
     at_last: bool = False  # within tolerance of a goal where the drives must come to rest
+    radius: float = 0.0  # the execution tube certified around the curve (rad; 0: the curve alone)
+    sent_at: float | None = None  # when the running segment's targets went out (controller clock)
 
     @property
     def strategy(self) -> str:
@@ -124,10 +127,12 @@ class MotorController:
         watchdog_s: float,
         clock: Callable[[], float],
         gear_ratio: float,
+        tube: TubeBudget | None = None,
     ) -> None:
         self.limits = limits
+        self.tube = tube  # None: the curve alone is certified and the deviation only reported
         self.gear_ratio = gear_ratio
-        self.certify = certify  # waypoints -> certificate with .ok and .failure
+        self.certify = certify  # (waypoints, tube radii or None) -> certificate with .ok and .failure
         self.watchdog_s = watchdog_s
         self.clock = clock
         self.state = State.DISABLED
@@ -237,29 +242,42 @@ class MotorController:
         if np.linalg.norm(wp[0] - q) > START_TOLERANCE:
             return self._error("START_MISMATCH", "the path does not start at the measured state")
         # Never move along a curve not certified here: the one the drives will trace.
-        ex, failure = self._certified_execution(q, wp, msg.strategy, msg.tolerance)
+        ex, failure, radius = self._certified_execution(q, wp, msg.strategy, msg.tolerance)
         if ex is None:
             return self._error("PATH_NOT_CERTIFIED", f"path refused: {failure}")
-        self.notice = (
-            None
-            if ex.strategy == msg.strategy
-            else (f"the {msg.strategy} curve is not certified ({failure}): executing {ex.strategy}")
-        )
-        self.move = ActiveMove(msg.move_id, ex, msg.tolerance)
+        notes = []
+        if ex.strategy != msg.strategy:
+            notes.append(f"the {msg.strategy} curve is not certified ({failure}): executing {ex.strategy}")
+        if self.tube is not None and radius == 0.0:
+            notes.append(f"certified along the curve only, not in the execution tube ({failure})")
+        self.notice = "; ".join(notes) or None
+        self.move = ActiveMove(msg.move_id, ex, msg.tolerance, radius=radius)
         self.last_error = None
         return []
 
     def _certified_execution(self, q: np.ndarray, wp: np.ndarray, strategy: str, tolerance: float):
-        """(execution, None) for the first certified curve of the strategy and then of
-        `synchronized`, or (None, why the last one failed)."""
+        """(execution, why an earlier choice failed, tube radius) for the first certified
+        curve of the strategy and then of `synchronized`: in the execution tube first (with a
+        TubeBudget), then along the curve alone (radius 0, said in the notice); or
+        (None, why the last one failed, 0)."""
         failure = None
-        for s in dict.fromkeys((strategy, "synchronized")):
-            ex = plan_execution(q, wp, s, self.limits, self.gear_ratio, tolerance)
-            cert = self.certify(ex.curve)
+        executions = [
+            plan_execution(q, wp, s, self.limits, self.gear_ratio, tolerance)
+            for s in dict.fromkeys((strategy, "synchronized"))
+        ]
+        if self.tube is not None:
+            for ex in executions:
+                tube_wp, radii = self.tube.tube_for(ex, self.gear_ratio, tolerance)
+                cert = self.certify(tube_wp, radii)
+                if cert.ok:
+                    return ex, failure, float(radii.max())
+                failure = f"{ex.strategy}: {cert.failure}"
+        for ex in executions:
+            cert = self.certify(ex.curve, None)
             if cert.ok:
-                return ex, failure
-            failure = f"{s}: {cert.failure}"
-        return None, failure
+                return ex, failure, 0.0
+            failure = f"{ex.strategy}: {cert.failure}"
+        return None, failure, 0.0
 
     def _servo(self, effort: list[float]) -> list[Write]:
         if self.state != State.ENABLED or self.control != "torque":
@@ -274,16 +292,24 @@ class MotorController:
         (every drive reports its target reached), read by the caller only when asked."""
         if self.state == State.ENABLED and not self.fresh():
             return self._fault("STALE_STATE", "encoder data stale: motors stopped")
-        mv, q = self.move, self.q
+        mv, (q, stamp) = self.move, self._latest
         if mv is None or q is None:
             return []
-        mv.tube = max(mv.tube, distance_to_polyline(q, mv.execution.curve))
+        dev = self._deviation(mv, q, stamp)
+        mv.tube = max(mv.tube, dev)
+        if self.tube is not None and dev > self.tube.limit:
+            return self._fault(
+                "TUBE_EXCEEDED",
+                f"move {mv.move_id}: the measured state is {math.degrees(dev):.3f} deg from the predicted curve "
+                f"(limit {math.degrees(self.tube.limit):.3f} deg)",
+            )
         segments = mv.execution.segments
         seg = segments[mv.index]
         writes: list[Write] = []
         if not mv.sent:
             writes = self._segment_writes(seg)
             mv.sent = True
+            mv.sent_at = self.clock()
         mv.at_last = False
         if np.max(np.abs(q - seg.goal)) <= mv.tolerance:
             last = mv.index + 1 == len(segments)
@@ -295,8 +321,22 @@ class MotorController:
                 self.move = None
             else:
                 mv.index += 1
-                mv.sent = False
+                mv.sent, mv.sent_at = False, None  # the next segment's clock starts when its targets go out
         return writes
+
+    def _deviation(self, mv: ActiveMove, q: np.ndarray, stamp: float) -> float:
+        """How far the reading is from the predicted curve at the reading's instant (with a
+        TubeBudget; else from the certified curve anywhere). The prediction's clock is put
+        in step at every segment's start, and held within the segment's own span: the
+        controller switches when the device arrives, which the prediction only estimates."""
+        ex = mv.execution
+        if self.tube is None:
+            return distance_to_polyline(q, ex.curve)
+        start = ex.segment_start(mv.index)
+        end = ex.segment_start(mv.index + 1) if mv.index + 1 < len(ex.segments) else float(ex.t[-1])
+        elapsed = 0.0 if mv.sent_at is None else stamp - mv.sent_at
+        t_pred = min(max(start + elapsed, start), end)
+        return deviation(ex, t_pred, q, self.tube.window)
 
     def _segment_writes(self, seg) -> list[Write]:
         """Ramp registers that change, then the three targets back to back: the drives start
@@ -324,6 +364,7 @@ class MotorController:
             move_id=mv.move_id if mv else (self.finished[-1] if self.finished else None),
             move_progress=mv.index / len(mv.execution.segments) if mv else (1.0 if self.finished else 0.0),
             tube_deviation=mv.tube if mv else None,
+            tube_radius=mv.radius if mv else None,
             strategy=mv.strategy if mv else None,
             notice=self.notice,
         )

@@ -18,6 +18,8 @@ from collections.abc import Callable
 import numpy as np
 import zenoh
 
+from drivers.config import DeviceConfig
+from drivers.encoder_protocol import COUNTS_PER_REV
 from drivers.modbus_link import MotorError, MotorFault
 from drivers.motors import JointFrame, MotorBus
 from drivers.sc040b import STATUS_TARGET_REACHED
@@ -40,6 +42,7 @@ from schemas.messages import (
     mime_of,
 )
 from services.config import StackConfig, load_device_and_geometry
+from services.execution_tube import TubeBudget
 from services.keys import Keys
 from services.log import EventLog
 from services.motor_controller import (
@@ -430,7 +433,7 @@ def serve(cfg: StackConfig, log: EventLog):
         # Load the compiled kernels now: the liveliness token (declared after this) means ready,
         # and the first move_jp must not wait for its certification.
         log("loading", what="certifier and curve prediction kernels")
-        certifier.compile(home + np.radians([2.0, -2.0, 2.0]), home)
+        certifier.compile(home + np.radians([2.0, -2.0, 2.0]), home, tube=True)
         compile_prediction()  # and the curve prediction every move_jp runs on the control thread
     log("waiting_for_bus", port=cfg.modbus_port or None, ports_file=None if cfg.modbus_port else cfg.ports_file)
     frame = JointFrame.of(geometry.q_home, geometry.joint_lower, geometry.joint_upper)
@@ -438,10 +441,18 @@ def serve(cfg: StackConfig, log: EventLog):
     bus = _connect(MotorBus(device_port(cfg, "modbus"), device.motors, frame), log)
 
     def make(session: zenoh.Session) -> MotorNode:
-        ctl = MotorController(bus.limits, certifier.certify, cfg.watchdog_s, time.monotonic, device.motors.gear_ratio)
+        ctl = MotorController(
+            bus.limits, certifier.certify, cfg.watchdog_s, time.monotonic, device.motors.gear_ratio, tube_budget(device)
+        )
         return MotorNode(cfg, session, bus, ctl, log, device.motors.gear_ratio, geometry.q_home)
 
     return serve_node(make)
+
+
+def tube_budget(device: DeviceConfig) -> TubeBudget:
+    """The execution tube's parts for this device (its monitor limit, encoder and rate)."""
+    x = device.execution
+    return TubeBudget.of(math.radians(x.tube_limit_deg), x.tube_window_s, COUNTS_PER_REV, device.encoders.rate_hz)
 
 
 def _measured_js(bus: MotorBus, gear_ratio: float, home: np.ndarray, now: float) -> MotorsMeasuredJs:

@@ -301,7 +301,10 @@ class ResetMachine:
             if op.state in ("FAULT", "PAUSED", "DISABLED"):
                 err = op.last_error or ErrorInfo("MOTORS", f"motors went {op.state}")
                 # (the motors' word of an e-stop can come before the e-stop's own)
-                return self._estopped(err) if err.code == "ESTOP" else self._end("failed", err)
+                if err.code == "ESTOP":
+                    return self._estopped(err)
+                # the monitor stopped a move that left its tube: the motion was cut short, as by an e-stop
+                return self._end("aborted" if err.code == "TUBE_EXCEEDED" else "failed", err)
             if op.move_id == run.request.request_id and not op.is_busy:
                 self._enter(Phase.SETTLING)
         return []

@@ -61,7 +61,16 @@ class Execution:
     segments: tuple[Segment, ...]
     t: np.ndarray  # (N,) s, predicted sample times from the first command
     q: np.ndarray  # (N, 3) rad, predicted joint curve (every control period)
-    curve: np.ndarray  # (M, 3) rad, the thinned polyline that is certified and tracked
+    curve: np.ndarray  # (M, 3) rad, the thinned polyline that is certified
+    v: np.ndarray  # (N, 3) rad/s, predicted joint velocities
+    segment: np.ndarray  # (N,) int, the segment the controller runs at each sample
+    kept: np.ndarray  # (M,) int, the samples the curve kept (curve = q[kept])
+
+    def segment_start(self, k: int) -> float:
+        """When (s, on the prediction's clock) segment k's targets are sent: the sample at
+        which the controller switched to it (0 for the first)."""
+        first = np.flatnonzero(self.segment == k)
+        return float(self.t[first[0]]) if len(first) and k > 0 else 0.0
 
     @property
     def rest_at_via_points(self) -> bool:
@@ -102,11 +111,12 @@ def predict(
     rest_at_via_points: bool = False,
     dt: float = DT_S,
     control_period: float = CONTROL_PERIOD_S,
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Simulate the controller's switching rule and the drives' trapezoids from rest at
-    q_start: (times, joint states), one sample per control period, the last at rest on the
-    final goal. Compiled (numba, without the GIL): the motor service predicts on its control
-    thread, and a long move is thousands of drive steps."""
+    q_start: (times, joint states, joint velocities, the segment run after each sample), one
+    sample per control period, the last at rest on the final goal. Compiled (numba, without
+    the GIL): the motor service predicts on its control thread, and a long move is thousands
+    of drive steps."""
     if not segments:  # (the compiled loop does not check its indices)
         raise ValueError("a curve needs at least one segment")
     goals = np.array([seg.goal for seg in segments], dtype=float).reshape(-1, 3)
@@ -148,8 +158,12 @@ def _simulate(q_start, goals, limits, tolerance, rest_at_via_points, dt, per_che
     cap = 1024
     ts = np.empty(cap)
     qs = np.empty((cap, 3))
+    vs = np.empty((cap, 3))
+    ks = np.empty(cap, dtype=np.int64)
     ts[0] = 0.0
     qs[0] = q
+    vs[0] = v
+    ks[0] = 0
     n = 1
     k = 0
     for step in range(1, max_steps + 1):
@@ -159,11 +173,13 @@ def _simulate(q_start, goals, limits, tolerance, rest_at_via_points, dt, per_che
             continue
         if n == cap:  # grow the sample buffers
             cap *= 2
-            ts2, qs2 = np.empty(cap), np.empty((cap, 3))
-            ts2[:n], qs2[:n] = ts[:n], qs[:n]
-            ts, qs = ts2, qs2
+            ts2, qs2, vs2, ks2 = np.empty(cap), np.empty((cap, 3)), np.empty((cap, 3)), np.empty(cap, dtype=np.int64)
+            ts2[:n], qs2[:n], vs2[:n], ks2[:n] = ts[:n], qs[:n], vs[:n], ks[:n]
+            ts, qs, vs, ks = ts2, qs2, vs2, ks2
         ts[n] = step * dt
         qs[n] = q
+        vs[n] = v
+        ks[n] = k
         n += 1
         within = True
         moving = False
@@ -173,9 +189,10 @@ def _simulate(q_start, goals, limits, tolerance, rest_at_via_points, dt, per_che
         if within and not (rest_at_via_points and moving):
             if k + 1 < len(goals):
                 k += 1
+                ks[n - 1] = k  # the targets of the next segment go out at this sample
             elif not moving:
                 break
-    return ts[:n].copy(), qs[:n].copy()
+    return ts[:n].copy(), qs[:n].copy(), vs[:n].copy(), ks[:n].copy()
 
 
 def thin(q: np.ndarray, tol: float = CHORD_TOL) -> np.ndarray:
@@ -209,5 +226,6 @@ def plan_execution(
 ) -> Execution:
     """The segments and the predicted, thinned curve of one move from rest at q_start."""
     segments = segments_for(q_start, waypoints, strategy, limits)
-    t, q = predict(q_start, segments, tolerance, gear_ratio, rest_at_via_points=strategy == "synchronized")
-    return Execution(strategy, segments, t, q, q[thin(q)])
+    t, q, v, seg = predict(q_start, segments, tolerance, gear_ratio, rest_at_via_points=strategy == "synchronized")
+    kept = thin(q)
+    return Execution(strategy, segments, t, q, q[kept], v, seg, kept)

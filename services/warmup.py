@@ -235,6 +235,7 @@ def _makers(checker, aspect) -> dict[str, Callable[[], None]]:
 
     def planner_kernels() -> None:
         planner().compile_kernels()
+        _ = planner().certifier.tube_quotients  # the motor service's tube bounds (made once per grid)
 
     def fields() -> None:
         planner().warm_up()

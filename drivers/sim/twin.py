@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from drivers.config import DeviceConfig
-from drivers.drive_model import ramp_limits, ramp_step
+from drivers.drive_model import quick_stop_decel, ramp_limits, ramp_step
 from drivers.sc040b import (
     MODE_OFF,
     MODE_POSITION,
@@ -135,7 +135,9 @@ class MechanismTwin:
                     v += (tau_joint - friction) / JOINT_INERTIA * dt
                 self.q[k] += v * dt
             else:  # off, reset, quick stop: brake to rest
-                brake = 2 * dec if d.mode == MODE_QUICK_STOP else (COULOMB + VISCOUS * abs(v)) / JOINT_INERTIA
+                brake = (
+                    quick_stop_decel(dec) if d.mode == MODE_QUICK_STOP else (COULOMB + VISCOUS * abs(v)) / JOINT_INERTIA
+                )
                 dv = min(abs(v), brake * dt)
                 v -= math.copysign(dv, v)
                 self.q[k] += v * dt

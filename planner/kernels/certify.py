@@ -157,8 +157,12 @@ def certify_path(
     prox = np.empty(n_pairs)
     for p in range(n_pairs):
         prox[p] = math.sqrt(pair_coef[p, 0] ** 2 + pair_coef[p, 1] ** 2 + pair_coef[p, 2] ** 2)
-    # the continuous motion keeps margin / 2 (the line) or the full margin (the tube)
-    need = 2.0 * margin if tube_on else margin
+    # The continuous motion keeps margin / 2 (the line) or, within the tube, margin * (1 + r / r_max) / 2 for
+    # an interval of radius r: the full margin where the tube is whole, today's margin / 2 where it narrows
+    # to a start on dA3 (planner/tube.py).
+    rho_full = 0.0
+    for k in range(rad0.shape[0]):
+        rho_full = max(rho_full, rad0[k])
     t_tmp = np.empty(3)
     t_re = np.empty((3, 3))
     row = np.empty(n_pairs)
@@ -212,6 +216,7 @@ def certify_path(
         # Split when the bound fails, when the rotation step exceeds what J allows, near a
         # singularity (fine steps), or when sigma_max differs by > 10 % between the ends
         # (then J may vary inside by more than the 1.25 safety factor covers).
+        need = margin * (1.0 + min(1.0, rho / rho_full)) if tube_on else margin
         split = slack < need or rot > s_j * h + 1e-9 or (min(pe[a], pe[b]) < eta_near and h > eta_fine)
         split = split or (max(ps[a], ps[b]) > 1.1 * min(ps[a], ps[b]) and h > eta_fine)
         if not split:
@@ -307,7 +312,7 @@ def _tube_samples(wp, rad_wp, step):
     q = sample_polyline(pts, step)
     out = np.empty(q.shape[0])
     i = 0
-    out[0] = max(r[0], r[1])
+    out[0] = r[0]  # an end keeps its own radius (a start on dA3: none); the intervals take the larger
     for k in range(pts.shape[0] - 1):
         d = pts[k + 1] - pts[k]
         n = max(1, int(math.ceil(math.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2) / step)))
@@ -315,8 +320,8 @@ def _tube_samples(wp, rad_wp, step):
         for j in range(1, n + 1):
             i += 1
             out[i] = seg
-            if j == n and k + 2 < pts.shape[0]:
-                out[i] = max(seg, r[k + 2])
+            if j == n:  # a waypoint: its own radius (the intervals beside it take the larger of their ends)
+                out[i] = r[k + 1]
     return q, out
 
 
@@ -481,7 +486,22 @@ OUT_LEN = 20  # certify_request's figures: see its docstring
 
 @njit(cache=True)
 def certify_request(
-    wp, use_cells, merge_gap, words, block_clear, block_eta, cells, row_start, quats, gf, gi, cf, ci, rad_wp, lip, lip_max
+    wp,
+    use_cells,
+    merge_gap,
+    words,
+    block_clear,
+    block_eta,
+    cells,
+    row_start,
+    quats,
+    gf,
+    gi,
+    cf,
+    ci,
+    rad_wp,
+    lip,
+    lip_max,
 ):
     """A polyline's whole certification but FCL's call, in one compiled call: the certified
     cells' traversal (cells.uncovered; use_cells = False: the whole polyline is one exact

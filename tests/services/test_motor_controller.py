@@ -89,7 +89,7 @@ class FakeBus:
 def make(certified=True, q=HOME, certify=None):
     clock = FakeClock()
     bus = FakeBus(q)
-    certify = certify or (lambda wp: Cert(certified, None if certified else "self_collision"))
+    certify = certify or (lambda wp, tube=None: Cert(certified, None if certified else "self_collision"))
     ctl = MotorController(LIMITS, certify, 0.1, clock, GEAR)
     ctl.on_encoders(bus.q.copy(), clock())
     return ctl, bus, clock
@@ -259,7 +259,7 @@ def test_the_certified_curve_is_the_one_the_drives_trace_with_a_fallback():
     goal = HOME + np.radians([20.0, -5.0, 2.0])
     seen = []
 
-    def near_segment(curve):
+    def near_segment(curve, tube=None):
         seen.append(curve)
         dev = max(distance_to_polyline(p, np.vstack([HOME, goal])) for p in curve)
         return Cert(dev <= math.radians(0.5), f"{math.degrees(dev):.2f} deg off the segment")
@@ -308,7 +308,7 @@ def test_the_compiled_prediction_is_the_drive_model_interpreted(points, offset_d
     wp = np.radians(np.array(points))
     q0 = wp[0] + np.radians(offset_deg)
     segments = trajectory.segments_for(q0, wp, strategy, LIMITS)
-    t, q = trajectory.predict(q0, segments, math.radians(tolerance_deg), GEAR, strategy == "synchronized")
+    t, q, v, seg = trajectory.predict(q0, segments, math.radians(tolerance_deg), GEAR, strategy == "synchronized")
     goals = np.array([s.goal for s in segments])
     limits = np.array([[ramp_limits(v, a, a, GEAR) for v, a in zip(s.speed_raw, s.accel_raw)] for s in segments])
     per_check = max(1, round(trajectory.CONTROL_PERIOD_S / trajectory.DT_S))
@@ -324,8 +324,9 @@ def test_the_compiled_prediction_is_the_drive_model_interpreted(points, offset_d
     )
     compiled_model, trajectory._ramp_step = trajectory._ramp_step, ramp_step  # the loop's one global callee
     try:
-        t_py, q_py = trajectory._simulate.py_func(*args)
+        t_py, q_py, v_py, k_py = trajectory._simulate.py_func(*args)
     finally:
         trajectory._ramp_step = compiled_model
     assert np.array_equal(t, t_py) and np.array_equal(q, q_py)
+    assert np.array_equal(v, v_py) and np.array_equal(seg, k_py)
     assert np.allclose(q[-1], wp[-1], atol=1e-12) and t[-1] < trajectory.MAX_DURATION_S

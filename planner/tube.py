@@ -1,0 +1,102 @@
+"""The execution tube: how far from a path the device may be while it runs it, as the
+certifier checks it (Certifier.certify(waypoints, tube=...)).
+
+A path is certified with a radius at every waypoint: every state within that L2 distance
+of the path is in A3 with the full margin. Along the move the radius is what execution can
+deviate by (services/execution_tube.py says what it is made of and how it was measured).
+At the two ends it narrows:
+- at the start the device is at rest where it was measured, and a reset must work from
+  wherever that is, ∂A3 included: a radius ρ around a start on ∂A3 reaches outside A3,
+  so none is asked for there. The radius grows with the distance d from the start as
+  slope * d (the path must head away from ∂A3 at least that fast);
+- at the goal the device settles within `goal_radius` (its final tolerance and one encoder
+  step), then the radius grows as slope * d from there.
+Between waypoints the certifier takes the larger radius of a segment's two ends, so the
+tapers are laid out as waypoints whose distances from the end grow by TAPER_RATIO each.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+TAPER_RATIO = 1.25  # between consecutive taper waypoints: the taper's slope is kept within this factor
+TAPER_MIN = math.radians(0.001)  # the first taper waypoint's distance from its end
+
+
+@dataclass(frozen=True)
+class Tube:
+    """The tube a path is certified in: `radius` (rad) along the move, narrowing to 0 at the
+    start and to `goal_radius` at the goal with `slope` (radius per rad of distance)."""
+
+    radius: float
+    goal_radius: float = 0.0
+    slope: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.radius) and self.radius >= 0):
+            raise ValueError("the tube radius must be finite and >= 0")
+        if not (0 <= self.goal_radius <= self.radius or self.radius == 0):
+            raise ValueError("the goal radius must be in [0, radius]")
+        if not (0 < self.slope <= 1):
+            raise ValueError("the taper slope must be in (0, 1]")
+
+    def along(self, waypoints: np.ndarray, radius: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The path with taper waypoints added near its ends, and the radius at every waypoint
+        (`radius`: one per given waypoint, at most self.radius; default self.radius)."""
+        wp = np.asarray(waypoints, dtype=float).reshape(-1, 3)
+        full = np.full(len(wp), self.radius) if radius is None else np.minimum(np.asarray(radius, float), self.radius)
+        if self.radius == 0 or len(wp) < 2:
+            return wp, np.zeros(len(wp)) if self.radius == 0 else np.minimum(full, self.goal_radius)
+        start, goal = wp[0], wp[-1]
+        reach = self.radius / self.slope  # beyond this distance from an end, no taper
+        dists = _taper_distances(reach)
+        pts, rad = [wp[0]], [full[0]]
+        for k in range(len(wp) - 1):
+            a, b = wp[k], wp[k + 1]
+            ts = set()
+            for end in (start, goal):
+                if _segment_distance(a, b, end) < reach:
+                    ts.update(_crossings(a, b, end, dists))
+            for t in sorted(t for t in ts if 0 < t < 1):
+                pts.append(a + t * (b - a))
+                rad.append(max(full[k], full[k + 1]))
+            pts.append(b)
+            rad.append(full[k + 1])
+        pts_a, rad_a = np.array(pts), np.array(rad)
+        d_start = np.linalg.norm(pts_a - start, axis=1)
+        d_goal = np.linalg.norm(pts_a - goal, axis=1)
+        rad_a = np.minimum(rad_a, np.minimum(self.slope * d_start, self.goal_radius + self.slope * d_goal))
+        return pts_a, rad_a
+
+
+def _taper_distances(reach: float) -> np.ndarray:
+    """Distances from an end where taper waypoints go: from TAPER_MIN up to reach, TAPER_RATIO apart."""
+    if reach <= TAPER_MIN:
+        return np.array([reach])
+    n = int(math.ceil(math.log(reach / TAPER_MIN) / math.log(TAPER_RATIO)))
+    return np.append(TAPER_MIN * TAPER_RATIO ** np.arange(n), reach)
+
+
+def _segment_distance(a: np.ndarray, b: np.ndarray, p: np.ndarray) -> float:
+    d = b - a
+    L2 = float(d @ d)
+    t = 0.0 if L2 == 0 else min(1.0, max(0.0, float((p - a) @ d) / L2))
+    return float(np.linalg.norm(a + t * d - p))
+
+
+def _crossings(a: np.ndarray, b: np.ndarray, p: np.ndarray, dists: np.ndarray) -> list[float]:
+    """Parameters t in (0, 1) where |a + t (b - a) - p| equals one of dists."""
+    d = b - a
+    A = float(d @ d)
+    if A == 0:
+        return []
+    B = 2.0 * float((a - p) @ d)
+    C0 = float((a - p) @ (a - p))
+    disc = B * B - 4 * A * (C0 - dists**2)
+    ok = disc >= 0
+    root = np.sqrt(disc[ok])
+    ts = np.concatenate([(-B - root) / (2 * A), (-B + root) / (2 * A)])
+    return ts[(ts > 0) & (ts < 1)].tolist()

@@ -1,0 +1,100 @@
+"""The execution tube: how far from its predicted curve the device may be while it runs a
+move, what that radius is made of, and the monitor that holds the device to it.
+
+A move's curve is certified with every state within the radius (planner/tube.py, and the
+certifier's tube rule in planner/certify.py). The radius of a segment is the sum of:
+- `limit`: the monitor's threshold. The motor service compares each measured state with
+  the predicted curve at the same instant (within `window` either side: the three drives'
+  targets leave one after the other on the bus) and stops the move beyond it (TUBE_EXCEEDED);
+- `encoder_step`: the reading against the true state, one count on every joint (L2);
+- `chord`: the certified polyline against the predicted curve (trajectory.CHORD_TOL);
+- growth while a stop is decided: the distance to a curve grows at most at the device's own
+  speed, which the drives hold to their ramp speed registers, for `detection_s` (one encoder
+  period, one control period and the quick-stop write);
+- braking: a quick stop brakes each joint on its own at quick_stop_decel of its ramp
+  deceleration, from at most its ramp speed: v^2 / (2 b) on each joint (L2).
+The last two make the stop certified too: whatever instant a quick stop starts at (e-stop,
+watchdog, tube exceeded), the braking curve stays within the certified tube.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers.drive_model import quick_stop_decel, ramp_limits
+from planner.tube import Tube
+from services.trajectory import CHORD_TOL, CONTROL_PERIOD_S, Execution
+
+QUICK_STOP_WRITE_S = 0.005  # the broadcast quick stop's frame on the 57 600-baud bus, with margin
+TAPER_SLOPE = 0.5  # planner/tube.py: how fast the radius may grow away from the ends
+
+
+@dataclass(frozen=True)
+class TubeBudget:
+    """The parts of the execution tube's radius (rad, s) that do not depend on the move."""
+
+    limit: float
+    window: float
+    encoder_step: float
+    chord: float
+    detection_s: float
+    tolerance: float = 0.0  # the move's final tolerance (per joint), set per move
+
+    @classmethod
+    def of(cls, limit: float, window: float, counts_per_rev: int, encoder_hz: float) -> TubeBudget:
+        step = 2 * math.pi / counts_per_rev
+        return cls(
+            limit=limit,
+            window=window,
+            encoder_step=math.sqrt(3.0) * step,
+            chord=CHORD_TOL,
+            detection_s=1.0 / encoder_hz + CONTROL_PERIOD_S + QUICK_STOP_WRITE_S,
+        )
+
+    def segment_radius(self, speed_raw, accel_raw, gear_ratio: float) -> float:
+        """The radius along one segment, from its ramp registers (speed and deceleration)."""
+        v = np.empty(3)
+        brake = np.empty(3)
+        for j in range(3):
+            v[j], _, dec = ramp_limits(speed_raw[j], accel_raw[j], accel_raw[j], gear_ratio)
+            brake[j] = v[j] ** 2 / (2 * quick_stop_decel(dec))
+        growth = float(np.linalg.norm(v)) * self.detection_s
+        return self.limit + self.encoder_step + self.chord + growth + float(np.linalg.norm(brake))
+
+    def tube_for(self, ex: Execution, gear_ratio: float, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
+        """The curve with its taper waypoints, and the radius at every waypoint (rad)."""
+        seg_radius = np.array([self.segment_radius(s.speed_raw, s.accel_raw, gear_ratio) for s in ex.segments])
+        # each kept sample: the larger radius of the segments run just before and after it
+        seg = ex.segment[ex.kept]
+        before = ex.segment[np.maximum(ex.kept - 1, 0)]
+        radius = np.maximum(seg_radius[seg], seg_radius[before])
+        goal_radius = math.sqrt(3.0) * tolerance + self.encoder_step
+        tube = Tube(float(radius.max()), min(goal_radius, float(radius.max())), TAPER_SLOPE)
+        return tube.along(ex.curve, radius)
+
+    def describe(self) -> dict:
+        """The parts in degrees (the state message's and the docs' figures)."""
+        return {
+            "limit_deg": round(math.degrees(self.limit), 4),
+            "window_s": self.window,
+            "encoder_step_deg": round(math.degrees(self.encoder_step), 4),
+            "chord_deg": round(math.degrees(self.chord), 4),
+            "detection_s": round(self.detection_s, 4),
+        }
+
+
+def deviation(ex: Execution, t_pred: float, q: np.ndarray, window: float) -> float:
+    """Distance (rad, L2) from the measured state q to the predicted curve between the
+    instants t_pred - window and t_pred + window (the polyline through its samples)."""
+    t = ex.t
+    i0 = max(0, int(np.searchsorted(t, t_pred - window, side="left")) - 1)
+    i1 = min(len(t), int(np.searchsorted(t, t_pred + window, side="right")) + 1)
+    pts = ex.q[i0:i1]
+    if len(pts) == 1:
+        return float(np.linalg.norm(q - pts[0]))
+    a, d = pts[:-1], np.diff(pts, axis=0)
+    s = np.clip(np.einsum("ij,ij->i", q - a, d) / np.maximum(np.einsum("ij,ij->i", d, d), 1e-300), 0.0, 1.0)
+    return float(np.min(np.linalg.norm(a + s[:, None] * d - q, axis=1)))

@@ -1,0 +1,99 @@
+"""The execution tube's promise, checked independently: every state within a certified
+tube's radius of the path is valid by the exact checker, with the full margin; a path whose
+tube leaves A3 is refused though its line is certified; the tapers narrow as planner/tube.py says."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from planner.api import PlanRequest
+from planner.tube import TAPER_MIN, TAPER_RATIO, Tube
+from tests.conftest import TABLE1_DEG
+
+RHO = math.radians(0.5)
+
+
+def _states_near(waypoints: np.ndarray, radius: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """n random states within the tube: a random point of a random segment, moved by a random
+    vector no longer than the segment's smaller end radius (what every point of it is promised)."""
+    k = rng.integers(0, len(waypoints) - 1, n)
+    t = rng.random(n)[:, None]
+    on = waypoints[k] + t * (waypoints[k + 1] - waypoints[k])
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    r = np.minimum(radius[k], radius[k + 1]) * rng.random(n) ** (1 / 3)
+    return on + d * r[:, None]
+
+
+def test_every_state_in_a_certified_tube_is_valid_with_the_full_margin(planner, checker, aspect, geometry):
+    """Plans from the Table 1 points to Q_C, certified with a 0.5-degree tube along their whole
+    length (no taper), then 4 000 random states inside each tube re-checked exactly."""
+    rng = np.random.default_rng(5)
+    certified = 0
+    for q0 in np.radians(TABLE1_DEG):
+        res = planner.plan(PlanRequest(q0, timeout=3.0, seed=1))
+        assert res.ok, res.error
+        radius = np.full(len(res.waypoints), RHO)
+        cert = planner.certifier.certify(res.waypoints, radius)
+        if not cert.ok:
+            assert "(tube 0.500 deg)" in cert.failure
+            continue
+        certified += 1
+        assert cert.tube == RHO and cert.continuous_clearance_mm >= geometry.margin_mm
+        q = _states_near(res.waypoints, radius, 4000, rng)
+        seeds, _ = aspect.seeds(q)
+        r, ok = checker.kin.fk_newton(q, seeds)
+        assert ok.all()
+        ev = checker.evaluate(q, r, exact_clearance=True)
+        assert np.all(ev.reasons == 0), np.degrees(q[ev.reasons != 0][:3])
+        assert np.nanmin(ev.clearance_mm) >= geometry.margin_mm
+    assert certified >= 2  # the check above ran on real tubes
+
+
+def test_a_path_grazing_the_margin_is_certified_as_a_line_but_not_in_a_tube(planner, aspect, checker):
+    """Boundary starts: their line is certified (a reset from dA3 works), a tube of the same
+    radius all the way to the start is not, and the tapered tube (none at the start) is
+    certified or refused with a tube failure, never with a line one."""
+    starts = aspect.sample_boundary(12, np.random.default_rng(8), checker=checker)
+    refused = 0
+    for q0 in starts:
+        res = planner.plan(PlanRequest(q0, timeout=3.0, seed=1))
+        assert res.ok and res.certificate.tube == 0.0
+        whole = planner.certifier.certify(res.waypoints, RHO)
+        refused += not whole.ok
+        assert whole.ok or "tube" in whole.failure
+        wp, radius = Tube(RHO, 0.0, 0.5).along(res.waypoints)
+        tapered = planner.certifier.certify(wp, radius)
+        assert tapered.ok or "tube" in tapered.failure
+    assert refused >= 10  # a tube reaching the start leaves A3 at a start on dA3
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    points=st.lists(st.tuples(*[st.floats(-1.0, 1.0)] * 3), min_size=2, max_size=6),
+    radius_deg=st.floats(0.05, 1.0),
+    goal_deg=st.floats(0.0, 0.3),
+    slope=st.floats(0.1, 1.0),
+)
+def test_taper_radii_follow_the_rule(points, radius_deg, goal_deg, slope):
+    wp = np.array(points)
+    rho, goal = math.radians(radius_deg), math.radians(min(goal_deg, radius_deg))
+    out, rad = Tube(rho, goal, slope).along(wp)
+    assert out[0].tolist() == wp[0].tolist() and out[-1].tolist() == wp[-1].tolist()
+    assert rad[0] == 0.0 and rad.max() <= rho + 1e-15
+    d0 = np.linalg.norm(out - wp[0], axis=1)
+    df = np.linalg.norm(out - wp[-1], axis=1)
+    assert np.all(rad <= np.minimum(slope * d0, goal + slope * df) + 1e-12)
+    # every given waypoint is kept, in order, and the added ones lie on the segments
+    at = 0
+    for p in wp:
+        at += int(np.flatnonzero(np.all(out[at:] == p, axis=1))[0])
+    # within the taper, consecutive waypoints near the start are at most TAPER_RATIO apart in distance
+    near = (d0 > TAPER_MIN) & (d0 < rho / slope)
+    if near.sum() > 1 and len(wp) == 2:
+        dist = np.sort(d0[near])
+        assert np.all(dist[1:] / dist[:-1] <= TAPER_RATIO + 1e-9)
