@@ -29,7 +29,7 @@ from planner.tube import Tube
 from services.trajectory import CHORD_TOL, CONTROL_PERIOD_S, Execution
 
 QUICK_STOP_WRITE_S = 0.005  # the broadcast quick stop's frame on the 57 600-baud bus, with margin
-TAPER_SLOPE = 0.5  # planner/tube.py: how fast the radius may grow away from the ends
+TAPER_SLOPE = 0.25  # planner/tube.py: how fast the radius may grow away from the ends (0.5 certified a third as many)
 
 
 @dataclass(frozen=True)

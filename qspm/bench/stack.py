@@ -122,6 +122,7 @@ class Trace:
         self.samples: list[tuple[float, list[float], float]] = []
         self.last_sample_wall: float | None = None  # time.time() of the latest sample (log time stamps' clock)
         self.state: OperatingState | None = None
+        self.tube_radius: dict[str, float] = {}
         self.poses: list[tuple[float, list[float]]] = []
         self.status: dict[str, list[ResetStatus]] = {}
         self.subs = [
@@ -142,6 +143,8 @@ class Trace:
         st = decode(s.payload.to_bytes(), OperatingState, mime_of(s.encoding))
         with self.lock:
             self.state = st
+            if st.move_id is not None and st.tube_radius is not None:
+                self.tube_radius[st.move_id] = st.tube_radius  # the tube certified around that move
 
     def _cp(self, s) -> None:
         m = msgpack.unpackb(s.payload.to_bytes())

@@ -1,5 +1,5 @@
-"""`qspm bench ex1|ex2|ex3|latency|throughput|startup`: the paper's experiments, the stack's latency, plan
-throughput and start-up."""
+"""`qspm bench ex1|ex2|ex3|latency|safety|throughput|startup`: the paper's experiments, the stack's
+latency, the safety campaign, plan throughput and start-up."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ from qspm.cli.common import EXIT_FAILED, EXIT_OK, BenchProgress, CliError, Conte
 _ROOT = Path(__file__).resolve().parents[2]
 BOUNDARY_POINTS = 50
 LATENCY_QUERIES = 200
+SAFETY_RESETS = 500
 
 
 def cmd_bench(ctx: Context, args: argparse.Namespace) -> int:
@@ -32,6 +33,8 @@ def cmd_bench(ctx: Context, args: argparse.Namespace) -> int:
         return cmd_report(ctx, args)
     if args.experiment == "aspect":
         return _aspect(ctx, args, bench)
+    if args.experiment == "safety":
+        return _safety(args, bench)
     if args.experiment in ("ex3", "latency"):
         from qspm.bench import stack as live
 
@@ -179,20 +182,47 @@ def _throughput(args: argparse.Namespace) -> int:
     return EXIT_OK if out.get("ok") else EXIT_FAILED
 
 
+def _safety(args: argparse.Namespace, bench) -> int:
+    """The safety campaign (qspm/bench/safety.py): ok when no measured state was invalid or outside A3."""
+    from qspm.bench import safety
+
+    n = args.n or SAFETY_RESETS
+    if n < 1:
+        raise CliError("INVALID_REQUEST", "--n must be at least 1")
+    out = safety.campaign(n, seed=args.seed, port=args.port, progress=safety.print_progress)
+    out["machine"] = bench.machine_info()
+    if args.out:
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        (Path(args.out) / "bench-safety.json").write_text(json.dumps(out, indent=2))
+    j = out["judged"]
+    text = (
+        f"{out['resets']} resets in {out['seconds']} s, {out['estops']} e-stopped; outcomes {out['outcomes']}\n"
+        f"{j['states']} distinct measured states of {out['samples']}: {j['invalid']} invalid, "
+        f"{j['outside_a3']} outside A3, smallest clearance {j['min_clearance_mm']} mm\n"
+        f"moves in the tube {out['moves_in_tube']}, along the curve only {out['moves_curve_only']}; "
+        f"tube deviation (deg) {out['tube_deviation_deg']}"
+    )
+    emit(args, {k: v for k, v in out.items() if k != "rows" or args.out is None}, text)
+    return EXIT_OK if out["ok"] else EXIT_FAILED
+
+
 def register(sub) -> None:
     bn = sub.add_parser(
         "bench",
-        help="benchmarks: ex1, ex2 (planner); aspect (its build); ex3, latency (a stack "
-        "they start); throughput (a running stack); startup (qspm up, warm and cold); "
+        help="benchmarks: ex1, ex2 (planner); aspect (its build); ex3, latency, safety (a stack "
+        "they start; safety judges every measured state of random resets); throughput (a running stack); "
+        "startup (qspm up, warm and cold); "
         "report (run them and rewrite docs/benchmarks.md and the README's figures)",
     )
-    bn.add_argument("experiment", choices=("ex1", "ex2", "aspect", "ex3", "latency", "throughput", "startup", "report"))
+    bn.add_argument(
+        "experiment", choices=("ex1", "ex2", "aspect", "ex3", "latency", "safety", "throughput", "startup", "report")
+    )
     bn.add_argument("--port", type=int, default=17470, help="ex3/latency: router port of the stack they start")
     bn.add_argument(
         "--n",
         type=int,
         help=f"ex1/ex2: boundary points (ex2: n*(n-1) pairs; default {BOUNDARY_POINTS}); "
-        f"latency: plan queries (default {LATENCY_QUERIES})",
+        f"latency: plan queries (default {LATENCY_QUERIES}); safety: resets (default {SAFETY_RESETS})",
     )
     bn.add_argument("--seed", type=int, default=0)
     bn.add_argument(

@@ -330,3 +330,102 @@ def test_the_compiled_prediction_is_the_drive_model_interpreted(points, offset_d
     assert np.array_equal(t, t_py) and np.array_equal(q, q_py)
     assert np.array_equal(v, v_py) and np.array_equal(seg, k_py)
     assert np.allclose(q[-1], wp[-1], atol=1e-12) and t[-1] < trajectory.MAX_DURATION_S
+
+
+def _tube_controller(certify=None):
+    """A controller with the device's execution tube (the motor service's own budget)."""
+    from services.motor_service import tube_budget
+
+    ctl, bus, clock = make(certify=certify)
+    ctl.tube = tube_budget(load_device())
+    return ctl, bus, clock
+
+
+def test_a_move_followed_within_its_tube_runs_to_its_end_and_says_its_radius():
+    """The fake drives run the prediction's own model: the deviation at the same instant is
+    far below the limit through both strategies' segments, via points included, and the
+    state names the tube certified around the move."""
+    seen = []
+
+    def certify(wp, tube=None):
+        seen.append(tube)
+        return Cert(True)
+
+    for strategy in ("paper", "synchronized"):
+        ctl, bus, clock = _tube_controller(certify)
+        enable(ctl, bus)
+        wps = [HOME, HOME + np.radians([8.0, -3.0, 4.0]), HOME + np.radians([2.0, 5.0, -6.0])]
+        ctl.handle(MoveJp(move_id=strategy, waypoints=[w.tolist() for w in wps], strategy=strategy))
+        mv = ctl.move
+        assert mv is not None and mv.radius > ctl.tube.limit and ctl.snapshot().tube_radius == mv.radius
+        assert seen[-1] is not None and seen[-1][0] == 0.0  # none asked for at the start (planner/tube.py)
+        run(ctl, bus, clock, 20.0)
+        assert ctl.move is None and ctl.state == State.ENABLED, ctl.last_error
+        assert mv.tube < ctl.tube.limit / 2, (strategy, math.degrees(mv.tube))
+
+
+def test_a_device_that_leaves_its_tube_is_stopped_with_tube_exceeded():
+    """A drive that lags (a hand on the handle, a stuck joint): once the reading is farther
+    from the predicted curve at that instant than the limit, the next cycle quick-stops and
+    faults with TUBE_EXCEEDED; the deviation never got far past the limit."""
+    ctl, bus, clock = _tube_controller()
+    enable(ctl, bus)
+    goal = HOME + np.radians([10.0, 0.0, 0.0])
+    ctl.handle(MoveJp(move_id="held", waypoints=[HOME.tolist(), goal.tolist()], strategy="synchronized"))
+    worst = 0.0
+    for _ in range(400):
+        writes = ctl.tick(bus.reached() if ctl.wants_drive_status() else None)
+        bus.apply(writes)
+        if ctl.state == State.FAULT:
+            break
+        clock.t += 0.01
+        bus.advance(0.01)
+        bus.q[0] = HOME[0]  # joint A held where it started
+        ctl.on_encoders(bus.q.copy(), clock())
+        worst = max(worst, ctl.move.tube if ctl.move else 0.0)
+    assert ctl.state == State.FAULT and ctl.last_error.code == "TUBE_EXCEEDED", ctl.last_error
+    assert writes == [Write("quick_stop_all")] and ctl.move is None
+    assert "from the predicted curve" in ctl.last_error.message
+    assert worst <= ctl.tube.limit  # every cycle before the stop was within the limit
+
+
+def test_a_curve_whose_tube_is_not_certified_runs_on_its_line_and_says_so():
+    """Where the tube around the curve leaves A3 (a path along dA3), the curve alone is
+    certified as before the tube existed, and the notice says so; nothing certified: refused."""
+    ctl, bus, clock = _tube_controller(lambda wp, tube=None: Cert(tube is None, "clearance_not_certifiable (tube)"))
+    enable(ctl, bus)
+    goal = HOME + np.radians([4.0, 2.0, -1.0])
+    ctl.handle(MoveJp(move_id="line", waypoints=[HOME.tolist(), goal.tolist()], strategy="synchronized"))
+    assert ctl.move is not None and ctl.move.radius == 0.0
+    assert "not in the execution tube" in ctl.snapshot().notice
+    ctl, bus, clock = _tube_controller(lambda wp, tube=None: Cert(False, "self_collision"))
+    enable(ctl, bus)
+    ctl.handle(MoveJp(move_id="no", waypoints=[HOME.tolist(), goal.tolist()], strategy="synchronized"))
+    assert ctl.move is None and ctl.last_error.code == "PATH_NOT_CERTIFIED"
+
+
+def test_the_tube_holds_every_quick_stop_of_the_twin():
+    """The braking part of the radius is the twin's own quick stop: from full speed on every
+    joint, the twin's drives come to rest within the budget's stopping distance."""
+    from drivers.sim.twin import MechanismTwin
+    from planner.geometry import load_geometry
+    from services.execution_tube import TubeBudget
+
+    device = load_device()
+    twin = MechanismTwin(load_geometry(), device, HOME.copy())
+    budget = TubeBudget.of(0.0, 0.05, 4096, device.encoders.rate_hz)
+    braking_and_growth = budget.segment_radius((LIMITS.ramp_speed_raw,) * 3, (LIMITS.ramp_accel_raw,) * 3, GEAR)
+    growth = budget.detection_s * math.sqrt(3) * ramp_limits(LIMITS.ramp_speed_raw, 1, 1, GEAR)[0]
+    braking = braking_and_growth - budget.encoder_step - budget.chord - growth
+    v = ramp_limits(LIMITS.ramp_speed_raw, 1, 1, GEAR)[0]
+    from drivers.sc040b import MODE_QUICK_STOP
+
+    for d in twin.drives:
+        d.mode = MODE_QUICK_STOP
+    twin.qd[:] = v
+    q0 = twin.q.copy()
+    for _ in range(2000):
+        twin.step(0.0005)
+    assert np.all(twin.qd == 0.0)
+    q0 = np.clip(q0, twin.geometry.joint_lower, twin.geometry.joint_upper)
+    assert np.linalg.norm(twin.q - q0) <= braking * (1 + 1e-6), (np.degrees(twin.q - q0), math.degrees(braking))

@@ -244,3 +244,14 @@ def test_resets_arriving_just_after_an_estop_are_refused():
     m.handle(MotorsReported(op("ENABLED", "position")))
     out = m.handle(ResetRequested(ResetRequest(request_id="h2")))
     assert only(out, Publish).status.phase == "planning"
+
+
+def test_a_move_stopped_for_leaving_its_tube_aborts_the_reset():
+    m, clock = machine()
+    moving(m, clock, "tube")
+    err = ErrorInfo("TUBE_EXCEEDED", "the measured state is 0.3 deg from the predicted curve")
+    st = only(m.handle(MotorsReported(op("FAULT", "position", move_id="tube", error=err))), Publish).status
+    assert st.phase == "aborted" and st.error.code == "TUBE_EXCEEDED" and m.busy is None
+    clock.t += 0.1
+    moving(m, clock, "next")  # no hold-off: the next reset is taken at once
+    assert m.busy is not None

@@ -620,6 +620,23 @@ def test_a_short_flood_is_accounted_for_and_the_estop_stops(session, stack):
     assert all(v is not None for v in out["rss_kib_after"].values()), out
 
 
+def test_the_safety_campaign_judges_every_measured_state(session, stack):
+    """`qspm bench safety` in short, on this module's stack: random resets (inside, near and
+    outside A3, resets to Q_C), each measured state judged exactly. No state of a move
+    certified in its execution tube was invalid or outside A3; every reset ended; the report
+    holds every figure the long run gives."""
+    from qspm.bench.safety import campaign_on
+
+    time.sleep(ESTOP_HOLDOFF_S)
+    out = campaign_on(session, Keys(load_config().dev), resets=4, seed=7)
+    j = out["judged"]
+    assert out["resets"] == 4 and sum(out["outcomes"].values()) == 4, out["outcomes"]
+    assert j["states"] > 0 and out["samples"] >= j["states"], j
+    assert j["invalid_in_tube_moves"] == 0, [r for r in out["rows"] if r["invalid_states"]]
+    assert out["moves_in_tube"] + out["moves_curve_only"] == sum(r["tube_radius_deg"] is not None for r in out["rows"])
+    assert all(r["phase"] in ("done", "failed", "aborted") for r in out["rows"]), out["rows"]
+
+
 def test_the_latency_bench_runs_beside_its_fabric_floor(session, stack):
     """`qspm bench latency` in short, on this module's stack (it runs last: its e-stops leave
     the motors in FAULT): plan round trips and the bare queryable's, taken in turn, the
