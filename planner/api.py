@@ -23,6 +23,7 @@ import numpy as np
 from planner.aspect import Aspect, GridScreen
 from planner.certify import Certificate, Certifier
 from planner.planners import AUTO, REGISTRY, AutoStep, Path, PathPlanner, PlanningSpace, Query
+from planner.tube import Tube
 from planner.validity import ValidityChecker, reason_names
 from schemas import messages as wire
 from schemas.names import MAX_PLAN_TIMEOUT_S, METRICS, PLANNERS
@@ -83,6 +84,7 @@ class PlanResult:
             cells=c.cells,
             exact_parts=c.exact_parts,
             by_cells=min(1.0, c.by_cells),
+            tube=c.tube,
         )
         return wire.PlanReply(
             waypoints=self.waypoints.tolist(),
@@ -214,8 +216,11 @@ class Planner:
         aspect: Aspect,
         auto: dict[str, Sequence[AutoStep]] = AUTO,
         verdicts: GoalVerdicts | None = None,
+        tube: Tube | None = None,
     ) -> None:
         self.checker = checker
+        self.tube = tube  # certify answers in this execution tube where one fits (None: the path alone)
+        self._deep: Planner | None = None
         self.aspect = aspect
         self.screen = GridScreen(aspect, name="a3")
         self.certifier = Certifier(checker, aspect)
@@ -253,6 +258,9 @@ class Planner:
         for p in self.planners.values():
             p.warm_up()
         self.compile_kernels()
+        if self.tube is not None:
+            self.deep.warm_up()  # its fields too, and the tube's bounds
+            _ = self.certifier.tube_quotients
 
     # ----- input validation ----------------------------------------------------------
     def _nearest_valid(self, q: np.ndarray) -> list[float]:
@@ -367,6 +375,16 @@ class Planner:
 
     # ----- planning ------------------------------------------------------------------
     def plan(self, req: PlanRequest) -> PlanResult:
+        """The certified path (plan_path); with a tube, in its tube where one fits: the path
+        itself if its tube certifies, else one planned through the cells that leave a tube's
+        room (Aspect.deep, joined to the ends by straight segments in their tapers), else the
+        path alone (its certificate's tube 0)."""
+        found = self.plan_path(req)
+        if self.tube is None or not found.ok:
+            return found
+        return self._in_tube(req, found)
+
+    def plan_path(self, req: PlanRequest) -> PlanResult:
         """validate -> chain of planners -> certify. The start's exact check (a noticeable
         share of a direct plan) is deferred while only SCREENED_PLANNERS run, for a start
         inside the grid screen: a path they propose is certified, and a certified path is
@@ -440,6 +458,91 @@ class Planner:
             cert = timer.certify(path)
             if cert.ok:
                 return timer.result(path, cert)
+
+    # ----- the execution tube ------------------------------------------------------------
+    @property
+    def deep(self) -> Planner:
+        """The planner over Aspect.deep (made on first use, its fields once per grid)."""
+        with self._lock:
+            if self._deep is None:
+                self._deep = Planner(self.checker, self.aspect.deep, self.auto)
+            return self._deep
+
+    def _certify_tube(self, wp: np.ndarray) -> Certificate:
+        along, radius = self.tube.along(wp)
+        return self.certifier.certify(along, radius)
+
+    def _in_tube(self, req: PlanRequest, found: PlanResult) -> PlanResult:
+        t0 = time.perf_counter()
+        cert = self._certify_tube(found.waypoints)
+        if cert.ok:
+            return _with(found, found.waypoints, found.morphology, cert, t0)
+        detour = self._detour(req, found, t0)
+        return detour if detour is not None else found
+
+    def _detour(self, req: PlanRequest, found: PlanResult, t0: float) -> PlanResult | None:
+        """A path through Aspect.deep between entries near the two ends, certified in the tube."""
+        start, goal = found.waypoints[0], found.waypoints[-1]
+        entry, exit_ = self._entry(start, forward=True), self._entry(goal, forward=False)
+        if entry is None or exit_ is None:
+            return None
+        left = req.timeout - (time.perf_counter() - t0) - found.wall_ms / 1e3
+        if left <= 0:
+            return None
+        inner = self.deep.plan_path(PlanRequest(entry, exit_, "auto", req.metric, min(left, req.timeout), req.seed))
+        if not inner.ok:
+            return None
+        wp = np.vstack([start, inner.waypoints, goal])
+        keep = np.ones(len(wp), dtype=bool)
+        keep[1:] = np.any(wp[1:] != wp[:-1], axis=1)
+        wp = wp[keep]
+        cert = self._certify_tube(wp)
+        return _with(found, wp, inner.morphology, cert, t0) if cert.ok else None
+
+    def _entry(self, q: np.ndarray, forward: bool) -> np.ndarray | None:
+        """q itself if its cell is a deep cell, else the nearest deep cell centre (of the
+        ENTRY_TRIES nearest within ENTRY_REACH cells) whose straight segment to q certifies in
+        the tube, full at the cell and tapered at q; None if none does."""
+        deep = self.deep.screen
+        if deep.point_inside(*q.tolist()):
+            return q
+        a = self.aspect
+        idx = np.rint((q - a.lower) / a.resolution).astype(np.int64)
+        r = np.arange(-ENTRY_REACH, ENTRY_REACH + 1)
+        cand = idx + np.stack(np.meshgrid(r, r, r, indexing="ij"), axis=-1).reshape(-1, 3)
+        centres = a.centre(cand)
+        centres = centres[deep.inside(centres)]
+        if not len(centres):
+            return None
+        order = np.argsort(np.linalg.norm(centres - q, axis=1))[:ENTRY_TRIES]
+        tube = Tube(self.tube.radius, self.tube.radius, self.tube.slope)
+        for c in centres[order]:
+            seg = np.vstack([q, c])
+            if self.certifier.certify(*tube.along(seg)).ok:
+                return c
+        return None
+
+
+ENTRY_REACH = 6  # cells each way around an end searched for a deep cell to enter by
+ENTRY_TRIES = 32  # the nearest deep cells tried, each one straight segment certified in the tube
+
+
+def _with(found: PlanResult, wp: np.ndarray, morphology: str, cert: Certificate, t0: float) -> PlanResult:
+    """found, with the path and tube certificate of its tube step (and that step's time)."""
+    extra = (time.perf_counter() - t0) * 1e3
+    l2, linf = path_lengths(wp)
+    return PlanResult(
+        True,
+        wp,
+        morphology,
+        l2,
+        linf,
+        found.search_ms,
+        found.certify_ms + extra,
+        found.wall_ms + extra,
+        cert,
+        attempts=found.attempts + 1,
+    )
 
 
 def _joined(path: Path, ends: tuple[np.ndarray, np.ndarray]):

@@ -93,6 +93,33 @@ class Aspect:
         """bool, prod(shape): which cells are certified (what the voxel traversal reads)."""
         return _mask(self.cells[self.certified], self.shape).reshape(-1)
 
+    @cached_property
+    def deep(self) -> Aspect:
+        """The certified cells whose 26 neighbours are certified too, as a grid of their own:
+        any state within one cell of a point of one of them lies in certified cells, so a
+        path through them has room for an execution tube up to a cell wide (planner/tube.py;
+        the planners search here for paths that keep a tube's width from dA3)."""
+        from dataclasses import replace
+
+        idx = np.stack(np.unravel_index(self.cells, self.shape), axis=1)
+        certified = _mask(self.cells[self.certified], self.shape).reshape(-1)
+        keep = self.certified.copy()
+        dims = np.array(self.shape)
+        for d in NEIGHBOUR_OFFSETS:
+            nb = idx + d
+            inside = np.all((nb >= 0) & (nb < dims), axis=1)
+            lin = np.zeros(len(idx), dtype=np.int64)
+            lin[inside] = np.ravel_multi_index(nb[inside].T, self.shape)
+            keep &= inside & certified[lin]
+        return replace(
+            self,
+            cells=self.cells[keep],
+            quats=self.quats[keep],
+            clear_lb=self.clear_lb[keep],
+            eta_lb=self.eta_lb[keep],
+            certified=self.certified[keep],
+        )
+
     # ----- indexing ------------------------------------------------------------------
     @property
     def volume_deg3(self) -> float:

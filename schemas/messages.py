@@ -145,6 +145,9 @@ class Certificate(msgspec.Struct, forbid_unknown_fields=True):
     cells: int = 0  # certified cells passed
     exact_parts: int = 0  # parts of the path certified by the exact certifier
     by_cells: Annotated[float, msgspec.Meta(ge=0, le=1)] = 0.0  # share of the length certified by cells
+    tube: Annotated[float, msgspec.Meta(ge=0)] = (
+        0.0  # rad, the execution tube certified around the path (0: the path alone)
+    )
 
 
 class PlanReply(Base, kw_only=True):

@@ -41,7 +41,6 @@ class TubeBudget:
     encoder_step: float
     chord: float
     detection_s: float
-    tolerance: float = 0.0  # the move's final tolerance (per joint), set per move
 
     @classmethod
     def of(cls, limit: float, window: float, counts_per_rev: int, encoder_hz: float) -> TubeBudget:
@@ -64,16 +63,28 @@ class TubeBudget:
         growth = float(np.linalg.norm(v)) * self.detection_s
         return self.limit + self.encoder_step + self.chord + growth + float(np.linalg.norm(brake))
 
-    def tube_for(self, ex: Execution, gear_ratio: float, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
+    def tube_for(self, ex: Execution, gear_ratio: float) -> tuple[np.ndarray, np.ndarray]:
         """The curve with its taper waypoints, and the radius at every waypoint (rad)."""
         seg_radius = np.array([self.segment_radius(s.speed_raw, s.accel_raw, gear_ratio) for s in ex.segments])
         # each kept sample: the larger radius of the segments run just before and after it
         seg = ex.segment[ex.kept]
         before = ex.segment[np.maximum(ex.kept - 1, 0)]
         radius = np.maximum(seg_radius[seg], seg_radius[before])
-        goal_radius = math.sqrt(3.0) * tolerance + self.encoder_step
-        tube = Tube(float(radius.max()), min(goal_radius, float(radius.max())), TAPER_SLOPE)
+        tube = self.tube(float(radius.max()))
         return tube.along(ex.curve, radius)
+
+    def tube(self, radius: float) -> Tube:
+        """The tube of that radius with this budget's ends. At the goal the drives settle on
+        their targets (the controller waits for every drive to report it reached), so what is
+        left there is the reading's step and the chord, not the switching tolerance."""
+        return Tube(radius, min(self.encoder_step + self.chord, radius), TAPER_SLOPE)
+
+    def planning_tube(self, limits, gear_ratio: float) -> Tube:
+        """The tube the planner certifies its answers in: the widest a segment can need (every
+        drive at the Table A3 ramp limits), so a path certified in it leaves room for the
+        curve of either strategy."""
+        full = (limits.ramp_speed_raw,) * 3, (limits.ramp_accel_raw,) * 3
+        return self.tube(self.segment_radius(*full, gear_ratio))
 
     def describe(self) -> dict:
         """The parts in degrees (the state message's and the docs' figures)."""
@@ -98,3 +109,19 @@ def deviation(ex: Execution, t_pred: float, q: np.ndarray, window: float) -> flo
     a, d = pts[:-1], np.diff(pts, axis=0)
     s = np.clip(np.einsum("ij,ij->i", q - a, d) / np.maximum(np.einsum("ij,ij->i", d, d), 1e-300), 0.0, 1.0)
     return float(np.min(np.linalg.norm(a + s[:, None] * d - q, axis=1)))
+
+
+def device_tube(device) -> TubeBudget:
+    """The execution tube's parts for a device (drivers.config.DeviceConfig): its monitor
+    limit and window, its encoder's resolution and rate."""
+    from drivers.encoder_protocol import COUNTS_PER_REV
+
+    x = device.execution
+    return TubeBudget.of(math.radians(x.tube_limit_deg), x.tube_window_s, COUNTS_PER_REV, device.encoders.rate_hz)
+
+
+def planning_tube(device) -> Tube:
+    """The tube a planner serving this device certifies its answers in (TubeBudget.planning_tube)."""
+    from drivers.sc040b import table_a3_limits
+
+    return device_tube(device).planning_tube(table_a3_limits(device.motors), device.motors.gear_ratio)

@@ -267,7 +267,7 @@ class MotorController:
         ]
         if self.tube is not None:
             for ex in executions:
-                tube_wp, radii = self.tube.tube_for(ex, self.gear_ratio, tolerance)
+                tube_wp, radii = self.tube.tube_for(ex, self.gear_ratio)
                 cert = self.certify(tube_wp, radii)
                 if cert.ok:
                     return ex, failure, float(radii.max())

@@ -18,8 +18,6 @@ from collections.abc import Callable
 import numpy as np
 import zenoh
 
-from drivers.config import DeviceConfig
-from drivers.encoder_protocol import COUNTS_PER_REV
 from drivers.modbus_link import MotorError, MotorFault
 from drivers.motors import JointFrame, MotorBus
 from drivers.sc040b import STATUS_TARGET_REACHED
@@ -42,7 +40,7 @@ from schemas.messages import (
     mime_of,
 )
 from services.config import StackConfig, load_device_and_geometry
-from services.execution_tube import TubeBudget
+from services.execution_tube import device_tube
 from services.keys import Keys
 from services.log import EventLog
 from services.motor_controller import (
@@ -442,17 +440,11 @@ def serve(cfg: StackConfig, log: EventLog):
 
     def make(session: zenoh.Session) -> MotorNode:
         ctl = MotorController(
-            bus.limits, certifier.certify, cfg.watchdog_s, time.monotonic, device.motors.gear_ratio, tube_budget(device)
+            bus.limits, certifier.certify, cfg.watchdog_s, time.monotonic, device.motors.gear_ratio, device_tube(device)
         )
         return MotorNode(cfg, session, bus, ctl, log, device.motors.gear_ratio, geometry.q_home)
 
     return serve_node(make)
-
-
-def tube_budget(device: DeviceConfig) -> TubeBudget:
-    """The execution tube's parts for this device (its monitor limit, encoder and rate)."""
-    x = device.execution
-    return TubeBudget.of(math.radians(x.tube_limit_deg), x.tube_window_s, COUNTS_PER_REV, device.encoders.rate_hz)
 
 
 def _measured_js(bus: MotorBus, gear_ratio: float, home: np.ndarray, now: float) -> MotorsMeasuredJs:

@@ -41,6 +41,7 @@ from schemas.messages import (
     mime_of,
 )
 from services.config import StackConfig, load_device_and_geometry
+from services.execution_tube import planning_tube
 from services.keys import Keys
 from services.log import EventLog
 from services.runtime import serve_node, service_main
@@ -178,7 +179,7 @@ def serve(cfg: StackConfig, log: EventLog):
     with compiling(log, "planner"):
         log("loading", what="aspect A3 grid")
         aspect, _ = load_or_build(checker)
-        planner = Planner(checker, aspect)
+        planner = Planner(checker, aspect, tube=planning_tube(loaded.device))
         log("loading", what="planner fields and kernels")
         planner.warm_up()  # compiled kernels and the field to Q_C, before the token says "ready"
     return serve_node(lambda session: PlannerNode(cfg, session, planner, log))

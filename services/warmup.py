@@ -239,6 +239,7 @@ def _makers(checker, aspect) -> dict[str, Callable[[], None]]:
 
     def fields() -> None:
         planner().warm_up()
+        planner().deep.warm_up()  # the planner service's tube planning (Planner.deep)
 
     def prediction() -> None:
         from services.trajectory import compile_prediction

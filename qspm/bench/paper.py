@@ -297,3 +297,53 @@ def aspect_build(checker, resolutions_deg: tuple[float, ...] = (1.0, 0.5), repea
             }
         )
     return {"experiment": "aspect", "repeat": repeat, "rows": rows, "target_s_at_1deg": 5.0}
+
+
+def tube_cost(
+    line: Planner,
+    tube: Planner,
+    n: int,
+    seed: int = 0,
+    timeout: float = 1.0,
+    metric: str = "time",
+    progress: Callable[[int, int], None] | None = None,
+) -> dict:
+    """What planning in the execution tube costs, on the Ex1 and Ex2 query sets, both planners
+    on the same queries in one run (taking turns to go first): the share of answers certified
+    in their tube, and, over the queries both answer with the tube planner's path in its tube,
+    the ratios of its L-inf length (motion time at the joint speed limit, ramps aside) and L2
+    length to the path-only planner's, and both planners' wall times."""
+    line.warm_up()
+    tube.warm_up()
+    out: dict = {
+        "metric": metric,
+        "seed": seed,
+        "timeout_s": timeout,
+        "tube_radius_deg": round(math.degrees(tube.tube.radius), 4),
+    }
+    sets = {"ex1": queries(line, "ex1", n, seed), "ex2": queries(line, "ex2", max(2, int(math.sqrt(n)) + 1), seed)}
+    total = sum(len(q) for q in sets.values())
+    done = 0
+    for name, qs in sets.items():
+        a_res: list[PlanResult] = []
+        b_res: list[PlanResult] = []
+        for k, (a, b) in enumerate(qs):
+            req = PlanRequest(a, b, timeout=timeout, seed=seed + k, metric=metric)
+            order = (line, tube) if k % 2 == 0 else (tube, line)
+            got = {id(p): p.plan(req) for p in order}
+            a_res.append(got[id(line)])
+            b_res.append(got[id(tube)])
+            done += 1
+            if progress:
+                progress(done, total)
+        in_tube = [(x, y) for x, y in zip(a_res, b_res) if x.ok and y.ok and y.certificate.tube > 0]
+        out[name] = {
+            "queries": len(qs),
+            "answered": sum(y.ok for y in b_res),
+            "in_tube_share": round(len(in_tube) / max(1, sum(y.ok for y in b_res)), 4),
+            "linf_ratio": _stats([y.length_linf_sum / x.length_linf_sum for x, y in in_tube if x.length_linf_sum > 0]),
+            "l2_ratio": _stats([y.length_l2 / x.length_l2 for x, y in in_tube if x.length_l2 > 0]),
+            "wall_ms_path_only": _stats([x.wall_ms for x in a_res if x.ok]),
+            "wall_ms_tube": _stats([y.wall_ms for y in b_res if y.ok]),
+        }
+    return out

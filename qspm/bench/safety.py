@@ -27,7 +27,12 @@ KINDS = ("inside", "near", "outside", "home")
 KIND_WEIGHTS = (0.55, 0.25, 0.1, 0.1)
 ESTOP_SHARE = 0.1  # of the moves that start, e-stopped at a random moment
 ESTOP_HOLDOFF_S = 1.1  # the orchestrator takes resets again 1 s after an e-stop
-REACH_DEG = 25.0  # inside / near targets are drawn within this box around the current state
+REACH_DEG = 25.0
+# Between two requests: the router admits 200 resets a second from a session and drops the
+# rest silently (docs/safety.md), which a refusal answered in 3 ms followed by the next put
+# once ran into.
+PAUSE_S = 0.05
+RESET_TIMEOUT_S = 120.0  # inside / near targets are drawn within this box around the current state
 
 
 def _targets(aspect, checker, rng: np.random.Generator, n_pool: int = 4000) -> dict[str, np.ndarray]:
@@ -150,17 +155,46 @@ def _one(session, keys: Keys, trace: Trace, pools, rng: np.random.Generator, i: 
         delay = float(rng.uniform(0.2, 3.0))
         timer = threading.Timer(delay, lambda: session.put(keys.estop, encode(Estop(reason=f"campaign reset {i}"))))
         timer.start()
+    time.sleep(PAUSE_S)
     t0 = time.monotonic()
-    st, _, motion_s = reset(
-        session, keys, target=None if target is None else target.tolist(), strategy=strategy, metric=metric
-    )
+    try:
+        st, _, motion_s = reset(
+            session,
+            keys,
+            target=None if target is None else target.tolist(),
+            strategy=strategy,
+            metric=metric,
+            timeout=RESET_TIMEOUT_S,
+        )
+    except TimeoutError as exc:  # no outcome heard (a lost request): said, and the campaign goes on
+        if timer is not None:
+            timer.cancel()
+        return _row(i, kind, strategy, metric, estop, t0, phase="timeout", code="TIMEOUT", message=str(exc))
     if timer is not None:
         timer.cancel()
     with trace.lock:
         radius = trace.tube_radius.get(st.request_id)  # None: no move started
     if st.phase == "aborted" and st.error is not None and st.error.code == "ESTOP":
         time.sleep(ESTOP_HOLDOFF_S)
-    return {
+    return _row(
+        i,
+        kind,
+        strategy,
+        metric,
+        estop,
+        t0,
+        phase=st.phase,
+        code=None if st.error is None else st.error.code,
+        message=None if st.error is None else st.error.message[:200],
+        motion_s=None if motion_s is None else round(motion_s, 3),
+        tube_deviation_deg=None if st.tube_deviation is None else round(math.degrees(st.tube_deviation), 4),
+        tube_radius_deg=None if radius is None else round(math.degrees(radius), 4),
+        notice=st.notice,
+    )
+
+
+def _row(i: int, kind: str, strategy: str, metric: str, estop: bool, t0: float, **outcome) -> dict:
+    row = {
         "_t0": t0,
         "_t1": time.monotonic(),
         "i": i,
@@ -168,15 +202,15 @@ def _one(session, keys: Keys, trace: Trace, pools, rng: np.random.Generator, i: 
         "strategy": strategy,
         "metric": metric,
         "estop": bool(estop),
-        "phase": st.phase,
-        "code": None if st.error is None else st.error.code,
-        "message": None if st.error is None else st.error.message[:200],
         "seconds": round(time.monotonic() - t0, 3),
-        "motion_s": None if motion_s is None else round(motion_s, 3),
-        "tube_deviation_deg": None if st.tube_deviation is None else round(math.degrees(st.tube_deviation), 4),
-        "tube_radius_deg": None if radius is None else round(math.degrees(radius), 4),
-        "notice": st.notice,
+        "motion_s": None,
+        "tube_deviation_deg": None,
+        "tube_radius_deg": None,
+        "notice": None,
+        "message": None,
     }
+    row.update(outcome)
+    return row
 
 
 def print_progress(done: int, total: int, row: dict) -> None:

@@ -35,6 +35,8 @@ def cmd_bench(ctx: Context, args: argparse.Namespace) -> int:
         return _aspect(ctx, args, bench)
     if args.experiment == "safety":
         return _safety(args, bench)
+    if args.experiment == "tube":
+        return _tube(ctx, args, bench)
     if args.experiment in ("ex3", "latency"):
         from qspm.bench import stack as live
 
@@ -182,6 +184,33 @@ def _throughput(args: argparse.Namespace) -> int:
     return EXIT_OK if out.get("ok") else EXIT_FAILED
 
 
+def _tube(ctx: Context, args: argparse.Namespace, bench) -> int:
+    """What planning in the execution tube costs (bench.tube_cost), Ex1 and Ex2 side by side."""
+    from planner.api import Planner
+    from services.config import load_config, load_device_and_geometry
+    from services.execution_tube import planning_tube
+
+    n = args.n or BOUNDARY_POINTS
+    if n < 2:
+        raise CliError("INVALID_REQUEST", "--n must be at least 2")
+    tube = planning_tube(load_device_and_geometry(load_config()).device)
+    line, in_tube = Planner(ctx.checker, ctx.aspect()), Planner(ctx.checker, ctx.aspect(), tube=tube)
+    metric = args.metric
+    with BenchProgress(ctx.quiet) as prog:
+        out = bench.tube_cost(
+            line, in_tube, n, seed=args.seed, timeout=args.timeout, metric=metric, progress=prog.update
+        )
+    out["machine"] = bench.machine_info()
+    text = "\n".join(
+        f"{k}: in tube {v['in_tube_share']:.1%} of {v['answered']}; L-inf x{v['linf_ratio'].get('p50')} (p99 "
+        f"{v['linf_ratio'].get('p99')}); wall ms p50 {v['wall_ms_path_only'].get('p50')} -> {v['wall_ms_tube'].get('p50')}"
+        for k, v in out.items()
+        if k in ("ex1", "ex2")
+    )
+    emit(args, out, text)
+    return EXIT_OK
+
+
 def _safety(args: argparse.Namespace, bench) -> int:
     """The safety campaign (qspm/bench/safety.py): ok when no measured state was invalid or outside A3."""
     from qspm.bench import safety
@@ -209,13 +238,14 @@ def _safety(args: argparse.Namespace, bench) -> int:
 def register(sub) -> None:
     bn = sub.add_parser(
         "bench",
-        help="benchmarks: ex1, ex2 (planner); aspect (its build); ex3, latency, safety (a stack "
-        "they start; safety judges every measured state of random resets); throughput (a running stack); "
-        "startup (qspm up, warm and cold); "
+        help="benchmarks: ex1, ex2 (planner); tube (what planning in the execution tube costs); "
+        "aspect (its build); ex3, latency, safety (a stack they start; safety judges every measured "
+        "state of random resets); throughput (a running stack); startup (qspm up, warm and cold); "
         "report (run them and rewrite docs/benchmarks.md and the README's figures)",
     )
     bn.add_argument(
-        "experiment", choices=("ex1", "ex2", "aspect", "ex3", "latency", "safety", "throughput", "startup", "report")
+        "experiment",
+        choices=("ex1", "ex2", "tube", "aspect", "ex3", "latency", "safety", "throughput", "startup", "report"),
     )
     bn.add_argument("--port", type=int, default=17470, help="ex3/latency: router port of the stack they start")
     bn.add_argument(

@@ -62,8 +62,11 @@ def shown(reply) -> dict:
 def _plan_here(ctx: Context, req) -> tuple[object, dict]:
     from planner.api import Planner, PlanRequest
     from qspm.cli.common import StderrProgress
+    from services.config import load_config, load_device_and_geometry
+    from services.execution_tube import planning_tube
 
-    planner = Planner(ctx.checker, ctx.aspect())
+    # the planner service's own tube, so a local answer is the one a remote query gets
+    planner = Planner(ctx.checker, ctx.aspect(), tube=planning_tube(load_device_and_geometry(load_config()).device))
     with StderrProgress(
         ctx.quiet, "compiling the planner's kernels (the first run after an install takes a while)", bar=False
     ):

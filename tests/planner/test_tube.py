@@ -97,3 +97,34 @@ def test_taper_radii_follow_the_rule(points, radius_deg, goal_deg, slope):
     if near.sum() > 1 and len(wp) == 2:
         dist = np.sort(d0[near])
         assert np.all(dist[1:] / dist[:-1] <= TAPER_RATIO + 1e-9)
+
+
+def test_the_planner_answers_in_the_tube_where_one_fits(planner, checker, aspect, geometry):
+    """A planner given the device's tube answers every query the path-only planner answers;
+    most resets from dA3 come back certified in their tube (through Aspect.deep where the
+    first path had no room), and every state inside such a tube is valid with the margin."""
+    from drivers.config import load_device
+    from planner.api import Planner
+    from services.execution_tube import planning_tube
+
+    tube = planning_tube(load_device())
+    in_tube_planner = Planner(checker, aspect, tube=tube)
+    rng = np.random.default_rng(21)
+    starts = aspect.sample_boundary(20, rng, checker=checker)
+    in_tube = 0
+    for q0 in starts:
+        req = PlanRequest(q0, timeout=3.0, seed=1, metric="time")
+        line, res = planner.plan(req), in_tube_planner.plan(req)
+        assert res.ok == line.ok and res.ok, res.error
+        assert res.waypoints[0].tolist() == q0.tolist() and np.allclose(res.waypoints[-1], geometry.q_home)
+        assert res.reply().certificate.tube == res.certificate.tube
+        if res.certificate.tube == 0:
+            continue
+        in_tube += 1
+        wp, radius = tube.along(res.waypoints)
+        q = _states_near(wp, radius, 1000, rng)
+        seeds, _ = aspect.seeds(q)
+        r, ok = checker.kin.fk_newton(q, seeds)
+        ev = checker.evaluate(q[ok], r[ok], exact_clearance=True)
+        assert ok.all() and np.all(ev.reasons == 0), np.degrees(q[ok][ev.reasons != 0][:3])
+    assert in_tube >= 12, in_tube  # 33 of 40 in the bench of the CHANGELOG

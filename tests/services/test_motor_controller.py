@@ -334,10 +334,10 @@ def test_the_compiled_prediction_is_the_drive_model_interpreted(points, offset_d
 
 def _tube_controller(certify=None):
     """A controller with the device's execution tube (the motor service's own budget)."""
-    from services.motor_service import tube_budget
+    from services.execution_tube import device_tube
 
     ctl, bus, clock = make(certify=certify)
-    ctl.tube = tube_budget(load_device())
+    ctl.tube = device_tube(load_device())
     return ctl, bus, clock
 
 
