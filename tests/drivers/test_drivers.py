@@ -364,23 +364,27 @@ def test_drivers_probe_cli(sim):
     assert abs(mv["final_error_deg"]) <= 360 / 4096  # within one encoder count
 
 
-def test_the_simulated_board_keeps_its_period_after_a_stall(sim):
-    """A real board's timer keeps its period whatever the host does; the simulated one,
-    stopped for 0.3 s (SIGSTOP), resumes at its period instead of catching up in a burst."""
+def test_the_simulated_board_keeps_its_clock_through_a_stall(sim):
+    """A real board's timer keeps its period whatever the host does. The simulated board,
+    stopped for 0.3 s (SIGSTOP), then delivers the frames it owes late, stamped on its own
+    grid, as a board behind a USB link would: its clock shows no gap and no burst, and no
+    frame is lost. Stopped for longer than its backlog (0.5 s), it loses the frames it could
+    not have buffered: a gap in the sequence numbers, never in the clock's period."""
     ports, _ = sim
     pid = SIM_PROCS[-1].pid
     drv = EncoderDriver(ports["encoder"], DEVICE.encoders)
     try:
-        got = _poll_until(drv, 20)
-        os.kill(pid, signal.SIGSTOP)
-        time.sleep(0.3)
-        os.kill(pid, signal.SIGCONT)
-        t_end = time.monotonic() + 1.0
-        while time.monotonic() < t_end:
-            got += drv.poll(0.02)
-        rate = board_rate([s.seq for s in got], [s.t_us for s in got], DEVICE.encoders.rate_hz)
-        assert rate["bursts"] == 0 and rate["lost_frames"] == 0, rate
-        assert rate["gaps"] >= 1, rate  # the stall itself shows in the board's clock
+        for stall_s, lost in ((0.3, False), (0.9, True)):
+            got = _poll_until(drv, 20)
+            os.kill(pid, signal.SIGSTOP)
+            time.sleep(stall_s)
+            os.kill(pid, signal.SIGCONT)
+            t_end = time.monotonic() + 1.0
+            while time.monotonic() < t_end:
+                got += drv.poll(0.02)
+            rate = board_rate([s.seq for s in got], [s.t_us for s in got], DEVICE.encoders.rate_hz)
+            assert rate["bursts"] == 0 and rate["gaps"] == 0 and rate["hz"] == DEVICE.encoders.rate_hz, rate
+            assert (rate["lost_frames"] > 0) == lost, (stall_s, rate)
     finally:
         drv.close()
 
