@@ -10,7 +10,7 @@ certifier's tube rule in planner/certify.py). The radius of a segment is the sum
 - `chord`: the certified polyline against the predicted curve (trajectory.CHORD_TOL);
 - growth while a stop is decided: the distance to a curve grows at most at the device's own
   speed, which the drives hold to their ramp speed registers, for `detection_s` (one encoder
-  period, one control period and the quick-stop write);
+  period, then the e-stop thread's check of the reading and its quick stop, STOP_PATH_S);
 - braking: a quick stop brakes each joint on its own at quick_stop_decel of its ramp
   deceleration, from at most its ramp speed: v^2 / (2 b) on each joint (L2).
 The last two make the stop certified too: whatever instant a quick stop starts at (e-stop,
@@ -26,9 +26,12 @@ import numpy as np
 
 from drivers.drive_model import quick_stop_decel, ramp_limits
 from planner.tube import Tube
-from services.trajectory import CHORD_TOL, CONTROL_PERIOD_S, Execution
+from services.trajectory import CHORD_TOL, Execution
 
-QUICK_STOP_WRITE_S = 0.005  # the broadcast quick stop's frame on the 57 600-baud bus, with margin
+# From a reading to every drive told to stop: the motor service's e-stop thread checks each
+# reading as it arrives and writes the quick stop through the bus's urgent gate, the path
+# of an e-stop, whose put -> quick stop on every drive measured 8.2 ms at p99 (docs/benchmarks.md).
+STOP_PATH_S = 0.010
 TAPER_SLOPE = 0.25  # planner/tube.py: how fast the radius may grow away from the ends (0.5 certified a third as many)
 
 
@@ -50,7 +53,7 @@ class TubeBudget:
             window=window,
             encoder_step=math.sqrt(3.0) * step,
             chord=CHORD_TOL,
-            detection_s=1.0 / encoder_hz + CONTROL_PERIOD_S + QUICK_STOP_WRITE_S,
+            detection_s=1.0 / encoder_hz + STOP_PATH_S,
         )
 
     def segment_radius(self, speed_raw, accel_raw, gear_ratio: float) -> float:

@@ -86,7 +86,15 @@ class WatchdogStop:
     message: str
 
 
-Command = StateCommand | MoveJp | ServoJf | Estop | BusFailure | QuickStopReport | Refused | WatchdogStop
+@dataclass(frozen=True)
+class TubeStop:
+    """The e-stop thread's tube check quick-stopped the drives (a reading farther from the
+    predicted curve than the limit, between two control cycles): the controller faults."""
+
+    message: str
+
+
+Command = StateCommand | MoveJp | ServoJf | Estop | BusFailure | QuickStopReport | Refused | WatchdogStop | TubeStop
 
 
 @dataclass
@@ -193,6 +201,8 @@ class MotorController:
             return self._error(cmd.code, cmd.message)
         if isinstance(cmd, WatchdogStop):  # the drives are stopped; a new sample since changes nothing
             return self._fault("STALE_STATE", cmd.message) if self.state == State.ENABLED else []
+        if isinstance(cmd, TubeStop):  # likewise
+            return self._fault("TUBE_EXCEEDED", cmd.message) if self.state == State.ENABLED else []
         raise TypeError(f"not a motor command: {cmd!r}")
 
     def _state_command(self, cmd: str) -> list[Write]:
@@ -298,11 +308,7 @@ class MotorController:
         dev = self._deviation(mv, q, stamp)
         mv.tube = max(mv.tube, dev)
         if self.tube is not None and dev > self.tube.limit:
-            return self._fault(
-                "TUBE_EXCEEDED",
-                f"move {mv.move_id}: the measured state is {math.degrees(dev):.3f} deg from the predicted curve "
-                f"(limit {math.degrees(self.tube.limit):.3f} deg)",
-            )
+            return self._fault("TUBE_EXCEEDED", self._tube_message(mv, dev))
         segments = mv.execution.segments
         seg = segments[mv.index]
         writes: list[Write] = []
@@ -324,6 +330,22 @@ class MotorController:
                 mv.sent, mv.sent_at = False, None  # the next segment's clock starts when its targets go out
         return writes
 
+    def tube_exceeded(self) -> str | None:
+        """Why the latest reading is outside the running move's tube, or None (the e-stop
+        thread asks at every reading; it only reads the controller, which a control cycle
+        may change meanwhile: the move taken first, then its fields, each read once)."""
+        mv, (q, stamp) = self.move, self._latest
+        if self.tube is None or mv is None or q is None or self.state != State.ENABLED:
+            return None
+        dev = self._deviation(mv, q, stamp)
+        return self._tube_message(mv, dev) if dev > self.tube.limit else None
+
+    def _tube_message(self, mv: ActiveMove, dev: float) -> str:
+        return (
+            f"move {mv.move_id}: the measured state is {math.degrees(dev):.3f} deg from the predicted curve "
+            f"(limit {math.degrees(self.tube.limit):.3f} deg)"
+        )
+
     def _deviation(self, mv: ActiveMove, q: np.ndarray, stamp: float) -> float:
         """How far the reading is from the predicted curve at the reading's instant (with a
         TubeBudget; else from the certified curve anywhere). The prediction's clock is put
@@ -332,9 +354,10 @@ class MotorController:
         ex = mv.execution
         if self.tube is None:
             return distance_to_polyline(q, ex.curve)
-        start = ex.segment_start(mv.index)
-        end = ex.segment_start(mv.index + 1) if mv.index + 1 < len(ex.segments) else float(ex.t[-1])
-        elapsed = 0.0 if mv.sent_at is None else stamp - mv.sent_at
+        index, sent_at = mv.index, mv.sent_at
+        start = ex.segment_start(index)
+        end = ex.segment_start(index + 1) if index + 1 < len(ex.segments) else float(ex.t[-1])
+        elapsed = 0.0 if sent_at is None else stamp - sent_at
         t_pred = min(max(start + elapsed, start), end)
         return deviation(ex, t_pred, q, self.tube.window)
 

@@ -49,6 +49,7 @@ from services.motor_controller import (
     QuickStopReport,
     Refused,
     State,
+    TubeStop,
     WatchdogStop,
     Write,
 )
@@ -110,6 +111,8 @@ class MotorNode:
         self.refusals = 0
         self.dropped = 0
         self.estop_now = threading.Event()
+        self.wake = threading.Event()  # the e-stop thread's: an e-stop, or a new reading to hold to its tube
+        self.tube_stop: TubeStop | None = None  # set by the e-stop thread's tube check, taken by the control thread
         self.stale_stop: WatchdogStop | None = None  # set by the watchdog, taken by the control thread
         self.internal_errors: list[float] = []  # when control cycles raised, the last second's
         self._closing = threading.Event()
@@ -153,6 +156,7 @@ class MotorNode:
             return
         now = time.monotonic()
         self.ctl.on_encoders(np.asarray(msg.q), now)
+        self.wake.set()  # the e-stop thread holds the reading to the move's tube at once
         gap, self._encoder_at = now - self._encoder_at, now
         if gap > ENCODER_GAP_LOG_S:
             # Where a late reading was held up: by the encoder service (its stamp was late too)
@@ -178,6 +182,7 @@ class MotorNode:
             if kind is Estop:
                 self.estop_received = time.time()
                 self.estop_now.set()  # the e-stop thread writes the quick stop (this thread never waits on the bus)
+                self.wake.set()
             try:
                 msg = decode(sample.payload.to_bytes(), kind, mime_of(sample.encoding))
             except SchemaError as exc:
@@ -213,11 +218,16 @@ class MotorNode:
         watchdog: while the drives are enabled it wakes when the latest reading goes stale,
         not at the control cycle's next tick (which a bus exchange or a command may delay)."""
         while not self._closing.is_set():
-            if self.estop_now.wait(self._watchdog_wait()):
+            woke = self.wake.wait(self._watchdog_wait())
+            if woke:
+                self.wake.clear()
+            if self.estop_now.is_set():
                 self.estop_now.clear()
                 self._guarded(self.quick_stop_now)
             elif self.ctl.state == State.ENABLED and self.ctl.stale_in() <= 0:
                 self._guarded(self.watchdog_stop)
+            elif woke and self.tube_stop is None and (why := self.ctl.tube_exceeded()) is not None:
+                self._guarded(lambda why=why: self.tube_exceeded_stop(why))
 
     def _watchdog_wait(self) -> float:
         """How long the e-stop thread may sleep: until the reading goes stale while the drives
@@ -247,6 +257,13 @@ class MotorNode:
         age_ms = round((self.ctl.watchdog_s - self.ctl.stale_in()) * 1e3, 1)
         self.stale_stop = WatchdogStop(f"encoder data stale ({age_ms} ms old): motors stopped")
         self._quick_stop("STALE_STATE", path="watchdog", reading_age_ms=age_ms)
+
+    def tube_exceeded_stop(self, why: str) -> None:
+        """The latest reading left the running move's tube: quick stop now (not at the control
+        cycle's next tick, which a bus exchange may delay), and the controller faults with
+        TUBE_EXCEEDED at its next cycle."""
+        self.tube_stop = TubeStop(why)
+        self._quick_stop("TUBE_EXCEEDED", path="tube monitor", why=why)
 
     def _quick_stop(self, cause: str, **said) -> None:
         """The e-stop thread's quick stop on every drive, and its log line; none while the
@@ -315,6 +332,9 @@ class MotorNode:
         stale, self.stale_stop = self.stale_stop, None
         if stale is not None:
             self.step(stale)
+        left, self.tube_stop = self.tube_stop, None
+        if left is not None:
+            self.step(left)
         refused, self.refused = self.refused, None
         if refused is not None:
             self.step(refused)

@@ -429,3 +429,23 @@ def test_the_tube_holds_every_quick_stop_of_the_twin():
     assert np.all(twin.qd == 0.0)
     q0 = np.clip(q0, twin.geometry.joint_lower, twin.geometry.joint_upper)
     assert np.linalg.norm(twin.q - q0) <= braking * (1 + 1e-6), (np.degrees(twin.q - q0), math.degrees(braking))
+
+
+def test_the_estop_threads_tube_check_reads_the_controller_and_its_stop_faults_it():
+    """What the motor service's e-stop thread asks at every reading (tube_exceeded: nothing
+    while the reading is within the limit, why once it is not), and the stop it then writes
+    reaching the controller (TubeStop: FAULT TUBE_EXCEEDED; nothing to fault when not enabled)."""
+    from services.motor_controller import TubeStop
+
+    ctl, bus, clock = _tube_controller()
+    assert ctl.tube_exceeded() is None and ctl.handle(TubeStop("x")) == []  # no move, not enabled
+    enable(ctl, bus)
+    goal = HOME + np.radians([6.0, 0.0, 0.0])
+    ctl.handle(MoveJp(move_id="t", waypoints=[HOME.tolist(), goal.tolist()], strategy="synchronized"))
+    bus.apply(ctl.tick())
+    assert ctl.tube_exceeded() is None
+    ctl.on_encoders(HOME + np.radians([0.0, 0.5, 0.0]), clock())  # half a degree off the curve
+    why = ctl.tube_exceeded()
+    assert why is not None and "0.500 deg from the predicted curve" in why and ctl.state == State.ENABLED
+    assert ctl.handle(TubeStop(why)) == [Write("quick_stop_all")]
+    assert ctl.state == State.FAULT and ctl.last_error.code == "TUBE_EXCEEDED" and ctl.move is None
