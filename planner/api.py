@@ -260,7 +260,7 @@ class Planner:
         self.compile_kernels()
         if self.tube is not None:
             self.deep.warm_up()  # its fields too, and the tube's bounds
-            _ = self.certifier.tube_quotients
+            self.certifier.compile(self.home + np.radians([5.0, -5.0, 5.0]), self.home, tube=True)
 
     # ----- input validation ----------------------------------------------------------
     def _nearest_valid(self, q: np.ndarray) -> list[float]:

@@ -91,17 +91,19 @@ def tube_quotients(checker: ValidityChecker, aspect: Aspect) -> dict[str, np.nda
     pose = relative_poses(r, fields["ee_off"], fields["ws"])
     pos = np.full(int(np.prod(aspect.shape)), -1, dtype=np.int64)
     pos[aspect.cells] = np.arange(len(aspect.cells))
+    dims = np.array(aspect.shape)
+    strides = np.array([dims[1] * dims[2], dims[2], 1])
     out = np.zeros((2, len(aspect.cells)))
     for d in NEIGHBOUR_OFFSETS:
-        nb = idx + d
-        inside = np.all((nb >= 0) & (nb < np.array(aspect.shape)), axis=1)
-        there = pos[np.ravel_multi_index(nb[inside].T, aspect.shape)]
-        src, dst = np.flatnonzero(inside)[there >= 0], there[there >= 0]
+        inside = np.all((idx + d >= 0) & (idx + d < dims), axis=1)
+        src = np.flatnonzero(inside)
+        there = pos[aspect.cells[src] + int(d @ strides)]
+        src, dst = src[there >= 0], there[there >= 0]
         dist = aspect.resolution * float(np.linalg.norm(d))
         d_eta = np.abs(eta[src] - eta[dst]) / dist
-        d_pose = np.abs(np.angle(np.exp(1j * (pose[src] - pose[dst])))).max(axis=1) / dist
-        np.maximum.at(out[0], src, d_eta)
-        np.maximum.at(out[1], src, d_pose)
+        turn = np.abs(np.remainder(pose[src] - pose[dst] + math.pi, 2 * math.pi) - math.pi)  # wrapped angle steps
+        out[0, src] = np.maximum(out[0, src], d_eta)  # (each cell once per direction: no ufunc.at needed)
+        out[1, src] = np.maximum(out[1, src], turn.max(axis=1) / dist)
     return {"quotients": out, "largest": out.max(axis=1)}
 
 
@@ -273,7 +275,9 @@ class Certifier:
         to its 26 neighbours (2, n), and their largest over the grid (2,): the tube's bounds
         (kernels.certify._tube_bits). Made once per grid (planner/derived.py), in seconds."""
         arrays = load_or_make(self.aspect, "tube-quotients", lambda: tube_quotients(self.checker, self.aspect))
-        return arrays["quotients"], arrays["largest"]
+        # read-only, as when mapped from the cache: an array made in memory (a read-only cache
+        # folder, as in a container) would otherwise be a new signature, compiled at the first move
+        return _read_only(arrays["quotients"].view()), _read_only(arrays["largest"].view())
 
     def _certify(self, waypoints: np.ndarray, use_cells: bool, tube: float | np.ndarray | None = None) -> Certificate:
         """One compiled call (kernels.certify_request: the cells' traversal, the exact

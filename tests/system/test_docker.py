@@ -197,7 +197,7 @@ def test_a_reset_from_the_host_against_the_containers(stack):
     print(f"start-to-ready {stack.start_to_ready_s:.1f} s")
     assert stack.start_to_ready_s < 60
     out = stack.reset()
-    assert out.final.phase == "done", out.phases
+    assert out.final.phase == "done", (out.phases, out.final.error, stack.logs("planner")[-8:])
     # TLS only: a plain client of the published port gets nowhere; the router says how it listens.
     with pytest.raises(zenoh.ZError):
         zenoh.open(zenoh_config(with_endpoint(load_config(), f"tcp/127.0.0.1:{stack.port}")))
@@ -291,7 +291,11 @@ def test_encoder_paused_mid_move_stops_the_drives_within_150_ms_of_the_last_samp
     finally:
         watch.close()
     out = stack.reset()
-    assert out.final.phase == "done", (out.phases, out.final.error)  # recovers from where it stopped
+    assert out.final.phase == "done", (
+        out.phases,
+        out.final.error,
+        stack.logs("planner")[-8:],
+    )  # recovers from where it stopped
 
 
 def test_router_restart_every_service_reconnects_by_itself(stack):
@@ -329,7 +333,7 @@ def test_motor_cut_off_the_fabric_mid_move_quick_stops(stack):
     t.join(30)
     stack.ready(30)
     out = stack.reset()
-    assert out.final.phase == "done", (out.phases, out.final.error)
+    assert out.final.phase == "done", (out.phases, out.final.error, stack.logs("planner")[-8:])
 
 
 def test_bad_router_config_is_one_line_naming_the_file(stack, tmp_path: Path):
@@ -387,7 +391,7 @@ def test_a_client_of_the_lab_router_only_plans_and_resets(stack):
         finally:
             pool.close()
         out = remote.reset()
-        assert out.final.phase == "done", (out.phases, out.final.error)
+        assert out.final.phase == "done", (out.phases, out.final.error, stack.logs("planner")[-8:])
     finally:
         if remote.session is not None:
             remote.session.close()
