@@ -483,7 +483,7 @@ class Planner:
     def _detour(self, req: PlanRequest, found: PlanResult, t0: float) -> PlanResult | None:
         """A path through Aspect.deep between entries near the two ends, certified in the tube."""
         start, goal = found.waypoints[0], found.waypoints[-1]
-        entry, exit_ = self._entry(start, forward=True), self._entry(goal, forward=False)
+        entry, exit_ = self._entry(start), self._entry(goal)
         if entry is None or exit_ is None:
             return None
         left = req.timeout - (time.perf_counter() - t0) - found.wall_ms / 1e3
@@ -499,7 +499,7 @@ class Planner:
         cert = self._certify_tube(wp)
         return _with(found, wp, inner.morphology, cert, t0) if cert.ok else None
 
-    def _entry(self, q: np.ndarray, forward: bool) -> np.ndarray | None:
+    def _entry(self, q: np.ndarray) -> np.ndarray | None:
         """q itself if its cell is a deep cell, else the nearest deep cell centre (of the
         ENTRY_TRIES nearest within ENTRY_REACH cells) whose straight segment to q certifies in
         the tube, full at the cell and tapered at q; None if none does."""

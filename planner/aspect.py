@@ -102,7 +102,7 @@ class Aspect:
         from dataclasses import replace
 
         idx = np.stack(np.unravel_index(self.cells, self.shape), axis=1)
-        certified = _mask(self.cells[self.certified], self.shape).reshape(-1)
+        certified = self.certified_flat
         keep = self.certified.copy()
         dims = np.array(self.shape)
         for d in NEIGHBOUR_OFFSETS:

@@ -42,6 +42,7 @@ from planner.aspect import NEIGHBOUR_OFFSETS, Aspect, GridScreen
 from planner.bounds import SIGMA_SAFETY, pair_joint_rate_coefficients
 from planner.derived import load_or_make
 from planner.kernels import CF_FIXED, CI_FIXED, Kernels, certify_request, check_ends, grid_seeds, row_starts
+from planner.tube import nearest_segment
 from planner.validity import COLLISION, ValidityChecker, reason_names
 
 MAX_STEP = math.radians(2.0)
@@ -70,9 +71,7 @@ _NO_QUOTIENTS = (_read_only(np.zeros((2, 1))), _read_only(np.zeros(2)))  # the l
 
 def _radius_near(wp: np.ndarray, rad: np.ndarray, q: np.ndarray) -> float:
     """The tube radius the certifier gave a sample at q: its segment's larger end radius."""
-    a, d = wp[:-1], np.diff(wp, axis=0)
-    t = np.clip(np.einsum("ij,ij->i", q - a, d) / np.maximum(np.einsum("ij,ij->i", d, d), 1e-300), 0.0, 1.0)
-    k = int(np.argmin(np.linalg.norm(a + t[:, None] * d - q, axis=1)))
+    k, _ = nearest_segment(q, wp)
     return float(max(rad[k], rad[k + 1]))
 
 

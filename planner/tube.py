@@ -72,6 +72,18 @@ class Tube:
         return pts_a, rad_a
 
 
+def nearest_segment(q: np.ndarray, wp: np.ndarray) -> tuple[int, float]:
+    """The segment of the polyline wp (k: from wp[k] to wp[k + 1]) nearest to q, and q's L2
+    distance to it; a polyline of one point: that point's distance (k = 0)."""
+    if len(wp) == 1:
+        return 0, float(np.linalg.norm(q - wp[0]))
+    a, d = wp[:-1], np.diff(wp, axis=0)
+    t = np.clip(np.einsum("ij,ij->i", q - a, d) / np.maximum(np.einsum("ij,ij->i", d, d), 1e-300), 0.0, 1.0)
+    dist = np.linalg.norm(a + t[:, None] * d - q, axis=1)
+    k = int(np.argmin(dist))
+    return k, float(dist[k])
+
+
 def _taper_distances(reach: float) -> np.ndarray:
     """Distances from an end where taper waypoints go: from TAPER_MIN up to reach, TAPER_RATIO apart."""
     if reach <= TAPER_MIN:

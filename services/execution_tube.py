@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers.drive_model import quick_stop_decel, ramp_limits
-from planner.tube import Tube
+from planner.tube import Tube, nearest_segment
 from services.trajectory import CHORD_TOL, Execution
 
 # From a reading to every drive told to stop: the motor service's e-stop thread checks each
@@ -106,12 +106,7 @@ def deviation(ex: Execution, t_pred: float, q: np.ndarray, window: float) -> flo
     t = ex.t
     i0 = max(0, int(np.searchsorted(t, t_pred - window, side="left")) - 1)
     i1 = min(len(t), int(np.searchsorted(t, t_pred + window, side="right")) + 1)
-    pts = ex.q[i0:i1]
-    if len(pts) == 1:
-        return float(np.linalg.norm(q - pts[0]))
-    a, d = pts[:-1], np.diff(pts, axis=0)
-    s = np.clip(np.einsum("ij,ij->i", q - a, d) / np.maximum(np.einsum("ij,ij->i", d, d), 1e-300), 0.0, 1.0)
-    return float(np.min(np.linalg.norm(a + s[:, None] * d - q, axis=1)))
+    return nearest_segment(q, ex.q[i0:i1])[1]
 
 
 def device_tube(device) -> TubeBudget:

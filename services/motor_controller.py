@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers.sc040b import Limits
+from planner.tube import nearest_segment
 from schemas.messages import ErrorInfo, Estop, MoveJp, OperatingState, ServoJf, StateCommand
 from services.execution_tube import TubeBudget, deviation
 from services.trajectory import Execution, plan_execution
@@ -115,10 +116,7 @@ class ActiveMove:
 
 
 def distance_to_polyline(q: np.ndarray, wp: np.ndarray) -> float:
-    a, b = wp[:-1], wp[1:]
-    d = b - a
-    t = np.clip(np.einsum("ij,ij->i", q - a, d) / np.maximum(np.einsum("ij,ij->i", d, d), 1e-18), 0, 1)
-    return float(np.min(np.linalg.norm(a + t[:, None] * d - q, axis=1)))
+    return nearest_segment(q, wp)[1]
 
 
 def _all(op: str) -> list[Write]:
@@ -271,18 +269,23 @@ class MotorController:
         TubeBudget), then along the curve alone (radius 0, said in the notice); or
         (None, why the last one failed, 0)."""
         failure = None
-        executions = [
-            plan_execution(q, wp, s, self.limits, self.gear_ratio, tolerance)
-            for s in dict.fromkeys((strategy, "synchronized"))
-        ]
+        strategies = tuple(dict.fromkeys((strategy, "synchronized")))
+        predicted: dict[str, Execution] = {}  # each strategy's curve predicted once, when first needed
+
+        def execution(s: str) -> Execution:
+            if s not in predicted:
+                predicted[s] = plan_execution(q, wp, s, self.limits, self.gear_ratio, tolerance)
+            return predicted[s]
+
         if self.tube is not None:
-            for ex in executions:
+            for s in strategies:
+                ex = execution(s)
                 tube_wp, radii = self.tube.tube_for(ex, self.gear_ratio)
                 cert = self.certify(tube_wp, radii)
                 if cert.ok:
                     return ex, failure, float(radii.max())
                 failure = f"{ex.strategy}: {cert.failure}"
-        for ex in executions:
+        for ex in map(execution, strategies):
             cert = self.certify(ex.curve, None)
             if cert.ok:
                 return ex, failure, 0.0

@@ -149,9 +149,6 @@ def certify_path(
     pj = np.empty((cap, 3, 3))
     pc = np.empty((cap, n_pairs))
     prad = np.empty(cap)
-    tube_on = False
-    for k in range(rad0.shape[0]):
-        tube_on = tube_on or rad0[k] > 0.0
     sigma_safety_t = tube[0]
     # per pair, the L2 reach of its proximal links (|dq_i| <= |dq|_2 each: Cauchy-Schwarz)
     prox = np.empty(n_pairs)
@@ -163,6 +160,7 @@ def certify_path(
     rho_full = 0.0
     for k in range(rad0.shape[0]):
         rho_full = max(rho_full, rad0[k])
+    tube_on = rho_full > 0.0
     t_tmp = np.empty(3)
     t_re = np.empty((3, 3))
     row = np.empty(n_pairs)
@@ -369,9 +367,7 @@ def certify_parts(
     r_min = np.eye(3)
     pairs_min = np.full(pairs.shape[0], np.inf)
     fail_q = np.zeros(3)
-    tube_on = False
-    for k in range(rad_wp.shape[0]):
-        tube_on = tube_on or rad_wp[k] > 0.0
+    tube_on = np.any(rad_wp > 0.0)
     for p in range(parts.shape[0]):
         if tube_on:
             q, rad = _tube_samples(wp, rad_wp, max_step)
@@ -543,9 +539,7 @@ def certify_request(
         row_b,
     ) = _certifier_params(cf, ci, gi[1])
     out = np.zeros(OUT_LEN)
-    tube_on = False
-    for k in range(rad_wp.shape[0]):
-        tube_on = tube_on or rad_wp[k] > 0.0
+    tube_on = np.any(rad_wp > 0.0)
     tube = (sigma_safety, lip[0], lip[1], lip_max[0], lip_max[1], lower, inv_res, shape, cells, row_start)
     if use_cells and not tube_on:
         parts, n_cells, cell_clear, cell_eta, covered, total = uncovered(
