@@ -24,6 +24,7 @@ from planner.aspect import Aspect, GridScreen
 from planner.certify import Certificate, Certifier
 from planner.planners import AUTO, REGISTRY, AutoStep, Path, PathPlanner, PlanningSpace, Query
 from planner.tube import Tube
+from planner.tube_entry import ENTRY_REACH, EntrySearch
 from planner.validity import ValidityChecker, reason_names
 from schemas import messages as wire
 from schemas.names import MAX_PLAN_TIMEOUT_S, METRICS, PLANNERS
@@ -221,6 +222,7 @@ class Planner:
         self.checker = checker
         self.tube = tube  # certify answers in this execution tube where one fits (None: the path alone)
         self._deep: Planner | None = None
+        self._entries: EntrySearch | None = None
         self.aspect = aspect
         self.screen = GridScreen(aspect, name="a3")
         self.certifier = Certifier(checker, aspect)
@@ -261,6 +263,7 @@ class Planner:
         if self.tube is not None:
             self.deep.warm_up()  # its fields too, and the tube's bounds
             self.certifier.compile(self.home + np.radians([5.0, -5.0, 5.0]), self.home, tube=True)
+            _ = self._entry_search  # its masks
 
     # ----- input validation ----------------------------------------------------------
     def _nearest_valid(self, q: np.ndarray) -> list[float]:
@@ -377,11 +380,14 @@ class Planner:
     def plan(self, req: PlanRequest) -> PlanResult:
         """The certified path (plan_path); with a tube, in its tube where one fits: the path
         itself if its tube certifies, else one planned through the cells that leave a tube's
-        room (Aspect.deep, joined to the ends by straight segments in their tapers), else the
-        path alone (its certificate's tube 0)."""
+        room (Aspect.deep, joined to the ends in their tapers), else the path alone (its
+        certificate's tube 0). A goal that leaves the device no room to settle in A3 is refused
+        (GOAL_NEAR_BOUNDARY)."""
         found = self.plan_path(req)
         if self.tube is None or not found.ok:
             return found
+        if (bad := self._goal_room(found.waypoints[-1])) is not None:
+            return bad
         return self._in_tube(req, found)
 
     def plan_path(self, req: PlanRequest) -> PlanResult:
@@ -480,51 +486,138 @@ class Planner:
         detour = self._detour(req, found, t0)
         return detour if detour is not None else found
 
+    def _goal_room(self, goal: np.ndarray) -> PlanResult | None:
+        """The device settles within the tube's goal radius of its goal (its final tolerance and
+        an encoder step): every state that near must be certified in A3, or the device may come
+        to rest outside it. The error's hint is the nearest cell centre that leaves that room."""
+        ball = np.array([self.tube.goal_radius])
+        cert = self.certifier.certify(goal[None, :], ball)
+        if cert.ok:
+            return None
+        return _fail(
+            "GOAL_NEAR_BOUNDARY",
+            f"the goal leaves the device no room to settle: it stops up to {math.degrees(self.tube.goal_radius):.3f} deg "
+            f"from its target, and not all states that near are certified in A3 ({cert.failure}); "
+            "it could come to rest outside A3",
+            self._goal_with_room(goal, ball),
+        )
+
+    def _goal_with_room(self, goal: np.ndarray, ball: np.ndarray) -> list[float] | None:
+        """The nearest certified cell centre (of the GOAL_HINT_TRIES nearest within ENTRY_REACH
+        cells) whose ball certifies, else the nearest deep cell centre there (always room)."""
+        a = self.aspect
+        idx = np.rint((goal - a.lower) / a.resolution).astype(np.int64)
+        r = np.arange(-ENTRY_REACH, ENTRY_REACH + 1)
+        cells = idx + np.stack(np.meshgrid(r, r, r, indexing="ij"), axis=-1).reshape(-1, 3)
+        cells = cells[np.all((cells >= 0) & (cells < np.array(a.shape)), axis=1)]
+        certified = a.certified_flat[np.ravel_multi_index(cells.T, a.shape)]
+        centres = a.centre(cells[certified])
+        for c in centres[np.argsort(np.linalg.norm(centres - goal, axis=1))][:GOAL_HINT_TRIES]:
+            if self.certifier.certify(c[None, :], ball).ok:
+                return c.tolist()
+        deep = centres[self.deep.screen.inside(centres)]
+        return deep[np.argmin(np.linalg.norm(deep - goal, axis=1))].tolist() if len(deep) else None
+
     def _detour(self, req: PlanRequest, found: PlanResult, t0: float) -> PlanResult | None:
         """A path through Aspect.deep between entries near the two ends, certified in the tube."""
         start, goal = found.waypoints[0], found.waypoints[-1]
-        entry, exit_ = self._entry(start), self._entry(goal)
-        if entry is None or exit_ is None:
+        head = self._entry(start, (start, goal))
+        tail = None if head is None else self._entry(goal, (start, goal))
+        if head is None or tail is None:
             return None
         left = req.timeout - (time.perf_counter() - t0) - found.wall_ms / 1e3
         if left <= 0:
             return None
-        inner = self.deep.plan_path(PlanRequest(entry, exit_, "auto", req.metric, min(left, req.timeout), req.seed))
+        inner = self.deep.plan_path(
+            PlanRequest(head[-1], tail[-1], "auto", req.metric, min(left, req.timeout), req.seed)
+        )
         if not inner.ok:
             return None
-        wp = np.vstack([start, inner.waypoints, goal])
+        wp = np.vstack([head[:-1], inner.waypoints, tail[::-1][1:]])
         keep = np.ones(len(wp), dtype=bool)
         keep[1:] = np.any(wp[1:] != wp[:-1], axis=1)
         wp = wp[keep]
         cert = self._certify_tube(wp)
         return _with(found, wp, inner.morphology, cert, t0) if cert.ok else None
 
-    def _entry(self, q: np.ndarray) -> np.ndarray | None:
-        """q itself if its cell is a deep cell, else the nearest deep cell centre (of the
-        ENTRY_TRIES nearest within ENTRY_REACH cells) whose straight segment to q certifies in
-        the tube, full at the cell and tapered at q; None if none does."""
-        deep = self.deep.screen
-        if deep.point_inside(*q.tolist()):
-            return q
+    def _entry(self, q: np.ndarray, ends: tuple[np.ndarray, np.ndarray]) -> np.ndarray | None:
+        """A polyline from the end q into Aspect.deep (q first, a deep point last) certified in
+        the tube as the move from ends[0] to ends[1] will have it: [q] if q's cell is deep; else
+        a straight segment to one of the ENTRY_TRIES nearest deep cell centres within
+        ENTRY_REACH cells; else one of the grid paths EntrySearch finds there; None if none
+        certifies."""
+        if self.deep.screen.point_inside(*q.tolist()):
+            return q[None, :]
         a = self.aspect
         idx = np.rint((q - a.lower) / a.resolution).astype(np.int64)
         r = np.arange(-ENTRY_REACH, ENTRY_REACH + 1)
         cand = idx + np.stack(np.meshgrid(r, r, r, indexing="ij"), axis=-1).reshape(-1, 3)
         centres = a.centre(cand)
-        centres = centres[deep.inside(centres)]
+        centres = centres[self.deep.screen.inside(centres)]
         if not len(centres):
             return None
         order = np.argsort(np.linalg.norm(centres - q, axis=1))[:ENTRY_TRIES]
-        tube = Tube(self.tube.radius, self.tube.radius, self.tube.slope)
         for c in centres[order]:
             seg = np.vstack([q, c])
-            if self.certifier.certify(*tube.along(seg)).ok:
-                return c
+            if self.certifier.certify(*self.tube.along(seg, ends=ends)).ok:
+                return seg
+        for poly in self._entry_search.paths(q, self.tube.slope, self.tube.radius):
+            if self.certifier.certify(*self.tube.along(poly, ends=ends)).ok:
+                return poly
+        for p in self._escapes(q):  # first away from ∂A3, then into the deep cells
+            leg = np.vstack([q, p])
+            if not self.certifier.certify(*self.tube.along(leg, ends=ends)).ok:
+                continue
+            if self.deep.screen.point_inside(*p.tolist()):
+                return leg
+            for poly in self._entry_search.paths(p, self.tube.slope, self.tube.radius):
+                whole = np.vstack([q, poly])
+                if self.certifier.certify(*self.tube.along(whole, ends=ends)).ok:
+                    return whole
         return None
 
+    def _escapes(self, q: np.ndarray) -> np.ndarray:
+        """Points ESCAPE_DEG from q in the ESCAPE_TRIES directions (of a spread of ESCAPE_DIRECTIONS)
+        whose states are the farthest from ∂A3 by the exact check (clearance beyond the margin in
+        units of 10 mm, η beyond its threshold in units of 0.1: the smaller), best first: where
+        ∂A3 is near an end, a tube grows fastest along the steepest way out."""
+        pts = q + math.radians(ESCAPE_DEG) * _sphere(ESCAPE_DIRECTIONS)
+        seeds, found = self.aspect.seeds(pts)
+        pts, seeds = pts[found], seeds[found]
+        if not len(pts):
+            return pts
+        r, assembled = self.checker.kin.fk_newton(pts, seeds)
+        ev = self.checker.evaluate(pts, r, assembled, exact_clearance=True)
+        g = self.checker.geometry
+        slack = np.minimum((ev.clearance_mm - g.margin_mm) / 10.0, (ev.eta - g.eta_threshold) / 0.1)
+        slack = np.where(ev.reasons == 0, slack, -np.inf)
+        order = np.argsort(-slack)[:ESCAPE_TRIES]
+        return pts[order[np.isfinite(slack[order])]]
 
-ENTRY_REACH = 6  # cells each way around an end searched for a deep cell to enter by
+    @property
+    def _entry_search(self) -> EntrySearch:
+        """Grid paths into the deep cells (made on first use)."""
+        deep = self.deep
+        with self._lock:
+            if self._entries is None:
+                self._entries = EntrySearch(self.aspect, deep.aspect.certified_flat)
+            return self._entries
+
+
 ENTRY_TRIES = 32  # the nearest deep cells tried, each one straight segment certified in the tube
+GOAL_HINT_TRIES = 16  # cell centres tried for a goal with room to settle, nearest first
+ESCAPE_DEG = 2.0  # an escape leg's length: where the taper has grown to most of a tube
+ESCAPE_DIRECTIONS = 64
+ESCAPE_TRIES = 4
+
+
+def _sphere(n: int) -> np.ndarray:
+    """n unit vectors spread evenly over the sphere (a Fibonacci lattice)."""
+    k = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * k / n
+    phi = k * math.pi * (3.0 - math.sqrt(5.0))
+    rxy = np.sqrt(1.0 - z * z)
+    return np.stack([rxy * np.cos(phi), rxy * np.sin(phi), z], axis=1)
 
 
 def _with(found: PlanResult, wp: np.ndarray, morphology: str, cert: Certificate, t0: float) -> PlanResult:

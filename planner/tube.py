@@ -43,14 +43,20 @@ class Tube:
         if not (0 < self.slope <= 1):
             raise ValueError("the taper slope must be in (0, 1]")
 
-    def along(self, waypoints: np.ndarray, radius: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def along(
+        self, waypoints: np.ndarray, radius: np.ndarray | None = None, ends: tuple[np.ndarray, np.ndarray] | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """The path with taper waypoints added near its ends, and the radius at every waypoint
-        (`radius`: one per given waypoint, at most self.radius; default self.radius)."""
+        (`radius`: one per given waypoint, at most self.radius; default self.radius).
+        `ends`: the (start, goal) of the whole move when `waypoints` is only a piece of it,
+        so that the piece is laid out (and certified) as it will be in the whole."""
         wp = np.asarray(waypoints, dtype=float).reshape(-1, 3)
         full = np.full(len(wp), self.radius) if radius is None else np.minimum(np.asarray(radius, float), self.radius)
-        if self.radius == 0 or len(wp) < 2:
-            return wp, np.zeros(len(wp)) if self.radius == 0 else np.minimum(full, self.goal_radius)
-        start, goal = wp[0], wp[-1]
+        if self.radius == 0:
+            return wp, np.zeros(len(wp))
+        if ends is None and (len(wp) < 2 or not np.any(wp != wp[0])):  # no motion: it settles at its goal
+            return wp[:1], np.minimum(full[:1], self.goal_radius)
+        start, goal = (wp[0], wp[-1]) if ends is None else (np.asarray(ends[0], float), np.asarray(ends[1], float))
         reach = self.radius / self.slope  # beyond this distance from an end, no taper
         dists = _taper_distances(reach)
         pts, rad = [wp[0]], [full[0]]

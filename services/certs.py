@@ -57,18 +57,8 @@ def init(
     directory: Path, operators: list[str], observers: list[str], hosts: list[str], days: int = 825, force: bool = False
 ) -> dict:
     """Create the CA and every principal's key and certificate in `directory`."""
-    from cryptography import x509
-    from cryptography.hazmat.primitives import hashes, serialization
-    from cryptography.hazmat.primitives.asymmetric import ec
-    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
-
     everyone = principals(operators, observers)
-    names = [p.name for p in everyone]
-    if len(set(names)) != len(names):
-        raise ValueError("operator and observer names must be unique")
-    for n in operators + observers:
-        if not n or not all(c.isalnum() or c in "-_." for c in n):
-            raise ValueError(f"a name is letters, digits, '-', '_' or '.', got {n!r}")
+    _check_names(everyone, operators + observers)
     directory.mkdir(parents=True, exist_ok=True)
     files = [directory / "ca.pem", directory / "ca-key.pem", directory / ACL_FILE]
     files += [directory / f"{p.name}{suffix}" for p in everyone for suffix in (".pem", "-key.pem")]
@@ -76,68 +66,14 @@ def init(
     if existing and not force:
         raise FileExistsError(f"{len(existing)} files exist already (first: {existing[0]}); --force replaces them")
 
-    now = dt.datetime.now(dt.UTC)
-    pem_key = serialization.Encoding.PEM
-
-    def key_bytes(key) -> bytes:
-        return key.private_bytes(pem_key, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
-
-    ca_key = ec.generate_private_key(ec.SECP256R1())
-    ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "qspm lab CA")])
-    ca = (
-        x509.CertificateBuilder()
-        .subject_name(ca_name)
-        .issuer_name(ca_name)
-        .public_key(ca_key.public_key())
-        .serial_number(x509.random_serial_number())
-        .not_valid_before(now - dt.timedelta(minutes=5))
-        .not_valid_after(now + dt.timedelta(days=days))
-        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-        .add_extension(
-            x509.KeyUsage(
-                digital_signature=True,
-                key_cert_sign=True,
-                crl_sign=True,
-                content_commitment=False,
-                key_encipherment=False,
-                data_encipherment=False,
-                key_agreement=False,
-                encipher_only=False,
-                decipher_only=False,
-            ),
-            critical=True,
-        )
-        .sign(ca_key, hashes.SHA256())
-    )
-    _write(directory / "ca-key.pem", key_bytes(ca_key), private=True)
-    _write(directory / "ca.pem", ca.public_bytes(pem_key), private=False)
-
-    alt: list[x509.GeneralName] = []
-    for h in hosts:
-        try:
-            alt.append(x509.IPAddress(ipaddress.ip_address(h)))
-        except ValueError:
-            alt.append(x509.DNSName(h))
+    signer = _Signer(days)
+    _write(directory / "ca-key.pem", _key_bytes(signer.ca_key), private=True)
+    _write(directory / "ca.pem", _cert_bytes(signer.ca), private=False)
     made = []
     for p in everyone:
-        key = ec.generate_private_key(ec.SECP256R1())
-        usage = [ExtendedKeyUsageOID.CLIENT_AUTH] + ([ExtendedKeyUsageOID.SERVER_AUTH] if p.server else [])
-        b = (
-            x509.CertificateBuilder()
-            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, p.name)]))
-            .issuer_name(ca_name)
-            .public_key(key.public_key())
-            .serial_number(x509.random_serial_number())
-            .not_valid_before(now - dt.timedelta(minutes=5))
-            .not_valid_after(now + dt.timedelta(days=days))
-            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-            .add_extension(x509.ExtendedKeyUsage(usage), critical=False)
-        )
-        if p.server:  # the names and addresses clients dial (a router in a container: its service name too)
-            b = b.add_extension(x509.SubjectAlternativeName(alt), critical=False)
-        cert = b.sign(ca_key, hashes.SHA256())
-        _write(directory / f"{p.name}-key.pem", key_bytes(key), private=True)
-        _write(directory / f"{p.name}.pem", cert.public_bytes(pem_key), private=False)
+        key, cert = signer.leaf(p, hosts)
+        _write(directory / f"{p.name}-key.pem", _key_bytes(key), private=True)
+        _write(directory / f"{p.name}.pem", _cert_bytes(cert), private=False)
         made.append(
             {
                 "name": p.name,
@@ -159,3 +95,99 @@ def init(
         "router_names": hosts,
         "valid_days": days,
     }
+
+
+def _check_names(everyone: list[Principal], given: list[str]) -> None:
+    """Names become common names the access control matches: unique, and nothing to escape."""
+    names = [p.name for p in everyone]
+    if len(set(names)) != len(names):
+        raise ValueError("operator and observer names must be unique")
+    for n in given:
+        if not n or not all(c.isalnum() or c in "-_." for c in n):
+            raise ValueError(f"a name is letters, digits, '-', '_' or '.', got {n!r}")
+
+
+def _key_bytes(key) -> bytes:
+    from cryptography.hazmat.primitives import serialization
+
+    return key.private_bytes(
+        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+    )
+
+
+def _cert_bytes(cert) -> bytes:
+    from cryptography.hazmat.primitives import serialization
+
+    return cert.public_bytes(serialization.Encoding.PEM)
+
+
+class _Signer:
+    """The lab CA (made on construction) and the leaf certificates it signs, all valid `days`."""
+
+    def __init__(self, days: int) -> None:
+        from cryptography import x509
+        from cryptography.hazmat.primitives import hashes
+        from cryptography.hazmat.primitives.asymmetric import ec
+        from cryptography.x509.oid import NameOID
+
+        self.days = days
+        self.now = dt.datetime.now(dt.UTC)
+        self.ca_key = ec.generate_private_key(ec.SECP256R1())
+        self.ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "qspm lab CA")])
+        usage = x509.KeyUsage(
+            digital_signature=True,
+            key_cert_sign=True,
+            crl_sign=True,
+            content_commitment=False,
+            key_encipherment=False,
+            data_encipherment=False,
+            key_agreement=False,
+            encipher_only=False,
+            decipher_only=False,
+        )
+        self.ca = (
+            self._builder(self.ca_name, self.ca_key.public_key())
+            .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+            .add_extension(usage, critical=True)
+            .sign(self.ca_key, hashes.SHA256())
+        )
+
+    def _builder(self, subject, public_key):
+        from cryptography import x509
+
+        return (
+            x509.CertificateBuilder()
+            .subject_name(subject)
+            .issuer_name(self.ca_name)
+            .public_key(public_key)
+            .serial_number(x509.random_serial_number())
+            .not_valid_before(self.now - dt.timedelta(minutes=5))
+            .not_valid_after(self.now + dt.timedelta(days=self.days))
+        )
+
+    def leaf(self, p: Principal, hosts: list[str]):
+        """A fresh key and its certificate for `p`; a server's also names the hosts clients dial."""
+        from cryptography import x509
+        from cryptography.hazmat.primitives import hashes
+        from cryptography.hazmat.primitives.asymmetric import ec
+        from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+        key = ec.generate_private_key(ec.SECP256R1())
+        usage = [ExtendedKeyUsageOID.CLIENT_AUTH] + ([ExtendedKeyUsageOID.SERVER_AUTH] if p.server else [])
+        b = (
+            self._builder(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, p.name)]), key.public_key())
+            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+            .add_extension(x509.ExtendedKeyUsage(usage), critical=False)
+        )
+        if p.server:  # the names and addresses clients dial (a router in a container: its service name too)
+            b = b.add_extension(x509.SubjectAlternativeName([_general_name(h) for h in hosts]), critical=False)
+        return key, b.sign(self.ca_key, hashes.SHA256())
+
+
+def _general_name(host: str):
+    from cryptography import x509
+
+    try:
+        return x509.IPAddress(ipaddress.ip_address(host))
+    except ValueError:
+        return x509.DNSName(host)

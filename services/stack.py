@@ -179,14 +179,7 @@ def up(
     }
     cfg: StackConfig = load_config(config, flags=flags)
     certs = Path(cfg.security.certs)
-    router_argv = [sys.executable, "-m", "services.router", "--listen", endpoint]
-    if reset_rate_hz is not None:
-        router_argv += ["--reset-rate", str(reset_rate_hz)]
-    if insecure:
-        print(INSECURE_WARNING.format(endpoint=endpoint), file=sys.stderr, flush=True)
-    else:
-        ensure_certs(certs, announce)
-        router_argv += ["--certs", str(certs)]
+    router_argv = _router_argv(endpoint, None if insecure else certs, reset_rate_hz, announce)
     env = dict(os.environ, **env_for_children(cfg))
     children: dict[str, _Child] = {"router": _Child("router", router_argv, env, run_dir)}
     session = None
@@ -199,14 +192,7 @@ def up(
         for name, argv in _argvs(cfg, run_dir, start_deg, record, planners).items():
             children[name] = _Child(name, argv, env, run_dir)
         progress(f"qspm up: starting the router on {endpoint}, sim, {', '.join(SERVICES)} (logs in {run_dir})")
-        # Our router, not one that already listens there: its `ready` line first, then a session.
-        while not read_events(run_dir / "router.log", "ready") and router.poll() is None and not stop.is_set():
-            stop.wait(0.05)
-        while session is None and router.poll() is None and not stop.is_set():
-            try:
-                session = open_session(supervisor, wait_s=0.5)
-            except zenoh.ZError:
-                pass
+        session = _router_session(supervisor, router, run_dir, stop)
         if session is None:
             if stop.is_set():
                 return 0
@@ -219,23 +205,7 @@ def up(
             return 1
         if stop.is_set():
             return 0
-        running = json.dumps(
-            {
-                "event": "running",
-                "router": endpoint,
-                "device": cfg.dev,
-                "logs": str(run_dir),
-                "tls": not insecure,
-                "certs": None if insecure else str(certs),
-                "pids": {n: c.proc.pid for n, c in children.items()},
-            }
-        )
-        announce(running)
-        how = "INSECURE (plain TCP)" if insecure else f"mutual TLS, access control, certificates in {certs}"
-        announce(
-            f"qspm up: router {endpoint} ({how}), device {cfg.dev}; sim + {', '.join(SERVICES)} running; "
-            f"logs in {run_dir}; Ctrl-C stops"
-        )
+        running = _announce_running(endpoint, cfg.dev, run_dir, None if insecure else certs, children, announce)
         if ready_file is not None:
             _write_atomic(ready_file, running + "\n")
         if ready is not None:
@@ -248,6 +218,56 @@ def up(
         _stop([children["router"].proc])
         if ready_file is not None:
             Path(ready_file).unlink(missing_ok=True)
+
+
+def _announce_running(
+    endpoint: str, device: str, run_dir: Path, certs: Path | None, children: dict[str, _Child], announce
+) -> str:
+    """Announce a ready stack: the machine-readable `running` line (returned) and one for people."""
+    running = json.dumps(
+        {
+            "event": "running",
+            "router": endpoint,
+            "device": device,
+            "logs": str(run_dir),
+            "tls": certs is not None,
+            "certs": None if certs is None else str(certs),
+            "pids": {n: c.proc.pid for n, c in children.items()},
+        }
+    )
+    announce(running)
+    how = "INSECURE (plain TCP)" if certs is None else f"mutual TLS, access control, certificates in {certs}"
+    announce(
+        f"qspm up: router {endpoint} ({how}), device {device}; sim + {', '.join(SERVICES)} running; "
+        f"logs in {run_dir}; Ctrl-C stops"
+    )
+    return running
+
+
+def _router_argv(endpoint: str, certs: Path | None, reset_rate_hz: float | None, announce) -> list[str]:
+    """The router's command line; with `certs` (made here if missing) mutual TLS and access control."""
+    argv = [sys.executable, "-m", "services.router", "--listen", endpoint]
+    if reset_rate_hz is not None:
+        argv += ["--reset-rate", str(reset_rate_hz)]
+    if certs is None:
+        print(INSECURE_WARNING.format(endpoint=endpoint), file=sys.stderr, flush=True)
+    else:
+        ensure_certs(certs, announce)
+        argv += ["--certs", str(certs)]
+    return argv
+
+
+def _router_session(cfg: StackConfig, router: subprocess.Popen, run_dir: Path, stop: threading.Event):
+    """A session on our router, not on one that already listens there: its `ready` line first,
+    then a session; None when the router died or `stop` was set first."""
+    while not read_events(run_dir / "router.log", "ready") and router.poll() is None and not stop.is_set():
+        stop.wait(0.05)
+    while router.poll() is None and not stop.is_set():
+        try:
+            return open_session(cfg, wait_s=0.5)
+        except zenoh.ZError:
+            pass
+    return None
 
 
 def _argvs(cfg: StackConfig, run_dir: Path, start_deg, record: Path | None, planners: int = 1) -> dict[str, list[str]]:

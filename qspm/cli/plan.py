@@ -38,7 +38,7 @@ def cmd_plan(ctx: Context, args: argparse.Namespace) -> int:
     emit(args, out, text)
     if reply.ok:
         return EXIT_OK
-    bad_input = ("INVALID_REQUEST", "START_OUTSIDE_ASPECT", "GOAL_OUTSIDE_ASPECT")
+    bad_input = ("INVALID_REQUEST", "START_OUTSIDE_ASPECT", "GOAL_OUTSIDE_ASPECT", "GOAL_NEAR_BOUNDARY")
     return EXIT_BAD_INPUT if reply.error.code in bad_input else EXIT_FAILED
 
 

@@ -7,14 +7,30 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from planner.api import PlanRequest
+from planner.api import Planner, PlanRequest
+from planner.aspect import NEIGHBOUR_OFFSETS
 from planner.tube import TAPER_MIN, TAPER_RATIO, Tube
+from planner.tube_entry import EntrySearch
 from tests.conftest import TABLE1_DEG
 
 RHO = math.radians(0.5)
+
+
+@pytest.fixture(scope="module")
+def device_tube():
+    from drivers.config import load_device
+    from services.execution_tube import planning_tube
+
+    return planning_tube(load_device())
+
+
+@pytest.fixture(scope="module")
+def tube_planner(checker, aspect, device_tube):
+    return Planner(checker, aspect, tube=device_tube)
 
 
 def _states_near(waypoints: np.ndarray, radius: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -83,6 +99,9 @@ def test_taper_radii_follow_the_rule(points, radius_deg, goal_deg, slope):
     wp = np.array(points)
     rho, goal = math.radians(radius_deg), math.radians(min(goal_deg, radius_deg))
     out, rad = Tube(rho, goal, slope).along(wp)
+    if not np.any(wp != wp[0]):  # no motion: the device only settles at its goal
+        assert out.tolist() == wp[:1].tolist() and rad.tolist() == [goal]
+        return
     assert out[0].tolist() == wp[0].tolist() and out[-1].tolist() == wp[-1].tolist()
     assert rad[0] == 0.0 and rad.max() <= rho + 1e-15
     d0 = np.linalg.norm(out - wp[0], axis=1)
@@ -99,16 +118,11 @@ def test_taper_radii_follow_the_rule(points, radius_deg, goal_deg, slope):
         assert np.all(dist[1:] / dist[:-1] <= TAPER_RATIO + 1e-9)
 
 
-def test_the_planner_answers_in_the_tube_where_one_fits(planner, checker, aspect, geometry):
+def test_the_planner_answers_in_the_tube_where_one_fits(planner, checker, aspect, geometry, tube_planner):
     """A planner given the device's tube answers every query the path-only planner answers;
     most resets from dA3 come back certified in their tube (through Aspect.deep where the
     first path had no room), and every state inside such a tube is valid with the margin."""
-    from drivers.config import load_device
-    from planner.api import Planner
-    from services.execution_tube import planning_tube
-
-    tube = planning_tube(load_device())
-    in_tube_planner = Planner(checker, aspect, tube=tube)
+    tube, in_tube_planner = tube_planner.tube, tube_planner
     rng = np.random.default_rng(21)
     starts = aspect.sample_boundary(20, rng, checker=checker)
     in_tube = 0
@@ -128,3 +142,60 @@ def test_the_planner_answers_in_the_tube_where_one_fits(planner, checker, aspect
         ev = checker.evaluate(q[ok], r[ok], exact_clearance=True)
         assert ok.all() and np.all(ev.reasons == 0), np.degrees(q[ok][ev.reasons != 0][:3])
     assert in_tube >= 12, in_tube  # 33 of 40 in the bench of the CHANGELOG
+
+
+def test_a_goal_without_room_to_settle_is_refused_with_one_that_has_room(planner, aspect, checker, tube_planner):
+    """Goals on dA3: the device settles up to the tube's goal radius from its target, so a
+    planner with the device's tube refuses them (GOAL_NEAR_BOUNDARY) and names a goal that
+    plans in its tube; the path-only planner plans them."""
+    goals = aspect.sample_boundary(10, np.random.default_rng(3), checker=checker)
+    refused = 0
+    for qf in goals:
+        req = PlanRequest(planner.home, qf, timeout=3.0, seed=1)
+        line, res = planner.plan(req), tube_planner.plan(req)
+        if res.ok:  # its ball has room after all: then it is planned like any goal
+            continue
+        assert line.ok, line.error
+        refused += 1
+        assert res.error.code == "GOAL_NEAR_BOUNDARY" and "no room to settle" in res.error.message
+        hint = np.array(res.error.nearest_valid)
+        assert np.linalg.norm(hint - qf) < math.radians(12)
+        again = tube_planner.plan(PlanRequest(planner.home, hint, timeout=3.0, seed=1))
+        assert again.ok, again.error  # (in its tube or, where the path has no room, on its curve)
+    assert refused >= 8  # a boundary sample is on the edge: its ball reaches out
+
+
+def test_a_move_that_does_not_move_is_certified_in_its_goal_ball(tube_planner, device_tube):
+    """start == goal: the device only settles at its goal, so the tube there is the goal radius."""
+    res = tube_planner.plan(PlanRequest(tube_planner.home, tube_planner.home, timeout=1.0))
+    assert res.ok and res.certificate.tube == device_tube.goal_radius
+
+
+def test_entry_paths_are_grid_paths_into_the_deep_cells(aspect, checker, device_tube):
+    """From ends on dA3: every entry path starts at the end, then runs through A3 cell centres by
+    26-connected steps that cut no corner (straight runs merged), and ends in a deep cell whose
+    depth is the tube's; its cells hold the taper by their depth where they are not deep."""
+    search = EntrySearch(aspect, aspect.deep.certified_flat)
+    a3 = aspect.mask
+    deep = aspect.deep.certified_flat.reshape(aspect.shape)
+    found = 0
+    for q in aspect.sample_boundary(40, np.random.default_rng(11), checker=checker):
+        for poly in search.paths(q, device_tube.slope, device_tube.radius):
+            found += 1
+            assert poly[0].tolist() == q.tolist()
+            cells = np.rint((poly[1:] - aspect.lower) / aspect.resolution).astype(np.int64)
+            assert np.allclose(aspect.centre(cells), poly[1:])
+            assert deep[tuple(cells[-1])]
+            first = np.rint((q - aspect.lower) / aspect.resolution).astype(np.int64)
+            for a, b in zip(np.vstack([first, cells[:-1]]), cells):
+                step = np.sign(b - a)
+                n = int(np.abs(b - a).max())
+                assert np.array_equal(a + n * step, b)  # a straight run of one step
+                assert any(np.array_equal(step, d) for d in NEIGHBOUR_OFFSETS)
+                for k in range(1, n + 1):
+                    c = a + k * step
+                    assert a3[tuple(c)]
+                    for s in np.ndindex(2, 2, 2):  # the partial steps' cells
+                        sub = np.array(s) * step
+                        assert a3[tuple(a + (k - 1) * step + sub)] or not np.any(sub)
+    assert found >= 40  # most ends have several
