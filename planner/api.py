@@ -11,6 +11,7 @@ may run in several threads at once.
 
 from __future__ import annotations
 
+import itertools
 import math
 import threading
 import time
@@ -543,38 +544,43 @@ class Planner:
     def _entry(self, q: np.ndarray, ends: tuple[np.ndarray, np.ndarray]) -> np.ndarray | None:
         """A polyline from the end q into Aspect.deep (q first, a deep point last) certified in
         the tube as the move from ends[0] to ends[1] will have it: [q] if q's cell is deep; else
-        a straight segment to one of the ENTRY_TRIES nearest deep cell centres within
-        ENTRY_REACH cells; else one of the grid paths EntrySearch finds there; None if none
-        certifies."""
+        the first that certifies of: a straight segment to one of the ENTRY_TRIES nearest deep
+        cell centres within ENTRY_REACH cells, one of the grid paths EntrySearch finds there,
+        and the same after an escape leg away from ∂A3 (_escapes); None if none does."""
         if self.deep.screen.point_inside(*q.tolist()):
             return q[None, :]
-        a = self.aspect
-        idx = np.rint((q - a.lower) / a.resolution).astype(np.int64)
-        r = np.arange(-ENTRY_REACH, ENTRY_REACH + 1)
-        cand = idx + np.stack(np.meshgrid(r, r, r, indexing="ij"), axis=-1).reshape(-1, 3)
-        centres = a.centre(cand)
-        centres = centres[self.deep.screen.inside(centres)]
-        if not len(centres):
-            return None
-        order = np.argsort(np.linalg.norm(centres - q, axis=1))[:ENTRY_TRIES]
-        for c in centres[order]:
-            seg = np.vstack([q, c])
-            if self.certifier.certify(*self.tube.along(seg, ends=ends)).ok:
-                return seg
-        for poly in self._entry_search.paths(q, self.tube.slope, self.tube.radius):
-            if self.certifier.certify(*self.tube.along(poly, ends=ends)).ok:
-                return poly
+        entry = next(self._entries_from(q, np.empty((0, 3)), ends, ENTRY_TRIES), None)
+        if entry is not None:
+            return entry
         for p in self._escapes(q):  # first away from ∂A3, then into the deep cells
             leg = np.vstack([q, p])
             if not self.certifier.certify(*self.tube.along(leg, ends=ends)).ok:
                 continue
             if self.deep.screen.point_inside(*p.tolist()):
                 return leg
-            for poly in self._entry_search.paths(p, self.tube.slope, self.tube.radius):
-                whole = np.vstack([q, poly])
-                if self.certifier.certify(*self.tube.along(whole, ends=ends)).ok:
-                    return whole
+            entry = next(self._entries_from(p, q[None, :], ends, ENTRY_TRIES // 4), None)
+            if entry is not None:
+                return entry
         return None
+
+    def _entries_from(self, p: np.ndarray, before: np.ndarray, ends, tries: int):
+        """The polylines `before` + p -> a deep point that certify in the move's tube: straight
+        to the `tries` nearest deep cell centres within ENTRY_REACH cells, then EntrySearch's."""
+        a = self.aspect
+        idx = np.rint((p - a.lower) / a.resolution).astype(np.int64)
+        r = np.arange(-ENTRY_REACH, ENTRY_REACH + 1)
+        centres = a.centre(idx + np.stack(np.meshgrid(r, r, r, indexing="ij"), axis=-1).reshape(-1, 3))
+        centres = centres[self.deep.screen.inside(centres)]
+        order = np.argsort(np.linalg.norm(centres - p, axis=1))[:tries]
+        straight = (np.vstack([p, c]) for c in centres[order])
+
+        def searched():  # the search runs only once every straight entry failed
+            yield from self._entry_search.paths(p, self.tube.slope, self.tube.radius)
+
+        for poly in itertools.chain(straight, searched()):
+            whole = np.vstack([before, poly])
+            if self.certifier.certify(*self.tube.along(whole, ends=ends)).ok:
+                yield whole
 
     def _escapes(self, q: np.ndarray) -> np.ndarray:
         """Points ESCAPE_DEG from q in the ESCAPE_TRIES directions (of a spread of ESCAPE_DIRECTIONS)

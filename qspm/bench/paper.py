@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections import Counter
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -340,6 +341,8 @@ def tube_cost(
         out[name] = {
             "queries": len(qs),
             "answered": sum(y.ok for y in b_res),
+            "answered_path_only": sum(x.ok for x in a_res),
+            "refused": dict(Counter(y.error.code for y in b_res if not y.ok)),
             "in_tube_share": round(len(in_tube) / max(1, sum(y.ok for y in b_res)), 4),
             "linf_ratio": _stats([y.length_linf_sum / x.length_linf_sum for x, y in in_tube if x.length_linf_sum > 0]),
             "l2_ratio": _stats([y.length_l2 / x.length_l2 for x, y in in_tube if x.length_l2 > 0]),
