@@ -12,7 +12,14 @@ certifier's tube rule in planner/certify.py). The radius of a segment is the sum
   speed, which the drives hold to their ramp speed registers, for `detection_s` (one encoder
   period, then the e-stop thread's check of the reading and its quick stop, STOP_PATH_S);
 - braking: a quick stop brakes each joint on its own at quick_stop_decel of its ramp
-  deceleration, from at most its ramp speed: v^2 / (2 b) on each joint (L2).
+  deceleration, from at most its ramp speed: v^2 / (2 b) on each joint (L2);
+- the prediction's own error at an on-the-fly switch (`paper`): the controller switches to
+  the next targets when it reads the device within tolerance, up to `switch_late_s` after
+  the prediction does (the reading's age, its quantisation, the control cycle, the three
+  targets' writes), so the device starts the next segment from where it got meanwhile, up
+  to the speed at the switch times that lateness from the predicted curve. The monitor's
+  limit for such a segment grows by the same amount. `synchronized` rests at its via
+  points: its segments start where predicted.
 The last two make the stop certified too: whatever instant a quick stop starts at (e-stop,
 watchdog, tube exceeded), the braking curve stays within the certified tube.
 """
@@ -32,6 +39,12 @@ from services.trajectory import CHORD_TOL, Execution
 # reading as it arrives and writes the quick stop through the bus's urgent gate, the path
 # of an e-stop, whose put -> quick stop on every drive measured 8.2 ms at p99 (docs/benchmarks.md).
 STOP_PATH_S = 0.010
+# How late an on-the-fly switch may come after the predicted one, as the distance it leaves
+# divided by the speed at the switch: at most 23 ms over 80 simulated `paper` moves of 2-4
+# segments with the drive model, control cycles of 5-20 ms, readings up to one encoder period
+# old and quantised, and the targets reaching the drives 4-12 ms after the decision
+# (docs/benchmarks.md, "The execution tube").
+SWITCH_LATE_S = 0.025
 TAPER_SLOPE = 0.25  # planner/tube.py: how fast the radius may grow away from the ends (0.5 certified a third as many)
 
 
@@ -44,6 +57,7 @@ class TubeBudget:
     encoder_step: float
     chord: float
     detection_s: float
+    switch_late_s: float = SWITCH_LATE_S
 
     @classmethod
     def of(cls, limit: float, window: float, counts_per_rev: int, encoder_hz: float) -> TubeBudget:
@@ -66,9 +80,27 @@ class TubeBudget:
         growth = float(np.linalg.norm(v)) * self.detection_s
         return self.limit + self.encoder_step + self.chord + growth + float(np.linalg.norm(brake))
 
+    def switch_errors(self, ex: Execution) -> np.ndarray:
+        """Per segment (rad): how far a late on-the-fly switch into it can leave the device from
+        the predicted curve, the speed at the predicted switch times switch_late_s; 0 for the
+        first segment and for a curve that rests at its via points."""
+        out = np.zeros(len(ex.segments))
+        if ex.rest_at_via_points:
+            return out
+        for k in range(1, len(ex.segments)):
+            at = int(np.searchsorted(ex.segment, k))  # the sample where segment k's targets go out
+            out[k] = float(np.linalg.norm(ex.v[min(at, len(ex.v) - 1)])) * self.switch_late_s
+        return out
+
+    def limits_for(self, ex: Execution) -> np.ndarray:
+        """The monitor's limit on each segment of the move (rad): the device file's, and a late
+        switch's error on the segments entered on the fly."""
+        return self.limit + self.switch_errors(ex)
+
     def tube_for(self, ex: Execution, gear_ratio: float) -> tuple[np.ndarray, np.ndarray]:
         """The curve with its taper waypoints, and the radius at every waypoint (rad)."""
         seg_radius = np.array([self.segment_radius(s.speed_raw, s.accel_raw, gear_ratio) for s in ex.segments])
+        seg_radius = seg_radius + self.switch_errors(ex)
         # each kept sample: the larger radius of the segments run just before and after it
         seg = ex.segment[ex.kept]
         before = ex.segment[np.maximum(ex.kept - 1, 0)]
@@ -85,7 +117,8 @@ class TubeBudget:
     def planning_tube(self, limits, gear_ratio: float) -> Tube:
         """The tube the planner certifies its answers in: the widest a segment can need (every
         drive at the Table A3 ramp limits), so a path certified in it leaves room for the
-        curve of either strategy."""
+        `synchronized` curve; a `paper` curve needs more after its on-the-fly switches, and
+        where it has no room the motor service runs the path synchronized."""
         full = (limits.ramp_speed_raw,) * 3, (limits.ramp_accel_raw,) * 3
         return self.tube(self.segment_radius(*full, gear_ratio))
 
@@ -97,6 +130,7 @@ class TubeBudget:
             "encoder_step_deg": round(math.degrees(self.encoder_step), 4),
             "chord_deg": round(math.degrees(self.chord), 4),
             "detection_s": round(self.detection_s, 4),
+            "switch_late_s": self.switch_late_s,
         }
 
 

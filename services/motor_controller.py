@@ -109,6 +109,11 @@ class ActiveMove:
     at_last: bool = False  # within tolerance of a goal where the drives must come to rest
     radius: float = 0.0  # the execution tube certified around the curve (rad; 0: the curve alone)
     sent_at: float | None = None  # when the running segment's targets went out (controller clock)
+    limits: np.ndarray | None = None  # the tube monitor's limit on each segment (rad; TubeBudget.limits_for)
+
+    def limit(self) -> float:
+        """The monitor's limit on the running segment (read once: the control thread moves on)."""
+        return float(self.limits[min(self.index, len(self.limits) - 1)])
 
     @property
     def strategy(self) -> str:
@@ -250,25 +255,27 @@ class MotorController:
         if np.linalg.norm(wp[0] - q) > START_TOLERANCE:
             return self._error("START_MISMATCH", "the path does not start at the measured state")
         # Never move along a curve not certified here: the one the drives will trace.
-        ex, failure, radius = self._certified_execution(q, wp, msg.strategy, msg.tolerance)
+        ex, radius, failures = self._certified_execution(q, wp, msg.strategy, msg.tolerance)
         if ex is None:
-            return self._error("PATH_NOT_CERTIFIED", f"path refused: {failure}")
+            return self._error("PATH_NOT_CERTIFIED", f"path refused: {'; '.join(failures)}")
         notes = []
         if ex.strategy != msg.strategy:
-            notes.append(f"the {msg.strategy} curve is not certified ({failure}): executing {ex.strategy}")
+            notes.append(f"the {msg.strategy} curve is not certified: executing {ex.strategy}")
         if self.tube is not None and radius == 0.0:
-            notes.append(f"certified along the curve only, not in the execution tube ({failure})")
-        self.notice = "; ".join(notes) or None
-        self.move = ActiveMove(msg.move_id, ex, msg.tolerance, radius=radius)
+            notes.append(f"certified along the curve only, not in the execution tube ({'; '.join(failures)})")
+        elif failures:
+            notes.append(f"({'; '.join(failures)})")
+        self.notice = " ".join(notes) or None
+        limits = None if self.tube is None else self.tube.limits_for(ex)
+        self.move = ActiveMove(msg.move_id, ex, msg.tolerance, radius=radius, limits=limits)
         self.last_error = None
         return []
 
     def _certified_execution(self, q: np.ndarray, wp: np.ndarray, strategy: str, tolerance: float):
-        """(execution, why an earlier choice failed, tube radius) for the first certified
+        """(execution, tube radius, why each earlier choice failed) for the first certified
         curve of the strategy and then of `synchronized`: in the execution tube first (with a
-        TubeBudget), then along the curve alone (radius 0, said in the notice); or
-        (None, why the last one failed, 0)."""
-        failure = None
+        TubeBudget), then along the curve alone (radius 0); or (None, 0, every failure)."""
+        failures: list[str] = []
         strategies = tuple(dict.fromkeys((strategy, "synchronized")))
         predicted: dict[str, Execution] = {}  # each strategy's curve predicted once, when first needed
 
@@ -283,14 +290,14 @@ class MotorController:
                 tube_wp, radii = self.tube.tube_for(ex, self.gear_ratio)
                 cert = self.certify(tube_wp, radii)
                 if cert.ok:
-                    return ex, failure, float(radii.max())
-                failure = f"{ex.strategy}: {cert.failure}"
+                    return ex, float(radii.max()), failures
+                failures.append(f"{ex.strategy}: {cert.failure}")
         for ex in map(execution, strategies):
             cert = self.certify(ex.curve, None)
             if cert.ok:
-                return ex, failure, 0.0
-            failure = f"{ex.strategy}: {cert.failure}"
-        return None, failure, 0.0
+                return ex, 0.0, failures
+            failures.append(f"{ex.strategy} curve: {cert.failure}")
+        return None, 0.0, failures
 
     def _servo(self, effort: list[float]) -> list[Write]:
         if self.state != State.ENABLED or self.control != "torque":
@@ -310,8 +317,8 @@ class MotorController:
             return []
         dev = self._deviation(mv, q, stamp)
         mv.tube = max(mv.tube, dev)
-        if self.tube is not None and dev > self.tube.limit:
-            return self._fault("TUBE_EXCEEDED", self._tube_message(mv, dev))
+        if self.tube is not None and dev > (limit := mv.limit()):
+            return self._fault("TUBE_EXCEEDED", self._tube_message(mv, dev, limit))
         segments = mv.execution.segments
         seg = segments[mv.index]
         writes: list[Write] = []
@@ -340,13 +347,13 @@ class MotorController:
         mv, (q, stamp) = self.move, self._latest
         if self.tube is None or mv is None or q is None or self.state != State.ENABLED:
             return None
-        dev = self._deviation(mv, q, stamp)
-        return self._tube_message(mv, dev) if dev > self.tube.limit else None
+        dev, limit = self._deviation(mv, q, stamp), mv.limit()
+        return self._tube_message(mv, dev, limit) if dev > limit else None
 
-    def _tube_message(self, mv: ActiveMove, dev: float) -> str:
+    def _tube_message(self, mv: ActiveMove, dev: float, limit: float) -> str:
         return (
             f"move {mv.move_id}: the measured state is {math.degrees(dev):.3f} deg from the predicted curve "
-            f"(limit {math.degrees(self.tube.limit):.3f} deg)"
+            f"(limit {math.degrees(limit):.3f} deg)"
         )
 
     def _deviation(self, mv: ActiveMove, q: np.ndarray, stamp: float) -> float:

@@ -25,6 +25,7 @@ from services.motor_controller import (
     Write,
     distance_to_polyline,
 )
+from services.trajectory import plan_execution
 
 HOME = np.radians([-45.0, 11.9, -101.9])
 LIMITS = table_a3_limits(load_device().motors)
@@ -449,3 +450,79 @@ def test_the_estop_threads_tube_check_reads_the_controller_and_its_stop_faults_i
     assert why is not None and "0.500 deg from the predicted curve" in why and ctl.state == State.ENABLED
     assert ctl.handle(TubeStop(why)) == [Write("quick_stop_all")]
     assert ctl.state == State.FAULT and ctl.last_error.code == "TUBE_EXCEEDED" and ctl.move is None
+
+
+class LateBus(FakeBus):
+    """FakeBus whose targets reach each drive `delays[j]` after they were written (the three
+    writes follow one another on the bus)."""
+
+    def __init__(self, q: np.ndarray, delays=(0.004, 0.008, 0.012)) -> None:
+        super().__init__(q)
+        self.delays = delays
+        self.t = 0.0
+        self.pending: list[tuple[float, int, float]] = []
+
+    def apply(self, writes: list[Write]) -> list:
+        out = []
+        for w in writes:
+            if w.op == "move_to":
+                self.writes.append(w)
+                self.pending.append((self.t + self.delays[w.joint], w.joint, w.args[0]))
+            else:
+                out += super().apply([w])
+        return out
+
+    def step(self, dt: float) -> None:
+        self.t += dt
+        for item in [p for p in self.pending if p[0] <= self.t]:
+            self.pending.remove(item)
+            self.target[item[1]] = item[2]
+        for j in range(3):
+            lim = ramp_limits(self.speed[j], self.accel[j], self.accel[j], GEAR)
+            self.q[j], self.v[j] = ramp_step(self.q[j], self.v[j], self.target[j], *lim, dt)
+
+
+def test_late_on_the_fly_switches_stay_within_the_limits_of_the_segments_they_enter():
+    """`paper` switches when the controller reads the device within tolerance, later than the
+    prediction does: readings up to an encoder period old and quantised to a count, control
+    cycles of 5-20 ms, targets reaching the drives 4-12 ms after the decision. Moves through
+    via points never trip the monitor, whose limit on a segment entered on the fly carries the
+    switch's allowance (TubeBudget.switch_errors); the device file's limit alone would have
+    been exceeded (the case the allowance is for), and `synchronized` gets none."""
+    from drivers.encoder_protocol import COUNTS_PER_REV
+
+    count = 2 * math.pi / COUNTS_PER_REV
+    rng = np.random.default_rng(4)
+    worst_excess = 0.0
+    for trial in range(12):
+        ctl, _, clock = _tube_controller()
+        bus = LateBus(HOME)
+        ctl.on_encoders(bus.q.copy(), clock())
+        enable(ctl, bus)
+        wps = [HOME] + [HOME + np.radians(rng.uniform(-12, 12, 3)) for _ in range(3)]
+        ctl.handle(MoveJp(move_id=f"late{trial}", waypoints=[w.tolist() for w in wps], strategy="paper"))
+        mv = ctl.move
+        assert mv is not None and mv.strategy == "paper", ctl.last_error
+        assert mv.limits[0] == ctl.tube.limit and np.all(mv.limits[1:] > ctl.tube.limit)
+        history = [(clock.t, bus.q.copy())]
+        for _ in range(3000):  # bounded: 30 s of 10 ms cycles at most
+            cycle = rng.uniform(0.005, 0.020)
+            for _ in range(max(1, round(cycle / 0.002))):
+                bus.step(0.002)
+                clock.t += 0.002
+                history.append((clock.t, bus.q.copy()))
+            age = rng.uniform(0.0, 0.005)
+            stamp, q_then = next((t, q) for t, q in reversed(history) if t <= clock.t - age)
+            ctl.on_encoders(np.round(q_then / count) * count, stamp)
+            assert ctl.tube_exceeded() is None, ctl.tube_exceeded()
+            for ev in bus.apply(ctl.tick(bus.reached() if ctl.wants_drive_status() else None)):
+                bus.apply(ctl.handle(ev))
+            assert ctl.state == State.ENABLED, ctl.last_error
+            if ctl.move is None:
+                break
+        assert ctl.move is None and bus.reached()
+        worst_excess = max(worst_excess, mv.tube - ctl.tube.limit)
+    assert worst_excess > 0  # the device file's limit alone would have tripped
+    ctl, _ = _tube_controller()[:2]
+    ex = plan_execution(HOME, np.array(wps), "synchronized", LIMITS, GEAR, math.radians(0.5))
+    assert np.all(ctl.tube.switch_errors(ex) == 0.0)
