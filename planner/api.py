@@ -488,17 +488,18 @@ class Planner:
         return detour if detour is not None else found
 
     def _goal_room(self, goal: np.ndarray) -> PlanResult | None:
-        """The device settles within the tube's goal radius of its goal (its final tolerance and
-        an encoder step): every state that near must be certified in A3, or the device may come
-        to rest outside it. The error's hint is the nearest cell centre that leaves that room."""
-        ball = np.array([self.tube.goal_radius])
+        """As the device comes to rest at its goal it may stray from its curve by up to the
+        tube's goal room (Tube.goal_room: the execution monitor's limit, an encoder step and the
+        chord): every state that near the goal must be certified in A3, or the device may end
+        outside it. The error's hint is the nearest cell centre that leaves that room."""
+        ball = np.array([self.tube.goal_room])
         cert = self.certifier.certify(goal[None, :], ball)
         if cert.ok:
             return None
         return _fail(
             "GOAL_NEAR_BOUNDARY",
-            f"the goal leaves the device no room to settle: it stops up to {math.degrees(self.tube.goal_radius):.3f} deg "
-            f"from its target, and not all states that near are certified in A3 ({cert.failure}); "
+            f"the goal leaves the device no room to settle: it may stray up to {math.degrees(self.tube.goal_room):.3f} "
+            f"deg as it comes to rest there, and not all states that near are certified in A3 ({cert.failure}); "
             "it could come to rest outside A3",
             self._goal_with_room(goal, ball),
         )

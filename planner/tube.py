@@ -34,6 +34,13 @@ class Tube:
     radius: float
     goal_radius: float = 0.0
     slope: float = 0.5
+    room: float | None = None  # the ball a goal must leave in A3 (rad; None: goal_radius)
+
+    @property
+    def goal_room(self) -> float:
+        """The radius of the ball around a goal that must be certified: what the device may
+        stray by while it comes to rest there (planner refuses a goal without it)."""
+        return self.goal_radius if self.room is None else self.room
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.radius) and self.radius >= 0):
@@ -42,6 +49,8 @@ class Tube:
             raise ValueError("the goal radius must be in [0, radius]")
         if not (0 < self.slope <= 1):
             raise ValueError("the taper slope must be in (0, 1]")
+        if self.room is not None and not (math.isfinite(self.room) and self.room >= 0):
+            raise ValueError("the goal's room must be finite and >= 0")
 
     def along(
         self, waypoints: np.ndarray, radius: np.ndarray | None = None, ends: tuple[np.ndarray, np.ndarray] | None = None

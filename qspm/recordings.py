@@ -1,10 +1,14 @@
-"""Reading recordings (`qspm record csv|plot`): tooling, not the recorder service. The plot
-needs the `bench` extra (matplotlib)."""
+"""Reading recordings (`qspm record csv|plot|recover`): tooling, not the recorder service. The
+plot needs the `bench` extra (matplotlib). Every reader here also reads a recording its
+writer never finished, as far as its last whole chunk."""
 
 from __future__ import annotations
 
 import csv
 import json
+import os
+import struct
+from collections.abc import Iterator
 from pathlib import Path
 
 from services.keys import Keys
@@ -21,16 +25,104 @@ def _flatten(prefix: str, value, out: dict) -> None:
         out[prefix] = value
 
 
-def to_csv(mcap_file: Path, out_dir: Path) -> list[Path]:
-    """One CSV per key: log_time_s plus the message's fields, lists flattened (q_0, q_1, ...)."""
-    from mcap.reader import make_reader
+MAGIC = b"\x89MCAP0\r\n"  # an MCAP file starts and, once finished, ends with it
 
-    rows: dict[str, list[dict]] = {}
+
+def finished(mcap_file: Path) -> bool:
+    """Whether the file was closed by its writer (its footer and closing magic are there)."""
     with open(mcap_file, "rb") as fh:
-        for _schema, channel, message in make_reader(fh).iter_messages():
-            flat: dict = {"log_time_s": message.log_time / 1e9}
-            _flatten("", json.loads(message.data), flat)
-            rows.setdefault(channel.topic, []).append(flat)
+        if fh.read(len(MAGIC)) != MAGIC:
+            raise ValueError(f"{mcap_file} is not an MCAP file")
+        fh.seek(0, 2)
+        if fh.tell() < 2 * len(MAGIC):
+            return False
+        fh.seek(-len(MAGIC), 2)
+        return fh.read() == MAGIC
+
+
+def messages(mcap_file: Path, topics: list[str] | None = None) -> Iterator[tuple]:
+    """(schema, channel, message) of every message, in file order. A file its writer never
+    finished (a recorder killed) has no index: it is read as a stream, up to its last whole
+    chunk (the recorder closes one at least every second)."""
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+    from mcap.records import Channel, Message, Schema
+    from mcap.stream_reader import StreamReader
+
+    with open(mcap_file, "rb") as fh:
+        if finished(mcap_file):
+            yield from make_reader(fh).iter_messages(topics=topics)
+            return
+        schemas: dict[int, Schema] = {}
+        channels: dict[int, Channel] = {}
+        records = StreamReader(fh).records
+        while True:
+            try:
+                record = next(records)
+            except (StopIteration, McapError, EOFError, struct.error, ValueError):
+                return  # the end, or the chunk the writer was filling when it stopped
+            if isinstance(record, Schema):
+                schemas[record.id] = record
+            elif isinstance(record, Channel):
+                channels[record.id] = record
+            elif isinstance(record, Message):
+                channel = channels.get(record.channel_id)
+                if channel is not None and (topics is None or channel.topic in topics):
+                    yield schemas.get(channel.schema_id), channel, record
+
+
+def recover(mcap_file: Path, out: Path | None = None) -> dict:
+    """Rewrite a recording with its index (in place unless `out`): every message read as far as
+    the file goes, then a proper summary, so indexed readers (Foxglove, mcap's) open it."""
+    from mcap.writer import Writer
+
+    out = Path(out) if out is not None else Path(mcap_file)
+    was_finished = finished(mcap_file)
+    tmp = out.with_name(out.name + ".tmp")
+    count, topics = 0, set()
+    first = last = None
+    with open(tmp, "wb") as fh:
+        writer = Writer(fh)
+        writer.start(profile="", library="qspm record recover")
+        schema_ids: dict[int, int] = {}
+        channel_ids: dict[int, int] = {}
+        for schema, channel, message in messages(mcap_file):
+            sid = 0
+            if schema is not None:
+                if schema.id not in schema_ids:
+                    schema_ids[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
+                sid = schema_ids[schema.id]
+            if channel.id not in channel_ids:
+                channel_ids[channel.id] = writer.register_channel(
+                    channel.topic, channel.message_encoding, sid, dict(channel.metadata)
+                )
+            writer.add_message(
+                channel_ids[channel.id], message.log_time, message.data, message.publish_time, message.sequence
+            )
+            count += 1
+            topics.add(channel.topic)
+            first = message.log_time if first is None else min(first, message.log_time)
+            last = message.log_time if last is None else max(last, message.log_time)
+        writer.finish()
+    os.replace(tmp, out)
+    return {
+        "ok": True,
+        "file": str(out),
+        "was_finished": was_finished,
+        "messages": count,
+        "channels": len(topics),
+        "seconds": None if first is None else round((last - first) / 1e9, 3),
+    }
+
+
+def to_csv(mcap_file: Path, out_dir: Path) -> list[Path]:
+    """One CSV per key: log_time_s plus the message's fields, lists flattened (q_0, q_1, ...).
+    An unfinished recording is read as far as it goes (messages())."""
+    rows: dict[str, list[dict]] = {}
+    for _schema, channel, message in messages(mcap_file):
+        flat: dict = {"log_time_s": message.log_time / 1e9}
+        _flatten("", json.loads(message.data), flat)
+        rows.setdefault(channel.topic, []).append(flat)
     out_dir.mkdir(parents=True, exist_ok=True)
     files = []
     for topic, items in rows.items():
@@ -53,21 +145,19 @@ def plot(mcap_file: Path, out_png: Path, dev: str = "qspm1") -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
-    from mcap.reader import make_reader
 
     from planner.geometry import load_geometry
     from planner.rotations import wrap_pi
 
     keys = Keys(dev)
     js, cp = [], []
-    with open(mcap_file, "rb") as fh:
-        for _schema, channel, message in make_reader(fh).iter_messages(topics=[keys.encoders_js, keys.arm_cp]):
-            m = json.loads(message.data)
-            t = message.log_time / 1e9
-            if channel.topic == keys.encoders_js:
-                js.append([t, *m["q"], m["theta2c"]])
-            else:
-                cp.append([t, *m["zxz"]])
+    for _schema, channel, message in messages(mcap_file, topics=[keys.encoders_js, keys.arm_cp]):
+        m = json.loads(message.data)
+        t = message.log_time / 1e9
+        if channel.topic == keys.encoders_js:
+            js.append([t, *m["q"], m["theta2c"]])
+        else:
+            cp.append([t, *m["zxz"]])
     if not js:
         raise ValueError(f"no {keys.encoders_js} samples in {mcap_file}")
     a = np.array(js)

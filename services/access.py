@@ -6,12 +6,20 @@ services/certs.py); each role is a list of grants, and each grant is what Zenoh 
 verb to work end to end, on both of the router's flows: *ingress* is what a principal sends
 to the router, *egress* what the router forwards to it.
 
-- publish K: put on K; the router tells the publisher about subscribers to K;
+- publish K: put on K; the router tells the publisher about every subscriber (below);
 - subscribe K: declare a subscriber to K; receive puts on K;
 - serve K: declare a queryable on K and reply; receive queries on K;
 - query K: send queries on K; receive replies (and the queryables' declarations);
 - token K: declare a liveliness token on K (a service's "I am up", a leadership candidacy);
 - watch K: ask for and follow liveliness tokens on K.
+
+A publisher sends a key only once a subscriber's declaration covering it has reached it, and
+the router forwards a declaration to a publisher only where the publisher's egress rule
+covers the *declared* expression. A subscriber by wildcard (`qspm/qspm1/**`: the recorder,
+an observer, a bridge) is not covered by a rule that lists the publisher's exact keys, so
+the publisher never sends a key nobody subscribes to by name. So a publisher is told about
+the subscribers to anything under `qspm/**` (SUBSCRIBERS_SEEN). That grants nothing: what a
+subscriber receives is still its own `subscribe` grant's.
 
 Keys are written `qspm/*/...`, so one config serves every device on the fabric. Tokens are
 granted per role because they are not mere presence: an observer that could declare
@@ -81,6 +89,7 @@ GRANTS: dict[str, tuple[tuple[str, tuple[str, ...]], ...]] = {
     "everyone": (("publish", (f"{D}/estop",)),),
 }
 ROLES = tuple(r for r in GRANTS if r != "everyone")
+SUBSCRIBERS_SEEN = ("qspm/**",)  # the subscriber declarations every publisher is told of (above)
 
 # verb -> ((flow, messages), ...)
 VERBS = {
@@ -101,13 +110,14 @@ def rules_of(role: str) -> list[dict]:
     out = []
     for verb, keys in GRANTS[role]:
         for flow, messages in VERBS[verb]:
+            told_of_subscribers = verb == "publish" and flow == "egress"
             out.append(
                 {
                     "id": f"{role}-{verb}-{flow}",
                     "messages": list(messages),
                     "flows": [flow],
                     "permission": "allow",
-                    "key_exprs": list(keys),
+                    "key_exprs": list(SUBSCRIBERS_SEEN if told_of_subscribers else keys),
                 }
             )
     return out

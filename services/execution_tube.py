@@ -42,9 +42,10 @@ STOP_PATH_S = 0.010
 # How late an on-the-fly switch may come after the predicted one, as the distance it leaves
 # divided by the speed at the switch: at most 23 ms over 80 simulated `paper` moves of 2-4
 # segments with the drive model, control cycles of 5-20 ms, readings up to one encoder period
-# old and quantised, and the targets reaching the drives 4-12 ms after the decision
-# (docs/benchmarks.md, "The execution tube").
-SWITCH_LATE_S = 0.025
+# old and quantised, and the targets reaching the drives 4-12 ms after the decision; about
+# 27 ms on the twin while another process started beside the stack (2 cores). Twice the
+# simulated figure, for a loaded host (docs/planning.md, "The execution tube").
+SWITCH_LATE_S = 0.050
 TAPER_SLOPE = 0.25  # planner/tube.py: how fast the radius may grow away from the ends (0.5 certified a third as many)
 
 
@@ -111,8 +112,11 @@ class TubeBudget:
     def tube(self, radius: float) -> Tube:
         """The tube of that radius with this budget's ends. At the goal the drives settle on
         their targets (the controller waits for every drive to report it reached), so what is
-        left there is the reading's step and the chord, not the switching tolerance."""
-        return Tube(radius, min(self.encoder_step + self.chord, radius), TAPER_SLOPE)
+        left there is the reading's step and the chord, not the switching tolerance. A goal must
+        have room for what the monitor lets the device stray by as it comes to rest there: the
+        limit, the step and the chord (the parts that do not shrink with the speed)."""
+        room = min(self.limit + self.encoder_step + self.chord, radius)
+        return Tube(radius, min(self.encoder_step + self.chord, radius), TAPER_SLOPE, room)
 
     def planning_tube(self, limits, gear_ratio: float) -> Tube:
         """The tube the planner certifies its answers in: the widest a segment can need (every

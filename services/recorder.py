@@ -2,7 +2,10 @@
 
 Messages are stored as JSON (decoded from MessagePack when that is how they came), one
 channel per key, so the file opens in Foxglove as it is; `qspm record csv` (qspm/recordings.py)
-turns it into one CSV per key for figures and spreadsheets.
+turns it into one CSV per key for figures and spreadsheets. The chunk being filled is written
+out at least every FLUSH_S (or on reaching the writer's chunk size), so a recorder killed
+leaves a file whose chunks up to the last second are whole: `qspm record csv` reads it, and
+`qspm record recover` rewrites it with its index.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from services.log import EventLog
 from services.runtime import serve_node, service_main
 
 SCHEMA = json.dumps({"type": "object"}).encode()
+FLUSH_S = 1.0  # the longest a message waits in memory before its chunk is written (and the most a kill loses)
 
 
 def to_json_bytes(payload: bytes, mime: str) -> bytes:
@@ -63,11 +67,16 @@ class RecorderNode:
 
     def run(self, stop: threading.Event, announce: Callable[[], None]) -> None:
         announce()
+        flushed = time.monotonic()
         while not stop.is_set() or not self.inbox.empty():
             try:
                 self._write(*self.inbox.get(timeout=0.1))
             except queue.Empty:
-                continue
+                pass
+            if time.monotonic() - flushed >= FLUSH_S:
+                # The chunk so far goes to the file whole: a recorder killed loses at most this.
+                self.writer.flush()
+                flushed = time.monotonic()
 
     def _write(self, key: str, payload: bytes, mime: str, t: int) -> None:
         if key not in self.channels:

@@ -168,18 +168,30 @@ def cmd_status(ctx: Context, args: argparse.Namespace) -> int:
 def cmd_record(ctx: Context, args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from qspm.recordings import plot, to_csv
+    from qspm.recordings import plot, recover, to_csv
 
     try:
+        if args.action == "recover":
+            out = recover(Path(args.file), Path(args.out) if args.out else None)
+            emit(
+                args,
+                out,
+                f"wrote {out['file']}: {out['messages']} messages on {out['channels']} channels over "
+                f"{out['seconds']} s" + ("" if not out["was_finished"] else " (the file was already finished)"),
+            )
+            return EXIT_OK
         if args.action == "plot":
             from qspm.cli.common import need_bench_extra
 
             need_bench_extra("qspm record plot")
             files = [
-                plot(Path(args.file), Path(args.out) if args.out.endswith(".png") else Path(args.out) / "recording.png")
+                plot(
+                    Path(args.file),
+                    Path(args.out) if (args.out or "").endswith(".png") else Path(args.out or ".") / "recording.png",
+                )
             ]
         else:
-            files = to_csv(Path(args.file), Path(args.out))
+            files = to_csv(Path(args.file), Path(args.out or "qspm-csv"))
     except (OSError, ValueError) as exc:
         raise CliError("INVALID_REQUEST", f"cannot convert {args.file}: {exc}") from None
     emit(args, {"ok": True, "files": [str(f) for f in files]}, "wrote " + ", ".join(str(f) for f in files))
@@ -245,9 +257,14 @@ def register(sub) -> None:
     add_json(stp)
     stp.set_defaults(func=cmd_status)
 
-    rec = sub.add_parser("record", help="recordings: csv FILE --out DIR, plot FILE --out PNG")
-    rec.add_argument("action", choices=("csv", "plot"))
+    rec = sub.add_parser(
+        "record",
+        help="recordings: csv FILE --out DIR, plot FILE --out PNG, recover FILE [--out FILE] (an unfinished one)",
+    )
+    rec.add_argument("action", choices=("csv", "plot", "recover"))
     rec.add_argument("file")
-    rec.add_argument("--out", default="qspm-csv")
+    rec.add_argument(
+        "--out", help="csv: a folder (default qspm-csv); plot: a PNG or folder; recover: a file (default: in place)"
+    )
     add_json(rec)
     rec.set_defaults(func=cmd_record)

@@ -193,6 +193,37 @@ def test_an_observer_moves_nothing_and_the_router_logs_it(lab):
         assert ("observer-bob", key) in denied, (key, denied)
 
 
+def test_a_wildcard_subscriber_gets_every_stream_at_its_rate(lab):
+    """Under mutual TLS and the generated access control, an observer subscribed to
+    `qspm/qspm1/**` (as the recorder is) alone receives every published stream, those nobody
+    else subscribes to by name included (the pose and the motors' joint state): a publisher is
+    told of wildcard subscribers (services/access.py, SUBSCRIBERS_SEEN)."""
+    from collections import Counter
+
+    certs_dir, _ = lab
+    counts: Counter = Counter()
+    lock = threading.Lock()
+
+    def on_sample(sample) -> None:
+        with lock:
+            counts[str(sample.key_expr)] += 1
+
+    with open_as(certs_dir, "observer-bob") as observer:
+        sub = observer.declare_subscriber("qspm/qspm1/**", on_sample)
+        try:
+            time.sleep(1.0)  # the declaration reaches the publishers
+            with lock:
+                counts.clear()
+            time.sleep(2.0)
+            with lock:
+                got = dict(counts)
+        finally:
+            sub.undeclare()
+    rates = {k: got.get(k, 0) / 2.0 for k in (KEYS.encoders_js, KEYS.arm_cp, KEYS.motors_js, KEYS.operating_state)}
+    assert rates[KEYS.encoders_js] >= 150 and rates[KEYS.arm_cp] >= 150, rates  # the 200 Hz feed and its pose
+    assert rates[KEYS.motors_js] >= 15 and rates[KEYS.operating_state] >= 15, rates  # the motors' 20 Hz
+
+
 def test_an_operator_resets_but_cannot_command_the_motors(lab):
     certs_dir, running = lab
     with open_as(certs_dir, "operator-alice") as operator, Feed(operator) as feed:

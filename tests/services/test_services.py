@@ -454,6 +454,52 @@ def test_recorder_writes_every_key_to_mcap(session, tmp_path):
     assert png.read_bytes()[:4] == b"\x89PNG"
 
 
+def test_a_killed_recorders_file_is_read_and_recovered_but_for_its_last_second(session, tmp_path):
+    """SIGKILL a recorder 3.5 s in: its file has no index, but `qspm record csv`'s reader reads
+    it as far as its last whole chunk, which is at most a second (FLUSH_S) before the kill, and
+    `qspm record recover` rewrites it so that mcap's indexed reader opens it."""
+    import sys
+
+    from mcap.reader import make_reader
+
+    from qspm.recordings import finished, recover, to_csv
+    from services.recorder import FLUSH_S
+
+    mcap_file = tmp_path / "killed.mcap"
+    env = dict(os.environ, QSPM_CONNECT=ENDPOINT)
+    rec = subprocess.Popen(
+        [sys.executable, "-m", "services.recorder", "--out", str(mcap_file)], env=env, stderr=subprocess.PIPE, text=True
+    )
+    try:
+        events = []
+        while "ready" not in events:
+            line = rec.stderr.readline()
+            assert line, f"the recorder ended: {events}"
+            events += [json.loads(line)["event"]] if line.startswith("{") else []
+        started = time.time()
+        time.sleep(3.5)
+        killed_at = time.time()
+        rec.kill()
+        rec.wait(timeout=10)
+    finally:
+        if rec.poll() is None:
+            rec.kill()
+        rec.stderr.close()
+    assert not finished(mcap_file)
+    to_csv(mcap_file, tmp_path / "csv")
+    rows = (tmp_path / "csv" / (KEYS.encoders_js.replace("/", "__") + ".csv")).read_text().splitlines()
+    assert len(rows) > 100
+    out = recover(mcap_file)
+    assert out["messages"] > 0 and not out["was_finished"] and finished(mcap_file)
+    with open(mcap_file, "rb") as fh:
+        reader = make_reader(fh)
+        assert reader.get_summary() is not None
+        stamps = [m.log_time / 1e9 for _s, c, m in reader.iter_messages() if c.topic == KEYS.encoders_js]
+    assert stamps and stamps[-1] >= killed_at - FLUSH_S - 0.3, killed_at - stamps[-1]  # all but the last second
+    span = stamps[-1] - max(stamps[0], started)
+    assert len(stamps) >= 0.75 * 200 * span, (len(stamps), span)  # the 200 Hz feed, whole up to there
+
+
 def test_qspm_plan_prints_one_reply_planned_here_or_remotely(session):
     """`qspm plan --json` prints the planner's reply itself, planned in-process or by the
     planner service (--remote): the same fields, the certificate included, the same path."""
