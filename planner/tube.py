@@ -10,7 +10,9 @@ At the two ends it narrows:
   so none is asked for there. The radius grows with the distance d from the start as
   slope * d (the path must head away from ∂A3 at least that fast);
 - at the goal the device settles within `goal_radius` (its final tolerance and one encoder
-  step), then the radius grows as slope * d from there.
+  step), then the radius grows as slope * d from there;
+- where ∂A3 bends around the start so that no tube can grow from it, `start_exempt` moves
+  the taper's start that far along: within it only the curve is certified.
 Between waypoints the certifier takes the larger radius of a segment's two ends, so the
 tapers are laid out as waypoints whose distances from the end grow by TAPER_RATIO each.
 """
@@ -35,6 +37,7 @@ class Tube:
     goal_radius: float = 0.0
     slope: float = 0.5
     room: float | None = None  # the ball a goal must leave in A3 (rad; None: goal_radius)
+    start_exempt: float = 0.0  # within this distance of the start, the curve alone (then the taper)
 
     @property
     def goal_room(self) -> float:
@@ -51,6 +54,8 @@ class Tube:
             raise ValueError("the taper slope must be in (0, 1]")
         if self.room is not None and not (math.isfinite(self.room) and self.room >= 0):
             raise ValueError("the goal's room must be finite and >= 0")
+        if not (math.isfinite(self.start_exempt) and self.start_exempt >= 0):
+            raise ValueError("the start's exempt distance must be finite and >= 0")
 
     def along(
         self, waypoints: np.ndarray, radius: np.ndarray | None = None, ends: tuple[np.ndarray, np.ndarray] | None = None
@@ -68,20 +73,23 @@ class Tube:
         start, goal = (wp[0], wp[-1]) if ends is None else (np.asarray(ends[0], float), np.asarray(ends[1], float))
         reach = self.radius / self.slope  # beyond this distance from an end, no taper
         dists = _taper_distances(reach)
+        exempt = self.start_exempt
         pts, rad = [wp[0]], [full[0]]
         for k in range(len(wp) - 1):
             a, b = wp[k], wp[k + 1]
             ts = set()
-            for end in (start, goal):
-                if _segment_distance(a, b, end) < reach:
-                    ts.update(_crossings(a, b, end, dists))
+            for end, offset in ((start, exempt), (goal, 0.0)):
+                if _segment_distance(a, b, end) < reach + offset:
+                    ts.update(_crossings(a, b, end, offset + dists))
+                    if offset:
+                        ts.update(_crossings(a, b, end, np.array([offset])))
             for t in sorted(t for t in ts if 0 < t < 1):
                 pts.append(a + t * (b - a))
                 rad.append(max(full[k], full[k + 1]))
             pts.append(b)
             rad.append(full[k + 1])
         pts_a, rad_a = np.array(pts), np.array(rad)
-        d_start = np.linalg.norm(pts_a - start, axis=1)
+        d_start = np.maximum(np.linalg.norm(pts_a - start, axis=1) - exempt, 0.0)
         d_goal = np.linalg.norm(pts_a - goal, axis=1)
         rad_a = np.minimum(rad_a, np.minimum(self.slope * d_start, self.goal_radius + self.slope * d_goal))
         return pts_a, rad_a

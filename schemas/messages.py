@@ -85,6 +85,9 @@ class OperatingState(Base, kw_only=True):
     move_progress: float = 0.0  # waypoints reached / waypoints
     tube_deviation: float | None = None  # rad, max distance from the predicted curve at the same instant so far
     tube_radius: float | None = None  # rad, the execution tube certified around the running move (0: its curve only)
+    tube_from: float | None = (
+        None  # rad from the start where that tube begins (0: the whole move; > 0: the start had no room)
+    )
     strategy: Literal["paper", "synchronized"] | None = None  # what the running move executes
     notice: str | None = None  # e.g. why the move runs another strategy than asked
 

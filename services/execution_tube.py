@@ -27,7 +27,7 @@ watchdog, tube exceeded), the braking curve stays within the certified tube.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -46,6 +46,12 @@ STOP_PATH_S = 0.010
 # 27 ms on the twin while another process started beside the stack (2 cores). Twice the
 # simulated figure, for a loaded host (docs/planning.md, "The execution tube").
 SWITCH_LATE_S = 0.050
+# A start without room for the device to stray by what the monitor allows (the device was
+# left at ∂A3) may have no tube growing from it. A reset must still work from there, so the
+# motor service then tries the tube beginning at each of these distances from the start (the
+# curve alone certified before it), and last the curve alone. The first is more than the
+# taper's own reach (0.688 deg / TAPER_SLOPE = 2.75 deg).
+START_ZONES = tuple(math.radians(d) for d in (3.0, 10.0, 30.0))
 TAPER_SLOPE = 0.25  # planner/tube.py: how fast the radius may grow away from the ends (0.5 certified a third as many)
 
 
@@ -98,15 +104,16 @@ class TubeBudget:
         switch's error on the segments entered on the fly."""
         return self.limit + self.switch_errors(ex)
 
-    def tube_for(self, ex: Execution, gear_ratio: float) -> tuple[np.ndarray, np.ndarray]:
-        """The curve with its taper waypoints, and the radius at every waypoint (rad)."""
+    def tube_for(self, ex: Execution, gear_ratio: float, start_exempt: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """The curve with its taper waypoints, and the radius at every waypoint (rad); with
+        `start_exempt`, none within that distance of the start (Tube.start_exempt)."""
         seg_radius = np.array([self.segment_radius(s.speed_raw, s.accel_raw, gear_ratio) for s in ex.segments])
         seg_radius = seg_radius + self.switch_errors(ex)
         # each kept sample: the larger radius of the segments run just before and after it
         seg = ex.segment[ex.kept]
         before = ex.segment[np.maximum(ex.kept - 1, 0)]
         radius = np.maximum(seg_radius[seg], seg_radius[before])
-        tube = self.tube(float(radius.max()))
+        tube = replace(self.tube(float(radius.max())), start_exempt=start_exempt)
         return tube.along(ex.curve, radius)
 
     def tube(self, radius: float) -> Tube:
@@ -115,8 +122,14 @@ class TubeBudget:
         left there is the reading's step and the chord, not the switching tolerance. A goal must
         have room for what the monitor lets the device stray by as it comes to rest there: the
         limit, the step and the chord (the parts that do not shrink with the speed)."""
-        room = min(self.limit + self.encoder_step + self.chord, radius)
-        return Tube(radius, min(self.encoder_step + self.chord, radius), TAPER_SLOPE, room)
+        return Tube(radius, min(self.encoder_step + self.chord, radius), TAPER_SLOPE, min(self.room, radius))
+
+    @property
+    def room(self) -> float:
+        """What the device may stray by from its curve however slowly it moves: the monitor's
+        limit, an encoder step and the chord. A goal must leave this much room in A3 (the
+        planner refuses one that does not), and a start that does not is at ∂A3."""
+        return self.limit + self.encoder_step + self.chord
 
     def planning_tube(self, limits, gear_ratio: float) -> Tube:
         """The tube the planner certifies its answers in: the widest a segment can need (every

@@ -31,7 +31,7 @@ import numpy as np
 from drivers.sc040b import Limits
 from planner.tube import nearest_segment
 from schemas.messages import ErrorInfo, Estop, MoveJp, OperatingState, ServoJf, StateCommand
-from services.execution_tube import TubeBudget, deviation
+from services.execution_tube import START_ZONES, TubeBudget, deviation
 from services.trajectory import Execution, plan_execution
 
 START_TOLERANCE = math.radians(1.0)  # a path must start within this of the measured state
@@ -110,6 +110,7 @@ class ActiveMove:
     radius: float = 0.0  # the execution tube certified around the curve (rad; 0: the curve alone)
     sent_at: float | None = None  # when the running segment's targets went out (controller clock)
     limits: np.ndarray | None = None  # the tube monitor's limit on each segment (rad; TubeBudget.limits_for)
+    tube_from: float = 0.0  # rad from the start where the certified tube begins (a start without room)
 
     def limit(self) -> float:
         """The monitor's limit on the running segment (read once: the control thread moves on)."""
@@ -255,26 +256,34 @@ class MotorController:
         if np.linalg.norm(wp[0] - q) > START_TOLERANCE:
             return self._error("START_MISMATCH", "the path does not start at the measured state")
         # Never move along a curve not certified here: the one the drives will trace.
-        ex, radius, failures = self._certified_execution(q, wp, msg.strategy, msg.tolerance)
+        ex, radius, zone, failures = self._certified_execution(q, wp, msg.strategy, msg.tolerance)
         if ex is None:
             return self._error("PATH_NOT_CERTIFIED", f"path refused: {'; '.join(failures)}")
         notes = []
         if ex.strategy != msg.strategy:
             notes.append(f"the {msg.strategy} curve is not certified: executing {ex.strategy}")
         if self.tube is not None and radius == 0.0:
-            notes.append(f"certified along the curve only, not in the execution tube ({'; '.join(failures)})")
-        elif failures:
+            notes.append("the start has no room for a tube (at ∂A3): certified along the curve only")
+        elif zone:
+            notes.append(
+                f"the start has no room for a tube (at ∂A3): in its execution tube from {math.degrees(zone):.0f} deg "
+                "after the start, on its curve alone before"
+            )
+        if failures:
             notes.append(f"({'; '.join(failures)})")
         self.notice = " ".join(notes) or None
         limits = None if self.tube is None else self.tube.limits_for(ex)
-        self.move = ActiveMove(msg.move_id, ex, msg.tolerance, radius=radius, limits=limits)
+        self.move = ActiveMove(msg.move_id, ex, msg.tolerance, radius=radius, limits=limits, tube_from=zone)
         self.last_error = None
         return []
 
     def _certified_execution(self, q: np.ndarray, wp: np.ndarray, strategy: str, tolerance: float):
-        """(execution, tube radius, why each earlier choice failed) for the first certified
-        curve of the strategy and then of `synchronized`: in the execution tube first (with a
-        TubeBudget), then along the curve alone (radius 0); or (None, 0, every failure)."""
+        """(execution, tube radius, distance from the start where the tube begins, why each
+        earlier choice failed) for the first certified curve of the strategy and then of
+        `synchronized`, in its execution tube (with a TubeBudget). A curve without its tube is
+        not run, but for a start with no room for a tube (the device left at ∂A3: a reset must
+        work from there): then the tube from each of START_ZONES after the start, and last the
+        curve alone (radius 0). Without a TubeBudget, the curve alone. Or (None, 0, 0, every failure)."""
         failures: list[str] = []
         strategies = tuple(dict.fromkeys((strategy, "synchronized")))
         predicted: dict[str, Execution] = {}  # each strategy's curve predicted once, when first needed
@@ -284,20 +293,34 @@ class MotorController:
                 predicted[s] = plan_execution(q, wp, s, self.limits, self.gear_ratio, tolerance)
             return predicted[s]
 
-        if self.tube is not None:
-            for s in strategies:
-                ex = execution(s)
-                tube_wp, radii = self.tube.tube_for(ex, self.gear_ratio)
+        def curve_alone():
+            for ex in map(execution, strategies):
+                cert = self.certify(ex.curve, None)
+                if cert.ok:
+                    return ex, 0.0, 0.0, failures
+                failures.append(f"{ex.strategy} curve: {cert.failure}")
+            return None, 0.0, 0.0, failures
+
+        def in_tube(zone: float):
+            for ex in map(execution, strategies):
+                tube_wp, radii = self.tube.tube_for(ex, self.gear_ratio, start_exempt=zone)
                 cert = self.certify(tube_wp, radii)
                 if cert.ok:
-                    return ex, float(radii.max()), failures
-                failures.append(f"{ex.strategy}: {cert.failure}")
-        for ex in map(execution, strategies):
-            cert = self.certify(ex.curve, None)
-            if cert.ok:
-                return ex, 0.0, failures
-            failures.append(f"{ex.strategy} curve: {cert.failure}")
-        return None, 0.0, failures
+                    return ex, float(radii.max()), zone, failures
+                where = f" from {math.degrees(zone):.0f} deg" if zone else ""
+                failures.append(f"{ex.strategy}{where}: {cert.failure}")
+            return None
+
+        if self.tube is None:
+            return curve_alone()
+        if (found := in_tube(0.0)) is not None:
+            return found
+        if self.certify(q[None, :], np.array([self.tube.room])).ok:
+            return None, 0.0, 0.0, failures  # a start with room: its curve runs in its tube or not at all
+        for zone in START_ZONES:
+            if (found := in_tube(zone)) is not None:
+                return found
+        return curve_alone()
 
     def _servo(self, effort: list[float]) -> list[Write]:
         if self.state != State.ENABLED or self.control != "torque":
@@ -398,6 +421,7 @@ class MotorController:
             move_progress=mv.index / len(mv.execution.segments) if mv else (1.0 if self.finished else 0.0),
             tube_deviation=mv.tube if mv else None,
             tube_radius=mv.radius if mv else None,
+            tube_from=mv.tube_from if mv else None,
             strategy=mv.strategy if mv else None,
             notice=self.notice,
         )

@@ -119,8 +119,9 @@ def campaign_on(session, keys: Keys, resets: int, seed: int = 0, progress=None) 
     for row in rows:
         during = inverse[(stamps >= row.pop("_t0")) & (stamps <= row.pop("_t1"))]
         row["invalid_states"] = int(np.unique(during[bad[during]]).size)
-    judged["invalid_in_tube_moves"] = sum(r["invalid_states"] for r in rows if (r["tube_radius_deg"] or 0) > 0)
-    judged["invalid_in_curve_only_moves"] = sum(r["invalid_states"] for r in rows if r["tube_radius_deg"] == 0)
+    judged["invalid_in_tube_moves"] = sum(r["invalid_states"] for r in rows if _kind_of_move(r) == "tube")
+    judged["invalid_in_start_zone_moves"] = sum(r["invalid_states"] for r in rows if _kind_of_move(r) == "start_zone")
+    judged["invalid_in_curve_only_moves"] = sum(r["invalid_states"] for r in rows if _kind_of_move(r) == "curve")
     outcomes = Counter(f"{r['phase']}:{r['code']}" if r["code"] else r["phase"] for r in rows)
     moved = [r for r in rows if r["tube_radius_deg"] is not None]
     tubes = [r["tube_deviation_deg"] for r in rows if r["tube_deviation_deg"] is not None]
@@ -132,8 +133,9 @@ def campaign_on(session, keys: Keys, resets: int, seed: int = 0, progress=None) 
         "outcomes": dict(sorted(outcomes.items())),
         "by_kind": {k: dict(Counter(r["phase"] for r in rows if r["kind"] == k)) for k in KINDS},
         "estops": sum(r["estop"] for r in rows),
-        "moves_in_tube": sum(1 for r in moved if r["tube_radius_deg"] > 0),
-        "moves_curve_only": sum(1 for r in moved if r["tube_radius_deg"] == 0),
+        "moves_in_tube": sum(1 for r in moved if _kind_of_move(r) == "tube"),
+        "moves_in_tube_beyond_a_start_zone": sum(1 for r in moved if _kind_of_move(r) == "start_zone"),
+        "moves_curve_only": sum(1 for r in moved if _kind_of_move(r) == "curve"),
         "tube_deviation_deg": _percentiles(tubes, 4, with_max=True) if tubes else None,
         "rows": rows,
     }
@@ -174,6 +176,7 @@ def _one(session, keys: Keys, trace: Trace, pools, rng: np.random.Generator, i: 
         timer.cancel()
     with trace.lock:
         radius = trace.tube_radius.get(st.request_id)  # None: no move started
+        tube_from = trace.tube_from.get(st.request_id)
     if st.phase == "aborted" and st.error is not None and st.error.code == "ESTOP":
         time.sleep(ESTOP_HOLDOFF_S)
     return _row(
@@ -189,8 +192,21 @@ def _one(session, keys: Keys, trace: Trace, pools, rng: np.random.Generator, i: 
         motion_s=None if motion_s is None else round(motion_s, 3),
         tube_deviation_deg=None if st.tube_deviation is None else round(math.degrees(st.tube_deviation), 4),
         tube_radius_deg=None if radius is None else round(math.degrees(radius), 4),
+        tube_from_deg=None if tube_from is None else round(math.degrees(tube_from), 1),
+        start_deg=np.round(np.degrees(q), 3).tolist(),
+        target_deg=None if target is None else np.round(np.degrees(target), 3).tolist(),
         notice=st.notice,
     )
+
+
+def _kind_of_move(row: dict) -> str | None:
+    """How a move's curve was certified: in its tube (`tube`), in its tube beyond a zone around
+    a start without room (`start_zone`), on its curve alone (`curve`); None: no move."""
+    if row["tube_radius_deg"] is None:
+        return None
+    if row["tube_radius_deg"] == 0:
+        return "curve"
+    return "start_zone" if (row.get("tube_from_deg") or 0) > 0 else "tube"
 
 
 def _row(i: int, kind: str, strategy: str, metric: str, estop: bool, t0: float, **outcome) -> dict:
@@ -206,6 +222,7 @@ def _row(i: int, kind: str, strategy: str, metric: str, estop: bool, t0: float, 
         "motion_s": None,
         "tube_deviation_deg": None,
         "tube_radius_deg": None,
+        "tube_from_deg": None,
         "notice": None,
         "message": None,
     }

@@ -123,6 +123,7 @@ class Trace:
         self.last_sample_wall: float | None = None  # time.time() of the latest sample (log time stamps' clock)
         self.state: OperatingState | None = None
         self.tube_radius: dict[str, float] = {}
+        self.tube_from: dict[str, float] = {}
         self.poses: list[tuple[float, list[float]]] = []
         self.status: dict[str, list[ResetStatus]] = {}
         self.subs = [
@@ -145,6 +146,7 @@ class Trace:
             self.state = st
             if st.move_id is not None and st.tube_radius is not None:
                 self.tube_radius[st.move_id] = st.tube_radius  # the tube certified around that move
+                self.tube_from[st.move_id] = st.tube_from or 0.0  # and where it begins
 
     def _cp(self, s) -> None:
         m = msgpack.unpackb(s.payload.to_bytes())

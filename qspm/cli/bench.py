@@ -228,7 +228,8 @@ def _safety(args: argparse.Namespace, bench) -> int:
         f"{out['resets']} resets in {out['seconds']} s, {out['estops']} e-stopped; outcomes {out['outcomes']}\n"
         f"{j['states']} distinct measured states of {out['samples']}: {j['invalid']} invalid, "
         f"{j['outside_a3']} outside A3, smallest clearance {j['min_clearance_mm']} mm\n"
-        f"moves in the tube {out['moves_in_tube']}, along the curve only {out['moves_curve_only']}; "
+        f"moves in the tube {out['moves_in_tube']}, in it beyond a start zone "
+        f"{out['moves_in_tube_beyond_a_start_zone']}, along the curve only {out['moves_curve_only']}; "
         f"tube deviation (deg) {out['tube_deviation_deg']}"
     )
     emit(args, {k: v for k, v in out.items() if k != "rows" or args.out is None}, text)

@@ -94,11 +94,13 @@ def test_a_path_grazing_the_margin_is_certified_as_a_line_but_not_in_a_tube(plan
     radius_deg=st.floats(0.05, 1.0),
     goal_deg=st.floats(0.0, 0.3),
     slope=st.floats(0.1, 1.0),
+    exempt_deg=st.sampled_from([0.0, 0.0, 3.0, 20.0]),
 )
-def test_taper_radii_follow_the_rule(points, radius_deg, goal_deg, slope):
+def test_taper_radii_follow_the_rule(points, radius_deg, goal_deg, slope, exempt_deg):
     wp = np.array(points)
     rho, goal = math.radians(radius_deg), math.radians(min(goal_deg, radius_deg))
-    out, rad = Tube(rho, goal, slope).along(wp)
+    exempt = math.radians(exempt_deg)
+    out, rad = Tube(rho, goal, slope, start_exempt=exempt).along(wp)
     if not np.any(wp != wp[0]):  # no motion: the device only settles at its goal
         assert out.tolist() == wp[:1].tolist() and rad.tolist() == [goal]
         return
@@ -106,7 +108,8 @@ def test_taper_radii_follow_the_rule(points, radius_deg, goal_deg, slope):
     assert rad[0] == 0.0 and rad.max() <= rho + 1e-15
     d0 = np.linalg.norm(out - wp[0], axis=1)
     df = np.linalg.norm(out - wp[-1], axis=1)
-    assert np.all(rad <= np.minimum(slope * d0, goal + slope * df) + 1e-12)
+    assert np.all(rad <= np.minimum(slope * np.maximum(d0 - exempt, 0.0), goal + slope * df) + 1e-12)
+    assert np.all(rad[d0 <= exempt] == 0.0)  # the start zone: the curve alone
     # every given waypoint is kept, in order, and the added ones lie on the segments
     at = 0
     for p in wp:

@@ -390,19 +390,42 @@ def test_a_device_that_leaves_its_tube_is_stopped_with_tube_exceeded():
     assert worst <= ctl.tube.limit  # every cycle before the stop was within the limit
 
 
-def test_a_curve_whose_tube_is_not_certified_runs_on_its_line_and_says_so():
-    """Where the tube around the curve leaves A3 (a path along dA3), the curve alone is
-    certified as before the tube existed, and the notice says so; nothing certified: refused."""
-    ctl, bus, clock = _tube_controller(lambda wp, tube=None: Cert(tube is None, "clearance_not_certifiable (tube)"))
-    enable(ctl, bus)
-    goal = HOME + np.radians([4.0, 2.0, -1.0])
-    ctl.handle(MoveJp(move_id="line", waypoints=[HOME.tolist(), goal.tolist()], strategy="synchronized"))
-    assert ctl.move is not None and ctl.move.radius == 0.0
-    assert "not in the execution tube" in ctl.snapshot().notice
-    ctl, bus, clock = _tube_controller(lambda wp, tube=None: Cert(False, "self_collision"))
-    enable(ctl, bus)
-    ctl.handle(MoveJp(move_id="no", waypoints=[HOME.tolist(), goal.tolist()], strategy="synchronized"))
-    assert ctl.move is None and ctl.last_error.code == "PATH_NOT_CERTIFIED"
+def test_a_curve_runs_only_in_its_tube_but_from_a_start_without_room():
+    """A start with room (its ball of TubeBudget.room certified): a curve whose tube fails is
+    refused, though the curve alone would be certified. A start without room (at ∂A3, where a
+    reset must still work): the tube from the first of START_ZONES after the start that
+    certifies, said in the notice and the state, else the curve alone."""
+    from services.execution_tube import START_ZONES
+
+    def fake(room: bool, zone_ok: bool):
+        def certify(wp, tube=None):
+            if tube is None:
+                return Cert(True)  # the curve alone
+            if len(wp) == 1:  # the start's ball
+                return Cert(room, "clearance_not_certifiable (tube)")
+            near = np.linalg.norm(wp - HOME, axis=1) < START_ZONES[0]
+            return Cert(zone_ok and bool(np.all(tube[near] == 0.0)), "clearance_not_certifiable (tube)")
+
+        return certify
+
+    goal = HOME + np.radians([8.0, 2.0, -1.0])
+    for room, zone_ok in ((True, True), (False, True), (False, False)):
+        ctl, bus, clock = _tube_controller(fake(room, zone_ok))
+        enable(ctl, bus)
+        ctl.handle(MoveJp(move_id="m", waypoints=[HOME.tolist(), goal.tolist()], strategy="synchronized"))
+        if room:
+            assert ctl.move is None and ctl.last_error.code == "PATH_NOT_CERTIFIED"
+            assert "synchronized: clearance_not_certifiable" in ctl.last_error.message
+            continue
+        snap = ctl.snapshot()
+        assert ctl.move is not None and "the start has no room for a tube" in snap.notice, ctl.last_error
+        if zone_ok:
+            assert snap.tube_from == START_ZONES[0] and snap.tube_radius > ctl.tube.limit
+            assert f"from {math.degrees(START_ZONES[0]):.0f} deg after the start" in snap.notice
+        else:
+            assert snap.tube_radius == 0.0 and "certified along the curve only" in snap.notice
+        run(ctl, bus, clock, 20.0)
+        assert ctl.move is None and ctl.state == State.ENABLED, ctl.last_error
 
 
 def test_the_tube_holds_every_quick_stop_of_the_twin():

@@ -679,7 +679,8 @@ def test_the_safety_campaign_judges_every_measured_state(session, stack):
     assert out["resets"] == 4 and sum(out["outcomes"].values()) == 4, out["outcomes"]
     assert j["states"] > 0 and out["samples"] >= j["states"], j
     assert j["invalid_in_tube_moves"] == 0, [r for r in out["rows"] if r["invalid_states"]]
-    assert out["moves_in_tube"] + out["moves_curve_only"] == sum(r["tube_radius_deg"] is not None for r in out["rows"])
+    moved = out["moves_in_tube"] + out["moves_in_tube_beyond_a_start_zone"] + out["moves_curve_only"]
+    assert moved == sum(r["tube_radius_deg"] is not None for r in out["rows"])
     assert all(r["phase"] in ("done", "failed", "aborted") for r in out["rows"]), out["rows"]
 
 
