@@ -193,7 +193,7 @@ def cmd_record(ctx: Context, args: argparse.Namespace) -> int:
         else:
             files = to_csv(Path(args.file), Path(args.out or "qspm-csv"))
     except (OSError, ValueError) as exc:
-        raise CliError("INVALID_REQUEST", f"cannot convert {args.file}: {exc}") from None
+        raise CliError("INVALID_REQUEST", f"cannot {args.action} {args.file}: {exc}") from None
     emit(args, {"ok": True, "files": [str(f) for f in files]}, "wrote " + ", ".join(str(f) for f in files))
     return EXIT_OK
 
