@@ -406,26 +406,35 @@ def test_reset_to_where_the_device_is_completes(session):
         w.close()
 
 
-def test_recorder_writes_every_key_to_mcap(session, tmp_path):
-    """A recorder process of its own beside the stack's (`qspm up --record` starts the same
-    one): across a reset, its MCAP gets every key, opens, and converts to CSV per key."""
+def _recorder(mcap_file) -> subprocess.Popen:
+    """A recorder process of its own on this module's stack, returned once it said `ready`
+    (its subscriber is declared right after its token: half a second later it records)."""
     import sys
 
-    from qspm.recordings import plot, to_csv
-
-    mcap_file = tmp_path / "session.mcap"
     env = dict(os.environ, QSPM_CONNECT=ENDPOINT)
     rec = subprocess.Popen(
         [sys.executable, "-m", "services.recorder", "--out", str(mcap_file)], env=env, stderr=subprocess.PIPE, text=True
     )
+    events: list[str] = []
+    while "ready" not in events:
+        line = rec.stderr.readline()
+        if not line:
+            rec.kill()
+            raise AssertionError(f"the recorder ended: {events}")
+        events += [json.loads(line)["event"]] if line.startswith("{") else []
+    time.sleep(0.5)
+    return rec
+
+
+def test_recorder_writes_every_key_to_mcap(session, tmp_path):
+    """A recorder process of its own beside the stack's (`qspm up --record` starts the same
+    one): across a reset, its MCAP gets every key, opens, and converts to CSV per key."""
+    from qspm.recordings import plot, to_csv
+
+    mcap_file = tmp_path / "session.mcap"
+    rec = _recorder(mcap_file)
     w = Watch(session)
     try:
-        events = []
-        while "ready" not in events:
-            line = rec.stderr.readline()
-            assert line, f"the recorder ended: {events}"
-            events += [json.loads(line)["event"]] if line.startswith("{") else []
-        time.sleep(0.5)  # its subscriber is declared right after the token
         with w.lock:
             here = np.degrees(w.q)
         # The nearest Table 1 point at least 10 deg away: a short reset that moves.
@@ -458,24 +467,14 @@ def test_a_killed_recorders_file_is_read_and_recovered_but_for_its_last_second(s
     """SIGKILL a recorder 3.5 s in: its file has no index, but `qspm record csv`'s reader reads
     it as far as its last whole chunk, which is at most a second (FLUSH_S) before the kill, and
     `qspm record recover` rewrites it so that mcap's indexed reader opens it."""
-    import sys
-
     from mcap.reader import make_reader
 
     from qspm.recordings import finished, recover, to_csv
     from services.recorder import FLUSH_S
 
     mcap_file = tmp_path / "killed.mcap"
-    env = dict(os.environ, QSPM_CONNECT=ENDPOINT)
-    rec = subprocess.Popen(
-        [sys.executable, "-m", "services.recorder", "--out", str(mcap_file)], env=env, stderr=subprocess.PIPE, text=True
-    )
+    rec = _recorder(mcap_file)
     try:
-        events = []
-        while "ready" not in events:
-            line = rec.stderr.readline()
-            assert line, f"the recorder ended: {events}"
-            events += [json.loads(line)["event"]] if line.startswith("{") else []
         started = time.time()
         time.sleep(3.5)
         killed_at = time.time()
