@@ -48,13 +48,15 @@ pytestmark = pytest.mark.timeout(300)
 
 @pytest.fixture(scope="module")
 def lab(tmp_path_factory):
-    """A lab CA with an operator (alice) and an observer (bob), and a stack using it."""
+    """A lab CA with an operator (alice) and an observer (bob), and a stack using it, its
+    recorder writing to `running.record`."""
     certs_dir = tmp_path_factory.mktemp("certs")
     certs.init(certs_dir, ["alice"], ["bob"], ["localhost", "127.0.0.1"])
     old = os.environ.get("QSPM_CERTS")
     os.environ["QSPM_CERTS"] = str(certs_dir)
     try:
-        running = Running(PORT, start_deg=list(TABLE1_DEG[0]), insecure=False)
+        record = tmp_path_factory.mktemp("recording") / "lab.mcap"
+        running = Running(PORT, start_deg=list(TABLE1_DEG[0]), insecure=False, record=record)
         with running:
             yield certs_dir, running
     finally:
@@ -191,6 +193,29 @@ def test_an_observer_moves_nothing_and_the_router_logs_it(lab):
     denied = {(d["principal"], d["key"]) for d in router_denials(running) if d["code"] == "ACCESS_DENIED"}
     for key in (KEYS.reset, KEYS.state_command, KEYS.move_jp, KEYS.servo_jf):
         assert ("observer-bob", key) in denied, (key, denied)
+
+
+def test_the_recorder_alone_records_every_stream_at_its_rate(lab):
+    """The stack's recorder, under mutual TLS and the generated access control, records every
+    published stream at its rate, the pose and the motors' joint state included (nobody else
+    subscribes to those by name). Read from its file as it is being written: the recorder
+    writes a whole chunk at least every second."""
+    from collections import defaultdict
+
+    from qspm.recordings import messages
+
+    _, running = lab
+    time.sleep(3.5)  # whole chunks for the window below
+    stamps: dict[str, list[float]] = defaultdict(list)
+    for _schema, channel, message in messages(running.record):
+        stamps[channel.topic].append(message.log_time / 1e9)
+    end = max(stamps[KEYS.encoders_js])
+    rates = {}
+    for key in (KEYS.encoders_js, KEYS.arm_cp, KEYS.motors_js, KEYS.operating_state):
+        t = np.array(stamps[key])
+        rates[key] = float(((t > end - 2.5) & (t <= end - 0.5)).sum()) / 2.0
+    assert rates[KEYS.encoders_js] >= 150 and rates[KEYS.arm_cp] >= 150, rates  # the 200 Hz feed and its pose
+    assert rates[KEYS.motors_js] >= 15 and rates[KEYS.operating_state] >= 15, rates  # the motors' 20 Hz
 
 
 def test_a_wildcard_subscriber_gets_every_stream_at_its_rate(lab):
