@@ -1,6 +1,25 @@
-"""The key names (docs/protocol.md) for one device (`qspm/{dev}/...`)."""
+"""The key names (docs/protocol.md) for one device (`qspm/{dev}/...`), and the message each
+published key carries."""
 
 from __future__ import annotations
+
+import msgspec
+
+from schemas import messages as m
+
+# key (below qspm/{dev}/) -> the message put on it: what the recorder's channels declare
+MESSAGE_OF_KEY: dict[str, type[msgspec.Struct]] = {
+    "encoders/measured_js": m.EncodersMeasuredJs,
+    "arm/measured_cp": m.ArmMeasuredCp,
+    "motors/measured_js": m.MotorsMeasuredJs,
+    "motors/operating_state": m.OperatingState,
+    "motors/state_command": m.StateCommand,
+    "motors/move_jp": m.MoveJp,
+    "motors/servo_jf": m.ServoJf,
+    "reset": m.ResetRequest,
+    "reset/status": m.ResetStatus,
+    "estop": m.Estop,
+}
 
 
 class Keys:
@@ -21,6 +40,11 @@ class Keys:
         self.estop = f"{base}/estop"
         self.orchestrator_candidates = f"{base}/orchestrator/candidates"  # one liveliness token per orchestrator
         self.all = f"{base}/**"
+
+    def message_of(self, key: str) -> type[msgspec.Struct] | None:
+        """The message a key of this device carries (MESSAGE_OF_KEY), None for another key."""
+        prefix = self.base + "/"
+        return MESSAGE_OF_KEY.get(key[len(prefix) :]) if key.startswith(prefix) else None
 
     def alive(self, service: str) -> str:
         return f"{self.base}/alive/{service}"

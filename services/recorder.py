@@ -1,7 +1,10 @@
 """Recorder service: every qspm/** sample into an MCAP file (the paper's logging node).
 
 Messages are stored as JSON (decoded from MessagePack when that is how they came), one
-channel per key, so the file opens in Foxglove as it is; `qspm record csv` (qspm/recordings.py)
+channel per key with the JSON Schema of the key's message (generated from its msgspec Struct,
+services/keys.py MESSAGE_OF_KEY), so the file opens in Foxglove with typed fields. A payload
+that fails its message's schema is kept too, on the key's `/rejected` channel (its bytes in
+hex and why), never under the schema it does not meet; `qspm record csv` (qspm/recordings.py)
 turns it into one CSV per key for figures and spreadsheets. The chunk being filled is written
 out at least every FLUSH_S (or on reaching the writer's chunk size), so a recorder killed
 leaves a file whose chunks up to the last second are whole: `qspm record csv` reads it, and
@@ -20,13 +23,36 @@ from pathlib import Path
 import msgspec
 import zenoh
 
-from schemas.messages import JSON, mime_of
+from schemas.messages import JSON, SchemaError, decode, effective_mime, mime_of
 from services.config import StackConfig
 from services.keys import Keys
 from services.log import EventLog
 from services.runtime import serve_node, service_main
 
-SCHEMA = json.dumps({"type": "object"}).encode()
+SCHEMA = json.dumps({"type": "object"}).encode()  # a key with no message of its own
+REJECTED_SCHEMA = json.dumps(
+    {
+        "title": "Rejected",
+        "description": "a payload that failed its key's message schema, as it came",
+        "type": "object",
+        "properties": {"raw_hex": {"type": "string"}, "encoding": {"type": "string"}, "error": {"type": "string"}},
+        "required": ["raw_hex", "encoding", "error"],
+    }
+).encode()
+
+
+def json_schema(message: type[msgspec.Struct]) -> bytes:
+    """The message's JSON Schema with its own definition at the top (msgspec puts it behind a
+    $ref), the definitions it refers to kept beside it."""
+    full = msgspec.json.schema(message)
+    defs = full.get("$defs", {})
+    top = dict(defs.get(message.__name__, full))
+    others = {k: v for k, v in defs.items() if k != message.__name__}
+    if others:
+        top["$defs"] = others
+    return json.dumps(top).encode()
+
+
 FLUSH_S = 1.0  # the longest a message waits in memory before its chunk is written (and the most a kill loses)
 
 
@@ -53,9 +79,10 @@ class RecorderNode:
         self.fh = open(out, "wb")  # noqa: SIM115 - closed in close()
         self.writer = Writer(self.fh)
         self.writer.start(profile="", library="qspm-recorder")
-        self.schema_id = self.writer.register_schema(name="qspm", encoding="jsonschema", data=SCHEMA)
+        self.keys = Keys(cfg.dev)
+        self.schemas: dict[str, int] = {}
         self.channels: dict[str, int] = {}
-        self.sub = session.declare_subscriber(Keys(cfg.dev).all, self.on_sample)
+        self.sub = session.declare_subscriber(self.keys.all, self.on_sample)
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         try:
@@ -79,11 +106,29 @@ class RecorderNode:
                 flushed = time.monotonic()
 
     def _write(self, key: str, payload: bytes, mime: str, t: int) -> None:
-        if key not in self.channels:
-            self.channels[key] = self.writer.register_channel(
-                topic=key, message_encoding="json", schema_id=self.schema_id
+        message = self.keys.message_of(key)
+        mime = effective_mime(payload, mime)
+        topic, data = key, None
+        if message is not None:
+            try:
+                decode(payload, message, mime)
+                data = to_json_bytes(payload, mime)
+            except SchemaError as exc:
+                topic, message = f"{key}/rejected", None
+                data = json.dumps({"raw_hex": payload.hex(), "encoding": mime, "error": str(exc)[:300]}).encode()
+        channel = self.channels.get(topic)
+        if channel is None:
+            name, schema = (
+                (message.__name__, json_schema(message))
+                if message is not None
+                else (("Rejected", REJECTED_SCHEMA) if topic.endswith("/rejected") else ("qspm", SCHEMA))
             )
-        self.writer.add_message(self.channels[key], log_time=t, data=to_json_bytes(payload, mime), publish_time=t)
+            if name not in self.schemas:
+                self.schemas[name] = self.writer.register_schema(name=name, encoding="jsonschema", data=schema)
+            channel = self.channels[topic] = self.writer.register_channel(
+                topic=topic, message_encoding="json", schema_id=self.schemas[name]
+            )
+        self.writer.add_message(channel, log_time=t, data=data or to_json_bytes(payload, mime), publish_time=t)
 
     def close(self) -> None:
         self.sub.undeclare()

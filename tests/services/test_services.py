@@ -441,6 +441,8 @@ def test_recorder_writes_every_key_to_mcap(session, tmp_path):
         target = min((p for p in TABLE1_DEG if np.abs(p - here).max() >= 10), key=lambda p: np.abs(p - here).max())
         st = reset(session, w, "recorded", target=np.radians(target))
         assert st.phase == "done", st.error
+        session.put(KEYS.reset, b"\xc1", encoding=MSGPACK)  # never MessagePack: refused, and kept apart
+        time.sleep(0.5)
     finally:
         w.close()
         rec.send_signal(signal.SIGINT)
@@ -461,6 +463,33 @@ def test_recorder_writes_every_key_to_mcap(session, tmp_path):
     assert rows[0].startswith("log_time_s") and "q_0" in rows[0] and len(rows) > 100
     png = plot(mcap_file, tmp_path / "rec.png")
     assert png.read_bytes()[:4] == b"\x89PNG"
+    _every_message_meets_its_channels_schema(mcap_file)
+
+
+def _every_message_meets_its_channels_schema(mcap_file) -> None:
+    """Read back with the mcap library: every key with a message of its own has that message's
+    JSON Schema (not the bare object), and every message on it validates against it."""
+    import jsonschema
+    from mcap.reader import make_reader
+
+    from services.keys import MESSAGE_OF_KEY
+
+    validators: dict[int, jsonschema.protocols.Validator] = {}
+    seen: dict[str, int] = {}
+    with open(mcap_file, "rb") as fh:
+        for schema, channel, message in make_reader(fh).iter_messages():
+            if channel.id not in validators:
+                doc = json.loads(schema.data)
+                assert schema.encoding == "jsonschema" and channel.message_encoding == "json"
+                suffix = channel.topic.removeprefix(KEYS.base + "/")
+                if suffix in MESSAGE_OF_KEY:
+                    assert schema.name == MESSAGE_OF_KEY[suffix].__name__ and doc.get("properties"), channel.topic
+                validators[channel.id] = jsonschema.Draft202012Validator(doc)
+            validators[channel.id].validate(json.loads(message.data))
+            seen[channel.topic] = seen.get(channel.topic, 0) + 1
+    typed = [t for t in seen if t.removeprefix(KEYS.base + "/") in MESSAGE_OF_KEY]
+    assert len(typed) >= 7, seen
+    assert seen.get(KEYS.reset + "/rejected", 0) >= 1, seen  # the refused payload, under its own schema
 
 
 def test_a_killed_recorders_file_is_read_and_recovered_but_for_its_last_second(session, tmp_path):
