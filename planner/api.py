@@ -508,12 +508,8 @@ class Planner:
         """The nearest certified cell centre (of the GOAL_HINT_TRIES nearest within ENTRY_REACH
         cells) whose ball certifies, else the nearest deep cell centre there (always room)."""
         a = self.aspect
-        idx = np.rint((goal - a.lower) / a.resolution).astype(np.int64)
-        r = np.arange(-ENTRY_REACH, ENTRY_REACH + 1)
-        cells = idx + np.stack(np.meshgrid(r, r, r, indexing="ij"), axis=-1).reshape(-1, 3)
-        cells = cells[np.all((cells >= 0) & (cells < np.array(a.shape)), axis=1)]
-        certified = a.certified_flat[np.ravel_multi_index(cells.T, a.shape)]
-        centres = a.centre(cells[certified])
+        cells = self._cells_near(goal)
+        centres = a.centre(cells[a.certified_flat[np.ravel_multi_index(cells.T, a.shape)]])
         for c in centres[np.argsort(np.linalg.norm(centres - goal, axis=1))][:GOAL_HINT_TRIES]:
             if self.certifier.certify(c[None, :], ball).ok:
                 return c.tolist()
@@ -567,10 +563,7 @@ class Planner:
     def _entries_from(self, p: np.ndarray, before: np.ndarray, ends, tries: int):
         """The polylines `before` + p -> a deep point that certify in the move's tube: straight
         to the `tries` nearest deep cell centres within ENTRY_REACH cells, then EntrySearch's."""
-        a = self.aspect
-        idx = np.rint((p - a.lower) / a.resolution).astype(np.int64)
-        r = np.arange(-ENTRY_REACH, ENTRY_REACH + 1)
-        centres = a.centre(idx + np.stack(np.meshgrid(r, r, r, indexing="ij"), axis=-1).reshape(-1, 3))
+        centres = self.aspect.centre(self._cells_near(p))
         centres = centres[self.deep.screen.inside(centres)]
         order = np.argsort(np.linalg.norm(centres - p, axis=1))[:tries]
         straight = (np.vstack([p, c]) for c in centres[order])
@@ -582,6 +575,14 @@ class Planner:
             whole = np.vstack([before, poly])
             if self.certifier.certify(*self.tube.along(whole, ends=ends)).ok:
                 yield whole
+
+    def _cells_near(self, q: np.ndarray) -> np.ndarray:
+        """The grid cells (N, 3) within ENTRY_REACH cells of q's on every axis, inside the grid:
+        where an end looks for a way into the deep cells, or a goal for one with room."""
+        a = self.aspect
+        r = np.arange(-ENTRY_REACH, ENTRY_REACH + 1)
+        cells = a.index_of(q)[0] + np.stack(np.meshgrid(r, r, r, indexing="ij"), axis=-1).reshape(-1, 3)
+        return cells[np.all((cells >= 0) & (cells < np.array(a.shape)), axis=1)]
 
     def _escapes(self, q: np.ndarray) -> np.ndarray:
         """Points ESCAPE_DEG from q in the ESCAPE_TRIES directions (of a spread of ESCAPE_DIRECTIONS)

@@ -27,7 +27,7 @@ watchdog, tube exceeded), the braking curve stays within the certified tube.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -113,16 +113,17 @@ class TubeBudget:
         seg = ex.segment[ex.kept]
         before = ex.segment[np.maximum(ex.kept - 1, 0)]
         radius = np.maximum(seg_radius[seg], seg_radius[before])
-        tube = replace(self.tube(float(radius.max())), start_exempt=start_exempt)
-        return tube.along(ex.curve, radius)
+        return self.tube(float(radius.max()), start_exempt).along(ex.curve, radius)
 
-    def tube(self, radius: float) -> Tube:
+    def tube(self, radius: float, start_exempt: float = 0.0) -> Tube:
         """The tube of that radius with this budget's ends. At the goal the drives settle on
         their targets (the controller waits for every drive to report it reached), so what is
         left there is the reading's step and the chord, not the switching tolerance. A goal must
         have room for what the monitor lets the device stray by as it comes to rest there: the
         limit, the step and the chord (the parts that do not shrink with the speed)."""
-        return Tube(radius, min(self.encoder_step + self.chord, radius), TAPER_SLOPE, min(self.room, radius))
+        return Tube(
+            radius, min(self.encoder_step + self.chord, radius), TAPER_SLOPE, min(self.room, radius), start_exempt
+        )
 
     @property
     def room(self) -> float:

@@ -13,6 +13,7 @@ leaves a file whose chunks up to the last second are whole: `qspm record csv` re
 
 from __future__ import annotations
 
+import functools
 import json
 import queue
 import threading
@@ -41,6 +42,7 @@ REJECTED_SCHEMA = json.dumps(
 ).encode()
 
 
+@functools.cache
 def json_schema(message: type[msgspec.Struct]) -> bytes:
     """The message's JSON Schema with its own definition at the top (msgspec puts it behind a
     $ref), the definitions it refers to kept beside it."""
@@ -106,29 +108,29 @@ class RecorderNode:
                 flushed = time.monotonic()
 
     def _write(self, key: str, payload: bytes, mime: str, t: int) -> None:
-        message = self.keys.message_of(key)
-        mime = effective_mime(payload, mime)
-        topic, data = key, None
-        if message is not None:
-            try:
-                decode(payload, message, mime)
-                data = to_json_bytes(payload, mime)
-            except SchemaError as exc:
-                topic, message = f"{key}/rejected", None
-                data = json.dumps({"raw_hex": payload.hex(), "encoding": mime, "error": str(exc)[:300]}).encode()
+        topic, name, schema, data = self._record_of(key, payload, effective_mime(payload, mime))
         channel = self.channels.get(topic)
         if channel is None:
-            name, schema = (
-                (message.__name__, json_schema(message))
-                if message is not None
-                else (("Rejected", REJECTED_SCHEMA) if topic.endswith("/rejected") else ("qspm", SCHEMA))
-            )
             if name not in self.schemas:
                 self.schemas[name] = self.writer.register_schema(name=name, encoding="jsonschema", data=schema)
             channel = self.channels[topic] = self.writer.register_channel(
                 topic=topic, message_encoding="json", schema_id=self.schemas[name]
             )
-        self.writer.add_message(channel, log_time=t, data=data or to_json_bytes(payload, mime), publish_time=t)
+        self.writer.add_message(channel, log_time=t, data=data, publish_time=t)
+
+    def _record_of(self, key: str, payload: bytes, mime: str) -> tuple[str, str, bytes, bytes]:
+        """(channel, schema name, schema, JSON data) of one sample: its key's message where the
+        key has one and the payload meets it, the key's /rejected channel where it does not,
+        the bare object for a key with no message of its own."""
+        message = self.keys.message_of(key)
+        if message is None:
+            return key, "qspm", SCHEMA, to_json_bytes(payload, mime)
+        try:
+            decode(payload, message, mime)
+        except SchemaError as exc:
+            why = {"raw_hex": payload.hex(), "encoding": mime, "error": str(exc)[:300]}
+            return f"{key}/rejected", "Rejected", REJECTED_SCHEMA, json.dumps(why).encode()
+        return key, message.__name__, json_schema(message), to_json_bytes(payload, mime)
 
     def close(self) -> None:
         self.sub.undeclare()
