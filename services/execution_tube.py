@@ -88,11 +88,28 @@ class TubeBudget:
 
     def segment_radius(self, speed_raw, accel_raw, gear_ratio: float) -> float:
         """The radius along one segment, from its ramp registers (speed and deceleration)."""
-        v = np.empty(3)
-        brake = np.empty(3)
+        v, dec = np.empty(3), np.empty(3)
         for j in range(3):
-            v[j], _, dec = ramp_limits(speed_raw[j], accel_raw[j], accel_raw[j], gear_ratio)
-            brake[j] = v[j] ** 2 / (2 * quick_stop_decel(dec))
+            v[j], _, dec[j] = ramp_limits(speed_raw[j], accel_raw[j], accel_raw[j], gear_ratio)
+        return self._radius(v, dec)
+
+    def stream_radii(self, ex: Execution, gear_ratio: float) -> np.ndarray:
+        """The radius along each segment of a stream (rad): each joint's top predicted speed on
+        it, braked by a quick stop from the stream's ramp (Execution.stream_ramp_raw), which is
+        gentler than Table A3's."""
+        speed_raw, accel_raw = ex.stream_ramp_raw
+        _, _, dec = ramp_limits(speed_raw, accel_raw, accel_raw, gear_ratio)
+        out = np.empty(len(ex.segments))
+        for k in range(len(ex.segments)):
+            on = ex.segment == k
+            v = np.abs(ex.v[on]).max(axis=0) if on.any() else np.zeros(3)
+            out[k] = self._radius(v, np.full(3, dec))
+        return out
+
+    def _radius(self, v: np.ndarray, dec: np.ndarray) -> float:
+        """The limit, the reading's step, the chord, the growth over the detection time at
+        speeds v, and the quick stop's distance from v at each joint's deceleration dec."""
+        brake = v * v / (2 * quick_stop_decel(dec))
         growth = float(np.linalg.norm(v)) * self.detection_s
         return self.limit + self.encoder_step + self.chord + growth + float(np.linalg.norm(brake))
 
@@ -125,7 +142,10 @@ class TubeBudget:
     def tube_for(self, ex: Execution, gear_ratio: float, start_exempt: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """The curve with its taper waypoints, and the radius at every waypoint (rad); with
         `start_exempt`, none within that distance of the start (Tube.start_exempt)."""
-        seg_radius = np.array([self.segment_radius(s.speed_raw, s.accel_raw, gear_ratio) for s in ex.segments])
+        if ex.streamed:
+            seg_radius = self.stream_radii(ex, gear_ratio)
+        else:
+            seg_radius = np.array([self.segment_radius(s.speed_raw, s.accel_raw, gear_ratio) for s in ex.segments])
         seg_radius = seg_radius + self.switch_errors(ex)
         # each kept sample: the larger radius of the segments run just before and after it
         seg = ex.segment[ex.kept]

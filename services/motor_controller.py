@@ -279,11 +279,14 @@ class MotorController:
         raise TypeError(f"not a motor command: {cmd!r}")
 
     def _hand_back(self, stop: TubeStop) -> list[Write]:
-        """The drives are quick-stopped; once braked (the longest a quick stop takes from the
-        ramp speed), torque mode with zero effort."""
+        """The drives are quick-stopped; once braked (the longest a quick stop takes from a
+        drive's ramp speed at its ramp's deceleration, as last written), torque mode with zero effort."""
         lim = self.limits
-        v, _, dec = ramp_limits(lim.ramp_speed_raw, lim.ramp_accel_raw, lim.ramp_accel_raw, self.gear_ratio)
-        brake_s = v / quick_stop_decel(dec)
+        brake_s = 0.0
+        for ramp in self._ramps:
+            speed_raw, accel_raw = ramp if ramp is not None else (lim.ramp_speed_raw, lim.ramp_accel_raw)
+            v, _, dec = ramp_limits(speed_raw, accel_raw, accel_raw, self.gear_ratio)
+            brake_s = max(brake_s, v / quick_stop_decel(dec))
         self.handed_back = None if self.move is None else self.move.move_id
         self.handed_back_tube = None if self.move is None else self.move.tube
         self.move, self.control, self.trip = None, "torque", None
@@ -495,8 +498,9 @@ class MotorController:
         drive reports it reached."""
         ex = mv.execution
         writes: list[Write] = []
-        if not mv.sent:  # every drive's ramp at the Table A3 limits (a `synchronized` move scales them)
-            writes = self._ramp_writes((self.limits.ramp_speed_raw,) * 3, (self.limits.ramp_accel_raw,) * 3)
+        if not mv.sent:  # every drive's ramp at the stream's (the prediction's: Execution.stream_ramp_raw)
+            speed_raw, accel_raw = ex.stream_ramp_raw
+            writes = self._ramp_writes((speed_raw,) * 3, (accel_raw,) * 3)
             mv.sent, mv.sent_at = True, self.clock()
         last = len(ex.stream) - 1
         i = min(int((self.clock() - mv.sent_at) / ex.stream_period), last)

@@ -110,6 +110,7 @@ class Execution:
     stream: np.ndarray | None = None  # (K, 3) rad, `smooth`: the targets sent every stream_period
     stream_period: float = 0.0
     stream_segment: np.ndarray | None = None  # (K,) int, the segment each streamed target belongs to
+    stream_ramp_raw: tuple[int, int] | None = None  # `smooth`: every drive's ramp (speed, accel = decel) while streaming
 
     def segment_start(self, k: int) -> float:
         """When (s, on the prediction's clock) segment k's targets are sent: the sample at
@@ -414,21 +415,41 @@ def plan_execution(
     return Execution(strategy, segments, t, q, q[kept], v, seg, kept)
 
 
+STREAM_ACCEL_MARGIN = 1.1  # the stream's ramp acceleration over the reference's peak
+
+
+def stream_accel_raw(limits: Limits, gear_ratio: float, jerk_max: float) -> int:
+    """The ramp acceleration register (= deceleration) while a `smooth` stream runs: the
+    smallest raw value at or above the jerk-limited reference's peak acceleration (a
+    rest-to-rest motion at the speed limit peaks at sqrt(v_max * j_max)), never above Table A3.
+    Why not Table A3's: between two targets each drive's trapezoid switches between speeding
+    up and braking, and the joint's jerk is set by that switch (the servo loop's response to
+    an acceleration step), so it scales with this register, not with the reference's jerk."""
+    need = min(limits.joint_accel(gear_ratio), math.sqrt(limits.joint_speed(gear_ratio) * jerk_max))
+    per_raw = limits.joint_accel(gear_ratio) / limits.ramp_accel_raw
+    return int(min(limits.ramp_accel_raw, max(1, math.ceil(STREAM_ACCEL_MARGIN * need / per_raw - 1e-9))))
+
+
 def _smooth_execution(q_start, waypoints, segments, limits: Limits, gear_ratio: float, motion: Motion, blend):
-    """`smooth`: the jerk-limited reference at the stream rate, and the servo loops' response."""
+    """`smooth`: the jerk-limited reference at the stream rate, and the servo loops' response
+    through the drives' ramps at the stream's acceleration."""
     from services.smooth import reference
 
+    accel_raw = stream_accel_raw(limits, gear_ratio, motion.jerk_max)
+    ramp = ramp_limits(limits.ramp_speed_raw, accel_raw, accel_raw, gear_ratio)
     targets, heading = reference(
         q_start,
         waypoints,
         limits.joint_speed(gear_ratio),
-        limits.joint_accel(gear_ratio),
+        min(limits.joint_accel(gear_ratio), ramp[1]),
         motion.jerk_max,
         motion.stream_period,
         motion.blend if blend is None else blend,
     )
-    full = ramp_limits(limits.ramp_speed_raw, limits.ramp_accel_raw, limits.ramp_accel_raw, gear_ratio)
-    t, q, v, index = predict_stream(q_start, targets, motion.stream_period, motion.servo, full)
+    t, q, v, index = predict_stream(q_start, targets, motion.stream_period, motion.servo, ramp)
     segment = heading[index] - 1
     kept = thin(q)
-    return Execution("smooth", segments, t, q, q[kept], v, segment, kept, targets, motion.stream_period, heading - 1)
+    return Execution(
+        "smooth", segments, t, q, q[kept], v, segment, kept, targets, motion.stream_period, heading - 1,
+        (limits.ramp_speed_raw, accel_raw),
+    )

@@ -59,6 +59,29 @@ def filter_floor(speed_deg_s: float = 6.9, seconds: float = 3.0, step_deg: float
     return smoothness(np.arange(len(t)), np.column_stack([pos] * 3))["peak_jerk_deg_s3"]
 
 
+MODEL_WINDOW_S = 0.02  # the drive model's own jerk: resolved at 20 ms (a 50 Hz moving mean)
+
+
+def model_jerk(t: np.ndarray, v: np.ndarray, window_s: float = MODEL_WINDOW_S) -> dict:
+    """Peak acceleration and jerk (deg/s^2, deg/s^3; the largest joint's) of a predicted curve's
+    velocities `v` (N, 3) on its uniform grid `t`, each derivative after a moving mean over
+    `window_s`: what the drive model says the joints do, at a resolution that no quantised
+    200 Hz feed reaches (the drives' ramps switch acceleration within milliseconds)."""
+    dt = float(np.median(np.diff(t)))
+    n = max(1, int(round(window_s / dt)))
+    kernel = np.ones(n) / n
+
+    def mean(x: np.ndarray) -> np.ndarray:
+        return np.column_stack([np.convolve(x[:, j], kernel, mode="same") for j in range(x.shape[1])])
+
+    a = mean(np.gradient(mean(np.asarray(v, dtype=float)), dt, axis=0))
+    j = np.gradient(a, dt, axis=0)
+    return {
+        "model_peak_jerk_deg_s3": round(float(np.degrees(np.max(np.abs(j)))), 1),
+        "model_peak_accel_deg_s2": round(float(np.degrees(np.max(np.abs(a)))), 2),
+    }
+
+
 def as_feed(t: np.ndarray, q: np.ndarray, step_rad: float = 2 * math.pi / 4096, extra_s: float = 0.5) -> np.ndarray:
     """A predicted curve (times, joint states) as the encoder feed would show it: sampled at
     FEED_HZ, quantised to the joint encoders' step, held at its end for `extra_s`."""
@@ -71,7 +94,8 @@ def jerk_tradeoff(planner, motion, limits, gear_ratio: float, starts_deg, factor
     """The jerk limit's price, predicted (no stack): for each start, the certified reset path,
     then each strategy's predicted curve (smooth at `factors` times the device's jerk limit)
     seen as the encoder feed and through this module's filter: motion time against the
-    path's L-inf time at the speed limit, and peak jerk against synchronized's."""
+    path's L-inf time at the speed limit, and peak jerk against synchronized's, both as the
+    feed's filter reads it and as the drive model has it (model_jerk)."""
     import dataclasses
 
     from planner.api import PlanRequest
@@ -94,9 +118,9 @@ def jerk_tradeoff(planner, motion, limits, gear_ratio: float, starts_deg, factor
             m = motion if factor is None else dataclasses.replace(motion, jerk_max=motion.jerk_max * factor)
             ex = plan_execution(q0, res.waypoints, strategy, limits, gear_ratio, tol, m)
             feed = as_feed(ex.t, ex.q)
-            sm = smoothness(np.arange(len(feed)), feed)
+            sm = smoothness(np.arange(len(feed)), feed) | model_jerk(ex.t, ex.v)
             if strategy == "synchronized":
-                base = sm["peak_jerk_deg_s3"]
+                base = sm
             rows.append(
                 {
                     "start": k,
@@ -107,10 +131,14 @@ def jerk_tradeoff(planner, motion, limits, gear_ratio: float, starts_deg, factor
                     "path_linf_s": round(bound, 3),
                     "ratio_to_bound": round(float(ex.t[-1]) / bound, 4),
                     **sm,
-                    "peak_jerk_over_synchronized": None if base is None else round(sm["peak_jerk_deg_s3"] / base, 3),
+                    "peak_jerk_over_synchronized": None if base is None else round(sm["peak_jerk_deg_s3"] / base["peak_jerk_deg_s3"], 3),
+                    "model_peak_jerk_over_synchronized": None
+                    if base is None
+                    else round(sm["model_peak_jerk_deg_s3"] / base["model_peak_jerk_deg_s3"], 3),
                 }
             )
     return {
         "rows": rows,
         "filter": {"window_s": FILTER_WINDOW_S, "order": FILTER_ORDER, "floor_peak_jerk_deg_s3": filter_floor()},
+        "model": {"window_s": MODEL_WINDOW_S, "what": "the predicted curve's own velocities, each derivative after a moving mean"},
     }

@@ -29,7 +29,7 @@ from planner.geometry import load_geometry
 from schemas.messages import MoveJp, StateCommand
 from services.execution_tube import device_tube
 from services.motor_controller import MotorController, State, TubeStop, Write
-from services.trajectory import Motion
+from services.trajectory import Motion, plan_execution, stream_accel_raw
 
 DEVICE = load_device()
 GEOMETRY = load_geometry()
@@ -180,10 +180,10 @@ def test_every_strategy_runs_on_the_twin_within_its_tube_to_within_an_encoder_st
         assert targets == 3 * len(mv.execution.stream)
 
 
-def test_a_smooth_move_after_a_synchronized_one_streams_with_the_full_ramps_and_within_the_speed_limit():
-    """`synchronized` scales the drives' ramp registers; a `smooth` move writes them back to
-    the Table A3 limits before its first targets, and the drives' ramps then hold every
-    joint within the Table A3 speed limit between the streamed targets."""
+def test_a_smooth_move_after_a_synchronized_one_streams_with_the_streams_ramps_and_within_the_speed_limit():
+    """`synchronized` scales the drives' ramp registers; a `smooth` move writes them to the
+    stream's (Table A3's speed, the stream's acceleration) before its first targets, and the
+    drives' ramps then hold every joint within the Table A3 speed limit between the targets."""
     loop = Loop()
     loop.move(VIA, "synchronized")
     loop.run(10.0, until=lambda lp: lp.ctl.move is None)
@@ -192,7 +192,9 @@ def test_a_smooth_move_after_a_synchronized_one_streams_with_the_full_ramps_and_
     loop.move(GOAL, "smooth")
     fastest = []
     loop.run(10.0, until=lambda lp: fastest.append(np.abs(lp.twin.qd).max()) or lp.ctl.move is None)
-    assert loop.ctl.last_error is None and all(d.ramp_speed_raw == lim.ramp_speed_raw for d in loop.twin.drives)
+    accel_raw = stream_accel_raw(lim, DEVICE.motors.gear_ratio, Motion.of(DEVICE).jerk_max)
+    assert loop.ctl.last_error is None and accel_raw < lim.ramp_accel_raw
+    assert all((d.ramp_speed_raw, d.ramp_accel_raw) == (lim.ramp_speed_raw, accel_raw) for d in loop.twin.drives)
     assert max(fastest) <= DEVICE.motors.joint_speed_max * 1.03  # the servo loop's own overshoot, under 3 %
     assert np.all(np.abs(loop.samples[-1][1] - np.radians(GOAL)) <= ENCODER_STEP + 1e-12)
 
@@ -206,7 +208,9 @@ def test_a_push_mid_move_hands_the_device_back_and_the_next_move_starts_where_th
     loop = Loop()
     msg = loop.move(VIA, strategy)
     push = np.array([0.0, 0.0, 0.8])  # N m at the joint, 92 % of the drives' limit, for 80 ms
-    loop.run(0.5 + 0.15, push=lambda t: push if 0.5 <= t < 0.58 else np.zeros(3))
+    # 0.25 s after the push: the trip (60 ms at most, below), then the quick stop's braking
+    # from the ramp speed at the gentlest deceleration a ramp has (a stream's: 0.11 s), then torque mode
+    loop.run(0.5 + 0.25, push=lambda t: push if 0.5 <= t < 0.58 else np.zeros(3))
     ctl = loop.ctl
     assert loop.trips and ctl.move is None and ctl.releasing is None
     assert ctl.state == State.ENABLED and ctl.control == "torque" and ctl.last_error.code == "INTERFERENCE"
@@ -303,6 +307,7 @@ def test_a_second_stop_of_the_same_hand_back_releases_only_up_to_the_latest_stop
     assert ctl.handle(TubeStop("seen by the control cycle", 5, "INTERFERENCE")) == []
     assert ctl.releasing.stops == 5 and ctl.last_error.code == "INTERFERENCE"
     loop.t = ctl.releasing.due
+    loop.read()  # a fresh reading at that instant (the quick stop's braking outlasts the staleness limit)
     writes = ctl.tick()
     assert writes[0] == Write("release_stop", None, (5,)) and [w.op for w in writes[1:]] == ["enable_torque"] * 3
 
@@ -341,3 +346,24 @@ def test_a_hand_script_that_cannot_be_run_is_refused_and_the_last_one_kept(tmp_p
         os.utime(script, (n + 10.0, n + 10.0))  # a change the simulator sees
         hand.poll()
         assert hand.error is not None and hand.push is None and hand.rest[0] == 0.01, doc
+
+
+def test_a_smooth_stream_is_gentler_at_the_joints_than_synchronized_and_asks_its_ramps_for_no_more():
+    """The drive model's own jerk (model_jerk, 20 ms) of a straight move: `smooth` well under
+    `synchronized`'s. Streamed through ramps at Table A3's acceleration it was 1.7 times it,
+    each drive's trapezoid switching between full acceleration and full braking every target;
+    at the stream's acceleration (stream_accel_raw) the reference never asks the ramps for more."""
+    from qspm.bench.motion import model_jerk
+
+    lim, gear, motion = table_a3_limits(DEVICE.motors), DEVICE.motors.gear_ratio, Motion.of(DEVICE)
+    wp = np.array([HOME, np.radians(GOAL)])
+    peak = {}
+    for strategy in ("synchronized", "smooth"):
+        ex = plan_execution(HOME, wp, strategy, lim, gear, math.radians(0.5), motion)
+        peak[strategy] = model_jerk(ex.t, ex.v)["model_peak_jerk_deg_s3"]
+    assert peak["smooth"] < 0.6 * peak["synchronized"], peak
+    ex = plan_execution(HOME, wp, "smooth", lim, gear, math.radians(0.5), motion)
+    ramp_accel = lim.joint_accel(gear) * ex.stream_ramp_raw[1] / lim.ramp_accel_raw
+    target_accel = np.abs(np.diff(ex.stream, n=2, axis=0)).max() / ex.stream_period**2
+    assert ex.stream_ramp_raw == (lim.ramp_speed_raw, stream_accel_raw(lim, gear, motion.jerk_max))
+    assert target_accel <= ramp_accel * 1.001
