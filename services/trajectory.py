@@ -110,7 +110,9 @@ class Execution:
     stream: np.ndarray | None = None  # (K, 3) rad, `smooth`: the targets sent every stream_period
     stream_period: float = 0.0
     stream_segment: np.ndarray | None = None  # (K,) int, the segment each streamed target belongs to
-    stream_ramp_raw: tuple[int, int] | None = None  # `smooth`: every drive's ramp (speed, accel = decel) while streaming
+    stream_ramp_raw: tuple[int, int] | None = (
+        None  # `smooth`: every drive's ramp (speed, accel = decel) while streaming
+    )
 
     def segment_start(self, k: int) -> float:
         """When (s, on the prediction's clock) segment k's targets are sent: the sample at
@@ -450,6 +452,16 @@ def _smooth_execution(q_start, waypoints, segments, limits: Limits, gear_ratio: 
     segment = heading[index] - 1
     kept = thin(q)
     return Execution(
-        "smooth", segments, t, q, q[kept], v, segment, kept, targets, motion.stream_period, heading - 1,
+        "smooth",
+        segments,
+        t,
+        q,
+        q[kept],
+        v,
+        segment,
+        kept,
+        targets,
+        motion.stream_period,
+        heading - 1,
         (limits.ramp_speed_raw, accel_raw),
     )

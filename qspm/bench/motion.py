@@ -131,14 +131,16 @@ def jerk_tradeoff(planner, motion, limits, gear_ratio: float, starts_deg, factor
                     "path_linf_s": round(bound, 3),
                     "ratio_to_bound": round(float(ex.t[-1]) / bound, 4),
                     **sm,
-                    "peak_jerk_over_synchronized": None if base is None else round(sm["peak_jerk_deg_s3"] / base["peak_jerk_deg_s3"], 3),
-                    "model_peak_jerk_over_synchronized": None
-                    if base is None
-                    else round(sm["model_peak_jerk_deg_s3"] / base["model_peak_jerk_deg_s3"], 3),
+                    "peak_jerk_over_synchronized": _ratio(sm, base, "peak_jerk_deg_s3"),
+                    "model_peak_jerk_over_synchronized": _ratio(sm, base, "model_peak_jerk_deg_s3"),
                 }
             )
     return {
         "rows": rows,
         "filter": {"window_s": FILTER_WINDOW_S, "order": FILTER_ORDER, "floor_peak_jerk_deg_s3": filter_floor()},
-        "model": {"window_s": MODEL_WINDOW_S, "what": "the predicted curve's own velocities, each derivative after a moving mean"},
+        "model": {"window_s": MODEL_WINDOW_S, "what": "the predicted velocities, each derivative after a moving mean"},
     }
+
+
+def _ratio(row: dict, base: dict | None, key: str) -> float | None:
+    return None if base is None else round(row[key] / base[key], 3)
