@@ -14,7 +14,8 @@ Execution strategies (docs/planning.md): `paper` ramps each drive independently 
 switches when all joints are within the tolerance; `synchronized` scales each drive's ramp
 speed and acceleration per segment so all joints arrive together, following the segments.
 `smooth` streams a jerk-limited reference to the drives, one set of targets every stream
-period on the controller's clock, each drive's own ramp (at the Table A3 limits) between them.
+period on the controller's clock, each drive's own ramp (Table A3's speed, the stream's
+acceleration) between them.
 What is certified is the curve the drives will trace (services/trajectory.py predicts it
 from the drive model): a `paper` curve that fails falls back to `synchronized`, a `smooth`
 one first to `smooth` resting at its via points (said in the state message), and a move
@@ -494,7 +495,7 @@ class MotorController:
 
     def _stream(self, mv: ActiveMove, q: np.ndarray, drives_reached: bool | None) -> list[Write]:
         """`smooth`: the targets due by now on the controller's clock, from the move's start (the
-        ramps put at the Table A3 limits first); done once the last target is out and every
+        ramps put at the stream's first); done once the last target is out and every
         drive reports it reached."""
         ex = mv.execution
         writes: list[Write] = []

@@ -67,6 +67,7 @@ class Motion:
     jerk_max: float  # rad/s^3 at the joint
     stream_period: float  # s between streamed targets
     blend: float  # rad (L-inf): a via point is passed on the fly from this far
+    stream_accel_raw: int | None = None  # the stream's ramp acceleration register; None: stream_accel_raw()
 
     @classmethod
     def of(cls, device) -> Motion:
@@ -437,7 +438,7 @@ def _smooth_execution(q_start, waypoints, segments, limits: Limits, gear_ratio: 
     through the drives' ramps at the stream's acceleration."""
     from services.smooth import reference
 
-    accel_raw = stream_accel_raw(limits, gear_ratio, motion.jerk_max)
+    accel_raw = motion.stream_accel_raw or stream_accel_raw(limits, gear_ratio, motion.jerk_max)
     ramp = ramp_limits(limits.ramp_speed_raw, accel_raw, accel_raw, gear_ratio)
     targets, heading = reference(
         q_start,

@@ -95,7 +95,8 @@ def jerk_tradeoff(planner, motion, limits, gear_ratio: float, starts_deg, factor
     then each strategy's predicted curve (smooth at `factors` times the device's jerk limit)
     seen as the encoder feed and through this module's filter: motion time against the
     path's L-inf time at the speed limit, and peak jerk against synchronized's, both as the
-    feed's filter reads it and as the drive model has it (model_jerk)."""
+    feed's filter reads it and as the drive model has it (model_jerk); and smooth at the
+    device's jerk limit streamed through ramps at Table A3's acceleration (as it once was)."""
     import dataclasses
 
     from planner.api import PlanRequest
@@ -112,10 +113,12 @@ def jerk_tradeoff(planner, motion, limits, gear_ratio: float, starts_deg, factor
             rows.append({"start": k, "ok": False, "error": res.error.code})
             continue
         bound = linf_length(res.waypoints) / v
-        choices = [("paper", None), ("synchronized", None)] + [("smooth", f) for f in factors]
+        choices = [("paper", None, None), ("synchronized", None, None)]
+        choices += [("smooth", f, None) for f in factors] + [("smooth", 1.0, limits.ramp_accel_raw)]
         base = None
-        for strategy, factor in choices:
+        for strategy, factor, accel_raw in choices:
             m = motion if factor is None else dataclasses.replace(motion, jerk_max=motion.jerk_max * factor)
+            m = dataclasses.replace(m, stream_accel_raw=accel_raw)
             ex = plan_execution(q0, res.waypoints, strategy, limits, gear_ratio, tol, m)
             feed = as_feed(ex.t, ex.q)
             sm = smoothness(np.arange(len(feed)), feed) | model_jerk(ex.t, ex.v)
@@ -127,6 +130,12 @@ def jerk_tradeoff(planner, motion, limits, gear_ratio: float, starts_deg, factor
                     "ok": True,
                     "strategy": strategy,
                     "jerk_max_deg_s3": None if factor is None else round(math.degrees(m.jerk_max), 1),
+                    "stream_ramps": None if ex.stream_ramp_raw is None else ("table_a3" if accel_raw else "stream"),
+                    "stream_accel_deg_s2": None
+                    if ex.stream_ramp_raw is None
+                    else round(
+                        math.degrees(limits.joint_accel(gear_ratio)) * ex.stream_ramp_raw[1] / limits.ramp_accel_raw, 1
+                    ),
                     "motion_s": round(float(ex.t[-1]), 3),
                     "path_linf_s": round(bound, 3),
                     "ratio_to_bound": round(float(ex.t[-1]) / bound, 4),
