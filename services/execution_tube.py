@@ -20,9 +20,12 @@ certifier's tube rule in planner/certify.py). The radius of a segment is the sum
   to the speed at the switch times that lateness from the predicted curve. The monitor's
   limit for such a segment grows by the same amount. `synchronized` rests at its via
   points: its segments start where predicted. `smooth` streams each set of three targets
-  as three exchanges one after the other, up to `stream_skew_s` apart on a loaded host, so
-  one joint may follow its target that much after the others: on each segment the speed
-  there times that skew, in the radius and in the monitor's limit alike.
+  as three exchanges one after the other, up to 28 ms apart on a loaded host, so one joint
+  follows its targets after the others. The monitor reads each joint as if its targets had
+  gone out with the set's mean (the motor service reports when each went out; their offsets
+  averaged over the last three sets), so what is left is how much one set's offsets differ
+  from that average, `stream_skew_s`: on each segment the speed there times that, in the
+  radius and in the monitor's limit alike.
 The last two make the stop certified too: whatever instant a quick stop starts at (e-stop,
 watchdog, tube exceeded), the braking curve stays within the certified tube.
 """
@@ -53,7 +56,7 @@ SWITCH_LATE_S = 0.050
 # (p50), 19-32 ms (p99) and at most 41 ms to go out in the stack on the reference machine
 # (the motor service's `move_ended` log lines), and its first and last targets are two of
 # its three exchanges apart: 28 ms at most. On a real line add two exchanges' wire time.
-STREAM_SKEW_S = 0.030
+STREAM_SKEW_S = 0.010
 # A start without room for the device to stray by what the monitor allows (the device was
 # left at ∂A3) may have no tube growing from it. A reset must still work from there, so the
 # motor service then tries the tube beginning at each of these distances from the start (the

@@ -36,7 +36,7 @@ from __future__ import annotations
 import enum
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -142,6 +142,11 @@ class ActiveMove:
     stream_skipped: int = 0  # `smooth`: sets never sent, a later one due first (a late cycle)
     targets_after: float = 0.0  # the latest a segment's targets went out after the cycle that sent them (s)
     target_skew: float = 0.0  # the widest spread of one set's three targets on the bus (s)
+    # `smooth`: how late each joint's targets reached its drive against the set's mean (s), over
+    # the last sets (STREAM_OFFSET_SETS): the monitor reads each joint that much behind its curve
+    stream_offsets: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    _offset_sets: list = field(default_factory=list)
+    offset_residual: float = 0.0  # the most a set's own offsets differed from those the monitor used (s)
 
     def limit(self) -> float:
         """The monitor's limit on the running segment (read once: the control thread moves on)."""
@@ -150,6 +155,9 @@ class ActiveMove:
     @property
     def strategy(self) -> str:
         return self.execution.strategy
+
+
+STREAM_OFFSET_SETS = 3  # a joint's lateness on the bus, averaged over this many sets (the servo's memory)
 
 
 def distance_to_polyline(q: np.ndarray, wp: np.ndarray) -> float:
@@ -472,6 +480,11 @@ class MotorController:
         if mv is None or not instants or mv.sent_at is None:
             return
         mv.target_skew = max(mv.target_skew, max(instants) - min(instants))
+        if mv.execution.streamed and len(instants) == 3:
+            offsets = np.asarray(instants) - float(np.mean(instants))
+            mv.offset_residual = max(mv.offset_residual, float(np.max(np.abs(offsets - mv.stream_offsets))))
+            mv._offset_sets = (mv._offset_sets + [offsets])[-STREAM_OFFSET_SETS:]
+            mv.stream_offsets = np.mean(mv._offset_sets, axis=0)  # replaced whole: the e-stop thread reads it
         if mv.execution.streamed and mv.streamed != 0:
             return  # later sets run on the first one's clock (their lateness is stream_late)
         mean = float(np.mean(instants))
@@ -551,7 +564,11 @@ class MotorController:
         controller switches when the device arrives, which the prediction only estimates."""
         if self.tube is None:
             return distance_to_polyline(q, mv.execution.curve)
-        return deviation(mv.execution, self._t_pred(mv, stamp), q, self.tube.window)
+        ex, t = mv.execution, self._t_pred(mv, stamp)
+        if ex.streamed:  # each joint as if its targets had gone out with the set's mean
+            offsets = mv.stream_offsets
+            q = q + np.array([np.interp(t, ex.t, ex.v[:, j]) for j in range(3)]) * offsets
+        return deviation(ex, t, q, self.tube.window)
 
     @staticmethod
     def _t_pred(mv: ActiveMove, stamp: float) -> float:

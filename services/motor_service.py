@@ -460,7 +460,12 @@ class MotorNode:
             "target_skew_ms_max": round(mv.target_skew * 1e3, 2),
         }
         if mv.execution.streamed:
-            said |= {"stream_late_ms_max": round(mv.stream_late * 1e3, 2), "stream_sets_skipped": mv.stream_skipped}
+            said |= {
+                "stream_late_ms_max": round(mv.stream_late * 1e3, 2),
+                "stream_sets_skipped": mv.stream_skipped,
+                "stream_offset_ms_max": round(float(np.max(np.abs(mv.stream_offsets))) * 1e3, 2),
+                "stream_offset_residual_ms_max": round(mv.offset_residual * 1e3, 2),
+            }
             if sets := self._set_times:
                 said |= {
                     "set_ms_p50": round(float(np.percentile(sets, 50)) * 1e3, 2),

@@ -367,3 +367,68 @@ def test_a_smooth_stream_is_gentler_at_the_joints_than_synchronized_and_asks_its
     target_accel = np.abs(np.diff(ex.stream, n=2, axis=0)).max() / ex.stream_period**2
     assert ex.stream_ramp_raw == (lim.ramp_speed_raw, stream_accel_raw(lim, gear, motion.jerk_max))
     assert target_accel <= ramp_accel * 1.001
+
+
+class LateBus(TwinBus):
+    """A bus on which joint 3's streamed targets reach its drive `late` seconds after the
+    other two (a loaded host's exchanges one after the other), reporting when each went out."""
+
+    def __init__(self, twin: MechanismTwin, clock, late: float) -> None:
+        super().__init__(twin)
+        self.clock, self.late = clock, late
+        self.pending: list[tuple[float, Write]] = []
+        self.went_out: list[float] = []
+
+    def apply(self, writes: list[Write]) -> None:
+        now = self.clock()
+        for w in writes:
+            if w.op == "move_to":
+                due = now + (self.late if w.joint == 2 else 0.0)
+                self.went_out.append(due)
+                if w.joint == 2:
+                    self.pending.append((due, w))
+                    continue
+            super().apply([w])
+
+    def due(self) -> None:
+        now = self.clock()
+        ready = [w for t, w in self.pending if t <= now + 1e-12]
+        self.pending = [(t, w) for t, w in self.pending if t > now + 1e-12]
+        super().apply(ready)
+
+
+@pytest.mark.parametrize("told", [True, False])
+def test_a_stream_whose_targets_reach_one_drive_late_is_judged_by_when_they_did(told):
+    """Joint 3's targets reach its drive 25 ms after the other two's throughout a `smooth`
+    move of all three joints at full speed. Told when each target went out, the monitor
+    reads joint 3 that much behind its curve and the move stays well inside its limit; not
+    told, the same run strays off its path by the speed times 25 ms across it, on top of
+    what the readings' quantisation leaves."""
+    loop = Loop()
+    bus = LateBus(loop.twin, lambda: loop.t, 0.025)
+    loop.bus = bus
+    ctl = loop.ctl
+    loop.move(np.degrees(HOME) + [12.0, -12.0, 12.0], "smooth")
+    strayed = 0.0
+    for _ in range(int(6.0 / CONTROL_S)):
+        strayed = max(strayed, ctl.move.tube if ctl.move is not None else 0.0)
+        bus.apply(ctl.tick(bus.reached() if ctl.wants_drive_status() else None))
+        if bus.went_out:
+            if told:
+                ctl.targets_out(bus.went_out)
+            bus.went_out = []
+        assert ctl.trip is None, ctl.trip
+        ctl.tube_exceeded()  # the e-stop thread's check at each reading (it records the deviation)
+        for _ in range(int(round(CONTROL_S / PHYSICS_S))):
+            bus.due()
+            loop.twin.step(PHYSICS_S)
+        loop.t += CONTROL_S
+        loop.read()
+        if ctl.move is None:
+            break
+    assert ctl.move is None and ctl.last_error is None
+    quantised = math.sqrt(3) * ENCODER_STEP / 2  # what the readings' own steps leave (0.076 deg)
+    if told:  # 0.074 deg measured
+        assert strayed <= quantised + math.radians(0.005), math.degrees(strayed)
+    else:  # 0.144 deg measured
+        assert strayed > quantised + math.radians(0.05), math.degrees(strayed)
