@@ -22,7 +22,7 @@ from services.warmup import is_warm
 from tests.conftest import TABLE1_DEG
 from tests.services.test_services import Watch
 
-PORT = 17463
+PORT = 17450
 pytestmark = pytest.mark.timeout(420)
 
 
