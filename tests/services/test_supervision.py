@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from planner.paper import Q_C_DEG
 from qspm.bench.stack import Running
 from qspm.bench.startup import children_of
 from services import client
@@ -60,7 +61,10 @@ def test_every_service_killed_is_restarted_and_the_device_stays_safe(checker, as
         compiled = [f.name for f in logs.glob("*.log") if read_events(f, "compiling")]
         assert not (warm and compiled), f"services compiled at start after qspm warm: {compiled}"
         watch = Watch(session)  # the measured joints, as any observer sees them
-        targets = [np.radians(TABLE1_DEG[k % 4]).tolist() for k in range(1, 8)]
+        # the resets a service is killed in go 10-12 deg from Q_C and back (1.5-1.8 s each way:
+        # the kill comes 0.5 s into the motion); Table 1's points took 4-12 s each way
+        near = ([12.0, -8.0, 6.0], [-10.0, 8.0, -6.0], [8.0, 10.0, -8.0], [-8.0, -10.0, 10.0])
+        targets = [np.radians(np.asarray(Q_C_DEG) + near[k % 4]).tolist() for k in range(1, 8)]
         try:
             # (service, killed while the reset moves?)
             for k, (name, mid_reset) in enumerate(
