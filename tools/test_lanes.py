@@ -5,12 +5,15 @@ planner's, the schemas' and the drivers' tests are the opposite. So one lane run
 modules that move a stack for long (and the container and fresh-clone tests, whose image
 build and clone start in the background at its start), the other lane everything else,
 side by side. The motion paths run real-time (drivers/realtime.py), so the other lane's load
-does not delay them. A new test module lands in the first lane unless listed in SECOND.
-The second lane's output is printed once it ends; the exit code is the worse of the two.
+does not delay them; where they cannot (not root, or QSPM_REALTIME=0), one session runs it
+all, as the suite's deadline-bound modules then wait out the image build (tests/conftest.py).
+A new test module lands in the first lane unless listed in SECOND. The second lane's output
+is printed once it ends; the exit code is the worse of the two.
 """
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import tempfile
@@ -40,6 +43,9 @@ SECOND = (
 
 def main(extra: list[str]) -> int:
     pytest = [sys.executable, "-m", "pytest"]
+    if not (os.geteuid() == 0 and os.environ.get("QSPM_REALTIME", "1") != "0"):  # tests/conftest.py's rule
+        print("one lane: the stacks' motion paths cannot run real-time here", flush=True)
+        return subprocess.call([*pytest, *extra], cwd=ROOT)
     missing = [p for p in SECOND if not (ROOT / p).exists()]
     if missing:
         print(f"tools/test_lanes.py: no such test path: {', '.join(missing)}", file=sys.stderr)
