@@ -269,6 +269,7 @@ def _trial(session, keys: Keys, tr: Trace, k: int, point, strategy: str, hold_s:
     with tr.lock:  # from a little before the request: the filter's ends fall on the device at rest
         samples = [s for s in tr.samples if s[0] >= t0 - AT_REST_BEFORE_S]
         poses = [p for p in tr.poses if p[0] >= t0]
+        lead_in = np.array([s[1] for s in samples if s[0] < t0])
     t = np.array([s[0] - t0 for s in samples])
     q = np.degrees(np.array([s[1] for s in samples]))
     ts = [settling(t, q[:, j], point[j], Q_C_DEG[j]) for j in range(3)]
@@ -289,6 +290,7 @@ def _trial(session, keys: Keys, tr: Trace, k: int, point, strategy: str, hold_s:
         "executed_strategy": st.strategy,
         "notice": st.notice,
         "tube_deviation_deg": None if st.tube_deviation is None else round(math.degrees(st.tube_deviation), 4),
+        "at_rest_before": _at_rest(lead_in),
         "paper": TABLE3[k],
     }
     if row["motion_s"] is not None and row["bound_s"]:
@@ -317,10 +319,14 @@ def _ptp(session, keys: Keys, tr: Trace, n: int, target_deg, strategy: str, hold
     row = {"kind": "ptp", "move": n, "strategy": strategy, "target_deg": np.round(target_deg, 3).tolist()}
     if st.phase != "done":
         return {**row, "ok": False, "error": st.error.code if st.error else st.phase}
+    # at rest for the trace's lead-in: without this wait the trace began with the end of the
+    # synchronized reset to Q_C, whose ramp then counted in every strategy's figures
+    time.sleep(AT_REST_BEFORE_S + 0.1)
     st, t0, motion_s = reset(session, keys, target=np.radians(target_deg).tolist(), strategy=strategy)
     time.sleep(hold_s)
     with tr.lock:
         samples = [s for s in tr.samples if s[0] >= t0 - AT_REST_BEFORE_S]
+        lead_in = np.array([s[1] for s in samples if s[0] < t0])
     if st.phase != "done":  # a target the planner refuses (near or outside A3) is no motion to measure
         return {**row, "ok": False, "error": st.error.code if st.error else st.phase}
     from planner.planners.base import linf_length
@@ -336,7 +342,14 @@ def _ptp(session, keys: Keys, tr: Trace, n: int, target_deg, strategy: str, hold
         **_motion_of(samples, st),
         "executed_strategy": st.strategy,
         "tube_deviation_deg": None if st.tube_deviation is None else round(math.degrees(st.tube_deviation), 4),
+        "at_rest_before": _at_rest(lead_in),
     }
+
+
+def _at_rest(lead_in: np.ndarray) -> bool:
+    """Whether the trace's lead-in (the samples before the request) shows the device at rest:
+    no joint moving by more than an encoder step."""
+    return bool(len(lead_in)) and float(np.max(np.ptp(lead_in, axis=0))) <= 2 * math.pi / 4096 + 1e-12
 
 
 def _motion_of(samples: list, st: ResetStatus) -> dict:
@@ -372,7 +385,7 @@ def _motion_summary(rows: list[dict], strategies) -> dict:
             def col(name, rs=ok):
                 return [r[name] for r in rs if r.get(name) is not None]
 
-            entry = {"moves": len(ok)}
+            entry = {"moves": len(ok), "at_rest_before": sum(bool(x) for x in col("at_rest_before"))}
             for name in ("ratio_to_bound", "peak_jerk_deg_s3", "rms_jerk_deg_s3", "peak_accel_deg_s2"):
                 if vals := col(name):
                     entry[name] = {"p50": round(float(np.median(vals)), 4), "max": round(float(np.max(vals)), 4)}
