@@ -52,10 +52,11 @@ STOP_PATH_S = 0.010
 # 27 ms on the twin while another process started beside the stack (2 cores). Twice the
 # simulated figure, for a loaded host (docs/planning.md, "The execution tube").
 SWITCH_LATE_S = 0.050
-# How far apart a `smooth` set's three targets may reach their drives: a set took 10-12 ms
-# (p50), 19-32 ms (p99) and at most 41 ms to go out in the stack on the reference machine
-# (the motor service's `move_ended` log lines), and its first and last targets are two of
-# its three exchanges apart: 28 ms at most. On a real line add two exchanges' wire time.
+# What is left of a `smooth` set's skew once the monitor reads each joint at its targets'
+# averaged offset from the set's mean (MotorController._deviation): how much one set's
+# offsets differ from that average. Measured 2.7 ms at most over 200 moves (the motor
+# service's `move_ended` lines: stream_offset_residual_ms_max), the sets' own spread 7 ms at
+# most there and up to 28 ms on a loaded host; a few times the measured figure, for such a host.
 STREAM_SKEW_S = 0.010
 # A start without room for the device to stray by what the monitor allows (the device was
 # left at ∂A3) may have no tube growing from it. A reset must still work from there, so the

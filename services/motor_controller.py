@@ -145,7 +145,7 @@ class ActiveMove:
     # `smooth`: how late each joint's targets reached its drive against the set's mean (s), over
     # the last sets (STREAM_OFFSET_SETS): the monitor reads each joint that much behind its curve
     stream_offsets: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    _offset_sets: list = field(default_factory=list)
+    offset_history: list = field(default_factory=list)  # the last sets' offsets (s)
     offset_residual: float = 0.0  # the most a set's own offsets differed from those the monitor used (s)
 
     def limit(self) -> float:
@@ -483,8 +483,8 @@ class MotorController:
         if mv.execution.streamed and len(instants) == 3:
             offsets = np.asarray(instants) - float(np.mean(instants))
             mv.offset_residual = max(mv.offset_residual, float(np.max(np.abs(offsets - mv.stream_offsets))))
-            mv._offset_sets = (mv._offset_sets + [offsets])[-STREAM_OFFSET_SETS:]
-            mv.stream_offsets = np.mean(mv._offset_sets, axis=0)  # replaced whole: the e-stop thread reads it
+            mv.offset_history = (mv.offset_history + [offsets])[-STREAM_OFFSET_SETS:]
+            mv.stream_offsets = np.mean(mv.offset_history, axis=0)  # replaced whole: the e-stop thread reads it
         if mv.execution.streamed and mv.streamed != 0:
             return  # later sets run on the first one's clock (their lateness is stream_late)
         mean = float(np.mean(instants))

@@ -111,9 +111,8 @@ class Execution:
     stream: np.ndarray | None = None  # (K, 3) rad, `smooth`: the targets sent every stream_period
     stream_period: float = 0.0
     stream_segment: np.ndarray | None = None  # (K,) int, the segment each streamed target belongs to
-    stream_ramp_raw: tuple[int, int] | None = (
-        None  # `smooth`: every drive's ramp (speed, accel = decel) while streaming
-    )
+    # `smooth`: every drive's ramp registers (speed, accel = decel) while it streams
+    stream_ramp_raw: tuple[int, int] | None = None
 
     def segment_start(self, k: int) -> float:
         """When (s, on the prediction's clock) segment k's targets are sent: the sample at
