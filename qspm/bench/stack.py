@@ -203,16 +203,18 @@ def ex3(
     strategies=("paper", "synchronized"),
     ptp: int = 0,
     seed: int = 0,
+    trials: int = len(TABLE1_DEG),
 ) -> dict:
-    """Table 1 resets with each strategy on a stack of its own: Table 3's columns per trial,
-    and how smooth each motion was; then `ptp` random point-to-point moves per strategy."""
+    """Table 1 resets with each strategy on a stack of its own: Table 3's columns per trial
+    (the first `trials` points), and how smooth each motion was; then `ptp` random
+    point-to-point moves per strategy."""
     rows, traces = [], []
     with Running(port, start_deg=list(TABLE1_DEG[0])) as session:
         keys = Keys(load_config().dev)
         tr = Trace(session, keys)
         try:
             for strategy in strategies:
-                for k, point in enumerate(TABLE1_DEG, start=1):
+                for k, point in enumerate(TABLE1_DEG[:trials], start=1):
                     row, trace = _trial(session, keys, tr, k, point, strategy, hold_s)
                     rows.append(row)
                     if trace is not None:

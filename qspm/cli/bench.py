@@ -50,12 +50,15 @@ def cmd_bench(ctx: Context, args: argparse.Namespace) -> int:
             strategies = _strategies(args.strategy or "paper,synchronized,smooth")
             if args.ptp < 0:
                 raise CliError("INVALID_REQUEST", "--ptp must be 0 or more")
+            if not 1 <= args.trials <= 4:
+                raise CliError("INVALID_REQUEST", "--trials takes 1 to 4 (Table 1's points, in order)")
             out = live.ex3(
                 port=args.port,
                 out=Path(args.out) if args.out else None,
                 strategies=strategies,
                 ptp=args.ptp,
                 seed=args.seed,
+                trials=args.trials,
             )
             rows = [
                 f"trial {r['trial']} {r['strategy']:12s} settling {r.get('settling_s')} s, residual {r.get('residual_deg')} deg, "
@@ -371,6 +374,9 @@ def register(sub) -> None:
     )
     bn.add_argument(
         "--ptp", type=int, default=0, metavar="N", help="ex3: also N random point-to-point moves per strategy"
+    )
+    bn.add_argument(
+        "--trials", type=int, default=4, metavar="N", help="ex3: the first N of the four Table 3 trials (default all)"
     )
     bn.add_argument(
         "--resets", type=int, default=100, metavar="N", help="interference: push-free resets counted for false aborts"

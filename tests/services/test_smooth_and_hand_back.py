@@ -432,3 +432,44 @@ def test_a_stream_whose_targets_reach_one_drive_late_is_judged_by_when_they_did(
         assert strayed <= quantised + math.radians(0.005), math.degrees(strayed)
     else:  # 0.144 deg measured
         assert strayed > quantised + math.radians(0.05), math.degrees(strayed)
+
+
+@pytest.mark.timeout(240)
+def test_bench_ex3_short_run():
+    """`qspm bench ex3` in short (trial 1 and one random move, two strategies, a stack of its
+    own): both trials done and measured, the moves' traces start at rest, and `smooth` is
+    compared with `synchronized` from the encoder feed."""
+    from tests.conftest import run_cli
+
+    proc = run_cli(
+        "bench", "ex3", "--strategy", "synchronized,smooth", "--trials", "1", "--ptp", "1", "--port", "17455",
+        "--json", timeout=230,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    out = json.loads(proc.stdout)
+    rows = {(r["kind"], r["strategy"]): r for r in out["rows"]}
+    assert set(rows) == {(k, s) for k in ("trial", "ptp") for s in ("synchronized", "smooth")}
+    for row in rows.values():
+        assert row["ok"] and row["at_rest_before"] and row["final_within_one_step"], row
+        assert row["peak_jerk_deg_s3"] > 0 and row["tube_deviation_deg"] < 0.5, row
+    assert out["motion"]["trial"]["smooth"]["peak_jerk_over_synchronized_p50"] > 0
+    assert out["filter"]["window_s"] > 0
+
+
+@pytest.mark.timeout(240)
+def test_bench_interference_short_run():
+    """`qspm bench interference` in short (two pushes, two push-free resets, `paper`): every
+    push and reset accounted for, the next reset after each push done, no false abort."""
+    from tests.conftest import run_cli
+
+    proc = run_cli(
+        "bench", "interference", "--strategy", "paper", "--n", "2", "--resets", "2", "--seed", "1", "--port", "17455",
+        "--json", timeout=230,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    out = json.loads(proc.stdout)
+    assert out["strategy"] == "paper" and len(out["pushes"]) == 2 and len(out["free"]) == 2
+    assert all(p["next_reset"] == "done" for p in out["pushes"]), out["pushes"]
+    summary = out["summary"]
+    assert sum(v["push_free_resets"] for v in summary.values()) == 2
+    assert all(v["false_aborts"] == 0 for v in summary.values()), summary
