@@ -147,6 +147,7 @@ class ActiveMove:
     stream_offsets: np.ndarray = field(default_factory=lambda: np.zeros(3))
     offset_history: list = field(default_factory=list)  # the last sets' offsets (s)
     offset_residual: float = 0.0  # the most a set's own offsets differed from those the monitor used (s)
+    started_at: float | None = None  # when its first targets went out (controller clock)
 
     def limit(self) -> float:
         """The monitor's limit on the running segment (read once: the control thread moves on)."""
@@ -500,9 +501,16 @@ class MotorController:
         return self._fault(code, why)
 
     def _torque_limited(self, mv: ActiveMove) -> str | None:
-        """Why the move is interfered with: a drive at its torque limit for torque_limit_hold_s."""
+        """Why the move is interfered with: a drive at its torque limit for torque_limit_hold_s
+        of the move (counted from its first targets: a reading at the limit from before the
+        move, a quick stop's braking say, is not the move's)."""
         since, joint = self._at_torque_limit
-        if since is None or self.clock() - since < self.torque_limit_hold_s:
+        if mv.started_at is None:
+            mv.started_at = mv.sent_at
+        if since is None or mv.started_at is None:
+            return None
+        since = max(since, mv.started_at)
+        if self.clock() - since < self.torque_limit_hold_s:
             return None
         return f"move {mv.move_id}: drive {joint + 1} at its torque limit for {self.clock() - since:.2f} s"
 

@@ -278,6 +278,23 @@ def test_a_drive_held_at_its_torque_limit_hands_the_device_back():
     assert "drive 2 at its torque limit" in loop.ctl.last_error.message
 
 
+def test_a_torque_reading_from_before_a_move_does_not_count_in_it():
+    """A drive read at its torque limit before a move (its last reading, say a quick stop's
+    braking) and still so at the move's start: the move is not handed back at its first
+    cycle, only once the readings stay at the limit for torque_limit_hold_s of the move."""
+    loop = Loop()
+    limit = loop.ctl.limits.torque_max_mNm
+    loop.ctl.on_drive_torques([0.0, -limit, 0.0], loop.t)
+    loop.run(0.5)  # at rest: no move to hand back
+    loop.move(GOAL, "synchronized")
+    loop.run(0.05)
+    assert loop.ctl.last_error is None and loop.ctl.move is not None
+    for _ in range(3):  # the readings stay at the limit into the move
+        loop.ctl.on_drive_torques([0.0, -limit, 0.0], loop.t)
+        loop.run(0.05)
+    assert loop.ctl.last_error is not None and loop.ctl.last_error.code == "INTERFERENCE"
+
+
 def test_bench_jerk_short_run():
     """`qspm bench jerk` (the jerk limit's price on the Table 1 resets, predicted) runs end to
     end: every strategy's figures per start, smooth at several jerk limits, the filter said."""

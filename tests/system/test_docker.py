@@ -125,7 +125,7 @@ class Stack:
             if not stale:
                 break
             print(f"set-up move stopped by the encoder watchdog (attempt {attempt + 1})")
-        assert out.final is not None and out.final.phase == "done", out.phases
+        assert out.final is not None and out.final.phase == "done", (out.phases, out.final and out.final.error)
         time.sleep(0.3)
 
 
