@@ -28,6 +28,12 @@ def enabled() -> bool:
     return os.environ.get("QSPM_REALTIME", "1") != "0"
 
 
+def expected() -> bool:
+    """Whether the processes this user starts will get real-time: asked for, and root (so
+    CAP_SYS_NICE). The test suite decides by it how much load its stacks can take beside them."""
+    return os.geteuid() == 0 and enabled()
+
+
 def make_realtime(name: str) -> dict:
     """SCHED_FIFO at PRIORITY[name] for this thread and those it starts later. Returns what
     happened, for the process's log: {"policy": "fifo", "priority": p}, or the policy kept

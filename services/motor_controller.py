@@ -147,7 +147,6 @@ class ActiveMove:
     stream_offsets: np.ndarray = field(default_factory=lambda: np.zeros(3))
     offset_history: list = field(default_factory=list)  # the last sets' offsets (s)
     offset_residual: float = 0.0  # the most a set's own offsets differed from those the monitor used (s)
-    started_at: float | None = None  # when its first targets went out (controller clock)
 
     def limit(self) -> float:
         """The monitor's limit on the running segment (read once: the control thread moves on)."""
@@ -370,6 +369,7 @@ class MotorController:
         self.notice = " ".join(notes) or None
         limits = None if self.tube is None else self.tube.limits_for(ex)
         self.move = ActiveMove(msg.move_id, ex, msg.tolerance, radius=radius, limits=limits, tube_from=zone)
+        self._at_torque_limit = (None, -1)  # a reading at the limit from before the move is not the move's
         self.last_error = None
         return []
 
@@ -502,15 +502,9 @@ class MotorController:
 
     def _torque_limited(self, mv: ActiveMove) -> str | None:
         """Why the move is interfered with: a drive at its torque limit for torque_limit_hold_s
-        of the move (counted from its first targets: a reading at the limit from before the
-        move, a quick stop's braking say, is not the move's)."""
+        of the move (the readings' count starts again with each move)."""
         since, joint = self._at_torque_limit
-        if mv.started_at is None:
-            mv.started_at = mv.sent_at
-        if since is None or mv.started_at is None:
-            return None
-        since = max(since, mv.started_at)
-        if self.clock() - since < self.torque_limit_hold_s:
+        if since is None or self.clock() - since < self.torque_limit_hold_s:
             return None
         return f"move {mv.move_id}: drive {joint + 1} at its torque limit for {self.clock() - since:.2f} s"
 

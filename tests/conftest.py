@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from drivers.realtime import expected as realtime_expected
 from planner.aspect import load_or_build
 from planner.geometry import load_geometry
 from planner.paper import Q_C_DEG, TABLE1_DEG  # noqa: F401 - re-exported for the tests
@@ -129,14 +130,6 @@ def pytest_sessionfinish(session, exitstatus):
             sys.modules[helper].stop()
 
 
-def _motion_path_real_time() -> bool:
-    """Whether the stacks the tests start run their motion path real-time: root (so
-    CAP_SYS_NICE) and not turned off."""
-    from drivers.realtime import enabled
-
-    return os.geteuid() == 0 and enabled()
-
-
 @pytest.fixture(scope="module", autouse=True)
 def wait_for_the_image(request):
     """A deadline-bound module starts once the container image's background build is over,
@@ -144,7 +137,7 @@ def wait_for_the_image(request):
     if (
         request.node.nodeid.split("::", 1)[0] in DEADLINE_MODULES
         and "tests.system.docker_image" in sys.modules
-        and not _motion_path_real_time()
+        and not realtime_expected()
     ):
         sys.modules["tests.system.docker_image"].wait_built()
     yield

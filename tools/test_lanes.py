@@ -13,12 +13,13 @@ is printed once it ends; the exit code is the worse of the two.
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from drivers.realtime import expected as realtime_expected
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -43,7 +44,7 @@ SECOND = (
 
 def main(extra: list[str]) -> int:
     pytest = [sys.executable, "-m", "pytest"]
-    if not (os.geteuid() == 0 and os.environ.get("QSPM_REALTIME", "1") != "0"):  # tests/conftest.py's rule
+    if not realtime_expected():  # the rule tests/conftest.py waits for the image build by
         print("one lane: the stacks' motion paths cannot run real-time here", flush=True)
         return subprocess.call([*pytest, *extra], cwd=ROOT)
     missing = [p for p in SECOND if not (ROOT / p).exists()]

@@ -19,6 +19,7 @@ import msgpack
 import numpy as np
 import zenoh
 
+from drivers.encoder_protocol import COUNTS_PER_REV
 from planner.paper import Q_C_DEG, TABLE1_DEG, TABLE3
 from schemas.messages import (
     MSGPACK,
@@ -193,6 +194,7 @@ def settling(t: np.ndarray, q: np.ndarray, q0: float, qf: float, band: float = 0
     )
 
 
+ENCODER_STEP = 2 * math.pi / COUNTS_PER_REV  # rad, the joint encoders' step
 AT_REST_BEFORE_S = 0.25  # ex3's traces start this long before the reset request (the device at rest)
 
 
@@ -351,7 +353,7 @@ def _ptp(session, keys: Keys, tr: Trace, n: int, target_deg, strategy: str, hold
 def _at_rest(lead_in: np.ndarray) -> bool:
     """Whether the trace's lead-in (the samples before the request) shows the device at rest:
     no joint moving by more than an encoder step."""
-    return bool(len(lead_in)) and float(np.max(np.ptp(lead_in, axis=0))) <= 2 * math.pi / 4096 + 1e-12
+    return bool(len(lead_in)) and float(np.max(np.ptp(lead_in, axis=0))) <= ENCODER_STEP + 1e-12
 
 
 def _motion_of(samples: list, st: ResetStatus) -> dict:
@@ -366,7 +368,7 @@ def _motion_of(samples: list, st: ResetStatus) -> dict:
     out = smoothness(seq, q)
     final = None if st.final_error is None else float(np.max(np.abs(st.final_error)))
     out["final_error_deg"] = None if final is None else round(math.degrees(final), 4)
-    out["final_within_one_step"] = None if final is None else bool(final <= 2 * math.pi / 4096 + 1e-12)
+    out["final_within_one_step"] = None if final is None else bool(final <= ENCODER_STEP + 1e-12)
     return out
 
 
