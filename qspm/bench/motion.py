@@ -99,6 +99,7 @@ def jerk_tradeoff(planner, motion, limits, gear_ratio: float, starts_deg, factor
     device's jerk limit streamed through ramps at Table A3's acceleration (as it once was)."""
     import dataclasses
 
+    from drivers.drive_model import ramp_limits
     from planner.api import PlanRequest
     from planner.planners.base import linf_length
     from services.trajectory import plan_execution
@@ -133,9 +134,7 @@ def jerk_tradeoff(planner, motion, limits, gear_ratio: float, starts_deg, factor
                     "stream_ramps": None if ex.stream_ramp_raw is None else ("table_a3" if accel_raw else "stream"),
                     "stream_accel_deg_s2": None
                     if ex.stream_ramp_raw is None
-                    else round(
-                        math.degrees(limits.joint_accel(gear_ratio)) * ex.stream_ramp_raw[1] / limits.ramp_accel_raw, 1
-                    ),
+                    else round(math.degrees(ramp_limits(*ex.stream_ramp_raw, ex.stream_ramp_raw[1], gear_ratio)[1]), 1),
                     "motion_s": round(float(ex.t[-1]), 3),
                     "path_linf_s": round(bound, 3),
                     "ratio_to_bound": round(float(ex.t[-1]) / bound, 4),
