@@ -339,14 +339,18 @@ class MotorNode:
             if not events:
                 return
             if any(getattr(ev, "code", None) == "STOP_LATCHED" for ev in events):
-                # a quick stop latched while these writes went out; the tube monitor's (the lock
-                # waits for it to be said) goes first: a hand-back, which that refusal then does not fault
+                # a quick stop latched while these writes went out; the e-stop thread's verdict on
+                # it goes first: the tube monitor's (the lock waits for it to be said), a hand-back
+                # which that refusal then does not fault; an e-stop's; the watchdog's (stale data)
                 with self._tube_lock:
                     left, self.tube_stop = self.tube_stop, None
                 if left is not None:
                     events = [left, *events]
                 elif self.estop is not None:  # an e-stop's own quick stop: the e-stop is the verdict
                     self.take_estop()
+                elif self.stale_stop is not None:
+                    stale, self.stale_stop = self.stale_stop, None
+                    events = [stale, *events]
             state = self.ctl.state
             writes = [w for ev in events for w in self.ctl.handle(ev)]
             if self.ctl.state != state:

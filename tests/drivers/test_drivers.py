@@ -612,6 +612,48 @@ def test_a_failing_control_cycle_quick_stops_every_drive_and_faults(sim):
         session.close()
 
 
+def test_a_target_refused_after_the_watchdogs_stop_leaves_stale_data_the_cause(sim):
+    """The watchdog quick-stops the drives (stale encoder data) while the control thread
+    writes a target, which the bus refuses (STOP_LATCHED): the watchdog's stop goes first, so
+    the fault says STALE_STATE (a reset then says why it stopped, and the container tests'
+    set-up move, which makes a move stopped by the watchdog again, saw STOP_LATCHED instead)."""
+    import io
+
+    import zenoh
+
+    from schemas.messages import StateCommand
+    from services.config import load_config
+    from services.log import EventLog
+    from services.motor_controller import MotorController, State, Write
+    from services.motor_service import MotorNode
+
+    ports, _ = sim
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    session = zenoh.open(conf)
+    bus = MotorBus(ports["modbus"], DEVICE.motors, JointFrame.of((0, 0, 0), (-3, -3, -3), (3, 3, 3)))
+    node = None
+    try:
+        bus.connect()
+        ctl = MotorController(bus.limits, lambda wp: None, 0.12, time.monotonic, DEVICE.motors.gear_ratio)
+        node = MotorNode(
+            load_config(), session, bus, ctl, EventLog("motor", io.StringIO()), DEVICE.motors.gear_ratio, np.zeros(3)
+        )
+        ctl.on_encoders(np.zeros(3), time.monotonic())
+        node.apply(ctl.handle(StateCommand(command="enable")))
+        assert ctl.state == State.ENABLED, ctl.last_error
+        node.watchdog_stop()  # the e-stop thread's: the quick stop, its verdict left for the control thread
+        node.apply([Write("move_to", 0, (0.0,))])  # the control thread's target, refused by the latch
+        assert ctl.state == State.FAULT and ctl.last_error.code == "STALE_STATE", ctl.last_error
+    finally:
+        if node is not None:
+            node.close()
+        bus.close()
+        session.close()
+
+
 class StaleFiveSlave(LateSlave):
     """Drives whose mode reads 21 (position with ramp) and whose status reads 5: the first
     request is answered `late_s` after it came, the others `delay_s` after; writes are answered and
