@@ -19,7 +19,7 @@ if ! "$py" -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))'; then
 fi
 
 # The image's content: the packaged code and docker/ (tracked or new files, as git sees the work tree).
-files="$(git ls-files -co --exclude-standard -- pyproject.toml README.md qspm planner drivers services schemas docker | sort)"
+files="$(git ls-files -co --exclude-standard -- pyproject.toml README.md qspm planner drivers motion services schemas docker | sort)"
 hash="$( (echo "$base"; docker image inspect -f '{{.Id}}' "$base"; echo "$files" | xargs sha256sum) | sha256sum | cut -c1-12)"
 tag="qspm:$hash"
 if docker image inspect "$tag" >/dev/null 2>&1; then

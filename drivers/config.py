@@ -106,7 +106,7 @@ class ServoConfig:
 
 @dataclass(frozen=True)
 class ExecutionConfig:
-    """How closely a move must follow its predicted curve (services/execution_tube.py)."""
+    """How closely a move must follow its predicted curve (motion/budget.py)."""
 
     tube_limit_deg: float = 0.2  # the monitor stops a move whose measured state is farther
     tube_window_s: float = 0.05  # ... from the predicted curve within this either side of its instant

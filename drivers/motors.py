@@ -13,6 +13,7 @@ import math
 import time
 from dataclasses import dataclass
 
+from drivers.bus_ops import BusFailure, BusOp, QuickStopReport, Write
 from drivers.config import MotorConfig
 from drivers.modbus_link import ModbusLink, MotorError, MotorFault
 from drivers.sc040b import (
@@ -338,3 +339,40 @@ class MotorBus:
         t = time.perf_counter()
         self.read(self.slave(joint), "status")
         return time.perf_counter() - t
+
+    def execute(self, writes: list[Write], went_out: list[float] | None = None) -> list[BusFailure | QuickStopReport]:
+        """Carry the controller's writes out in order; the first failure stops the rest and is
+        returned as an event for the controller (with a quick-stop report, if drives were silent).
+        With `went_out`, each target's instant (monotonic, the middle of its exchange) goes there."""
+        for w in writes:
+            try:
+                match w.op:
+                    case BusOp.QUICK_STOP_ALL:
+                        if failures := self.quick_stop_all():
+                            return [QuickStopReport(len(failures))]
+                    case BusOp.RELEASE_STOP:  # a hand-back's torque mode after its own quick stop, no later one
+                        self.release(*w.args)
+                    case BusOp.RAMP:
+                        speed, accel = w.args
+                        s = self.slave(w.joint)
+                        self.write(s, "ramp_speed_max", speed)
+                        self.write_run(s, {"ramp_accel_max": accel, "ramp_decel_max": accel})  # 353-354: one frame
+                    case BusOp.MOVE_TO:
+                        before = time.monotonic()
+                        self.move_to(w.joint, *w.args)
+                        if went_out is not None:
+                            went_out.append((before + time.monotonic()) / 2)
+                    case BusOp.SET_TORQUE:
+                        self.set_torque(w.joint, *w.args)
+                    case BusOp.CONFIGURE:
+                        self.configure(w.joint)
+                    case BusOp.ENABLE_POSITION:
+                        self.enable_position(w.joint)
+                    case BusOp.ENABLE_TORQUE:
+                        self.enable_torque(w.joint)
+                    case BusOp.DISABLE:
+                        self.disable(w.joint)
+            except MotorError as exc:
+                refused_torque = w.op == BusOp.SET_TORQUE and not isinstance(exc, MotorFault)
+                return [BusFailure(exc.code, str(exc), fatal=not refused_torque)]
+        return []

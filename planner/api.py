@@ -24,6 +24,7 @@ import numpy as np
 from planner.aspect import Aspect, GridScreen
 from planner.certify import Certificate, Certifier
 from planner.planners import AUTO, REGISTRY, AutoStep, Path, PathPlanner, PlanningSpace, Query
+from planner.polyline import path_lengths
 from planner.tube import Tube
 from planner.tube_entry import ENTRY_REACH, EntrySearch
 from planner.validity import ValidityChecker, reason_names
@@ -98,22 +99,6 @@ class PlanResult:
             wall_ms=self.wall_ms,
             certificate=certificate,
         )
-
-
-def path_lengths(wp: np.ndarray) -> tuple[float, float]:
-    """(L2, L-inf) length of a polyline. In plain Python over its few waypoints: numpy's
-    per-call overhead made this a tenth of a direct plan's time (numpy for long ones)."""
-    wp = np.asarray(wp, dtype=float)
-    if len(wp) > 8:
-        d = np.diff(wp, axis=0)
-        return float(np.linalg.norm(d, axis=1).sum()), float(np.abs(d).max(axis=1).sum())
-    rows = wp.tolist()
-    l2 = linf = 0.0
-    for a, b in zip(rows, rows[1:]):
-        d0, d1, d2 = abs(b[0] - a[0]), abs(b[1] - a[1]), abs(b[2] - a[2])
-        l2 += math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-        linf += max(d0, d1, d2)
-    return l2, linf
 
 
 def request_seed(ends: bytes) -> int:

@@ -42,7 +42,7 @@ from planner.aspect import NEIGHBOUR_OFFSETS, Aspect, GridScreen
 from planner.bounds import SIGMA_SAFETY, pair_joint_rate_coefficients
 from planner.derived import load_or_make
 from planner.kernels import CF_FIXED, CI_FIXED, Kernels, certify_request, check_ends, grid_seeds, row_starts
-from planner.tube import nearest_segment
+from planner.polyline import nearest_segment
 from planner.validity import COLLISION, ValidityChecker, reason_names
 
 MAX_STEP = math.radians(2.0)

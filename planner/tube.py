@@ -3,7 +3,7 @@ certifier checks it (Certifier.certify(waypoints, tube=...)).
 
 A path is certified with a radius at every waypoint: every state within that L2 distance
 of the path is in A3 with the full margin. Along the move the radius is what execution can
-deviate by (services/execution_tube.py says what it is made of and how it was measured).
+deviate by (motion/budget.py says what it is made of and how it was measured).
 At the two ends it narrows:
 - at the start the device is at rest where it was measured, and a reset must work from
   wherever that is, ∂A3 included: a radius ρ around a start on ∂A3 reaches outside A3,
@@ -23,6 +23,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from planner.polyline import segment_distance
 
 TAPER_RATIO = 1.25  # between consecutive taper waypoints: the taper's slope is kept within this factor
 TAPER_MIN = math.radians(0.001)  # the first taper waypoint's distance from its end
@@ -79,7 +81,7 @@ class Tube:
             a, b = wp[k], wp[k + 1]
             ts = set()
             for end, offset in ((start, exempt), (goal, 0.0)):
-                if _segment_distance(a, b, end) < reach + offset:
+                if segment_distance(a, b, end) < reach + offset:
                     ts.update(_crossings(a, b, end, offset + dists))
                     if offset:
                         ts.update(_crossings(a, b, end, np.array([offset])))
@@ -95,31 +97,12 @@ class Tube:
         return pts_a, rad_a
 
 
-def nearest_segment(q: np.ndarray, wp: np.ndarray) -> tuple[int, float]:
-    """The segment of the polyline wp (k: from wp[k] to wp[k + 1]) nearest to q, and q's L2
-    distance to it; a polyline of one point: that point's distance (k = 0)."""
-    if len(wp) == 1:
-        return 0, float(np.linalg.norm(q - wp[0]))
-    a, d = wp[:-1], np.diff(wp, axis=0)
-    t = np.clip(np.einsum("ij,ij->i", q - a, d) / np.maximum(np.einsum("ij,ij->i", d, d), 1e-300), 0.0, 1.0)
-    dist = np.linalg.norm(a + t[:, None] * d - q, axis=1)
-    k = int(np.argmin(dist))
-    return k, float(dist[k])
-
-
 def _taper_distances(reach: float) -> np.ndarray:
     """Distances from an end where taper waypoints go: from TAPER_MIN up to reach, TAPER_RATIO apart."""
     if reach <= TAPER_MIN:
         return np.array([reach])
     n = int(math.ceil(math.log(reach / TAPER_MIN) / math.log(TAPER_RATIO)))
     return np.append(TAPER_MIN * TAPER_RATIO ** np.arange(n), reach)
-
-
-def _segment_distance(a: np.ndarray, b: np.ndarray, p: np.ndarray) -> float:
-    d = b - a
-    L2 = float(d @ d)
-    t = 0.0 if L2 == 0 else min(1.0, max(0.0, float((p - a) @ d) / L2))
-    return float(np.linalg.norm(a + t * d - p))
 
 
 def _crossings(a: np.ndarray, b: np.ndarray, p: np.ndarray, dists: np.ndarray) -> list[float]:

@@ -1,14 +1,15 @@
 """Motor control service: owns the drives and runs services/motor_controller.py over Zenoh.
 
 Zenoh callbacks only validate messages and queue them (encoder samples go to a latest-value
-slot, so 200 Hz of them never crowd a command out); one control thread owns the Modbus bus,
-feeds the controller, and executes the writes it returns in order. A failed write goes back
+slot, so 200 Hz of them never crowd a command out; an e-stop's verdict to the stop arbiter);
+one control thread owns the Modbus bus and the controller, and executes the writes it
+returns in order; the stop thread (services/motor_stops.py) writes the quick stops that
+cannot wait for a control cycle. A failed write goes back
 to the controller as a `BusFailure`, which faults it (quick stop on every drive).
 """
 
 from __future__ import annotations
 
-import collections
 import contextlib
 import math
 import queue
@@ -19,16 +20,20 @@ from collections.abc import Callable
 import numpy as np
 import zenoh
 
-from drivers.modbus_link import MotorError, MotorFault
+from drivers.bus_ops import BusFailure, BusOp, Write
+from drivers.modbus_link import MotorError
 from drivers.motors import JointFrame, MotorBus
 from drivers.sc040b import STATUS_TARGET_REACHED
+from motion.budget import radius_budget
+from motion.compile import Drives
+from motion.model import Motion
+from motion.prediction import compile_prediction
 from planner.aspect import load_or_build
 from planner.certify import Certifier
 from planner.validity import ValidityChecker
 from schemas.messages import (
     MSGPACK,
     EncodersMeasuredJs,
-    ErrorInfo,
     Estop,
     MotorsMeasuredJs,
     MotorsSetpointJs,
@@ -42,97 +47,28 @@ from schemas.messages import (
     mime_of,
 )
 from services.config import StackConfig, load_device_and_geometry
-from services.execution_tube import device_tube
 from services.keys import Keys
 from services.log import EventLog
-from services.motor_controller import (
-    BusFailure,
-    MotorController,
-    QuickStopReport,
-    Refused,
-    State,
-    TubeStop,
-    WatchdogStop,
-    Write,
-)
+from services.motor_controller import MotorController
+from services.motor_events import OrchestratorLost, Refused
+from services.motor_stops import StopThread
+from services.reading_clock import ReadingClock
 from services.runtime import device_port, drain, serve_node, service_main
-from services.trajectory import Motion, compile_prediction
+from services.stop_arbiter import StopArbiter
 from services.warmup import compiling
 
 COMMAND_WINDOW_S = 0.005  # per cycle, commands are taken for this long before the tick
 BUS_WAIT_S = 60.0  # at start, how long the drives' bus may take to appear
 REFUSALS_LOGGED = 100  # the first refusals are logged one by one, then every 100th
 BUS_RETRY_S = 0.5
-WATCHDOG_POLL_S = 0.02  # the watchdog's sleep while the drives are not enabled
 ENCODER_GAP_LOG_S = 0.06  # a reading that comes this long after the previous one is logged (the feed is 200 Hz)
-
-
-class ReadingClock:
-    """When each encoder reading was taken, on this host's clock, from the board's own
-    sequence numbers: the board samples on its timer at `period`, so a reading n periods after
-    another was taken n periods later, however late it arrives. Arrival minus n periods, at
-    its smallest over the last `window_s`, is the least-delayed reading's offset; each
-    reading is stamped at that offset plus its own n periods, never later than its arrival.
-    A reading delivered late after a stall (frames in a burst) is then compared with the
-    predicted curve at the instant it was taken, not when it came. A restart of the board or
-    of the encoder service (the sequence going back, or jumping more than `reset_after_s`)
-    starts the estimate again from that reading's arrival."""
-
-    def __init__(self, period: float, window_s: float = 2.0, reset_after_s: float = 1.0) -> None:
-        self.period, self.window_s, self.reset_after_s = period, window_s, reset_after_s
-        self.last_seq: int | None = None
-        self.n = 0
-        # (arrival, offset) of the window's readings, offsets increasing: its front is the minimum
-        self.offsets: collections.deque[tuple[float, float]] = collections.deque()
-
-    def stamp(self, seq: int, arrived: float) -> float:
-        step = None if self.last_seq is None else seq - self.last_seq
-        if step is None or step <= 0 or step * self.period > self.reset_after_s:
-            self.n, self.offsets = 0, collections.deque()
-        else:
-            self.n += step
-        self.last_seq = seq
-        offset = arrived - self.n * self.period
-        while self.offsets and self.offsets[-1][1] >= offset:  # a sliding minimum: a smaller offset wins from now on
-            self.offsets.pop()
-        self.offsets.append((arrived, offset))
-        while self.offsets[0][0] < arrived - self.window_s:
-            self.offsets.popleft()
-        return min(arrived, self.offsets[0][1] + self.n * self.period)
-
-
-def execute(bus: MotorBus, writes: list[Write], went_out: list[float] | None = None) -> list:
-    """Carry the controller's writes out in order; the first failure stops the rest and is
-    returned as an event for the controller (with a quick-stop report, if drives were silent).
-    With `went_out`, each target's instant (monotonic, the middle of its exchange) goes there."""
-    for w in writes:
-        try:
-            if w.op == "quick_stop_all":
-                failures = bus.quick_stop_all()
-                if failures:
-                    return [QuickStopReport(len(failures))]
-            elif w.op == "release_stop":  # a hand-back's torque mode after its own quick stop, no later one
-                bus.release(*w.args)
-            elif w.op == "ramp":
-                speed, accel = w.args
-                s = bus.slave(w.joint)
-                bus.write(s, "ramp_speed_max", speed)
-                bus.write_run(s, {"ramp_accel_max": accel, "ramp_decel_max": accel})  # 353-354: one frame
-            elif w.op == "move_to" and went_out is not None:
-                before = time.monotonic()
-                bus.move_to(w.joint, *w.args)
-                went_out.append((before + time.monotonic()) / 2)
-            else:
-                getattr(bus, w.op)(w.joint, *w.args)
-        except MotorError as exc:
-            refused_torque = w.op == "set_torque" and not isinstance(exc, MotorFault)
-            return [BusFailure(exc.code, str(exc), fatal=not refused_torque)]
-    return []
 
 
 class MotorNode:
     """The motor service's I/O around one MotorController: subscriptions in, bus writes and
-    state messages out. One control thread calls `cycle`; callbacks only queue."""
+    state messages out. One control thread calls `cycle` and alone changes the controller;
+    callbacks only queue (commands), fill a slot (the latest reading, the latest refusal) or
+    put a stop's verdict into the arbiter (an e-stop)."""
 
     def __init__(
         self,
@@ -149,20 +85,14 @@ class MotorNode:
         self.gear_ratio, self.home = gear_ratio, home
         self.keys = Keys(cfg.dev)
         self.inbox: queue.Queue = queue.Queue(maxsize=256)
-        self.estop: Estop | None = None  # an e-stop waiting for the control thread (never queued)
-        self.estop_received: float | None = None  # when the latest e-stop reached this process (wall clock)
-        self.refused: Refused | None = None  # the latest refused message, for the state's last_error
+        self.refused: Refused | None = None  # the latest refused or dropped message, for the state's last_error
+        self.orchestrator_lost = False  # said in the state's notice by the control thread
         self.refusals = 0
         self.dropped = 0
-        self.estop_now = threading.Event()
-        self.wake = threading.Event()  # the e-stop thread's: an e-stop, or a new reading to hold to its tube
-        self.tube_stop: TubeStop | None = None  # set by the e-stop thread's tube check, taken by the control thread
-        self._tube_lock = threading.Lock()  # held by a tube stop from its quick stop until tube_stop is set
-        self.stale_stop: WatchdogStop | None = None  # set by the watchdog, taken by the control thread
+        self.arbiter = StopArbiter()
+        self.stops = StopThread(bus, ctl, self.arbiter, log)
+        self.stops.start()
         self.internal_errors: list[float] = []  # when control cycles raised, the last second's
-        self._closing = threading.Event()
-        self._estop_worker = threading.Thread(target=self._estop_thread, daemon=True, name="estop")
-        self._estop_worker.start()
         self.pub_state = session.declare_publisher(self.keys.operating_state, encoding=MSGPACK)
         self.pub_js = session.declare_publisher(self.keys.motors_js, encoding=MSGPACK)
         self.pub_setpoint = session.declare_publisher(self.keys.motors_setpoint, encoding=MSGPACK)
@@ -189,9 +119,8 @@ class MotorNode:
         Said in the log and in the state's notice, for whoever follows the device."""
         if sample.kind != zenoh.SampleKind.DELETE:
             return
+        self.orchestrator_lost = True
         mv = self.ctl.move
-        if mv is not None:
-            self.ctl.notice = f"orchestrator lost during move {mv.move_id}: finishing the certified move, then holding"
         self.log(
             "orchestrator_lost",
             move_id=None if mv is None else mv.move_id,
@@ -204,8 +133,8 @@ class MotorNode:
         except SchemaError:
             return
         now = time.monotonic()
-        self.ctl.on_encoders(np.asarray(msg.q), self.reading_clock.stamp(msg.seq, now))
-        self.wake.set()  # the e-stop thread holds the reading to the move's tube at once
+        self.ctl.feed.put(np.asarray(msg.q), self.reading_clock.stamp(msg.seq, now))
+        self.stops.wake.set()  # the stop thread holds the reading to the move's tube at once
         gap, self._encoder_at = now - self._encoder_at, now
         if gap > ENCODER_GAP_LOG_S:
             # Where a late reading was held up: by the encoder service (its stamp was late too)
@@ -221,17 +150,13 @@ class MotorNode:
 
     def command_handler(self, kind):
         """A Zenoh callback that never blocks (a blocked callback thread stops the session's
-        keep-alives, and a flood would then cost the service its lease). An e-stop wakes the
-        e-stop thread, which stops the drives at once, and reaches the controller as a flag,
-        never queued behind anything; a
+        keep-alives, and a flood would then cost the service its lease). An e-stop's verdict
+        goes into the arbiter and wakes the stop thread, which stops the drives at once; a
         refused message is kept as the latest refusal (a flood of junk takes no queue room);
         valid commands are queued, and one that finds the queue full is dropped and said."""
 
         def on_sample(sample: zenoh.Sample) -> None:
-            if kind is Estop:
-                self.estop_received = time.time()
-                self.estop_now.set()  # the e-stop thread writes the quick stop (this thread never waits on the bus)
-                self.wake.set()
+            received = time.time()
             try:
                 msg = decode(sample.payload.to_bytes(), kind, mime_of(sample.encoding))
             except SchemaError as exc:
@@ -250,85 +175,24 @@ class MotorNode:
                     return
                 msg = Estop(reason=f"malformed e-stop honoured ({exc.message[:200]})")
             if isinstance(msg, Estop):
-                self.estop = msg
+                self.arbiter.put(msg)  # the verdict first: the quick stop's latch then always finds it
+                self.stops.estop(received)
                 return
             try:
                 self.inbox.put_nowait(msg)
-            except queue.Full:  # said in the state message and the log (an atomic assignment)
+            except queue.Full:  # said in the state message and the log
                 self.dropped += 1
-                self.ctl.last_error = ErrorInfo("BUSY", f"command queue full: {kind.__name__} dropped")
+                self.refused = Refused("BUSY", f"command queue full: {kind.__name__} dropped")
                 self.log("dropped", key=str(sample.key_expr), dropped_total=self.dropped)
 
         return on_sample
-
-    def _estop_thread(self) -> None:
-        """Waits for e-stops and writes their quick stop at once, between two exchanges of
-        the control loop on the bus (MotorBus serialises exchanges). It is also the encoder
-        watchdog: while the drives are enabled it wakes when the latest reading goes stale,
-        not at the control cycle's next tick (which a bus exchange or a command may delay)."""
-        while not self._closing.is_set():
-            woke = self.wake.wait(self._watchdog_wait())
-            if woke:
-                self.wake.clear()
-            if self.estop_now.is_set():
-                self.estop_now.clear()
-                self._guarded(self.quick_stop_now)
-            elif self.ctl.state == State.ENABLED and self.ctl.stale_in() <= 0:
-                self._guarded(self.watchdog_stop)
-            elif woke and self.tube_stop is None and (why := self.ctl.tube_exceeded()) is not None:
-                self._guarded(lambda why=why: self.tube_exceeded_stop(why))
-
-    def _watchdog_wait(self) -> float:
-        """How long the e-stop thread may sleep: until the reading goes stale while the drives
-        are enabled (plus a millisecond, so it wakes after, not before; a reading meanwhile
-        only moves that later), else a short poll that notices an enable soon enough."""
-        if self.ctl.state != State.ENABLED:
-            return WATCHDOG_POLL_S
-        return max(self.ctl.stale_in() + 0.001, 0.001)
-
-    def _guarded(self, stop) -> None:
-        try:
-            stop()
-        except Exception as exc:  # the control thread's fault handling still follows
-            self.log("quick_stop_failed", error=f"{type(exc).__name__}: {exc}")
-
-    def quick_stop_now(self) -> None:
-        """An e-stop's quick stop, written at once (not after the queued commands and the
-        control cycle's reads); the controller then takes the e-stop first and faults. A
-        repeated e-stop soon after a confirmed quick stop costs no bus time (MotorBus skips
-        it while latched) and is not logged again: a flood of e-stops must not keep this
-        thread on the bus or flood the log."""
-        self._quick_stop("ESTOP", path="e-stop callback", received_ts=self.estop_received)
-
-    def watchdog_stop(self) -> None:
-        """The encoder feed went stale with the drives enabled: quick stop now, and the
-        controller faults at its next cycle (even if a reading arrives meanwhile)."""
-        age_ms = round((self.ctl.watchdog_s - self.ctl.stale_in()) * 1e3, 1)
-        self.stale_stop = WatchdogStop(f"encoder data stale ({age_ms} ms old): motors stopped")
-        self._quick_stop("STALE_STATE", path="watchdog", reading_age_ms=age_ms)
-
-    def tube_exceeded_stop(self, why: str, code: str = "TUBE_EXCEEDED") -> None:
-        """The latest reading left the running move's tube (or, from the control cycle, a drive
-        sat at its torque limit): quick stop now (not at the control cycle's next tick, which a
-        bus exchange may delay); the controller hands the device back or faults at its next cycle."""
-        with self._tube_lock:  # the stop and its verdict together (apply() waits here for both)
-            self._quick_stop(code, path="tube monitor", why=why)
-            self.tube_stop = TubeStop(why, self.bus.stops, "INTERFERENCE" if self.ctl.hand_back else code)
-
-    def _quick_stop(self, cause: str, **said) -> None:
-        """The e-stop thread's quick stop on every drive, and its log line; none while the
-        drives are still stopped by a confirmed one (MotorBus.still_stopped)."""
-        if self.bus.still_stopped():
-            return
-        failures = self.bus.quick_stop_all()
-        self.log("quick_stop", cause=cause, silent_drives=len(failures), **said, **self.bus.last_quick_stop)
 
     # ----- the control thread ----------------------------------------------------------------
     def apply(self, writes: list[Write], went_out: list[float] | None = None) -> None:
         """Execute, feeding failures back; bounded: a fault's quick stop ends the chain."""
         for _ in range(3):
-            events = execute(self.bus, writes, went_out)
-            if any(w.op == "quick_stop_all" for w in writes):  # its time stamp is when every drive was told
+            events = self.bus.execute(writes, went_out)
+            if any(w.op == BusOp.QUICK_STOP_ALL for w in writes):  # its time stamp is when every drive was told
                 self.log(
                     "quick_stop",
                     cause=None if self.ctl.last_error is None else self.ctl.last_error.code,
@@ -339,18 +203,9 @@ class MotorNode:
             if not events:
                 return
             if any(getattr(ev, "code", None) == "STOP_LATCHED" for ev in events):
-                # a quick stop latched while these writes went out; the e-stop thread's verdict on
-                # it goes first: the tube monitor's (the lock waits for it to be said), a hand-back
-                # which that refusal then does not fault; an e-stop's; the watchdog's (stale data)
-                with self._tube_lock:
-                    left, self.tube_stop = self.tube_stop, None
-                if left is not None:
-                    events = [left, *events]
-                elif self.estop is not None:  # an e-stop's own quick stop: the e-stop is the verdict
-                    self.take_estop()
-                elif self.stale_stop is not None:
-                    stale, self.stale_stop = self.stale_stop, None
-                    events = [stale, *events]
+                # a quick stop latched while these writes went out: its verdict is in the
+                # arbiter (put with the quick stop, under its lock) and is the cause
+                self.take_stops()
             state = self.ctl.state
             writes = [w for ev in events for w in self.ctl.handle(ev)]
             if self.ctl.state != state:
@@ -359,12 +214,7 @@ class MotorNode:
     def step(self, msg) -> None:
         ctl = self.ctl
         before = (ctl.state, ctl.control)
-        if (
-            isinstance(msg, StateCommand)
-            and msg.command == "enable"
-            and self.estop is None
-            and not self.estop_now.is_set()
-        ):
+        if isinstance(msg, StateCommand) and msg.command == "enable" and not self.arbiter.pending(Estop):
             self.bus.clear_stops()  # an explicit enable, with no e-stop pending, lifts the stop latch
         self.apply(ctl.handle(msg))
         err = None if ctl.last_error is None else ctl.last_error.code
@@ -376,38 +226,34 @@ class MotorNode:
             ok = ctl.move is not None and ctl.move.move_id == msg.move_id
             self.log("move_accepted" if ok else "move_refused", move_id=msg.move_id, error=None if ok else err)
 
-    def take_estop(self, taken: int = 0) -> bool:
-        """A pending e-stop, handled before anything queued (what was queued before it is
-        void). Checked before every queued command, so a stream of commands cannot keep the
-        controller from an e-stop the e-stop thread has already written."""
-        estop, self.estop = self.estop, None
-        if estop is None:
-            return False
-        if void := taken + len(drain(self.inbox)):
+    def take_stops(self, taken: int = 0) -> bool:
+        """Every pending stop, in the arbiter's order, before anything queued; an e-stop voids
+        what was queued before it (`taken`: commands already taken off the queue)."""
+        stops = self.arbiter.take()
+        if any(isinstance(stop, Estop) for stop in stops) and (void := taken + len(drain(self.inbox))):
             self.log("superseded", by="estop", commands=void)
-        self.step(estop)
-        return True
+        for stop in stops:
+            self.step(stop)
+        return bool(stops)
 
     def cycle(self) -> None:
-        """One control period: queued commands, the drives' status if asked, a tick, publish."""
+        """One control period: pending stops, queued commands, the drives' status if asked, a
+        tick, publish."""
         ctl, bus = self.ctl, self.bus
-        self.take_estop()
-        stale, self.stale_stop = self.stale_stop, None
-        if stale is not None:
-            self.step(stale)
-        left, self.tube_stop = self.tube_stop, None
-        if left is not None:
-            self.step(left)
+        self.take_stops()
         refused, self.refused = self.refused, None
         if refused is not None:
             self.step(refused)
+        if self.orchestrator_lost:
+            self.orchestrator_lost = False
+            self.step(OrchestratorLost())
         deadline = time.monotonic() + COMMAND_WINDOW_S
         while True:
             try:
                 msg = self.inbox.get(timeout=max(0.0, deadline - time.monotonic()))
             except queue.Empty:
                 break
-            if self.take_estop(taken=1):  # arrived meanwhile: it goes first, and voids this command too
+            if self.arbiter.pending(Estop) and self.take_stops(taken=1):  # it goes first, and voids this one too
                 continue
             self.step(msg)
         reached = None
@@ -419,7 +265,7 @@ class MotorNode:
         state = ctl.state
         writes = ctl.tick(reached)
         streaming = ctl.move is not None and ctl.move.execution.streamed
-        sent = any(w.op == "move_to" for w in writes)
+        sent = any(w.op == BusOp.MOVE_TO for w in writes)
         t_set, went_out = time.perf_counter(), []
         self.apply(writes, went_out)
         if sent:
@@ -429,29 +275,33 @@ class MotorNode:
         if self._running is not None and ctl.move is not self._running:  # ended in this cycle, however
             self._move_ended(self._running)
         self._running = ctl.move
-        if ctl.trip is not None:  # the monitor's verdict in the cycle: the same stop as the e-stop thread's
-            why, ctl.trip = ctl.trip, None
-            if self.tube_stop is None:  # (unless that thread has just made it)
-                self._guarded(lambda: self.tube_exceeded_stop(why, "INTERFERENCE"))
+        if (trip := ctl.take_trip()) is not None:  # the monitor's verdict in the cycle: the stop thread's stop
+            self.stops.monitor_stop(trip.message, "INTERFERENCE", trip.deviation)
         if ctl.state != state:
             self.log("state", state=ctl.state.value, control=ctl.control, cause="tick", error=ctl.last_error.code)
+        self._publish(sent)
+
+    def _publish(self, sent: bool) -> None:
+        """The operating state and the joint state at state_hz, on a fixed grid; while a stream
+        runs, right after a set of targets went out (the readings never delay the next set)."""
+        ctl, bus = self.ctl, self.bus
         now = time.monotonic()
-        # While a stream runs the readings follow a set of targets, so they never delay the next one.
         streaming = ctl.move is not None and ctl.move.execution.streamed
-        if now >= self.next_pub and (not streaming or sent or now - self.next_pub > self.period):
-            # On a fixed grid (a late cycle does not push every later one back); after a stall
-            # of more than a period, a new grid from now.
-            self.next_pub = self.next_pub + self.period if now - self.next_pub < self.period else now + self.period
-            self.pub_state.put(encode(ctl.snapshot()))
-            try:
-                measured = _measured_js(bus, self.gear_ratio, self.home, now)
-                ctl.on_drive_torques([e * 1000.0 for e in measured.effort], ctl.clock())
-                self.pub_js.put(encode(measured))
-                if (setpoint := ctl.setpoint(now)) is not None:  # (now: the controller's clock too)
-                    move_id, q = setpoint
-                    self.pub_setpoint.put(encode(MotorsSetpointJs(stamp=now, move_id=move_id, position=q.tolist())))
-            except MotorError as exc:
-                self.apply(ctl.handle(BusFailure(exc.code, str(exc))))
+        if now < self.next_pub or (streaming and not sent and now - self.next_pub <= self.period):
+            return
+        # On a fixed grid (a late cycle does not push every later one back); after a stall of
+        # more than a period, a new grid from now.
+        self.next_pub = self.next_pub + self.period if now - self.next_pub < self.period else now + self.period
+        self.pub_state.put(encode(ctl.snapshot()))
+        try:
+            drives = [bus.motion(j) for j in range(3)]  # one exchange per drive: the control cycle stays short
+            ctl.on_drive_torques([d["torque_mNm"] for d in drives], ctl.clock())
+            self.pub_js.put(encode(_measured_js(drives, self.gear_ratio, self.home, now)))
+            if (setpoint := ctl.setpoint(now)) is not None:  # (now: the controller's clock too)
+                move_id, q = setpoint
+                self.pub_setpoint.put(encode(MotorsSetpointJs(stamp=now, move_id=move_id, position=q.tolist())))
+        except MotorError as exc:
+            self.apply(ctl.handle(BusFailure(exc.code, str(exc))))
 
     def _move_ended(self, mv) -> None:
         """A move is over (done, stopped or handed back): said in the log, with how its
@@ -459,27 +309,20 @@ class MotorNode:
         said = {
             "move_id": mv.move_id,
             "strategy": mv.strategy,
-            "tube_deviation_deg": round(math.degrees(mv.tube), 4),
-            "targets_after_ms_max": round(mv.targets_after * 1e3, 2),
-            "target_skew_ms_max": round(mv.target_skew * 1e3, 2),
+            "tube_deviation_deg": round(math.degrees(mv.monitor.deviation_max), 4),
+            **mv.runner.summary(),
         }
-        if mv.execution.streamed:
+        if mv.execution.streamed and (sets := self._set_times):
             said |= {
-                "stream_late_ms_max": round(mv.stream_late * 1e3, 2),
-                "stream_sets_skipped": mv.stream_skipped,
-                "stream_offset_ms_max": round(float(np.max(np.abs(mv.stream_offsets))) * 1e3, 2),
-                "stream_offset_residual_ms_max": round(mv.offset_residual * 1e3, 2),
+                "set_ms_p50": round(float(np.percentile(sets, 50)) * 1e3, 2),
+                "set_ms_p99": round(float(np.percentile(sets, 99)) * 1e3, 2),
+                "set_ms_max": round(max(sets) * 1e3, 2),
             }
-            if sets := self._set_times:
-                said |= {
-                    "set_ms_p50": round(float(np.percentile(sets, 50)) * 1e3, 2),
-                    "set_ms_p99": round(float(np.percentile(sets, 99)) * 1e3, 2),
-                    "set_ms_max": round(max(sets) * 1e3, 2),
-                }
         self._set_times = []
         self.log("move_ended", **said, error=None if self.ctl.last_error is None else self.ctl.last_error.code)
 
     def run(self, stop: threading.Event, announce: Callable[[], None]) -> None:
+        self.ctl.own()
         self.apply([w for j in range(3) for w in (Write("configure", j), Write("disable", j))])
         announce()  # subscribed, and the drives configured and disabled
         while not stop.is_set():
@@ -517,8 +360,7 @@ class MotorNode:
         """Stop and disable every drive, say DISABLED, release the bus."""
         for s in self.subs:
             s.undeclare()
-        self._closing.set()
-        self._estop_worker.join(timeout=2)
+        self.stops.close()
         try:
             self.bus.quick_stop_all()
             for j in range(3):
@@ -555,6 +397,7 @@ def serve(cfg: StackConfig, log: EventLog):
     device, geometry = loaded.device, loaded.geometry
     checker = ValidityChecker(geometry)
     home = geometry.q_home
+    motion = Motion.of(device)
     with compiling(log, "motor"):
         log("loading", what="aspect A3 grid")
         aspect, _ = load_or_build(checker)
@@ -563,7 +406,7 @@ def serve(cfg: StackConfig, log: EventLog):
         # and the first move_jp must not wait for its certification.
         log("loading", what="certifier and curve prediction kernels")
         certifier.compile(home + np.radians([2.0, -2.0, 2.0]), home, tube=True)
-        compile_prediction()  # and the curve prediction every move_jp runs on the control thread
+        compile_prediction(motion)  # and the curve prediction every move_jp runs on the control thread
     log("waiting_for_bus", port=cfg.modbus_port or None, ports_file=None if cfg.modbus_port else cfg.ports_file)
     frame = JointFrame.of(geometry.q_home, geometry.joint_lower, geometry.joint_upper)
     # The bus before the token: a motor service that cannot reach its drives is not ready.
@@ -571,13 +414,10 @@ def serve(cfg: StackConfig, log: EventLog):
 
     def make(session: zenoh.Session) -> MotorNode:
         ctl = MotorController(
-            bus.limits,
+            Drives(bus.limits, device.motors.gear_ratio, motion, radius_budget(device)),
             certifier.certify,
             cfg.watchdog_s,
             time.monotonic,
-            device.motors.gear_ratio,
-            device_tube(device),
-            motion=Motion.of(device),
             hand_back=device.execution.hand_back,
             torque_limit_hold_s=device.execution.torque_limit_hold_s,
         )
@@ -588,8 +428,8 @@ def serve(cfg: StackConfig, log: EventLog):
     return serve_node(make)
 
 
-def _measured_js(bus: MotorBus, gear_ratio: float, home: np.ndarray, now: float) -> MotorsMeasuredJs:
-    st = [bus.motion(j) for j in range(3)]  # one exchange per drive: the control cycle stays short
+def _measured_js(st: list[dict], gear_ratio: float, home: np.ndarray, now: float) -> MotorsMeasuredJs:
+    """The drives' motion readings as the joint-side CRTK measured state (effort in N·m)."""
     return MotorsMeasuredJs(
         stamp=now,
         position=[(s["position"] - home[j]) * gear_ratio for j, s in enumerate(st)],

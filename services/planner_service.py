@@ -25,6 +25,7 @@ from collections.abc import Callable
 import numpy as np
 import zenoh
 
+from motion.budget import planning_tube
 from planner.api import Planner, PlanRequest
 from planner.aspect import load_or_build
 from planner.validity import ValidityChecker
@@ -41,7 +42,6 @@ from schemas.messages import (
     mime_of,
 )
 from services.config import StackConfig, load_device_and_geometry
-from services.execution_tube import planning_tube
 from services.keys import Keys
 from services.log import EventLog
 from services.runtime import serve_node, service_main

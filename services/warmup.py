@@ -54,10 +54,10 @@ KERNEL_STEPS = tuple(s for s in STEPS if s.name != "aspect")  # what the stamp c
 
 def kernel_sources() -> list[Path]:
     """Every source the compiled kernels are made from or call into: the planner and drivers
-    packages whole (a constant a kernel reads may live outside the kernels' folder), and the
-    services' two compiled modules."""
-    files = [*sorted((ROOT / "planner").rglob("*.py")), *sorted((ROOT / "drivers").rglob("*.py"))]
-    return files + [ROOT / "services" / "trajectory.py", ROOT / "services" / "encoder_service.py", Path(__file__)]
+    packages whole (a constant a kernel reads may live outside the kernels' folder), the motion
+    model (its prediction is compiled), and the encoder service's compiled poses."""
+    files = [f for pkg in ("planner", "drivers", "motion") for f in sorted((ROOT / pkg).rglob("*.py"))]
+    return files + [ROOT / "services" / "encoder_service.py", Path(__file__)]
 
 
 def sources_digest() -> str:
@@ -118,7 +118,7 @@ def compile_bytecode() -> None:
     are skipped, so this is quick when nothing changed."""
     import compileall
 
-    for package in ("planner", "drivers", "schemas", "services", "qspm"):
+    for package in ("planner", "drivers", "motion", "schemas", "services", "qspm"):
         try:
             compileall.compile_dir(ROOT / package, quiet=2, workers=1)
         except OSError:  # a read-only install: Python reads the source, as before
@@ -248,9 +248,11 @@ def _makers(checker, aspect) -> dict[str, Callable[[], None]]:
         planner().deep.warm_up()  # the planner service's tube planning (Planner.deep)
 
     def prediction() -> None:
-        from services.trajectory import compile_prediction
+        from drivers.config import load_device
+        from motion.model import Motion
+        from motion.prediction import compile_prediction
 
-        compile_prediction()
+        compile_prediction(Motion.of(load_device()))  # (the compiled signatures do not depend on the device)
 
     def simulator() -> None:
         from drivers.sim.twin import compile_passive

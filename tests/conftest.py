@@ -23,6 +23,9 @@ from planner.validity import ValidityChecker
 REPO = Path(__file__).resolve().parents[1]
 TEST_CACHE = REPO / ".cache" / "test"
 os.environ["QSPM_CACHE_DIR"] = str(TEST_CACHE)
+# Only its control thread may change a motor controller: under the suite (and in every service
+# it starts) a write from any other thread raises (services/motor_controller.py CHECK_OWNER).
+os.environ["QSPM_CHECK_OWNER"] = "1"
 
 # Found by a seeded search: the handle shaft cuts through proximal link C by about 13 mm.
 KNOWN_COLLIDING_DEG = np.array([-1.2, -34.6, -20.4])

@@ -100,9 +100,9 @@ def jerk_tradeoff(planner, motion, limits, gear_ratio: float, starts_deg, factor
     import dataclasses
 
     from drivers.drive_model import ramp_limits
+    from motion.prediction import plan_execution
     from planner.api import PlanRequest
     from planner.planners.base import linf_length
-    from services.trajectory import plan_execution
 
     tol = math.radians(0.5)
     v = limits.joint_speed(gear_ratio)

@@ -15,8 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from planner.api import Planner, PlanRequest, PlanResult, path_lengths
+from planner.api import Planner, PlanRequest, PlanResult
 from planner.paper import TABLE2_MS
+from planner.polyline import path_lengths
 from qspm.bench.reference import GeodesicReference
 from schemas.names import MORPHOLOGIES
 

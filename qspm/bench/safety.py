@@ -18,11 +18,11 @@ from collections import Counter
 
 import numpy as np
 
+from motion.model import STRATEGIES
 from qspm.bench.stack import Running, Trace, _percentiles, reset
 from schemas.messages import Estop, encode
 from services.config import load_config
 from services.keys import Keys
-from services.trajectory import STRATEGIES
 
 KINDS = ("inside", "near", "outside", "home")
 KIND_WEIGHTS = (0.55, 0.25, 0.1, 0.1)

@@ -209,9 +209,9 @@ def _throughput(args: argparse.Namespace) -> int:
 
 def _tube(ctx: Context, args: argparse.Namespace, bench) -> int:
     """What planning in the execution tube costs (bench.tube_cost), Ex1 and Ex2 side by side."""
+    from motion.budget import planning_tube
     from planner.api import Planner
     from services.config import load_config, load_device_and_geometry
-    from services.execution_tube import planning_tube
 
     n = args.n or BOUNDARY_POINTS
     if n < 2:
@@ -306,12 +306,12 @@ def _viz(args: argparse.Namespace, bench) -> int:
 def _jerk(ctx: Context, args: argparse.Namespace, bench) -> int:
     """`qspm bench jerk`: the jerk limit's price on the Table 1 resets, predicted (no stack)."""
     from drivers.sc040b import table_a3_limits
+    from motion.budget import planning_tube
+    from motion.model import Motion
     from planner.api import Planner
     from planner.paper import TABLE1_DEG
     from qspm.bench.motion import jerk_tradeoff
     from services.config import load_config, load_device_and_geometry
-    from services.execution_tube import planning_tube
-    from services.trajectory import Motion
 
     device = load_device_and_geometry(load_config()).device
     planner = Planner(ctx.checker, ctx.aspect(), tube=planning_tube(device))
@@ -330,7 +330,7 @@ def _jerk(ctx: Context, args: argparse.Namespace, bench) -> int:
 
 def _strategies(text: str) -> tuple[str, ...]:
     """`--strategy a,b`: known, distinct names in their order."""
-    from services.trajectory import STRATEGIES
+    from motion.model import STRATEGIES
 
     names = tuple(dict.fromkeys(x.strip() for x in text.split(",") if x.strip()))
     unknown = [x for x in names if x not in STRATEGIES]

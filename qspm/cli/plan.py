@@ -60,10 +60,10 @@ def shown(reply) -> dict:
 
 
 def _plan_here(ctx: Context, req) -> tuple[object, dict]:
+    from motion.budget import planning_tube
     from planner.api import Planner, PlanRequest
     from qspm.cli.common import StderrProgress
     from services.config import load_config, load_device_and_geometry
-    from services.execution_tube import planning_tube
 
     # the planner service's own tube, so a local answer is the one a remote query gets
     planner = Planner(ctx.checker, ctx.aspect(), tube=planning_tube(load_device_and_geometry(load_config()).device))

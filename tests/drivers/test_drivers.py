@@ -577,6 +577,8 @@ def test_a_failing_control_cycle_quick_stops_every_drive_and_faults(sim):
     import zenoh
 
     from drivers.sc040b import MODE_QUICK_STOP
+    from motion.compile import Drives
+    from motion.model import Motion
     from services.config import load_config
     from services.log import EventLog
     from services.motor_controller import MotorController, State
@@ -593,7 +595,9 @@ def test_a_failing_control_cycle_quick_stops_every_drive_and_faults(sim):
     node = None
     try:
         bus.connect()
-        ctl = MotorController(bus.limits, lambda wp: None, 0.12, time.monotonic, DEVICE.motors.gear_ratio)
+        ctl = MotorController(
+            Drives(bus.limits, DEVICE.motors.gear_ratio, Motion.of(DEVICE), None), lambda wp: None, 0.12, time.monotonic
+        )
         node = MotorNode(
             load_config(), session, bus, ctl, EventLog("motor", out), DEVICE.motors.gear_ratio, np.zeros(3)
         )
@@ -612,19 +616,19 @@ def test_a_failing_control_cycle_quick_stops_every_drive_and_faults(sim):
         session.close()
 
 
-def test_a_target_refused_after_the_watchdogs_stop_leaves_stale_data_the_cause(sim):
-    """The watchdog quick-stops the drives (stale encoder data) while the control thread
-    writes a target, which the bus refuses (STOP_LATCHED): the watchdog's stop goes first, so
-    the fault says STALE_STATE (a reset then says why it stopped, and the container tests'
-    set-up move, which makes a move stopped by the watchdog again, saw STOP_LATCHED instead)."""
+@contextlib.contextmanager
+def _motor_node(sim, watchdog_s: float = 0.12):
+    """A MotorNode on the simulated device's drives and a loopback peer session: its stop
+    thread running, its control thread the caller's."""
     import io
 
     import zenoh
 
-    from schemas.messages import StateCommand
+    from motion.compile import Drives
+    from motion.model import Motion
     from services.config import load_config
     from services.log import EventLog
-    from services.motor_controller import MotorController, State, Write
+    from services.motor_controller import MotorController
     from services.motor_service import MotorNode
 
     ports, _ = sim
@@ -637,21 +641,98 @@ def test_a_target_refused_after_the_watchdogs_stop_leaves_stale_data_the_cause(s
     node = None
     try:
         bus.connect()
-        ctl = MotorController(bus.limits, lambda wp: None, 0.12, time.monotonic, DEVICE.motors.gear_ratio)
+        drives = Drives(bus.limits, DEVICE.motors.gear_ratio, Motion.of(DEVICE), None)
+        ctl = MotorController(drives, lambda wp, radii=None: None, watchdog_s, time.monotonic)
         node = MotorNode(
             load_config(), session, bus, ctl, EventLog("motor", io.StringIO()), DEVICE.motors.gear_ratio, np.zeros(3)
         )
-        ctl.on_encoders(np.zeros(3), time.monotonic())
-        node.apply(ctl.handle(StateCommand(command="enable")))
-        assert ctl.state == State.ENABLED, ctl.last_error
-        node.watchdog_stop()  # the e-stop thread's: the quick stop, its verdict left for the control thread
-        node.apply([Write("move_to", 0, (0.0,))])  # the control thread's target, refused by the latch
-        assert ctl.state == State.FAULT and ctl.last_error.code == "STALE_STATE", ctl.last_error
+        yield node, ctl, bus
     finally:
         if node is not None:
             node.close()
         bus.close()
         session.close()
+
+
+def test_a_target_refused_after_the_watchdogs_stop_leaves_stale_data_the_cause(sim):
+    """The watchdog quick-stops the drives (stale encoder data) while the control thread
+    writes a target, which the bus refuses (STOP_LATCHED): the watchdog's stop is the cause,
+    so the fault says STALE_STATE (a reset then says why it stopped)."""
+    from drivers.bus_ops import Write
+    from schemas.messages import StateCommand
+    from services.motor_controller import State
+
+    with _motor_node(sim) as (node, ctl, _):
+        ctl.on_encoders(np.zeros(3), time.monotonic())
+        node.apply(ctl.handle(StateCommand(command="enable")))
+        assert ctl.state == State.ENABLED, ctl.last_error
+        node.stops.watchdog_stop()  # the stop thread's: the quick stop, its verdict left for the control thread
+        node.apply([Write("move_to", 0, (0.0,))])  # the control thread's target, refused by the latch
+        assert ctl.state == State.FAULT and ctl.last_error.code == "STALE_STATE", ctl.last_error
+
+
+def _stop_by(source: str, node) -> None:
+    """One stop source as the motor service makes it: an e-stop's verdict put by its callback
+    and its quick stop by the stop thread; the watchdog's; the move monitor's."""
+    from schemas.messages import Estop
+
+    if source == "estop":
+        node.arbiter.put(Estop(reason="race"))
+        node.stops.quick_stop_now()
+    elif source == "watchdog":
+        node.stops.watchdog_stop()
+    else:
+        node.stops.monitor_stop("race: off the curve", "TUBE_EXCEEDED", 0.01)
+
+
+CAUSE = {"estop": "ESTOP", "watchdog": "STALE_STATE", "monitor": "TUBE_EXCEEDED"}
+
+
+def _race_stops(sim, sources: tuple[str, ...], trials: int) -> None:
+    """Each trial: the drives enabled, then the sources' stops and a target from the control
+    thread released together at a barrier, then the control cycle's take. The cause is the
+    first source in the arbiter's order, whichever came first, and no thread but the control
+    thread writes the controller (ctl.own: a write from another raises)."""
+    from drivers.bus_ops import Write
+    from schemas.messages import StateCommand
+    from services.motor_controller import State
+
+    with _motor_node(sim, watchdog_s=5.0) as (node, ctl, _):
+        ctl.own()
+        for trial in range(trials):
+            ctl.on_encoders(np.zeros(3), time.monotonic())
+            node.step(StateCommand(command="enable"))
+            assert ctl.state == State.ENABLED, (trial, ctl.last_error)
+            barrier, errors = threading.Barrier(len(sources) + 1), []
+
+            def stop(source: str, barrier=barrier, errors=errors) -> None:
+                try:
+                    barrier.wait(timeout=5)
+                    _stop_by(source, node)
+                except BaseException as exc:  # noqa: BLE001 - reported below
+                    errors.append(exc)
+
+            threads = [threading.Thread(target=stop, args=(src,)) for src in sources]
+            for t in threads:
+                t.start()
+            barrier.wait(timeout=5)
+            node.apply([Write("move_to", 0, (0.0,))])  # refused if a quick stop latched first
+            for t in threads:
+                t.join(timeout=5)
+            assert not errors and not any(t.is_alive() for t in threads), errors
+            node.take_stops()  # the control cycle's
+            assert ctl.state == State.FAULT and ctl.last_error.code == CAUSE[sources[0]], (trial, ctl.last_error)
+            assert not node.arbiter.pending()
+
+
+@pytest.mark.parametrize("source", list(CAUSE))
+def test_a_stop_raced_against_a_target_is_the_cause(sim, source):
+    _race_stops(sim, (source,), trials=40)
+
+
+@pytest.mark.parametrize("pair", [("estop", "watchdog"), ("estop", "monitor"), ("watchdog", "monitor")])
+def test_two_stops_raced_leave_the_first_in_the_arbiters_order_the_cause(sim, pair):
+    _race_stops(sim, pair, trials=30)
 
 
 class StaleFiveSlave(LateSlave):

@@ -11,12 +11,13 @@ import pytest
 
 from drivers.config import load_device
 from drivers.sc040b import table_a3_limits
+from motion.model import Motion
+from motion.prediction import plan_execution
 from planner.api import PlanRequest
 from planner.aspect import NEIGHBOUR_OFFSETS
 from planner.planners.base import linf_length
 from planner.planners.gridsearch import GridSearch
 from planner.planners.timefield import TimeField
-from services.trajectory import plan_execution
 from tests.conftest import TABLE1_DEG
 
 
@@ -111,7 +112,9 @@ def test_synchronized_resets_take_at_most_5_percent_over_the_bound_plus_ramps(pl
     for point in TABLE1_DEG:
         q0 = np.radians(point)
         res = planner.plan(PlanRequest(q0, metric="time"))
-        ex = plan_execution(q0, res.waypoints, "synchronized", limits, device.motors.gear_ratio, math.radians(0.5))
+        ex = plan_execution(
+            q0, res.waypoints, "synchronized", limits, device.motors.gear_ratio, math.radians(0.5), Motion.of(device)
+        )
         segments = len(res.waypoints) - 1
         target = bound_field.bound_rad(q0) / v + segments * v / a
         assert ex.t[-1] <= 1.05 * target, (point, ex.t[-1], target, segments)

@@ -21,16 +21,16 @@ RHO = math.radians(0.5)
 
 
 @pytest.fixture(scope="module")
-def device_tube():
+def radius_budget():
     from drivers.config import load_device
-    from services.execution_tube import planning_tube
+    from motion.budget import planning_tube
 
     return planning_tube(load_device())
 
 
 @pytest.fixture(scope="module")
-def tube_planner(checker, aspect, device_tube):
-    return Planner(checker, aspect, tube=device_tube)
+def tube_planner(checker, aspect, radius_budget):
+    return Planner(checker, aspect, tube=radius_budget)
 
 
 def _states_near(waypoints: np.ndarray, radius: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -168,13 +168,13 @@ def test_a_goal_without_room_to_settle_is_refused_with_one_that_has_room(planner
     assert refused >= 8  # a boundary sample is on the edge: its ball reaches out
 
 
-def test_a_move_that_does_not_move_is_certified_in_its_goal_ball(tube_planner, device_tube):
+def test_a_move_that_does_not_move_is_certified_in_its_goal_ball(tube_planner, radius_budget):
     """start == goal: the device only settles at its goal, so the tube there is the goal radius."""
     res = tube_planner.plan(PlanRequest(tube_planner.home, tube_planner.home, timeout=1.0))
-    assert res.ok and res.certificate.tube == device_tube.goal_radius
+    assert res.ok and res.certificate.tube == radius_budget.goal_radius
 
 
-def test_entry_paths_are_grid_paths_into_the_deep_cells(aspect, checker, device_tube):
+def test_entry_paths_are_grid_paths_into_the_deep_cells(aspect, checker, radius_budget):
     """From ends on dA3: every entry path starts at the end, then runs through A3 cell centres by
     26-connected steps that cut no corner (straight runs merged), and ends in a deep cell whose
     depth is the tube's; its cells hold the taper by their depth where they are not deep."""
@@ -183,7 +183,7 @@ def test_entry_paths_are_grid_paths_into_the_deep_cells(aspect, checker, device_
     deep = aspect.deep.certified_flat.reshape(aspect.shape)
     found = 0
     for q in aspect.sample_boundary(40, np.random.default_rng(11), checker=checker):
-        for poly in search.paths(q, device_tube.slope, device_tube.radius):
+        for poly in search.paths(q, radius_budget.slope, radius_budget.radius):
             found += 1
             assert poly[0].tolist() == q.tolist()
             cells = np.rint((poly[1:] - aspect.lower) / aspect.resolution).astype(np.int64)

@@ -11,25 +11,22 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from drivers.bus_ops import BusFailure, QuickStopReport, Write
 from drivers.config import load_device
 from drivers.drive_model import ramp_limits, ramp_step
 from drivers.sc040b import table_a3_limits
+from motion.compile import Drives
+from motion.model import Motion
+from motion.prediction import plan_execution
+from planner.polyline import distance_to_polyline
 from schemas.messages import Estop, MoveJp, ServoJf, StateCommand
-from services.motor_controller import (
-    BusFailure,
-    MotorController,
-    QuickStopReport,
-    Refused,
-    State,
-    WatchdogStop,
-    Write,
-    distance_to_polyline,
-)
-from services.trajectory import plan_execution
+from services.motor_controller import MotorController, State
+from services.motor_events import Refused, WatchdogStop
 
 HOME = np.radians([-45.0, 11.9, -101.9])
 LIMITS = table_a3_limits(load_device().motors)
 GEAR = load_device().motors.gear_ratio
+MOTION = Motion.of(load_device())
 
 
 class FakeClock:
@@ -87,11 +84,11 @@ class FakeBus:
         return bool(np.allclose(self.q, self.target, atol=1e-9))
 
 
-def make(certified=True, q=HOME, certify=None):
+def make(certified=True, q=HOME, certify=None, budget=None):
     clock = FakeClock()
     bus = FakeBus(q)
     certify = certify or (lambda wp, tube=None: Cert(certified, None if certified else "self_collision"))
-    ctl = MotorController(LIMITS, certify, 0.1, clock, GEAR)
+    ctl = MotorController(Drives(LIMITS, GEAR, MOTION, budget), certify, 0.1, clock)
     ctl.on_encoders(bus.q.copy(), clock())
     return ctl, bus, clock
 
@@ -290,7 +287,10 @@ def test_measured_motion_stays_on_the_predicted_curve():
         ctl.handle(MoveJp(move_id=strategy, waypoints=[HOME.tolist(), goal.tolist()], strategy=strategy))
         mv = ctl.move
         run(ctl, bus, clock, 10.0)
-        assert ctl.move is None and math.degrees(mv.tube) < 0.1, (strategy, math.degrees(mv.tube))
+        assert ctl.move is None and math.degrees(mv.monitor.deviation_max) < 0.1, (
+            strategy,
+            math.degrees(mv.monitor.deviation_max),
+        )
 
 
 @settings(max_examples=25, deadline=None)
@@ -301,70 +301,70 @@ def test_measured_motion_stays_on_the_predicted_curve():
     tolerance_deg=st.sampled_from([0.05, 0.5, 1.0]),
 )
 def test_the_compiled_prediction_is_the_drive_model_interpreted(points, offset_deg, strategy, tolerance_deg):
-    """services.trajectory compiles its simulation loops and the drive model (ramp_step and
+    """motion.prediction compiles its simulation loops and the drive model (ramp_step and
     servo_step) with numba; the same loops run by Python over drivers.drive_model itself (the
     model the simulated device moves by) give the same samples, bit for bit."""
-    import services.trajectory as trajectory
+    import motion.prediction as prediction
     from drivers.drive_model import servo_step
 
     wp = np.radians(np.array(points))
     q0 = wp[0] + np.radians(offset_deg)
-    motion = trajectory.default_motion()
+    motion = MOTION
     servo = np.asarray(motion.servo)
     if strategy == "smooth":
         ex = plan_execution(q0, wp, strategy, LIMITS, GEAR, math.radians(tolerance_deg), motion)
         full = ramp_limits(LIMITS.ramp_speed_raw, LIMITS.ramp_accel_raw, LIMITS.ramp_accel_raw, GEAR)
-        t, q, v, seg = trajectory.predict_stream(q0, ex.stream, ex.stream_period, motion.servo, full)
-        per_target = math.ceil(ex.stream_period / trajectory.DT_S - 1e-9)
+        t, q, v, seg = prediction.predict_stream(q0, ex.stream, ex.stream_period, motion.servo, full)
+        per_target = math.ceil(ex.stream_period / prediction.DT_S - 1e-9)
         dt = ex.stream_period / per_target
-        loop = trajectory._simulate_stream
-        args = (q0, ex.stream, dt, per_target, round(trajectory.CONTROL_PERIOD_S / dt), int(600 / dt), servo)
+        loop = prediction._simulate_stream
+        args = (q0, ex.stream, dt, per_target, round(prediction.CONTROL_PERIOD_S / dt), int(600 / dt), servo)
         args += (np.asarray(full),)
         goal = ex.stream[-1]
     else:
-        segments = trajectory.segments_for(q0, wp, strategy, LIMITS)
-        t, q, v, seg = trajectory.predict(q0, segments, math.radians(tolerance_deg), GEAR, strategy == "synchronized")
+        segments = prediction.segments_for(q0, wp, strategy, LIMITS)
+        t, q, v, seg = prediction.predict(
+            q0, segments, math.radians(tolerance_deg), GEAR, strategy == "synchronized", servo=motion.servo
+        )
         goals = np.array([s.goal for s in segments])
         limits = np.array([[ramp_limits(v, a, a, GEAR) for v, a in zip(s.speed_raw, s.accel_raw)] for s in segments])
-        per_check = max(1, round(trajectory.CONTROL_PERIOD_S / trajectory.DT_S))
+        per_check = max(1, round(prediction.CONTROL_PERIOD_S / prediction.DT_S))
         args = (
             q0,
             goals,
             limits,
             math.radians(tolerance_deg),
             strategy == "synchronized",
-            trajectory.DT_S,
+            prediction.DT_S,
             per_check,
-            int(trajectory.MAX_DURATION_S / trajectory.DT_S),
+            int(prediction.MAX_DURATION_S / prediction.DT_S),
             servo,
         )
-        loop = trajectory._simulate
+        loop = prediction._simulate
         goal = wp[-1]
     # the loops' callees, interpreted: the drive model itself and the helpers over it
     swapped = {"_ramp_step": ramp_step, "_servo_step": servo_step}
-    swapped |= {name: getattr(trajectory, name).py_func for name in ("_servo_all", "_reached", "_grow", "_record")}
-    compiled = {name: getattr(trajectory, name) for name in swapped}
+    swapped |= {name: getattr(prediction, name).py_func for name in ("_servo_all", "_reached", "_grow", "_record")}
+    compiled = {name: getattr(prediction, name) for name in swapped}
     try:
         for name, f in swapped.items():
-            setattr(trajectory, name, f)
+            setattr(prediction, name, f)
         t_py, q_py, v_py, k_py = loop.py_func(*args)
     finally:
         for name, f in compiled.items():
-            setattr(trajectory, name, f)
+            setattr(prediction, name, f)
     assert np.array_equal(t, t_py) and np.array_equal(q, q_py)
     assert np.array_equal(v, v_py) and np.array_equal(seg, k_py)
     # within a motor count of the goal, the speed reading 0 (what the drives report as target reached)
     assert np.all(np.abs(q[-1] - goal) < 2 * servo[7]) and np.all(np.abs(v[-1]) < servo[8])
-    assert t[-1] < trajectory.MAX_DURATION_S
+    assert t[-1] < prediction.MAX_DURATION_S
 
 
 def _tube_controller(certify=None):
     """A controller with the device's execution tube (the motor service's own budget)."""
-    from services.execution_tube import device_tube
+    from motion.budget import radius_budget
 
-    ctl, bus, clock = make(certify=certify)
-    ctl.tube = device_tube(load_device())
-    return ctl, bus, clock
+    return make(certify=certify, budget=radius_budget(load_device()))
 
 
 def test_a_move_followed_within_its_tube_runs_to_its_end_and_says_its_radius():
@@ -383,11 +383,16 @@ def test_a_move_followed_within_its_tube_runs_to_its_end_and_says_its_radius():
         wps = [HOME, HOME + np.radians([8.0, -3.0, 4.0]), HOME + np.radians([2.0, 5.0, -6.0])]
         ctl.handle(MoveJp(move_id=strategy, waypoints=[w.tolist() for w in wps], strategy=strategy))
         mv = ctl.move
-        assert mv is not None and mv.radius > ctl.tube.limit and ctl.snapshot().tube_radius == mv.radius
+        assert (
+            mv is not None and mv.plan.radius > ctl.drives.budget.limit and ctl.snapshot().tube_radius == mv.plan.radius
+        )
         assert seen[-1] is not None and seen[-1][0] == 0.0  # none asked for at the start (planner/tube.py)
         run(ctl, bus, clock, 20.0)
         assert ctl.move is None and ctl.state == State.ENABLED, ctl.last_error
-        assert mv.tube < ctl.tube.limit / 2, (strategy, math.degrees(mv.tube))
+        assert mv.monitor.deviation_max < ctl.drives.budget.limit / 2, (
+            strategy,
+            math.degrees(mv.monitor.deviation_max),
+        )
 
 
 @pytest.mark.parametrize("told", [True, False])
@@ -440,19 +445,19 @@ def test_a_device_that_leaves_its_tube_is_stopped_with_tube_exceeded():
         bus.advance(0.01)
         bus.q[0] = HOME[0]  # joint A held where it started
         ctl.on_encoders(bus.q.copy(), clock())
-        worst = max(worst, ctl.move.tube if ctl.move else 0.0)
+        worst = max(worst, ctl.move.monitor.deviation_max if ctl.move else 0.0)
     assert ctl.state == State.FAULT and ctl.last_error.code == "TUBE_EXCEEDED", ctl.last_error
     assert writes == [Write("quick_stop_all")] and ctl.move is None
     assert "from the predicted curve" in ctl.last_error.message
-    assert worst <= ctl.tube.limit  # every cycle before the stop was within the limit
+    assert worst <= ctl.drives.budget.limit  # every cycle before the stop was within the limit
 
 
 def test_a_curve_runs_only_in_its_tube_but_from_a_start_without_room():
-    """A start with room (its ball of TubeBudget.room certified): a curve whose tube fails is
+    """A start with room (its ball of RadiusBudget.room certified): a curve whose tube fails is
     refused, though the curve alone would be certified. A start without room (at ∂A3, where a
     reset must still work): the tube from the first of START_ZONES after the start that
     certifies, said in the notice and the state, else the curve alone."""
-    from services.execution_tube import START_ZONES
+    from motion.budget import START_ZONES
 
     def fake(room: bool, zone_ok: bool):
         def certify(wp, tube=None):
@@ -477,7 +482,7 @@ def test_a_curve_runs_only_in_its_tube_but_from_a_start_without_room():
         snap = ctl.snapshot()
         assert ctl.move is not None and "the start has no room for a tube" in snap.notice, ctl.last_error
         if zone_ok:
-            assert snap.tube_from == START_ZONES[0] and snap.tube_radius > ctl.tube.limit
+            assert snap.tube_from == START_ZONES[0] and snap.tube_radius > ctl.drives.budget.limit
             assert f"from {math.degrees(START_ZONES[0]):.0f} deg after the start" in snap.notice
         else:
             assert snap.tube_radius == 0.0 and "certified along the curve only" in snap.notice
@@ -489,12 +494,12 @@ def test_the_tube_holds_every_quick_stop_of_the_twin():
     """The braking part of the radius is the twin's own quick stop: from full speed on every
     joint, the twin's drives come to rest within the budget's stopping distance."""
     from drivers.sim.twin import MechanismTwin
+    from motion.budget import RadiusBudget
     from planner.geometry import load_geometry
-    from services.execution_tube import TubeBudget
 
     device = load_device()
     twin = MechanismTwin(load_geometry(), device, HOME.copy())
-    budget = TubeBudget.of(0.0, 0.05, 4096, device.encoders.rate_hz)
+    budget = RadiusBudget.of(0.0, 0.05, 4096, device.encoders.rate_hz)
     braking_and_growth = budget.segment_radius((LIMITS.ramp_speed_raw,) * 3, (LIMITS.ramp_accel_raw,) * 3, GEAR)
     growth = budget.detection_s * math.sqrt(3) * ramp_limits(LIMITS.ramp_speed_raw, 1, 1, GEAR)[0]
     braking = braking_and_growth - budget.encoder_step - budget.chord - growth
@@ -512,23 +517,25 @@ def test_the_tube_holds_every_quick_stop_of_the_twin():
     assert np.linalg.norm(twin.q - q0) <= braking * (1 + 1e-6), (np.degrees(twin.q - q0), math.degrees(braking))
 
 
-def test_the_estop_threads_tube_check_reads_the_controller_and_its_stop_faults_it():
-    """What the motor service's e-stop thread asks at every reading (tube_exceeded: nothing
-    while the reading is within the limit, why once it is not), and the stop it then writes
-    reaching the controller (TubeStop: FAULT TUBE_EXCEEDED; nothing to fault when not enabled)."""
-    from services.motor_controller import TubeStop
+def test_the_stop_threads_tube_check_reads_the_controller_and_its_stop_faults_it():
+    """What the motor service's stop thread asks at every reading (tube_check: nothing while
+    the reading is within the limit, a trip once it is not, changing nothing), and the stop it
+    then writes reaching the controller (TubeStop: FAULT TUBE_EXCEEDED; nothing to fault when
+    not enabled)."""
+    from services.motor_events import TubeStop
 
     ctl, bus, clock = _tube_controller()
-    assert ctl.tube_exceeded() is None and ctl.handle(TubeStop("x")) == []  # no move, not enabled
+    assert ctl.tube_check() is None and ctl.handle(TubeStop("x")) == []  # no move, not enabled
     enable(ctl, bus)
     goal = HOME + np.radians([6.0, 0.0, 0.0])
     ctl.handle(MoveJp(move_id="t", waypoints=[HOME.tolist(), goal.tolist()], strategy="synchronized"))
     bus.apply(ctl.tick())
-    assert ctl.tube_exceeded() is None
+    assert ctl.tube_check() is None
     ctl.on_encoders(HOME + np.radians([0.0, 0.5, 0.0]), clock())  # half a degree off the curve
-    why = ctl.tube_exceeded()
-    assert why is not None and "0.500 deg from the predicted curve" in why and ctl.state == State.ENABLED
-    assert ctl.handle(TubeStop(why)) == [Write("quick_stop_all")]
+    trip = ctl.tube_check()
+    assert trip is not None and "0.500 deg from the predicted curve" in trip.message and ctl.state == State.ENABLED
+    assert trip.code == "TUBE_EXCEEDED" and ctl.move.monitor.deviation_max < trip.deviation  # only read
+    assert ctl.handle(TubeStop(trip.message, deviation=trip.deviation)) == [Write("quick_stop_all")]
     assert ctl.state == State.FAULT and ctl.last_error.code == "TUBE_EXCEEDED" and ctl.move is None
 
 
@@ -567,7 +574,7 @@ def test_late_on_the_fly_switches_stay_within_the_limits_of_the_segments_they_en
     prediction does: readings up to an encoder period old and quantised to a count, control
     cycles of 5-20 ms, targets reaching the drives 4-12 ms after the decision. Moves through
     via points never trip the monitor, whose limit on a segment entered on the fly carries the
-    switch's allowance (TubeBudget.switch_errors); the device file's limit alone would have
+    switch's allowance (RadiusBudget.switch_errors); the device file's limit alone would have
     been exceeded (the case the allowance is for), and `synchronized` gets none."""
     from drivers.encoder_protocol import COUNTS_PER_REV
 
@@ -583,7 +590,9 @@ def test_late_on_the_fly_switches_stay_within_the_limits_of_the_segments_they_en
         ctl.handle(MoveJp(move_id=f"late{trial}", waypoints=[w.tolist() for w in wps], strategy="paper"))
         mv = ctl.move
         assert mv is not None and mv.strategy == "paper", ctl.last_error
-        assert mv.limits[0] == ctl.tube.limit and np.all(mv.limits[1:] > ctl.tube.limit)
+        assert mv.plan.monitor_limits[0] == ctl.drives.budget.limit and np.all(
+            mv.plan.monitor_limits[1:] > ctl.drives.budget.limit
+        )
         history = [(clock.t, bus.q.copy())]
         for _ in range(3000):  # bounded: 30 s of 10 ms cycles at most
             cycle = rng.uniform(0.005, 0.020)
@@ -594,18 +603,18 @@ def test_late_on_the_fly_switches_stay_within_the_limits_of_the_segments_they_en
             age = rng.uniform(0.0, 0.005)
             stamp, q_then = next((t, q) for t, q in reversed(history) if t <= clock.t - age)
             ctl.on_encoders(np.round(q_then / count) * count, stamp)
-            assert ctl.tube_exceeded() is None, ctl.tube_exceeded()
+            assert ctl.tube_check() is None, ctl.tube_check()
             for ev in bus.apply(ctl.tick(bus.reached() if ctl.wants_drive_status() else None)):
                 bus.apply(ctl.handle(ev))
             assert ctl.state == State.ENABLED, ctl.last_error
             if ctl.move is None:
                 break
         assert ctl.move is None and bus.reached()
-        worst_excess = max(worst_excess, mv.tube - ctl.tube.limit)
+        worst_excess = max(worst_excess, mv.monitor.deviation_max - ctl.drives.budget.limit)
     assert worst_excess > 0  # the device file's limit alone would have tripped
     ctl, _ = _tube_controller()[:2]
-    ex = plan_execution(HOME, np.array(wps), "synchronized", LIMITS, GEAR, math.radians(0.5))
-    assert np.all(ctl.tube.switch_errors(ex) == 0.0)
+    ex = plan_execution(HOME, np.array(wps), "synchronized", LIMITS, GEAR, math.radians(0.5), MOTION)
+    assert np.all(ctl.drives.budget.switch_errors(ex) == 0.0)
 
 
 def test_a_target_refused_by_an_estops_latch_leaves_the_estop_as_the_cause():
@@ -631,7 +640,7 @@ def test_the_setpoint_is_the_predicted_curve_at_the_monitors_instant():
     goal = HOME + np.radians([6.0, -4.0, 2.0])
     ctl.handle(MoveJp(move_id="sp", waypoints=[HOME.tolist(), goal.tolist()], strategy="synchronized"))
     bus.apply(ctl.tick())
-    mv, sent = ctl.move, ctl.move.sent_at
+    mv, sent = ctl.move, ctl.move.runner.sent_at
     ex = mv.execution
     move_id, q = ctl.setpoint(sent + 0.4)
     assert move_id == "sp" and np.allclose(q, [np.interp(0.4, ex.t, ex.q[:, j]) for j in range(3)])

@@ -12,6 +12,7 @@ import os
 import numpy as np
 import pytest
 
+from drivers.bus_ops import Write
 from drivers.config import load_device
 from drivers.encoder_protocol import COUNTS_PER_REV
 from drivers.sc040b import (
@@ -25,11 +26,14 @@ from drivers.sc040b import (
     to_words,
 )
 from drivers.sim.twin import MechanismTwin
+from motion.budget import radius_budget
+from motion.compile import Drives
+from motion.model import Motion
+from motion.prediction import plan_execution, stream_accel_raw
 from planner.geometry import load_geometry
 from schemas.messages import MoveJp, StateCommand
-from services.execution_tube import device_tube
-from services.motor_controller import MotorController, State, TubeStop, Write
-from services.trajectory import Motion, plan_execution, stream_accel_raw
+from services.motor_controller import MotorController, State
+from services.motor_events import TubeStop
 
 DEVICE = load_device()
 GEOMETRY = load_geometry()
@@ -101,16 +105,10 @@ class Loop:
         self.t = 100.0
         self.twin = MechanismTwin(GEOMETRY, DEVICE, np.asarray(q0, dtype=float).copy())
         self.bus = TwinBus(self.twin)
-        self.ctl = MotorController(
-            table_a3_limits(DEVICE.motors),
-            lambda wp, tube=None: Ok(),
-            0.1,
-            lambda: self.t,
-            DEVICE.motors.gear_ratio,
-            device_tube(DEVICE),
-            motion=Motion.of(DEVICE),
-            hand_back=hand_back,
+        drives = Drives(
+            table_a3_limits(DEVICE.motors), DEVICE.motors.gear_ratio, Motion.of(DEVICE), radius_budget(DEVICE)
         )
+        self.ctl = MotorController(drives, lambda wp, tube=None: Ok(), 0.1, lambda: self.t, hand_back=hand_back)
         self.samples: list[tuple[float, np.ndarray]] = []
         self.trips: list[float] = []
         self.read()
@@ -130,15 +128,12 @@ class Loop:
                 self.twin.external = np.asarray(push(self.t - t0), dtype=float)
             ctl = self.ctl
             self.bus.apply(ctl.tick(self.bus.reached() if ctl.wants_drive_status() else None))
-            if ctl.trip is not None:  # the service's tube stop: the quick stop, then the controller's verdict
-                why, ctl.trip = ctl.trip, None
+            # the service's monitor stop: the quick stop, then the controller's verdict; from the
+            # tick's own check, else from the stop thread's check of the reading
+            if (trip := ctl.take_trip() or ctl.tube_check()) is not None:
                 self.bus.apply([Write("quick_stop_all")])
                 self.trips.append(self.t)
-                self.bus.apply(ctl.handle(TubeStop(why, self.bus.stops, "INTERFERENCE")))
-            elif (why := ctl.tube_exceeded()) is not None:  # the e-stop thread's check of the reading
-                self.bus.apply([Write("quick_stop_all")])
-                self.trips.append(self.t)
-                self.bus.apply(ctl.handle(TubeStop(why, self.bus.stops, "INTERFERENCE")))
+                self.bus.apply(ctl.handle(TubeStop(trip.message, self.bus.stops, "INTERFERENCE", trip.deviation)))
             for _ in range(int(round(CONTROL_S / PHYSICS_S))):
                 self.twin.step(PHYSICS_S)
             self.t += CONTROL_S
@@ -170,7 +165,9 @@ def test_every_strategy_runs_on_the_twin_within_its_tube_to_within_an_encoder_st
     mv = loop.ctl.move
     loop.run(20.0, until=lambda lp: lp.ctl.move is None)
     assert loop.ctl.move is None and loop.ctl.last_error is None and not loop.trips
-    assert mv.strategy == strategy and math.degrees(mv.tube) < 0.15, math.degrees(mv.tube)
+    assert mv.strategy == strategy and math.degrees(mv.monitor.deviation_max) < 0.15, math.degrees(
+        mv.monitor.deviation_max
+    )
     final = loop.samples[-1][1]
     assert np.all(np.abs(final - np.radians(GOAL)) <= ENCODER_STEP + 1e-12)
     assert {loop.twin.drives[k].mode for k in range(3)} == {MODE_POSITION_RAMP}
@@ -251,7 +248,7 @@ def test_a_hand_resting_on_the_handle_does_not_abort_the_move():
     mv = loop.ctl.move
     loop.run(20.0, until=lambda lp: lp.ctl.move is None, push=lambda t: rest)
     assert loop.ctl.move is None and loop.ctl.last_error is None and not loop.trips
-    assert math.degrees(mv.tube) < math.degrees(mv.limit())
+    assert math.degrees(mv.monitor.deviation_max) < math.degrees(mv.monitor.limit())
 
 
 def test_without_hand_back_a_push_faults_the_drives_stiff():
@@ -333,7 +330,7 @@ def test_a_target_refused_by_the_hand_backs_own_latch_does_not_fault():
     """The e-stop thread's tube stop latches the bus while the control thread is writing a set
     of targets: that write is refused (STOP_LATCHED). Handled after the tube stop, it changes
     nothing: the hand-back goes on."""
-    from services.motor_controller import BusFailure
+    from drivers.bus_ops import BusFailure
 
     loop = Loop()
     loop.move(VIA, "smooth")
@@ -428,14 +425,13 @@ def test_a_stream_whose_targets_reach_one_drive_late_is_judged_by_when_they_did(
     loop.move(np.degrees(HOME) + [12.0, -12.0, 12.0], "smooth")
     strayed = 0.0
     for _ in range(int(6.0 / CONTROL_S)):
-        strayed = max(strayed, ctl.move.tube if ctl.move is not None else 0.0)
+        strayed = max(strayed, ctl.move.monitor.deviation_max if ctl.move is not None else 0.0)
         bus.apply(ctl.tick(bus.reached() if ctl.wants_drive_status() else None))
         if bus.went_out:
             if told:
                 ctl.targets_out(bus.went_out)
             bus.went_out = []
-        assert ctl.trip is None, ctl.trip
-        ctl.tube_exceeded()  # the e-stop thread's check at each reading (it records the deviation)
+        assert ctl.take_trip() is None and ctl.tube_check() is None
         for _ in range(int(round(CONTROL_S / PHYSICS_S))):
             bus.due()
             loop.twin.step(PHYSICS_S)

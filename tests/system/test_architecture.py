@@ -11,14 +11,15 @@ import pytest
 
 from tests.conftest import REPO
 
-PACKAGES = ("schemas", "planner", "drivers", "services", "qspm")
+PACKAGES = ("schemas", "planner", "drivers", "motion", "services", "qspm")
 # Each package and the project packages it may import (schemas is the bottom: names, wire
 # messages, the config field reader; qspm, the command line and tooling, is the top).
 MAY_IMPORT = {
     "schemas": {"schemas"},
     "planner": {"schemas", "planner"},
     "drivers": {"schemas", "planner", "drivers"},
-    "services": {"schemas", "planner", "drivers", "services"},
+    "motion": {"schemas", "planner", "drivers", "motion"},
+    "services": {"schemas", "planner", "drivers", "motion", "services"},
     "qspm": set(PACKAGES),
 }
 TOOLING = ("qspm.bench", "qspm.fuzz", "qspm.recordings", "matplotlib", "plotly")
@@ -54,7 +55,7 @@ def test_each_package_imports_only_the_layers_below_it(package):
 def test_the_runtime_packages_never_import_tooling():
     wrong = {
         f"{f.relative_to(REPO)}: {m}"
-        for package in ("schemas", "planner", "drivers", "services")
+        for package in ("schemas", "planner", "drivers", "motion", "services")
         for f in _files(package)
         for m in _imports(f)
         if m.startswith(TOOLING)
@@ -68,7 +69,7 @@ def test_the_drive_stack_is_layered():
     Modbus link nor the joint-level motor interface."""
     io = ("drivers.modbus_link", "drivers.motors", "pymodbus")
     pure = ("drivers/sc040b.py", "drivers/drive_model.py", "drivers/sim/twin.py", "drivers/sim/hand.py")
-    for rel in (*pure, "services/trajectory.py", "services/smooth.py"):
+    for rel in (*pure, *(str(f.relative_to(REPO)) for f in _files("motion")), "drivers/bus_ops.py"):
         bad = {m for m in _imports(REPO / rel) if m.startswith(io)}
         assert not bad, (rel, bad)
     link = {".".join(m.split(".")[:2]) for m in _imports(REPO / "drivers/modbus_link.py") if m.startswith("drivers.")}

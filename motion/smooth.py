@@ -1,6 +1,6 @@
 """The `smooth` strategy's reference: a path's waypoints as a jerk-limited joint curve,
 sampled at the stream rate, each target carried out by the drive's own ramp (at the
-stream's acceleration: services.trajectory.stream_accel_raw).
+stream's acceleration: motion.prediction.stream_accel_raw).
 
 Ruckig (PyPI `ruckig`) computes it: time-optimal under per-joint speed, acceleration and jerk
 limits, from any state, in one call per sample, so it runs here exactly as an online

@@ -38,8 +38,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers.drive_model import quick_stop_decel, ramp_limits
-from planner.tube import Tube, nearest_segment
-from services.trajectory import CHORD_TOL, Execution
+from motion.model import Execution
+from motion.prediction import CHORD_TOL
+from planner.polyline import nearest_segment
+from planner.tube import Tube
 
 # From a reading to every drive told to stop: the motor service's e-stop thread checks each
 # reading as it arrives and writes the quick stop through the bus's urgent gate, the path
@@ -68,7 +70,7 @@ TAPER_SLOPE = 0.25  # planner/tube.py: how fast the radius may grow away from th
 
 
 @dataclass(frozen=True)
-class TubeBudget:
+class RadiusBudget:
     """The parts of the execution tube's radius (rad, s) that do not depend on the move."""
 
     limit: float
@@ -80,7 +82,7 @@ class TubeBudget:
     stream_skew_s: float = STREAM_SKEW_S
 
     @classmethod
-    def of(cls, limit: float, window: float, counts_per_rev: int, encoder_hz: float) -> TubeBudget:
+    def of(cls, limit: float, window: float, counts_per_rev: int, encoder_hz: float) -> RadiusBudget:
         step = 2 * math.pi / counts_per_rev
         return cls(
             limit=limit,
@@ -204,17 +206,17 @@ def deviation(ex: Execution, t_pred: float, q: np.ndarray, window: float) -> flo
     return nearest_segment(q, ex.q[i0:i1])[1]
 
 
-def device_tube(device) -> TubeBudget:
+def radius_budget(device) -> RadiusBudget:
     """The execution tube's parts for a device (drivers.config.DeviceConfig): its monitor
     limit and window, its encoder's resolution and rate."""
     from drivers.encoder_protocol import COUNTS_PER_REV
 
     x = device.execution
-    return TubeBudget.of(math.radians(x.tube_limit_deg), x.tube_window_s, COUNTS_PER_REV, device.encoders.rate_hz)
+    return RadiusBudget.of(math.radians(x.tube_limit_deg), x.tube_window_s, COUNTS_PER_REV, device.encoders.rate_hz)
 
 
 def planning_tube(device) -> Tube:
-    """The tube a planner serving this device certifies its answers in (TubeBudget.planning_tube)."""
+    """The tube a planner serving this device certifies its answers in (RadiusBudget.planning_tube)."""
     from drivers.sc040b import table_a3_limits
 
-    return device_tube(device).planning_tube(table_a3_limits(device.motors), device.motors.gear_ratio)
+    return radius_budget(device).planning_tube(table_a3_limits(device.motors), device.motors.gear_ratio)

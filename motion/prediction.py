@@ -17,7 +17,7 @@ each drive's trapezoid every `dt`.
   from a known state, so the curve does not depend on when the switch was seen (a switch on
   the fly, with slowly decelerating joints, spreads the encoder's timing jitter over the
   rest of the move). A via point costs exactly its ramps.
-- `smooth`: a jerk-limited reference through the waypoints (services/smooth.py, Ruckig),
+- `smooth`: a jerk-limited reference through the waypoints (motion/smooth.py, Ruckig),
   streamed as targets every `stream_period`, passing each via point on the fly from `blend`
   before it. No switching rule: the stream runs on the controller's clock. Each drive's own
   ramp, at the Table A3 limits, moves from one target to the next (so the drive itself holds
@@ -38,9 +38,7 @@ margin / 2 = 1 mm of clearance the certifier keeps for the continuous motion.
 
 from __future__ import annotations
 
-import functools
 import math
-from dataclasses import dataclass
 from pathlib import Path
 
 import numba
@@ -49,90 +47,13 @@ import numpy as np
 import drivers.drive_model
 from drivers.drive_model import ramp_limits, ramp_step, servo_step, target_reached
 from drivers.sc040b import Limits
+from motion.model import STRATEGIES, Execution, Motion, Segment
 from planner.kernels.cache import drop_stale_cache
 
 CHORD_TOL = math.radians(0.005)
 CONTROL_PERIOD_S = 0.005  # how often the controller checks the switching rule
 DT_S = 0.002  # drive model step
 MAX_DURATION_S = 600.0
-STRATEGIES = ("paper", "synchronized", "smooth")
-
-
-@dataclass(frozen=True)
-class Motion:
-    """What a curve's prediction needs of the device besides the ramp registers: the servo
-    loop (drivers.config.ServoConfig.params) and the `smooth` strategy's limits and stream."""
-
-    servo: tuple[float, ...]  # drivers.config.ServoConfig.params: servo_step's gains and the reached speed
-    jerk_max: float  # rad/s^3 at the joint
-    stream_period: float  # s between streamed targets
-    blend: float  # rad (L-inf): a via point is passed on the fly from this far
-    stream_accel_raw: int | None = None  # the stream's ramp acceleration register; None: stream_accel_raw()
-
-    @classmethod
-    def of(cls, device) -> Motion:
-        """The motion model of a device (drivers.config.DeviceConfig)."""
-        x = device.execution
-        return cls(
-            device.servo.params(device.motors),
-            device.motors.joint_jerk_max,
-            1.0 / x.stream_hz,
-            math.radians(x.blend_deg),
-        )
-
-
-@functools.cache
-def default_motion() -> Motion:
-    """The packaged (simulated) device's motion model: for callers that give none."""
-    from drivers.config import load_device
-
-    return Motion.of(load_device())
-
-
-@dataclass(frozen=True)
-class Segment:
-    goal: np.ndarray  # (3,) rad
-    speed_raw: tuple[int, int, int]  # ramp speed register per joint
-    accel_raw: tuple[int, int, int]  # ramp accel (= decel) register per joint
-
-
-@dataclass(frozen=True)
-class Execution:
-    """A path as the drives will run it: the segments to send and the predicted curve."""
-
-    strategy: str
-    segments: tuple[Segment, ...]
-    t: np.ndarray  # (N,) s, predicted sample times from the first command
-    q: np.ndarray  # (N, 3) rad, predicted joint curve (every control period)
-    curve: np.ndarray  # (M, 3) rad, the thinned polyline that is certified
-    v: np.ndarray  # (N, 3) rad/s, predicted joint velocities
-    segment: np.ndarray  # (N,) int, the segment the controller runs at each sample
-    kept: np.ndarray  # (M,) int, the samples the curve kept (curve = q[kept])
-    stream: np.ndarray | None = None  # (K, 3) rad, `smooth`: the targets sent every stream_period
-    stream_period: float = 0.0
-    stream_segment: np.ndarray | None = None  # (K,) int, the segment each streamed target belongs to
-    # `smooth`: every drive's ramp registers (speed, accel = decel) while it streams
-    stream_ramp_raw: tuple[int, int] | None = None
-
-    def segment_start(self, k: int) -> float:
-        """When (s, on the prediction's clock) segment k's targets are sent: the sample at
-        which the controller switched to it (0 for the first)."""
-        first = np.flatnonzero(self.segment == k)
-        return float(self.t[first[0]]) if len(first) and k > 0 else 0.0
-
-    @property
-    def rest_at_via_points(self) -> bool:
-        return self.strategy == "synchronized"
-
-    @property
-    def switches_on_the_fly(self) -> bool:
-        """Whether the controller switches targets when it reads the device near a via point
-        (`paper`): later than predicted by up to the reading's age and the bus."""
-        return self.strategy == "paper"
-
-    @property
-    def streamed(self) -> bool:
-        return self.stream is not None
 
 
 def segments_for(q_start: np.ndarray, waypoints: np.ndarray, strategy: str, limits: Limits) -> tuple[Segment, ...]:
@@ -169,7 +90,8 @@ def predict(
     rest_at_via_points: bool = False,
     dt: float = DT_S,
     control_period: float = CONTROL_PERIOD_S,
-    servo: tuple[float, ...] | None = None,
+    *,
+    servo: tuple[float, ...],
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Simulate the controller's switching rule and the drives' trapezoids from rest at
     q_start: (times, joint states, joint velocities, the segment run after each sample), one
@@ -190,7 +112,7 @@ def predict(
         float(dt),
         per_check,
         int(MAX_DURATION_S / dt),
-        np.asarray(default_motion().servo if servo is None else servo, dtype=float),
+        np.asarray(servo, dtype=float),
     )
 
 
@@ -222,17 +144,17 @@ def predict_stream(
     )
 
 
-def compile_prediction() -> None:
+def compile_prediction(motion: Motion) -> None:
     """Load predict()'s machine code now (compiling it once per install: qspm warm): the
     motor service calls this before it says ready, so its first move does not wait."""
     rest = np.zeros(3)
-    predict(rest, (Segment(rest, (1, 1, 1), (1, 1, 1)),), 1e-3, 1.0)
-    predict_stream(rest, rest[None, :], 0.025, default_motion().servo, (1.0, 1.0, 1.0))
+    predict(rest, (Segment(rest, (1, 1, 1), (1, 1, 1)),), 1e-3, 1.0, servo=motion.servo)
+    predict_stream(rest, rest[None, :], 0.025, motion.servo, (1.0, 1.0, 1.0))
 
 
 # numba's on-disk cache would keep the compiled drive model after an edit of ramp_step in
 # drivers/drive_model.py; it is dropped whenever that file or this one changed (this module's
-# is the only compiled code in services/, whose cache that is).
+# is the only compiled code in motion/, whose cache that is).
 drop_stale_cache(Path(__file__).parent, (Path(__file__), Path(drivers.drive_model.__file__)))
 _ramp_step = numba.njit(nogil=True)(ramp_step)  # the drive model itself, compiled from its one source
 _servo_step = numba.njit(nogil=True)(servo_step)
@@ -399,12 +321,11 @@ def plan_execution(
     limits: Limits,
     gear_ratio: float,
     tolerance: float,
-    motion: Motion | None = None,
+    motion: Motion,
     blend: float | None = None,
 ) -> Execution:
     """The segments and the predicted, thinned curve of one move from rest at q_start
     (`smooth`: passing via points from `blend`, the motion model's unless given)."""
-    motion = default_motion() if motion is None else motion
     if strategy not in STRATEGIES:
         raise ValueError(f"unknown execution strategy {strategy!r} (one of {', '.join(STRATEGIES)})")
     segments = segments_for(q_start, waypoints, strategy, limits)
@@ -435,7 +356,7 @@ def stream_accel_raw(limits: Limits, gear_ratio: float, jerk_max: float) -> int:
 def _smooth_execution(q_start, waypoints, segments, limits: Limits, gear_ratio: float, motion: Motion, blend):
     """`smooth`: the jerk-limited reference at the stream rate, and the servo loops' response
     through the drives' ramps at the stream's acceleration."""
-    from services.smooth import reference
+    from motion.smooth import reference
 
     accel_raw = motion.stream_accel_raw or stream_accel_raw(limits, gear_ratio, motion.jerk_max)
     ramp = ramp_limits(limits.ramp_speed_raw, accel_raw, accel_raw, gear_ratio)
