@@ -157,9 +157,9 @@ class RadiusBudget:
         seg = ex.segment[ex.kept]
         before = ex.segment[np.maximum(ex.kept - 1, 0)]
         radius = np.maximum(seg_radius[seg], seg_radius[before])
-        return self.tube(float(radius.max()), start_exempt).along(ex.curve, radius)
+        return self.make_tube(float(radius.max()), start_exempt).along(ex.curve, radius)
 
-    def tube(self, radius: float, start_exempt: float = 0.0) -> Tube:
+    def make_tube(self, radius: float, start_exempt: float = 0.0) -> Tube:
         """The tube of that radius with this budget's ends. At the goal the drives settle on
         their targets (the controller waits for every drive to report it reached), so what is
         left there is the reading's step and the chord, not the switching tolerance. A goal must
@@ -182,7 +182,7 @@ class RadiusBudget:
         `synchronized` curve; a `paper` curve needs more after its on-the-fly switches, and
         where it has no room the motor service runs the path synchronized."""
         full = (limits.ramp_speed_raw,) * 3, (limits.ramp_accel_raw,) * 3
-        return self.tube(self.segment_radius(*full, gear_ratio))
+        return self.make_tube(self.segment_radius(*full, gear_ratio))
 
     def describe(self) -> dict:
         """The parts in degrees (the state message's and the docs' figures)."""

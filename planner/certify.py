@@ -124,7 +124,7 @@ class Certificate(NamedTuple):
     cells: int = 0  # certified cells the path runs through
     exact_parts: int = 0  # parts sent to the exact certifier
     by_cells: float = 0.0  # share of the L2 length certified by cells
-    tube: float = 0.0  # rad, the largest execution-tube radius certified around the path (0: the line alone)
+    tube_radius: float = 0.0  # rad, the largest execution-tube radius certified around the path (0: the line alone)
 
 
 def certifier_flat(certifier: Certifier, screen: GridScreen) -> tuple[np.ndarray, np.ndarray]:

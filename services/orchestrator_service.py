@@ -40,11 +40,11 @@ from services.keys import Keys
 from services.leadership import Leadership
 from services.log import EventLog, Throttle
 from services.reset_machine import (
+    AskPlanner,
     EstopSeen,
     MotorsReported,
     PlanAnswered,
     Publish,
-    RequestPlan,
     RequestRefused,
     ResetMachine,
     ResetRequested,
@@ -139,7 +139,7 @@ class OrchestratorNode:
         self.log("estop", reason=reason)
         self.estop.set()
 
-    def ask(self, action: RequestPlan) -> None:
+    def ask(self, action: AskPlanner) -> None:
         """A plan query on a worker thread; the answer comes back as an event."""
         req = PlanRequestMsg(q0=action.q0, qf=action.qf, timeout=action.timeout, metric=action.metric)
         try:
@@ -185,7 +185,7 @@ class OrchestratorNode:
             elif isinstance(a, SendMove):
                 self.session.put(k.move_jp, encode(a.move), encoding=MSGPACK)
                 self.log("move_sent", move_id=a.move.move_id, waypoints=len(a.move.waypoints), strategy=a.move.strategy)
-            elif isinstance(a, RequestPlan):
+            elif isinstance(a, AskPlanner):
                 threading.Thread(target=self.ask, args=(a,), daemon=True, name=f"plan-{a.request_id}").start()
 
     def cycle(self) -> None:

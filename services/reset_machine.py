@@ -93,7 +93,7 @@ class Publish:
 
 
 @dataclass(frozen=True)
-class RequestPlan:
+class AskPlanner:
     request_id: str
     attempt: int
     q0: list[float]
@@ -112,7 +112,7 @@ class SendMove:
     move: MoveJp
 
 
-Action = Publish | RequestPlan | SendStateCommand | SendMove
+Action = Publish | AskPlanner | SendStateCommand | SendMove
 
 
 @dataclass
@@ -127,7 +127,7 @@ class _Reset:
     previous_control: str = "off"
     path: list | None = None
     morphology: str | None = None
-    tube: float = 0.0
+    tube_deviation: float = 0.0  # rad: the largest the motor state reported for the move
     executed: str | None = None  # the strategy the motors report running
     notice: str | None = None
 
@@ -248,9 +248,7 @@ class ResetMachine:
         run.plan_asked = True
         target = None if run.request.target is None else list(run.request.target)
         return [
-            RequestPlan(
-                run.request.request_id, run.attempt, q.tolist(), target, self.plan_timeout_s, run.request.metric
-            )
+            AskPlanner(run.request.request_id, run.attempt, q.tolist(), target, self.plan_timeout_s, run.request.metric)
         ]
 
     def _planned(self, ans: PlanAnswered) -> list[Action]:
@@ -302,12 +300,12 @@ class ResetMachine:
             self._enter(Phase.MOVING)  # busy, or (a short move) already done
         if self.phase == Phase.MOVING:
             if op.tube_deviation is not None:
-                run.tube = max(run.tube, op.tube_deviation)
+                run.tube_deviation = max(run.tube_deviation, op.tube_deviation)
             if op.move_id == run.request.request_id and op.strategy is not None:
                 run.executed, run.notice = op.strategy, op.notice
             if op.last_error is not None and op.last_error.code == "INTERFERENCE":
                 # a hand moved the device off its curve: handed back to it, the reset is over
-                return self._end("aborted", op.last_error, tube_deviation=run.tube)
+                return self._end("aborted", op.last_error, tube_deviation=run.tube_deviation)
             if op.state in ("FAULT", "PAUSED", "DISABLED"):
                 err = op.last_error or ErrorInfo("MOTORS", f"motors went {op.state}")
                 # (the motors' word of an e-stop can come before the e-stop's own)
@@ -338,7 +336,7 @@ class ResetMachine:
             None,
             duration_s=self.clock() - run.started,
             final_error=None if q is None else (q - target).tolist(),
-            tube_deviation=run.tube,
+            tube_deviation=run.tube_deviation,
         )
 
     def _end(self, phase: str, error: ErrorInfo | None, **fields) -> list[Action]:

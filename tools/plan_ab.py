@@ -45,6 +45,8 @@ def outcome(res) -> dict:
         cert = res.certificate._asdict()
         if "spacing_deg" in cert:  # trees from before the certificate was in SI units
             cert["spacing"] = math.radians(cert.pop("spacing_deg"))
+        if "tube" in cert:  # trees from before the radius had its own name
+            cert["tube_radius"] = cert.pop("tube")
         for k in ("failure_at", "failure_at_deg"):
             cert.pop(k, None)
         cert = {k: round(v, 9) if isinstance(v, float) else v for k, v in sorted(cert.items())}
@@ -57,13 +59,25 @@ def outcome(res) -> dict:
     }
 
 
+def _device_tube():
+    """The planning tube of the packaged device, from either tree (the module moved)."""
+    from drivers.config import load_device
+
+    try:
+        from motion.budget import planning_tube
+    except ImportError:  # a tree from before the motion package
+        from services.execution_tube import planning_tube
+    return planning_tube(load_device())
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--reps", type=int, default=4, help="repetitions of the query set (default 4)")
+    ap.add_argument("--tube", action="store_true", help="plan in the packaged device's execution tube, as the service does")
     args = ap.parse_args()
     checker = ValidityChecker(load_geometry(None))
     aspect, _ = load_or_build(checker, None, False, None)
-    planner = Planner(checker, aspect)
+    planner = Planner(checker, aspect, tube=_device_tube() if args.tube else None)
     planner.warm_up()
     qs = queries(planner)
     walls: list[list[float]] = [[] for _ in qs]

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from planner.planners.base import Path, PathPlanner, PlanningSpace, Query
+from planner.planners.base import Path, PathPlanner, PlanningSpace, SearchQuery
 from planner.planners.direct import DirectPlanner
 from planner.planners.geodesic import GeodesicPlanner
 from planner.planners.heuristic import PaperHeuristic
@@ -55,4 +55,14 @@ DEFAULT_AUTO = (
 TIME_AUTO = (AutoStep("direct"), AutoStep("timefield"), AutoStep("rrtconnect", 0.2), AutoStep("geodesic"))
 AUTO = {"length": DEFAULT_AUTO, "time": TIME_AUTO}
 
-__all__ = ["AUTO", "DEFAULT_AUTO", "TIME_AUTO", "REGISTRY", "AutoStep", "Path", "PathPlanner", "PlanningSpace", "Query"]
+__all__ = [
+    "AUTO",
+    "DEFAULT_AUTO",
+    "TIME_AUTO",
+    "REGISTRY",
+    "AutoStep",
+    "Path",
+    "PathPlanner",
+    "PlanningSpace",
+    "SearchQuery",
+]

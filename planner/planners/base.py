@@ -1,6 +1,6 @@
 """The one interface every planner answers (OMPL's `Planner::solve(ptc)`, MoveIt's pipeline).
 
-A planner gets a `Query` and a deadline and returns a `Path` or None. It searches on the
+A planner gets a `SearchQuery` and a deadline and returns a `Path` or None. It searches on the
 aspect grid only; the pipeline in planner/api.py validates the request, chains planners
 (auto is a configured list of them) and certifies whatever they propose. When the first
 proposal fails certification, the pipeline asks `alternatives` for more, cheapest first;
@@ -29,7 +29,7 @@ def linf_length(wp: np.ndarray) -> float:
 
 
 @dataclass(frozen=True)
-class Query:
+class SearchQuery:
     q0: np.ndarray  # (3,) rad, a valid state of A3
     qf: np.ndarray  # (3,) rad, a valid state of A3
     metric: str = "length"  # length | time (schemas.names.METRICS)
@@ -64,14 +64,14 @@ class PathPlanner(ABC):
         self.space = space
 
     @abstractmethod
-    def solve(self, query: Query, deadline: float) -> Path | None:
+    def solve(self, query: SearchQuery, deadline: float) -> Path | None:
         """The planner's best path on the grid, or None."""
 
-    def alternatives(self, query: Query, deadline: float) -> Iterator[Path]:
+    def alternatives(self, query: SearchQuery, deadline: float) -> Iterator[Path]:
         """Further paths to try, best first, when `solve`'s path fails certification."""
         return iter(())
 
-    def proposals(self, query: Query, deadline: float) -> Iterator[Path]:
+    def proposals(self, query: SearchQuery, deadline: float) -> Iterator[Path]:
         """`solve`'s path, then the alternatives, each computed only when it is pulled."""
         path = self.solve(query, deadline)
         if path is not None:
@@ -82,7 +82,7 @@ class PathPlanner(ABC):
         """Pay one-time costs (compilation, precomputed fields) before any deadline runs."""
         return None
 
-    def precomputed_for(self, query: Query) -> bool:
+    def precomputed_for(self, query: SearchQuery) -> bool:
         """Whether this query is answered from data already at hand (no field to build first):
         what an auto step with precomputed_only asks before running this planner."""
         return True

@@ -15,7 +15,7 @@ import numpy as np
 from planner.aspect import Aspect, GridScreen
 from planner.derived import load_or_make
 from planner.kernels.flood import descend
-from planner.planners.base import Path, PathPlanner, PlanningSpace, Query
+from planner.planners.base import Path, PathPlanner, PlanningSpace, SearchQuery
 from planner.planners.fields import PaddedBox
 
 
@@ -31,7 +31,7 @@ class GeodesicPlanner(PathPlanner):
     def warm_up(self) -> None:
         self._field(self.space.home)
 
-    def precomputed_for(self, query: Query) -> bool:
+    def precomputed_for(self, query: SearchQuery) -> bool:
         """Only Q_C's field is kept, once built (warm_up builds it)."""
         return self._home_field is not None and query.qf.tolist() == self.space.home.tolist()
 
@@ -43,14 +43,14 @@ class GeodesicPlanner(PathPlanner):
                 self._home_field = GridField(self.space.aspect, self.space.home, cached=True)
             return self._home_field
 
-    def _raw(self, query: Query) -> np.ndarray | None:
+    def _raw(self, query: SearchQuery) -> np.ndarray | None:
         cells = self._field(query.qf).cell_path(query.q0)
         return None if cells is None else np.vstack([query.q0, cells, query.qf])
 
-    def solve(self, query: Query, deadline: float) -> Path | None:
+    def solve(self, query: SearchQuery, deadline: float) -> Path | None:
         return next(self.proposals(query, deadline), None)
 
-    def proposals(self, query: Query, deadline: float) -> Iterator[Path]:
+    def proposals(self, query: SearchQuery, deadline: float) -> Iterator[Path]:
         """The shortened cell path, then the raw one (collinear points merged): slower, but
         through cell centres. One descent for both."""
         raw = self._raw(query)

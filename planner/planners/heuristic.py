@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from planner.aspect import GridScreen
-from planner.planners.base import Path, PathPlanner, Query
+from planner.planners.base import Path, PathPlanner, SearchQuery
 
 ZETA_STEPS = 24  # zeta in [0, 2 pi): with delta > 0 this covers delta in (-pi/2, pi/2), zeta in [0, pi)
 DELTA_DEG = np.arange(2.0, 80.1, 2.0)
@@ -215,11 +215,11 @@ class PaperHeuristic(PathPlanner):
     name = "heuristic"
     failure_message = "no certified cis/trans path"
 
-    def solve(self, query: Query, deadline: float) -> Path | None:
+    def solve(self, query: SearchQuery, deadline: float) -> Path | None:
         best = search(self.space.screen, query.q0, query.qf, query.metric)
         return None if best is None else Path(best.waypoints, best.morphology)
 
-    def alternatives(self, query: Query, deadline: float) -> Iterator[Path]:
+    def alternatives(self, query: SearchQuery, deadline: float) -> Iterator[Path]:
         """The next cheapest grid-feasible candidates (the grid winner failed the exact check)."""
         if query.metric == "length":
             found = _length_search(self.space.screen, query.q0, query.qf)
@@ -231,7 +231,7 @@ class PaperHeuristic(PathPlanner):
                 return
             yield Path(cand.waypoints, cand.morphology)
 
-    def proposals(self, query: Query, deadline: float) -> Iterator[Path]:
+    def proposals(self, query: SearchQuery, deadline: float) -> Iterator[Path]:
         """For the length metric, the winner and then its alternatives from the same search
         (the work `solve` and `alternatives` would each do once more)."""
         if query.metric != "length":
@@ -243,7 +243,7 @@ class PaperHeuristic(PathPlanner):
         yield Path(found.best.waypoints, found.best.morphology)
         yield from self._rows_after(query, found, deadline)
 
-    def _rows_after(self, query: Query, found: _LengthSearch, deadline: float) -> Iterator[Path]:
+    def _rows_after(self, query: SearchQuery, found: _LengthSearch, deadline: float) -> Iterator[Path]:
         """ranked_candidates' ALTERNATIVES rows, found one at a time from the winner's own
         (which the search found first feasible already), each only when the one before
         failed certification: not the template scanned again from its first row for eight

@@ -23,7 +23,7 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from planner.planners.base import Path, PathPlanner, Query
+from planner.planners.base import Path, PathPlanner, SearchQuery
 
 RANGE_DEG = 20.0
 RETRIES = 2  # further attempts (new seeds) when a path fails certification
@@ -36,14 +36,14 @@ class RRTConnectPlanner(PathPlanner):
     failure_code = "TIMEOUT"
     failure_message = "RRT-Connect found no certified path in time"
 
-    def solve(self, query: Query, deadline: float) -> Path | None:
+    def solve(self, query: SearchQuery, deadline: float) -> Path | None:
         budget = deadline - time.perf_counter()
         if budget <= MIN_BUDGET_S:
             return None
         wp = rrt_connect(self.space, query.q0, query.qf, budget, query.seed)
         return None if wp is None else Path(wp, "rrtconnect")
 
-    def alternatives(self, query: Query, deadline: float) -> Iterator[Path]:
+    def alternatives(self, query: SearchQuery, deadline: float) -> Iterator[Path]:
         for k in range(1, RETRIES + 1):
             budget = deadline - time.perf_counter()
             if budget <= MIN_BUDGET_S:

@@ -33,7 +33,7 @@ from numba import njit
 
 from planner.aspect import NEIGHBOUR_OFFSETS, Aspect, GridScreen
 from planner.derived import load_or_make
-from planner.planners.base import Path, PathPlanner, PlanningSpace, Query, linf_length
+from planner.planners.base import Path, PathPlanner, PlanningSpace, SearchQuery, linf_length
 from planner.planners.fields import UNREACHED, PaddedBox
 from planner.planners.geodesic import collinear_pruned, shorten_path
 from planner.planners.gridsearch import GridSearch, free_step
@@ -186,10 +186,10 @@ class TimeFieldPlanner(PathPlanner):
         f = self.field()
         q = self.space.home + np.radians([3.0, -3.0, 3.0])
         f.cell_path(q)
-        self._raw(Query(self.space.home, q, "time"))  # compiles A*, allocates this thread's buffers
+        self._raw(SearchQuery(self.space.home, q, "time"))  # compiles A*, allocates this thread's buffers
         self.inner_screen()
 
-    def _raw(self, query: Query) -> np.ndarray | None:
+    def _raw(self, query: SearchQuery) -> np.ndarray | None:
         if np.allclose(query.qf, self.space.home):
             cells = self.field().cell_path(query.q0)
         else:  # another goal: A* on the same grid, in the same metric
@@ -215,10 +215,10 @@ class TimeFieldPlanner(PathPlanner):
                 self._inner = GridScreen(self.space.aspect, cells=inner_cells, name="inner")
             return self._inner
 
-    def solve(self, query: Query, deadline: float) -> Path | None:
+    def solve(self, query: SearchQuery, deadline: float) -> Path | None:
         return next(self.proposals(query, deadline), None)
 
-    def proposals(self, query: Query, deadline: float) -> Iterator[Path]:
+    def proposals(self, query: SearchQuery, deadline: float) -> Iterator[Path]:
         """The cell path shortened inside A3 less its boundary layer (which the exact
         certifier passes quickly and surely) and inside A3 itself (closer to dA3, often with
         fewer via points), least motion time first, then the raw cell path. One descent (or

@@ -338,7 +338,7 @@ def tube_cost(
             done += 1
             if progress:
                 progress(done, total)
-        in_tube = [(x, y) for x, y in zip(a_res, b_res) if x.ok and y.ok and y.certificate.tube > 0]
+        in_tube = [(x, y) for x, y in zip(a_res, b_res) if x.ok and y.ok and y.certificate.tube_radius > 0]
         out[name] = {
             "queries": len(qs),
             "answered": sum(y.ok for y in b_res),

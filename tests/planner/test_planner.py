@@ -102,14 +102,14 @@ def test_heuristic_proposals_are_the_winner_then_the_ranked_candidates(planner, 
     bits: the search takes |qf - q0| from math.dist, ranked_candidates from numpy's norm."""
     import math
 
-    from planner.planners.base import Query
+    from planner.planners.base import SearchQuery
 
     h = planner.planners["heuristic"]
     pts = aspect.sample_boundary(60, np.random.default_rng(4), checker=checker)
     compared = 0
     for q0 in pts:
         qf = planner.home
-        pulled = [p.waypoints for p in h.proposals(Query(q0, qf), math.inf)]
+        pulled = [p.waypoints for p in h.proposals(SearchQuery(q0, qf), math.inf)]
         best = heuristic.search(planner.screen, q0, qf)
         if best is None:
             assert not pulled
@@ -123,7 +123,7 @@ def test_heuristic_proposals_are_the_winner_then_the_ranked_candidates(planner, 
         assert len(pulled) == len(expected) and all(
             np.allclose(a, b, rtol=0, atol=1e-12) for a, b in zip(pulled, expected)
         )
-        alone = [p.waypoints for p in h.alternatives(Query(q0, qf), math.inf)]  # the interface's own entry
+        alone = [p.waypoints for p in h.alternatives(SearchQuery(q0, qf), math.inf)]  # the interface's own entry
         assert len(alone) == len(pulled) - 1 and all(np.array_equal(a, b) for a, b in zip(alone, pulled[1:]))
         compared += 1
     assert compared >= 20
@@ -277,7 +277,7 @@ def test_resets_no_cis_trans_path_fits_come_from_the_precomputed_geodesic(planne
     RRT-Connect's 0.2 s budget; a planner without that field (a one-shot command's) and a
     goal other than Q_C skip the step and go to RRT-Connect, as before."""
     from planner.api import Planner
-    from planner.planners import Query
+    from planner.planners import SearchQuery
     from planner.planners.heuristic import search
 
     rng = np.random.default_rng(3)
@@ -285,7 +285,7 @@ def test_resets_no_cis_trans_path_fits_come_from_the_precomputed_geodesic(planne
     starts = [
         p
         for p in aspect.sample_boundary(60, rng, checker=checker)
-        if direct.solve(Query(planner._grid_end(p), home), math.inf) is None
+        if direct.solve(SearchQuery(planner._grid_end(p), home), math.inf) is None
         and search(planner.screen, planner._grid_end(p), home) is None
     ]
     assert len(starts) >= 3
@@ -293,10 +293,10 @@ def test_resets_no_cis_trans_path_fits_come_from_the_precomputed_geodesic(planne
         res = planner.plan(PlanRequest(q0, seed=1))
         assert res.ok and res.morphology == "geodesic" and res.certificate.ok, res
     cold = Planner(checker, aspect)  # no warm_up: no field at hand
-    assert not cold.planners["geodesic"].precomputed_for(Query(starts[0], geometry.q_home))
+    assert not cold.planners["geodesic"].precomputed_for(SearchQuery(starts[0], geometry.q_home))
     assert cold.plan(PlanRequest(starts[0], seed=1)).morphology == "rrtconnect"
     other_goal = np.radians(TABLE1_DEG[0])
-    assert not planner.planners["geodesic"].precomputed_for(Query(starts[0], other_goal))
+    assert not planner.planners["geodesic"].precomputed_for(SearchQuery(starts[0], other_goal))
 
 
 def test_grid_field_covers_all_of_a3(aspect, geometry):

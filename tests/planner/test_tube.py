@@ -21,7 +21,7 @@ RHO = math.radians(0.5)
 
 
 @pytest.fixture(scope="module")
-def radius_budget():
+def device_planning_tube():
     from drivers.config import load_device
     from motion.budget import planning_tube
 
@@ -29,8 +29,8 @@ def radius_budget():
 
 
 @pytest.fixture(scope="module")
-def tube_planner(checker, aspect, radius_budget):
-    return Planner(checker, aspect, tube=radius_budget)
+def tube_planner(checker, aspect, device_planning_tube):
+    return Planner(checker, aspect, tube=device_planning_tube)
 
 
 def _states_near(waypoints: np.ndarray, radius: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -59,7 +59,7 @@ def test_every_state_in_a_certified_tube_is_valid_with_the_full_margin(planner, 
             assert "(tube 0.500 deg)" in cert.failure
             continue
         certified += 1
-        assert cert.tube == RHO and cert.continuous_clearance_mm >= geometry.margin_mm
+        assert cert.tube_radius == RHO and cert.continuous_clearance_mm >= geometry.margin_mm
         q = _states_near(res.waypoints, radius, 4000, rng)
         seeds, _ = aspect.seeds(q)
         r, ok = checker.kin.fk_newton(q, seeds)
@@ -78,7 +78,7 @@ def test_a_path_grazing_the_margin_is_certified_as_a_line_but_not_in_a_tube(plan
     refused = 0
     for q0 in starts:
         res = planner.plan(PlanRequest(q0, timeout=3.0, seed=1))
-        assert res.ok and res.certificate.tube == 0.0
+        assert res.ok and res.certificate.tube_radius == 0.0
         whole = planner.certifier.certify(res.waypoints, RHO)
         refused += not whole.ok
         assert whole.ok or "tube" in whole.failure
@@ -134,8 +134,8 @@ def test_the_planner_answers_in_the_tube_where_one_fits(planner, checker, aspect
         line, res = planner.plan(req), in_tube_planner.plan(req)
         assert res.ok == line.ok and res.ok, res.error
         assert res.waypoints[0].tolist() == q0.tolist() and np.allclose(res.waypoints[-1], geometry.q_home)
-        assert res.reply().certificate.tube == res.certificate.tube
-        if res.certificate.tube == 0:
+        assert res.reply().certificate.tube == res.certificate.tube_radius
+        if res.certificate.tube_radius == 0:
             continue
         in_tube += 1
         wp, radius = tube.along(res.waypoints)
@@ -168,13 +168,13 @@ def test_a_goal_without_room_to_settle_is_refused_with_one_that_has_room(planner
     assert refused >= 8  # a boundary sample is on the edge: its ball reaches out
 
 
-def test_a_move_that_does_not_move_is_certified_in_its_goal_ball(tube_planner, radius_budget):
+def test_a_move_that_does_not_move_is_certified_in_its_goal_ball(tube_planner, device_planning_tube):
     """start == goal: the device only settles at its goal, so the tube there is the goal radius."""
     res = tube_planner.plan(PlanRequest(tube_planner.home, tube_planner.home, timeout=1.0))
-    assert res.ok and res.certificate.tube == radius_budget.goal_radius
+    assert res.ok and res.certificate.tube_radius == device_planning_tube.goal_radius
 
 
-def test_entry_paths_are_grid_paths_into_the_deep_cells(aspect, checker, radius_budget):
+def test_entry_paths_are_grid_paths_into_the_deep_cells(aspect, checker, device_planning_tube):
     """From ends on dA3: every entry path starts at the end, then runs through A3 cell centres by
     26-connected steps that cut no corner (straight runs merged), and ends in a deep cell whose
     depth is the tube's; its cells hold the taper by their depth where they are not deep."""
@@ -183,7 +183,7 @@ def test_entry_paths_are_grid_paths_into_the_deep_cells(aspect, checker, radius_
     deep = aspect.deep.certified_flat.reshape(aspect.shape)
     found = 0
     for q in aspect.sample_boundary(40, np.random.default_rng(11), checker=checker):
-        for poly in search.paths(q, radius_budget.slope, radius_budget.radius):
+        for poly in search.paths(q, device_planning_tube.slope, device_planning_tube.radius):
             found += 1
             assert poly[0].tolist() == q.tolist()
             cells = np.rint((poly[1:] - aspect.lower) / aspect.resolution).astype(np.int64)

@@ -9,12 +9,12 @@ from services.reset_machine import (
     FRESH_WAIT_S,
     MOVE_START_S,
     SETTLE_S,
+    AskPlanner,
     EstopSeen,
     MotorsReported,
     Phase,
     PlanAnswered,
     Publish,
-    RequestPlan,
     RequestRefused,
     ResetMachine,
     ResetRequested,
@@ -94,12 +94,12 @@ def test_a_reset_from_disabled_motors_runs_every_phase():
     m.handle(MotorsReported(op()))
     out = m.handle(ResetRequested(ResetRequest(request_id="r1")))
     assert phases(out) == ["planning"]
-    ask = only(out, RequestPlan)
+    ask = only(out, AskPlanner)
     assert ask.q0 == START and ask.qf is None and ask.attempt == 1
     out = m.handle(PlanAnswered("r1", 1, reply([START, HOME]), None))
     assert only(out, SendStateCommand).command.command == "enable" and m.phase == Phase.ENABLING
     out = m.handle(MotorsReported(op("ENABLED", "position")))
-    ask = only(out, RequestPlan)  # planned again from where the device is now
+    ask = only(out, AskPlanner)  # planned again from where the device is now
     assert ask.attempt == 2 and m.phase == Phase.REPLANNING
     out = m.handle(PlanAnswered("r1", 1, reply([START, HOME]), None))
     assert out == []  # an answer to the earlier attempt is ignored
@@ -136,7 +136,7 @@ def test_torque_mode_is_restored_and_enabled_position_skips_the_mode_change():
     m.handle(MotorsReported(op("ENABLED", "position")))
     m.handle(ResetRequested(ResetRequest(request_id="p")))
     out = m.handle(PlanAnswered("p", 1, reply([START, HOME]), None))
-    assert not [a for a in out if isinstance(a, SendStateCommand)] and only(out, RequestPlan).attempt == 2
+    assert not [a for a in out if isinstance(a, SendStateCommand)] and only(out, AskPlanner).attempt == 2
 
 
 def test_second_reset_is_busy_and_invalid_requests_fail_visibly():
@@ -155,7 +155,7 @@ def test_stale_state_planner_errors_and_silent_planners_fail_the_reset():
     m, clock = machine()
     clock.t += 1.0  # the only reading is old now
     out = m.handle(ResetRequested(ResetRequest(request_id="s")))
-    assert phases(out) == ["planning"] and not [a for a in out if isinstance(a, RequestPlan)]
+    assert phases(out) == ["planning"] and not [a for a in out if isinstance(a, AskPlanner)]
     clock.t += FRESH_WAIT_S + 0.01
     st = only(m.tick(), Publish).status
     assert st.phase == "failed" and st.error.code == "STALE_STATE"
