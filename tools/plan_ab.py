@@ -73,7 +73,9 @@ def _device_tube():
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--reps", type=int, default=4, help="repetitions of the query set (default 4)")
-    ap.add_argument("--tube", action="store_true", help="plan in the packaged device's execution tube, as the service does")
+    ap.add_argument(
+        "--tube", action="store_true", help="plan in the packaged device's execution tube, as the service does"
+    )
     args = ap.parse_args()
     checker = ValidityChecker(load_geometry(None))
     aspect, _ = load_or_build(checker, None, False, None)

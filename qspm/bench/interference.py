@@ -25,7 +25,8 @@ import numpy as np
 from drivers.config import load_device
 from drivers.sim.hand import push_script
 from planner.paper import Q_C_DEG
-from qspm.bench.stack import Running, reset
+from qspm.bench.stats import percentiles
+from qspm.harness import Running, reset
 from services.config import load_config
 from services.keys import Keys
 
@@ -146,9 +147,7 @@ def _summary(push_rows: list[dict], free_rows: list[dict], resting: bool) -> dic
         "pushes": len(pushes),
         "detected": sum(r["detected"] for r in pushes),
         "missed": [{"strength_nm": r["strength_nm"], "outcome": r["outcome"]} for r in pushes if not r["detected"]],
-        "latency_ms": None
-        if not lat
-        else {"p50": round(float(np.median(lat)), 2), "p99": round(float(np.percentile(lat, 99)), 2), "max": max(lat)},
+        "latency_ms": percentiles(lat, 2, with_max=True) if lat else None,
         "latency_ms_by": {
             k: None if not v else {"n": len(v), "p50": round(float(np.median(v)), 2)} for k, v in by.items()
         },

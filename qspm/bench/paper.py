@@ -19,6 +19,7 @@ from planner.api import Planner, PlanRequest, PlanResult
 from planner.paper import TABLE2_MS
 from planner.polyline import path_lengths
 from qspm.bench.reference import GeodesicReference
+from qspm.bench.stats import percentiles
 from schemas.names import MORPHOLOGIES
 
 
@@ -26,13 +27,7 @@ def _stats(x: list[float]) -> dict:
     if not x:
         return {"n": 0}
     a = np.asarray(x, dtype=float)
-    return {
-        "n": int(len(a)),
-        "mean": round(float(a.mean()), 4),
-        "std": round(float(a.std()), 4),
-        "p50": round(float(np.percentile(a, 50)), 4),
-        "p99": round(float(np.percentile(a, 99)), 4),
-    }
+    return {"mean": round(float(a.mean()), 4), "std": round(float(a.std()), 4), **percentiles(x, 4)}
 
 
 def queries(planner: Planner, experiment: str, n: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:

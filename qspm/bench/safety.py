@@ -19,7 +19,8 @@ from collections import Counter
 import numpy as np
 
 from motion.model import STRATEGIES
-from qspm.bench.stack import Running, Trace, _percentiles, reset
+from qspm.bench.stats import percentiles
+from qspm.harness import Running, Trace, reset
 from schemas.messages import Estop, encode
 from services.config import load_config
 from services.keys import Keys
@@ -137,7 +138,7 @@ def campaign_on(session, keys: Keys, resets: int, seed: int = 0, progress=None) 
         "moves_in_tube": sum(1 for r in moved if _kind_of_move(r) == "tube"),
         "moves_in_tube_beyond_a_start_zone": sum(1 for r in moved if _kind_of_move(r) == "start_zone"),
         "moves_curve_only": sum(1 for r in moved if _kind_of_move(r) == "curve"),
-        "tube_deviation_deg": _percentiles(tubes, 4, with_max=True) if tubes else None,
+        "tube_deviation_deg": percentiles(tubes, 4, with_max=True) if tubes else None,
         "rows": rows,
     }
     report["ok"] = judged["invalid"] == 0 and judged["outside_a3"] == 0 and "failed:INTERNAL" not in outcomes

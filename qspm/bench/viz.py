@@ -20,8 +20,9 @@ from pathlib import Path
 
 from planner.paper import TABLE1_DEG
 from qspm.bench.foxglove_client import Foxglove
-from qspm.bench.stack import Running, estop_latency
+from qspm.bench.latency import estop_latency
 from qspm.fuzz.campaign import rss_kib
+from qspm.harness import Running
 from services.reset_machine import ESTOP_HOLDOFF_S
 
 WINDOW_S = 10.0  # each CPU window

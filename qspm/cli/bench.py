@@ -44,15 +44,15 @@ def cmd_bench(ctx: Context, args: argparse.Namespace) -> int:
     if args.experiment == "viz":
         return _viz(args, bench)
     if args.experiment in ("ex3", "latency"):
-        from qspm.bench import stack as live
-
         if args.experiment == "ex3":
+            from qspm.bench.ex3 import ex3
+
             strategies = _strategies(args.strategy or "paper,synchronized,smooth")
             if args.ptp < 0:
                 raise CliError("INVALID_REQUEST", "--ptp must be 0 or more")
             if not 1 <= args.trials <= 4:
                 raise CliError("INVALID_REQUEST", "--trials takes 1 to 4 (Table 1's points, in order)")
-            out = live.ex3(
+            out = ex3(
                 port=args.port,
                 out=Path(args.out) if args.out else None,
                 strategies=strategies,
@@ -70,7 +70,9 @@ def cmd_bench(ctx: Context, args: argparse.Namespace) -> int:
                 rows + [f"summary {out['summary']}", f"motion {out['motion']}", f"paper avg {out['paper_avg']}"]
             )
         else:
-            out = live.latency(port=args.port, n=args.n or LATENCY_QUERIES)
+            from qspm.bench.latency import latency
+
+            out = latency(port=args.port, n=args.n or LATENCY_QUERIES)
             text = json.dumps(out)
         out["machine"] = bench.machine_info()
         emit(args, out, text)
@@ -183,7 +185,7 @@ def _startup(ctx: Context, args: argparse.Namespace) -> int:
 
 
 def _throughput(args: argparse.Namespace) -> int:
-    from qspm.bench import stack as live
+    from qspm.bench.throughput import throughput
     from qspm.cli.stack import client_config, open_client
     from services.keys import Keys
 
@@ -193,7 +195,7 @@ def _throughput(args: argparse.Namespace) -> int:
     cfg = client_config(args)
     session = open_client(cfg, wait_s=2.0)
     try:
-        out = live.throughput(session, Keys(cfg.dev), clients=args.clients, seconds=args.seconds, seed=args.seed)
+        out = throughput(session, Keys(cfg.dev), clients=args.clients, seconds=args.seconds, seed=args.seed)
     finally:
         session.close()
     from qspm.bench.paper import machine_info

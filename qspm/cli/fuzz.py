@@ -10,8 +10,8 @@ from qspm.cli.common import EXIT_FAILED, EXIT_OK, CliError, Context, add_json, e
 
 def cmd_fuzz(ctx: Context, args: argparse.Namespace) -> int:
     from planner.paper import TABLE1_DEG
-    from qspm.bench.stack import Running
     from qspm.fuzz import campaign as fuzz
+    from qspm.harness import Running
 
     if not 1 <= args.messages <= 10_000_000 or not 0 < args.rate <= 1e6:
         raise CliError("INVALID_REQUEST", "--messages must be in [1, 10 000 000] and --rate in (0, 1e6]")

@@ -65,9 +65,9 @@ def _planner_bench(ctx: Context, experiment: str, n: int, metric: str, headline:
 
 
 def _latency(port: int, n: int) -> tuple[dict, str]:
-    from qspm.bench import stack as live
+    from qspm.bench.latency import latency
 
-    out = live.latency(port=port, n=n, estop_trials=max(5, n // 4))
+    out = latency(port=port, n=n, estop_trials=max(5, n // 4))
     keys = [
         ("plan round trip", "plan_rtt_ms"),
         ("bare queryable, same router", "fabric_rtt_ms"),
@@ -92,10 +92,10 @@ def _latency(port: int, n: int) -> tuple[dict, str]:
 
 
 def _ex3(port: int) -> tuple[dict, str]:
-    from qspm.bench import stack as live
+    from qspm.bench.ex3 import ex3
 
     work = Path(tempfile.mkdtemp(prefix="qspm-ex3-"))
-    out = live.ex3(port=port, strategies=("paper", "synchronized", "smooth"), out=work)
+    out = ex3(port=port, strategies=("paper", "synchronized", "smooth"), out=work)
     shutil.copy(work / "bench-ex3-motion.png", ROOT / "docs" / "img" / "bench-ex3-motion.png")  # the page shows it
     return {"ex3_ok": out.get("ok")}, ex3_table(out)
 

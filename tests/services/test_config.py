@@ -82,7 +82,7 @@ def test_bad_device_values_name_their_field(edit, field):
 def test_every_service_loads_the_device_and_geometry_qspm_up_was_given(tmp_path):
     """`qspm --geometry G up --device D`: every service reads G and D (once, the encoder and
     motor services loaded the built-in device whatever --device said)."""
-    from qspm.bench.stack import Running
+    from qspm.harness import Running
 
     geometry = tmp_path / "geometry.toml"
     shutil.copy(default_geometry_path(), geometry)  # same content: the cached A3 applies

@@ -19,7 +19,7 @@ import pytest
 import zenoh
 
 from qspm.bench.foxglove_client import Foxglove
-from qspm.bench.stack import Running
+from qspm.harness import Running
 from schemas.messages import (
     MSGPACK,
     Estop,

@@ -19,7 +19,7 @@ import pytest
 import zenoh
 
 from drivers.config import load_device
-from qspm.bench.stack import Running
+from qspm.harness import Running
 from schemas.messages import (
     JSON,
     MSGPACK,
@@ -716,7 +716,7 @@ def test_the_latency_bench_runs_beside_its_fabric_floor(session, stack):
     """`qspm bench latency` in short, on this module's stack (it runs last: its e-stops leave
     the motors in FAULT): plan round trips and the bare queryable's, taken in turn, the
     reset, and the e-stop and stale-encoder stops. Nothing timed is asserted."""
-    from qspm.bench.stack import stack_latency
+    from qspm.bench.latency import stack_latency
 
     time.sleep(ESTOP_HOLDOFF_S)  # the flood test's e-stop holds resets off that long
     out = stack_latency(stack, session, n=10, estop_trials=3)

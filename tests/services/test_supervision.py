@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from planner.paper import Q_C_DEG
-from qspm.bench.stack import Running
 from qspm.bench.startup import children_of
+from qspm.harness import Running
 from services import client
 from services.log import read_events
 from services.stack import SERVICES

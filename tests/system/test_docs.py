@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from qspm.bench.stack import Running
+from qspm.harness import Running
 from tests.conftest import REPO, TABLE1_DEG, TEST_CACHE
 
 DOCS = REPO / "docs"
