@@ -21,11 +21,12 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from planner.aspect import Aspect, GridScreen
+from planner.aspect import Aspect
 from planner.certify import Certifier
 from planner.fitting import TubeFitting
 from planner.outcome import PlanError, PlanRequest, PlanResult, PlanTimer, failure
 from planner.planners import AUTO, REGISTRY, AutoStep, Path, PathPlanner, PlanningSpace, SearchQuery
+from planner.screen import GridScreen
 from planner.tube import Tube
 from planner.validation import Ends, EndsValidator, GoalVerdicts
 from planner.validity import ValidityChecker

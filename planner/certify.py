@@ -38,11 +38,12 @@ from typing import NamedTuple
 
 import numpy as np
 
-from planner.aspect import NEIGHBOUR_OFFSETS, Aspect, GridScreen
+from planner.aspect import NEIGHBOUR_OFFSETS, Aspect
 from planner.bounds import SIGMA_SAFETY, pair_joint_rate_coefficients
 from planner.derived import load_or_make
 from planner.kernels import CF_FIXED, CI_FIXED, Kernels, certify_request, check_ends, grid_seeds, row_starts
 from planner.polyline import nearest_segment
+from planner.screen import GridScreen
 from planner.validity import COLLISION, ValidityChecker, reason_names
 
 MAX_STEP = math.radians(2.0)
@@ -129,7 +130,7 @@ class Certificate(NamedTuple):
 
 def certifier_flat(certifier: Certifier, screen: GridScreen) -> tuple[np.ndarray, np.ndarray]:
     """The certifier's constants and small index arrays as kernels.certify_request reads them
-    (kernels/certify.py: CF_FIXED, CI_FIXED, _certifier_params): cf (float64) and ci (int64)."""
+    (kernels/request.py: CF_FIXED, CI_FIXED, _certifier_params): cf (float64) and ci (int64)."""
     a, cm = certifier.aspect, certifier.checker.collision
     head_f = [
         *np.asarray(a.lower, dtype=float),
@@ -146,7 +147,7 @@ def certifier_flat(certifier: Certifier, screen: GridScreen) -> tuple[np.ndarray
     n_rows = len(cm.row_pair)
     head_i = [NEWTON_ITERS, MAX_SAMPLES, n_rows, len(seg_offset), *a.shape, *screen.lo, *screen.hi, *screen.strides]
     if len(head_f) != CF_FIXED or len(head_i) != CI_FIXED or certifier.pair_coef.shape != (len(cm.pairs), 4):
-        raise ValueError("the certifier does not match the flat layout of kernels/certify.py")
+        raise ValueError("the certifier does not match the flat layout of kernels/request.py")
     cf = np.concatenate([head_f, certifier.pair_coef.ravel(), cm.row_radii]).astype(float)
     ci = np.concatenate(
         [
@@ -184,7 +185,7 @@ class Certifier:
             np.ascontiguousarray(a.quats),
             NEIGHBOUR_OFFSETS.astype(np.int64),
         )
-        # The certified cells as a blocked bit screen (aspect.GridScreen: a couple of MB the
+        # The certified cells as a blocked bit screen (screen.GridScreen: a couple of MB the
         # traversal finds in the CPU caches), with each block's smallest clearance and eta
         # bounds over its certified cells: lower bounds of every certified cell in it.
         # Made once per grid and its bounds (planner/derived.py), keyed by the bounds too.

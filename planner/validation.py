@@ -9,9 +9,10 @@ from collections.abc import Callable
 
 import numpy as np
 
-from planner.aspect import Aspect, GridScreen
+from planner.aspect import Aspect
 from planner.certify import Certifier
 from planner.outcome import PlanRequest, PlanResult, failure
+from planner.screen import GridScreen
 from planner.validity import reason_names
 from schemas.names import MAX_PLAN_TIMEOUT_S, METRICS, PLANNERS
 

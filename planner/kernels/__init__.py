@@ -6,7 +6,7 @@ computes (that code stays the reference, and the tests hold the two equal); they
 avoid numpy's per-call overhead, which dominates at the few hundred states a path has.
 
 A geometry reaches the kernels as two flat buffers (gf, gi) in the one layout that
-kernels/state.py defines (GEO_FIXED, GEO_VARIABLE) and reads back (state._geometry), built
+kernels/layout.py defines (GEO_FIXED, GEO_VARIABLE) and reads back (layout._geometry), built
 once from the public attributes of `Kinematics` and `CollisionModel` by `pack_geometry`.
 """
 
@@ -16,7 +16,7 @@ import numpy as np
 
 from planner.kernels.cache import drop_stale_cache
 from planner.kernels.cells import cell_bounds, uncovered
-from planner.kernels.certify import CF_FIXED, CI_FIXED, certify_parts, certify_request, check_ends, grid_check
+from planner.kernels.certify import certify_parts
 from planner.kernels.flood import next_wave
 from planner.kernels.grid import (
     all_inside,
@@ -31,16 +31,15 @@ from planner.kernels.grid import (
     template_feasible,
     template_search,
 )
+from planner.kernels.layout import GEO_FIELDS, flatten_geometry, geometry_fields
+from planner.kernels.request import CF_FIXED, CI_FIXED, certify_request, check_ends, grid_check
 from planner.kernels.state import (
-    GEO_FIELDS,
     KIND_EE,
     KIND_U,
     KIND_V,
     KIND_W,
     _evaluate,
     capsule_frames,
-    flatten_geometry,
-    geometry_fields,
     relative_poses,
     window_rows,
 )

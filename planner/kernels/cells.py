@@ -95,7 +95,7 @@ def _push(out, m, row):
 def uncovered(wp, lower, inv_res, lo, hi, strides, words, block_clear, block_eta, min_gap):
     """Exact voxel traversal (Amanatides-Woo) of the polyline over the grid's cells (cell
     (i, j, k) is the closed box of half-width res/2 around its centre). The certified cells
-    are a blocked bit screen (aspect.GridScreen: box cell 0 at grid cell lo, far cell hi,
+    are a blocked bit screen (screen.GridScreen: box cell 0 at grid cell lo, far cell hi,
     one word per 4 x 4 x 4 block at `strides`), with per block the smallest clearance and
     eta bounds of its certified cells. Returns the parts of the polyline in cells that are
     not certified, as rows (segment_from, t_from, segment_to, t_to), a run of such cells

@@ -13,14 +13,14 @@ from planner.kernels.linalg import _dot
 
 @njit(cache=True, inline="always")
 def block_of(strides, i0, i1, i2):
-    """The word of box cell (i0, i1, i2) in a blocked bit screen (aspect.GridScreen: one
+    """The word of box cell (i0, i1, i2) in a blocked bit screen (screen.GridScreen: one
     int64 word per block of 4 x 4 x 4 cells, `strides` per block)."""
     return (i0 >> 2) * strides[0] + (i1 >> 2) * strides[1] + (i2 >> 2) * strides[2]
 
 
 @njit(cache=True, inline="always")
 def bit_set(word, i0, i1, i2):
-    """Whether box cell (i0, i1, i2)'s bit is set in its block's word (as aspect._bit_of)."""
+    """Whether box cell (i0, i1, i2)'s bit is set in its block's word (as screen._bit_of)."""
     return (word >> (((i0 & 3) << 4) | ((i1 & 3) << 2) | (i2 & 3))) & 1 != 0
 
 

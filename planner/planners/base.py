@@ -18,7 +18,8 @@ from typing import ClassVar
 
 import numpy as np
 
-from planner.aspect import Aspect, GridScreen
+from planner.aspect import Aspect
+from planner.screen import GridScreen
 
 
 def linf_length(wp: np.ndarray) -> float:

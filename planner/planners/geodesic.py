@@ -12,11 +12,12 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from planner.aspect import Aspect, GridScreen
+from planner.aspect import Aspect
 from planner.derived import load_or_make
 from planner.kernels.flood import descend
 from planner.planners.base import Path, PathPlanner, PlanningSpace, SearchQuery
 from planner.planners.fields import PaddedBox
+from planner.screen import GridScreen
 
 
 class GeodesicPlanner(PathPlanner):

@@ -19,8 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planner.aspect import GridScreen
 from planner.planners.base import Path, PathPlanner, SearchQuery
+from planner.screen import GridScreen
 
 ZETA_STEPS = 24  # zeta in [0, 2 pi): with delta > 0 this covers delta in (-pi/2, pi/2), zeta in [0, pi)
 DELTA_DEG = np.arange(2.0, 80.1, 2.0)

@@ -31,12 +31,14 @@ from functools import cached_property
 import numpy as np
 from numba import njit
 
-from planner.aspect import NEIGHBOUR_OFFSETS, Aspect, GridScreen
+from planner.aspect import NEIGHBOUR_OFFSETS, Aspect
 from planner.derived import load_or_make
+from planner.kernels.astar import free_step
 from planner.planners.base import Path, PathPlanner, PlanningSpace, SearchQuery, linf_length
 from planner.planners.fields import UNREACHED, PaddedBox
 from planner.planners.geodesic import collinear_pruned, shorten_path
-from planner.planners.gridsearch import GridSearch, free_step
+from planner.planners.gridsearch import GridSearch
+from planner.screen import GridScreen
 
 FIELD_FORMAT = 1
 CLEAR_CAP = 3  # cells: beyond this far from dA3 the descent no longer prefers one cell to another

@@ -17,8 +17,9 @@ import numpy as np
 from scipy import sparse
 from scipy.sparse import csgraph
 
-from planner.aspect import Aspect, GridScreen
+from planner.aspect import Aspect
 from planner.planners.geodesic import shorten_path
+from planner.screen import GridScreen
 
 
 class GeodesicReference:

@@ -21,7 +21,7 @@ from pathlib import Path
 from planner.paper import TABLE1_DEG
 from qspm.bench.foxglove_client import Foxglove
 from qspm.bench.latency import estop_latency
-from qspm.fuzz.campaign import rss_kib
+from qspm.fuzz.memory import rss_kib
 from qspm.harness import Running
 from services.reset_machine import ESTOP_HOLDOFF_S
 
@@ -69,7 +69,7 @@ class Reader(threading.Thread):
 
 
 def _motion_figures(running: Running, session, estop_trials: int, flood_n: int) -> dict:
-    from qspm.fuzz.campaign import flood
+    from qspm.fuzz.flood import flood
     from services import client
 
     out = {"estop": estop_latency(running, session, running.keys, trials=estop_trials, stale_trials=0)}

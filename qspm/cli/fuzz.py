@@ -10,7 +10,8 @@ from qspm.cli.common import EXIT_FAILED, EXIT_OK, CliError, Context, add_json, e
 
 def cmd_fuzz(ctx: Context, args: argparse.Namespace) -> int:
     from planner.paper import TABLE1_DEG
-    from qspm.fuzz import campaign as fuzz
+    from qspm.fuzz.campaign import campaign
+    from qspm.fuzz.flood import flood
     from qspm.harness import Running
 
     if not 1 <= args.messages <= 10_000_000 or not 0 < args.rate <= 1e6:
@@ -39,7 +40,7 @@ def cmd_fuzz(ctx: Context, args: argparse.Namespace) -> int:
         with running as session:
             probe = client.open_session(running.cfg)  # a second client: the e-stop and the watch
             try:
-                out = fuzz.flood(
+                out = flood(
                     running.cfg,
                     probe,
                     running.keys,
@@ -54,7 +55,7 @@ def cmd_fuzz(ctx: Context, args: argparse.Namespace) -> int:
         emit(args, out, str(out))
         return EXIT_OK
     with running as session:
-        out = fuzz.campaign(
+        out = campaign(
             session,
             running.keys,
             n=args.messages,

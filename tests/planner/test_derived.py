@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from planner.aspect import GridScreen, _screen_words
 from planner.derived import folder_for, load_or_make
 from planner.planners.fields import PaddedBox, _padded_box
+from planner.screen import GridScreen, _screen_words
 
 
 def test_mapped_arrays_equal_the_computed_ones_and_are_read_only(aspect):

@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from planner.aspect import GridScreen
 from planner.kernels import Kernels, grid_seeds
+from planner.screen import GridScreen
 
 
 @pytest.fixture(scope="module")
@@ -31,7 +31,7 @@ def test_the_geometry_layout_reads_back_every_field(kernels, checker):
     """Every kernel reads the geometry from two flat buffers in one layout (state.py); its
     accessor gives back every field, bit for bit, and a field of the wrong shape is refused."""
     from planner.kernels import GEO_FIELDS, geometry_fields
-    from planner.kernels.state import flatten_geometry
+    from planner.kernels.layout import flatten_geometry
 
     fields = geometry_fields(*kernels.flat)
     assert tuple(fields) == GEO_FIELDS

@@ -678,7 +678,7 @@ def test_a_short_flood_is_accounted_for_and_the_estop_stops(session, stack):
     (timed only when the motor logged each; after this module's junk it logs every 100th).
     (The accounting of every request is the CLI's, on a stack of its own: the counters it
     reads from the logs include this module's earlier bursts.)"""
-    from qspm.fuzz import campaign as fuzz
+    from qspm.fuzz import flood as fuzz
 
     out = fuzz.flood(stack.cfg, session, KEYS, Path(stack.info["logs"]), n=300, pids=stack.info["pids"])
     assert out["main_reset"] and out["main_reset"][-1] == "aborted:ESTOP", out
