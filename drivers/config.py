@@ -135,19 +135,7 @@ def parse_device(text: str, source: str = "<string>") -> DeviceConfig:
     if doc.sub("meta", {}).get("schema_version", None) != 1:
         raise ConfigError("meta.schema_version", "expected 1")
     e, m = doc.sub("encoders"), doc.sub("motors")
-    sign = e.array("sign", (4,), "a list of 4")
-    zero = e.array("zero_counts", (4,), "a list of 4")
-    home = e.array("home_deg", (4,), "a list of 4")
-    if not np.all(np.isin(sign, (-1, 1))):
-        raise ConfigError("encoders.sign", "each sign must be +1 or -1")
-    if not np.all((zero >= 0) & (zero < 4096) & (zero == np.round(zero))):
-        raise ConfigError("encoders.zero_counts", "counts must be integers 0..4095")
-    cal = EncoderCalibration(
-        tuple(int(x) for x in sign), tuple(int(x) for x in zero), tuple(math.radians(h) for h in home)
-    )
-    enc = EncoderConfig(
-        e.integer("baudrate", 0), float(e.number("rate_hz", 0)), cal, float(e.number("stale_after_s", 0))
-    )
+    enc = _encoders(e)
     ids = m.get("slave_ids")
     if (
         not isinstance(ids, list)
@@ -177,9 +165,32 @@ def parse_device(text: str, source: str = "<string>") -> DeviceConfig:
         m.boolean("broadcast_quick_stop", default=False),
         float(m.number("jerk_max_rpm_s2", 0, default=MotorConfig.jerk_max_rpm_s2)),
     )
-    x = doc.sub("execution", {})
+    execution, servo = _execution(doc.sub("execution", {})), _servo(doc.sub("servo", {}))
+    return DeviceConfig(str(doc.sub("meta").get("name", "device")), source, enc, mot, execution, servo)
+
+
+def _encoders(e: Fields) -> EncoderConfig:
+    """The [encoders] table: the line, the rate, the calibration."""
+    sign = e.array("sign", (4,), "a list of 4")
+    zero = e.array("zero_counts", (4,), "a list of 4")
+    home = e.array("home_deg", (4,), "a list of 4")
+    if not np.all(np.isin(sign, (-1, 1))):
+        raise ConfigError("encoders.sign", "each sign must be +1 or -1")
+    if not np.all((zero >= 0) & (zero < 4096) & (zero == np.round(zero))):
+        raise ConfigError("encoders.zero_counts", "counts must be integers 0..4095")
+    cal = EncoderCalibration(
+        tuple(int(x) for x in sign), tuple(int(x) for x in zero), tuple(math.radians(h) for h in home)
+    )
+    enc = EncoderConfig(
+        e.integer("baudrate", 0), float(e.number("rate_hz", 0)), cal, float(e.number("stale_after_s", 0))
+    )
+    return enc
+
+
+def _execution(x: Fields) -> ExecutionConfig:
+    """The [execution] table: the monitor's tube, the stream, the hand-back."""
     default = ExecutionConfig()
-    execution = ExecutionConfig(
+    return ExecutionConfig(
         float(x.number("tube_limit_deg", 0, 5, default=default.tube_limit_deg)),
         float(x.number("tube_window_s", 0, 1, default=default.tube_window_s)),
         float(x.number("stream_hz", 1, 1000, default=default.stream_hz)),
@@ -187,11 +198,14 @@ def parse_device(text: str, source: str = "<string>") -> DeviceConfig:
         x.boolean("hand_back", default=default.hand_back),
         float(x.number("torque_limit_hold_s", 0, 10, default=default.torque_limit_hold_s)),
     )
-    sv, dflt = doc.sub("servo", {}), ServoConfig()
-    servo = ServoConfig(
+
+
+def _servo(sv: Fields) -> ServoConfig:
+    """The [servo] table: the drives' servo loop, as the prediction models it."""
+    dflt = ServoConfig()
+    return ServoConfig(
         *(float(sv.number(name, 0, default=getattr(dflt, name))) for name in ServoConfig.__dataclass_fields__)
     )
-    return DeviceConfig(str(doc.sub("meta").get("name", "device")), source, enc, mot, execution, servo)
 
 
 def load_device(path: str | Path | None = None) -> DeviceConfig:

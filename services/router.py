@@ -261,7 +261,7 @@ class ZenohTrace:
             self.flush()
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="qspm-router", description=__doc__.splitlines()[0])
     ap.add_argument("-c", "--config", metavar="FILE", help="zenohd-format JSON5 config (default: zenoh's defaults)")
     ap.add_argument("-l", "--listen", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/0.0.0.0:7447")
@@ -277,7 +277,11 @@ def main(argv: list[str] | None = None) -> int:
         help=f"reset requests per second let through from each client session (default {RESET_RATE_HZ:g}; "
         "0: no limit; a downsampling section in the file replaces this)",
     )
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
     log = EventLog("router")
     certs = Path(args.certs) if args.certs else None
     try:

@@ -159,22 +159,7 @@ def warm(checker, progress: Progress | None = None, force: bool = False) -> dict
     t = time.perf_counter()
     aspect, built = load_or_build(checker, progress=aspect_progress)
     report["steps"]["aspect"] = round(time.perf_counter() - t, 3) if built else "cached"
-    makers = _makers(checker, aspect)
-    for i, step in enumerate(KERNEL_STEPS, start=1):
-        if side is not None and step.name in SIDE_STEPS:
-            continue
-        beside = side is not None and i == 1
-        say(
-            f"{'loading' if kernels_warm else 'compiling'} {step.label}"
-            + (
-                f" (and {', '.join(s.label for s in KERNEL_STEPS if s.name in SIDE_STEPS)} beside it)" if beside else ""
-            ),
-            i,
-            len(STEPS),
-        )
-        t = time.perf_counter()
-        makers[step.name]()
-        report["steps"][step.name] = round(time.perf_counter() - t, 3)
+    _run_steps(_makers(checker, aspect), side is not None, kernels_warm, say, report["steps"])
     if side is not None:
         say("waiting for the second process (motor, simulator, encoder kernels)", len(STEPS) - 1, len(STEPS))
         report["steps"].update(_finish_side(side))
@@ -186,6 +171,26 @@ def warm(checker, progress: Progress | None = None, force: bool = False) -> dict
     written = _write_stamp({"digest": digest, "made": time.time(), "seconds": seconds, "data": data})
     report["stamp"] = None if written is None else str(written)
     return report
+
+
+def _run_steps(makers: dict, beside_started: bool, kernels_warm: bool, say, steps: dict) -> None:
+    """This process's kernel steps in order (those of the second process, if it runs, left
+    to it), each timed into `steps`."""
+    for i, step in enumerate(KERNEL_STEPS, start=1):
+        if beside_started and step.name in SIDE_STEPS:
+            continue
+        beside = beside_started and i == 1
+        say(
+            f"{'loading' if kernels_warm else 'compiling'} {step.label}"
+            + (
+                f" (and {', '.join(s.label for s in KERNEL_STEPS if s.name in SIDE_STEPS)} beside it)" if beside else ""
+            ),
+            i,
+            len(STEPS),
+        )
+        t = time.perf_counter()
+        makers[step.name]()
+        steps[step.name] = round(time.perf_counter() - t, 3)
 
 
 SIDE_STEPS = ("prediction", "simulator", "poses")  # no aspect needed: compiled beside the others

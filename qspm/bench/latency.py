@@ -163,6 +163,26 @@ def stack_latency(running: Running, session, n: int = 200, estop_trials: int = 5
         echo.join(10)
         if echo.is_alive():
             echo.kill()
+    st, t0, first = _reset_commands(session, keys)
+    stops = estop_latency(running, session, keys, estop_trials, max(1, estop_trials // 5)) if estop_trials else {}
+    return {
+        **stops,
+        "ok": bool(rtts) and st.phase == "done",
+        "plan_rtt_ms": percentiles(rtts),
+        # The same router and hops with nothing behind them, in turn with the plan queries.
+        "fabric_rtt_ms": percentiles(fabric),
+        "plan_over_fabric_p50_ms": (
+            round(float(np.percentile(rtts, 50) - np.percentile(fabric, 50)), 3) if rtts and fabric else None
+        ),
+        "reset_to_motion_ms": None if "state_command" not in first else round((first["state_command"] - t0) * 1e3, 3),
+        "reset_to_move_jp_ms": None if "move_jp" not in first else round((first["move_jp"] - t0) * 1e3, 3),
+        "reset_phase": st.phase,
+    }
+
+
+def _reset_commands(session, keys: Keys) -> tuple:
+    """One reset, and when its first state command and its move_jp went by on the bus:
+    (final status, when it was put, {key: first seen})."""
     first: dict[str, float] = {}
     lock = threading.Lock()
 
@@ -185,17 +205,4 @@ def stack_latency(running: Running, session, n: int = 200, estop_trials: int = 5
         tr.close()
         for s in subs:
             s.undeclare()
-    stops = estop_latency(running, session, keys, estop_trials, max(1, estop_trials // 5)) if estop_trials else {}
-    return {
-        **stops,
-        "ok": bool(rtts) and st.phase == "done",
-        "plan_rtt_ms": percentiles(rtts),
-        # The same router and hops with nothing behind them, in turn with the plan queries.
-        "fabric_rtt_ms": percentiles(fabric),
-        "plan_over_fabric_p50_ms": (
-            round(float(np.percentile(rtts, 50) - np.percentile(fabric, 50)), 3) if rtts and fabric else None
-        ),
-        "reset_to_motion_ms": None if "state_command" not in first else round((first["state_command"] - t0) * 1e3, 3),
-        "reset_to_move_jp_ms": None if "move_jp" not in first else round((first["move_jp"] - t0) * 1e3, 3),
-        "reset_phase": st.phase,
-    }
+    return st, t0, first

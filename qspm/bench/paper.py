@@ -137,23 +137,8 @@ def run(
 ) -> dict:
     qs = queries(planner, experiment, n, seed)
     planner.warm_up()
-    ours: list[PlanResult] = []
-    exact: list[PlanResult] = []  # the same planner with the exact certifier only (before certified cells)
-    rrt: list[PlanResult] = []
     t0 = time.perf_counter()
-    for k, (a, b) in enumerate(qs):
-        # The two variants take turns going first: the second run of a query finds its grid
-        # cells and code in the CPU caches, so neither variant always gets the warm caches.
-        for cells in (True, False) if k % 2 == 0 else (False, True):
-            planner.certifier.use_cells = cells
-            try:
-                res = planner.plan(PlanRequest(a, b, timeout=timeout, seed=seed + k, metric=metric))
-            finally:
-                planner.certifier.use_cells = True
-            (ours if cells else exact).append(res)
-        rrt.append(planner.plan(PlanRequest(a, b, planner="rrtconnect", timeout=timeout, seed=seed + k)))
-        if progress:
-            progress(k + 1, len(qs))
+    ours, exact, rrt = _plan_all(planner, qs, seed, timeout, metric, progress)
     both = [(o, r) for o, r in zip(ours, rrt) if o.ok and r.ok]
     speed = [r.wall_ms / o.wall_ms for o, r in both]
     speed_exact = [r.wall_ms / e.wall_ms for e, r in zip(exact, rrt) if e.ok and r.ok]
@@ -196,6 +181,28 @@ def run(
             },
         }
     return report
+
+
+def _plan_all(planner: Planner, qs, seed: int, timeout: float, metric: str, progress) -> tuple[list, list, list]:
+    """Every query by our planner with the certified cells, with the exact certifier only,
+    and by RRT-Connect."""
+    ours: list[PlanResult] = []
+    exact: list[PlanResult] = []  # the same planner with the exact certifier only (before certified cells)
+    rrt: list[PlanResult] = []
+    for k, (a, b) in enumerate(qs):
+        # The two variants take turns going first: the second run of a query finds its grid
+        # cells and code in the CPU caches, so neither variant always gets the warm caches.
+        for cells in (True, False) if k % 2 == 0 else (False, True):
+            planner.certifier.use_cells = cells
+            try:
+                res = planner.plan(PlanRequest(a, b, timeout=timeout, seed=seed + k, metric=metric))
+            finally:
+                planner.certifier.use_cells = True
+            (ours if cells else exact).append(res)
+        rrt.append(planner.plan(PlanRequest(a, b, planner="rrtconnect", timeout=timeout, seed=seed + k)))
+        if progress:
+            progress(k + 1, len(qs))
+    return ours, exact, rrt
 
 
 def write_outputs(report: dict, out_dir: Path) -> list[Path]:

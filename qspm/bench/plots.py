@@ -207,7 +207,17 @@ def scene_figure(feed, png: Path, aspect: Aspect | None = None) -> Path:
     lim = np.abs(seg).max()
     for setter in (ax.set_xlim, ax.set_ylim, ax.set_zlim):
         setter(-lim, lim)
-    js = fig.add_subplot(1, 2, 2, projection="3d")
+    _joint_space(fig.add_subplot(1, 2, 2, projection="3d"), feed, q, aspect)
+    fig.suptitle("The viz service's scene, rendered with matplotlib from its own solids and points (not Foxglove)")
+    fig.tight_layout()
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+    return png
+
+
+def _joint_space(js, feed, q: np.ndarray, aspect: Aspect | None) -> None:
+    """The scene's joint space: A3's boundary (certified cells darker), the last path, the measured state."""
     home = feed.home
     if aspect is not None:
         from services.scene import boundary_cells
@@ -226,9 +236,3 @@ def scene_figure(feed, png: Path, aspect: Aspect | None = None) -> Path:
     js.set_zlabel("θ1C − home (°)")
     js.set_title("joint space: A3's boundary, the path, the measured state")
     js.legend(loc="upper left", markerscale=4, fontsize=8)
-    fig.suptitle("The viz service's scene, rendered with matplotlib from its own solids and points (not Foxglove)")
-    fig.tight_layout()
-    png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(png, dpi=110)
-    plt.close(fig)
-    return png

@@ -44,40 +44,7 @@ def cmd_bench(ctx: Context, args: argparse.Namespace) -> int:
     if args.experiment == "viz":
         return _viz(args, bench)
     if args.experiment in ("ex3", "latency"):
-        if args.experiment == "ex3":
-            from qspm.bench.ex3 import ex3
-
-            strategies = _strategies(args.strategy or "paper,synchronized,smooth")
-            if args.ptp < 0:
-                raise CliError("INVALID_REQUEST", "--ptp must be 0 or more")
-            if not 1 <= args.trials <= 4:
-                raise CliError("INVALID_REQUEST", "--trials takes 1 to 4 (Table 1's points, in order)")
-            out = ex3(
-                port=args.port,
-                out=Path(args.out) if args.out else None,
-                strategies=strategies,
-                ptp=args.ptp,
-                seed=args.seed,
-                trials=args.trials,
-            )
-            rows = [
-                f"trial {r['trial']} {r['strategy']:12s} settling {r.get('settling_s')} s, residual {r.get('residual_deg')} deg, "
-                f"motion / bound {r.get('ratio_to_bound')}, peak jerk {r.get('peak_jerk_deg_s3')} deg/s^3"
-                for r in out["rows"]
-                if r["kind"] == "trial"
-            ]
-            text = "\n".join(
-                rows + [f"summary {out['summary']}", f"motion {out['motion']}", f"paper avg {out['paper_avg']}"]
-            )
-        else:
-            from qspm.bench.latency import latency
-
-            out = latency(port=args.port, n=args.n or LATENCY_QUERIES)
-            text = json.dumps(out)
-        out["machine"] = bench.machine_info()
-        emit(args, out, text)
-        return EXIT_OK if out.get("ok") else EXIT_FAILED
-
+        return _live(args, bench)
     args.n = args.n or BOUNDARY_POINTS
     if args.n < 2:
         raise CliError("INVALID_REQUEST", "--n must be at least 2")
@@ -102,6 +69,45 @@ def cmd_bench(ctx: Context, args: argparse.Namespace) -> int:
     public["ok"] = True
     emit(args, public, _bench_table(public))
     return EXIT_OK
+
+
+def _live(args: argparse.Namespace, bench) -> int:
+    """ex3 and latency: on a stack they start."""
+    from pathlib import Path
+
+    if args.experiment == "ex3":
+        from qspm.bench.ex3 import ex3
+
+        strategies = _strategies(args.strategy or "paper,synchronized,smooth")
+        if args.ptp < 0:
+            raise CliError("INVALID_REQUEST", "--ptp must be 0 or more")
+        if not 1 <= args.trials <= 4:
+            raise CliError("INVALID_REQUEST", "--trials takes 1 to 4 (Table 1's points, in order)")
+        out = ex3(
+            port=args.port,
+            out=Path(args.out) if args.out else None,
+            strategies=strategies,
+            ptp=args.ptp,
+            seed=args.seed,
+            trials=args.trials,
+        )
+        rows = [
+            f"trial {r['trial']} {r['strategy']:12s} settling {r.get('settling_s')} s, residual {r.get('residual_deg')} deg, "
+            f"motion / bound {r.get('ratio_to_bound')}, peak jerk {r.get('peak_jerk_deg_s3')} deg/s^3"
+            for r in out["rows"]
+            if r["kind"] == "trial"
+        ]
+        text = "\n".join(
+            rows + [f"summary {out['summary']}", f"motion {out['motion']}", f"paper avg {out['paper_avg']}"]
+        )
+    else:
+        from qspm.bench.latency import latency
+
+        out = latency(port=args.port, n=args.n or LATENCY_QUERIES)
+        text = json.dumps(out)
+    out["machine"] = bench.machine_info()
+    emit(args, out, text)
+    return EXIT_OK if out.get("ok") else EXIT_FAILED
 
 
 def morphology_rows(rep: dict) -> list[tuple]:
@@ -389,6 +395,16 @@ def register(sub) -> None:
         help=f"ex1/ex2: boundary points (ex2: n*(n-1) pairs; default {BOUNDARY_POINTS}); "
         f"latency: plan queries (default {LATENCY_QUERIES}); safety: resets (default {SAFETY_RESETS})",
     )
+    _more_flags(bn)
+    from services.config import add_zenoh_flags
+
+    add_zenoh_flags(bn)
+    add_json(bn)
+    bn.set_defaults(func=cmd_bench)
+
+
+def _more_flags(bn) -> None:
+    """The sizes, outputs and report flags of `qspm bench`."""
     bn.add_argument("--seed", type=int, default=0)
     bn.add_argument(
         "--resolution",
@@ -432,8 +448,3 @@ def register(sub) -> None:
         type=float,
         help="throughput: how long to load the stack (default 20); viz: each CPU window (default 10)",
     )
-    from services.config import add_zenoh_flags
-
-    add_zenoh_flags(bn)
-    add_json(bn)
-    bn.set_defaults(func=cmd_bench)

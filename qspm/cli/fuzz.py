@@ -11,7 +11,6 @@ from qspm.cli.common import EXIT_FAILED, EXIT_OK, CliError, Context, add_json, e
 def cmd_fuzz(ctx: Context, args: argparse.Namespace) -> int:
     from planner.paper import TABLE1_DEG
     from qspm.fuzz.campaign import campaign
-    from qspm.fuzz.flood import flood
     from qspm.harness import Running
 
     if not 1 <= args.messages <= 10_000_000 or not 0 < args.rate <= 1e6:
@@ -35,25 +34,7 @@ def cmd_fuzz(ctx: Context, args: argparse.Namespace) -> int:
         insecure=not args.tls,
     )
     if args.flood:
-        from services import client
-
-        with running as session:
-            probe = client.open_session(running.cfg)  # a second client: the e-stop and the watch
-            try:
-                out = flood(
-                    running.cfg,
-                    probe,
-                    running.keys,
-                    Path(running.info["logs"]),
-                    n=args.flood,
-                    pids=running.info.get("pids"),
-                    estop=not args.no_estop,
-                    strategy=args.strategy,
-                )
-            finally:
-                probe.close()
-        emit(args, out, str(out))
-        return EXIT_OK
+        return _flood(args, running)
     with running as session:
         out = campaign(
             session,
@@ -73,6 +54,30 @@ def cmd_fuzz(ctx: Context, args: argparse.Namespace) -> int:
     )
     emit(args, out, ("ok: " if out["ok"] else "FAILED: ") + text)
     return EXIT_OK if out["ok"] else EXIT_FAILED
+
+
+def _flood(args: argparse.Namespace, running) -> int:
+    """--flood N: the burst against a reset, watched from a second client."""
+    from qspm.fuzz.flood import flood
+    from services import client
+
+    with running:
+        probe = client.open_session(running.cfg)  # a second client: the e-stop and the watch
+        try:
+            out = flood(
+                running.cfg,
+                probe,
+                running.keys,
+                Path(running.info["logs"]),
+                n=args.flood,
+                pids=running.info.get("pids"),
+                estop=not args.no_estop,
+                strategy=args.strategy,
+            )
+        finally:
+            probe.close()
+    emit(args, out, str(out))
+    return EXIT_OK
 
 
 def register(sub) -> None:

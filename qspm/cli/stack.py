@@ -220,7 +220,8 @@ def cmd_record(ctx: Context, args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def register(sub) -> None:
+def _register_up(sub) -> None:
+    """`qspm up` and its flags."""
     upp = sub.add_parser(
         "up", help="router + simulated device + all services on 127.0.0.1 until Ctrl-C (mutual TLS by default)"
     )
@@ -272,6 +273,10 @@ def register(sub) -> None:
         help="plain TCP, no authentication, no access control (local development only)",
     )
     upp.set_defaults(func=cmd_up, json=False)
+
+
+def register(sub) -> None:
+    _register_up(sub)
 
     rs = sub.add_parser("reset", help="reset the device (to Q_C, or --to a point of A3) and wait for the outcome")
     rs.add_argument("--to", nargs=3, type=float, metavar=("A", "B", "C"))

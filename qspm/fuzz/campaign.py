@@ -148,6 +148,20 @@ def campaign(
         qs, lost_tokens, got, internal_errors = watch.seen()
     finally:
         watch.close()
+    seen = {"qs": qs, "lost": lost_tokens, "replies": got, "internal": internal_errors, "alive": alive, "probe": probe}
+    return _report(batch, seen, series, replay, sent_s, before, after)
+
+
+def _report(batch: list, seen: dict, series: list, replay: bool, sent_s: float, before: dict, after: dict) -> dict:
+    """The campaign's verdict: no motion, no token lost, every service alive, a valid query
+    answered, no INTERNAL answer, no memory grown on the second pass."""
+    qs, lost_tokens, internal_errors, alive, probe = (
+        seen["qs"],
+        seen["lost"],
+        seen["internal"],
+        seen["alive"],
+        seen["probe"],
+    )
     moved = float(np.degrees(np.abs(qs - qs[0]).max())) if len(qs) else math.nan
     by_key: dict[str, int] = {}
     for name, _, _ in batch:
@@ -172,7 +186,7 @@ def campaign(
         "encoder_samples": int(len(qs)),
         "liveliness_lost": lost_tokens,
         "alive_after": sorted(alive),
-        "plan_replies": got,
+        "plan_replies": seen["replies"],
         "internal_errors": len(internal_errors),
         "internal_examples": internal_errors[:3],
         "valid_query_after": isinstance(probe, PlanReply),

@@ -4,6 +4,7 @@ the delivery of motor commands and an e-stop's latency meanwhile."""
 
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 import time
@@ -134,52 +135,36 @@ def flood(
     estop: bool = True,
     strategy: str = "paper",
 ) -> dict:
-    """A burst of n valid reset requests from one client (a process of its own, from `cfg`)
-    while a reset runs (with `strategy`), and, from another client (`probe`, as a surgeon's console would be),
-    the motor service's 20 Hz state watched and an e-stop sent while the burst is being
-    delivered: how many requests got BUSY, how many the orchestrator dropped or did not
-    publish (its counters), the motor state's largest delay beyond its period, the delivery
-    of motor commands sent during the burst (move_jp the motor refuses, so nothing moves),
-    the e-stop's latency (put -> quick stop on every drive), and every service's memory
-    before and after."""
-    import multiprocessing
-
+    """A burst of n valid reset requests from one client (a process of its own, from `cfg`) while
+    a reset runs (with `strategy`), and, from another client (`probe`, as a surgeon's console
+    would be), the motor's 20 Hz state watched and an e-stop sent while the burst is delivered:
+    how many requests got BUSY, how many the orchestrator dropped or did not publish (its
+    counters), the motor state's largest delay beyond its period, the delivery of motor commands
+    sent during the burst (move_jp the motor refuses, so nothing moves), the e-stop's latency
+    (put -> quick stop on every drive), and every service's memory before and after."""
     watch = _Watch(probe, keys)
     motor_log = log_dir / "motor.log"
-    spawn = multiprocessing.get_context("spawn")
-    ready, go, sent = spawn.Event(), spawn.Event(), spawn.Event()
-    sender = spawn.Process(target=_burst, args=(cfg, n, ready, go, sent), daemon=True)
-    sender.start()
     try:
-        if not ready.wait(60):
-            raise RuntimeError("the flooding client did not start")
-        time.sleep(0.5)
-        before = rss_all(pids)
-        target = np.radians(TABLE1_DEG[1]).tolist()  # a PTP move of several seconds from trial 1
-        main = ResetRequest(request_id="flood-main", target=target, strategy=strategy)
-        probe.put(keys.reset, encode(main), encoding=MSGPACK)
-        # The burst goes once the motor service's own state says the move runs: its start
-        # (the drives enabled, the first segment written: tens of ms of Modbus exchanges on
-        # the control thread, with or without a flood) is then behind, and reported apart.
-        watch.moving.wait(10)
-        stops_before = len(read_events(motor_log, "quick_stop"))
-        burst_t0 = time.monotonic()
-        go.set()
-        time.sleep(0.02)  # the burst is on its way: the e-stop goes in the middle of it
-        # Motor commands while it lasts: a few move_jp the motor service refuses on arrival
-        # (0xc1 is never MessagePack, so nothing can move) and logs with the time it had them.
-        refused_before = len(read_events(motor_log, "refused"))
-        command_puts = []
-        for _ in range(COMMAND_PROBES):
-            command_puts.append(time.time())
-            probe.put(keys.move_jp, b"\xc1", encoding=MSGPACK)
-            time.sleep(0.005)
-        t_put, t_put_mono = time.time(), time.monotonic()
-        estop_during_burst = not sent.is_set()
-        if estop:  # (without: the motor state's gaps are the flood's alone, not the e-stop's read-back too)
-            client.estop(probe, keys, "during the flood")
-        sent.wait(60)
-        burst_s = time.monotonic() - burst_t0
+        with _flooding_client(cfg, n) as (go, sent):
+            time.sleep(0.5)
+            before = rss_all(pids)
+            _start_main_reset(probe, keys, strategy)
+            # The burst goes once the motor service's own state says the move runs: its start
+            # (the drives enabled, the first segment written: tens of ms of Modbus exchanges on
+            # the control thread, with or without a flood) is then behind, and reported apart.
+            watch.moving.wait(10)
+            stops_before = len(read_events(motor_log, "quick_stop"))
+            burst_t0 = time.monotonic()
+            go.set()
+            time.sleep(0.02)  # the burst is on its way: the e-stop goes in the middle of it
+            refused_before = len(read_events(motor_log, "refused"))
+            command_puts = _command_probes(probe, keys)
+            t_put, t_put_mono = time.time(), time.monotonic()
+            estop_during_burst = not sent.is_set()
+            if estop:  # (without: the motor state's gaps are the flood's alone, not the e-stop's read-back too)
+                client.estop(probe, keys, "during the flood")
+            sent.wait(60)
+            burst_s = time.monotonic() - burst_t0
         stop = wait_event(motor_log, "quick_stop", stops_before, timeout=3.0) if estop else None
         time.sleep(3.0)  # the orchestrator works through what it queued
         after = rss_all(pids)
@@ -188,10 +173,6 @@ def flood(
         seen = watch.window(burst_t0, burst_s)
     finally:
         watch.close()
-        go.set()  # a sender still waiting ends now
-        sender.join(30)
-        if sender.is_alive():
-            sender.kill()
     return {
         "requests": n,
         "burst_s": round(burst_s, 3),
@@ -204,6 +185,47 @@ def flood(
         "rss_kib_before": before,
         "rss_kib_after": after,
     }
+
+
+def _start_main_reset(probe: zenoh.Session, keys: Keys, strategy: str) -> None:
+    """The reset the burst meets: a PTP move of several seconds from trial 1."""
+    target = np.radians(TABLE1_DEG[1]).tolist()
+    probe.put(
+        keys.reset, encode(ResetRequest(request_id="flood-main", target=target, strategy=strategy)), encoding=MSGPACK
+    )
+
+
+@contextlib.contextmanager
+def _flooding_client(cfg, n: int):
+    """The flooding client started and ready: (go, sent), the events that start its burst
+    and say it was all put; stopped on the way out (a sender still waiting ends)."""
+    import multiprocessing
+
+    spawn = multiprocessing.get_context("spawn")
+    ready, go, sent = spawn.Event(), spawn.Event(), spawn.Event()
+    sender = spawn.Process(target=_burst, args=(cfg, n, ready, go, sent), daemon=True)
+    sender.start()
+    try:
+        if not ready.wait(60):
+            raise RuntimeError("the flooding client did not start")
+        yield go, sent
+    finally:
+        go.set()
+        sender.join(30)
+        if sender.is_alive():
+            sender.kill()
+
+
+def _command_probes(probe: zenoh.Session, keys: Keys) -> list[float]:
+    """Motor commands while the burst lasts: a few move_jp the motor service refuses on
+    arrival (0xc1 is never MessagePack, so nothing can move) and logs with the time it had
+    them; when each was put."""
+    puts = []
+    for _ in range(COMMAND_PROBES):
+        puts.append(time.time())
+        probe.put(keys.move_jp, b"\xc1", encoding=MSGPACK)
+        time.sleep(0.005)
+    return puts
 
 
 def _accounting(n: int, st: dict[str, list[str]], c: dict) -> dict:
