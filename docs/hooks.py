@@ -2,7 +2,8 @@
 
 `<!-- enum: module.Class -->` in a page becomes a table of that enum's members, their
 values and the comment beside each in the source; `<!-- registers -->` the drives'
-register map as the driver uses it (drivers/sc040b.py REGISTERS)."""
+register map as the driver uses it (drivers/sc040b.py REGISTERS); `<!-- stops -->` the
+stop arbiter's priority (services/stop_arbiter.py PRIORITY)."""
 
 from __future__ import annotations
 
@@ -42,6 +43,16 @@ def register_table() -> str:
     return "\n".join(["| name | register (1-based) | type | meaning |", "|---|---|---|---|", *rows])
 
 
+def stop_table() -> str:
+    """The stop arbiter's priority, from its own table (services/stop_arbiter.py PRIORITY)."""
+    from services.stop_arbiter import PRIORITY
+
+    rows = [
+        f"| {k} | `{kind.__name__}` | `{cause}` | {why} |" for k, (kind, cause, why) in enumerate(PRIORITY, start=1)
+    ]
+    return "\n".join(["| order | verdict | cause reported | why there |", "|---|---|---|---|", *rows])
+
+
 def on_page_markdown(markdown: str, **_: object) -> str:
-    markdown = markdown.replace("<!-- registers -->", register_table())
+    markdown = markdown.replace("<!-- registers -->", register_table()).replace("<!-- stops -->", stop_table())
     return MARKER.sub(lambda m: enum_table(m.group(1)), markdown)

@@ -10,7 +10,7 @@ certifier's tube rule in planner/certify.py). The radius of a segment is the sum
 - `chord`: the certified polyline against the predicted curve (trajectory.CHORD_TOL);
 - growth while a stop is decided: the distance to a curve grows at most at the device's own
   speed, which the drives hold to their ramp speed registers, for `detection_s` (one encoder
-  period, then the e-stop thread's check of the reading and its quick stop, STOP_PATH_S);
+  period, then the stop thread's check of the reading and its quick stop, STOP_PATH_S);
 - braking: a quick stop brakes each joint on its own at quick_stop_decel of its ramp
   deceleration, from at most its ramp speed: v^2 / (2 b) on each joint (L2);
 - the prediction's own error at an on-the-fly switch (`paper`): the controller switches to
@@ -43,22 +43,19 @@ from motion.prediction import CHORD_TOL
 from planner.polyline import nearest_segment
 from planner.tube import Tube
 
-# From a reading to every drive told to stop: the motor service's e-stop thread checks each
-# reading as it arrives and writes the quick stop through the bus's urgent gate, the path
-# of an e-stop, whose put -> quick stop on every drive measured 8.2 ms at p99 (docs/benchmarks.md).
+# From a reading to every drive told to stop: the motor service's stop thread checks each
+# reading as it arrives and writes the quick stop through the bus's urgent gate, the path of
+# an e-stop, whose put -> quick stop on every drive `qspm bench latency` holds below this.
 STOP_PATH_S = 0.010
 # How late an on-the-fly switch may come after the predicted one, as the distance it leaves
-# divided by the speed at the switch: at most 23 ms over 80 simulated `paper` moves of 2-4
-# segments with the drive model, control cycles of 5-20 ms, readings up to one encoder period
-# old and quantised, and the targets reaching the drives 4-12 ms after the decision; about
-# 27 ms on the twin while another process started beside the stack (2 cores). Twice the
-# simulated figure, for a loaded host (docs/planning.md, "The execution tube").
+# divided by the speed at the switch: the reading's age and quantisation, the control cycle and
+# the three targets' writes; twice what simulated `paper` moves show, for a loaded host
+# (docs/planning.md, "The execution tube"; the figures in the CHANGELOG).
 SWITCH_LATE_S = 0.050
 # What is left of a `smooth` set's skew once the monitor reads each joint at its targets'
-# averaged offset from the set's mean (MotorController._deviation): how much one set's
-# offsets differ from that average. Measured 2.7 ms at most over 200 moves (the motor
-# service's `move_ended` lines: stream_offset_residual_ms_max), the sets' own spread 7 ms at
-# most there and up to 28 ms on a loaded host; a few times the measured figure, for such a host.
+# averaged offset from the set's mean (motion.monitor.MoveMonitor.deviation): how much one
+# set's offsets differ from that average, which the motor service's `move_ended` lines report
+# (stream_offset_residual_ms_max); a few times what they show, for a loaded host.
 STREAM_SKEW_S = 0.010
 # A start without room for the device to stray by what the monitor allows (the device was
 # left at ∂A3) may have no tube growing from it. A reset must still work from there, so the
@@ -66,7 +63,7 @@ STREAM_SKEW_S = 0.010
 # curve alone certified before it), and last the curve alone. The first is more than the
 # taper's own reach (0.688 deg / TAPER_SLOPE = 2.75 deg).
 START_ZONES = tuple(math.radians(d) for d in (3.0, 10.0, 30.0))
-TAPER_SLOPE = 0.25  # planner/tube.py: how fast the radius may grow away from the ends (0.5 certified a third as many)
+TAPER_SLOPE = 0.25  # planner/tube.py: how fast the radius may grow away from the ends
 
 
 @dataclass(frozen=True)

@@ -108,9 +108,9 @@ def tube_quotients(checker: ValidityChecker, aspect: Aspect) -> dict[str, np.nda
 
 
 class Certificate(NamedTuple):
-    """What was checked and what was found, in SI units (the plan reply carries it: PlanResult.reply;
-    a NamedTuple: immutable, and built once per request on the hot path, where a frozen
-    dataclass is several times slower). The bound behind it: this module's docstring."""
+    """What was checked and what was found, in SI units (the plan reply carries it:
+    PlanResult.reply). Immutable, and built once per request on the hot path: a NamedTuple.
+    The bound behind it: this module's docstring."""
 
     ok: bool
     samples: int  # exact samples (0 when certified cells covered the whole path)

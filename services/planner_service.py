@@ -146,10 +146,9 @@ class PlannerNode:
         try:
             query.reply(query.key_expr, data, encoding=reply_mime)
         finally:
-            # The final response goes when the query is dropped, not when Python lets go of
-            # it: a worker's loop variable kept the last query alive until the next one, and a
-            # client waiting for the end of its get (zenoh-cli, a list() of the replies)
-            # waited out its whole timeout.
+            # The final response goes when the query is dropped, so it is dropped here, not
+            # whenever Python lets go of it: a client waiting for the end of its get must not
+            # wait for the next query.
             query.drop()
         if code == "INVALID_REQUEST":
             self.refused += 1

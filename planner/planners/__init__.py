@@ -37,11 +37,10 @@ class AutoStep:
             raise ValueError(f"auto step {self.planner}: budget_s must be > 0")
 
 
-# Where no cis/trans path fits (a fifth of the resets from dA3), the grid geodesic answers
-# from its precomputed field to Q_C sooner than RRT-Connect and with a shorter path (the
-# CHANGELOG has the figures); for other goals it would first build a field, so there
-# RRT-Connect comes first. A query RRT-Connect has not solved in 0.2 s is in a thin part of
-# A3, where the complete grid geodesic behind it answers sooner.
+# Where no cis/trans path fits, the grid geodesic answers from its precomputed field to Q_C
+# sooner than RRT-Connect and with a shorter path (qspm bench ex1); for other goals it would
+# first build a field, so there RRT-Connect comes first. A query RRT-Connect has not solved in
+# 0.2 s is in a thin part of A3, where the complete grid geodesic behind it answers sooner.
 DEFAULT_AUTO = (
     AutoStep("direct"),
     AutoStep("heuristic"),
