@@ -654,7 +654,7 @@ def test_a_reading_is_stamped_when_the_board_took_it_not_when_it_came():
     up on the way) are stamped at the instants the board took them, from its sequence
     numbers; a reading is never stamped after it arrived; a restart (the sequence going
     back, or a jump of more than a second) starts the estimate again."""
-    from services.motor_service import ReadingClock
+    from services.reading_clock import ReadingClock
 
     clock, period = ReadingClock(0.005), 0.005
     jitter = np.random.default_rng(1).uniform(0.0005, 0.002, 400)
