@@ -22,7 +22,7 @@ MAY_IMPORT = {
     "services": {"schemas", "planner", "drivers", "motion", "services"},
     "qspm": set(PACKAGES),
 }
-TOOLING = ("qspm.bench", "qspm.fuzz", "qspm.recordings", "matplotlib", "plotly")
+TOOLING = ("qspm.bench", "qspm.fuzz", "qspm.harness", "qspm.recordings", "matplotlib", "plotly")
 
 
 def _imports(path) -> set[str]:
@@ -81,7 +81,7 @@ def test_a_service_process_loads_no_tooling():
         "import sys\n"
         "import services.encoder_service, services.motor_service, services.planner_service\n"
         "import services.orchestrator_service, services.recorder, services.router, services.stack\n"
-        "print(sorted(m for m in sys.modules if m.startswith(('matplotlib', 'plotly', 'qspm.bench', 'qspm.fuzz'))))\n"
+        "print(sorted(m for m in sys.modules if m.startswith(('matplotlib', 'plotly', 'qspm.bench', 'qspm.fuzz', 'qspm.harness'))))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
