@@ -214,7 +214,8 @@ class MotorNode:
     def step(self, msg) -> None:
         ctl = self.ctl
         before = (ctl.state, ctl.control)
-        if isinstance(msg, StateCommand) and msg.command == "enable" and not self.arbiter.pending(Estop):
+        estop_pending = self.arbiter.pending(Estop) or self.stops.estop_now.is_set()  # (or taken, not yet written)
+        if isinstance(msg, StateCommand) and msg.command == "enable" and not estop_pending:
             self.bus.clear_stops()  # an explicit enable, with no e-stop pending, lifts the stop latch
         self.apply(ctl.handle(msg))
         err = None if ctl.last_error is None else ctl.last_error.code
