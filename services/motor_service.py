@@ -277,7 +277,7 @@ class MotorNode:
             self._move_ended(self._running)
         self._running = ctl.move
         if (trip := ctl.take_trip()) is not None:  # the monitor's verdict in the cycle: the stop thread's stop
-            self.stops.monitor_stop(trip.message, "INTERFERENCE", trip.deviation)
+            self.stops.guarded(lambda: self.stops.monitor_stop(trip.message, "INTERFERENCE", trip.deviation))
         if ctl.state != state:
             self.log("state", state=ctl.state.value, control=ctl.control, cause="tick", error=ctl.last_error.code)
         self._publish(sent)

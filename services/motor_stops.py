@@ -51,11 +51,11 @@ class StopThread:
                 self.wake.clear()
             if self.estop_now.is_set():
                 self.estop_now.clear()
-                self._guarded(self.quick_stop_now)
+                self.guarded(self.quick_stop_now)
             elif self.ctl.state == State.ENABLED and self.ctl.stale_in() <= 0:
-                self._guarded(self.watchdog_stop)
+                self.guarded(self.watchdog_stop)
             elif woke and (trip := self.ctl.tube_check()) is not None:
-                self._guarded(lambda trip=trip: self.monitor_stop(trip.message, trip.code, trip.deviation))
+                self.guarded(lambda trip=trip: self.monitor_stop(trip.message, trip.code, trip.deviation))
 
     def _watchdog_wait(self) -> float:
         """Until the reading goes stale while the drives are enabled (plus a millisecond, so it
@@ -65,7 +65,8 @@ class StopThread:
             return WATCHDOG_POLL_S
         return max(self.ctl.stale_in() + 0.001, 0.001)
 
-    def _guarded(self, stop: Callable[[], None]) -> None:
+    def guarded(self, stop: Callable[[], None]) -> None:
+        """A stop whose bus failure is logged, not raised: the control thread's fault handling follows."""
         try:
             stop()
         except Exception as exc:  # the control thread's fault handling still follows
