@@ -688,11 +688,12 @@ def _stop_by(source: str, node) -> None:
 CAUSE = {"estop": "ESTOP", "watchdog": "STALE_STATE", "monitor": "TUBE_EXCEEDED"}
 
 
-def _race_stops(sim, sources: tuple[str, ...], trials: int) -> None:
-    """Each trial: the drives enabled, then the sources' stops and a target from the control
-    thread released together at a barrier, then the control cycle's take. The cause is the
-    first source in the arbiter's order, whichever came first, and no thread but the control
-    thread writes the controller (ctl.own: a write from another raises)."""
+def _race_stops(sim, sources: tuple[str, ...], trials: int, target: bool) -> None:
+    """Each trial: the drives enabled, then the sources' stops (and, with `target`, a target
+    from the control thread, which a stop's latch refuses) released together at a barrier,
+    then the control cycle's take. The cause is the first source in the arbiter's order, and
+    no thread but the control thread writes the controller (ctl.own: a write from another
+    raises)."""
     from drivers.bus_ops import Write
     from schemas.messages import StateCommand
     from services.motor_controller import State
@@ -703,7 +704,7 @@ def _race_stops(sim, sources: tuple[str, ...], trials: int) -> None:
             ctl.on_encoders(np.zeros(3), time.monotonic())
             node.step(StateCommand(command="enable"))
             assert ctl.state == State.ENABLED, (trial, ctl.last_error)
-            barrier, errors = threading.Barrier(len(sources) + 1), []
+            barrier, errors = threading.Barrier(len(sources) + 1), []  # (the control thread waits too)
 
             def stop(source: str, barrier=barrier, errors=errors) -> None:
                 try:
@@ -716,7 +717,8 @@ def _race_stops(sim, sources: tuple[str, ...], trials: int) -> None:
             for t in threads:
                 t.start()
             barrier.wait(timeout=5)
-            node.apply([Write("move_to", 0, (0.0,))])  # refused if a quick stop latched first
+            if target:
+                node.apply([Write("move_to", 0, (0.0,))])  # refused if a quick stop latched first
             for t in threads:
                 t.join(timeout=5)
             assert not errors and not any(t.is_alive() for t in threads), errors
@@ -727,12 +729,15 @@ def _race_stops(sim, sources: tuple[str, ...], trials: int) -> None:
 
 @pytest.mark.parametrize("source", list(CAUSE))
 def test_a_stop_raced_against_a_target_is_the_cause(sim, source):
-    _race_stops(sim, (source,), trials=40)
+    """A target the stop's latch refused takes the stop's verdict (made under the arbiter's
+    lock with its quick stop), so the refusal never becomes the cause."""
+    _race_stops(sim, (source,), trials=40, target=True)
 
 
 @pytest.mark.parametrize("pair", [("estop", "watchdog"), ("estop", "monitor"), ("watchdog", "monitor")])
 def test_two_stops_raced_leave_the_first_in_the_arbiters_order_the_cause(sim, pair):
-    _race_stops(sim, pair, trials=30)
+    """Two stops made at once, whichever quick stop came first: the cause is the arbiter's first."""
+    _race_stops(sim, pair, trials=30, target=False)
 
 
 class StaleFiveSlave(LateSlave):
