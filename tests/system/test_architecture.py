@@ -81,7 +81,7 @@ def test_a_service_process_loads_no_tooling():
         "import sys\n"
         "import services.encoder_service, services.motor_service, services.planner_service\n"
         "import services.orchestrator_service, services.recorder, services.router, services.stack\n"
-        "print(sorted(m for m in sys.modules if m.startswith(('matplotlib', 'plotly', 'qspm.bench', 'qspm.fuzz', 'qspm.harness'))))\n"
+        f"print(sorted(m for m in sys.modules if m.startswith({TOOLING!r})))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
