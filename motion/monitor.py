@@ -84,18 +84,17 @@ class MoveMonitor:
 
     def check(self, q: np.ndarray, stamp: float, now: float) -> Trip | None:
         """The verdict on one reading, without changing anything (safe from any thread)."""
-        if self.budget is None:
-            return None
-        dev, limit = self.deviation(q, stamp), self.limit()
-        return None if dev <= limit else Trip(self._message(dev, limit, now), "TUBE_EXCEEDED", dev)
+        return None if self.budget is None else self._verdict(self.deviation(q, stamp), now)
 
     def record(self, q: np.ndarray, stamp: float, now: float) -> Trip | None:
         """The control cycle's check: the verdict, and the largest deviation kept."""
         dev = self.deviation(q, stamp)
         self.deviation_max = max(self.deviation_max, dev)
-        if self.budget is None or dev <= (limit := self.limit()):
-            return None
-        return Trip(self._message(dev, limit, now), "TUBE_EXCEEDED", dev)
+        return None if self.budget is None else self._verdict(dev, now)
+
+    def _verdict(self, dev: float, now: float) -> Trip | None:
+        limit = self.limit()
+        return None if dev <= limit else Trip(self._message(dev, limit, now), "TUBE_EXCEEDED", dev)
 
     def told(self, trip: Trip) -> None:
         """A trip found elsewhere (the stop thread's check) counts in the largest deviation."""

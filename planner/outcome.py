@@ -53,6 +53,21 @@ class PlanResult:
     error: PlanError | None = None
     attempts: int = 0
 
+    @classmethod
+    def certified(
+        cls,
+        wp: np.ndarray,
+        morphology: str,
+        cert: Certificate,
+        search_ms: float,
+        certify_ms: float,
+        wall_ms: float,
+        attempts: int,
+    ) -> PlanResult:
+        """A certified path's outcome, its lengths from its waypoints."""
+        l2, linf = path_lengths(wp)
+        return cls(True, wp, morphology, l2, linf, search_ms, certify_ms, wall_ms, cert, attempts=attempts)
+
     def reply(self) -> wire.PlanReply | wire.ErrorReply:
         """The outcome as the planner service sends it and `qspm plan` prints it (SI units)."""
         if not self.ok:
@@ -105,35 +120,15 @@ class PlanTimer:
         return cert
 
     def result(self, path: Path, cert: Certificate) -> PlanResult:
-        l2, linf = path_lengths(path.waypoints)
         wall = (time.perf_counter() - self.t0) * 1e3
-        return PlanResult(
-            True,
-            path.waypoints,
-            path.morphology,
-            l2,
-            linf,
-            self.search_s * 1e3,
-            self.certify_s * 1e3,
-            wall,
-            cert,
-            attempts=self.attempts,
+        return PlanResult.certified(
+            path.waypoints, path.morphology, cert, self.search_s * 1e3, self.certify_s * 1e3, wall, self.attempts
         )
 
 
 def with_step(found: PlanResult, wp: np.ndarray, morphology: str, cert: Certificate, t0: float) -> PlanResult:
     """found, with the path and tube certificate of its tube step (and that step's time)."""
     extra = (time.perf_counter() - t0) * 1e3
-    l2, linf = path_lengths(wp)
-    return PlanResult(
-        True,
-        wp,
-        morphology,
-        l2,
-        linf,
-        found.search_ms,
-        found.certify_ms + extra,
-        found.wall_ms + extra,
-        cert,
-        attempts=found.attempts + 1,
+    return PlanResult.certified(
+        wp, morphology, cert, found.search_ms, found.certify_ms + extra, found.wall_ms + extra, found.attempts + 1
     )

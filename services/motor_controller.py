@@ -41,7 +41,7 @@ from motion.compile import CertifiedMove, Certify, Drives, MoveRefused, compile_
 from motion.monitor import MoveMonitor, TorqueRule, Trip
 from motion.runner import MoveRunner, RampRegisters
 from schemas.messages import ErrorInfo, Estop, MoveJp, OperatingState, ServoJf, StateCommand
-from services.motor_events import HandBack, OrchestratorLost, Refused, TubeStop, WatchdogStop
+from services.motor_events import OrchestratorLost, Refused, TubeStop, WatchdogStop
 
 FINISHED_KEPT = 16
 RELEASE_MARGIN_S = 0.02  # after the quick stop's braking time, before the hand-back's torque mode
@@ -78,6 +78,14 @@ class LatestReading:
 
     def put(self, q: np.ndarray, stamp: float) -> None:
         self.value = (q, stamp)
+
+
+@dataclass(frozen=True)
+class HandBack:
+    """A hand-back under way: the drives are braking; at `due` they go to torque mode, zero effort."""
+
+    due: float
+    stops: int
 
 
 @dataclass(frozen=True)

@@ -41,11 +41,3 @@ class TubeStop:
 @dataclass(frozen=True)
 class OrchestratorLost:
     """The orchestrator's liveliness token went: said in the state's notice."""
-
-
-@dataclass(frozen=True)
-class HandBack:
-    """A hand-back under way: the drives are braking; at `due` they go to torque mode, zero effort."""
-
-    due: float
-    stops: int

@@ -34,8 +34,6 @@ def _burst(cfg, n: int, ready, go, done) -> None:
     session takes them once `go` is set. (A thread beside the probe would share its GIL: a
     put loop holding it delays the probe's own e-stop put and its state callbacks, and the
     measurement would be of the probe, not of the stack.)"""
-    from schemas.messages import encode
-
     keys = Keys(cfg.dev)
     session = client.open_session(cfg)
     try:
