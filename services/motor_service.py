@@ -47,6 +47,7 @@ from schemas.messages import (
     mime_of,
 )
 from services.config import StackConfig, load_device_and_geometry
+from services.feed_timing import FeedTiming
 from services.keys import Keys
 from services.log import EventLog
 from services.motor_controller import MotorController
@@ -61,7 +62,8 @@ COMMAND_WINDOW_S = 0.005  # per cycle, commands are taken for this long before t
 BUS_WAIT_S = 60.0  # at start, how long the drives' bus may take to appear
 REFUSALS_LOGGED = 100  # the first refusals are logged one by one, then every 100th
 BUS_RETRY_S = 0.5
-ENCODER_GAP_LOG_S = 0.06  # a reading that comes this long after the previous one is logged (the feed is 200 Hz)
+ENCODER_GAP_LOG_S = 0.025  # a reading that comes this long after the previous one is logged (the feed is 200 Hz)
+FEED_LOG_S = 5.0  # how often the feed's inter-arrival distribution (services/feed_timing.py) is logged
 
 
 class MotorNode:
@@ -97,7 +99,8 @@ class MotorNode:
         self.pub_js = session.declare_publisher(self.keys.motors_js, encoding=MSGPACK)
         self.pub_setpoint = session.declare_publisher(self.keys.motors_setpoint, encoding=MSGPACK)
         k = self.keys
-        self._encoder_at = math.inf  # when the last reading came (inf: none yet, so no gap is logged)
+        self.feed_timing = FeedTiming()  # the readings' inter-arrival times, as a distribution
+        self.next_feed_log = time.monotonic() + FEED_LOG_S
         self.reading_clock = ReadingClock(1.0 / encoder_hz)
         self.subs = [
             session.declare_subscriber(k.encoders_js, self.on_encoders),
@@ -135,7 +138,7 @@ class MotorNode:
         now = time.monotonic()
         self.ctl.feed.put(np.asarray(msg.q), self.reading_clock.stamp(msg.seq, now))
         self.stops.wake.set()  # the stop thread holds the reading to the move's tube at once
-        gap, self._encoder_at = now - self._encoder_at, now
+        gap = self.feed_timing.arrived(now)
         if gap > ENCODER_GAP_LOG_S:
             # Where a late reading was held up: by the encoder service (its stamp was late too)
             # or on the way here (stamp -> this callback; the stamp is the same host's
@@ -217,7 +220,9 @@ class MotorNode:
         estop_pending = self.arbiter.pending(Estop) or self.stops.estop_now.is_set()  # (or taken, not yet written)
         if isinstance(msg, StateCommand) and msg.command == "enable" and not estop_pending:
             self.bus.clear_stops()  # an explicit enable, with no e-stop pending, lifts the stop latch
+        t0 = time.perf_counter()
         self.apply(ctl.handle(msg))
+        took_ms = round((time.perf_counter() - t0) * 1e3, 2)
         err = None if ctl.last_error is None else ctl.last_error.code
         if isinstance(msg, Estop):
             self.log("estop", reason=msg.reason, state=ctl.state.value, error=err)
@@ -225,7 +230,9 @@ class MotorNode:
             self.log("state", state=ctl.state.value, control=ctl.control, cause=type(msg).__name__, error=err)
         elif isinstance(msg, MoveJp):
             ok = ctl.move is not None and ctl.move.move_id == msg.move_id
-            self.log("move_accepted" if ok else "move_refused", move_id=msg.move_id, error=None if ok else err)
+            self.log(
+                "move_accepted" if ok else "move_refused", move_id=msg.move_id, error=None if ok else err, ms=took_ms
+            )
 
     def take_stops(self, taken: int = 0) -> bool:
         """Every pending stop, in the arbiter's order, before anything queued; an e-stop voids
@@ -281,6 +288,9 @@ class MotorNode:
         if ctl.state != state:
             self.log("state", state=ctl.state.value, control=ctl.control, cause="tick", error=ctl.last_error.code)
         self._publish(sent)
+        if time.monotonic() >= self.next_feed_log:
+            self.next_feed_log = time.monotonic() + FEED_LOG_S
+            self.log("feed_timing", **self.feed_timing.summary())
 
     def _publish(self, sent: bool) -> None:
         """The operating state and the joint state at state_hz, on a fixed grid; while a stream
@@ -326,6 +336,7 @@ class MotorNode:
         self.ctl.own()
         self.apply([w for j in range(3) for w in (Write("configure", j), Write("disable", j))])
         announce()  # subscribed, and the drives configured and disabled
+        self.feed_timing.restart()  # the feed as served from now on
         while not stop.is_set():
             try:
                 self.cycle()
@@ -361,6 +372,7 @@ class MotorNode:
         """Stop and disable every drive, say DISABLED, release the bus."""
         for s in self.subs:
             s.undeclare()
+        self.log("feed_timing", **self.feed_timing.summary())
         self.stops.close()
         try:
             self.bus.quick_stop_all()

@@ -13,6 +13,7 @@ _ROOT = Path(__file__).resolve().parents[2]
 BOUNDARY_POINTS = 50
 LATENCY_QUERIES = 200
 SAFETY_RESETS = 500
+SOAK_S = 1800.0
 
 
 def cmd_bench(ctx: Context, args: argparse.Namespace) -> int:
@@ -43,6 +44,8 @@ def cmd_bench(ctx: Context, args: argparse.Namespace) -> int:
         return _tube(ctx, args, bench)
     if args.experiment == "viz":
         return _viz(args, bench)
+    if args.experiment == "soak":
+        return _soak(args, bench)
     if args.experiment in ("ex3", "latency"):
         return _live(args, bench)
     args.n = args.n or BOUNDARY_POINTS
@@ -267,6 +270,39 @@ def _safety(args: argparse.Namespace, bench) -> int:
     return EXIT_OK if out["ok"] else EXIT_FAILED
 
 
+def _soak(args: argparse.Namespace, bench) -> int:
+    """The soak (qspm/bench/soak.py): ok when its targets are met."""
+    from qspm.bench import soak
+
+    seconds = args.seconds if args.seconds is not None else SOAK_S
+    if seconds <= 0 or args.flood_every < 0 or args.flood_n < 1 or args.busy < 0:
+        raise CliError("INVALID_REQUEST", "soak: --seconds > 0, --flood-every >= 0, --flood-n >= 1, --busy >= 0")
+    out = soak.soak(
+        seconds,
+        port=args.port,
+        seed=args.seed,
+        flood_every_s=args.flood_every,
+        flood_n=args.flood_n,
+        busy_loops=args.busy,
+        progress=None if args.json else soak.print_progress,
+        keep_logs=Path(args.out) if args.out else None,
+    )
+    out["machine"] = bench.machine_info()
+    if args.out:
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        (Path(args.out) / "bench-soak.json").write_text(json.dumps(out, indent=2))
+    f = out["feed"] or {}
+    text = (
+        f"{out['resets']} resets in {out['seconds']} s ({out['floods']} floods of {out['flood_puts']} hostile puts, "
+        f"{out['estops']} e-stopped): {out['outcomes']}; unanswered {out['unanswered']}; after floods {out['after_flood']}\n"
+        f"feed inter-arrival at the motor service over {f.get('n')} readings: p50 {f.get('p50_ms')} ms, "
+        f"p99 {f.get('p99_ms')} ms, p99.99 {f.get('p99_99_ms')} ms, max {f.get('max_ms')} ms; "
+        f"watchdog stops {out['watchdog_stops']}\ntargets {out['targets']}"
+    )
+    emit(args, out, text)
+    return EXIT_OK if out["ok"] else EXIT_FAILED
+
+
 def _interference(args: argparse.Namespace, bench) -> int:
     """`qspm bench interference`: pushes on the simulated handle mid-move, then push-free resets."""
     from qspm.bench.interference import interference, main_progress
@@ -352,7 +388,8 @@ def register(sub) -> None:
         "bench",
         help="benchmarks: ex1, ex2 (planner); tube (what planning in the execution tube costs); "
         "aspect (its build); ex3, latency, safety (a stack they start; safety judges every measured "
-        "state of random resets); throughput (a running stack); startup (qspm up, warm and cold); "
+        "state of random resets); soak (a long mixed load: the feed's timing, every reset answered); "
+        "throughput (a running stack); startup (qspm up, warm and cold); "
         "report (run them and rewrite docs/benchmarks.md and the README's figures)",
     )
     bn.add_argument(
@@ -370,6 +407,7 @@ def register(sub) -> None:
             "throughput",
             "startup",
             "viz",
+            "soak",
             "report",
         ),
     )
@@ -444,7 +482,17 @@ def _more_flags(bn) -> None:
     )
     bn.add_argument("--clients", type=int, default=8, help="throughput: concurrent closed-loop clients")
     bn.add_argument(
+        "--flood-every",
+        type=float,
+        default=60.0,
+        metavar="S",
+        help="soak: a flood of hostile puts this often (0: none)",
+    )
+    bn.add_argument("--flood-n", type=int, default=2000, metavar="N", help="soak: hostile puts per flood")
+    bn.add_argument("--busy", type=int, default=2, metavar="N", help="soak: busy loops beside the stack")
+    bn.add_argument(
         "--seconds",
         type=float,
-        help="throughput: how long to load the stack (default 20); viz: each CPU window (default 10)",
+        help="throughput: how long to load the stack (default 20); viz: each CPU window (default 10); "
+        f"soak: how long it runs (default {SOAK_S:g})",
     )
