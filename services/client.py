@@ -9,6 +9,7 @@ orchestrator use to talk to the services. Only Zenoh and the schemas, nothing el
 
 from __future__ import annotations
 
+import itertools
 import threading
 import time
 import uuid
@@ -193,6 +194,20 @@ class ResetOutcome:
         return self.final is not None and self.final.phase == "done"
 
 
+_reset_sn = itertools.count(1)
+
+
+def put_reset(session: zenoh.Session, keys: Keys, request: ResetRequest) -> None:
+    """Put a reset request saying which session sent it (its source info): the orchestrator
+    admits requests per client (services/admission.py), and this client's bursts then never
+    share a bucket with another's flood."""
+    pub = session.declare_publisher(keys.reset, encoding=MSGPACK)
+    try:
+        pub.put(encode(request), source_info=zenoh.SourceInfo(pub.id, next(_reset_sn)))
+    finally:
+        pub.undeclare()
+
+
 def reset_and_wait(
     session: zenoh.Session,
     keys: Keys,
@@ -231,8 +246,7 @@ def reset_and_wait(
         # No wait needed: the subscription and the request travel on the same link to the
         # router, in order, so the router knows the subscriber before any status exists.
         t0 = out.put_at = time.monotonic()
-        req = ResetRequest(request_id=rid, target=target, strategy=strategy, metric=metric)
-        session.put(keys.reset, encode(req), encoding=MSGPACK)
+        put_reset(session, keys, ResetRequest(request_id=rid, target=target, strategy=strategy, metric=metric))
         ended.wait(timeout)
         out.wall_s = time.monotonic() - t0
     finally:

@@ -24,6 +24,7 @@ from services.log import EventLog
 from services.runtime import device_port, serve_node, service_main
 from services.warmup import compiling
 
+FEED_PRIORITY = zenoh.Priority.INTERACTIVE_HIGH
 CP_BATCH_S = 0.02  # arm/measured_cp: every reading's pose, published in batches this far apart
 
 
@@ -70,7 +71,17 @@ class EncoderNode:
         keys = Keys(cfg.dev)
         self.log, self.cp_args = log, cp_args
         self.port = device_port(cfg, "encoder")
-        self.pub_js = session.declare_publisher(keys.encoders_js, encoding=MSGPACK)
+        # The feed the motor watchdog reads: ahead of every data-priority message on each link
+        # (Zenoh keeps one queue per priority, the router's included: a flood of puts on other
+        # keys does not hold it back; only an e-stop, REAL_TIME, goes first), express (not held
+        # for batching), and dropped rather than blocking this loop (the next reading supersedes it).
+        self.pub_js = session.declare_publisher(
+            keys.encoders_js,
+            encoding=MSGPACK,
+            priority=FEED_PRIORITY,
+            express=True,
+            congestion_control=zenoh.CongestionControl.DROP,
+        )
         self.pub_cp = session.declare_publisher(keys.arm_cp, encoding=MSGPACK)
         self.drv = EncoderDriver(self.port, device.encoders)
         self.pending: list = []  # readings whose pose is not published yet

@@ -8,8 +8,11 @@ the machine. Only the motor service's control thread calls in (`own`: checked un
 suite); other threads only read (`tube_check`, `stale_in`, `state`).
 
 Safety rules, each a transition below:
-- a move_jp runs only once compiled and certified here (motion.compile: the curve the drives
-  will trace, in its execution tube) and must start within 1 degree of the measured state;
+- a move_jp runs only once compiled and certified (motion.compile: the curve the drives will
+  trace, in its execution tube; off the control thread, services/move_compiler.py, its outcome
+  back here as MoveCompiled), must start within 1 degree of the measured state, and starts
+  only if the device is still where it was compiled from and nothing voided it meanwhile (a
+  stop, a fault, a state command);
 - while ENABLED, no encoder sample for `watchdog_s` means quick stop and FAULT;
 - an e-stop means quick stop and FAULT; only an explicit `enable` leaves FAULT;
 - the bus range-checks every write before it is sent (drivers/motors.py).
@@ -31,6 +34,7 @@ import enum
 import math
 import os
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -41,9 +45,10 @@ from motion.compile import CertifiedMove, Certify, Drives, MoveRefused, compile_
 from motion.monitor import MoveMonitor, TorqueRule, Trip
 from motion.runner import MoveRunner, RampRegisters
 from schemas.messages import ErrorInfo, Estop, MoveJp, OperatingState, ServoJf, StateCommand
-from services.motor_events import OrchestratorLost, Refused, TubeStop, WatchdogStop
+from services.motor_events import CompileMove, MoveCompiled, OrchestratorLost, Refused, TubeStop, WatchdogStop
 
 FINISHED_KEPT = 16
+START_DRIFT = math.radians(0.2)  # how far the device may have moved while its move compiled (about 2 counts)
 RELEASE_MARGIN_S = 0.02  # after the quick stop's braking time, before the hand-back's torque mode
 CHECK_OWNER = os.environ.get("QSPM_CHECK_OWNER") == "1"  # the suite's: a write from another thread raises
 
@@ -66,6 +71,7 @@ Command = (
     | WatchdogStop
     | TubeStop
     | OrchestratorLost
+    | MoveCompiled
 )
 
 
@@ -144,6 +150,8 @@ class MotorController:
         self.handed_back: str | None = None  # the move last handed back (the state names it, as a finished one)
         self.handed_back_tube: float | None = None  # and how far it had strayed from its curve
         self._trip: Trip | None = None  # the monitor's verdict in a tick, for the service's stop (hand-back)
+        self.compiling: str | None = None  # the move taken and being compiled (services/move_compiler.py)
+        self._to_compile: CompileMove | None = None  # taken in the last command, for the service to hand over
 
     def own(self) -> None:
         """From now on only the calling thread may change the controller (checked under the suite)."""
@@ -194,7 +202,9 @@ class MotorController:
         if isinstance(cmd, StateCommand):
             return self._state_command(cmd.command)
         if isinstance(cmd, MoveJp):
-            return self._start_move(cmd)
+            return self._take_move(cmd)
+        if isinstance(cmd, MoveCompiled):
+            return self._compiled(cmd)
         if isinstance(cmd, ServoJf):
             return self._servo(cmd.effort)
         if isinstance(cmd, Estop):
@@ -247,7 +257,7 @@ class MotorController:
         return []
 
     def _state_command(self, cmd: str) -> list[Write]:
-        self.releasing = None
+        self.releasing, self.compiling = None, None
         if cmd == "enable":
             if not self.fresh():
                 return self._error("STALE_STATE", "no fresh encoder data: refusing to enable")
@@ -275,26 +285,57 @@ class MotorController:
         return [w for j in range(3) for w in (Write(BusOp.CONFIGURE, j), Write(enable, j))]
 
     def _fault(self, code: str, message: str) -> list[Write]:
-        self.move, self.releasing, self._trip = None, None, None
+        self.move, self.releasing, self._trip, self.compiling = None, None, None, None
         self.state = State.FAULT
         self.last_error = ErrorInfo(code, message)
         return [Write(BusOp.QUICK_STOP_ALL)]
 
-    def _start_move(self, msg: MoveJp) -> list[Write]:
+    def _take_move(self, msg: MoveJp) -> list[Write]:
+        """A move_jp the state allows is taken to be compiled (`take_compile`, off this
+        thread); its outcome comes back as MoveCompiled."""
         if self.state != State.ENABLED or self.control != "position":
             return self._error(
                 "INVALID_STATE", f"move_jp needs ENABLED position control (now {self.state.value}/{self.control})"
             )
         if self.move is not None:
             return self._error("BUSY", f"move {self.move.move_id} is running")
+        if self.compiling is not None:
+            return self._error("BUSY", f"move {self.compiling} is being compiled")
         if not self.fresh():
             return self._error("STALE_STATE", "no fresh encoder data")
-        plan = compile_move(
-            msg.move_id, msg.waypoints, msg.strategy, msg.tolerance, self.q.copy(), self.drives, self.certify
+        self.compiling, self._to_compile = msg.move_id, CompileMove(msg, self.q.copy())
+        return []
+
+    def take_compile(self) -> CompileMove | None:
+        """The move taken in the last command, once (the service hands it to its compiler)."""
+        job, self._to_compile = self._to_compile, None
+        return job
+
+    def _compiled(self, done: MoveCompiled) -> list[Write]:
+        """A compile's outcome: the move starts if it is still the one taken (a stop, a fault
+        or a state command since voided it) and the device is where it was compiled from."""
+        if done.move_id != self.compiling:
+            return []  # voided meanwhile: said by the command that voided it
+        self.compiling = None
+        if isinstance(done.outcome, MoveRefused):
+            return self._error(done.outcome.code, done.outcome.message)
+        if not self.fresh():
+            return self._error("STALE_STATE", "no fresh encoder data")
+        if np.max(np.abs(self.q - np.asarray(done.q))) > START_DRIFT:
+            return self._error("START_MISMATCH", "the device moved while the move was compiled")
+        return self.start(done.outcome)
+
+    def compile_now(self, msg: MoveJp) -> list[Write]:
+        """Take and compile a move on this thread (the controller's own tests and tools, which
+        run no compiler thread)."""
+        writes = self.handle(msg)
+        if (job := self.take_compile()) is None:
+            return writes
+        t0 = time.perf_counter()
+        outcome = compile_move(
+            msg.move_id, msg.waypoints, msg.strategy, msg.tolerance, job.q, self.drives, self.certify
         )
-        if isinstance(plan, MoveRefused):
-            return self._error(plan.code, plan.message)
-        return self.start(plan)
+        return writes + self.handle(MoveCompiled(msg.move_id, outcome, job.q, time.perf_counter() - t0))
 
     def start(self, plan: CertifiedMove) -> list[Write]:
         """Run a move compiled and certified from the measured state (motion.compile)."""

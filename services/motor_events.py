@@ -41,3 +41,24 @@ class TubeStop:
 @dataclass(frozen=True)
 class OrchestratorLost:
     """The orchestrator's liveliness token went: said in the state's notice."""
+
+
+@dataclass(frozen=True)
+class CompileMove:
+    """A move_jp the controller took (its state allowed it): to be compiled and certified off
+    the control thread, from the measured state `q` at the time it was taken."""
+
+    msg: object  # schemas.messages.MoveJp
+    q: object  # np.ndarray, rad
+
+
+@dataclass(frozen=True)
+class MoveCompiled:
+    """The compile of a move taken earlier: its certified move or the refusal
+    (motion.compile.CertifiedMove | MoveRefused), from the state `q` it was compiled from, and
+    how long it took."""
+
+    move_id: str
+    outcome: object
+    q: object
+    seconds: float

@@ -51,8 +51,9 @@ from services.feed_timing import FeedTiming
 from services.keys import Keys
 from services.log import EventLog
 from services.motor_controller import MotorController
-from services.motor_events import OrchestratorLost, Refused
+from services.motor_events import MoveCompiled, OrchestratorLost, Refused
 from services.motor_stops import StopThread
+from services.move_compiler import MoveCompiler
 from services.reading_clock import ReadingClock
 from services.runtime import device_port, drain, serve_node, service_main
 from services.stop_arbiter import StopArbiter
@@ -94,6 +95,7 @@ class MotorNode:
         self.arbiter = StopArbiter()
         self.stops = StopThread(bus, ctl, self.arbiter, log)
         self.stops.start()
+        self.compiler = MoveCompiler(ctl.drives, ctl.certify, log)
         self.internal_errors: list[float] = []  # when control cycles raised, the last second's
         self.pub_state = session.declare_publisher(self.keys.operating_state, encoding=MSGPACK)
         self.pub_js = session.declare_publisher(self.keys.motors_js, encoding=MSGPACK)
@@ -220,19 +222,27 @@ class MotorNode:
         estop_pending = self.arbiter.pending(Estop) or self.stops.estop_now.is_set()  # (or taken, not yet written)
         if isinstance(msg, StateCommand) and msg.command == "enable" and not estop_pending:
             self.bus.clear_stops()  # an explicit enable, with no e-stop pending, lifts the stop latch
-        t0 = time.perf_counter()
+        compiling = ctl.compiling
         self.apply(ctl.handle(msg))
-        took_ms = round((time.perf_counter() - t0) * 1e3, 2)
+        if (job := ctl.take_compile()) is not None:
+            self.compiler.submit(job)  # off this thread; its outcome comes back as MoveCompiled
         err = None if ctl.last_error is None else ctl.last_error.code
         if isinstance(msg, Estop):
             self.log("estop", reason=msg.reason, state=ctl.state.value, error=err)
         elif (ctl.state, ctl.control) != before:
             self.log("state", state=ctl.state.value, control=ctl.control, cause=type(msg).__name__, error=err)
-        elif isinstance(msg, MoveJp):
+        elif isinstance(msg, MoveJp) and job is None:
+            self.log("move_refused", move_id=msg.move_id, error=err)
+        elif isinstance(msg, MoveCompiled) and msg.move_id == compiling:
             ok = ctl.move is not None and ctl.move.move_id == msg.move_id
             self.log(
-                "move_accepted" if ok else "move_refused", move_id=msg.move_id, error=None if ok else err, ms=took_ms
+                "move_accepted" if ok else "move_refused",
+                move_id=msg.move_id,
+                error=None if ok else err,
+                compile_ms=round(msg.seconds * 1e3, 2),
             )
+        if compiling is not None and ctl.compiling is None and not isinstance(msg, MoveCompiled):
+            self.log("move_voided", move_id=compiling, by=type(msg).__name__)  # its outcome will be dropped
 
     def take_stops(self, taken: int = 0) -> bool:
         """Every pending stop, in the arbiter's order, before anything queued; an e-stop voids
@@ -255,6 +265,8 @@ class MotorNode:
         if self.orchestrator_lost:
             self.orchestrator_lost = False
             self.step(OrchestratorLost())
+        if (compiled := self.compiler.take()) is not None:
+            self.step(compiled)
         deadline = time.monotonic() + COMMAND_WINDOW_S
         while True:
             try:
@@ -374,6 +386,7 @@ class MotorNode:
             s.undeclare()
         self.log("feed_timing", **self.feed_timing.summary())
         self.stops.close()
+        self.compiler.close()
         try:
             self.bus.quick_stop_all()
             for j in range(3):
@@ -419,7 +432,7 @@ def serve(cfg: StackConfig, log: EventLog):
         # and the first move_jp must not wait for its certification.
         log("loading", what="certifier and curve prediction kernels")
         certifier.compile(home + np.radians([2.0, -2.0, 2.0]), home, tube=True)
-        compile_prediction(motion)  # and the curve prediction every move_jp runs on the control thread
+        compile_prediction(motion)  # and the curve prediction every move_jp runs (services/move_compiler.py)
     log("waiting_for_bus", port=cfg.modbus_port or None, ports_file=None if cfg.modbus_port else cfg.ports_file)
     frame = JointFrame.of(geometry.q_home, geometry.joint_lower, geometry.joint_upper)
     # The bus before the token: a motor service that cannot reach its drives is not ready.

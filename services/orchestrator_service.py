@@ -28,6 +28,7 @@ from schemas.messages import (
     PlanReply,
     PlanRequestMsg,
     ResetRequest,
+    ResetStatus,
     SchemaError,
     decode,
     encode,
@@ -35,6 +36,7 @@ from schemas.messages import (
     request_id_of,
 )
 from services import client
+from services.admission import Admission, source_of
 from services.config import StackConfig
 from services.keys import Keys
 from services.leadership import Leadership
@@ -56,12 +58,11 @@ from services.runtime import drain, serve_node, service_main
 
 TICK_S = 0.02
 QUEUE_MAX = 256  # events waiting for the machine; reset floods beyond it are dropped and counted
-# The refusals a flood of requests gets: published up to BUSY_STATUS_PER_S, then counted.
+# The refusals a burst of admitted requests gets: published up to BUSY_STATUS_PER_S, then counted.
 FLOOD_ANSWERS = ("BUSY", "ESTOP_HOLDOFF")
-# BUSY answers published per second; the rest of a flood is counted (reset_busy log). Above
-# what the router lets one client session put (services/router.py RESET_RATE_HZ, 200/s): one
-# session's flood cannot use up the budget and silence another client's answer (a status does
-# not say who sent its request, so the router's per-session limit is what keeps it fair).
+# BUSY answers published per second; beyond it counted (reset_busy log). Above what admission
+# lets through from every client together (services/admission.py: TOTAL_BURST at once,
+# TOTAL_RATE_PER_S after), so every admitted request that is refused is answered.
 BUSY_STATUS_PER_S = 500
 REQUESTS_LOGGED_PER_S = 50  # reset requests logged one by one per second; the rest are counted
 
@@ -81,6 +82,7 @@ class OrchestratorNode:
         self.holdoff = 0  # reset requests refused in the hold-off after an e-stop
         self.busy_published = Throttle(BUSY_STATUS_PER_S)  # beyond it, BUSY answers are counted, not published
         self.requests_logged = Throttle(REQUESTS_LOGGED_PER_S)
+        self.admission = Admission()  # per client: a token bucket, and an answer for each refusal
         self.pub_status = session.declare_publisher(k.reset_status, encoding=MSGPACK)
         self.planners = client.PlannerPool(session, k)  # one replica per plan query, the next if it is gone
         me = str(session.zid())
@@ -121,6 +123,11 @@ class OrchestratorNode:
             self.log("standby_ignored", key=self.keys.reset, leader=(self.leader.others() or ["?"])[0])
             return
         payload, mime = sample.payload.to_bytes(), mime_of(sample.encoding)
+        now = time.monotonic()
+        source = source_of(sample)
+        verdict = self.admission.admit(source, now)
+        if not verdict.admitted:
+            return self._rate_limited(source, verdict, payload, mime, now)
         try:
             req = decode(payload, ResetRequest, mime)
         except SchemaError as exc:
@@ -130,6 +137,28 @@ class OrchestratorNode:
         if self.requests_logged.allow():
             self.log("reset_requested", request_id=req.request_id, strategy=req.strategy, target=req.target)
         self.offer(ResetRequested(req))
+
+    def _rate_limited(self, source: str, verdict, payload: bytes, mime: str, now: float) -> None:
+        """A request over its client's rate: answered RATE_LIMITED under its own id, here
+        (admission is ahead of the machine; a flood never reaches its queue), unless its
+        client is over its answer budget too (then counted)."""
+        a = self.admission
+        if verdict.answer:
+            rid = request_id_of(payload, mime) or "invalid"
+            error = ErrorInfo(
+                "RATE_LIMITED",
+                f"more than {a.burst:g} reset requests at once or {a.rate:g} a second from this client: "
+                f"retry in {verdict.retry_after_s:.2f} s",
+            )
+            self.pub_status.put(encode(ResetStatus(request_id=rid, phase="failed", stamp=now, error=error)))
+        if a.refused <= 10 or a.refused % 100 == 0:
+            self.log(
+                "rate_limited",
+                source=source,
+                retry_after_s=round(verdict.retry_after_s, 3),
+                refused_total=a.refused,
+                unanswered_total=a.unanswered,
+            )
 
     def on_estop(self, sample: zenoh.Sample) -> None:
         try:

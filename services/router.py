@@ -14,12 +14,14 @@ into `denied` log lines naming the principal (the certificate's common name), wh
 and on which key, the first of each kind at once and then a count per second, so a flood of
 hostile puts cannot flood the log. Without `--certs`, it logs loudly that it is insecure.
 
-Admission control at the edge: reset requests are rate-limited per client session at the
-router's ingress (zenoh's downsampling interceptor, `--reset-rate`, default RESET_RATE_HZ per
-session; 0: off). A burst of resets from one client then costs the router, not the
-orchestrator, the recorder and the CPU the motor loop needs; another client's reset still
-passes. The drops are counted from the same trace log: `rate_limited` lines (principal,
-key, the first at once, then a count per second).
+An optional flood guard at the edge: `--reset-rate HZ` limits reset requests per client
+session at the router's ingress (zenoh's downsampling interceptor). Off by default: zenoh's
+limiter keeps a minimum interval (no burst), so it drops, unanswered, a client's retry that
+follows a quick refusal; admission is the orchestrator's (services/admission.py: a token
+bucket per client, every refusal answered). A lab may still turn the guard on against a
+client it does not trust (a rate far above any legitimate client's). Its drops are counted
+from the same trace log: `rate_limited` lines (principal, key, the first at once, then a
+count per second).
 """
 
 from __future__ import annotations
@@ -45,9 +47,10 @@ from services.signals import stop_on_signals
 
 ACL_TARGET = "zenoh::net::routing::interceptor::access_control"
 DOWNSAMPLING_TARGET = "zenoh::net::routing::interceptor::downsampling"
-# Reset puts per second and client session: zenoh's limiter keeps a minimum interval (no burst
-# allowance), so this is also how soon a client's second reset may follow its first (5 ms).
-RESET_RATE_HZ = 200.0
+# Reset puts per second and client session let through by the optional guard (0: off, the
+# default). Zenoh's limiter keeps a minimum interval (no burst allowance): at HZ, a client's
+# second reset within 1/HZ s of its first is dropped without an answer.
+RESET_RATE_HZ = 0.0
 RESET_KEYS = "qspm/*/reset"
 # 'New ingress downsampler on transport unicast Transport Unicast { zid: <zid>, ... }' (once per client session)
 DOWNSAMPLER = re.compile(r"New ingress downsampler on transport unicast .*?zid: (?P<zid>[0-9a-f]+)")
@@ -274,8 +277,9 @@ def _parser() -> argparse.ArgumentParser:
         type=float,
         default=RESET_RATE_HZ,
         metavar="HZ",
-        help=f"reset requests per second let through from each client session (default {RESET_RATE_HZ:g}; "
-        "0: no limit; a downsampling section in the file replaces this)",
+        help="a flood guard: reset requests per second let through from each client session, dropped "
+        "unanswered beyond (default 0: off; admission is the orchestrator's, which answers every "
+        "refusal; a downsampling section in the file replaces this)",
     )
     return ap
 

@@ -11,7 +11,7 @@ from numba import njit
 HEAP_CAP = 1 << 20  # open-list entries per search (a corridor search pushes tens of thousands)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _heap_push(keys, nodes, size, key, node):
     i = size
     keys[i], nodes[i] = key, node
@@ -25,7 +25,7 @@ def _heap_push(keys, nodes, size, key, node):
     return size + 1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _heap_pop(keys, nodes, size):
     key, node = keys[0], nodes[0]
     size -= 1
@@ -45,7 +45,7 @@ def _heap_pop(keys, nodes, size):
     return key, node, size
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def free_step(inside, cur, d, box):
     """Whether the step to neighbour d cuts no corner (every other cell of its box in A3)."""
     for b in box[d]:
@@ -54,7 +54,7 @@ def free_step(inside, cur, d, box):
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _block_of(lin, strides, factor, cstrides):
     """Linear index of the coarse block holding fine cell `lin` (blocks padded by one)."""
     i, rem = lin // strides[0], lin % strides[0]
@@ -62,7 +62,7 @@ def _block_of(lin, strides, factor, cstrides):
     return (i // factor + 1) * cstrides[0] + (j // factor + 1) * cstrides[1] + (k // factor + 1)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _astar(
     inside,
     index,
@@ -152,7 +152,7 @@ def _astar(
     return np.empty(0, dtype=np.int64)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _graph_astar(indptr, indices, node_ijk, start, goal, g, came, seen, closed, stamp, weight, keys, nodes):
     """A* over the block-part graph: unit steps, Chebyshev heuristic on block coordinates.
     Returns the node path (start first) or an empty array."""
@@ -193,7 +193,7 @@ def _graph_astar(indptr, indices, node_ijk, start, goal, g, came, seen, closed, 
     return np.empty(0, dtype=np.int64)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _block_parts(inside, shape, strides, offsets, box, factor, cshape, cstrides, labels, nparts):
     """Label each block's A3 cells by the part (connected inside the block by corner-free
     steps) they belong to: labels[cell] in 0..nparts[block]-1."""
@@ -230,7 +230,7 @@ def _block_parts(inside, shape, strides, offsets, box, factor, cshape, cstrides,
                 nparts[blk] = n
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _part_edges(
     inside,
     shape,
@@ -284,7 +284,7 @@ def _part_edges(
     return out[:m]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _corridor(route_blocks, offsets, dilate, corridor, cstamp, bdist, queue):  # dilate: block offsets
     """Stamp the blocks of a coarse route and their 26 neighbours (the corridor), then give
     each its distance in block steps to the goal's block inside the corridor (BFS)."""

@@ -22,7 +22,7 @@ def _angle_diff(a, b):
     return d
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def cell_bounds(
     coords, shape, pos_map, eta, sigma, pair_clear, pose, ws, res, pair_coef, sigma_safety, sigma_ratio, margin, eta_thr
 ):
@@ -83,7 +83,7 @@ def cell_bounds(
     return clear_lb, eta_lb, pose_lb, certified
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _push(out, m, row):
     if m == out.shape[0]:
         out = np.concatenate((out, np.empty_like(out)))
@@ -91,7 +91,7 @@ def _push(out, m, row):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def uncovered(wp, lower, inv_res, lo, hi, strides, words, block_clear, block_eta, min_gap):
     """Exact voxel traversal (Amanatides-Woo) of the polyline over the grid's cells (cell
     (i, j, k) is the closed box of half-width res/2 around its centre). The certified cells

@@ -12,7 +12,7 @@ from planner.kernels.layout import _geometry
 from planner.kernels.state import _eval_one, _relative_pose, _work
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _rot_angle(ra, rb):
     """Angle of rb ra^T, from |rb - ra|_F = 2 sqrt(2) sin(angle / 2): exactly 0 for equal
     matrices even when they are not quite orthonormal (seeds are stored in float32), where
@@ -24,7 +24,7 @@ def _rot_angle(ra, rb):
     return 2.0 * math.asin(min(1.0, math.sqrt(s) / (2.0 * math.sqrt(2.0))))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _grow(a, n):
     """A copy of a with twice the rows, the first n kept (the sample pool is append-only)."""
     out = np.empty((2 * a.shape[0],) + a.shape[1:])
@@ -50,7 +50,7 @@ def _turn_rate(ja, jb, qa, qb, h, sigma_max, sigma_safety):
     return g + (sigma_safety - 1.0) * sigma_max
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _record(m, pq, pr, pe, ps, pj, pc, geo, work, cutoff, iters, row, best_row, q_min, r_min, min_clear):
     """Check pool sample m (seed in pr[m]) and store its numbers (pj[m]: the Jacobian J,
     pc[m]: the per-pair clearances); track the closest sample. Returns (reason bits, the
@@ -69,7 +69,7 @@ def _record(m, pq, pr, pe, ps, pj, pc, geo, work, cutoff, iters, row, best_row, 
     return 0, min_clear
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _tube_bits(q, r, eta, rho, geo, tube, tmp, re):
     """Reason bits for a sample whose rho-ball (L2, rad) is not all inside the joint box,
     W_app and eta >= eta_thr (the clearance is the split rule's, per pair). Bounds: a joint
@@ -106,7 +106,7 @@ def _tube_bits(q, r, eta, rho, geo, tube, tmp, re):
     return bits
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def certify_path(
     q0,
     r0,
@@ -260,7 +260,7 @@ def certify_path(
     return 0, 0, fail_q, n, max_h, min_eta, min_clear, cont, max_sigma, q_min, r_min, best_row
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _part(wp, s0, t0, s1, t1):
     """The sub-polyline of wp from (segment s0, t0) to (segment s1, t1), repeated points
     dropped (no motion); t = 0 and t = 1 give the waypoints themselves, bit for bit."""
@@ -289,7 +289,7 @@ def _part(wp, s0, t0, s1, t1):
     return out[:k]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _tube_samples(wp, rad_wp, step):
     """The tube's initial samples: sample_polyline's points of wp (repeated waypoints
     dropped), each with the larger radius of its segment's two ends (a waypoint: of both
@@ -323,7 +323,7 @@ def _tube_samples(wp, rad_wp, step):
     return q, out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def certify_parts(
     wp,
     parts,

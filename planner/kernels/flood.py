@@ -52,7 +52,7 @@ def next_wave(frontier, seen, shape, lower, res):
     return cand[:m], parent[:m], q
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def descend(dist, offsets, start):
     """A shortest cell path down a BFS distance field (linear indices, start first, the goal
     last): from each cell, the first neighbour through `offsets` one level lower. The field

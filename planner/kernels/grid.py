@@ -24,7 +24,7 @@ def bit_set(word, i0, i1, i2):
     return (word >> (((i0 & 3) << 4) | ((i1 & 3) << 2) | (i2 & 3))) & 1 != 0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _inside(flat, origin, inv_res, hi, strides, x, y, z):
     """Whether the point's cell is in the screen (nearest cell centre; outside the box: no)."""
     i0 = int(round((x - origin[0]) * inv_res))
@@ -39,7 +39,7 @@ def _inside(flat, origin, inv_res, hi, strides, x, y, z):
 point_inside = _inside
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _polyline_inside(flat, origin, inv_res, hi, strides, wp, spacing, coarse):
     """All points of the polyline at <= spacing inside A3; stride-`coarse` points first."""
     for i in range(wp.shape[0]):
@@ -48,7 +48,7 @@ def _polyline_inside(flat, origin, inv_res, hi, strides, wp, spacing, coarse):
     return _segments_inside(flat, origin, inv_res, hi, strides, wp, spacing, coarse)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _segments_inside(flat, origin, inv_res, hi, strides, wp, spacing, coarse):
     """The polyline's points between its waypoints (the waypoints themselves are not
     checked), every `coarse`-th of each segment first: an infeasible polyline is usually
@@ -71,7 +71,7 @@ def _point_inside(flat, origin, inv_res, hi, strides, wp, s, t):
     )
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _first_miss(flat, origin, inv_res, hi, strides, wp, spacing, coarse):
     """_segments_inside's check, telling where it failed: (segment, t) of the first point
     found outside, segment -1 when every point is inside."""
@@ -89,7 +89,7 @@ def _first_miss(flat, origin, inv_res, hi, strides, wp, spacing, coarse):
     return -1, 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def first_inside(flat, origin, inv_res, hi, strides, wps, spacing, coarse):
     """Index of the first polyline (candidates come cheapest first) fully inside A3, or -1."""
     for c in range(wps.shape[0]):
@@ -98,7 +98,7 @@ def first_inside(flat, origin, inv_res, hi, strides, wps, spacing, coarse):
     return -1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def shortcut_indices(flat, origin, inv_res, hi, strides, pts, reach, spacing, coarse):
     """Greedy any-angle shortening of a point path: from each kept point, the farthest of the
     next `reach` points a straight segment reaches inside the screen (else the next point).
@@ -123,7 +123,7 @@ def shortcut_indices(flat, origin, inv_res, hi, strides, pts, reach, spacing, co
     return out[:kept]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def all_inside(flat, origin, inv_res, hi, strides, wps, spacing, coarse):
     out = np.zeros(wps.shape[0], dtype=np.bool_)
     for c in range(wps.shape[0]):
@@ -131,7 +131,7 @@ def all_inside(flat, origin, inv_res, hi, strides, wps, spacing, coarse):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _template_waypoints(q0, qf, e1, e2, c1, c2, sign, length, wp):
     """Q1 and Q2 of the template row (c1, c2, sign) into wp (rows 1 and 2): Q1 = Q0 + d/3 +
     h, Q2 = Q0 + 2d/3 + sign h, h = L (c1 e1 + c2 e2)."""
@@ -141,7 +141,7 @@ def _template_waypoints(q0, qf, e1, e2, c1, c2, sign, length, wp):
         wp[2, k] = q0[k] + 2.0 * (qf[k] - q0[k]) / 3.0 + sign * h
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def first_template(flat, origin, inv_res, hi, strides, q0, qf, e1, e2, coef, spacing, coarse):
     """first_inside for the cis/trans family generated on the fly (no arrays per candidate).
 
@@ -184,7 +184,7 @@ def first_template(flat, origin, inv_res, hi, strides, q0, qf, e1, e2, coef, spa
     return -1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def template_feasible(flat, origin, inv_res, hi, strides, q0, qf, e1, e2, coef, limit, spacing, coarse):
     """The first `limit` feasible rows of the template, in its (cheapest-first) order: the
     heuristic's alternatives when its winner fails the exact check."""
@@ -200,7 +200,7 @@ def template_feasible(flat, origin, inv_res, hi, strides, q0, qf, e1, e2, coef, 
     return out[:n]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _polyline_length(wp):
     total = 0.0
     for s in range(wp.shape[0] - 1):
@@ -208,7 +208,7 @@ def _polyline_length(wp):
     return total
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def template_search(
     flat, origin, inv_res, hi, strides, q0, qf, e1, e2, coef, params, step, refine, spacing, coarse, out
 ):
@@ -241,7 +241,7 @@ def template_search(
     return k, top, _polyline_length(out)  # (not reached: the winner itself is the last value)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def cell_position(cells, row_start, lin, n2):
     """Where grid cell `lin` sits in the sorted `cells`, searched only among its own row's
     cells (row_start[r] = first position of row r = lin // n2): a handful of cached
@@ -265,7 +265,7 @@ def row_starts(cells: np.ndarray, shape) -> np.ndarray:
     return np.searchsorted(cells, rows).astype(np.int64)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def grid_seeds(q, lower, inv_res, shape, cells, row_start, quats, neighbours):
     """Platform-rotation seeds from the nearest A3 cell or an A3 neighbour (as Aspect.seeds)."""
     n = q.shape[0]
@@ -307,7 +307,7 @@ def grid_seeds(q, lower, inv_res, shape, cells, row_start, quats, neighbours):
     return out, found
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def sample_polyline(wp, step):
     """Points along the polyline with L2 spacing <= step, waypoints included: the
     certifier's initial samples."""

@@ -41,7 +41,7 @@ def _rodrigues(axis, angle, vec, out):
     out[2] = vec[2] * c + z * s + axis[2] * d * (1.0 - c)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _rotvec_matrix(rx, ry, rz, out):
     """The exponential map of the rotation vector (rx, ry, rz) (rotations.rotvec_to_matrix)."""
     th = math.sqrt(rx * rx + ry * ry + rz * rz)
@@ -59,14 +59,14 @@ def _rotvec_matrix(rx, ry, rz, out):
             out[i, k] += s * kk[i, k] + c * k2
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _matmul3(a, b, out):
     for i in range(3):
         for k in range(3):
             out[i, k] = a[i, 0] * b[0, k] + a[i, 1] * b[1, k] + a[i, 2] * b[2, k]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _b_diag(q, r, u, w, v0, out):
     """The diagonal of B, (u_i x w_i) . (R v0_i): its signs are the working mode."""
     t = np.empty(3)
@@ -78,7 +78,7 @@ def _b_diag(q, r, u, w, v0, out):
         out[i] = _dot(t, v)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _fk_theta2c(q, theta2c, u, w0, uxw0, uw0, v0, cos_a2, offsets, theta2c_offset, want_signs, w, r):
     """Kinematics.fk_theta2c for one reading: the rotation into r; returns the residual."""
     _w_axes(q, u, w0, uxw0, uw0, offsets, w)
@@ -166,7 +166,7 @@ def _fk_theta2c(q, theta2c, u, w0, uxw0, uw0, v0, cos_a2, offsets, theta2c_offse
     return resid
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def measured_poses(q, theta2c, u, w0, uxw0, uw0, v0, cos_a2, offsets, theta2c_offset, want_signs, mode_signs, ee_off):
     """Per reading (q (N, 3), theta2c (N,)): (FK residual, ZXZ pose (N, 3), quaternion
     (w, x, y, z) (N, 4), eta, mode number (0 on a serial singularity)), in the operating mode
@@ -224,7 +224,7 @@ def measured_poses(q, theta2c, u, w0, uxw0, uw0, v0, cos_a2, offsets, theta2c_of
     return resid, pose, quat, eta, mode
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def passive_reading(q, r, u, w0, uxw0, uw0, v0, cos_a2, offsets, theta2c_offset, iters):
     """One state's platform rotation continued to the joints q from r, and the passive angle
     theta_2C it gives (Kinematics.fk_newton then Kinematics.theta2c, compiled for one state:

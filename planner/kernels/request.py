@@ -14,7 +14,7 @@ from planner.kernels.layout import _geometry
 from planner.kernels.state import _evaluate, window_rows
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def grid_check(q, lower, inv_res, shape, cells, row_start, quats, neighbours, gf, gi, iters):
     """The exact check of a few states seeded from the aspect grid, in one call (grid_seeds,
     then the state check): (found: the state's cell or a neighbour is an A3 cell, reason
@@ -84,7 +84,7 @@ def _certifier_params(cf, ci, n_pairs):
 OUT_LEN = 20  # certify_request's figures: see its docstring
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def certify_request(
     wp,
     use_cells,
@@ -200,7 +200,7 @@ def certify_request(
     return out, rows, quats_f, mids
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def check_ends(
     q,
     n_check,

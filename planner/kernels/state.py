@@ -31,7 +31,7 @@ def _v_axes(r, v0, v):
             v[i, k] = r[k, 0] * v0[i, 0] + r[k, 1] * v0[i, 1] + r[k, 2] * v0[i, 2]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _newton(q, r, u, w0, uxw0, uw0, v0, cos_a2, offsets, iters, w, v, jac, inv, f, delta, row):
     """Loop closure by Newton from the seed in r (updated in place); True when converged.
     w, v, jac, inv (3x3) and f, delta, row (3) are caller-owned work buffers."""
@@ -171,7 +171,7 @@ def _relative_pose(r, ee_off, ws, re, out):
     out[2] = _wrap(phi - ws[0, 2])
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def relative_poses(r, ee_off, ws):
     """Relative poses (n, 3) of assembled states (n, 3, 3): what W_app's faces are checked on."""
     n = r.shape[0]
@@ -182,7 +182,7 @@ def relative_poses(r, ee_off, ws):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _work(sol_i):
     """Per-call work buffers for _eval_one (allocated once, reused for every state)."""
     n_sol = sol_i.shape[0]
@@ -202,7 +202,7 @@ def _work(sol_i):
     return m33, v3, np.empty((n_sol, 3)), np.empty((n_sol, 3)), np.empty((n_pts, 3)), np.empty((n_pts, 3))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _eval_one(qs, r, geo, work, cutoff, iters, pair_row):
     """Assemble one state from the seed in r (in place) and check it.
     Returns (reason bits, eta, sigma_max, clearance); per-pair clearances go to pair_row.
@@ -335,7 +335,7 @@ def _quat_z_to(z, out):
     out[0], out[1], out[2], out[3] = a / n, b / n, c / n, 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _frames(q, r, u, w0, uxw0, uw0, v0, offsets, ee_off, sol_i, sol_f, seg_offset, needed):
     """Capsule placements of one assembled state for the solids with needed[k]: the
     quaternion taking e_z onto each capsule axis (_quat_z_to), the axis midpoint and the
@@ -371,7 +371,7 @@ def _frames(q, r, u, w0, uxw0, uw0, v0, offsets, ee_off, sol_i, sol_f, seg_offse
     return quats, mids, ends
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def capsule_frames(q, r, gf, gi, seg_offset, row_a, row_b, row_radii):
     """FCL placement of every capsule for one assembled state: quaternions taking e_z onto
     each capsule axis (as collision.quats_z_to) and the axis midpoints; and, for the capsule
@@ -387,7 +387,7 @@ def capsule_frames(q, r, gf, gi, seg_offset, row_a, row_b, row_radii):
     return quats, mids, row_dist
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def window_rows(
     q,
     r,

@@ -102,8 +102,10 @@ def soak(
         out["largest_gaps"] = sorted(
             ({k: g.get(k) for k in ("gap_ms", "transit_ms", "state")} for g in gaps), key=lambda g: -g["gap_ms"]
         )[:10]
-        moves = [m["ms"] for m in read_events(logs / "motor.log", "move_accepted") if "ms" in m]
-        out["move_compile_ms"] = _pct(moves)
+        accepted = read_events(logs / "motor.log", "move_accepted")
+        out["move_compile_ms"] = _pct(
+            [m.get("compile_ms", m.get("ms")) for m in accepted if "compile_ms" in m or "ms" in m]
+        )
     out["targets"] = {
         "max_inter_arrival_25ms": out["feed"] is not None and out["feed"]["max_ms"] <= 25.0,
         "no_watchdog_stop": out["watchdog_stops"] == 0,
@@ -298,7 +300,7 @@ def _one_reset(session, keys: Keys, trace: Trace, target, strategy: str, estop: 
         session.put(keys.estop, encode(Estop(reason="soak")))
 
     t0 = time.monotonic()
-    session.put(keys.reset, encode(ResetRequest(request_id=rid, target=target, strategy=strategy)), encoding=MSGPACK)
+    client.put_reset(session, keys, ResetRequest(request_id=rid, target=target, strategy=strategy))
     if estop:
         timer = threading.Timer(float(rng.uniform(0.2, 2.0)), estop_now)
         timer.start()

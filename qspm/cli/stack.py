@@ -241,8 +241,9 @@ def _register_up(sub) -> None:
         "--reset-rate",
         type=float,
         metavar="HZ",
-        help="reset requests per second the router lets through from each client session "
-        "(default: services/router.py RESET_RATE_HZ, 200; 0: no limit)",
+        help="a flood guard at the router: reset requests per second let through from each client "
+        "session, dropped unanswered beyond (default 0: off; the orchestrator admits per client "
+        "and answers every refusal RATE_LIMITED)",
     )
     upp.add_argument(
         "--ready-file",

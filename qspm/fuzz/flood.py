@@ -120,6 +120,8 @@ def _counts(log_dir: Path, refused_before: int, command_puts: list[float]) -> di
         if len(heard) == len(command_puts)
         else [],
         "rate_limited": sum(e.get("count", 1) for e in limited if str(e.get("key", "")).endswith("/reset")),
+        # the orchestrator's admission (services/admission.py; logged every 100th: a lower bound)
+        "admission": max([e.get("refused_total", 0) for e in read_events(orch, "rate_limited")], default=0),
     }
 
 
@@ -238,13 +240,18 @@ def _accounting(n: int, st: dict[str, list[str]], c: dict) -> dict:
         "refused_in_the_estop_holdoff": c["holdoff"],  # logged every 100th: a lower bound
         "others_ran": sum(1 for k, v in st.items() if k.startswith("flood-") and k != "flood-main" and "moving" in v),
         "orchestrator_dropped": c["dropped"],
-        "rate_limited_at_router": c["rate_limited"],  # per client session at the router's ingress (router.log)
+        "rate_limited_at_router": c["rate_limited"],  # the optional guard at the router's ingress (router.log)
+        "rate_limited_by_admission": c["admission"],  # over the client's bucket, answered RATE_LIMITED
+        "rate_limited_answers_heard": sum(
+            1 for k, v in st.items() if k.startswith("flood-") and any("RATE_LIMITED" in p for p in v)
+        ),
         "unaccounted": n
+        - c["admission"]
         - max(busy, c["busy_counted"])
         - c["holdoff"]
         - c["dropped"]
         - c["voided"]
-        - c["rate_limited"],  # up to 100 from the logging step
+        - c["rate_limited"],  # up to 200 from the logging steps
     }
 
 

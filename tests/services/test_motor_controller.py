@@ -126,7 +126,10 @@ def test_a_certified_move_runs_to_its_end():
     ctl, bus, clock = make()
     enable(ctl, bus)
     goal = HOME + np.radians([3.0, -2.0, 1.0])
-    assert bus.apply(ctl.handle(MoveJp(move_id="m1", waypoints=[HOME.tolist(), goal.tolist()], strategy="paper"))) == []
+    assert (
+        bus.apply(ctl.compile_now(MoveJp(move_id="m1", waypoints=[HOME.tolist(), goal.tolist()], strategy="paper")))
+        == []
+    )
     assert ctl.move is not None and ctl.snapshot().is_busy
     run(ctl, bus, clock, 5.0)
     assert ctl.move is None and np.allclose(bus.q, goal)
@@ -138,7 +141,7 @@ def test_synchronized_scales_every_ramp_by_the_joints_share():
     ctl, bus, clock = make()
     enable(ctl, bus)
     goal = HOME + np.radians([4.0, -2.0, 1.0])
-    ctl.handle(MoveJp(move_id="s", waypoints=[HOME.tolist(), goal.tolist()], strategy="synchronized"))
+    ctl.compile_now(MoveJp(move_id="s", waypoints=[HOME.tolist(), goal.tolist()], strategy="synchronized"))
     writes = ctl.tick()
     ramps = {w.joint: w.args for w in writes if w.op == "ramp"}
     assert 0 not in ramps  # the slowest joint keeps the full limits `enable` configured
@@ -153,13 +156,13 @@ def test_synchronized_scales_every_ramp_by_the_joints_share():
 def test_refused_moves_leave_the_drives_alone():
     ctl, bus, clock = make(certified=False)
     path = [HOME.tolist(), (HOME + 0.05).tolist()]
-    assert ctl.handle(MoveJp(move_id="x", waypoints=path)) == []
+    assert ctl.compile_now(MoveJp(move_id="x", waypoints=path)) == []
     assert ctl.last_error.code == "INVALID_STATE"  # not enabled yet
     enable(ctl, bus)
-    assert ctl.handle(MoveJp(move_id="x", waypoints=path)) == []
+    assert ctl.compile_now(MoveJp(move_id="x", waypoints=path)) == []
     assert ctl.last_error.code == "PATH_NOT_CERTIFIED" and ctl.move is None
     far = [(HOME + math.radians(2.0)).tolist(), HOME.tolist()]
-    assert ctl.handle(MoveJp(move_id="y", waypoints=far)) == []
+    assert ctl.compile_now(MoveJp(move_id="y", waypoints=far)) == []
     assert ctl.last_error.code == "START_MISMATCH"
     assert ctl.handle(ServoJf(effort=[0.0, 0.0, 0.0])) == [] and ctl.last_error.code == "INVALID_STATE"
     assert not [w for w in bus.writes if w.op in ("move_to", "set_torque")]
@@ -168,7 +171,7 @@ def test_refused_moves_leave_the_drives_alone():
 def test_stale_encoder_data_mid_move_quick_stops_and_faults():
     ctl, bus, clock = make()
     enable(ctl, bus)
-    ctl.handle(MoveJp(move_id="m", waypoints=[HOME.tolist(), (HOME + math.radians(5)).tolist()]))
+    ctl.compile_now(MoveJp(move_id="m", waypoints=[HOME.tolist(), (HOME + math.radians(5)).tolist()]))
     bus.apply(ctl.tick())
     clock.t += 0.11  # no reading for longer than the watchdog
     writes = ctl.tick()
@@ -218,7 +221,7 @@ def test_a_drive_that_stops_answering_faults_the_controller():
     ctl, bus, clock = make()
     enable(ctl, bus)
     bus.silent = {1}
-    ctl.handle(MoveJp(move_id="m", waypoints=[HOME.tolist(), (HOME + math.radians(2)).tolist()]))
+    ctl.compile_now(MoveJp(move_id="m", waypoints=[HOME.tolist(), (HOME + math.radians(2)).tolist()]))
     events = bus.apply(ctl.tick())
     assert events and isinstance(events[0], BusFailure)
     assert bus.apply(ctl.handle(events[0])) == [QuickStopReport(1)]
@@ -228,7 +231,7 @@ def test_a_drive_that_stops_answering_faults_the_controller():
 def test_mode_commands_are_idempotent_and_torque_needs_torque_mode():
     ctl, bus, clock = make()
     enable(ctl, bus)
-    ctl.handle(MoveJp(move_id="m", waypoints=[HOME.tolist(), (HOME + math.radians(2)).tolist()]))
+    ctl.compile_now(MoveJp(move_id="m", waypoints=[HOME.tolist(), (HOME + math.radians(2)).tolist()]))
     assert ctl.handle(StateCommand(command="position_mode")) == [] and ctl.move is not None  # no abort
     writes = ctl.handle(StateCommand(command="torque_mode"))
     assert ctl.control == "torque" and ctl.move is None and Write("enable_torque", 0) in writes
@@ -264,7 +267,7 @@ def test_the_certified_curve_is_the_one_the_drives_trace_with_a_fallback():
 
     ctl, bus, clock = make(certify=near_segment)
     enable(ctl, bus)
-    ctl.handle(MoveJp(move_id="f", waypoints=[HOME.tolist(), goal.tolist()], strategy="paper"))
+    ctl.compile_now(MoveJp(move_id="f", waypoints=[HOME.tolist(), goal.tolist()], strategy="paper"))
     assert len(seen) == 2 and ctl.move is not None and ctl.move.strategy == "synchronized"
     snap = ctl.snapshot()
     assert snap.strategy == "synchronized" and "paper curve is not certified" in snap.notice
@@ -273,7 +276,7 @@ def test_the_certified_curve_is_the_one_the_drives_trace_with_a_fallback():
 
     ctl, bus, clock = make(certified=False)
     enable(ctl, bus)
-    ctl.handle(MoveJp(move_id="g", waypoints=[HOME.tolist(), goal.tolist()], strategy="paper"))
+    ctl.compile_now(MoveJp(move_id="g", waypoints=[HOME.tolist(), goal.tolist()], strategy="paper"))
     assert ctl.move is None and ctl.last_error.code == "PATH_NOT_CERTIFIED" and "synchronized" in ctl.last_error.message
 
 
@@ -284,7 +287,7 @@ def test_measured_motion_stays_on_the_predicted_curve():
     for strategy in ("paper", "synchronized"):
         ctl, bus, clock = make()
         enable(ctl, bus)
-        ctl.handle(MoveJp(move_id=strategy, waypoints=[HOME.tolist(), goal.tolist()], strategy=strategy))
+        ctl.compile_now(MoveJp(move_id=strategy, waypoints=[HOME.tolist(), goal.tolist()], strategy=strategy))
         mv = ctl.move
         run(ctl, bus, clock, 10.0)
         assert ctl.move is None and math.degrees(mv.monitor.deviation_max) < 0.1, (
@@ -381,7 +384,7 @@ def test_a_move_followed_within_its_tube_runs_to_its_end_and_says_its_radius():
         ctl, bus, clock = _tube_controller(certify)
         enable(ctl, bus)
         wps = [HOME, HOME + np.radians([8.0, -3.0, 4.0]), HOME + np.radians([2.0, 5.0, -6.0])]
-        ctl.handle(MoveJp(move_id=strategy, waypoints=[w.tolist() for w in wps], strategy=strategy))
+        ctl.compile_now(MoveJp(move_id=strategy, waypoints=[w.tolist() for w in wps], strategy=strategy))
         mv = ctl.move
         assert (
             mv is not None and mv.plan.radius > ctl.drives.budget.limit and ctl.snapshot().tube_radius == mv.plan.radius
@@ -405,7 +408,7 @@ def test_a_segments_clock_starts_when_its_targets_reached_the_drives(told):
     ctl, bus, clock = _tube_controller()
     enable(ctl, bus)
     goal = HOME + np.radians([8.0, -5.0, 3.0])
-    ctl.handle(MoveJp(move_id="late", waypoints=[HOME.tolist(), goal.tolist()], strategy="synchronized"))
+    ctl.compile_now(MoveJp(move_id="late", waypoints=[HOME.tolist(), goal.tolist()], strategy="synchronized"))
     for _ in range(1000):
         writes = ctl.tick(bus.reached() if ctl.wants_drive_status() else None)
         bus.apply([w for w in writes if w.op != "move_to"])
@@ -434,7 +437,7 @@ def test_a_device_that_leaves_its_tube_is_stopped_with_tube_exceeded():
     ctl, bus, clock = _tube_controller()
     enable(ctl, bus)
     goal = HOME + np.radians([10.0, 0.0, 0.0])
-    ctl.handle(MoveJp(move_id="held", waypoints=[HOME.tolist(), goal.tolist()], strategy="synchronized"))
+    ctl.compile_now(MoveJp(move_id="held", waypoints=[HOME.tolist(), goal.tolist()], strategy="synchronized"))
     worst = 0.0
     for _ in range(400):
         writes = ctl.tick(bus.reached() if ctl.wants_drive_status() else None)
@@ -474,7 +477,7 @@ def test_a_curve_runs_only_in_its_tube_but_from_a_start_without_room():
     for room, zone_ok in ((True, True), (False, True), (False, False)):
         ctl, bus, clock = _tube_controller(fake(room, zone_ok))
         enable(ctl, bus)
-        ctl.handle(MoveJp(move_id="m", waypoints=[HOME.tolist(), goal.tolist()], strategy="synchronized"))
+        ctl.compile_now(MoveJp(move_id="m", waypoints=[HOME.tolist(), goal.tolist()], strategy="synchronized"))
         if room:
             assert ctl.move is None and ctl.last_error.code == "PATH_NOT_CERTIFIED"
             assert "synchronized: clearance_not_certifiable" in ctl.last_error.message
@@ -528,7 +531,7 @@ def test_the_stop_threads_tube_check_reads_the_controller_and_its_stop_faults_it
     assert ctl.tube_check() is None and ctl.handle(TubeStop("x")) == []  # no move, not enabled
     enable(ctl, bus)
     goal = HOME + np.radians([6.0, 0.0, 0.0])
-    ctl.handle(MoveJp(move_id="t", waypoints=[HOME.tolist(), goal.tolist()], strategy="synchronized"))
+    ctl.compile_now(MoveJp(move_id="t", waypoints=[HOME.tolist(), goal.tolist()], strategy="synchronized"))
     bus.apply(ctl.tick())
     assert ctl.tube_check() is None
     ctl.on_encoders(HOME + np.radians([0.0, 0.5, 0.0]), clock())  # half a degree off the curve
@@ -587,7 +590,7 @@ def test_late_on_the_fly_switches_stay_within_the_limits_of_the_segments_they_en
         ctl.on_encoders(bus.q.copy(), clock())
         enable(ctl, bus)
         wps = [HOME] + [HOME + np.radians(rng.uniform(-12, 12, 3)) for _ in range(3)]
-        ctl.handle(MoveJp(move_id=f"late{trial}", waypoints=[w.tolist() for w in wps], strategy="paper"))
+        ctl.compile_now(MoveJp(move_id=f"late{trial}", waypoints=[w.tolist() for w in wps], strategy="paper"))
         mv = ctl.move
         assert mv is not None and mv.strategy == "paper", ctl.last_error
         assert mv.plan.monitor_limits[0] == ctl.drives.budget.limit and np.all(
@@ -625,7 +628,7 @@ def test_a_target_refused_by_an_estops_latch_leaves_the_estop_as_the_cause():
     ctl, bus, clock = make()
     enable(ctl, bus)
     goal = HOME + np.radians([3.0, -2.0, 1.0])
-    bus.apply(ctl.handle(MoveJp(move_id="m1", waypoints=[HOME.tolist(), goal.tolist()], strategy="paper")))
+    bus.apply(ctl.compile_now(MoveJp(move_id="m1", waypoints=[HOME.tolist(), goal.tolist()], strategy="paper")))
     assert ctl.handle(Estop(reason="pedal")) == [Write("quick_stop_all")]
     assert ctl.handle(BusFailure("STOP_LATCHED", "target=803 refused: quick-stopped and not enabled since")) == []
     assert ctl.state == State.FAULT and ctl.last_error.code == "ESTOP" and ctl.last_error.message == "pedal"
@@ -638,7 +641,7 @@ def test_the_setpoint_is_the_predicted_curve_at_the_monitors_instant():
     enable(ctl, bus)
     assert ctl.setpoint(clock()) is None
     goal = HOME + np.radians([6.0, -4.0, 2.0])
-    ctl.handle(MoveJp(move_id="sp", waypoints=[HOME.tolist(), goal.tolist()], strategy="synchronized"))
+    ctl.compile_now(MoveJp(move_id="sp", waypoints=[HOME.tolist(), goal.tolist()], strategy="synchronized"))
     bus.apply(ctl.tick())
     mv, sent = ctl.move, ctl.move.runner.sent_at
     ex = mv.execution
@@ -666,3 +669,53 @@ def test_a_reading_is_stamped_when_the_board_took_it_not_when_it_came():
     assert np.allclose(np.diff(burst), period) and burst[0] < 100.0 + 400 * period + 0.003
     # the encoder service restarted: its sequence starts again, the stamp is the arrival
     assert clock.stamp(3, 200.0) == 200.0 and clock.stamp(4, 200.005) <= 200.005
+
+
+def _compile(ctl, job):
+    """What services/move_compiler.py does with a job, here on the test's thread."""
+    from motion.compile import compile_move
+    from services.motor_events import MoveCompiled
+
+    m = job.msg
+    outcome = compile_move(m.move_id, m.waypoints, m.strategy, m.tolerance, job.q, ctl.drives, ctl.certify)
+    return MoveCompiled(m.move_id, outcome, job.q, 0.0)
+
+
+def test_a_move_is_taken_then_started_from_its_compile_and_one_compiles_at_a_time():
+    ctl, bus, clock = make()
+    enable(ctl, bus)
+    goal = HOME + np.radians([3.0, -2.0, 1.0])
+    assert ctl.handle(MoveJp(move_id="a", waypoints=[HOME.tolist(), goal.tolist()])) == []
+    job = ctl.take_compile()
+    assert job is not None and ctl.compiling == "a" and ctl.move is None and ctl.take_compile() is None
+    ctl.handle(MoveJp(move_id="b", waypoints=[HOME.tolist(), goal.tolist()]))
+    assert ctl.last_error.code == "BUSY" and "being compiled" in ctl.last_error.message and ctl.take_compile() is None
+    bus.apply(ctl.handle(_compile(ctl, job)))
+    assert ctl.move is not None and ctl.move.move_id == "a" and ctl.compiling is None and ctl.last_error is None
+
+
+@pytest.mark.parametrize(
+    "voiding", [Estop(reason="test"), StateCommand(command="stop"), StateCommand(command="torque_mode")]
+)
+def test_a_move_voided_while_it_compiles_never_starts(voiding):
+    ctl, bus, clock = make()
+    enable(ctl, bus)
+    goal = HOME + np.radians([3.0, -2.0, 1.0])
+    ctl.handle(MoveJp(move_id="v", waypoints=[HOME.tolist(), goal.tolist()]))
+    job = ctl.take_compile()
+    bus.apply(ctl.handle(voiding))
+    state = (ctl.state, ctl.control, ctl.last_error)
+    assert (
+        ctl.handle(_compile(ctl, job)) == [] and ctl.move is None and (ctl.state, ctl.control, ctl.last_error) == state
+    )
+
+
+def test_a_device_that_moved_while_its_move_compiled_is_refused():
+    ctl, bus, clock = make()
+    enable(ctl, bus)
+    goal = HOME + np.radians([3.0, -2.0, 1.0])
+    ctl.handle(MoveJp(move_id="d", waypoints=[HOME.tolist(), goal.tolist()]))
+    job = ctl.take_compile()
+    ctl.on_encoders(bus.q + np.radians([0.5, 0.0, 0.0]), clock())  # pushed by half a degree meanwhile
+    assert ctl.handle(_compile(ctl, job)) == [] and ctl.move is None
+    assert ctl.last_error.code == "START_MISMATCH" and ctl.compiling is None

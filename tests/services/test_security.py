@@ -39,11 +39,12 @@ from services.access import ACL_FILE, GRANTS, acl_config
 from services.config import load_config, with_endpoint
 from services.keys import Keys
 from services.log import read_events
-from services.router import RESET_RATE_HZ, short_zid
+from services.router import short_zid
 from services.runtime import CertificateError, zenoh_config
 from tests.conftest import TABLE1_DEG
 
 PORT = 17463
+GUARD_HZ = 200.0  # the router's optional flood guard, on in this lab (off by default)
 ENDPOINT = f"tls/127.0.0.1:{PORT}"
 KEYS = Keys("qspm1")
 pytestmark = pytest.mark.timeout(300)
@@ -60,7 +61,13 @@ def lab(tmp_path_factory):
     os.environ["QSPM_CERTS"] = str(certs_dir)
     try:
         record = tmp_path_factory.mktemp("recording") / "lab.mcap"
-        running = Running(PORT, start_deg=list(TABLE1_DEG[0]), insecure=False, record=record, up_args=["--viz", "0"])
+        running = Running(
+            PORT,
+            start_deg=list(TABLE1_DEG[0]),
+            insecure=False,
+            record=record,
+            up_args=["--viz", "0", "--reset-rate", str(GUARD_HZ)],
+        )
         with running:
             yield certs_dir, running
     finally:
@@ -344,10 +351,12 @@ def test_certs_init_writes_the_access_control_for_its_principals(tmp_path):
 
 
 def test_a_burst_of_resets_is_rate_limited_at_the_router_and_counted(lab):
-    """Admission control at the edge (services/router.py): 2 000 reset requests in one burst
-    from an operator's session reach the orchestrator at the router's per-session rate; the
-    router logs the rest as `rate_limited` with the operator's principal and a count; a reset
-    from another session meanwhile still gets its answer; nothing moves."""
+    """The router's optional flood guard (services/router.py, on in this lab): 2 000 reset
+    requests in one burst from an operator's session reach the orchestrator at the guard's
+    per-session rate; the router logs the rest as `rate_limited` with the operator's principal
+    and a count; of those that reach it, the orchestrator's admission answers RATE_LIMITED
+    beyond the client's bucket (up to its answer budget, the rest counted); a reset from
+    another session meanwhile still gets its answer; nothing moves."""
     certs_dir, running = lab
     n = 2000
     outside = [math.radians(179.0)] * 3  # schema-valid, outside the joint box: answered, never moved to
@@ -387,11 +396,15 @@ def test_a_burst_of_resets_is_rate_limited_at_the_router_and_counted(lab):
         moved = np.abs(feed.since(n0) - q0).max()
     assert "other-session" in heard
     answered = sum(1 for k in heard if k.startswith("burst-"))
-    assert 1 <= answered <= RESET_RATE_HZ * (burst_s + 0.2) + 2 < n / 4, (answered, burst_s)  # the rate, while it lasts
+    assert 1 <= answered <= GUARD_HZ * (burst_s + 0.2) + 2 < n / 4, (answered, burst_s)  # the rate, while it lasts
     limited = [e for e in read_events(Path(running.info["logs"]) / "router.log", "rate_limited")]
     assert {e["principal"] for e in limited} == {"operator-alice"} and all(e["code"] == "RATE_LIMITED" for e in limited)
     dropped = sum(e.get("count", 1) for e in limited) - before
-    assert n - answered - 5 <= dropped <= n - answered, (dropped, answered)
+    # what reached the orchestrator was answered, or refused over the answer budget and counted
+    # (its rate_limited line: the first ten, then every 100th, so up to 99 short)
+    admitted_log = read_events(Path(running.info["logs"]) / "orchestrator.log", "rate_limited")
+    unanswered = max([e["unanswered_total"] for e in admitted_log], default=0)
+    assert n - answered - unanswered - 100 <= dropped <= n - answered, (dropped, answered, unanswered)
     assert moved < math.radians(0.05)
 
 

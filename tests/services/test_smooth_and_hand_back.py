@@ -145,7 +145,7 @@ class Loop:
         q = self.samples[-1][1]
         wp = [q.tolist()] + ([np.radians(via_deg).tolist()] if via_deg is not None else [])
         msg = MoveJp(move_id=f"m{len(self.samples)}", waypoints=wp + [np.radians(goal_deg).tolist()], strategy=strategy)
-        self.bus.apply(self.ctl.handle(msg))
+        self.bus.apply(self.ctl.compile_now(msg))
         assert self.ctl.move is not None, self.ctl.last_error
         return msg
 

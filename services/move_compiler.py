@@ -1,0 +1,75 @@
+"""Compiling and certifying a move off the motor service's real-time threads.
+
+`motion.compile.compile_move` runs the certifier and the curve prediction: milliseconds to
+tens of milliseconds of computation with no fixed bound (the path's length, the strategy
+ladder's fallbacks). On the control thread it would hold the control cycle, the stop thread's
+tube checks and, through the GIL, the encoder and e-stop callbacks for that long. Here it runs
+on one worker thread at ordinary (CFS) priority: the compiled kernels release the GIL, so the
+real-time threads preempt it whenever they have work. One move at a time (the controller
+takes no second move_jp while one compiles); its outcome goes back to the control thread as
+a `MoveCompiled` event.
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import threading
+import time
+
+from motion.compile import Certify, Drives, compile_move
+from services.motor_events import CompileMove, MoveCompiled
+
+
+class MoveCompiler:
+    """One worker thread: `submit` a job, `take` its outcome (from the control thread)."""
+
+    def __init__(self, drives: Drives, certify: Certify, log) -> None:
+        self.drives, self.certify, self.log = drives, certify, log
+        self.jobs: queue.Queue[CompileMove | None] = queue.Queue(maxsize=1)
+        self.done: queue.Queue[MoveCompiled] = queue.Queue(maxsize=1)
+        self.thread = threading.Thread(target=self._run, daemon=True, name="move-compiler")
+        self.thread.start()
+
+    def submit(self, job: CompileMove) -> None:
+        """Start compiling `job` (the controller allows one at a time, so the slot is free)."""
+        self.jobs.put_nowait(job)
+
+    def take(self) -> MoveCompiled | None:
+        """The finished compile, if there is one (never blocks)."""
+        try:
+            return self.done.get_nowait()
+        except queue.Empty:
+            return None
+
+    def close(self) -> None:
+        self.jobs.put(None)
+        self.thread.join(5.0)
+
+    def _run(self) -> None:
+        self._ordinary_priority()
+        while (job := self.jobs.get()) is not None:
+            t0 = time.perf_counter()
+            try:
+                outcome = compile_move(
+                    job.msg.move_id,
+                    job.msg.waypoints,
+                    job.msg.strategy,
+                    job.msg.tolerance,
+                    job.q,
+                    self.drives,
+                    self.certify,
+                )
+            except Exception as exc:  # a bug must refuse the move, not leave it compiling forever
+                from motion.compile import MoveRefused
+
+                outcome = MoveRefused("INTERNAL", f"compiling the move failed: {type(exc).__name__}: {exc}"[:300])
+            self.done.put(MoveCompiled(job.msg.move_id, outcome, job.q, time.perf_counter() - t0))
+
+    def _ordinary_priority(self) -> None:
+        """This thread only (Linux schedules threads): SCHED_OTHER, whatever the process has."""
+        try:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            self.log("move_compiler", policy="other")
+        except (OSError, AttributeError) as exc:
+            self.log("move_compiler", policy="inherited", why=getattr(exc, "strerror", None) or str(exc))
