@@ -20,6 +20,8 @@ import time
 from motion.compile import Certify, Drives, compile_move
 from services.motor_events import CompileMove, MoveCompiled
 
+COMPILER_NICE = -10
+
 
 class MoveCompiler:
     """One worker thread: `submit` a job, `take` its outcome (from the control thread)."""
@@ -67,9 +69,16 @@ class MoveCompiler:
             self.done.put(MoveCompiled(job.msg.move_id, outcome, job.q, time.perf_counter() - t0))
 
     def _ordinary_priority(self) -> None:
-        """This thread only (Linux schedules threads): SCHED_OTHER, whatever the process has."""
+        """This thread only (Linux schedules threads): SCHED_OTHER, whatever the process has,
+        at COMPILER_NICE (a larger share than ordinary work beside the stack, so a move does not
+        wait long to start; never ahead of a real-time thread)."""
         try:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-            self.log("move_compiler", policy="other")
         except (OSError, AttributeError) as exc:
             self.log("move_compiler", policy="inherited", why=getattr(exc, "strerror", None) or str(exc))
+            return
+        try:
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), COMPILER_NICE)
+            self.log("move_compiler", policy="other", nice=COMPILER_NICE)
+        except OSError as exc:  # no CAP_SYS_NICE: nice 0
+            self.log("move_compiler", policy="other", nice=os.getpriority(os.PRIO_PROCESS, 0), why=exc.strerror)

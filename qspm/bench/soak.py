@@ -28,7 +28,7 @@ import numpy as np
 from motion.model import STRATEGIES
 from qspm.bench.safety import ESTOP_HOLDOFF_S, _pick, _targets
 from qspm.harness import Running, Trace
-from schemas.messages import MSGPACK, Estop, ResetRequest, encode
+from schemas.messages import MSGPACK, Estop, ResetRequest, SchemaError, decode, encode
 from services import client
 from services.keys import Keys
 from services.log import read_events
@@ -221,7 +221,14 @@ def _hostile_flood(cfg, n: int, seed: int) -> None:
 
     rng = np.random.default_rng(seed)
     valid = encode(ResetRequest(request_id="hostile", target=[0.0, 0.0, 0.0]))
-    payloads = [_bytewise(rng, valid) if k % 2 else rng.bytes(int(rng.integers(1, 200))) for k in range(n)]
+    payloads: list[bytes] = []
+    while len(payloads) < n:
+        p = _bytewise(rng, valid) if len(payloads) % 2 else rng.bytes(int(rng.integers(1, 200)))
+        try:
+            decode(p, ResetRequest, MSGPACK)
+            continue  # a mutation that is still a valid request would be a legitimate reset: not sent
+        except SchemaError:
+            payloads.append(p)
     session = client.open_session(_as(cfg, FLOODER))
     try:
         import zenoh
