@@ -12,6 +12,7 @@ a `MoveCompiled` event.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import queue
 import threading
@@ -45,7 +46,8 @@ class MoveCompiler:
             return None
 
     def close(self) -> None:
-        self.jobs.put(None)
+        with contextlib.suppress(queue.Full):  # (a job still waiting: the worker takes it first)
+            self.jobs.put(None, timeout=5.0)
         self.thread.join(5.0)
 
     def _run(self) -> None:
