@@ -14,6 +14,7 @@ processes that have a nice value below take it instead (also needing CAP_SYS_NIC
 from __future__ import annotations
 
 import os
+import sys
 import time
 
 # Higher runs first: the simulated device (it stands for hardware, which no host load slows),
@@ -21,6 +22,7 @@ import time
 # the router that carries e-stops.
 PRIORITY = {"sim": 60, "motor": 50, "encoder": 45, "router": 40}
 NICE = {"sim": -15, "motor": -10, "encoder": -5}  # the fallback, in the same order
+SWITCH_INTERVAL_S = 0.001
 
 
 def enabled() -> bool:
@@ -47,7 +49,10 @@ def make_realtime(name: str) -> dict:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(want))
     except (OSError, AttributeError) as exc:  # no CAP_SYS_NICE (EPERM), or not Linux
         return {"policy": "other", "wanted": want, "why": getattr(exc, "strerror", None) or str(exc)}
-    return {"policy": "fifo", "priority": want}
+    # A thread holding the GIL in Python code gives it up this soon once another asks (5 ms by
+    # default): a callback on the motion's path waits at most this for a lower-priority thread.
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    return {"policy": "fifo", "priority": want, "switch_interval_ms": SWITCH_INTERVAL_S * 1e3}
 
 
 def raise_priority(name: str) -> dict:

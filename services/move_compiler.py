@@ -4,8 +4,9 @@
 tens of milliseconds of computation with no fixed bound (the path's length, the strategy
 ladder's fallbacks). On the control thread it would hold the control cycle, the stop thread's
 tube checks and, through the GIL, the encoder and e-stop callbacks for that long. Here it runs
-on one worker thread at ordinary (CFS) priority: the compiled kernels release the GIL, so the
-real-time threads preempt it whenever they have work. One move at a time (the controller
+on one worker thread at the lowest real-time priority: the compiled kernels release the GIL
+and every thread on the motion's path has a higher priority, so they preempt it whenever they
+have work (its Python parts give the GIL up within the process's switch interval). One move at a time (the controller
 takes no second move_jp while one compiles); its outcome goes back to the control thread as
 a `MoveCompiled` event.
 """
@@ -21,7 +22,8 @@ import time
 from motion.compile import Certify, Drives, compile_move
 from services.motor_events import CompileMove, MoveCompiled
 
-COMPILER_NICE = -10
+COMPILER_FIFO = 1  # below every real-time thread of the stack (drivers/realtime.py PRIORITY)
+COMPILER_NICE = -10  # where the process is not real-time
 
 
 class MoveCompiler:
@@ -51,7 +53,7 @@ class MoveCompiler:
         self.thread.join(5.0)
 
     def _run(self) -> None:
-        self._ordinary_priority()
+        self._lowest_priority()
         while (job := self.jobs.get()) is not None:
             t0 = time.perf_counter()
             try:
@@ -70,17 +72,18 @@ class MoveCompiler:
                 outcome = MoveRefused("INTERNAL", f"compiling the move failed: {type(exc).__name__}: {exc}"[:300])
             self.done.put(MoveCompiled(job.msg.move_id, outcome, job.q, time.perf_counter() - t0))
 
-    def _ordinary_priority(self) -> None:
-        """This thread only (Linux schedules threads): SCHED_OTHER, whatever the process has,
-        at COMPILER_NICE (a larger share than ordinary work beside the stack, so a move does not
-        wait long to start; never ahead of a real-time thread)."""
+    def _lowest_priority(self) -> None:
+        """This thread only (Linux schedules threads). In a real-time process: SCHED_FIFO at
+        COMPILER_FIFO, the lowest real-time priority, behind every thread on the motion's path
+        (drivers/realtime.py PRIORITY: all of them preempt it at once) and ahead of ordinary
+        work beside the stack, so a move does not wait on a busy host to start. Otherwise the
+        process's own policy at COMPILER_NICE."""
         try:
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-        except (OSError, AttributeError) as exc:
-            self.log("move_compiler", policy="inherited", why=getattr(exc, "strerror", None) or str(exc))
-            return
-        try:
+            if os.sched_getscheduler(0) == os.SCHED_FIFO:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(COMPILER_FIFO))
+                self.log("move_compiler", policy="fifo", priority=COMPILER_FIFO)
+                return
             os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), COMPILER_NICE)
             self.log("move_compiler", policy="other", nice=COMPILER_NICE)
-        except OSError as exc:  # no CAP_SYS_NICE: nice 0
-            self.log("move_compiler", policy="other", nice=os.getpriority(os.PRIO_PROCESS, 0), why=exc.strerror)
+        except (OSError, AttributeError) as exc:  # no CAP_SYS_NICE, or not Linux: as the process
+            self.log("move_compiler", policy="inherited", why=getattr(exc, "strerror", None) or str(exc))

@@ -60,8 +60,10 @@ def soak(
     busy_loops: int = 2,
     progress=None,
     keep_logs: Path | None = None,
+    containers: bool = False,
 ) -> dict:
-    """Run the soak (module docstring) on a stack of its own; its report."""
+    """Run the soak (module docstring) on a stack of its own (`containers`: docker/compose.yaml,
+    the image built first); its report."""
     import os
     import tempfile
 
@@ -70,20 +72,20 @@ def soak(
     with tempfile.TemporaryDirectory(prefix="qspm-soak-") as tmp:
         # A lab of its own, as deployed: mutual TLS and access control, the resets and the
         # floods from operators' sessions, the second reader an observer.
-        certs.init(Path(tmp) / "certs", ["soak", "flooder"], ["reader", "local"], ["localhost", "127.0.0.1"])
+        hosts = ["localhost", "127.0.0.1", "router"]
+        certs.init(Path(tmp) / "certs", ["soak", "flooder"], ["reader", "local"], hosts)
         before = os.environ.get("QSPM_CERTS")
         os.environ["QSPM_CERTS"] = str(Path(tmp) / "certs")  # (the stack and the processes beside it read it)
-        running = Running(port, record=Path(tmp) / "soak.mcap", up_args=["--viz", str(port + 1)], insecure=False)
+        logs = Path(tmp) / "logs"
         try:
-            with running:
-                operator = client.open_session(_as(running.cfg, OPERATOR))
-                beside = _Beside(running, busy_loops)
+            with _stack(containers, port, Path(tmp), logs) as stack:  # (its logs kept in `logs` once stopped)
+                operator = client.open_session(_as(stack.cfg, OPERATOR))
+                beside = _Beside(stack.cfg, stack.viz, busy_loops)
                 try:
-                    out = _campaign(operator, running, seconds, seed, flood_every_s, flood_n, progress)
+                    out = _campaign(operator, stack.cfg, stack.keys, seconds, seed, flood_every_s, flood_n, progress)
                 finally:
                     side = beside.stop()
                     operator.close()
-                logs = Path(running.info["logs"])
         finally:
             if before is None:
                 os.environ.pop("QSPM_CERTS", None)
@@ -113,7 +115,36 @@ def soak(
         "every_reset_after_a_flood_done": all(r == "done" for r in out["after_flood"]),
     }
     out["ok"] = all(out["targets"].values())
+    out["stack"] = "containers" if containers else "processes"
     return out
+
+
+class _Processes:
+    """`qspm up` on this host (TLS, the recorder, the viz service), as the soak drives it; its
+    logs copied to `logs` once it stopped (the motor's last word on its feed included)."""
+
+    def __init__(self, port: int, tmp: Path, logs: Path) -> None:
+        self.running = Running(port, record=tmp / "soak.mcap", up_args=["--viz", str(port + 1)], insecure=False)
+        self.logs = logs
+
+    def __enter__(self) -> _Processes:
+        self.running.__enter__()
+        self.cfg, self.keys, self.viz = self.running.cfg, self.running.keys, self.running.info.get("viz")
+        return self
+
+    def __exit__(self, *exc) -> None:
+        import shutil
+
+        self.running.__exit__(*exc)
+        shutil.copytree(Path(self.running.info["logs"]), self.logs, dirs_exist_ok=True)
+
+
+def _stack(containers: bool, port: int, tmp: Path, logs: Path):
+    if containers:
+        from qspm.bench.containers import Compose
+
+        return Compose(port, tmp / "certs", logs)
+    return _Processes(port, tmp, logs)
 
 
 def _pct(values: list[float]) -> dict | None:
@@ -132,14 +163,14 @@ class _Beside:
     """What runs beside the stack: busy loops, a reader of every stream, a Foxglove client,
     remote plan queries; each a process of its own (a thread here would share the bench's GIL)."""
 
-    def __init__(self, running: Running, busy_loops: int) -> None:
+    def __init__(self, cfg, viz: str | None, busy_loops: int) -> None:
         import multiprocessing
 
         spawn = multiprocessing.get_context("spawn")
         self.stop_event = spawn.Event()
         self.counts = spawn.Array("l", 3)  # samples read, Foxglove messages, plan answers
         self.busy = [subprocess.Popen([sys.executable, "-c", BUSY_LOOP]) for _ in range(busy_loops)]
-        args = (running.cfg, running.info.get("viz"), self.stop_event, self.counts)
+        args = (cfg, viz, self.stop_event, self.counts)
         self.procs = [spawn.Process(target=f, args=args, daemon=True) for f in (_read_all, _foxglove, _plan_queries)]
         for p in self.procs:
             p.start()
@@ -239,7 +270,7 @@ def _hostile_flood(cfg, n: int, seed: int) -> None:
         session.close()
 
 
-def _campaign(session, running: Running, seconds: float, seed: int, flood_every_s, flood_n, progress) -> dict:
+def _campaign(session, cfg, keys: Keys, seconds: float, seed: int, flood_every_s, flood_n, progress) -> dict:
     """Resets until `seconds` are up, a flood every `flood_every_s`; the outcomes."""
     import multiprocessing
 
@@ -251,7 +282,6 @@ def _campaign(session, running: Running, seconds: float, seed: int, flood_every_
     checker = ValidityChecker(load_geometry())
     aspect, _ = load_or_build(checker)
     inside = _targets(aspect, checker, rng)["inside"]
-    keys = running.keys
     trace = Trace(session, keys)
     rows: list[dict] = []
     after_flood: list[str] = []
@@ -263,7 +293,7 @@ def _campaign(session, running: Running, seconds: float, seed: int, flood_every_
         while time.monotonic() - t0 < seconds:
             flood_now = time.monotonic() >= next_flood
             if flood_now:
-                p = spawn.Process(target=_hostile_flood, args=(running.cfg, flood_n, seed + floods), daemon=True)
+                p = spawn.Process(target=_hostile_flood, args=(cfg, flood_n, seed + floods), daemon=True)
                 p.start()
                 p.join(120)
                 floods += 1

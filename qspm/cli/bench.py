@@ -286,6 +286,7 @@ def _soak(args: argparse.Namespace, bench) -> int:
         busy_loops=args.busy,
         progress=None if args.json else soak.print_progress,
         keep_logs=Path(args.out) if args.out else None,
+        containers=args.containers,
     )
     out["machine"] = bench.machine_info()
     if args.out:
@@ -293,7 +294,8 @@ def _soak(args: argparse.Namespace, bench) -> int:
         (Path(args.out) / "bench-soak.json").write_text(json.dumps(out, indent=2))
     f = out["feed"] or {}
     text = (
-        f"{out['resets']} resets in {out['seconds']} s ({out['floods']} floods of {out['flood_puts']} hostile puts, "
+        f"{out['stack']}: {out['resets']} resets in {out['seconds']} s "
+        f"({out['floods']} floods of {out['flood_puts']} hostile puts, "
         f"{out['estops']} e-stopped): {out['outcomes']}; unanswered {out['unanswered']}; after floods {out['after_flood']}\n"
         f"feed inter-arrival at the motor service over {f.get('n')} readings: p50 {f.get('p50_ms')} ms, "
         f"p99 {f.get('p99_ms')} ms, p99.99 {f.get('p99_99_ms')} ms, max {f.get('max_ms')} ms; "
@@ -490,6 +492,11 @@ def _more_flags(bn) -> None:
     )
     bn.add_argument("--flood-n", type=int, default=2000, metavar="N", help="soak: hostile puts per flood")
     bn.add_argument("--busy", type=int, default=2, metavar="N", help="soak: busy loops beside the stack")
+    bn.add_argument(
+        "--containers",
+        action="store_true",
+        help="soak: the stack as containers (docker/compose.yaml; the image built first if need be)",
+    )
     bn.add_argument(
         "--seconds",
         type=float,

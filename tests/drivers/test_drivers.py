@@ -823,7 +823,7 @@ def test_real_time_scheduling_is_best_effort(env, drop_root, expected):
     assert other == {"policy": "other"}
     assert unlisted == {}  # a process on neither list: nothing to say
     if expected == "fifo":
-        assert got["priority"] == 50
+        assert got["priority"] == 50 and got["switch_interval_ms"] == 1.0
         assert raised == got
     else:
         assert got["wanted"] == 50 and got["why"]

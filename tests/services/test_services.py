@@ -668,6 +668,15 @@ def test_the_motion_path_runs_real_time_when_it_may(stack):
             assert said and said[-1]["policy"] == ("fifo" if allowed else "other"), (name, said)
     for name in ("planner", "orchestrator", "recorder"):
         assert os.sched_getscheduler(pids[name]) == os.SCHED_OTHER, name
+    # the motor service compiles moves on one thread below every other real-time one
+    from services.move_compiler import COMPILER_FIFO
+
+    compiler = read_events(logs / "motor.log", "move_compiler")
+    assert compiler and compiler[-1]["policy"] == ("fifo" if allowed else "other"), compiler
+    if allowed:
+        tasks = [int(t) for t in os.listdir(f"/proc/{pids['motor']}/task")]
+        lowest = [t for t in tasks if os.sched_getparam(t).sched_priority == COMPILER_FIFO]
+        assert len(lowest) == 1 and COMPILER_FIFO < min(PRIORITY.values()), (lowest, PRIORITY)
 
 
 def test_a_short_flood_is_accounted_for_and_the_estop_stops(session, stack):
