@@ -80,6 +80,25 @@ class MotorBus:
     def connect(self) -> None:
         self.link.connect()
 
+    def connect_within(self, wait_s: float, log, retry_s: float = 0.5) -> None:
+        """Open the bus, retrying for `wait_s`: in a container deployment the drives' bridge
+        (or the simulated device) may start after the motor service. Said in `log`
+        (`bus_unavailable` once, `bus_connected`); MotorError NO_BUS after that long."""
+        deadline = time.monotonic() + wait_s
+        for attempt in range(int(wait_s / retry_s) + 1):
+            try:
+                self.connect()
+                if attempt:
+                    log("bus_connected", port=self.port, after_attempts=attempt + 1)
+                return
+            except MotorError as exc:
+                if time.monotonic() > deadline:
+                    raise
+                if attempt == 0:
+                    log("bus_unavailable", port=self.port, error=str(exc), retry_s=retry_s, wait_s=wait_s)
+                time.sleep(retry_s)
+        raise MotorError("NO_BUS", f"no Modbus bus at {self.port} after {wait_s} s")
+
     def close(self) -> None:
         self.link.close()
 

@@ -15,6 +15,8 @@ import numpy as np
 BIN_S = 1e-4  # 0.1 ms: p99.99 of a 200 Hz feed is told apart at this resolution
 SPAN_S = 0.5  # gaps beyond this fall in the last bin (the exact largest is kept beside)
 QUANTILES = {"p50": 0.5, "p99": 0.99, "p99_99": 0.9999}
+GAP_LOG_S = 0.025  # a reading this long after the previous one is logged on its own (the feed is 200 Hz)
+SUMMARY_EVERY_S = 5.0  # how often the distribution is logged
 
 
 class FeedTiming:
@@ -56,3 +58,30 @@ class FeedTiming:
         for ms in over_ms:
             out[f"over_{ms:g}ms"] = int(counts[int(ms * 1e-3 / BIN_S) :].sum())
         return out
+
+
+class FeedLog:
+    """A service's feed in its log: each reading recorded (`arrived`, from the callback), a
+    line for each late one saying where it was held up, the distribution every
+    SUMMARY_EVERY_S (`tick`, from the service's own loop) and at the end."""
+
+    def __init__(self, log, clock) -> None:
+        self.log, self.clock = log, clock
+        self.timing = FeedTiming()
+        self.next_summary = clock() + SUMMARY_EVERY_S
+
+    def arrived(self, now: float, stamp: float, seq: int, state: str) -> None:
+        gap = self.timing.arrived(now)
+        if gap > GAP_LOG_S:
+            # Held up by the encoder service (its stamp late too) or on the way here (stamp ->
+            # this callback; the same host's monotonic clock). Rare: a line from the callback.
+            transit = round((now - stamp) * 1e3, 1)
+            self.log("encoder_gap", gap_ms=round(gap * 1e3, 1), transit_ms=transit, seq=seq, state=state)
+
+    def tick(self) -> None:
+        if (now := self.clock()) >= self.next_summary:
+            self.next_summary = now + SUMMARY_EVERY_S
+            self.summary()
+
+    def summary(self) -> None:
+        self.log("feed_timing", **self.timing.summary())

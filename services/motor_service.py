@@ -47,7 +47,7 @@ from schemas.messages import (
     mime_of,
 )
 from services.config import StackConfig, load_device_and_geometry
-from services.feed_timing import FeedTiming
+from services.feed_timing import FeedLog
 from services.keys import Keys
 from services.log import EventLog
 from services.motor_controller import MotorController
@@ -60,11 +60,8 @@ from services.stop_arbiter import StopArbiter
 from services.warmup import compiling
 
 COMMAND_WINDOW_S = 0.005  # per cycle, commands are taken for this long before the tick
-BUS_WAIT_S = 60.0  # at start, how long the drives' bus may take to appear
+BUS_WAIT_S = 60.0  # at start, how long the drives' bus may take to appear (a container's bridge starting after)
 REFUSALS_LOGGED = 100  # the first refusals are logged one by one, then every 100th
-BUS_RETRY_S = 0.5
-ENCODER_GAP_LOG_S = 0.025  # a reading that comes this long after the previous one is logged (the feed is 200 Hz)
-FEED_LOG_S = 5.0  # how often the feed's inter-arrival distribution (services/feed_timing.py) is logged
 
 
 class MotorNode:
@@ -101,8 +98,7 @@ class MotorNode:
         self.pub_js = session.declare_publisher(self.keys.motors_js, encoding=MSGPACK)
         self.pub_setpoint = session.declare_publisher(self.keys.motors_setpoint, encoding=MSGPACK)
         k = self.keys
-        self.feed_timing = FeedTiming()  # the readings' inter-arrival times, as a distribution
-        self.next_feed_log = time.monotonic() + FEED_LOG_S
+        self.feed_log = FeedLog(log, time.monotonic)  # the readings' inter-arrival times, as a distribution
         self.reading_clock = ReadingClock(1.0 / encoder_hz)
         self.subs = [
             session.declare_subscriber(k.encoders_js, self.on_encoders),
@@ -140,18 +136,7 @@ class MotorNode:
         now = time.monotonic()
         self.ctl.feed.put(np.asarray(msg.q), self.reading_clock.stamp(msg.seq, now))
         self.stops.wake.set()  # the stop thread holds the reading to the move's tube at once
-        gap = self.feed_timing.arrived(now)
-        if gap > ENCODER_GAP_LOG_S:
-            # Where a late reading was held up: by the encoder service (its stamp was late too)
-            # or on the way here (stamp -> this callback; the stamp is the same host's
-            # monotonic clock). Rare by definition: a log line from the callback is fine.
-            self.log(
-                "encoder_gap",
-                gap_ms=round(gap * 1e3, 1),
-                transit_ms=round((now - msg.stamp) * 1e3, 1),
-                seq=msg.seq,
-                state=self.ctl.state.value,
-            )
+        self.feed_log.arrived(now, msg.stamp, msg.seq, self.ctl.state.value)
 
     def command_handler(self, kind):
         """A Zenoh callback that never blocks (a blocked callback thread stops the session's
@@ -300,9 +285,7 @@ class MotorNode:
         if ctl.state != state:
             self.log("state", state=ctl.state.value, control=ctl.control, cause="tick", error=ctl.last_error.code)
         self._publish(sent)
-        if time.monotonic() >= self.next_feed_log:
-            self.next_feed_log = time.monotonic() + FEED_LOG_S
-            self.log("feed_timing", **self.feed_timing.summary())
+        self.feed_log.tick()
 
     def _publish(self, sent: bool) -> None:
         """The operating state and the joint state at state_hz, on a fixed grid; while a stream
@@ -348,7 +331,7 @@ class MotorNode:
         self.ctl.own()
         self.apply([w for j in range(3) for w in (Write("configure", j), Write("disable", j))])
         announce()  # subscribed, and the drives configured and disabled
-        self.feed_timing.restart()  # the feed as served from now on
+        self.feed_log.timing.restart()  # the feed as served from now on
         while not stop.is_set():
             try:
                 self.cycle()
@@ -384,7 +367,7 @@ class MotorNode:
         """Stop and disable every drive, say DISABLED, release the bus."""
         for s in self.subs:
             s.undeclare()
-        self.log("feed_timing", **self.feed_timing.summary())
+        self.feed_log.summary()
         self.stops.close()
         self.compiler.close()
         try:
@@ -397,25 +380,6 @@ class MotorNode:
             encode(OperatingState(stamp=time.monotonic(), state="DISABLED", is_busy=False, control="off"))
         )
         self.bus.close()
-
-
-def _connect(bus: MotorBus, log: EventLog, wait_s: float = BUS_WAIT_S) -> MotorBus:
-    """Open the bus, retrying for a while: in a container deployment the drives' bridge (or
-    the simulated device) may start after this service."""
-    deadline = time.monotonic() + wait_s
-    for attempt in range(int(wait_s / BUS_RETRY_S) + 1):
-        try:
-            bus.connect()
-            if attempt:
-                log("bus_connected", port=bus.port, after_attempts=attempt + 1)
-            return bus
-        except MotorError as exc:
-            if time.monotonic() > deadline:
-                raise
-            if attempt == 0:
-                log("bus_unavailable", port=bus.port, error=str(exc), retry_s=BUS_RETRY_S, wait_s=wait_s)
-            time.sleep(BUS_RETRY_S)
-    raise MotorError("NO_BUS", f"no Modbus bus at {bus.port} after {wait_s} s")
 
 
 def serve(cfg: StackConfig, log: EventLog):
@@ -436,7 +400,8 @@ def serve(cfg: StackConfig, log: EventLog):
     log("waiting_for_bus", port=cfg.modbus_port or None, ports_file=None if cfg.modbus_port else cfg.ports_file)
     frame = JointFrame.of(geometry.q_home, geometry.joint_lower, geometry.joint_upper)
     # The bus before the token: a motor service that cannot reach its drives is not ready.
-    bus = _connect(MotorBus(device_port(cfg, "modbus"), device.motors, frame), log)
+    bus = MotorBus(device_port(cfg, "modbus"), device.motors, frame)
+    bus.connect_within(BUS_WAIT_S, log)
 
     def make(session: zenoh.Session) -> MotorNode:
         ctl = MotorController(

@@ -96,18 +96,7 @@ def soak(
 
             shutil.copytree(logs, keep_logs / "logs", dirs_exist_ok=True)
         out["beside"] = side
-        out["feed"] = _feed(logs / "motor.log")
-        faults = read_events(logs / "motor.log", "fault")
-        out["watchdog_stops"] = sum(1 for f in faults if f.get("code") == "STALE_STATE")
-        gaps = read_events(logs / "motor.log", "encoder_gap")
-        out["encoder_gaps_logged"] = len(gaps)
-        out["largest_gaps"] = sorted(
-            ({k: g.get(k) for k in ("gap_ms", "transit_ms", "state")} for g in gaps), key=lambda g: -g["gap_ms"]
-        )[:10]
-        accepted = read_events(logs / "motor.log", "move_accepted")
-        out["move_compile_ms"] = _pct(
-            [m.get("compile_ms", m.get("ms")) for m in accepted if "compile_ms" in m or "ms" in m]
-        )
+        out |= _from_logs(logs)
     out["targets"] = {
         "max_inter_arrival_25ms": out["feed"] is not None and out["feed"]["max_ms"] <= 25.0,
         "no_watchdog_stop": out["watchdog_stops"] == 0,
@@ -145,6 +134,24 @@ def _stack(containers: bool, port: int, tmp: Path, logs: Path):
 
         return Compose(port, tmp / "certs", logs)
     return _Processes(port, tmp, logs)
+
+
+def _from_logs(logs: Path) -> dict:
+    """What the motor service's log says: its feed, the watchdog's stops, the late readings,
+    how long moves took to compile."""
+    motor = logs / "motor.log"
+    faults = read_events(motor, "fault")
+    gaps = read_events(motor, "encoder_gap")
+    accepted = read_events(motor, "move_accepted")
+    return {
+        "feed": _feed(motor),
+        "watchdog_stops": sum(1 for f in faults if f.get("code") == "STALE_STATE"),
+        "encoder_gaps_logged": len(gaps),
+        "largest_gaps": sorted(
+            ({k: g.get(k) for k in ("gap_ms", "transit_ms", "state")} for g in gaps), key=lambda g: -g["gap_ms"]
+        )[:10],
+        "move_compile_ms": _pct([m.get("compile_ms", m.get("ms")) for m in accepted if "compile_ms" in m or "ms" in m]),
+    }
 
 
 def _pct(values: list[float]) -> dict | None:
