@@ -21,7 +21,7 @@ import time
 # the motor service (quick stops, the control loop), the encoder feed its watchdog reads,
 # the router that carries e-stops.
 PRIORITY = {"sim": 60, "motor": 50, "encoder": 45, "router": 40}
-NICE = {"sim": -15, "motor": -10, "encoder": -5}  # the fallback, in the same order
+NICE = {"sim": -15, "motor": -10, "encoder": -8, "router": -5}  # the fallback, in the same order
 SWITCH_INTERVAL_S = 0.001
 
 

@@ -14,6 +14,19 @@ from services.stack import SERVICES
 
 ROOT = Path(__file__).resolve().parents[2]
 COMPOSE = ROOT / "docker" / "compose.yaml"
+REALTIME = ROOT / "docker" / "compose.realtime.yaml"  # with a real-time budget for Docker's cgroup
+DOCKER_RT_BUDGET = Path("/sys/fs/cgroup/cpu/docker/cpu.rt_runtime_us")
+REALTIME_NEEDS_US = 800_000  # the overlay's budgets together (docker/realtime-budget.sh)
+
+
+def realtime_budget_us() -> int:
+    """Docker's cgroup's real-time budget (µs per second; 0 where there is none, or cgroup v2)."""
+    try:
+        return int(DOCKER_RT_BUDGET.read_text())
+    except (OSError, ValueError):
+        return 0
+
+
 CONTAINERS = (*SERVICES, "router", "sim", "viz")
 
 
@@ -28,9 +41,19 @@ class Compose:
         self.cfg = with_endpoint(load_config(), f"tls/127.0.0.1:{port}")
         self.cfg = replace(self.cfg, security=replace(self.cfg.security, certs=str(certs)))
         self.env: dict[str, str] = {}
+        self.realtime = realtime_budget_us() >= REALTIME_NEEDS_US  # else the services fall back to nice
 
     def _compose(self, *args: str, timeout: float = 180, check: bool = True) -> subprocess.CompletedProcess:
-        argv = ["docker-compose", "-p", self.project, "-f", str(COMPOSE), "--profile", "viz", *args]
+        files = [COMPOSE, REALTIME] if self.realtime else [COMPOSE]
+        argv = [
+            "docker-compose",
+            "-p",
+            self.project,
+            *(x for f in files for x in ("-f", str(f))),
+            "--profile",
+            "viz",
+            *args,
+        ]
         proc = subprocess.run(argv, env=self.env, capture_output=True, text=True, timeout=timeout)
         if check and proc.returncode != 0:
             raise RuntimeError(f"docker-compose {' '.join(args)}: {proc.stderr[-2000:]}")

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from drivers.realtime import expected
 from motion.model import STRATEGIES
 from qspm.bench.safety import ESTOP_HOLDOFF_S, _pick, _targets
 from qspm.harness import Running, Trace
@@ -105,6 +106,7 @@ def soak(
     }
     out["ok"] = all(out["targets"].values())
     out["stack"] = "containers" if containers else "processes"
+    out["realtime"] = stack.realtime  # False: the motion's path fell back to nice values
     return out
 
 
@@ -115,6 +117,7 @@ class _Processes:
     def __init__(self, port: int, tmp: Path, logs: Path) -> None:
         self.running = Running(port, record=tmp / "soak.mcap", up_args=["--viz", str(port + 1)], insecure=False)
         self.logs = logs
+        self.realtime = expected()  # (as root, the host's processes get it)
 
     def __enter__(self) -> _Processes:
         self.running.__enter__()

@@ -1,0 +1,20 @@
+# Real-time scheduling for the motion's path in containers (drivers/realtime.py), added to
+# docker/compose.yaml:  docker-compose -f docker/compose.yaml -f docker/compose.realtime.yaml up -d
+# Under cgroup v1 a container may run SCHED_FIFO threads only within a real-time budget of
+# its own (µs of each 1 s period, per CPU), carved out of the Docker daemon's, which is 0
+# unless the host gives it one: docker/realtime-budget.sh (or dockerd --cpu-rt-runtime).
+# Without a budget these containers fall back to nice values and say so in their `priority`
+# log line; a container's nice value counts only among its own processes, so a busy host can
+# then starve the whole deployment (all containers share one CPU weight).
+# The motor service's budget covers its move compiler (the lowest real-time priority): a move
+# compiled at real-time priority draws on it, and a cgroup over its budget stalls every
+# real-time thread in it until the next period.
+services:
+  sim:
+    cpu_rt_runtime: 150000
+  router:
+    cpu_rt_runtime: 150000
+  encoder:
+    cpu_rt_runtime: 100000
+  motor:
+    cpu_rt_runtime: 400000
