@@ -9,12 +9,15 @@
 # The motor service's budget covers its move compiler (the lowest real-time priority): a move
 # compiled at real-time priority draws on it, and a cgroup over its budget stalls every
 # real-time thread in it until the next period.
+# Each share is well above what the service uses (`docker stats` beside `qspm bench soak
+# --containers`; the CHANGELOG has the figures): a share the service outgrows stalls all its
+# real-time threads until the next period, and with them the feed.
 services:
   sim:
-    cpu_rt_runtime: 150000
+    cpu_rt_runtime: 250000
   router:
-    cpu_rt_runtime: 150000
+    cpu_rt_runtime: 250000
   encoder:
-    cpu_rt_runtime: 100000
+    cpu_rt_runtime: 150000
   motor:
-    cpu_rt_runtime: 400000
+    cpu_rt_runtime: 300000

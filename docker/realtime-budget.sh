@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
 # Give the Docker daemon's cgroup a real-time budget (cgroup v1), so that the containers of
 # docker/compose.realtime.yaml can run SCHED_FIFO: what `dockerd --cpu-rt-runtime=US` does.
-#   sudo docker/realtime-budget.sh [US]     (default 800000: the overlay's budgets together)
+#   sudo docker/realtime-budget.sh [US]     (default 950000: the overlay's budgets together)
 # The host's own budget (kernel.sched_rt_runtime_us, 950000 by default) bounds it. Under
 # cgroup v2 there is no per-cgroup real-time budget: it says so and changes nothing.
 set -euo pipefail
-want="${1:-800000}"
+want="${1:-950000}"
 group=/sys/fs/cgroup/cpu/docker
 if [ ! -f "$group/cpu.rt_runtime_us" ]; then
   echo "realtime-budget: no $group/cpu.rt_runtime_us (cgroup v2, or Docker's cgroup elsewhere): nothing to do" >&2

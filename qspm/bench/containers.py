@@ -16,7 +16,7 @@ ROOT = Path(__file__).resolve().parents[2]
 COMPOSE = ROOT / "docker" / "compose.yaml"
 REALTIME = ROOT / "docker" / "compose.realtime.yaml"  # with a real-time budget for Docker's cgroup
 DOCKER_RT_BUDGET = Path("/sys/fs/cgroup/cpu/docker/cpu.rt_runtime_us")
-REALTIME_NEEDS_US = 800_000  # the overlay's budgets together (docker/realtime-budget.sh)
+REALTIME_NEEDS_US = 950_000  # the overlay's budgets together (docker/realtime-budget.sh)
 
 
 def realtime_budget_us() -> int:
