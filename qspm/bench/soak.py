@@ -143,12 +143,12 @@ def _from_logs(logs: Path) -> dict:
     """What the motor service's log says: its feed, the watchdog's stops, the late readings,
     how long moves took to compile."""
     motor = logs / "motor.log"
-    faults = read_events(motor, "fault")
+    states = read_events(motor, "state")  # a watchdog stop faults the controller: STALE_STATE
     gaps = read_events(motor, "encoder_gap")
     accepted = read_events(motor, "move_accepted")
     return {
         "feed": _feed(motor),
-        "watchdog_stops": sum(1 for f in faults if f.get("code") == "STALE_STATE"),
+        "watchdog_stops": sum(1 for e in states if e.get("state") == "FAULT" and e.get("error") == "STALE_STATE"),
         "encoder_gaps_logged": len(gaps),
         "largest_gaps": sorted(
             ({k: g.get(k) for k in ("gap_ms", "transit_ms", "state")} for g in gaps), key=lambda g: -g["gap_ms"]
