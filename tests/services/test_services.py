@@ -676,7 +676,8 @@ def test_the_motion_path_runs_real_time_when_it_may(stack):
     if allowed:
         tasks = [int(t) for t in os.listdir(f"/proc/{pids['motor']}/task")]
         lowest = [t for t in tasks if os.sched_getparam(t).sched_priority == COMPILER_FIFO]
-        assert len(lowest) == 1 and COMPILER_FIFO < min(PRIORITY.values()), (lowest, PRIORITY)
+        # (threads the compile starts inherit it: the BLAS pool numpy starts on its first product)
+        assert lowest and COMPILER_FIFO < min(PRIORITY.values()), (lowest, PRIORITY)
 
 
 def test_a_short_flood_is_accounted_for_and_the_estop_stops(session, stack):
