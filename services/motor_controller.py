@@ -34,18 +34,18 @@ import enum
 import math
 import os
 import threading
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from drivers.bus_ops import BusFailure, BusOp, QuickStopReport, Write
-from motion.compile import CertifiedMove, Certify, Drives, MoveRefused, compile_move
+from motion.compile import CertifiedMove, Certify, Drives, MoveRefused
 from motion.monitor import MoveMonitor, TorqueRule, Trip
 from motion.runner import MoveRunner, RampRegisters
 from schemas.messages import ErrorInfo, Estop, MoveJp, OperatingState, ServoJf, StateCommand
 from services.motor_events import CompileMove, MoveCompiled, OrchestratorLost, Refused, TubeStop, WatchdogStop
+from services.move_compiler import compile_job
 
 FINISHED_KEPT = 16
 START_DRIFT = math.radians(0.2)  # how far the device may have moved while its move compiled (about 2 counts)
@@ -331,11 +331,7 @@ class MotorController:
         writes = self.handle(msg)
         if (job := self.take_compile()) is None:
             return writes
-        t0 = time.perf_counter()
-        outcome = compile_move(
-            msg.move_id, msg.waypoints, msg.strategy, msg.tolerance, job.q, self.drives, self.certify
-        )
-        return writes + self.handle(MoveCompiled(msg.move_id, outcome, job.q, time.perf_counter() - t0))
+        return writes + self.handle(compile_job(job, self.drives, self.certify))
 
     def start(self, plan: CertifiedMove) -> list[Write]:
         """Run a move compiled and certified from the measured state (motion.compile)."""

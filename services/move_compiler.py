@@ -19,11 +19,23 @@ import queue
 import threading
 import time
 
-from motion.compile import Certify, Drives, compile_move
+from motion.compile import Certify, Drives, MoveRefused, compile_move
 from services.motor_events import CompileMove, MoveCompiled
 
 COMPILER_FIFO = 1  # below every real-time thread of the stack (drivers/realtime.py PRIORITY)
 COMPILER_NICE = -10  # where the process is not real-time
+
+
+def compile_job(job: CompileMove, drives: Drives, certify: Certify) -> MoveCompiled:
+    """A taken move compiled and certified from the state it was taken at, and how long that
+    took; a bug in the compile refuses the move (INTERNAL), never leaves it compiling."""
+    m = job.msg
+    t0 = time.perf_counter()
+    try:
+        outcome = compile_move(m.move_id, m.waypoints, m.strategy, m.tolerance, job.q, drives, certify)
+    except Exception as exc:
+        outcome = MoveRefused("INTERNAL", f"compiling the move failed: {type(exc).__name__}: {exc}"[:300])
+    return MoveCompiled(m.move_id, outcome, job.q, time.perf_counter() - t0)
 
 
 class MoveCompiler:
@@ -55,22 +67,7 @@ class MoveCompiler:
     def _run(self) -> None:
         self._lowest_priority()
         while (job := self.jobs.get()) is not None:
-            t0 = time.perf_counter()
-            try:
-                outcome = compile_move(
-                    job.msg.move_id,
-                    job.msg.waypoints,
-                    job.msg.strategy,
-                    job.msg.tolerance,
-                    job.q,
-                    self.drives,
-                    self.certify,
-                )
-            except Exception as exc:  # a bug must refuse the move, not leave it compiling forever
-                from motion.compile import MoveRefused
-
-                outcome = MoveRefused("INTERNAL", f"compiling the move failed: {type(exc).__name__}: {exc}"[:300])
-            self.done.put(MoveCompiled(job.msg.move_id, outcome, job.q, time.perf_counter() - t0))
+            self.done.put(compile_job(job, self.drives, self.certify))
 
     def _lowest_priority(self) -> None:
         """This thread only (Linux schedules threads). In a real-time process: SCHED_FIFO at

@@ -673,12 +673,9 @@ def test_a_reading_is_stamped_when_the_board_took_it_not_when_it_came():
 
 def _compile(ctl, job):
     """What services/move_compiler.py does with a job, here on the test's thread."""
-    from motion.compile import compile_move
-    from services.motor_events import MoveCompiled
+    from services.move_compiler import compile_job
 
-    m = job.msg
-    outcome = compile_move(m.move_id, m.waypoints, m.strategy, m.tolerance, job.q, ctl.drives, ctl.certify)
-    return MoveCompiled(m.move_id, outcome, job.q, 0.0)
+    return compile_job(job, ctl.drives, ctl.certify)
 
 
 def test_a_move_is_taken_then_started_from_its_compile_and_one_compiles_at_a_time():
