@@ -19,6 +19,8 @@ from __future__ import annotations
 import collections
 from dataclasses import dataclass
 
+from services.log import Throttle
+
 RATE_PER_S = 10.0  # a client's sustained resets per second (a reset takes seconds)
 BURST = 20  # and its burst
 TOTAL_RATE_PER_S = 100.0  # over every client together
@@ -60,11 +62,11 @@ class Verdict:
 
 
 class _Source:
-    __slots__ = ("bucket", "answer_window", "answers")
+    __slots__ = ("bucket", "answers")
 
-    def __init__(self, rate: float, burst: float, now: float) -> None:
+    def __init__(self, rate: float, burst: float, answers_per_s: int, now: float) -> None:
         self.bucket = TokenBucket(rate, burst, now)
-        self.answer_window, self.answers = now, 0
+        self.answers = Throttle(answers_per_s)  # its refusals answered per second
 
 
 class Admission:
@@ -93,7 +95,7 @@ class Admission:
             self.total = TokenBucket(self.total_rate, self.total_burst, now)
         src = self.sources.get(source)
         if src is None:
-            src = self.sources[source] = _Source(self.rate, self.burst, now)
+            src = self.sources[source] = _Source(self.rate, self.burst, self.answers_per_s, now)
             if len(self.sources) > self.max_sources:
                 self.sources.popitem(last=False)
         else:
@@ -104,10 +106,7 @@ class Admission:
             return Verdict(True)
         self.refused += 1
         wait = max(src.bucket.wait_s(now), self.total.wait_s(now))
-        if now - src.answer_window >= 1.0:
-            src.answer_window, src.answers = now, 0
-        src.answers += 1
-        if src.answers > self.answers_per_s:
+        if not src.answers.allow(now):
             self.unanswered += 1
             return Verdict(False, answer=False, retry_after_s=wait)
         return Verdict(False, answer=True, retry_after_s=wait)
